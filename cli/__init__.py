@@ -1,0 +1,1 @@
+"""The `raster` command line (click); thin: it parses options and calls raster."""

@@ -1,0 +1,81 @@
+"""Dr.Jit backend selection: the same pipeline code on drjit.llvm (CPU) and drjit.cuda (GPU).
+
+Every stage receives a :class:`Types` namespace and builds its arrays from it, so
+no module imports a backend directly. ``precision`` picks Float32 or Float64 for
+geometry and shading; integer types are the same for both.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import drjit as dr
+
+from .errors import RasterError
+
+BACKENDS = ("llvm", "cuda")
+
+
+@dataclasses.dataclass(frozen=True)
+class Types:
+    """The array types of one backend and precision."""
+
+    name: str           # "llvm" | "cuda"
+    precision: str      # "single" | "double"
+    Float: type         # Float32 or Float64
+    Float32: type
+    Array2f: type
+    Array3f: type
+    Array4f: type
+    Matrix4f: type
+    Bool: type
+    Int32: type
+    UInt32: type
+    Int64: type
+    UInt64: type
+    Array3i64: type     # three fixed-point coordinates per lane
+
+    @property
+    def backend(self) -> dr.JitBackend:
+        return dr.JitBackend.LLVM if self.name == "llvm" else dr.JitBackend.CUDA
+
+
+@functools.cache
+def get(name: str = "llvm", precision: str = "single") -> Types:
+    """Return the types for backend ``name``, or raise a RasterError saying why not."""
+    if name not in BACKENDS:
+        raise RasterError(f"unknown backend {name!r} (choose one of: {', '.join(BACKENDS)})")
+    if precision not in ("single", "double"):
+        raise RasterError(f"unknown precision {precision!r} (choose single or double)")
+    if name == "cuda":
+        if not dr.has_backend(dr.JitBackend.CUDA):
+            raise RasterError("backend 'cuda' needs an NVIDIA GPU with a CUDA driver, and none was found "
+                              "(use backend = \"llvm\")")
+        import drjit.cuda as m
+    else:
+        if not dr.has_backend(dr.JitBackend.LLVM):
+            raise RasterError("Dr.Jit's LLVM backend could not load libLLVM: install LLVM 19 "
+                              "('apt-get install libllvm19', or run ./setup.sh) or set DRJIT_LIBLLVM_PATH")
+        import drjit.llvm as m
+    double = precision == "double"
+    return Types(
+        name=name, precision=precision,
+        Float=m.Float64 if double else m.Float, Float32=m.Float,
+        Array2f=m.Array2f64 if double else m.Array2f,
+        Array3f=m.Array3f64 if double else m.Array3f,
+        Array4f=m.Array4f64 if double else m.Array4f,
+        Matrix4f=m.Matrix4f64 if double else m.Matrix4f,
+        Bool=m.Bool, Int32=m.Int32, UInt32=m.UInt32, Int64=m.Int64, UInt64=m.UInt64,
+        Array3i64=m.Array3i64,
+    )
+
+
+def cat(arrays: list):
+    """Concatenate 1D Dr.Jit arrays, or vectors of them (Array3f, ...) component by component."""
+    arrays = [a for a in arrays if dr.width(a) > 0] or arrays[:1]
+    if len(arrays) == 1:
+        return arrays[0]
+    first = arrays[0]
+    if dr.depth_v(first) > 1:
+        return type(first)(*[dr.concat([a[i] for a in arrays]) for i in range(len(first))])
+    return dr.concat(arrays)

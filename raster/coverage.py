@@ -1,0 +1,196 @@
+"""Coverage: which samples does each triangle cover? (triangle setup, sample pattern, edge functions)
+
+Screen positions are snapped to a fixed-point grid of 2^-SUBPIXEL_BITS pixel and
+the edge functions are evaluated in exact 64-bit integer arithmetic:
+
+    E_ab(p) = (b.x - a.x)(p.y - a.y) - (b.y - a.y)(p.x - a.x)
+
+Exact arithmetic makes E_ba = -E_ab for every sample, so two triangles sharing an
+edge never both claim a sample strictly beside it; a sample exactly on an edge
+(E = 0) goes to one side only by the top-left fill rule. Triangles are reordered
+to one winding (twice their signed area, E_01(v2), positive: clockwise on the
+y-down screen), for which "top" edges run in +x with dy = 0 and "left" edges run
+upwards (dy < 0). The guard band (clip.py) keeps |coordinates| < 2^17 pixels, so
+|E| < 2^61 never overflows.
+
+Work is spread over (triangle, pixel) candidates of each triangle's bounding box,
+times the samples of each pixel: no Python loop over triangles, pixels or samples.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import drjit as dr
+import numpy as np
+
+from .backend import Types
+from .clip import Triangles
+from .errors import RasterError
+from .vertex import viewport
+
+SUBPIXEL_BITS = 12
+ONE = 1 << SUBPIXEL_BITS
+
+# Sample offsets from the pixel centre in 1/16 pixel, y down: Direct3D's standard patterns.
+_D3D = {
+    1: [(0, 0)],
+    2: [(4, 4), (-4, -4)],
+    4: [(-2, -6), (6, -2), (-6, 2), (2, 6)],
+    8: [(1, -3), (-1, 3), (5, 1), (-3, -5), (-5, 5), (-7, -1), (3, 7), (7, -7)],
+    16: [(1, 1), (-1, -3), (-3, 2), (4, -1), (-5, -2), (2, 5), (5, 3), (3, -5),
+         (-2, 6), (0, -7), (-4, -6), (-6, 4), (-8, 0), (7, -4), (6, 7), (-7, -8)],
+}
+
+
+def supported_spp(spp: int) -> bool:
+    return spp in _D3D or math.isqrt(spp) ** 2 == spp
+
+
+def sample_pattern(spp: int) -> np.ndarray:
+    """(spp, 2) sample positions inside the unit pixel, in [0, 1)^2 (x right, y down).
+
+    1, 2, 4, 8, 16: Direct3D's fixed patterns; other squares n = k^2: the k x k grid of
+    cell centres. All are snapped to the fixed-point grid.
+    """
+    if spp in _D3D:
+        pts = 0.5 + np.array(_D3D[spp], dtype=np.float64) / 16.0
+    elif math.isqrt(spp) ** 2 == spp:
+        k = math.isqrt(spp)
+        g = (np.arange(k) + 0.5) / k
+        pts = np.stack(np.meshgrid(g, g, indexing="xy"), -1).reshape(-1, 2)
+    else:
+        raise RasterError(f"spp = {spp} has no sample pattern (use 1, 2, 4, 8, 16 or a square such as 64)")
+    return np.round(pts * ONE) / ONE
+
+
+@dataclasses.dataclass
+class ScreenTriangles:
+    """Triangles after setup, one lane each, wound with positive area.
+
+    x0..y2: Int64 fixed-point screen vertices; iw0..iw2: 1/w_clip per vertex;
+    q0..q2, prim: as in clip.Triangles; area: Int64 twice the signed area;
+    bx0, by0, bx1, by1: Int32 inclusive pixel bounding box, clamped to the film.
+    """
+    x0: object
+    y0: object
+    x1: object
+    y1: object
+    x2: object
+    y2: object
+    iw0: object
+    iw1: object
+    iw2: object
+    q0: object
+    q1: object
+    q2: object
+    prim: object
+    area: object
+    bx0: object
+    by0: object
+    bx1: object
+    by1: object
+
+    def fields(self):
+        return [getattr(self, f.name) for f in dataclasses.fields(self)]
+
+    def gather(self, index, active=True) -> "ScreenTriangles":
+        return ScreenTriangles(*[dr.gather(type(v), v, index, active) for v in self.fields()])
+
+    def __len__(self):
+        return dr.width(self.prim)
+
+
+def setup(T: Types, t: Triangles, width: int, height: int) -> ScreenTriangles:
+    """Perspective divide, viewport, fixed-point snap, winding, bounding box; drops empty triangles."""
+    F64 = dr.float64_array_t(T.Float)
+    xs, ys, iws = [], [], []
+    for c in (t.c0, t.c1, t.c2):
+        w = F64(c.w)
+        iw = dr.rcp(w)
+        sx, sy = viewport(F64(c.x) * iw, F64(c.y) * iw, width, height)
+        xs.append(T.Int64(dr.round(sx * ONE)))
+        ys.append(T.Int64(dr.round(sy * ONE)))
+        iws.append(T.Float(iw))
+    area = (xs[1] - xs[0]) * (ys[2] - ys[0]) - (ys[1] - ys[0]) * (xs[2] - xs[0])
+    flip = area < 0
+    sel = dr.select
+    x1, x2 = sel(flip, xs[2], xs[1]), sel(flip, xs[1], xs[2])
+    y1, y2 = sel(flip, ys[2], ys[1]), sel(flip, ys[1], ys[2])
+    iw1, iw2 = sel(flip, iws[2], iws[1]), sel(flip, iws[1], iws[2])
+    q1, q2 = sel(flip, t.q2, t.q1), sel(flip, t.q1, t.q2)
+    area = dr.abs(area)
+    x0, y0 = xs[0], ys[0]
+    # Pixel i holds samples in [i, i + 1): the box of pixels that can hold a covered sample.
+    bx0 = dr.maximum(T.Int32(dr.minimum(dr.minimum(x0, x1), x2) >> SUBPIXEL_BITS), 0)
+    by0 = dr.maximum(T.Int32(dr.minimum(dr.minimum(y0, y1), y2) >> SUBPIXEL_BITS), 0)
+    bx1 = dr.minimum(T.Int32(dr.maximum(dr.maximum(x0, x1), x2) >> SUBPIXEL_BITS), width - 1)
+    by1 = dr.minimum(T.Int32(dr.maximum(dr.maximum(y0, y1), y2) >> SUBPIXEL_BITS), height - 1)
+    st = ScreenTriangles(x0, y0, x1, y1, x2, y2, iws[0], iw1, iw2, t.q0, q1, q2, t.prim, area,
+                         bx0, by0, bx1, by1)
+    keep = (area > 0) & (bx0 <= bx1) & (by0 <= by1)
+    return st.gather(dr.compress(keep))
+
+
+def candidates(T: Types, st: ScreenTriangles, samples: int):
+    """Expand every triangle's bounding box into (triangle, pixel, sample) lanes.
+
+    Returns (tri: UInt32, px: Int32, py: Int32, s: UInt32), one lane per sample of
+    every pixel of every bounding box.
+    """
+    bw = T.UInt32(st.bx1 - st.bx0 + 1)
+    bh = T.UInt32(st.by1 - st.by0 + 1)
+    count = bw * bh
+    total = int(dr.sum(T.UInt64(count))[0]) if len(st) else 0    # 64-bit: checked before any overflow
+    lanes = total * samples
+    if lanes >= 2 ** 32:
+        raise RasterError(f"this render needs {lanes:,} coverage tests, past the 2^32 limit of one pass: "
+                          f"lower the film size or spp")
+    if total == 0:
+        z = dr.zeros(T.UInt32, 0)
+        return z, T.Int32(z), T.Int32(z), z
+    offset = dr.prefix_sum(count)                      # exclusive
+    # The triangle of each candidate: mark where each triangle's run starts, then an inclusive scan.
+    start = dr.zeros(T.UInt32, total)
+    dr.scatter(start, T.UInt32(1), offset, offset > 0)
+    tri_of = dr.cumsum(start)
+    dr.eval(tri_of)
+
+    lane = dr.arange(T.UInt32, lanes)
+    cand = lane // samples
+    s = lane - cand * samples
+    tri = dr.gather(T.UInt32, tri_of, cand)
+    local = cand - dr.gather(T.UInt32, offset, tri)
+    w = dr.maximum(dr.gather(T.UInt32, bw, tri), 1)   # never divide by a masked lane's 0
+    ly = local // w
+    lx = local - ly * w
+    px = dr.gather(T.Int32, st.bx0, tri) + T.Int32(lx)
+    py = dr.gather(T.Int32, st.by0, tri) + T.Int32(ly)
+    return tri, px, py, s
+
+
+def sample_position(T: Types, pattern: np.ndarray, px, py, s):
+    """Fixed-point screen position of sample s of pixel (px, py)."""
+    ox = dr.gather(T.Int64, T.Int64(np.round(pattern[:, 0] * ONE).astype(np.int64)), s)
+    oy = dr.gather(T.Int64, T.Int64(np.round(pattern[:, 1] * ONE).astype(np.int64)), s)
+    return (T.Int64(px) << SUBPIXEL_BITS) + ox, (T.Int64(py) << SUBPIXEL_BITS) + oy
+
+
+def _edge(ax, ay, bx, by, px, py):
+    """E_ab(p) and whether a sample with E = 0 belongs to the triangle (top-left rule)."""
+    dx, dy = bx - ax, by - ay
+    e = dx * (py - ay) - dy * (px - ax)
+    top_left = (dy < 0) | ((dy == 0) & (dx > 0))
+    return e, (e > 0) | ((e == 0) & top_left)
+
+
+def edge_functions(st: ScreenTriangles, px, py):
+    """(E_12, E_20, E_01) at fixed-point sample positions, and whether all three pass.
+
+    E_12 weighs vertex 0 (it is twice the area of the sub-triangle opposite v0), etc.;
+    their sum is twice the triangle's area.
+    """
+    e0, in0 = _edge(st.x1, st.y1, st.x2, st.y2, px, py)
+    e1, in1 = _edge(st.x2, st.y2, st.x0, st.y0, px, py)
+    e2, in2 = _edge(st.x0, st.y0, st.x1, st.y1, px, py)
+    return (e0, e1, e2), in0 & in1 & in2

@@ -1,0 +1,56 @@
+"""Z-buffer visibility: the nearest surface at every sample, in one atomic pass.
+
+Each covered sample proposes the key  (depth bits << 32) | triangle  and the
+buffer keeps the minimum (``scatter_reduce(Min)``): a visibility buffer holding
+the nearest triangle per sample. Depth is the view-space depth w = -z_camera,
+interpolated perspective-correctly as 1 / sum(lambda_i / w_i); positive floats
+order like their bit patterns, so the 32-bit float's bits sort by depth. w keeps
+float32's relative precision at every distance (no 1/z compression of NDC depth),
+and equal depths fall to the lower triangle index: deterministic.
+"""
+from __future__ import annotations
+
+import drjit as dr
+import numpy as np
+
+from . import coverage
+from .backend import Types
+from .coverage import ScreenTriangles
+
+EMPTY = 0xFFFFFFFFFFFFFFFF
+
+
+def view_depth(T: Types, st: ScreenTriangles, e, tri):
+    """w at a sample from its edge functions e = (E_12, E_20, E_01): 1 / sum(lambda_i / w_i)."""
+    iw = [dr.gather(T.Float, a, tri) for a in (st.iw0, st.iw1, st.iw2)]
+    area = T.Float(dr.gather(T.Int64, st.area, tri))
+    lam = [T.Float(ei) / area for ei in e]
+    return dr.rcp(dr.fma(lam[0], iw[0], dr.fma(lam[1], iw[1], lam[2] * iw[2]))), lam
+
+
+def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: np.ndarray,
+               near: float, far: float):
+    """The visibility buffer: UInt64 keys, one per sample (index (py W + px) S + s), EMPTY where none."""
+    S = len(pattern)
+    vis = dr.full(T.UInt64, EMPTY, width * height * S)
+    if len(st) == 0:
+        return vis
+    tri, px, py, s = coverage.candidates(T, st, S)
+    if dr.width(tri) == 0:
+        return vis
+    X, Y = coverage.sample_position(T, pattern, px, py, s)
+    e, covered = coverage.edge_functions(st.gather(tri), X, Y)
+    w, _ = view_depth(T, st, e, tri)
+    # The depth test's range: nothing nearer than the near plane or beyond the far one.
+    covered &= (w <= far) & (w >= near * (1 - 1e-6))
+    key = (T.UInt64(dr.reinterpret_array(T.UInt32, T.Float32(w))) << 32) | T.UInt64(tri)
+    index = (T.UInt32(py) * width + T.UInt32(px)) * S + s
+    dr.scatter_reduce(dr.ReduceOp.Min, vis, key, index, covered, mode=dr.ReduceMode.Direct)
+    dr.eval(vis)
+    return vis
+
+
+def decode(T: Types, vis):
+    """(covered: Bool, tri: UInt32) of every sample of a visibility buffer."""
+    covered = vis != EMPTY
+    return covered, T.UInt32(vis & 0xFFFFFFFF)

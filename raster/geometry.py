@@ -1,0 +1,174 @@
+"""Scene geometry: built-in shapes, mesh files (through trimesh) and model transforms.
+
+A :class:`Mesh` is plain numpy data in object space, the form every later stage
+starts from:
+
+- ``positions``: (V, 3) float64, object-space vertex positions;
+- ``faces``: (F, 3) int64, vertex indices, counter-clockwise seen from the front;
+- ``normals``: (V, 3) float64, unit vertex normals;
+- ``uv``: (V, 2) float64 texture coordinates (OBJ convention: v = 0 at the
+  image's bottom row), or None.
+
+Vertex normals are the lecture's N_v = sum(N_i) / |sum(N_i)| over the faces
+adjacent to v, computed by trimesh.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import trimesh
+
+from .errors import RasterError
+from .scene import Object
+
+
+@dataclasses.dataclass
+class Mesh:
+    positions: np.ndarray
+    faces: np.ndarray
+    normals: np.ndarray
+    uv: np.ndarray | None
+
+
+def vertex_normals(positions: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """The normalized sum of the unit normals of the adjacent faces (a defined normal when it cancels)."""
+    tri = positions[faces]
+    face_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    length = np.linalg.norm(face_n, axis=1, keepdims=True)
+    face_n = np.divide(face_n, length, out=np.zeros_like(face_n), where=length > 0)
+    summed = trimesh.geometry.mean_vertex_normals(len(positions), faces, face_n, sparse=None)
+    # trimesh normalizes, leaving zeros where the sum cancels: fall back to +z (defined, never NaN)
+    n = np.asarray(summed, dtype=np.float64)
+    bad = ~np.isfinite(n).all(axis=1) | (np.linalg.norm(n, axis=1) < 0.5)
+    n[bad] = (0.0, 0.0, 1.0)
+    return n
+
+
+# --------------------------------------------------------------------------- built-ins
+def _plane(size: float, segments: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A square of side ``size`` in the xz-plane facing +y, as a segments x segments grid."""
+    t = np.linspace(0.0, 1.0, segments + 1)
+    u, v = np.meshgrid(t, t, indexing="xy")              # v runs along +z ... see uv below
+    x = (u - 0.5) * size
+    z = (0.5 - v) * size                                 # v = 0 at z = +size/2 (nearest a default camera)
+    pos = np.stack([x.ravel(), np.zeros(x.size), z.ravel()], axis=1)
+    uv = np.stack([u.ravel(), v.ravel()], axis=1)
+    i = np.arange(segments)
+    a = (i[None, :] + (segments + 1) * i[:, None]).ravel()   # lower-left corner of each cell
+    b, c, d = a + 1, a + segments + 2, a + segments + 1
+    # counter-clockwise seen from +y: a(-x,+z) -> b(+x,+z) -> c(+x,-z)
+    faces = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    return pos, faces, uv
+
+
+def _cube(size: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """An axis-aligned cube of side ``size``; each face has its own 4 vertices (sharp edges)."""
+    pos, faces, uv = [], [], []
+    h = size / 2
+    for axis in range(3):
+        for sign in (1.0, -1.0):
+            n = np.zeros(3); n[axis] = sign
+            t1 = np.zeros(3); t1[(axis + 1) % 3] = 1.0
+            t2 = np.cross(n, t1)
+            base = len(pos)
+            for su, sv in ((-1, -1), (1, -1), (1, 1), (-1, 1)):
+                pos.append(h * (n + su * t1 + sv * t2))
+                uv.append(((su + 1) / 2, (sv + 1) / 2))
+            faces += [(base, base + 1, base + 2), (base, base + 2, base + 3)]
+    return np.array(pos), np.array(faces), np.array(uv)
+
+
+def _uv_sphere(radius: float, segments: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A latitude-longitude sphere: ``segments`` slices around y, ``segments`` stacks pole to pole."""
+    nu, nv = segments, max(segments // 2, 2)
+    theta = np.linspace(0.0, math.pi, nv + 1)            # from +y down
+    phi = np.linspace(0.0, 2 * math.pi, nu + 1)          # seam duplicated for the UVs
+    th, ph = np.meshgrid(theta, phi, indexing="ij")
+    pos = radius * np.stack([np.sin(th) * np.sin(ph), np.cos(th), np.sin(th) * np.cos(ph)], -1).reshape(-1, 3)
+    uv = np.stack([ph / (2 * math.pi), 1.0 - th / math.pi], -1).reshape(-1, 2)
+    r, c = np.meshgrid(np.arange(nv), np.arange(nu), indexing="ij")
+    a = (r * (nu + 1) + c).ravel()
+    b, cc, d = a + nu + 1, a + nu + 2, a + 1
+    faces = np.concatenate([np.stack([a, b, cc], 1), np.stack([a, cc, d], 1)])
+    # drop the zero-area triangles at the poles
+    tri = pos[faces]
+    area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    faces = faces[area > 1e-12 * radius * radius]
+    return pos, faces, uv
+
+
+def builtin(obj: Object) -> Mesh:
+    """Tessellate a built-in shape, centred at the origin."""
+    uv = None
+    if obj.shape == "sphere":
+        m = trimesh.creation.icosphere(subdivisions=obj.subdivisions, radius=obj.radius)
+        pos, faces = np.asarray(m.vertices, float), np.asarray(m.faces, np.int64)
+    elif obj.shape == "uv_sphere":
+        pos, faces, uv = _uv_sphere(obj.radius, obj.segments or 32)
+    elif obj.shape == "plane":
+        pos, faces, uv = _plane(obj.size, obj.segments or 1)
+    else:  # cube
+        pos, faces, uv = _cube(obj.size)
+    faces = np.asarray(faces, np.int64)
+    if obj.shape == "uv_sphere":
+        # seam and pole vertices are copies: average normals over welded positions
+        keys = np.round(pos / obj.radius, 9)
+        _, inverse = np.unique(keys, axis=0, return_inverse=True)
+        inverse = inverse.ravel()
+        uniq_pos = np.zeros((inverse.max() + 1, 3)); uniq_pos[inverse] = pos
+        normals = vertex_normals(uniq_pos, inverse[faces])[inverse]
+    else:
+        normals = vertex_normals(pos, faces)
+    return Mesh(pos, faces, normals, uv)
+
+
+def load_mesh(obj: Object) -> Mesh:
+    """Load a mesh file with trimesh, checking what the pipeline relies on."""
+    path = obj.mesh
+    where = f"{obj.where}.mesh ({path})"
+    if not path.is_file():
+        raise RasterError("mesh file not found", where)
+    try:
+        m = trimesh.load(str(path), process=False, force="mesh")
+    except Exception as e:  # trimesh raises many kinds on damaged files
+        raise RasterError(f"cannot read the mesh ({e.__class__.__name__}: {str(e).splitlines()[0] if str(e) else 'no detail'})",
+                          where) from None
+    if not isinstance(m, trimesh.Trimesh):
+        raise RasterError("the file holds no triangle mesh", where)
+    pos = np.asarray(m.vertices, dtype=np.float64)
+    faces = np.asarray(m.faces, dtype=np.int64)
+    if len(faces) == 0 or len(pos) == 0:
+        raise RasterError("the mesh is empty (no triangles)", where)
+    check_arrays(pos, faces, where)
+    uv = getattr(m.visual, "uv", None)
+    uv = None if uv is None or len(uv) != len(pos) else np.asarray(uv, dtype=np.float64)
+    return Mesh(pos, faces, vertex_normals(pos, faces), uv)
+
+
+def check_arrays(pos: np.ndarray, faces: np.ndarray, where: str) -> None:
+    """Reject what would silently corrupt a render: non-finite vertices, indices out of range."""
+    bad = ~np.isfinite(pos).all(axis=1)
+    if bad.any():
+        raise RasterError(f"{int(bad.sum())} vertices are NaN or Inf (first: vertex {int(np.argmax(bad))})", where)
+    if faces.size and (faces.min() < 0 or faces.max() >= len(pos)):
+        raise RasterError(f"face indices out of range (the mesh has {len(pos)} vertices, "
+                          f"an index is {int(faces.max() if faces.max() >= len(pos) else faces.min())})", where)
+
+
+def model_matrix(obj: Object) -> np.ndarray:
+    """M = T * Rz * Ry * Rx * S: uniform scale, then rotations about x, y, z (degrees), then translation."""
+    def rot(axis: int, deg: float) -> np.ndarray:
+        c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+        i, j = [(1, 2), (2, 0), (0, 1)][axis]
+        r = np.eye(4)
+        r[i, i], r[i, j], r[j, i], r[j, j] = c, -s, s, c
+        return r
+    s = np.diag([obj.scale, obj.scale, obj.scale, 1.0])
+    t = np.eye(4); t[:3, 3] = obj.translate
+    return t @ rot(2, obj.rotate[2]) @ rot(1, obj.rotate[1]) @ rot(0, obj.rotate[0]) @ s
+
+
+def object_mesh(obj: Object) -> Mesh:
+    return load_mesh(obj) if obj.mesh is not None else builtin(obj)

@@ -1,0 +1,83 @@
+"""Image output through OpenImageIO: linear float EXR, or an 8-bit sRGB PNG preview.
+
+Files are written to a temporary name beside the target and renamed into place,
+so a failed or interrupted write never leaves a truncated file.
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import OpenImageIO as oiio
+
+from .errors import RasterError
+
+AOV_CHANNELS = {"normal": ["N.X", "N.Y", "N.Z"], "uv": ["uv.U", "uv.V"], "triangle": ["triangle"]}
+
+
+def exr_channels(image) -> tuple[np.ndarray, list[str]]:
+    """(H, W, C) float32 pixels and channel names: R, G, B, A, Z, then the AOVs."""
+    planes = [image.rgb, image.alpha[..., None], image.z[..., None]]
+    names = ["R", "G", "B", "A", "Z"]
+    for name, arr in image.aovs.items():
+        planes.append(arr)
+        names += AOV_CHANNELS[name]
+    return np.concatenate(planes, axis=-1).astype(np.float32), names
+
+
+def srgb8(rgb: np.ndarray) -> np.ndarray:
+    """Linear RGB -> 8-bit sRGB (clipped to [0, 1]; NaN shows as black) through OpenImageIO's colour management."""
+    buf = oiio.ImageBuf(oiio.ImageSpec(rgb.shape[1], rgb.shape[0], 3, oiio.FLOAT))
+    buf.set_pixels(oiio.ROI(), np.nan_to_num(np.clip(rgb, 0.0, 1.0)).astype(np.float32))
+    out = oiio.ImageBufAlgo.colorconvert(buf, "lin_rec709", "srgb_rec709_scene")
+    if out.has_error:
+        raise RasterError(f"sRGB conversion failed: {out.geterror()}")
+    return out.get_pixels(oiio.UINT8)
+
+
+def write(path: str | Path, image) -> Path:
+    """Write ``image`` (pipeline.Image) to ``path``: .exr (all channels) or .png (sRGB preview)."""
+    path = Path(path)
+    ext = path.suffix.lower()
+    if ext == ".exr":
+        pixels, names = exr_channels(image)
+        spec = oiio.ImageSpec(pixels.shape[1], pixels.shape[0], pixels.shape[2], oiio.FLOAT)
+        spec.channelnames = tuple(names)
+        spec.alpha_channel = 3
+        spec.z_channel = 4
+        spec.attribute("compression", "zip")
+    elif ext == ".png":
+        pixels = srgb8(image.rgb)
+        spec = oiio.ImageSpec(pixels.shape[1], pixels.shape[0], 3, oiio.UINT8)
+    else:
+        raise RasterError(f"cannot write {ext or 'files without an extension'}: use .exr or .png", str(path))
+    if not path.parent.exists():
+        raise RasterError("the output folder does not exist", str(path))
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=ext, dir=path.parent)
+    os.close(fd)
+    try:
+        out = oiio.ImageOutput.create(tmp)
+        if out is None or not out.open(tmp, spec):
+            raise RasterError(f"cannot write the image: {oiio.geterror() or (out.geterror() if out else '')}", str(path))
+        ok = out.write_image(pixels)
+        err = out.geterror()
+        out.close()
+        if not ok:
+            raise RasterError(f"cannot write the image: {err}", str(path))
+        umask = os.umask(0); os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)                  # mkstemp makes it private; give it the usual mode
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def read(path: str | Path) -> tuple[np.ndarray, list[str]]:
+    """(H, W, C) float32 pixels and channel names of any image OpenImageIO reads."""
+    buf = oiio.ImageBuf(str(path))
+    if buf.has_error:
+        raise RasterError(f"cannot read the image: {buf.geterror()}", str(path))
+    return buf.get_pixels(oiio.FLOAT), list(buf.spec().channelnames)

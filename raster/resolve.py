@@ -1,0 +1,19 @@
+"""Resolve: the box filter from samples to pixels.
+
+A pixel's value is the mean of its spp colour samples (each sample an equal share
+of the pixel's area); uncovered samples count as black, so the pixel is its area
+average over the film, and A is the covered fraction of its samples.
+Samples are stored pixel-major (index = pixel * S + s), so the mean is a block sum.
+"""
+from __future__ import annotations
+
+import drjit as dr
+
+
+def box(values, samples_per_pixel: int, stride: int):
+    """Mean of the first ``samples_per_pixel`` of every ``stride`` consecutive samples.
+
+    Slots past ``samples_per_pixel`` (the pixel-centre AOV sample) must hold zeros.
+    """
+    out = dr.block_reduce(dr.ReduceOp.Add, values, stride)
+    return out * (1.0 / samples_per_pixel)

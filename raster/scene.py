@@ -1,0 +1,349 @@
+"""The scene file (TOML): parsing, defaults and validation.
+
+Every key a user may write is declared once, in the ``*_KEYS`` tables below, with
+its default and its check. Anything else is an error that names the file, the
+table and the key (with the closest valid name). The result is a plain
+:class:`Scene` of Python values; nothing here touches Dr.Jit.
+"""
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import tomllib
+from pathlib import Path
+from typing import Any, Callable
+
+from .errors import RasterError
+
+SHADINGS = ("flat", "gouraud", "phong")
+SHAPES = ("sphere", "uv_sphere", "plane", "cube")
+LIGHT_TYPES = ("point", "directional", "ambient")
+MAX_FILM = 16384          # keeps fixed-point screen coordinates exact (see coverage.py)
+
+
+# --------------------------------------------------------------------------- checks
+class _Bad(Exception):
+    """A value failed its check; the message says what was expected."""
+
+
+def _num(v: Any) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise _Bad(f"expected a number, got {_show(v)}")
+    if not math.isfinite(v):
+        raise _Bad(f"must be finite, got {v}")
+    return float(v)
+
+
+def _show(v: Any) -> str:
+    s = repr(v)
+    return s if len(s) <= 40 else s[:37] + "..."
+
+
+def number(lo: float | None = None, hi: float | None = None, lo_open=False, hi_open=False) -> Callable:
+    def check(v):
+        x = _num(v)
+        if lo is not None and (x < lo or (lo_open and x == lo)):
+            raise _Bad(f"must be {'>' if lo_open else '>='} {lo:g}, got {x:g}")
+        if hi is not None and (x > hi or (hi_open and x == hi)):
+            raise _Bad(f"must be {'<' if hi_open else '<='} {hi:g}, got {x:g}")
+        return x
+    return check
+
+
+def integer(lo: int, hi: int | None = None) -> Callable:
+    def check(v):
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise _Bad(f"expected an integer, got {_show(v)}")
+        if v < lo or (hi is not None and v > hi):
+            raise _Bad(f"must be between {lo} and {hi}, got {v}" if hi is not None else f"must be >= {lo}, got {v}")
+        return v
+    return check
+
+
+def vec3(v: Any) -> tuple[float, float, float]:
+    if not isinstance(v, list) or len(v) != 3:
+        raise _Bad(f"expected a list of 3 numbers, got {_show(v)}")
+    return tuple(_num(x) for x in v)
+
+
+def color(v: Any) -> tuple[float, float, float]:
+    """An RGB triple, or one number for grey; never negative."""
+    c = (_num(v),) * 3 if isinstance(v, (int, float)) and not isinstance(v, bool) else vec3(v)
+    if min(c) < 0:
+        raise _Bad(f"must not be negative, got {list(c)}")
+    return c
+
+
+def samples(v: Any) -> int:
+    n = integer(1, 256)(v)
+    if n not in (1, 2, 4, 8, 16) and math.isqrt(n) ** 2 != n:
+        raise _Bad(f"has no sample pattern for {n} (use 1, 2, 4, 8, 16 or a square such as 64)")
+    return n
+
+
+def choice(*options: str) -> Callable:
+    def check(v):
+        if not isinstance(v, str):
+            raise _Bad(f"expected a string, got {_show(v)}")
+        if v not in options:
+            raise _Bad(f"unknown value {v!r} (choose one of: {', '.join(options)})")
+        return v
+    return check
+
+
+def boolean(v: Any) -> bool:
+    if not isinstance(v, bool):
+        raise _Bad(f"expected true or false, got {_show(v)}")
+    return v
+
+
+def string(v: Any) -> str:
+    if not isinstance(v, str) or not v:
+        raise _Bad(f"expected a non-empty string, got {_show(v)}")
+    return v
+
+
+# --------------------------------------------------------------------------- schema
+# key: (default, check). A default of None means "absent unless given".
+CAMERA_KEYS = {
+    "eye": ((0.0, 1.0, 3.0), vec3),
+    "target": ((0.0, 0.0, 0.0), vec3),
+    "up": ((0.0, 1.0, 0.0), vec3),
+    "fov": (45.0, number(0, 180, lo_open=True, hi_open=True)),   # vertical, degrees
+    "near": (0.1, number(0, lo_open=True)),
+    "far": (100.0, number(0, lo_open=True)),
+}
+FILM_KEYS = {
+    "width": (512, integer(1, MAX_FILM)),
+    "height": (512, integer(1, MAX_FILM)),
+}
+RENDER_KEYS = {
+    "spp": (4, samples),
+    "shading": ("phong", choice(*SHADINGS)),
+    "backend": ("llvm", choice("llvm", "cuda")),
+    "precision": ("single", choice("single", "double")),
+    "cull_backfaces": (False, boolean),
+}
+LIGHT_KEYS = {
+    "point": {"type": ("point", string), "position": (None, vec3), "intensity": ((1.0, 1.0, 1.0), color)},
+    "directional": {"type": ("directional", string), "direction": (None, vec3),
+                    "irradiance": ((1.0, 1.0, 1.0), color)},
+    "ambient": {"type": ("ambient", string), "intensity": ((0.1, 0.1, 0.1), color)},
+}
+LIGHT_REQUIRED = {"point": ("position",), "directional": ("direction",), "ambient": ()}
+OBJECT_KEYS = {
+    "shape": (None, choice(*SHAPES)),
+    "mesh": (None, string),
+    "radius": (1.0, number(0, lo_open=True)),
+    "subdivisions": (3, integer(0, 8)),
+    "segments": (None, integer(1, 4096)),
+    "size": (2.0, number(0, lo_open=True)),
+    "translate": ((0.0, 0.0, 0.0), vec3),
+    "rotate": ((0.0, 0.0, 0.0), vec3),
+    "scale": (1.0, number(0, lo_open=True)),
+    "material": ({}, None),     # checked against MATERIAL_KEYS
+}
+MATERIAL_KEYS = {
+    "ka": ((1.0, 1.0, 1.0), color),
+    "kd": ((0.6, 0.6, 0.6), color),
+    "ks": ((0.0, 0.0, 0.0), color),
+    "p": (64.0, number(0)),
+}
+TOP_KEYS = ("camera", "film", "render", "lights", "objects")
+
+
+# --------------------------------------------------------------------------- result
+@dataclasses.dataclass
+class Camera:
+    eye: tuple
+    target: tuple
+    up: tuple
+    fov: float
+    near: float
+    far: float
+
+
+@dataclasses.dataclass
+class Film:
+    width: int
+    height: int
+
+
+@dataclasses.dataclass
+class Render:
+    spp: int
+    shading: str
+    backend: str
+    precision: str
+    cull_backfaces: bool
+
+
+@dataclasses.dataclass
+class Light:
+    type: str
+    position: tuple | None = None
+    intensity: tuple | None = None
+    direction: tuple | None = None
+    irradiance: tuple | None = None
+
+
+@dataclasses.dataclass
+class Material:
+    ka: tuple
+    kd: tuple
+    ks: tuple
+    p: float
+
+
+@dataclasses.dataclass
+class Object:
+    shape: str | None
+    mesh: Path | None
+    radius: float
+    subdivisions: int
+    segments: int | None
+    size: float
+    translate: tuple
+    rotate: tuple
+    scale: float
+    material: Material
+    where: str          # "objects[0]" for messages
+
+
+@dataclasses.dataclass
+class Scene:
+    camera: Camera
+    film: Film
+    render: Render
+    lights: list[Light]
+    objects: list[Object]
+    path: Path | None = None
+
+    @property
+    def name(self) -> str:
+        return self.path.stem if self.path else "scene"
+
+
+# --------------------------------------------------------------------------- parsing
+class _Ctx:
+    def __init__(self, where: str):
+        self.where = where
+
+    def fail(self, place: str, msg: str):
+        raise RasterError(f"{place}: {msg}", self.where)
+
+
+def _table(ctx: _Ctx, data: Any, keys: dict, place: str) -> dict:
+    if not isinstance(data, dict):
+        ctx.fail(place, f"expected a table, got {_show(data)}")
+    for k in data:
+        if k not in keys:
+            close = difflib.get_close_matches(k, list(keys), n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else f" (valid keys: {', '.join(keys)})"
+            ctx.fail(place, f"unknown key {k!r}{hint}")
+    out = {}
+    for k, (default, check) in keys.items():
+        if k in data:
+            if check is None:
+                out[k] = data[k]
+                continue
+            try:
+                out[k] = check(data[k])
+            except _Bad as e:
+                ctx.fail(f"{place}.{k}" if not place.startswith("[") else f"{place} {k}", str(e))
+        else:
+            out[k] = default
+    return out
+
+
+def parse(data: dict, where: str = "scene", base: Path | None = None) -> Scene:
+    """Validate a TOML document (already parsed) into a Scene; ``base`` resolves mesh paths."""
+    ctx = _Ctx(where)
+    base = base or Path(".")
+    top = _table(ctx, data, {k: (None, None) for k in TOP_KEYS}, "scene")
+    cam = Camera(**_table(ctx, top["camera"] or {}, CAMERA_KEYS, "[camera]"))
+    if cam.near >= cam.far:
+        ctx.fail("[camera]", f"near ({cam.near:g}) must be less than far ({cam.far:g})")
+    view = [t - e for t, e in zip(cam.target, cam.eye)]
+    if math.hypot(*view) == 0:
+        ctx.fail("[camera]", "eye and target are the same point")
+    cross = (view[1] * cam.up[2] - view[2] * cam.up[1], view[2] * cam.up[0] - view[0] * cam.up[2],
+             view[0] * cam.up[1] - view[1] * cam.up[0])
+    if math.hypot(*cross) <= 1e-12 * math.hypot(*view) * max(math.hypot(*cam.up), 1e-300):
+        ctx.fail("[camera] up", "is zero or parallel to the viewing direction (target - eye)")
+    film = Film(**_table(ctx, top["film"] or {}, FILM_KEYS, "[film]"))
+    render = Render(**_table(ctx, top["render"] or {}, RENDER_KEYS, "[render]"))
+
+    lights = []
+    raw_lights = top["lights"] if top["lights"] is not None else []
+    if not isinstance(raw_lights, list):
+        ctx.fail("lights", "expected an array of tables ([[lights]])")
+    for i, raw in enumerate(raw_lights):
+        place = f"lights[{i}]"
+        if not isinstance(raw, dict):
+            ctx.fail(place, "expected a table")
+        kind = raw.get("type")
+        if kind not in LIGHT_KEYS:
+            close = difflib.get_close_matches(str(kind), LIGHT_TYPES, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            ctx.fail(f"{place}.type", f"unknown light type {_show(kind)}{hint}; "
+                                      f"choose one of: {', '.join(LIGHT_TYPES)}")
+        vals = _table(ctx, raw, LIGHT_KEYS[kind], place)
+        for req in LIGHT_REQUIRED[kind]:
+            if req not in raw:
+                ctx.fail(place, f"a {kind} light needs {req!r}")
+        if kind == "directional" and math.hypot(*vals["direction"]) == 0:
+            ctx.fail(f"{place}.direction", "must not be the zero vector")
+        lights.append(Light(**vals))
+
+    objects = []
+    raw_objects = top["objects"] if top["objects"] is not None else []
+    if not isinstance(raw_objects, list):
+        ctx.fail("objects", "expected an array of tables ([[objects]])")
+    for i, raw in enumerate(raw_objects):
+        place = f"objects[{i}]"
+        vals = _table(ctx, raw, OBJECT_KEYS, place)
+        if (vals["shape"] is None) == (vals["mesh"] is None):
+            ctx.fail(place, "give exactly one of 'shape' (a built-in) or 'mesh' (a file)")
+        vals["material"] = Material(**_table(ctx, vals["material"], MATERIAL_KEYS, f"{place}.material"))
+        if vals["mesh"] is not None:
+            vals["mesh"] = (base / vals["mesh"]).resolve()
+        objects.append(Object(**vals, where=place))
+    return Scene(cam, film, render, lights, objects)
+
+
+def load(path: str | Path) -> Scene:
+    """Read and validate a scene file; every problem is a RasterError naming the file."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise RasterError("scene file not found", str(path)) from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise RasterError(f"cannot read the scene file ({e.__class__.__name__}: {e})", str(path)) from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise RasterError(f"TOML syntax error: {e}", str(path)) from None
+    scene = parse(data, str(path), path.parent)
+    scene.path = path
+    return scene
+
+
+def override(scene: Scene, **options) -> Scene:
+    """Apply command-line overrides (None means "keep the file's value"), re-checked as the file's."""
+    ctx = _Ctx(str(scene.path or "command line"))
+    for key, value in options.items():
+        if value is None:
+            continue
+        for table, keys in (("film", FILM_KEYS), ("render", RENDER_KEYS)):
+            if key in keys:
+                try:
+                    setattr(getattr(scene, table), key, keys[key][1](value))
+                except _Bad as e:
+                    ctx.fail(f"--{key}", str(e))
+                break
+        else:
+            raise KeyError(key)
+    return scene

@@ -1,0 +1,86 @@
+"""Vertex stage: model, view and projection transforms, then the viewport transform.
+
+Conventions (as in the lecture and OpenGL): right-handed world, the camera looks
+down its -z axis, clip space is the projection's output (x, y, z, w) and NDC =
+(x, y, z) / w lies in [-1, 1]^3 inside the view frustum (z = -1 on the near
+plane). Screen space has pixel (0, 0) at the top-left, x right, y down, pixel
+centres at (i + 0.5, j + 0.5).
+
+The 4x4 matrices are built in float64 numpy (they are a handful of numbers); the
+per-vertex work is Dr.Jit.
+"""
+from __future__ import annotations
+
+import math
+
+import drjit as dr
+import numpy as np
+
+from .backend import Types
+
+
+def look_at(eye, target, up) -> np.ndarray:
+    """View matrix V: world -> camera space, camera at the origin looking down -z.
+
+    f = (target - eye)/|.|, r = f x up / |.|, u = r x f; rows (r, u, -f), then -R eye.
+    """
+    eye, target, up = (np.asarray(v, dtype=np.float64) for v in (eye, target, up))
+    f = target - eye
+    f /= np.linalg.norm(f)
+    r = np.cross(f, up)
+    r /= np.linalg.norm(r)
+    u = np.cross(r, f)
+    v = np.eye(4)
+    v[0, :3], v[1, :3], v[2, :3] = r, u, -f
+    v[:3, 3] = -v[:3, :3] @ eye
+    return v
+
+
+def perspective(fov_y_deg: float, aspect: float, near: float, far: float) -> np.ndarray:
+    """Projection P (OpenGL): camera space -> clip space; NDC z = -1 at the near plane, +1 at the far plane.
+
+    With t = tan(fov/2): x_c = x / (aspect t), y_c = y / t, w_c = -z and
+    z_c = ((far + near) z + 2 far near) / (near - far).
+    """
+    t = math.tan(math.radians(fov_y_deg) / 2)
+    p = np.zeros((4, 4))
+    p[0, 0] = 1.0 / (aspect * t)
+    p[1, 1] = 1.0 / t
+    p[2, 2] = (far + near) / (near - far)
+    p[2, 3] = 2.0 * far * near / (near - far)
+    p[3, 2] = -1.0
+    return p
+
+
+def normal_matrix(model: np.ndarray) -> np.ndarray:
+    """(M^-1)^T of the linear part: normals stay perpendicular to surfaces under any model transform."""
+    return np.linalg.inv(model[:3, :3]).T
+
+
+def _matmul(T: Types, m: np.ndarray, x, y, z, w=None):
+    """Rows of the constant matrix m applied to the vector (x, y, z[, w])."""
+    rows = []
+    for i in range(m.shape[0]):
+        acc = dr.fma(T.Float(m[i, 0]), x, dr.fma(T.Float(m[i, 1]), y, T.Float(m[i, 2]) * z))
+        if m.shape[1] == 4:
+            acc = acc + (T.Float(m[i, 3]) if w is None else T.Float(m[i, 3]) * w)
+        rows.append(acc)
+    return rows
+
+
+def transform_vertices(T: Types, positions, normals, model: np.ndarray, view_proj: np.ndarray):
+    """world = M p, n_world = normalize((M^-1)^T n), clip = (P V) world.
+
+    positions, normals: Array3f of object-space vertices (one object).
+    Returns (world: Array3f, normal: Array3f, clip: Array4f).
+    """
+    world = T.Array3f(*_matmul(T, model[:3], positions.x, positions.y, positions.z))
+    n = T.Array3f(*_matmul(T, normal_matrix(model), normals.x, normals.y, normals.z))
+    n = dr.normalize(n)
+    clip = T.Array4f(*_matmul(T, view_proj, world.x, world.y, world.z))
+    return world, n, clip
+
+
+def viewport(ndc_x, ndc_y, width: int, height: int):
+    """NDC -> screen (pixels): x_s = (x + 1) W / 2, y_s = (1 - y) H / 2 (row 0 at the top)."""
+    return (ndc_x + 1.0) * (0.5 * width), (1.0 - ndc_y) * (0.5 * height)

@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# One-time (idempotent) set-up of a fresh Debian 12 machine:
+#   1. libLLVM 19 for Dr.Jit's CPU backend (Debian's default LLVM 15 miscompiles
+#      float min/max and aborts every render, see README "Set-up");
+#   2. a virtual environment in .venv with the project and its test tools.
+set -euo pipefail
+cd "$(dirname "$0")"
+
+have_llvm19() { ldconfig -p 2>/dev/null | grep -q 'libLLVM.so.19\|libLLVM-19.so'; }
+
+if ! have_llvm19; then
+    echo "setup: installing libllvm19 (Dr.Jit's LLVM backend needs LLVM >= 19 here)"
+    SUDO=""; [ "$(id -u)" = 0 ] || SUDO="sudo"
+    if ! { $SUDO apt-get update -qq && $SUDO apt-get install -y -qq libllvm19; } >/tmp/raster-apt.log 2>&1; then
+        echo "setup: could not install libllvm19 (log: /tmp/raster-apt.log)." >&2
+        echo "setup: install it by hand: 'apt-get install libllvm19' (Debian 12 package 1:19.1.7-3~deb12u1)," >&2
+        echo "setup: or point DRJIT_LIBLLVM_PATH at an LLVM >= 19 libLLVM.so, then run this again." >&2
+        exit 1
+    fi
+fi
+
+PY=${PYTHON:-python3}
+if [ ! -x .venv/bin/python ]; then
+    echo "setup: creating .venv"
+    "$PY" -m venv .venv
+fi
+if ! .venv/bin/python -c 'import raster, cli, drjit, mitsuba, OpenImageIO, trimesh, pytest, hypothesis' 2>/dev/null \
+   || [ pyproject.toml -nt .venv/.installed ]; then
+    echo "setup: installing the project into .venv"
+    .venv/bin/pip install -q --disable-pip-version-check -e '.[test]'
+    touch .venv/.installed
+fi
