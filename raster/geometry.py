@@ -171,4 +171,21 @@ def model_matrix(obj: Object) -> np.ndarray:
 
 
 def object_mesh(obj: Object) -> Mesh:
+    """The object-space mesh of an object: given arrays, a mesh file or a built-in shape."""
+    if obj.data is not None:
+        m = obj.data
+        if len(m.faces) == 0:
+            raise RasterError("the mesh is empty (no triangles)", obj.where)
+        check_arrays(m.positions, m.faces, obj.where)
+        if m.normals is None:
+            m = dataclasses.replace(m, normals=vertex_normals(m.positions, m.faces))
+        return m
     return load_mesh(obj) if obj.mesh is not None else builtin(obj)
+
+
+def from_arrays(positions, faces, normals=None, uv=None) -> Mesh:
+    """A Mesh from arrays (vertex normals computed when not given)."""
+    pos = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    return Mesh(pos, f, None if normals is None else np.asarray(normals, dtype=np.float64),
+                None if uv is None else np.asarray(uv, np.float64))

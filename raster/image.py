@@ -14,7 +14,7 @@ import OpenImageIO as oiio
 
 from .errors import RasterError
 
-AOV_CHANNELS = {"normal": ["N.X", "N.Y", "N.Z"], "uv": ["uv.U", "uv.V"], "triangle": ["triangle"]}
+AOV_CHANNELS = {"position": ["P.X", "P.Y", "P.Z"], "normal": ["N.X", "N.Y", "N.Z"], "uv": ["uv.U", "uv.V"], "triangle": ["triangle"]}
 
 
 def exr_channels(image) -> tuple[np.ndarray, list[str]]:

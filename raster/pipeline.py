@@ -19,7 +19,7 @@ from . import backend, clip, coverage, depth, geometry, interpolate, resolve, sh
 from .errors import RasterError
 from .scene import Scene
 
-AOVS = ("normal", "uv", "triangle")
+AOVS = ("position", "normal", "uv", "triangle")
 
 
 @dataclasses.dataclass
@@ -65,6 +65,40 @@ def vertex_stage(T, scene: Scene, meshes: list[geometry.Mesh], view_proj: np.nda
         base += len(mesh.positions)
     cat = backend.cat
     return Geometry(cat(worlds), cat(normals), cat(uvs), cat(clips), tuple(cat(f) for f in faces), cat(objs))
+
+
+def geometry_stages(T, scene: Scene, meshes):
+    """vertex -> assemble -> cull -> clip -> setup: the screen triangles ready for coverage."""
+    cam, W, H = scene.camera, scene.film.width, scene.film.height
+    view_proj = vertex.perspective(cam.fov, W / H, cam.near, cam.far) @ vertex.look_at(cam.eye, cam.target, cam.up)
+    g = vertex_stage(T, scene, meshes, view_proj)
+    tris = clip.assemble(T, g.clip, g.faces)
+    tris = clip.cull(T, tris, scene.render.cull_backfaces)
+    tris = clip.clip(T, tris, W, H)
+    return g, coverage.setup(T, tris, W, H)
+
+
+def sample_counts(scene: Scene) -> np.ndarray:
+    """How many triangles cover each sample, before the depth test: (H, W, spp) integers.
+
+    The coverage stage's own account, for watertightness checks (no sample covered
+    twice by a surface, none missed).
+    """
+    T = backend.get(scene.render.backend, scene.render.precision)
+    W, H = scene.film.width, scene.film.height
+    pattern = coverage.sample_pattern(scene.render.spp)
+    S = len(pattern)
+    counts = dr.zeros(T.UInt32, W * H * S)
+    meshes = [geometry.object_mesh(o) for o in scene.objects]
+    _, st = geometry_stages(T, scene, meshes)
+    if len(st):
+        tri, px, py, s = coverage.candidates(T, st, S)
+        if dr.width(tri):
+            X, Y = coverage.sample_position(T, pattern, px, py, s)
+            _, inside = coverage.edge_functions(st.gather(tri), X, Y)
+            index = (T.UInt32(py) * W + T.UInt32(px)) * S + s
+            dr.scatter_add(counts, T.UInt32(1), index, inside)
+    return np.array(counts).reshape(H, W, S)
 
 
 def ray_length(T, scene: Scene, px, py):
@@ -131,12 +165,7 @@ def render(scene: Scene, aovs: tuple = (), shader=None) -> Image:
     aov_out = {}
     n_tris = sum(len(m.faces) for m in meshes)
     if n_tris:
-        view_proj = vertex.perspective(cam.fov, W / H, cam.near, cam.far) @ vertex.look_at(cam.eye, cam.target, cam.up)
-        g = vertex_stage(T, scene, meshes, view_proj)
-        tris = clip.assemble(T, g.clip, g.faces)
-        tris = clip.cull(T, tris, scene.render.cull_backfaces)
-        tris = clip.clip(T, tris, W, H)
-        st = coverage.setup(T, tris, W, H)
+        g, st = geometry_stages(T, scene, meshes)
         vis = depth.visibility(T, st, W, H, pattern, cam.near, cam.far)
         covered, tri = depth.decode(T, vis)
 
@@ -160,6 +189,9 @@ def render(scene: Scene, aovs: tuple = (), shader=None) -> Image:
         frag, prim = fragments(T, scene, g, st, pattern, S, tri, idx)
         pixel = idx // S
         dr.scatter(z, frag.depth * ray_length(T, scene, pixel % W, pixel // W), pixel)
+        if "position" in aovs:
+            aov_out["position"] = dr.zeros(T.Array3f, W * H)
+            dr.scatter(aov_out["position"], frag.position, pixel)
         if "normal" in aovs:
             aov_out["normal"] = dr.zeros(T.Array3f, W * H)
             dr.scatter(aov_out["normal"], frag.normal, pixel)
@@ -177,7 +209,7 @@ def render(scene: Scene, aovs: tuple = (), shader=None) -> Image:
 
     out_aovs = {}
     for name, arr in aov_out.items():
-        k = {"normal": 3, "uv": 2}.get(name)
+        k = {"position": 3, "normal": 3, "uv": 2}.get(name)
         out_aovs[name] = _numpy(arr, H, W, k) if k else _numpy(arr, H, W)[..., None]
     return Image(_numpy(rgb, H, W, 3), _numpy(alpha, H, W), _numpy(z, H, W), out_aovs,
                  {"total_s": elapsed, "compile_s": min(compile_s, elapsed), "run_s": max(elapsed - compile_s, 0.0),

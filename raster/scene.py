@@ -209,6 +209,7 @@ class Object:
     scale: float
     material: Material
     where: str          # "objects[0]" for messages
+    data: Any = None    # a geometry.Mesh given from Python instead of shape/mesh (tests, the harness)
 
 
 @dataclasses.dataclass

@@ -1,0 +1,59 @@
+"""Shared helpers: scenes built in Python, and the screen <-> world map of a canonical camera."""
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+import pytest
+
+from raster import geometry, pipeline, scene
+
+
+def make_scene(objects=(), lights=None, **tables) -> scene.Scene:
+    """A Scene from TOML-like dicts. ``objects`` items may carry 'data': a geometry.Mesh."""
+    objs, datas = [], []
+    for o in objects:
+        o = dict(o)
+        datas.append(o.pop("data", None))
+        if datas[-1] is not None:
+            o.setdefault("shape", "plane")       # placeholder, replaced by the arrays
+        objs.append(o)
+    doc = {k: v for k, v in tables.items()}
+    doc["objects"] = objs
+    doc["lights"] = list(lights) if lights is not None else [{"type": "ambient", "intensity": [1, 1, 1]}]
+    sc = scene.parse(doc, "test")
+    for o, d in zip(sc.objects, datas):
+        o.data = d
+    return sc
+
+
+# The canonical camera: at the origin looking down -z with a 90 degree field of view, so that
+# on the plane z = -1 the world point (x, y) sits at NDC (x, y) of a square film.
+CANON = {"eye": [0.0, 0.0, 0.0], "target": [0.0, 0.0, -1.0], "up": [0.0, 1.0, 0.0], "fov": 90.0,
+         "near": 0.1, "far": 100.0}
+
+
+def screen_to_world(sx, sy, n: int, depth: float = 1.0):
+    """World point at view depth ``depth`` seen at screen position (sx, sy) of an n x n film."""
+    x = (2.0 * np.asarray(sx, float) / n - 1.0) * depth
+    y = (1.0 - 2.0 * np.asarray(sy, float) / n) * depth
+    return np.stack([x, y, np.full_like(x, -depth)], -1)
+
+
+def flat_mesh(screen_tris, n: int, depth: float = 1.0) -> geometry.Mesh:
+    """Triangles given in screen coordinates (T, 3, 2), placed at view depth ``depth``."""
+    t = np.asarray(screen_tris, float).reshape(-1, 3, 2)
+    pos = screen_to_world(t[..., 0], t[..., 1], n, depth).reshape(-1, 3)
+    faces = np.arange(len(pos)).reshape(-1, 3)
+    return geometry.from_arrays(pos, faces, normals=np.tile([0.0, 0.0, 1.0], (len(pos), 1)))
+
+
+def canon_scene(objects, n=64, spp=1, **render):
+    return make_scene(objects, camera=dict(CANON), film={"width": n, "height": n},
+                      render={"spp": spp, **render})
+
+
+@pytest.fixture
+def render():
+    return pipeline.render

@@ -1,0 +1,152 @@
+"""Coverage: exact sample counts, area, and watertightness (no sample covered twice, none missed)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from raster import coverage, geometry, pipeline
+from conftest import canon_scene, flat_mesh
+
+N = 64
+
+
+def inside_exact(tri, pts):
+    """Oracle: which points lie strictly inside the triangle (exact rational arithmetic via Python ints)."""
+    from fractions import Fraction as Fr
+    (ax, ay), (bx, by), (cx, cy) = [(Fr(x), Fr(y)) for x, y in tri]
+    out = []
+    for x, y in pts:
+        x, y = Fr(x), Fr(y)
+        e = [(bx - ax) * (y - ay) - (by - ay) * (x - ax), (cx - bx) * (y - by) - (cy - by) * (x - bx),
+             (ax - cx) * (y - cy) - (ay - cy) * (x - cx)]
+        assert all(v != 0 for v in e), "oracle triangle passes exactly through a sample"
+        out.append(all(v > 0 for v in e) or all(v < 0 for v in e))
+    return np.array(out)
+
+
+def area2(t):
+    return abs((t[1][0] - t[0][0]) * (t[2][1] - t[0][1]) - (t[1][1] - t[0][1]) * (t[2][0] - t[0][0]))
+
+
+def snapped(tri):
+    """Vertices on the fixed-point grid, so that the oracle sees the rasterizer's exact triangle."""
+    return np.round(np.asarray(tri) * coverage.ONE) / coverage.ONE
+
+
+@pytest.mark.parametrize("spp", [1, 4, 16])
+@pytest.mark.parametrize("seed", range(4))
+def test_single_triangle_covers_exactly_the_samples_inside_it(spp, seed):
+    rng = np.random.default_rng(seed)
+    tri = snapped(rng.uniform(-8, N + 8, size=(3, 2)) + rng.uniform(0, 1e-3, size=(3, 2)))
+    counts = pipeline.sample_counts(canon_scene([{"data": flat_mesh([tri], N)}], N, spp))
+    pat = coverage.sample_pattern(spp)
+    py, px, s = np.meshgrid(np.arange(N), np.arange(N), np.arange(spp), indexing="ij")
+    pts = np.stack([px + pat[s, 0], py + pat[s, 1]], -1).reshape(-1, 2)
+    expected = inside_exact(tri, pts).reshape(N, N, spp)
+    assert counts.max() <= 1
+    np.testing.assert_array_equal(counts, expected.astype(counts.dtype))
+
+
+@pytest.mark.parametrize("spp", [1, 4, 16])
+@pytest.mark.parametrize("angle", [0.0, 17.0, 45.0, 90.0, 133.0])
+@pytest.mark.parametrize("size", [6.0, 20.0, 40.0])
+def test_alpha_sums_to_the_triangles_area(spp, angle, size):
+    """sum(A) is the area in pixels, within the boundary's sampling error (perimeter x sample spacing)."""
+    a = np.radians(angle)
+    local = np.array([[0.0, 0.0], [size, 0.0], [0.3 * size, 0.8 * size]])
+    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    tri = local @ rot.T
+    tri += N / 2 + 0.123 - tri.mean(0)                   # centroid near the film's centre: wholly inside
+    area = area2(tri) / 2
+    perimeter = sum(np.linalg.norm(tri[i] - tri[(i + 1) % 3]) for i in range(3))
+    img = pipeline.render(canon_scene([{"data": flat_mesh([tri], N)}], N, spp))
+    bound = perimeter / np.sqrt(spp)
+    assert abs(img.alpha.sum() - area) <= bound
+    # and all coverage lies in the triangle's bounding box
+    ys, xs = np.nonzero(img.alpha)
+    assert xs.min() >= np.floor(tri[:, 0].min()) and xs.max() <= np.floor(tri[:, 0].max())
+
+
+def test_alpha_converges_to_area_with_more_samples():
+    tri = np.array([[3.3, 5.1], [55.7, 12.2], [20.9, 60.4]])
+    area = area2(tri) / 2
+    err = [abs(pipeline.render(canon_scene([{"data": flat_mesh([tri], N)}], N, spp)).alpha.sum() - area)
+           for spp in (1, 64)]
+    assert err[1] < 0.5 * area * 1e-2 and err[1] <= err[0] + 1e-6
+
+
+def grid_mesh(n_cells: int, jitter: float, seed: int, span: float = N):
+    """A grid of triangles over [-1, span + 1]^2 (screen), interior vertices jittered, sharing edges."""
+    rng = np.random.default_rng(seed)
+    t = np.linspace(-1, span + 1, n_cells + 1)
+    X, Y = np.meshgrid(t, t)
+    step = t[1] - t[0]
+    J = rng.uniform(-jitter, jitter, size=(2,) + X.shape) * step
+    J[:, [0, -1], :] = 0
+    J[:, :, [0, -1]] = 0
+    X, Y = X + J[0], Y + J[1]
+    pts = np.stack([X.ravel(), Y.ravel()], 1)
+    i = np.arange(n_cells)
+    a = (i[None, :] + (n_cells + 1) * i[:, None]).ravel()
+    b, c, d = a + 1, a + n_cells + 2, a + n_cells + 1
+    # alternate the diagonal so that edges run at several angles
+    flip = ((a // (n_cells + 1)) + a) % 2 == 0
+    f1 = np.where(flip[:, None], np.stack([a, b, c], 1), np.stack([a, b, d], 1))
+    f2 = np.where(flip[:, None], np.stack([a, c, d], 1), np.stack([b, c, d], 1))
+    faces = np.concatenate([f1, f2])
+    return pts[faces]
+
+
+@pytest.mark.parametrize("spp", [1, 4, 16])
+@pytest.mark.parametrize("jitter,seed", [(0.0, 0), (0.2, 1), (0.25, 2)])
+def test_grid_of_shared_edges_covers_every_sample_exactly_once(spp, jitter, seed):
+    tris = grid_mesh(9, jitter, seed)
+    signed = [(t[1][0] - t[0][0]) * (t[2][1] - t[0][1]) - (t[1][1] - t[0][1]) * (t[2][0] - t[0][0]) for t in tris]
+    assert min(signed) > 0 or max(signed) < 0, "the jittered grid must not fold over itself"
+    counts = pipeline.sample_counts(canon_scene([{"data": flat_mesh(tris, N)}], N, spp))
+    assert counts.min() == 1 and counts.max() == 1
+
+
+def test_fan_around_a_sample_covers_it_once():
+    """Eight triangles meeting exactly at a sample position (pixel centre) and edges through samples."""
+    c = np.array([32.5, 32.5])
+    ang = np.radians(np.arange(0, 360, 45) + 0.0)
+    ring = c + 30 * np.stack([np.cos(ang), np.sin(ang)], 1)
+    tris = [[c, ring[i], ring[(i + 1) % 8]] for i in range(8)]
+    counts = pipeline.sample_counts(canon_scene([{"data": flat_mesh(tris, N)}], N, 1))[..., 0]
+    assert counts[32, 32] == 1
+    # inside the octagon, every sample exactly once
+    yy, xx = np.mgrid[0:N, 0:N] + 0.5
+    inner = np.hypot(xx - c[0], yy - c[1]) < 30 * np.cos(np.pi / 8) - 1
+    assert (counts[inner] == 1).all()
+    assert counts.max() == 1
+
+
+def sphere_scene(cull, spp, subdivisions=3):
+    return canon_scene([{"shape": "sphere", "subdivisions": subdivisions, "translate": [0.1, -0.05, -3.0]}],
+                       N, spp, cull_backfaces=cull)
+
+
+@pytest.mark.parametrize("spp", [1, 4])
+def test_closed_mesh_covers_each_sample_once_from_the_front_and_twice_in_all(spp):
+    front = pipeline.sample_counts(sphere_scene(True, spp))
+    both = pipeline.sample_counts(sphere_scene(False, spp))
+    assert set(np.unique(front)) == {0, 1}
+    assert set(np.unique(both)) == {0, 2}          # front and back surface, never a crack or overlap
+    np.testing.assert_array_equal(both, 2 * front)
+
+
+def test_degenerate_triangles_cover_nothing():
+    tris = [[[10, 10], [20, 20], [30, 30]],          # collinear
+            [[10, 40], [10, 40], [30, 50]],          # two vertices equal
+            [[5, 5], [5, 5], [5, 5]]]
+    counts = pipeline.sample_counts(canon_scene([{"data": flat_mesh(tris, N)}], N, 4))
+    assert counts.sum() == 0
+
+
+def test_sample_patterns_lie_inside_the_pixel_and_are_distinct():
+    for spp in (1, 2, 4, 8, 16, 64):
+        p = coverage.sample_pattern(spp)
+        assert p.shape == (spp, 2) and (p >= 0).all() and (p < 1).all()
+        assert len({tuple(r) for r in p}) == spp
+        assert np.allclose(p.mean(0), 0.5, atol=0.07)
