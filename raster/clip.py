@@ -154,8 +154,9 @@ def concat(T: Types, a: Triangles, b: Triangles) -> Triangles:
 
 
 def guard_band(width: int, height: int) -> tuple[float, float]:
-    """NDC half-extent g of the guard band: screen coordinates stay within +-2^16 pixels of the centre."""
-    return 2.0 ** 17 / width, 2.0 ** 17 / height
+    """NDC half-extent g of the guard band: screen coordinates stay within +-2^13 pixels of the centre
+    (inside coverage.py's exact fixed-point range of +-2^14 pixels)."""
+    return 2.0 ** 14 / width, 2.0 ** 14 / height
 
 
 def clip(T: Types, t: Triangles, width: int, height: int) -> Triangles:

@@ -10,8 +10,9 @@ edge never both claim a sample strictly beside it; a sample exactly on an edge
 (E = 0) goes to one side only by the top-left fill rule. Triangles are reordered
 to one winding (twice their signed area, E_01(v2), positive: clockwise on the
 y-down screen), for which "top" edges run in +x with dy = 0 and "left" edges run
-upwards (dy < 0). The guard band (clip.py) keeps |coordinates| < 2^17 pixels, so
-|E| < 2^61 never overflows.
+upwards (dy < 0). The guard band (clip.py) keeps |coordinates| < 2^14 pixels, so
+with 16 subpixel bits |E| < 2^63 never overflows, and vertices move by at most
+2^-17 pixel when snapped.
 
 Work is spread over (triangle, pixel) candidates of each triangle's bounding box,
 times the samples of each pixel: no Python loop over triangles, pixels or samples.
@@ -29,7 +30,7 @@ from .clip import Triangles
 from .errors import RasterError
 from .vertex import viewport
 
-SUBPIXEL_BITS = 12
+SUBPIXEL_BITS = 16
 ONE = 1 << SUBPIXEL_BITS
 
 # Sample offsets from the pixel centre in 1/16 pixel, y down: Direct3D's standard patterns.
@@ -68,7 +69,8 @@ def sample_pattern(spp: int) -> np.ndarray:
 class ScreenTriangles:
     """Triangles after setup, one lane each, wound with positive area.
 
-    x0..y2: Int64 fixed-point screen vertices; iw0..iw2: 1/w_clip per vertex;
+    x0..y2: Int64 fixed-point screen vertices (coverage); fx0..fy2: Float64 unsnapped
+    screen vertices (interpolation); iw0..iw2: 1/w_clip per vertex;
     q0..q2, prim: as in clip.Triangles; area: Int64 twice the signed area;
     bx0, by0, bx1, by1: Int32 inclusive pixel bounding box, clamped to the film.
     """
@@ -78,6 +80,12 @@ class ScreenTriangles:
     y1: object
     x2: object
     y2: object
+    fx0: object
+    fy0: object
+    fx1: object
+    fy1: object
+    fx2: object
+    fy2: object
     iw0: object
     iw1: object
     iw2: object
@@ -103,18 +111,27 @@ class ScreenTriangles:
 
 def setup(T: Types, t: Triangles, width: int, height: int) -> ScreenTriangles:
     """Perspective divide, viewport, fixed-point snap, winding, bounding box; drops empty triangles."""
+    if len(t) == 0:
+        I, F, V = T.Int64, T.Float, T.Array3f
+        F64 = dr.float64_array_t(T.Float)
+        types = [I] * 6 + [F64] * 6 + [F] * 3 + [V] * 3 + [T.UInt32, I] + [T.Int32] * 4
+        return ScreenTriangles(*[dr.zeros(k, 0) for k in types])
     F64 = dr.float64_array_t(T.Float)
-    xs, ys, iws = [], [], []
+    xs, ys, fxs, fys, iws = [], [], [], [], []
     for c in (t.c0, t.c1, t.c2):
         w = F64(c.w)
         iw = dr.rcp(w)
         sx, sy = viewport(F64(c.x) * iw, F64(c.y) * iw, width, height)
+        fxs.append(sx)
+        fys.append(sy)
         xs.append(T.Int64(dr.round(sx * ONE)))
         ys.append(T.Int64(dr.round(sy * ONE)))
         iws.append(T.Float(iw))
     area = (xs[1] - xs[0]) * (ys[2] - ys[0]) - (ys[1] - ys[0]) * (xs[2] - xs[0])
     flip = area < 0
     sel = dr.select
+    fx1, fx2 = sel(flip, fxs[2], fxs[1]), sel(flip, fxs[1], fxs[2])
+    fy1, fy2 = sel(flip, fys[2], fys[1]), sel(flip, fys[1], fys[2])
     x1, x2 = sel(flip, xs[2], xs[1]), sel(flip, xs[1], xs[2])
     y1, y2 = sel(flip, ys[2], ys[1]), sel(flip, ys[1], ys[2])
     iw1, iw2 = sel(flip, iws[2], iws[1]), sel(flip, iws[1], iws[2])
@@ -126,7 +143,7 @@ def setup(T: Types, t: Triangles, width: int, height: int) -> ScreenTriangles:
     by0 = dr.maximum(T.Int32(dr.minimum(dr.minimum(y0, y1), y2) >> SUBPIXEL_BITS), 0)
     bx1 = dr.minimum(T.Int32(dr.maximum(dr.maximum(x0, x1), x2) >> SUBPIXEL_BITS), width - 1)
     by1 = dr.minimum(T.Int32(dr.maximum(dr.maximum(y0, y1), y2) >> SUBPIXEL_BITS), height - 1)
-    st = ScreenTriangles(x0, y0, x1, y1, x2, y2, iws[0], iw1, iw2, t.q0, q1, q2, t.prim, area,
+    st = ScreenTriangles(x0, y0, x1, y1, x2, y2, fxs[0], fys[0], fx1, fy1, fx2, fy2, iws[0], iw1, iw2, t.q0, q1, q2, t.prim, area,
                          bx0, by0, bx1, by1)
     keep = (area > 0) & (bx0 <= bx1) & (by0 <= by1)
     return st.gather(dr.compress(keep))
@@ -167,6 +184,33 @@ def candidates(T: Types, st: ScreenTriangles, samples: int):
     px = dr.gather(T.Int32, st.bx0, tri) + T.Int32(lx)
     py = dr.gather(T.Int32, st.by0, tri) + T.Int32(ly)
     return tri, px, py, s
+
+
+def sample_position_float(T: Types, pattern: np.ndarray, px, py, s):
+    """Float64 screen position of sample s of pixel (px, py) (the same point as sample_position)."""
+    F64 = dr.float64_array_t(T.Float)
+    ox = dr.gather(F64, F64(pattern[:, 0]), s)
+    oy = dr.gather(F64, F64(pattern[:, 1]), s)
+    return F64(px) + ox, F64(py) + oy
+
+
+def screen_barycentrics(T: Types, st: ScreenTriangles, sx, sy):
+    """lambda_i = E_i / sum_j E_j at Float64 screen points, from the unsnapped vertices.
+
+    The fixed-point edge functions decide coverage; these carry the full precision of
+    the vertex positions for interpolation. A covered sample within rounding of an
+    edge can see a tiny negative E_i: it is clamped to 0, so lambda lies in [0, 1]
+    and sums to 1 on every covered sample.
+    """
+    def e(ax, ay, bx, by):
+        return dr.maximum((bx - ax) * (sy - ay) - (by - ay) * (sx - ax), 0.0)
+    e0 = e(st.fx1, st.fy1, st.fx2, st.fy2)
+    e1 = e(st.fx2, st.fy2, st.fx0, st.fy0)
+    e2 = e(st.fx0, st.fy0, st.fx1, st.fy1)
+    total = e0 + e1 + e2
+    inv = dr.select(total > 0, dr.rcp(total), 0.0)
+    third = dr.select(total > 0, 0.0, 1.0 / 3.0)        # a sample of a sliver below rounding: its centroid
+    return [T.Float(e0 * inv + third), T.Float(e1 * inv + third), T.Float(e2 * inv + third)]
 
 
 def sample_position(T: Types, pattern: np.ndarray, px, py, s):

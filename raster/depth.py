@@ -20,12 +20,9 @@ from .coverage import ScreenTriangles
 EMPTY = 0xFFFFFFFFFFFFFFFF
 
 
-def view_depth(T: Types, st: ScreenTriangles, e, tri):
-    """w at a sample from its edge functions e = (E_12, E_20, E_01): 1 / sum(lambda_i / w_i)."""
-    iw = [dr.gather(T.Float, a, tri) for a in (st.iw0, st.iw1, st.iw2)]
-    area = T.Float(dr.gather(T.Int64, st.area, tri))
-    lam = [T.Float(ei) / area for ei in e]
-    return dr.rcp(dr.fma(lam[0], iw[0], dr.fma(lam[1], iw[1], lam[2] * iw[2]))), lam
+def view_depth(st: ScreenTriangles, lam):
+    """w at a sample of the (gathered) triangles st from its screen barycentrics: 1 / sum(lambda_i / w_i)."""
+    return dr.rcp(dr.fma(lam[0], st.iw0, dr.fma(lam[1], st.iw1, lam[2] * st.iw2)))
 
 
 def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: np.ndarray,
@@ -39,8 +36,9 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
     if dr.width(tri) == 0:
         return vis
     X, Y = coverage.sample_position(T, pattern, px, py, s)
-    e, covered = coverage.edge_functions(st.gather(tri), X, Y)
-    w, _ = view_depth(T, st, e, tri)
+    sti = st.gather(tri)
+    _, covered = coverage.edge_functions(sti, X, Y)
+    w = view_depth(sti, coverage.screen_barycentrics(T, sti, *coverage.sample_position_float(T, pattern, px, py, s)))
     # The depth test's range: nothing nearer than the near plane or beyond the far one.
     covered &= (w <= far) & (w >= near * (1 - 1e-6))
     key = (T.UInt64(dr.reinterpret_array(T.UInt32, T.Float32(w))) << 32) | T.UInt64(tri)

@@ -18,14 +18,11 @@ from .backend import Types
 from .coverage import ScreenTriangles
 
 
-def barycentrics(T: Types, st: ScreenTriangles, tri, lam):
-    """Perspective-correct barycentrics (Array3f) over the original triangle of screen triangle ``tri``."""
-    iw = [dr.gather(T.Float, a, tri) for a in (st.iw0, st.iw1, st.iw2)]
-    b = [lam[i] * iw[i] for i in range(3)]
+def barycentrics(st: ScreenTriangles, lam):
+    """Perspective-correct barycentrics (Array3f) over the original triangles of the (gathered) st."""
+    b = [lam[0] * st.iw0, lam[1] * st.iw1, lam[2] * st.iw2]
     inv = dr.rcp(b[0] + b[1] + b[2])
-    q = [dr.gather(T.Array3f, a, tri) for a in (st.q0, st.q1, st.q2)]
-    beta = (b[0] * inv) * q[0] + (b[1] * inv) * q[1] + (b[2] * inv) * q[2]
-    return beta
+    return (b[0] * inv) * st.q0 + (b[1] * inv) * st.q1 + (b[2] * inv) * st.q2
 
 
 def attribute(T: Types, values, faces, prim, beta, kind=None):

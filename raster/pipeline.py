@@ -121,11 +121,11 @@ def fragments(T, scene: Scene, g: Geometry, st, pattern, S: int, vis_tri, idx):
     s = idx - pixel * S
     py = pixel // W
     px = pixel - py * W
-    X, Y = coverage.sample_position(T, pattern, T.Int32(px), T.Int32(py), s)
-    e, _ = coverage.edge_functions(st.gather(tri), X, Y)
-    w, lam = depth.view_depth(T, st, e, tri)
-    beta = interpolate.barycentrics(T, st, tri, lam)
-    prim = dr.gather(T.UInt32, st.prim, tri)
+    sti = st.gather(tri)
+    lam = coverage.screen_barycentrics(T, sti, *coverage.sample_position_float(T, pattern, px, py, s))
+    w = depth.view_depth(sti, lam)
+    beta = interpolate.barycentrics(sti, lam)
+    prim = sti.prim
     position = interpolate.attribute(T, g.world, g.faces, prim, beta)
     normal = dr.normalize(interpolate.attribute(T, g.normal, g.faces, prim, beta))
     uv = interpolate.attribute(T, g.uv, g.faces, prim, beta)
@@ -171,36 +171,33 @@ def render(scene: Scene, aovs: tuple = (), shader=None) -> Image:
 
         # ---- shading, once per visible colour sample (deferred)
         s = dr.arange(T.UInt32, W * H * S) % S
-        lights = shade.Lights.of(scene)
-        materials = shade.material_tables(T, scene)
         idx = dr.compress(covered & (s < spp))
-        frag, _ = fragments(T, scene, g, st, pattern, S, tri, idx)
-        mat = shade.gather_material(T, materials, frag.obj)
-        colour = (shader or shade.lambert)(frag, mat, lights)
-        samples_rgb = dr.zeros(T.Array3f, W * H * S)
-        dr.scatter(samples_rgb, colour, idx)
-        samples_a = dr.zeros(T.Float, W * H * S)
-        dr.scatter(samples_a, T.Float(1.0), idx)
-        rgb = T.Array3f(*[resolve.box(samples_rgb[k], spp, S) for k in range(3)])
-        alpha = resolve.box(samples_a, spp, S)
+        if dr.width(idx):
+            frag, _ = fragments(T, scene, g, st, pattern, S, tri, idx)
+            mat = shade.gather_material(T, shade.material_tables(T, scene), frag.obj)
+            colour = (shader or shade.lambert)(frag, mat, shade.Lights.of(scene))
+            samples_rgb = dr.zeros(T.Array3f, W * H * S)
+            dr.scatter(samples_rgb, colour, idx)
+            samples_a = dr.zeros(T.Float, W * H * S)
+            dr.scatter(samples_a, T.Float(1.0), idx)
+            rgb = T.Array3f(*[resolve.box(samples_rgb[k], spp, S) for k in range(3)])
+            alpha = resolve.box(samples_a, spp, S)
 
         # ---- pixel-centre point samples: Z and the AOVs
         idx = dr.compress(covered & (s == centre))
-        frag, prim = fragments(T, scene, g, st, pattern, S, tri, idx)
-        pixel = idx // S
-        dr.scatter(z, frag.depth * ray_length(T, scene, pixel % W, pixel // W), pixel)
-        if "position" in aovs:
-            aov_out["position"] = dr.zeros(T.Array3f, W * H)
-            dr.scatter(aov_out["position"], frag.position, pixel)
-        if "normal" in aovs:
-            aov_out["normal"] = dr.zeros(T.Array3f, W * H)
-            dr.scatter(aov_out["normal"], frag.normal, pixel)
-        if "uv" in aovs:
-            aov_out["uv"] = dr.zeros(T.Array2f, W * H)
-            dr.scatter(aov_out["uv"], frag.uv, pixel)
-        if "triangle" in aovs:
-            aov_out["triangle"] = dr.zeros(T.Float32, W * H)
-            dr.scatter(aov_out["triangle"], T.Float32(prim + 1), pixel)
+        if dr.width(idx):
+            frag, prim = fragments(T, scene, g, st, pattern, S, tri, idx)
+            pixel = idx // S
+            dr.scatter(z, frag.depth * ray_length(T, scene, pixel % W, pixel // W), pixel)
+            values = {"position": frag.position, "normal": frag.normal, "uv": frag.uv,
+                      "triangle": T.Float32(prim + 1)}
+            for name in aovs:
+                aov_out[name] = dr.zeros(type(values[name]), W * H)
+                dr.scatter(aov_out[name], values[name], pixel)
+    for name in aovs:               # requested, but nothing was visible
+        if name not in aov_out:
+            aov_out[name] = dr.zeros({"position": T.Array3f, "normal": T.Array3f, "uv": T.Array2f,
+                                      "triangle": T.Float32}[name], W * H)
     dr.eval(rgb, alpha, z, *aov_out.values())
     dr.sync_thread()
     elapsed = time.perf_counter() - t0

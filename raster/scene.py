@@ -19,7 +19,7 @@ from .errors import RasterError
 SHADINGS = ("flat", "gouraud", "phong")
 SHAPES = ("sphere", "uv_sphere", "plane", "cube")
 LIGHT_TYPES = ("point", "directional", "ambient")
-MAX_FILM = 16384          # keeps fixed-point screen coordinates exact (see coverage.py)
+MAX_FILM = 8192           # inside the guard band that keeps fixed-point coordinates exact (clip.py)
 
 
 # --------------------------------------------------------------------------- checks

@@ -1,0 +1,165 @@
+"""Clipping against the near plane, the z-buffer, and perspective-correct interpolation."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from raster import geometry, pipeline
+from conftest import CANON, canon_scene, make_scene
+
+N = 64
+
+
+def pixel_rays(n: int, fov=90.0):
+    """Directions (n, n, 3) through the pixel centres of the canonical camera, scaled to unit view depth."""
+    t = math.tan(math.radians(fov) / 2)
+    c = (np.arange(n) + 0.5) * 2 / n - 1
+    x, y = np.meshgrid(c * t, -c * t)
+    return np.stack([x, y, -np.ones_like(x)], -1)
+
+
+def in_triangle_xz(p, tri, margin):
+    """p (.., 3) inside the xz-projection of tri (3, 3) by at least ``margin`` (negative: outside)."""
+    a, b, c = tri[:, [0, 2]]
+    q = p[..., [0, 2]]
+    def e(u, v):
+        d = v - u
+        return (d[0] * (q[..., 1] - u[1]) - d[1] * (q[..., 0] - u[0])) / np.hypot(*d)
+    es = np.stack([e(a, b), e(b, c), e(c, a)])
+    s = np.sign(np.sum(es, axis=0))
+    return (es * s).min(axis=0)
+
+
+FLOOR_CASES = {
+    "all in front": [(-50, -1, -50), (50, -1, -40), (0, -1, -2)],
+    "one behind": [(-50, -1, -50), (50, -1, -50), (0, -1, 50)],
+    "two behind": [(0, -1, -50), (-50, -1, 50), (50, -1, 50)],
+    "vertex on the camera plane (w = 0)": [(-50, -1, -50), (50, -1, -50), (0, -1, 0)],
+}
+
+
+@pytest.mark.parametrize("case", list(FLOOR_CASES))
+def test_floor_triangle_crossing_the_near_plane_shows_its_visible_part_only(case):
+    tri = np.array(FLOOR_CASES[case], float)
+    mesh = geometry.from_arrays(tri, [[0, 1, 2]])
+    img = pipeline.render(canon_scene([{"data": mesh}], N, 1))
+    d = pixel_rays(N)
+    t = np.where(d[..., 1] < 0, -1.0 / np.minimum(d[..., 1], -1e-30), np.inf)     # ray-plane y = -1, view depth
+    hit = np.where(np.isfinite(t)[..., None], np.nan_to_num(t, posinf=0)[..., None] * d, 0)
+    margin = np.where(np.isfinite(t), in_triangle_xz(hit, tri, 0), -np.inf)
+    # pixels whose centre ray hits the triangle (clearly inside), in front of the near plane
+    expect = (t >= 0.1) & (t <= 100)
+    tol = 0.02 * np.maximum(t, 1.0)                   # keep away from the triangle's edges
+    sure_in = expect & (margin > tol)
+    sure_out = ~expect | (margin < -tol)
+    assert sure_in.sum() > 50
+    assert np.isfinite(img.z[sure_in]).all()
+    assert np.isinf(img.z[sure_out]).all(), "something of the part behind the camera (or outside) was drawn"
+    np.testing.assert_allclose(img.z[sure_in], (t * np.linalg.norm(d, axis=-1))[sure_in], rtol=2e-5)
+    assert np.isfinite(img.rgb).all() and np.isfinite(img.alpha).all()
+
+
+def test_triangle_wholly_behind_the_camera_renders_nothing():
+    tri = [(-5, -1, 1), (5, -1, 2), (0, 3, 4)]
+    img = pipeline.render(canon_scene([{"data": geometry.from_arrays(tri, [[0, 1, 2]])}], N, 4))
+    assert img.alpha.sum() == 0 and np.isinf(img.z).all() and img.rgb.sum() == 0
+
+
+def test_triangle_beyond_the_far_plane_renders_nothing():
+    tri = [(-5, -1, -200), (5, -1, -200), (0, 3, -200)]
+    img = pipeline.render(canon_scene([{"data": geometry.from_arrays(tri, [[0, 1, 2]])}], N, 1))
+    assert img.alpha.sum() == 0
+
+
+def quad(z, size=1.0, shift=0.0):
+    s = size * -z
+    return [(-s + shift, -s, z), (s + shift, -s, z), (s + shift, s, z), (-s + shift, s, z)]
+
+
+@pytest.mark.parametrize("spp", [1, 4])
+def test_zbuffer_keeps_the_nearer_surface_whatever_the_order(spp):
+    near_q = {"data": geometry.from_arrays(quad(-2.0, 0.5), [[0, 1, 2], [0, 2, 3]]),
+              "material": {"ka": [1.0, 0.0, 0.0]}}
+    far_q = {"data": geometry.from_arrays(quad(-3.0, 0.8, 0.4), [[0, 1, 2], [0, 2, 3]]),
+             "material": {"ka": [0.0, 0.0, 1.0]}}
+    a = pipeline.render(canon_scene([near_q, far_q], N, spp))
+    b = pipeline.render(canon_scene([far_q, near_q], N, spp))
+    np.testing.assert_array_equal(a.rgb, b.rgb)
+    np.testing.assert_array_equal(a.z, b.z)
+    # the nearer quad covers the central pixels [16, 48): only its red shows there
+    centre = a.rgb[20:44, 20:44]
+    assert (centre[..., 0] == 1).all() and (centre[..., 2] == 0).all()
+    # where only the far quad is, it shows
+    assert (a.rgb[30, 52] == [0, 0, 1]).all()
+    np.testing.assert_allclose(a.z[32, 32], 2.0 * np.sqrt(1 + 2 * (0.5 / 32) ** 2), rtol=1e-6)
+
+
+def test_interpenetrating_triangles_cross_where_their_depths_do():
+    """Two triangles crossing along x = 0: each is in front on its own side."""
+    t1 = [(-1, -1, -1.5), (1, -1, -2.5), (0, 1, -2)]
+    t2 = [(-1, -1, -2.5), (1, -1, -1.5), (0, 1, -2)]
+    objs = [{"data": geometry.from_arrays(t1, [[0, 1, 2]]), "material": {"ka": [1, 0, 0]}},
+            {"data": geometry.from_arrays(t2, [[0, 1, 2]]), "material": {"ka": [0, 1, 0]}}]
+    img = pipeline.render(canon_scene(objs, N, 1))
+    row = img.rgb[40]
+    assert (row[20:30, 0] == 1).all() and (row[34:44, 1] == 1).all()
+
+
+@pytest.mark.parametrize("rotate", [[0, 0, 0], [25, 10, 0], [-35, 0, 15]])
+@pytest.mark.parametrize("precision", ["single", "double"])
+def test_interpolated_position_is_the_ray_plane_hit_at_every_pixel_centre(rotate, precision):
+    """Perspective-correct interpolation: P at the pixel centre equals eye + t d on the plane; Z = t |d|."""
+    n = 48
+    cam = {"eye": [0.3, 1.5, 3.0], "target": [0.0, 0.0, 0.0], "up": [0.0, 1.0, 0.0], "fov": 50.0,
+           "near": 0.1, "far": 100.0}
+    obj = {"shape": "plane", "size": 20.0, "rotate": rotate, "translate": [0.0, -0.5, 0.0]}
+    sc = make_scene([obj], camera=cam, film={"width": n, "height": n},
+                    render={"spp": 1, "precision": precision})
+    img = pipeline.render(sc, aovs=("position",))
+    # the camera's rays, built independently of raster.vertex
+    eye, target = np.array(cam["eye"]), np.array(cam["target"])
+    f = (target - eye) / np.linalg.norm(target - eye)
+    r = np.cross(f, [0, 1, 0]); r /= np.linalg.norm(r)
+    u = np.cross(r, f)
+    t = math.tan(math.radians(cam["fov"]) / 2)
+    c = (np.arange(n) + 0.5) * 2 / n - 1
+    X, Y = np.meshgrid(c * t, -c * t)
+    d = f + X[..., None] * r + Y[..., None] * u
+    from raster.geometry import model_matrix
+    M = model_matrix(sc.objects[0])
+    normal = M[:3, :3] @ [0, 1, 0]
+    p0 = M[:3, 3]
+    s = ((p0 - eye) @ normal) / (d @ normal)
+    hit = eye + s[..., None] * d
+    seen = (s > 0) & np.isfinite(img.z)
+    assert seen.sum() > n * n / 4
+    tol = {"single": 3e-6, "double": 1e-7}[precision]
+    scale = np.linalg.norm(hit[seen] - eye, axis=-1, keepdims=True)
+    err = np.abs(img.aovs["position"][seen] - hit[seen]) / scale
+    assert err.max() < 5 * tol
+    np.testing.assert_allclose(img.z[seen], (s * np.linalg.norm(d, axis=-1))[seen], rtol=5 * tol)
+
+
+def test_exr_round_trips_through_openimageio(tmp_path):
+    from raster import image
+    sc = make_scene([{"shape": "sphere", "subdivisions": 2}], film={"width": 40, "height": 30},
+                    lights=[{"type": "point", "position": [1, 2, 3], "intensity": [5, 4, 3]}])
+    img = pipeline.render(sc, aovs=("normal", "uv", "triangle"))
+    path = image.write(tmp_path / "x.exr", img)
+    pixels, names = image.read(path)
+    # OpenEXR keeps channels in its own order: look them up by name
+    assert names[:5] == ["R", "G", "B", "A", "Z"]
+    assert sorted(names[5:]) == sorted(["N.X", "N.Y", "N.Z", "uv.U", "uv.V", "triangle"])
+    ch = lambda *n: pixels[..., [names.index(c) for c in n]]
+    assert pixels.shape == (30, 40, 11)
+    np.testing.assert_array_equal(ch("R", "G", "B"), img.rgb)
+    np.testing.assert_array_equal(ch("A")[..., 0], img.alpha)
+    np.testing.assert_array_equal(ch("Z")[..., 0], img.z)
+    np.testing.assert_array_equal(ch("N.X", "N.Y", "N.Z"), img.aovs["normal"])
+    np.testing.assert_array_equal(ch("uv.U", "uv.V"), img.aovs["uv"])
+    np.testing.assert_array_equal(ch("triangle"), img.aovs["triangle"])
+    assert np.isinf(ch("Z")[0, 0, 0]) and ch("triangle")[0, 0, 0] == 0   # corner: empty
+    assert img.aovs["triangle"].max() >= 1
+    assert [p.name for p in tmp_path.iterdir()] == ["x.exr"]           # no temporary left behind
