@@ -34,7 +34,7 @@ def app():
 @click.option("--backend", help="llvm (CPU) | cuda (GPU) (overrides [render] backend).")
 @click.option("--precision", help="single | double: Float32 or Float64 geometry and shading.")
 @click.option("--aov", "aovs", default="", metavar="LIST",
-              help="Extra EXR channels, comma-separated: normal (N.X,N.Y,N.Z), uv (uv.U,uv.V), "
+              help="Extra EXR channels, comma-separated: position (P.X,P.Y,P.Z), normal (N.X,N.Y,N.Z), uv (uv.U,uv.V), "
                    "triangle (index + 1, 0 where empty); point samples at the pixel centre.")
 def render(scene, output, width, height, spp, shading, backend, precision, aovs):
     """Render SCENE to an image.
@@ -61,8 +61,8 @@ def render(scene, output, width, height, spp, shading, backend, precision, aovs)
     image.write(out, img)
     st = img.stats
     click.echo(f"wrote {out} ({sc.film.width}x{sc.film.height}, {sc.render.spp} spp, "
-               f"{st['triangles']:,} triangles) in {st['total_s']:.3f} s: "
-               f"compile {st['compile_s']:.3f} s, run {st['run_s']:.3f} s")
+               f"{st['triangles']:,} triangles): render {st['total_s']:.3f} s = "
+               f"compile {st['compile_s']:.3f} s + run {st['run_s']:.3f} s")
 
 
 def main(argv=None) -> int:

@@ -310,7 +310,7 @@ def parse(data: dict, where: str = "scene", base: Path | None = None) -> Scene:
         vals["material"] = Material(**_table(ctx, vals["material"], MATERIAL_KEYS, f"{place}.material"))
         if vals["mesh"] is not None:
             vals["mesh"] = (base / vals["mesh"]).resolve()
-        objects.append(Object(**vals, where=place))
+        objects.append(Object(**vals, where=f"{where}: {place}"))
     return Scene(cam, film, render, lights, objects)
 
 

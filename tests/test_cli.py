@@ -1,0 +1,155 @@
+"""The command line: renders, and bad input as one line, exit code 2, no output file."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cli.main import app, main
+from raster import image
+
+ROOT = Path(__file__).resolve().parents[1]
+
+GOOD = """
+[camera]
+eye = [0.0, 1.0, 3.0]
+fov = 45.0
+[film]
+width = 32
+height = 24
+[render]
+spp = 1
+[[lights]]
+type = "point"
+position = [2.0, 3.0, 2.0]
+intensity = [10.0, 10.0, 10.0]
+[[objects]]
+shape = "sphere"
+subdivisions = 2
+"""
+
+
+def run(args, cwd, capsys):
+    old = os.getcwd()
+    os.chdir(cwd)
+    try:
+        code = main([str(a) for a in args])
+    finally:
+        os.chdir(old)
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def write(tmp_path, text, name="s.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def test_render_writes_the_exr_named_after_the_scene(tmp_path, capsys):
+    p = write(tmp_path, GOOD, "ball.toml")
+    code, out, err = run(["render", p], tmp_path, capsys)
+    assert code == 0, err
+    pixels, names = image.read(tmp_path / "ball.exr")
+    assert pixels.shape == (24, 32, 5) and names == ["R", "G", "B", "A", "Z"]
+    assert pixels[..., 3].max() == 1 and pixels[..., 0].max() > 0
+    last = out.strip().splitlines()[-1]
+    assert last.startswith("wrote ball.exr (32x24, 1 spp") and "compile" in last and " run " in last
+
+
+def test_options_override_the_file_and_png_is_a_preview(tmp_path, capsys):
+    p = write(tmp_path, GOOD)
+    code, out, err = run(["render", p, "-o", "a.png", "--width", "20", "--height", "10", "--spp", "4"],
+                         tmp_path, capsys)
+    assert code == 0, err
+    pixels, names = image.read(tmp_path / "a.png")
+    assert pixels.shape == (10, 20, 3)
+    code, _, _ = run(["render", p, "-o", "b.exr", "--aov", "normal,uv"], tmp_path, capsys)
+    _, names = image.read(tmp_path / "b.exr")
+    assert {"N.X", "N.Y", "N.Z", "uv.U", "uv.V"} <= set(names)
+
+
+OBJ_NAN = "v 0 0 0\nv 1 0 0\nv nan 1 0\nf 1 2 3\n"
+OBJ_EMPTY = "v 0 0 0\nv 1 0 0\n"
+
+BAD = {
+    "missing scene": (None, [], "scene file not found"),
+    "toml syntax": ("[camera]\nfov = = 3\n", [], "TOML syntax error"),
+    "toml syntax line": ("[camera]\nfov = 40\n\nnear = [1,\n", [], "line"),
+    "unknown key": ("[camera]\nfvo = 40\n", [], "unknown key 'fvo' (did you mean 'fov'?)"),
+    "unknown table": ("[camra]\n", [], "unknown key 'camra' (did you mean 'camera'?)"),
+    "wrong type": ("[camera]\nfov = \"wide\"\n", [], "[camera] fov: expected a number"),
+    "spp zero": ("[render]\nspp = 0\n", [], "spp: must be between 1 and 256"),
+    "spp option": (GOOD, ["--spp", "0"], "--spp: must be between 1 and 256"),
+    "spp no pattern": ("[render]\nspp = 3\n", [], "no sample pattern for 3"),
+    "fov high": ("[camera]\nfov = 180\n", [], "fov: must be < 180"),
+    "fov zero": ("[camera]\nfov = 0\n", [], "fov: must be > 0"),
+    "near zero": ("[camera]\nnear = 0.0\n", [], "near: must be > 0"),
+    "near past far": ("[camera]\nnear = 5.0\nfar = 1.0\n", [], "near (5) must be less than far (1)"),
+    "up parallel": ("[camera]\neye = [0, 3, 0]\nup = [0, 1, 0]\n", [], "parallel to the viewing direction"),
+    "zero size": ("[[objects]]\nshape = \"plane\"\nsize = 0.0\n", [], "objects[0].size: must be > 0"),
+    "negative radius": ("[[objects]]\nshape = \"sphere\"\nradius = -1\n", [], "objects[0].radius: must be > 0"),
+    "unknown shape": ("[[objects]]\nshape = \"teapot\"\n", [], "unknown value 'teapot'"),
+    "shape and mesh": ("[[objects]]\nshape = \"sphere\"\nmesh = \"a.obj\"\n", [], "exactly one of 'shape'"),
+    "unknown light": ("[[lights]]\ntype = \"spot\"\n", [], "unknown light type 'spot'"),
+    "light missing key": ("[[lights]]\ntype = \"point\"\n", [], "a point light needs 'position'"),
+    "nan in toml": ("[camera]\nfov = nan\n", [], "must be finite"),
+    "missing mesh": ("[[objects]]\nmesh = \"nope.obj\"\n", [], "mesh file not found"),
+    "nan vertices": ("[[objects]]\nmesh = \"bad.obj\"\n", [], "vertices are NaN or Inf"),
+    "empty mesh": ("[[objects]]\nmesh = \"empty.obj\"\n", [], "the mesh is empty"),
+    "unknown backend": ("[render]\nbackend = \"metal\"\n", [], "unknown value 'metal'"),
+    "unknown backend option": (GOOD, ["--backend", "vulkan"], "--backend: unknown value 'vulkan'"),
+    "bad output type": (GOOD, ["-o", "x.jpg"], "use .exr or .png"),
+    "unknown aov": (GOOD, ["--aov", "albedo"], "unknown AOV 'albedo'"),
+    "unknown option": (GOOD, ["--bogus"], "No such option"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD))
+def test_bad_input_is_one_line_exit_2_and_no_file(case, tmp_path, capsys):
+    text, extra, message = BAD[case]
+    (tmp_path / "bad.obj").write_text(OBJ_NAN)
+    (tmp_path / "empty.obj").write_text(OBJ_EMPTY)
+    scene = write(tmp_path, text) if text is not None else tmp_path / "missing.toml"
+    before = set(os.listdir(tmp_path))
+    code, out, err = run(["render", scene, *extra], tmp_path, capsys)
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert message in lines[0]
+    assert "Traceback" not in err
+    if case not in ("unknown option", "unknown aov", "bad output type"):     # those are the command line's
+        assert str(scene) in lines[0], "the message must name the file"
+    assert set(os.listdir(tmp_path)) == before, "a file was left behind"
+
+
+def test_cuda_without_a_gpu_is_a_clear_error(tmp_path, capsys):
+    import drjit as dr
+    if dr.has_backend(dr.JitBackend.CUDA):
+        pytest.skip("this machine has a GPU: the cuda backend runs")
+    p = write(tmp_path, GOOD)
+    code, _, err = run(["render", p, "--backend", "cuda"], tmp_path, capsys)
+    assert code == 2 and "needs an NVIDIA GPU" in err and not (tmp_path / "s.exr").exists()
+
+
+def test_every_command_has_help(capsys):
+    for args in (["--help"], ["render", "--help"]):
+        assert main(args) == 0
+        out = capsys.readouterr().out
+        assert "Usage:" in out
+    assert main(["render", "--help"]) == 0
+    out = capsys.readouterr().out
+    for opt in ("--output", "--width", "--height", "--spp", "--shading", "--backend", "--aov"):
+        assert opt in out
+
+
+def test_console_script_exits_2_without_traceback(tmp_path):
+    exe = Path(sys.executable).parent / "raster"
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "cli.main"]
+    r = subprocess.run(cmd + ["render", str(tmp_path / "none.toml")], capture_output=True, text=True,
+                       cwd=tmp_path)
+    assert r.returncode == 2 and "Traceback" not in r.stderr and "scene file not found" in r.stderr
