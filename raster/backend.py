@@ -34,6 +34,8 @@ class Types:
     Int64: type
     UInt64: type
     Array3i64: type     # three fixed-point coordinates per lane
+    TensorXf: type
+    Texture2f: type
 
     @property
     def backend(self) -> dr.JitBackend:
@@ -67,6 +69,8 @@ def get(name: str = "llvm", precision: str = "single") -> Types:
         Matrix4f=m.Matrix4f64 if double else m.Matrix4f,
         Bool=m.Bool, Int32=m.Int32, UInt32=m.UInt32, Int64=m.Int64, UInt64=m.UInt64,
         Array3i64=m.Array3i64,
+        TensorXf=m.TensorXf64 if double else m.TensorXf,
+        Texture2f=m.Texture2f64 if double else m.Texture2f,
     )
 
 

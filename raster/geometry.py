@@ -32,18 +32,53 @@ class Mesh:
     uv: np.ndarray | None
 
 
-def vertex_normals(positions: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """The normalized sum of the unit normals of the adjacent faces (a defined normal when it cancels)."""
+def face_normals(positions: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit face normals n_f = (p1 - p0) x (p2 - p0) / |.| (zero for degenerate faces) and the unnormalized ones."""
     tri = positions[faces]
-    face_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    length = np.linalg.norm(face_n, axis=1, keepdims=True)
-    face_n = np.divide(face_n, length, out=np.zeros_like(face_n), where=length > 0)
-    summed = trimesh.geometry.mean_vertex_normals(len(positions), faces, face_n, sparse=None)
-    # trimesh normalizes, leaving zeros where the sum cancels: fall back to +z (defined, never NaN)
-    n = np.asarray(summed, dtype=np.float64)
-    bad = ~np.isfinite(n).all(axis=1) | (np.linalg.norm(n, axis=1) < 0.5)
-    n[bad] = (0.0, 0.0, 1.0)
-    return n
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    length = np.linalg.norm(cross, axis=1, keepdims=True)
+    return np.divide(cross, length, out=np.zeros_like(cross), where=length > 0), cross
+
+
+def vertex_normals(positions: np.ndarray, faces: np.ndarray, mode: str = "average") -> np.ndarray:
+    """Vertex normals from the faces around each vertex position.
+
+    - "average": the lecture's N_v = sum(N_i) / |sum(N_i)| over the adjacent faces' unit normals;
+    - "area": the same sum of the unnormalized normals (p1 - p0) x (p2 - p0), weighting each face by its area;
+    - "angle": each unit face normal weighted by the face's angle at the vertex (trimesh).
+
+    Vertices at the same position (seams split for UVs) are welded first, so a seam is
+    not a crease. Where the sum cancels (opposite faces), the normal of one adjacent face
+    is used; a vertex of no face gets +z: defined, never NaN.
+    """
+    _, weld = np.unique(positions, axis=0, return_inverse=True)
+    weld = weld.ravel()
+    wfaces = weld[faces]
+    n_unique = int(weld.max()) + 1 if len(weld) else 0
+    unit, cross = face_normals(positions, faces)
+    if mode == "average":
+        summed = trimesh.geometry.mean_vertex_normals(n_unique, wfaces, unit)
+    elif mode == "area":
+        summed = np.zeros((n_unique, 3))
+        for k in range(3):
+            np.add.at(summed, wfaces[:, k], cross)
+    elif mode == "angle":
+        angles = trimesh.triangles.angles(positions[faces])
+        summed = trimesh.geometry.weighted_vertex_normals(n_unique, wfaces, unit, np.nan_to_num(angles))
+    else:
+        raise ValueError(f"unknown normals mode {mode!r}")
+    summed = np.nan_to_num(np.asarray(summed, dtype=np.float64))
+    length = np.linalg.norm(summed, axis=1, keepdims=True)
+    n = np.divide(summed, length, out=np.zeros_like(summed), where=length > 1e-12)
+    # fallback: one adjacent face's normal (the last one listed), else +z
+    some_face = np.zeros((n_unique, 3))
+    some_face[:, 2] = 1.0
+    good = np.linalg.norm(unit, axis=1) > 0.5
+    for k in range(3):
+        some_face[wfaces[good, k]] = unit[good]
+    bad = length[:, 0] <= 1e-12
+    n[bad] = some_face[bad]
+    return n[weld]
 
 
 # --------------------------------------------------------------------------- built-ins
@@ -112,15 +147,12 @@ def builtin(obj: Object) -> Mesh:
     else:  # cube
         pos, faces, uv = _cube(obj.size)
     faces = np.asarray(faces, np.int64)
-    if obj.shape == "uv_sphere":
-        # seam and pole vertices are copies: average normals over welded positions
-        keys = np.round(pos / obj.radius, 9)
-        _, inverse = np.unique(keys, axis=0, return_inverse=True)
-        inverse = inverse.ravel()
-        uniq_pos = np.zeros((inverse.max() + 1, 3)); uniq_pos[inverse] = pos
-        normals = vertex_normals(uniq_pos, inverse[faces])[inverse]
+    if obj.normals == "analytic":            # exact sphere normals (scene.py allows it for spheres only)
+        normals = pos / np.linalg.norm(pos, axis=1, keepdims=True)
+    elif obj.normals == "file":
+        raise RasterError("'file' normals need a mesh file (built-in shapes have none)", f"{obj.where}.normals")
     else:
-        normals = vertex_normals(pos, faces)
+        normals = vertex_normals(pos, faces, obj.normals)
     return Mesh(pos, faces, normals, uv)
 
 
@@ -131,10 +163,15 @@ def load_mesh(obj: Object) -> Mesh:
     if not path.is_file():
         raise RasterError("mesh file not found", where)
     try:
-        m = trimesh.load(str(path), process=False, force="mesh")
+        # without force="mesh", trimesh keeps the file's own vertex normals
+        m = trimesh.load(str(path), process=False)
+        if isinstance(m, trimesh.Scene):
+            m = m.to_mesh() if m.geometry else None
     except Exception as e:  # trimesh raises many kinds on damaged files
-        raise RasterError(f"cannot read the mesh ({e.__class__.__name__}: {str(e).splitlines()[0] if str(e) else 'no detail'})",
-                          where) from None
+        detail = str(e).splitlines()[0] if str(e) else "no detail"
+        raise RasterError(f"cannot read the mesh ({e.__class__.__name__}: {detail})", where) from None
+    if m is None or isinstance(m, trimesh.PointCloud):
+        raise RasterError("the mesh is empty (no triangles)", where)
     if not isinstance(m, trimesh.Trimesh):
         raise RasterError("the file holds no triangle mesh", where)
     pos = np.asarray(m.vertices, dtype=np.float64)
@@ -144,7 +181,19 @@ def load_mesh(obj: Object) -> Mesh:
     check_arrays(pos, faces, where)
     uv = getattr(m.visual, "uv", None)
     uv = None if uv is None or len(uv) != len(pos) else np.asarray(uv, dtype=np.float64)
-    return Mesh(pos, faces, vertex_normals(pos, faces), uv)
+    if uv is not None and not np.isfinite(uv).all():
+        raise RasterError("texture coordinates are NaN or Inf", where)
+    if obj.normals == "file":
+        if "vertex_normals" not in m._cache:     # trimesh caches the normals the file gave
+            raise RasterError("normals = \"file\" but the mesh file has no vertex normals", where)
+        normals = np.asarray(m.vertex_normals, dtype=np.float64)
+        if not np.isfinite(normals).all():
+            raise RasterError("the file's vertex normals are NaN or Inf", where)
+        length = np.linalg.norm(normals, axis=1, keepdims=True)
+        normals = np.where(length > 1e-12, normals / np.maximum(length, 1e-300), vertex_normals(pos, faces))
+    else:
+        normals = vertex_normals(pos, faces, obj.normals)
+    return Mesh(pos, faces, normals, uv)
 
 
 def check_arrays(pos: np.ndarray, faces: np.ndarray, where: str) -> None:

@@ -4,7 +4,10 @@
            -> interpolate -> shade (fragment stage) -> resolve
 
 Deferred shading: the z-buffer pass keeps the nearest triangle per sample, then
-only the visible samples are interpolated and shaded, once each.
+only the visible samples are interpolated and shaded, once each. The shading
+frequency decides where the shader runs (shade_* below): per sample (phong, with
+interpolated, re-normalized normals), per vertex with the colours interpolated
+(gouraud), or once per triangle with its face normal (flat).
 """
 from __future__ import annotations
 
@@ -15,7 +18,7 @@ import time
 import drjit as dr
 import numpy as np
 
-from . import backend, clip, coverage, depth, geometry, interpolate, resolve, shade, vertex
+from . import backend, clip, coverage, depth, effects, geometry, interpolate, resolve, shade, texture, vertex
 from .errors import RasterError
 from .scene import Scene
 
@@ -46,11 +49,12 @@ class Geometry:
     clip: object        # Array4f per vertex
     faces: tuple        # 3 x UInt32 per triangle
     obj: object         # UInt32 per triangle: its object's index
+    vobj: object        # UInt32 per vertex: its object's index
 
 
 def vertex_stage(T, scene: Scene, meshes: list[geometry.Mesh], view_proj: np.ndarray) -> Geometry:
     """Model, view and projection transforms of every object's vertices (vertex.py)."""
-    worlds, normals, uvs, clips, faces, objs = [], [], [], [], [[], [], []], []
+    worlds, normals, uvs, clips, faces, objs, vobjs = [], [], [], [], [[], [], []], [], []
     base = 0
     for i, (obj, mesh) in enumerate(zip(scene.objects, meshes)):
         pos = T.Array3f(*mesh.positions.T)
@@ -62,9 +66,11 @@ def vertex_stage(T, scene: Scene, meshes: list[geometry.Mesh], view_proj: np.nda
         for k in range(3):
             faces[k].append(T.UInt32((mesh.faces[:, k] + base).astype(np.uint32)))
         objs.append(dr.full(T.UInt32, i, len(mesh.faces)))
+        vobjs.append(dr.full(T.UInt32, i, len(mesh.positions)))
         base += len(mesh.positions)
     cat = backend.cat
-    return Geometry(cat(worlds), cat(normals), cat(uvs), cat(clips), tuple(cat(f) for f in faces), cat(objs))
+    return Geometry(cat(worlds), cat(normals), cat(uvs), cat(clips), tuple(cat(f) for f in faces), cat(objs),
+                    cat(vobjs))
 
 
 def geometry_stages(T, scene: Scene, meshes):
@@ -113,7 +119,8 @@ def ray_length(T, scene: Scene, px, py):
 def fragments(T, scene: Scene, g: Geometry, st, pattern, S: int, vis_tri, idx):
     """Interpolate the fragments of the visible samples ``idx`` (indices into the sample buffer).
 
-    Returns (Fragment, prim) where prim is each fragment's original triangle.
+    Returns (Fragment, prim, beta): prim is each fragment's original triangle and beta
+    its perspective-correct barycentrics over that triangle's vertices.
     """
     W = scene.film.width
     tri = dr.gather(T.UInt32, vis_tri, idx)
@@ -131,7 +138,82 @@ def fragments(T, scene: Scene, g: Geometry, st, pattern, S: int, vis_tri, idx):
     uv = interpolate.attribute(T, g.uv, g.faces, prim, beta)
     view = dr.normalize(T.Array3f(*scene.camera.eye) - position)
     obj = dr.gather(T.UInt32, g.obj, prim)
-    return shade.Fragment(position, normal, uv, view, w, obj), prim
+    return shade.Fragment(position, normal, uv, view, w, obj), prim, beta
+
+
+class Shading:
+    """The fragment stage's fixed inputs: shader, per-object materials and textures, lights, effects."""
+
+    def __init__(self, T, scene: Scene, shader=None, prune: bool = True):
+        self.T, self.scene = T, scene
+        self.shader = shader or shade.resolve_shader(scene)
+        self.lights = shade.Lights.of(scene)
+        fx = effects.analyse(scene)
+        # prune=False traces every term whatever the scene holds (to measure what pruning saves)
+        self.specular = fx["specular term"].on or not prune
+        if not prune and self.lights.ambient is None:
+            self.lights.ambient = (0.0, 0.0, 0.0)
+        mats = [o.material for o in scene.objects]
+        col = lambda key: T.Array3f(*np.array([getattr(m, key) for m in mats], dtype=np.float64).T)
+        self.table = shade.Material(col("ka"), col("kd"), col("ks"),
+                                    T.Float(np.array([m.p for m in mats], dtype=np.float64)))
+        self.textures = {i: texture.load(T, m.texture, m.filter, m.wrap, f"{o.where}.material.texture")
+                         for i, (o, m) in enumerate(zip(scene.objects, mats)) if m.texture is not None}
+
+    def material(self, frag: shade.Fragment) -> shade.Material:
+        """Material values at the fragments: gathered by object, k_d from the texture where there is one."""
+        t = self.table
+        kd = dr.gather(type(t.kd), t.kd, frag.obj)
+        for i, tex in self.textures.items():
+            only = len(self.scene.objects) == 1
+            kd = tex.fetch(frag.uv) if only else dr.select(frag.obj == i, tex.fetch(frag.uv), kd)
+        return shade.Material(dr.gather(type(t.ka), t.ka, frag.obj), kd, dr.gather(type(t.ks), t.ks, frag.obj),
+                              dr.gather(type(t.p), t.p, frag.obj), specular=self.specular)
+
+    def run(self, frag: shade.Fragment):
+        return self.shader(frag, self.material(frag), self.lights)
+
+
+def shade_vertices(T, scene: Scene, g: Geometry, sh: Shading, objects: list[int]):
+    """Gouraud: the shader at every vertex of ``objects``; returns one colour per vertex (all vertices)."""
+    n = dr.width(g.vobj)
+    mask = T.Bool(False)
+    for i in objects:
+        mask |= g.vobj == i
+    idx = dr.compress(mask)
+    colours = dr.zeros(T.Array3f, n)
+    if dr.width(idx):
+        pos = dr.gather(T.Array3f, g.world, idx)
+        c = dr.gather(T.Array4f, g.clip, idx)
+        frag = shade.Fragment(pos, dr.gather(T.Array3f, g.normal, idx), dr.gather(T.Array2f, g.uv, idx),
+                              dr.normalize(T.Array3f(*scene.camera.eye) - pos), c.w, dr.gather(T.UInt32, g.vobj, idx))
+        dr.scatter(colours, sh.run(frag), idx)
+    return colours
+
+
+def shade_faces(T, scene: Scene, g: Geometry, sh: Shading, objects: list[int]):
+    """Flat: the shader once per triangle of ``objects``, at its centroid with its face normal."""
+    n = dr.width(g.obj)
+    mask = T.Bool(False)
+    for i in objects:
+        mask |= g.obj == i
+    idx = dr.compress(mask)
+    colours = dr.zeros(T.Array3f, n)
+    if dr.width(idx):
+        f = [dr.gather(T.UInt32, fk, idx) for fk in g.faces]
+        p = [dr.gather(T.Array3f, g.world, fk) for fk in f]
+        uv = [dr.gather(T.Array2f, g.uv, fk) for fk in f]
+        w = [dr.gather(T.Array4f, g.clip, fk).w for fk in f]
+        centre = (p[0] + p[1] + p[2]) * (1.0 / 3.0)
+        cross = dr.cross(p[1] - p[0], p[2] - p[0])
+        # a degenerate face has no normal: fall back to the interpolated vertex normals
+        vn = dr.gather(T.Array3f, g.normal, f[0]) + dr.gather(T.Array3f, g.normal, f[1]) + dr.gather(T.Array3f, g.normal, f[2])
+        nrm = dr.normalize(dr.select(dr.squared_norm(cross) > 0, cross, vn))
+        frag = shade.Fragment(centre, nrm, (uv[0] + uv[1] + uv[2]) * (1.0 / 3.0),
+                              dr.normalize(T.Array3f(*scene.camera.eye) - centre), (w[0] + w[1] + w[2]) * (1.0 / 3.0),
+                              dr.gather(T.UInt32, g.obj, idx))
+        dr.scatter(colours, sh.run(frag), idx)
+    return colours
 
 
 def _numpy(a, H, W, k=None):
@@ -139,8 +221,12 @@ def _numpy(a, H, W, k=None):
     return arr.reshape((H, W) if k is None else (H, W, k))
 
 
-def render(scene: Scene, aovs: tuple = (), shader=None) -> Image:
-    """Render ``scene``; ``aovs`` is a subset of AOVS; ``shader`` replaces the fragment stage."""
+def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True) -> Image:
+    """Render ``scene``; ``aovs`` is a subset of AOVS; ``shader`` replaces the scene's shader.
+
+    ``prune=False`` traces every shading term even where the scene does not call for it
+    (for measuring what simulating only the scene's effects saves).
+    """
     for a in aovs:
         if a not in AOVS:
             raise RasterError(f"unknown AOV {a!r} (choose from: {', '.join(AOVS)})")
@@ -169,15 +255,33 @@ def render(scene: Scene, aovs: tuple = (), shader=None) -> Image:
         vis = depth.visibility(T, st, W, H, pattern, cam.near, cam.far)
         covered, tri = depth.decode(T, vis)
 
-        # ---- shading, once per visible colour sample (deferred)
+        # ---- shading of the visible colour samples (deferred), by shading frequency
+        sh = Shading(T, scene, shader, prune)
         s = dr.arange(T.UInt32, W * H * S) % S
         idx = dr.compress(covered & (s < spp))
         if dr.width(idx):
-            frag, _ = fragments(T, scene, g, st, pattern, S, tri, idx)
-            mat = shade.gather_material(T, shade.material_tables(T, scene), frag.obj)
-            colour = (shader or shade.lambert)(frag, mat, shade.Lights.of(scene))
             samples_rgb = dr.zeros(T.Array3f, W * H * S)
-            dr.scatter(samples_rgb, colour, idx)
+            freq = [scene.shading_of(o) for o in scene.objects]
+            if len(set(freq)) > 1:
+                sample_obj = dr.gather(T.UInt32, g.obj, dr.gather(T.UInt32, st.prim, dr.gather(T.UInt32, tri, idx)))
+            for f in ("phong", "gouraud", "flat"):
+                objects = [i for i, fi in enumerate(freq) if fi == f]
+                if not objects:
+                    continue
+                sub = idx
+                if len(objects) < len(freq):
+                    mask = T.Bool(False)
+                    for i in objects:
+                        mask |= sample_obj == i
+                    sub = dr.gather(T.UInt32, idx, dr.compress(mask))
+                frag, prim, beta = fragments(T, scene, g, st, pattern, S, tri, sub)
+                if f == "phong":
+                    colour = sh.run(frag)
+                elif f == "gouraud":
+                    colour = interpolate.attribute(T, shade_vertices(T, scene, g, sh, objects), g.faces, prim, beta)
+                else:
+                    colour = dr.gather(T.Array3f, shade_faces(T, scene, g, sh, objects), prim)
+                dr.scatter(samples_rgb, colour, sub)
             samples_a = dr.zeros(T.Float, W * H * S)
             dr.scatter(samples_a, T.Float(1.0), idx)
             rgb = T.Array3f(*[resolve.box(samples_rgb[k], spp, S) for k in range(3)])
@@ -186,7 +290,7 @@ def render(scene: Scene, aovs: tuple = (), shader=None) -> Image:
         # ---- pixel-centre point samples: Z and the AOVs
         idx = dr.compress(covered & (s == centre))
         if dr.width(idx):
-            frag, prim = fragments(T, scene, g, st, pattern, S, tri, idx)
+            frag, prim, _ = fragments(T, scene, g, st, pattern, S, tri, idx)
             pixel = idx // S
             dr.scatter(z, frag.depth * ray_length(T, scene, pixel % W, pixel // W), pixel)
             values = {"position": frag.position, "normal": frag.normal, "uv": frag.uv,
@@ -210,4 +314,5 @@ def render(scene: Scene, aovs: tuple = (), shader=None) -> Image:
         out_aovs[name] = _numpy(arr, H, W, k) if k else _numpy(arr, H, W)[..., None]
     return Image(_numpy(rgb, H, W, 3), _numpy(alpha, H, W), _numpy(z, H, W), out_aovs,
                  {"total_s": elapsed, "compile_s": min(compile_s, elapsed), "run_s": max(elapsed - compile_s, 0.0),
-                  "kernels": len(history), "triangles": n_tris})
+                  "kernels": len(history), "operations": sum(h.get("operation_count", 0) for h in history),
+                  "triangles": n_tris})

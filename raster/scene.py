@@ -18,6 +18,9 @@ from .errors import RasterError
 
 SHADINGS = ("flat", "gouraud", "phong")
 SHAPES = ("sphere", "uv_sphere", "plane", "cube")
+NORMALS = ("average", "area", "angle", "file", "analytic")
+FILTERS = ("nearest", "bilinear")
+WRAPS = ("repeat", "clamp", "mirror")
 LIGHT_TYPES = ("point", "directional", "ambient")
 MAX_FILM = 8192           # inside the guard band that keeps fixed-point coordinates exact (clip.py)
 
@@ -124,6 +127,7 @@ RENDER_KEYS = {
     "backend": ("llvm", choice("llvm", "cuda")),
     "precision": ("single", choice("single", "double")),
     "cull_backfaces": (False, boolean),
+    "shader": ("blinn_phong", string),    # a built-in (shade.SHADERS) or "module:function" beside the scene
 }
 LIGHT_KEYS = {
     "point": {"type": ("point", string), "position": (None, vec3), "intensity": ((1.0, 1.0, 1.0), color)},
@@ -142,6 +146,8 @@ OBJECT_KEYS = {
     "translate": ((0.0, 0.0, 0.0), vec3),
     "rotate": ((0.0, 0.0, 0.0), vec3),
     "scale": (1.0, number(0, lo_open=True)),
+    "shading": (None, choice(*SHADINGS)),     # overrides [render] shading for this object
+    "normals": ("average", choice(*NORMALS)),
     "material": ({}, None),     # checked against MATERIAL_KEYS
 }
 MATERIAL_KEYS = {
@@ -149,6 +155,9 @@ MATERIAL_KEYS = {
     "kd": ((0.6, 0.6, 0.6), color),
     "ks": ((0.0, 0.0, 0.0), color),
     "p": (64.0, number(0)),
+    "texture": (None, string),                 # image file for k_d, relative to the scene file
+    "filter": ("bilinear", choice(*FILTERS)),
+    "wrap": ("repeat", choice(*WRAPS)),
 }
 TOP_KEYS = ("camera", "film", "render", "lights", "objects")
 
@@ -177,6 +186,7 @@ class Render:
     backend: str
     precision: str
     cull_backfaces: bool
+    shader: str
 
 
 @dataclasses.dataclass
@@ -194,6 +204,9 @@ class Material:
     kd: tuple
     ks: tuple
     p: float
+    texture: Path | None
+    filter: str
+    wrap: str
 
 
 @dataclasses.dataclass
@@ -207,6 +220,8 @@ class Object:
     translate: tuple
     rotate: tuple
     scale: float
+    shading: str | None
+    normals: str
     material: Material
     where: str          # "objects[0]" for messages
     data: Any = None    # a geometry.Mesh given from Python instead of shape/mesh (tests, the harness)
@@ -224,6 +239,13 @@ class Scene:
     @property
     def name(self) -> str:
         return self.path.stem if self.path else "scene"
+
+    @property
+    def folder(self) -> Path:
+        return self.path.parent if self.path else Path(".")
+
+    def shading_of(self, obj: Object) -> str:
+        return obj.shading or self.render.shading
 
 
 # --------------------------------------------------------------------------- parsing
@@ -307,9 +329,14 @@ def parse(data: dict, where: str = "scene", base: Path | None = None) -> Scene:
         vals = _table(ctx, raw, OBJECT_KEYS, place)
         if (vals["shape"] is None) == (vals["mesh"] is None):
             ctx.fail(place, "give exactly one of 'shape' (a built-in) or 'mesh' (a file)")
-        vals["material"] = Material(**_table(ctx, vals["material"], MATERIAL_KEYS, f"{place}.material"))
+        mat = _table(ctx, vals["material"], MATERIAL_KEYS, f"{place}.material")
+        if mat["texture"] is not None:
+            mat["texture"] = (base / mat["texture"]).resolve()
+        vals["material"] = Material(**mat)
         if vals["mesh"] is not None:
             vals["mesh"] = (base / vals["mesh"]).resolve()
+        if vals["normals"] == "analytic" and vals["shape"] not in ("sphere", "uv_sphere"):
+            ctx.fail(f"{place}.normals", "'analytic' normals exist for the built-in sphere and uv_sphere only")
         objects.append(Object(**vals, where=f"{where}: {place}"))
     return Scene(cam, film, render, lights, objects)
 

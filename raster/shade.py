@@ -1,31 +1,39 @@
-"""Fragment stage: the shader program run once per visible sample.
+"""Fragment stage: shader programs, run once per fragment (or per vertex / per face).
 
 A shader is a function ``shader(frag, material, lights) -> Array3f`` of Dr.Jit
-arrays, the analogue of the lecture's GLSL fragment shader. The default one
-evaluates (this issue's part of) the lecture's reflection model
+arrays, the analogue of the lecture's GLSL fragment shader: ``frag`` holds the
+interpolated inputs, ``material`` the object's values at the fragment (k_d already
+read from the texture where the object has one), ``lights`` the scene's lights as
+constants. The default is the lecture's Blinn-Phong reflection model
 
-    L = k_a I_a + sum_lights k_d E max(0, n . l),
+    L = k_a I_a + sum_lights [ k_d E max(0, n . l) + k_s E max(0, n . h)^p ],
+    h = (v + l) / |v + l|,
 
 with E = I / r^2 for a point light at distance r (l = (p_light - x) / r) and
-E = irradiance for a directional light (l = -direction). Nothing is clamped.
+E = irradiance for a directional light (l = -direction). The specular term is
+zero where n . l <= 0 (a light behind the surface makes no highlight; the Mitsuba
+reference uses the same convention). Colours are RGB; nothing is clamped.
 
-Only what the scene holds is traced: no ambient light, no ambient term; a light
-type that is absent adds no code.
+Only what the scene holds is traced into the kernel: no ambient light, no ambient
+term; no k_s > 0 on any object, no specular code; an absent light type, no loop
+over it (see effects.py, and ``raster info``).
 """
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
+import sys
 
 import drjit as dr
 import numpy as np
 
-from .backend import Types
+from .errors import RasterError
 from .scene import Scene
 
 
 @dataclasses.dataclass
 class Fragment:
-    """The interpolated inputs of one shader invocation per lane (world space)."""
+    """The inputs of one shader invocation per lane (world space)."""
     position: object    # Array3f, surface point x
     normal: object      # Array3f, unit shading normal n
     uv: object          # Array2f texture coordinates (zeros where the mesh has none)
@@ -36,11 +44,12 @@ class Fragment:
 
 @dataclasses.dataclass
 class Material:
-    """Per-fragment material values (gathered from per-object tables by Fragment.obj)."""
+    """Material values per fragment, and which terms the scene calls for (static flags)."""
     ka: object
     kd: object
     ks: object
     p: object
+    specular: bool = True      # False: no object has k_s > 0, so no specular code is traced
 
 
 @dataclasses.dataclass
@@ -58,17 +67,6 @@ class Lights:
                 for l in scene.lights if l.type == "directional"]
         amb = [l.intensity for l in scene.lights if l.type == "ambient"]
         return Lights(point, dirs, vec(np.sum(amb, axis=0)) if amb else None)
-
-
-def material_tables(T: Types, scene: Scene):
-    """Per-object material arrays (one entry per object), gathered per fragment by ``gather_material``."""
-    mats = [o.material for o in scene.objects]
-    col = lambda key: T.Array3f(*np.array([getattr(m, key) for m in mats], dtype=np.float64).T)
-    return Material(col("ka"), col("kd"), col("ks"), T.Float(np.array([m.p for m in mats], dtype=np.float64)))
-
-
-def gather_material(T: Types, table: Material, obj) -> Material:
-    return Material(*[dr.gather(type(v), v, obj) for v in (table.ka, table.kd, table.ks, table.p)])
 
 
 def incident(frag: Fragment, lights: Lights):
@@ -90,9 +88,69 @@ def ambient(frag: Fragment, mat: Material, lights: Lights):
     return out
 
 
-def lambert(frag: Fragment, mat: Material, lights: Lights):
-    """k_a I_a + sum k_d E max(0, n . l)."""
+def specular_lobe(n, v, l, p):
+    """max(0, n . h)^p with h = (v + l)/|v + l|; 0 where v = -l (no half vector), 1 where p = 0."""
+    s = v + l
+    h = s * dr.rsqrt(dr.maximum(dr.squared_norm(s), 1e-30))
+    c = dr.clip(dr.dot(n, h), 0.0, 1.0)
+    return dr.select(p == 0, 1.0, dr.power(c, p))
+
+
+def blinn_phong(frag: Fragment, mat: Material, lights: Lights):
+    """The lecture's model: ambient + sum over lights of diffuse + specular (see the module's docstring)."""
     out = ambient(frag, mat, lights)
     for l, E in incident(frag, lights):
-        out += mat.kd * E * dr.maximum(dr.dot(frag.normal, l), 0)
+        n_l = dr.dot(frag.normal, l)
+        out += mat.kd * E * dr.maximum(n_l, 0.0)
+        if mat.specular:
+            lobe = specular_lobe(frag.normal, frag.view, l, mat.p)
+            out += dr.select(n_l > 0, mat.ks * E * lobe, 0.0)
     return out
+
+
+def diffuse_texture(frag: Fragment, mat: Material, lights: Lights):
+    """The lecture's diffuseShader: kd (the texture) * clamp(n . l, 0, 1), summed over the lights
+    (the light's intensity plays no part, as in the lecture's GLSL)."""
+    out = dr.zeros(type(frag.position), dr.width(frag.depth))
+    for l, _ in incident(frag, lights):
+        out += mat.kd * dr.clip(dr.dot(frag.normal, l), 0.0, 1.0)
+    return out
+
+
+def normal(frag: Fragment, mat: Material, lights: Lights):
+    """The shading normal as a colour: (n + 1) / 2."""
+    return 0.5 * (frag.normal + 1.0)
+
+
+def depth(frag: Fragment, mat: Material, lights: Lights):
+    """The view-space depth w, as grey."""
+    return type(frag.position)(frag.depth, frag.depth, frag.depth)
+
+
+SHADERS = {"blinn_phong": blinn_phong, "diffuse_texture": diffuse_texture, "normal": normal, "depth": depth}
+
+
+def resolve_shader(scene: Scene):
+    """The shader a scene names: a built-in, or "module:function" imported from the scene's folder."""
+    name = scene.render.shader
+    where = f"{scene.path or 'scene'}: [render] shader"
+    if name in SHADERS:
+        return SHADERS[name]
+    if ":" not in name:
+        raise RasterError(f"unknown shader {name!r} (built-ins: {', '.join(SHADERS)}; "
+                          f"or \"module:function\" from a .py file beside the scene)", where)
+    module, _, func = name.partition(":")
+    path = scene.folder / f"{module}.py"
+    if not path.is_file():
+        raise RasterError(f"shader module {module!r} not found (looked for {path})", where)
+    try:
+        spec = importlib.util.spec_from_file_location(f"raster_user_shader_{module}", path)
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = mod
+        spec.loader.exec_module(mod)
+    except Exception as e:  # the user's module failed to import: say where and why, in one line
+        raise RasterError(f"shader module {path} failed to import ({e.__class__.__name__}: {e})", where) from None
+    fn = getattr(mod, func, None)
+    if not callable(fn):
+        raise RasterError(f"{path} has no function {func!r}", where)
+    return fn

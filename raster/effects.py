@@ -1,0 +1,61 @@
+"""What a scene calls for: the effects the pipeline will simulate, and why.
+
+The pipeline traces into its kernels only what is listed here as on; ``raster info``
+prints the list with the object or light that calls for each effect.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+from .scene import Scene
+
+
+@dataclasses.dataclass
+class Effect:
+    name: str
+    on: bool
+    why: str
+
+
+def _fmt(c) -> str:
+    return "[" + ", ".join(f"{x:g}" for x in c) + "]"
+
+
+def analyse(scene: Scene, aovs: tuple = ()) -> dict[str, Effect]:
+    """One Effect per switchable part of the pipeline, keyed by a short name."""
+    out = {}
+    idx = lambda kind: [i for i, l in enumerate(scene.lights) if l.type == kind]
+    for kind in ("point", "directional"):
+        ids = idx(kind)
+        out[f"{kind} lights"] = Effect(f"{kind} lights", bool(ids),
+                                       ", ".join(f"lights[{i}]" for i in ids) if ids else f"no {kind} light")
+    amb = idx("ambient")
+    out["ambient term"] = Effect("ambient term k_a I_a", bool(amb),
+                                 ", ".join(f"lights[{i}] (I_a = {_fmt(scene.lights[i].intensity)})" for i in amb)
+                                 if amb else "no ambient light")
+    direct = bool(idx("point") or idx("directional"))
+    spec = [f"{o.where.split(': ')[-1]} (k_s = {_fmt(o.material.ks)}, p = {o.material.p:g})"
+            for o in scene.objects if max(o.material.ks) > 0]
+    diff = [o.where.split(": ")[-1] for o in scene.objects
+            if max(o.material.kd) > 0 or o.material.texture is not None]
+    out["diffuse term"] = Effect("diffuse term k_d E max(0, n.l)", direct and bool(diff),
+                                 ", ".join(diff) if direct and diff else
+                                 ("no point or directional light" if not direct else "no object has k_d > 0"))
+    out["specular term"] = Effect("specular term k_s E max(0, n.h)^p", direct and bool(spec),
+                                  ", ".join(spec) if direct and spec else
+                                  ("no point or directional light" if not direct else "no object has k_s > 0"))
+    tex = [f"{o.where.split(': ')[-1]} ({o.material.texture.name}, {o.material.filter}, {o.material.wrap})"
+           for o in scene.objects if o.material.texture is not None]
+    out["texture fetch"] = Effect("texture fetch", bool(tex), ", ".join(tex) if tex else "no object has a texture")
+    for freq in ("flat", "gouraud", "phong"):
+        objs = [o.where.split(": ")[-1] for o in scene.objects if scene.shading_of(o) == freq]
+        why = ", ".join(objs) if objs else f"no object is shaded {freq}"
+        out[f"{freq} shading"] = Effect(f"{freq} shading", bool(objs), why)
+    out["back-face culling"] = Effect("back-face culling", scene.render.cull_backfaces,
+                                      "[render] cull_backfaces = true" if scene.render.cull_backfaces
+                                      else "[render] cull_backfaces = false")
+    out["antialiasing"] = Effect(f"antialiasing ({scene.render.spp} samples per pixel)", scene.render.spp > 1,
+                                 f"[render] spp = {scene.render.spp}")
+    out["AOVs"] = Effect(f"AOVs ({', '.join(aovs)})" if aovs else "AOVs", bool(aovs),
+                         "asked for with --aov" if aovs else "none asked for (--aov)")
+    return out

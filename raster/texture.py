@@ -1,0 +1,78 @@
+"""Texture mapping: every surface point maps through its (u, v) to a point of a 2D image.
+
+Images are read with OpenImageIO; 8-bit (and 16-bit integer) images are taken as
+sRGB and decoded to linear, float images are used as they are. Lookups use Dr.Jit's
+hardware-style ``Texture2f`` (the one Mitsuba's ``bitmap`` texture uses), so the
+conventions are Mitsuba's: texel (i, j) has its centre at ((i + 0.5)/W, (j + 0.5)/H),
+``nearest`` takes the texel containing the point, ``bilinear`` blends the four nearest
+texel centres, and ``repeat`` / ``clamp`` / ``mirror`` extend the image past [0, 1].
+
+UVs follow the OBJ convention (v = 0 at the image's bottom row, as trimesh gives them
+and as Mitsuba's OBJ loader flips them to), so a lookup at (u, v) reads the image at
+(u, 1 - v) with row 0 at the top.
+"""
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import drjit as dr
+import numpy as np
+import OpenImageIO as oiio
+
+from .backend import Types
+from .errors import RasterError
+
+_FILTER = {"nearest": dr.FilterMode.Nearest, "bilinear": dr.FilterMode.Linear}
+_WRAP = {"repeat": dr.WrapMode.Repeat, "clamp": dr.WrapMode.Clamp, "mirror": dr.WrapMode.Mirror}
+
+
+def read_linear(path: Path, where: str) -> np.ndarray:
+    """(H, W, 3) float32 linear RGB of an image file (grey replicated, alpha dropped)."""
+    if not Path(path).is_file():
+        raise RasterError("texture file not found", f"{where} ({path})")
+    buf = oiio.ImageBuf(str(path))
+    if buf.has_error or buf.spec().width == 0:
+        raise RasterError(f"cannot read the texture: {buf.geterror() or 'unknown format'}", f"{where} ({path})")
+    spec = buf.spec()
+    is_float = spec.format.basetype in (oiio.FLOAT, oiio.HALF, oiio.DOUBLE)
+    pixels = buf.get_pixels(oiio.FLOAT)
+    if pixels is None or buf.has_error:
+        raise RasterError(f"cannot read the texture: {buf.geterror()}", f"{where} ({path})")
+    pixels = np.asarray(pixels, dtype=np.float32).reshape(spec.height, spec.width, spec.nchannels)
+    rgb = np.repeat(pixels[..., :1], 3, axis=2) if spec.nchannels < 3 else pixels[..., :3]
+    if not np.isfinite(rgb).all():
+        raise RasterError("the texture holds NaN or Inf texels", f"{where} ({path})")
+    if not is_float:
+        rgb = srgb_to_linear(rgb)
+    return np.ascontiguousarray(rgb)
+
+
+def srgb_to_linear(c: np.ndarray) -> np.ndarray:
+    """The sRGB decoding curve, through OpenImageIO's colour management."""
+    h, w = c.shape[:2]
+    buf = oiio.ImageBuf(oiio.ImageSpec(w, h, 3, oiio.FLOAT))
+    buf.set_pixels(oiio.ROI(), np.ascontiguousarray(c, dtype=np.float32))
+    out = oiio.ImageBufAlgo.colorconvert(buf, "srgb_rec709_scene", "lin_rec709")
+    return np.asarray(out.get_pixels(oiio.FLOAT), dtype=np.float32).reshape(h, w, 3)
+
+
+@dataclasses.dataclass
+class Texture:
+    """A loaded texture: the Dr.Jit texture object and what it was made from."""
+    tex: object
+    path: Path
+    filter: str
+    wrap: str
+    size: tuple
+
+    def fetch(self, uv):
+        """k_d at texture coordinates uv (Array2f): the texture at (u, 1 - v)."""
+        return self.tex.eval(type(uv)(uv.x, 1.0 - uv.y))
+
+
+def load(T: Types, path: Path, filter: str, wrap: str, where: str) -> Texture:
+    rgb = read_linear(path, where)
+    tensor = T.TensorXf(rgb)
+    tex = T.Texture2f(tensor, use_accel=False, migrate=False, filter_mode=_FILTER[filter], wrap_mode=_WRAP[wrap])
+    return Texture(tex, Path(path), filter, wrap, (rgb.shape[1], rgb.shape[0]))
