@@ -65,6 +65,37 @@ def render(scene, output, width, height, spp, shading, backend, precision, aovs)
                f"compile {st['compile_s']:.3f} s + run {st['run_s']:.3f} s")
 
 
+@app.command()
+@click.argument("scene", type=SCENE)
+@click.option("--aov", "aovs", default="", metavar="LIST", help="AOVs the render would be asked for (as for render).")
+def info(scene, aovs):
+    """Print what rendering SCENE will simulate, and why.
+
+    Each effect of the pipeline (light types, ambient, diffuse and specular terms,
+    texture fetches, shading frequencies, culling, antialiasing, AOVs) is listed as
+    simulated or not, with the object or light that calls for it. What is not listed
+    as simulated is not traced into the kernels at all.
+    """
+    from raster import effects, geometry
+    from raster import scene as scene_mod
+
+    sc = scene_mod.load(scene)
+    aov_list = tuple(a.strip() for a in aovs.split(",") if a.strip())
+    meshes = [geometry.object_mesh(o) for o in sc.objects]
+    tris = sum(len(m.faces) for m in meshes)
+    click.echo(f"{scene}: {len(sc.objects)} object(s), {tris:,} triangles, {len(sc.lights)} light(s), "
+               f"{sc.film.width}x{sc.film.height} at {sc.render.spp} spp, shader {sc.render.shader}, "
+               f"backend {sc.render.backend} ({sc.render.precision} precision)")
+    fx = effects.analyse(sc, aov_list)
+    width = max(len(e.name) for e in fx.values())
+    for title, on in (("simulated:", True), ("not simulated:", False)):
+        rows = [e for e in fx.values() if e.on == on]
+        if rows:
+            click.echo(title)
+            for e in rows:
+                click.echo(f"  {e.name:<{width}}  {e.why}")
+
+
 def main(argv=None) -> int:
     """Entry point: user errors become one line on stderr and exit code 2, never a traceback."""
     try:

@@ -151,6 +151,7 @@ class Shading:
         fx = effects.analyse(scene)
         # prune=False traces every term whatever the scene holds (to measure what pruning saves)
         self.specular = fx["specular term"].on or not prune
+        self.diffuse = fx["diffuse term"].on or not prune
         if not prune and self.lights.ambient is None:
             self.lights.ambient = (0.0, 0.0, 0.0)
         mats = [o.material for o in scene.objects]
@@ -168,7 +169,7 @@ class Shading:
             only = len(self.scene.objects) == 1
             kd = tex.fetch(frag.uv) if only else dr.select(frag.obj == i, tex.fetch(frag.uv), kd)
         return shade.Material(dr.gather(type(t.ka), t.ka, frag.obj), kd, dr.gather(type(t.ks), t.ks, frag.obj),
-                              dr.gather(type(t.p), t.p, frag.obj), specular=self.specular)
+                              dr.gather(type(t.p), t.p, frag.obj), diffuse=self.diffuse, specular=self.specular)
 
     def run(self, frag: shade.Fragment):
         return self.shader(frag, self.material(frag), self.lights)

@@ -49,7 +49,8 @@ class Material:
     kd: object
     ks: object
     p: object
-    specular: bool = True      # False: no object has k_s > 0, so no specular code is traced
+    diffuse: bool = True       # False: no object has k_d > 0 or a texture: no diffuse code is traced
+    specular: bool = True      # False: no object has k_s > 0: no specular code is traced
 
 
 @dataclasses.dataclass
@@ -101,7 +102,8 @@ def blinn_phong(frag: Fragment, mat: Material, lights: Lights):
     out = ambient(frag, mat, lights)
     for l, E in incident(frag, lights):
         n_l = dr.dot(frag.normal, l)
-        out += mat.kd * E * dr.maximum(n_l, 0.0)
+        if mat.diffuse:
+            out += mat.kd * E * dr.maximum(n_l, 0.0)
         if mat.specular:
             lobe = specular_lobe(frag.normal, frag.view, l, mat.p)
             out += dr.select(n_l > 0, mat.ks * E * lobe, 0.0)
