@@ -57,3 +57,30 @@ def canon_scene(objects, n=64, spp=1, **render):
 @pytest.fixture
 def render():
     return pipeline.render
+
+
+def camera_rays(cam: dict, width: int, height: int):
+    """(eye, d): the camera's rays through the pixel centres, d scaled so that d . forward = 1.
+
+    Built from the lecture's look-at definition, independently of raster.vertex.
+    """
+    eye, target = np.asarray(cam["eye"], float), np.asarray(cam["target"], float)
+    up = np.asarray(cam.get("up", [0.0, 1.0, 0.0]), float)
+    f = (target - eye) / np.linalg.norm(target - eye)
+    r = np.cross(f, up); r /= np.linalg.norm(r)
+    u = np.cross(r, f)
+    t = math.tan(math.radians(cam["fov"]) / 2)
+    x = ((np.arange(width) + 0.5) * 2 / width - 1) * t * width / height
+    y = (1 - (np.arange(height) + 0.5) * 2 / height) * t
+    X, Y = np.meshgrid(x, y)
+    return eye, f + X[..., None] * r + Y[..., None] * u
+
+
+def plane_hits(cam: dict, width: int, height: int, point, normal):
+    """World points where the pixel-centre rays meet the plane (point, normal); NaN where they miss."""
+    eye, d = camera_rays(cam, width, height)
+    normal = np.asarray(normal, float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = ((np.asarray(point, float) - eye) @ normal) / (d @ normal)
+    s = np.where(s > 0, s, np.nan)
+    return eye + s[..., None] * d
