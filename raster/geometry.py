@@ -51,7 +51,7 @@ def vertex_normals(positions: np.ndarray, faces: np.ndarray, mode: str = "averag
     not a crease. Where the sum cancels (opposite faces), the normal of one adjacent face
     is used; a vertex of no face gets +z: defined, never NaN.
     """
-    _, weld = np.unique(positions, axis=0, return_inverse=True)
+    _, weld = np.unique(positions + 0.0, axis=0, return_inverse=True)      # + 0.0: -0.0 welds with 0.0
     weld = weld.ravel()
     wfaces = weld[faces]
     n_unique = int(weld.max()) + 1 if len(weld) else 0
@@ -122,6 +122,7 @@ def _uv_sphere(radius: float, segments: int) -> tuple[np.ndarray, np.ndarray, np
     phi = np.linspace(0.0, 2 * math.pi, nu + 1)          # seam duplicated for the UVs
     th, ph = np.meshgrid(theta, phi, indexing="ij")
     pos = radius * np.stack([np.sin(th) * np.sin(ph), np.cos(th), np.sin(th) * np.cos(ph)], -1).reshape(-1, 3)
+    pos[np.abs(pos) < 1e-12 * radius] = 0.0              # sin(pi), sin(2 pi): poles and seam copies coincide
     uv = np.stack([ph / (2 * math.pi), 1.0 - th / math.pi], -1).reshape(-1, 2)
     r, c = np.meshgrid(np.arange(nv), np.arange(nu), indexing="ij")
     a = (r * (nu + 1) + c).ravel()

@@ -49,12 +49,13 @@ def read_linear(path: Path, where: str) -> np.ndarray:
 
 
 def srgb_to_linear(c: np.ndarray) -> np.ndarray:
-    """The sRGB decoding curve, through OpenImageIO's colour management."""
-    h, w = c.shape[:2]
-    buf = oiio.ImageBuf(oiio.ImageSpec(w, h, 3, oiio.FLOAT))
-    buf.set_pixels(oiio.ROI(), np.ascontiguousarray(c, dtype=np.float32))
-    out = oiio.ImageBufAlgo.colorconvert(buf, "srgb_rec709_scene", "lin_rec709")
-    return np.asarray(out.get_pixels(oiio.FLOAT), dtype=np.float32).reshape(h, w, 3)
+    """The exact sRGB decoding curve (IEC 61966-2-1), as Mitsuba applies it to 8-bit bitmaps.
+
+    Not OpenImageIO's colorconvert: its OCIO processor was measured here off by up to
+    2.4e-5 (255 decodes to 1.000024), enough to show in a comparison with Mitsuba.
+    """
+    c = np.asarray(c, dtype=np.float64)
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4).astype(np.float32)
 
 
 @dataclasses.dataclass
