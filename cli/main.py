@@ -96,6 +96,147 @@ def info(scene, aovs):
                 click.echo(f"  {e.name:<{width}}  {e.why}")
 
 
+@app.group()
+def reference():
+    """Build and check the stored Mitsuba references (references/store)."""
+
+
+@reference.command("build")
+@click.argument("scenes", nargs=-1, type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option("--overwrite", is_flag=True, help="Replace references that exist (never done without it).")
+def reference_build(scenes, overwrite):
+    """Render the Mitsuba reference of each check SCENE (default: every scenes/checks/*.toml).
+
+    K batches of spp samples ([reference] batches, spp) give each pixel's mean and
+    standard error; the EXR and the manifest are written atomically.
+    """
+    from references import store
+    paths = list(scenes) or store.check_scenes()
+    if not overwrite:
+        exists = [p for p in paths if store.reference_path(p).exists()]
+        if exists:
+            raise RasterError(f"{len(exists)} reference(s) exist ({', '.join(p.stem for p in exists)}); "
+                              f"pass --overwrite to replace them")
+    for p in paths:
+        from raster import scene as scene_mod
+        K = (scene_mod.load(p).reference or {}).get("batches", 1)
+        with click.progressbar(length=K, label=f"{p.stem:<24}", show_pos=True) as bar:
+            last = [0]
+            def step(k, n):
+                bar.update(k - last[0]); last[0] = k
+            out = store.build(p, overwrite=overwrite, progress=step)
+        click.echo(f"wrote {out}")
+    click.echo(f"store: {store.store_size() / 1e6:.2f} MB in {store.STORE}")
+
+
+@reference.command("check")
+def reference_check():
+    """List the references that are missing or stale (their scene or its files changed); exit 1 if any."""
+    from references import store
+    bad = 0
+    for p, state in store.status():
+        click.echo(f"{state:<9} {p}")
+        bad += state != "ok"
+    if bad:
+        click.echo(f"{bad} reference(s) to build: raster reference build --overwrite SCENE...")
+    return 1 if bad else 0
+
+
+@app.command("compare")
+@click.argument("test", type=click.Path(path_type=Path))
+@click.argument("ref", type=click.Path(path_type=Path))
+@click.option("--diff", "diff_out", type=click.Path(dir_okay=False, path_type=Path),
+              help="Write the error map |TEST - REF| to this EXR.")
+@click.option("--json", "as_json", is_flag=True, help="Print the metrics as JSON instead of text.")
+@click.option("--alpha", type=float, default=0.01, show_default=True,
+              help="Family-wise significance of the per-pixel z-test (Sidak-corrected).")
+@click.option("--floor", type=float, default=2e-3, show_default=True,
+              help="Relative noise floor added to REF's standard error.")
+@click.option("--bias-z", type=float, default=5.0, show_default=True, help="Fail past this global bias z-score.")
+@click.option("--bias-floor", type=float, default=5e-4, show_default=True,
+              help="Relative floor of the bias test (the rasterizer's own sampling error).")
+@click.option("--edge-threshold", type=float, default=0.05, show_default=True,
+              help="Edge pixels: error allowed, as a fraction of the image's peak.")
+@click.option("--edge-fraction", type=float, default=0.1, show_default=True,
+              help="Edge pixels: fraction allowed past --edge-threshold.")
+@click.option("--fail", "fail_t", type=float, default=0.01, show_default=True,
+              help="Without standard errors in REF: a pixel fails past this absolute error.")
+@click.option("--warn", "warn_t", type=float, default=0.001, show_default=True,
+              help="Without standard errors in REF: a pixel warns past this absolute error.")
+@click.option("--failpercent", type=float, default=0.0, show_default=True,
+              help="Without standard errors in REF: the images fail when more than this % of pixels fail.")
+def compare_cmd(test, ref, diff_out, as_json, alpha, floor, bias_z, bias_floor, edge_threshold, edge_fraction,
+                fail_t, warn_t, failpercent):
+    """Compare image TEST against REF (R, G, B channels), with idiff's exit codes.
+
+    0 pass, 1 warning, 2 failure, 3 size or channel mismatch, 4 file error. NaN or Inf
+    in TEST always fails. When REF holds standard errors (a stored reference), the
+    verdict is a per-pixel z-test, a global bias test and an edge-pixel test; else
+    absolute thresholds as idiff's.
+    """
+    import json as json_mod
+    from raster import compare as cmp
+    opts = cmp.Options(alpha=alpha, floor=floor, bias_z=bias_z, bias_floor=bias_floor, edge_threshold=edge_threshold,
+                       edge_fraction=edge_fraction, fail=fail_t, warn=warn_t, failpercent=failpercent)
+    try:
+        res = cmp.compare_files(test, ref, opts)
+    except cmp.FileError as e:
+        click.echo(f"raster compare: error: {e}", err=True)
+        return cmp.FILE_ERROR
+    except cmp.Mismatch as e:
+        click.echo(f"raster compare: {cmp.STATUS[cmp.MISMATCH]}: {e}", err=True)
+        return cmp.MISMATCH
+    if diff_out:
+        from raster import image
+        image.write_channels(diff_out, res.error, ["R", "G", "B"])
+    if as_json:
+        click.echo(json_mod.dumps({"verdict": res.verdict, "status": res.status, "reasons": res.reasons,
+                                   **res.metrics}, indent=2))
+    else:
+        m = res.metrics
+        click.echo(f"{test} vs {ref}: {m['width']}x{m['height']}")
+        click.echo(f"  mean error {m['mean_error']:.6g}, RMS {m['rms_error']:.6g}, max {m['max_error']:.6g} "
+                   f"at x={m['max_pixel'][0]} y={m['max_pixel'][1]} ({m['max_channel']}), rel MSE {m['rel_mse']:.6g}"
+                   + (f", FLIP {m['flip']:.6g}" if "flip" in m else ""))
+        if "z_max" in m:
+            click.echo(f"  interior z max {m['z_max']:.3g} (Sidak level {m['z_level']:.2g}, {m['z_failing']} failing), "
+                       f"bias z {m['bias_z']:+.3g} ({100 * m['bias_relative']:+.4f}%), "
+                       f"{m['interior_pixels']} interior / {m['edge_pixels']} edge pixels")
+        for r in res.reasons:
+            click.echo(f"  {r}")
+        click.echo(res.verdict)
+    return res.status
+
+
+@app.command()
+@click.argument("checks", nargs=-1, type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option("--report", "report_dir", type=click.Path(file_okay=False, path_type=Path), default=Path("validate-report"),
+              show_default=True, help="Folder for the HTML report (index.html) and its images.")
+def validate(checks, report_dir):
+    """Render every check scene (default: scenes/checks/*.toml) and judge it against its reference.
+
+    Prints a table (check, metric, value, threshold, verdict), writes an HTML report with
+    the rasterizer image, the reference, the difference and the failing pixels of each
+    check (failures first); exits 0 when every check passes, 1 otherwise.
+    """
+    from references import validate as val
+    with click.progressbar(length=len(checks) or len(__import__("references.store").store.check_scenes()),
+                           label="checks", show_pos=True, file=sys.stderr) as bar:
+        outcomes = val.run(list(checks) or None, progress=lambda k, n: bar.update(1))
+    w = max([len(r.check) for o in outcomes for r in o.rows] + [5])
+    click.echo(f"{'check':<{w}}  {'metric':<26} {'value':>12}  {'threshold':<22} verdict")
+    for o in outcomes:
+        for r in o.rows:
+            click.echo(f"{r.check:<{w}}  {r.metric:<26} {r.value:>12.4g}  {r.threshold:<22} {r.verdict}")
+        if not o.rows:
+            click.echo(f"{o.name:<{w}}  {o.note}")
+    page = val.report(outcomes, report_dir)
+    failed = [o.name for o in outcomes if not o.passed]
+    click.echo(f"{len(outcomes) - len(failed)} of {len(outcomes)} checks pass"
+               + (f"; failing: {', '.join(failed)}" if failed else "") + f". Report: {page}")
+    return 1 if failed else 0
+
+
 def main(argv=None) -> int:
     """Entry point: user errors become one line on stderr and exit code 2, never a traceback."""
     try:

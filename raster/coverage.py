@@ -52,10 +52,14 @@ def sample_pattern(spp: int) -> np.ndarray:
     """(spp, 2) sample positions inside the unit pixel, in [0, 1)^2 (x right, y down).
 
     1, 2, 4, 8, 16: Direct3D's fixed patterns; other squares n = k^2: the k x k grid of
-    cell centres. All are snapped to the fixed-point grid.
+    cell centres. All are snapped to the fixed-point grid and centred on the pixel centre:
+    Direct3D's 16-sample pattern has its mean at -1/32 pixel in x and y, which shifted the
+    whole image by that much and showed as a 0.2% bias against Mitsuba's area averages on
+    the Spot check; it is moved by +1/32 (which also takes its sample off the pixel's edge).
     """
     if spp in _D3D:
-        pts = 0.5 + np.array(_D3D[spp], dtype=np.float64) / 16.0
+        pts = np.array(_D3D[spp], dtype=np.float64) / 16.0
+        pts = 0.5 + pts - pts.mean(axis=0)
     elif math.isqrt(spp) ** 2 == spp:
         k = math.isqrt(spp)
         g = (np.arange(k) + 0.5) / k

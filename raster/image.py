@@ -43,16 +43,30 @@ def write(path: str | Path, image) -> Path:
     ext = path.suffix.lower()
     if ext == ".exr":
         pixels, names = exr_channels(image)
-        spec = oiio.ImageSpec(pixels.shape[1], pixels.shape[0], pixels.shape[2], oiio.FLOAT)
-        spec.channelnames = tuple(names)
-        spec.alpha_channel = 3
-        spec.z_channel = 4
+        return write_channels(path, pixels, names, {"raster:spp": int(image.stats.get("spp", 0))})
+    if ext == ".png":
+        return write_channels(path, srgb8(image.rgb), ["R", "G", "B"])
+    raise RasterError(f"cannot write {ext or 'files without an extension'}: use .exr or .png", str(path))
+
+
+def write_channels(path: str | Path, pixels: np.ndarray, names: list[str], attributes: dict | None = None) -> Path:
+    """Write (H, W, C) pixels with channel names atomically (temporary file, then rename).
+
+    float32 arrays become zip-compressed float EXR channels; uint8 arrays 8-bit images.
+    """
+    path = Path(path)
+    ext = path.suffix.lower()
+    fmt = oiio.UINT8 if pixels.dtype == np.uint8 else oiio.FLOAT
+    spec = oiio.ImageSpec(pixels.shape[1], pixels.shape[0], pixels.shape[2], fmt)
+    spec.channelnames = tuple(names)
+    if "A" in names:
+        spec.alpha_channel = names.index("A")
+    if "Z" in names:
+        spec.z_channel = names.index("Z")
+    if ext == ".exr":
         spec.attribute("compression", "zip")
-    elif ext == ".png":
-        pixels = srgb8(image.rgb)
-        spec = oiio.ImageSpec(pixels.shape[1], pixels.shape[0], 3, oiio.UINT8)
-    else:
-        raise RasterError(f"cannot write {ext or 'files without an extension'}: use .exr or .png", str(path))
+    for key, value in (attributes or {}).items():
+        spec.attribute(key, value)
     if not path.parent.exists():
         raise RasterError("the output folder does not exist", str(path))
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=ext, dir=path.parent)
@@ -61,7 +75,7 @@ def write(path: str | Path, image) -> Path:
         out = oiio.ImageOutput.create(tmp)
         if out is None or not out.open(tmp, spec):
             raise RasterError(f"cannot write the image: {oiio.geterror() or (out.geterror() if out else '')}", str(path))
-        ok = out.write_image(pixels)
+        ok = out.write_image(np.ascontiguousarray(pixels))
         err = out.geterror()
         out.close()
         if not ok:

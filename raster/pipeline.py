@@ -316,4 +316,4 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True) -> I
     return Image(_numpy(rgb, H, W, 3), _numpy(alpha, H, W), _numpy(z, H, W), out_aovs,
                  {"total_s": elapsed, "compile_s": min(compile_s, elapsed), "run_s": max(elapsed - compile_s, 0.0),
                   "kernels": len(history), "operations": sum(h.get("operation_count", 0) for h in history),
-                  "triangles": n_tris})
+                  "triangles": n_tris, "spp": spp})

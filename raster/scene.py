@@ -159,7 +159,35 @@ MATERIAL_KEYS = {
     "filter": ("bilinear", choice(*FILTERS)),
     "wrap": ("repeat", choice(*WRAPS)),
 }
-TOP_KEYS = ("camera", "film", "render", "lights", "objects")
+# The Mitsuba reference of a check scene (references/, `raster reference build`).
+REFERENCE_KEYS = {
+    "geometry": ("mesh", choice("mesh", "analytic")),   # our triangles, or Mitsuba's exact shapes
+    "shadows": (False, boolean),          # cast shadow rays (the rasterizer has no shadows: reference-only)
+    "bounces": (0, integer(0, 16)),       # indirect bounces (reference-only)
+    "spp": (64, integer(1, 1 << 16)),     # Mitsuba samples per pixel in each batch
+    "batches": (16, integer(2, 256)),     # K independent batches: the per-pixel standard error
+    "seed": (1, integer(0, 1 << 30)),     # batch k uses seed + k
+    "variant": ("llvm_ad_rgb", choice("llvm_ad_rgb", "cuda_ad_rgb")),
+    "bsdf": ("auto", choice("auto", "diffuse", "blinn_phong")),   # auto: Mitsuba's diffuse where k_s = 0
+}
+# How `raster validate` judges a check scene against its reference.
+CHECK_KEYS = {
+    "kind": ("image", choice("image", "highlight")),
+    "alpha": (0.01, number(0, 1, lo_open=True, hi_open=True)),  # family-wise significance, per-pixel z-test
+    "floor": (2e-3, number(0)),           # relative noise floor added to the reference's standard error
+    "bias_z": (5.0, number(0, lo_open=True)),       # fail when the global bias z-score exceeds it
+    "bias_floor": (5e-4, number(0)),      # relative floor of the bias test
+    "edge_threshold": (0.05, number(0)),  # silhouette pixels: absolute error allowed (x the image's peak)
+    "edge_fraction": (0.1, number(0, 1)), # ... and the fraction of them allowed past it
+    # highlight checks: the variants rendered, the one gated by the tolerances, and the tolerances
+    "shadings": (["flat", "gouraud", "phong"], None),
+    "subdivisions": ([1, 5], None),
+    "gate": ("phong:5", string),
+    "peak_pixels": (1.5, number(0)),      # peak position, pixels
+    "peak_value": (0.03, number(0)),      # peak value, relative
+    "half_area": (0.05, number(0)),       # area above half the peak, relative
+}
+TOP_KEYS = ("camera", "film", "render", "lights", "objects", "reference", "check")
 
 
 # --------------------------------------------------------------------------- result
@@ -235,6 +263,8 @@ class Scene:
     lights: list[Light]
     objects: list[Object]
     path: Path | None = None
+    reference: dict | None = None     # REFERENCE_KEYS values; None when the file has no [reference]
+    check: dict | None = None         # CHECK_KEYS values; None when the file has no [check]
 
     @property
     def name(self) -> str:
@@ -338,7 +368,15 @@ def parse(data: dict, where: str = "scene", base: Path | None = None) -> Scene:
         if vals["normals"] == "analytic" and vals["shape"] not in ("sphere", "uv_sphere"):
             ctx.fail(f"{place}.normals", "'analytic' normals exist for the built-in sphere and uv_sphere only")
         objects.append(Object(**vals, where=f"{where}: {place}"))
-    return Scene(cam, film, render, lights, objects)
+    reference = _table(ctx, top["reference"], REFERENCE_KEYS, "[reference]") if top["reference"] is not None else None
+    check = _table(ctx, top["check"], CHECK_KEYS, "[check]") if top["check"] is not None else None
+    if check is not None:
+        for s_ in check["shadings"]:
+            if s_ not in SHADINGS:
+                ctx.fail("[check] shadings", f"unknown shading {s_!r} (choose from: {', '.join(SHADINGS)})")
+        if not all(isinstance(n, int) and not isinstance(n, bool) and 0 <= n <= 8 for n in check["subdivisions"]):
+            ctx.fail("[check] subdivisions", "expected a list of integers 0..8")
+    return Scene(cam, film, render, lights, objects, reference=reference, check=check)
 
 
 def load(path: str | Path) -> Scene:

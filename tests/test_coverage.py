@@ -147,6 +147,6 @@ def test_degenerate_triangles_cover_nothing():
 def test_sample_patterns_lie_inside_the_pixel_and_are_distinct():
     for spp in (1, 2, 4, 8, 16, 64):
         p = coverage.sample_pattern(spp)
-        assert p.shape == (spp, 2) and (p >= 0).all() and (p < 1).all()
+        assert p.shape == (spp, 2) and (p > 0).all() and (p < 1).all()
         assert len({tuple(r) for r in p}) == spp
-        assert np.allclose(p.mean(0), 0.5, atol=0.07)
+        np.testing.assert_array_equal(p.mean(0), [0.5, 0.5])      # centred: no sub-pixel shift of the image

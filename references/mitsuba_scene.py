@@ -1,0 +1,172 @@
+"""A raster scene, translated to Mitsuba 3 (``mi.load_dict``), and rendered in batches.
+
+The one place where raster's conventions meet Mitsuba's (see ../shared/FACTS.md):
+
+- geometry: the very triangles raster renders, world space, through ``mi.Mesh``
+  (vertex normals for Gouraud and Phong objects, none for flat ones, so Mitsuba shades
+  those with the face normal); or Mitsuba's analytic sphere / rectangle / cube when
+  ``[reference] geometry = "analytic"``;
+- camera: ``perspective`` with fov_axis = "y" and look_at(eye, target, up), whose rays are
+  raster's pinhole rays; a ``box`` pixel filter and a float32 ``hdrfilm``, so that a pixel
+  is its area average in both renderers;
+- UVs: raster's (u, v) (OBJ convention, v up) become (u, 1 - v), since Mitsuba's bitmap
+  puts v = 0 at the image's first row;
+- lights: ``point`` (intensity I, 1/r^2 built in) and ``directional`` (irradiance); the
+  ambient term k_a I_a is an ``area`` emitter of that radiance on each shape;
+- materials: Mitsuba's own ``diffuse`` where no object has k_s > 0 (reflectance k_d, and
+  every light scaled by pi, since Mitsuba's diffuse is k_d / pi), else the project's
+  Blinn-Phong BSDF plugin (references/plugins.py).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from raster import geometry
+from raster.errors import RasterError
+from raster.scene import Scene
+
+
+def _mi():
+    import mitsuba as mi
+    return mi
+
+
+def set_variant(variant: str = "llvm_ad_rgb"):
+    mi = _mi()
+    if mi.variant() != variant:
+        try:
+            mi.set_variant(variant)
+        except Exception as e:
+            raise RasterError(f"Mitsuba variant {variant!r} is not available here ({e})", "[reference] variant")
+    from . import plugins
+    plugins.register()
+    return mi
+
+
+def uses_mitsuba_diffuse(scene: Scene) -> bool:
+    choice = (scene.reference or {}).get("bsdf", "auto")
+    if choice == "auto":
+        return all(max(o.material.ks) == 0 for o in scene.objects)
+    return choice == "diffuse"
+
+
+def _world_mesh(mi, name: str, obj, mesh: geometry.Mesh, with_normals: bool, children: dict):
+    """An mi.Mesh holding the object's triangles in world space (raster's model transform);
+    ``children`` (bsdf, emitter) are Mitsuba dicts attached to it."""
+    M = geometry.model_matrix(obj)
+    pos = mesh.positions @ M[:3, :3].T + M[:3, 3]
+    has_uv = mesh.uv is not None
+    props = mi.Properties()
+    for key, child in children.items():
+        props[key] = mi.load_dict(child)
+    m = mi.Mesh(name, vertex_count=len(pos), face_count=len(mesh.faces), props=props,
+                has_vertex_normals=with_normals, has_vertex_texcoords=has_uv)
+    params = mi.traverse(m)
+    params["vertex_positions"] = np.ravel(pos.astype(np.float32))
+    params["faces"] = np.ravel(mesh.faces.astype(np.uint32))
+    if with_normals:
+        nrm = mesh.normals @ np.linalg.inv(M[:3, :3])         # (M^-T n), as raster.vertex
+        nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+        params["vertex_normals"] = np.ravel(nrm.astype(np.float32))
+    if has_uv:
+        uv = np.stack([mesh.uv[:, 0], 1.0 - mesh.uv[:, 1]], 1)
+        params["vertex_texcoords"] = np.ravel(uv.astype(np.float32))
+    params.update()
+    return m
+
+
+def _analytic(mi, obj):
+    """Mitsuba's exact shape for a built-in object."""
+    T = mi.ScalarTransform4f
+    M = geometry.model_matrix(obj)
+    if obj.shape in ("sphere", "uv_sphere"):
+        return {"type": "sphere", "to_world": T(M.tolist()) @ T().scale(obj.radius)}
+    if obj.shape == "plane":      # Mitsuba's rectangle is [-1, 1]^2 in z = 0 facing +z; ours lies in y = 0 facing +y
+        return {"type": "rectangle", "to_world": T(M.tolist()) @ T().rotate([1, 0, 0], -90) @ T().scale(obj.size / 2)}
+    if obj.shape == "cube":
+        return {"type": "cube", "to_world": T(M.tolist()) @ T().scale(obj.size / 2)}
+    raise RasterError("analytic geometry exists for the built-in shapes only", f"{obj.where}")
+
+
+def _kd(mi, obj):
+    m = obj.material
+    if m.texture is not None:
+        return {"type": "bitmap", "filename": str(m.texture), "filter_type": m.filter, "wrap_mode": m.wrap}
+    return {"type": "rgb", "value": list(m.kd)}
+
+
+def to_dict(scene: Scene, spp: int) -> dict:
+    """The Mitsuba scene dictionary of ``scene`` (raster's scene object)."""
+    mi = _mi()
+    ref = scene.reference or {}
+    cam = scene.camera
+    T = mi.ScalarTransform4f
+    d = {
+        "type": "scene",
+        "integrator": {"type": "local_shading", "shadows": bool(ref.get("shadows", False)),
+                       "bounces": int(ref.get("bounces", 0))},
+        "sensor": {
+            "type": "perspective", "fov": cam.fov, "fov_axis": "y",
+            "near_clip": cam.near, "far_clip": cam.far,
+            "to_world": T().look_at(origin=list(cam.eye), target=list(cam.target), up=list(cam.up)),
+            "film": {"type": "hdrfilm", "width": scene.film.width, "height": scene.film.height,
+                     "rfilter": {"type": "box"}, "pixel_format": "rgba", "component_format": "float32"},
+            "sampler": {"type": "independent", "sample_count": spp},
+        },
+    }
+    diffuse = uses_mitsuba_diffuse(scene)
+    light_scale = math.pi if diffuse else 1.0
+    ambient = np.sum([l.intensity for l in scene.lights if l.type == "ambient"], axis=0) \
+        if any(l.type == "ambient" for l in scene.lights) else None
+    for i, l in enumerate(scene.lights):
+        if l.type == "point":
+            d[f"light_{i}"] = {"type": "point", "position": list(l.position),
+                               "intensity": {"type": "rgb", "value": [light_scale * x for x in l.intensity]}}
+        elif l.type == "directional":
+            d[f"light_{i}"] = {"type": "directional", "direction": list(l.direction),
+                               "irradiance": {"type": "rgb", "value": [light_scale * x for x in l.irradiance]}}
+    analytic = ref.get("geometry", "mesh") == "analytic"
+    for i, obj in enumerate(scene.objects):
+        m = obj.material
+        children = {"bsdf": {"type": "diffuse", "reflectance": _kd(mi, obj)} if diffuse else
+                    {"type": "blinn_phong", "kd": _kd(mi, obj), "ks": mi.ScalarColor3f(m.ks), "p": float(m.p)}}
+        if ambient is not None:
+            children["emitter"] = {"type": "area",
+                                   "radiance": {"type": "rgb", "value": [float(x) for x in np.array(m.ka) * ambient]}}
+        if analytic:
+            d[f"object_{i}"] = dict(_analytic(mi, obj), **children)
+        else:
+            d[f"object_{i}"] = _world_mesh(mi, f"object_{i}", obj, geometry.object_mesh(obj),
+                                           scene.shading_of(obj) != "flat", children)
+    return d
+
+
+def render_batches(scene: Scene, progress=None) -> dict:
+    """Render the reference: K batches of spp samples per pixel with seeds seed + k.
+
+    Returns numpy arrays: mean (H, W, 3), se (H, W, 3) (the standard error of the mean
+    over the batches), alpha (H, W) (fraction of rays that hit), shape (H, W) and
+    depth (H, W) (pixel averages of Mitsuba's shape_index and depth AOVs), and the
+    settings used.
+    """
+    ref = scene.reference
+    mi = set_variant(ref["variant"])
+    K, spp, seed = ref["batches"], ref["spp"], ref["seed"]
+    mscene = mi.load_dict(to_dict(scene, spp))
+    batches = []
+    for k in range(K):
+        img = np.array(mi.render(mscene, seed=seed + k, spp=spp), dtype=np.float64)
+        batches.append(img)
+        if progress:
+            progress(k + 1, K)
+    b = np.stack(batches)
+    mean = b.mean(axis=0)
+    se = b.std(axis=0, ddof=1) / math.sqrt(K)
+    aov_dict = to_dict(scene, spp)
+    aov_dict["integrator"] = {"type": "aov", "aovs": "sid:shape_index,dd:depth"}
+    aovs = np.array(mi.render(mi.load_dict(aov_dict), seed=seed + K, spp=spp), dtype=np.float64)
+    return {"mean": mean[..., :3], "se": se[..., :3], "alpha": mean[..., 3], "shape": aovs[..., 0],
+            "depth": aovs[..., 1], "settings": {"variant": ref["variant"], "spp": spp, "batches": K,
+                                                 "seeds": [seed + k for k in range(K)]}}
