@@ -56,6 +56,13 @@ def analyse(scene: Scene, aovs: tuple = ()) -> dict[str, Effect]:
                                       else "[render] cull_backfaces = false")
     out["antialiasing"] = Effect(f"antialiasing ({scene.render.spp} samples per pixel)", scene.render.spp > 1,
                                  f"[render] spp = {scene.render.spp}")
+    ref = scene.reference or {}
+    if ref.get("shadows") or ref.get("bounces"):
+        what = ", ".join(x for x, on in (("shadows", ref.get("shadows")), (f"{ref.get('bounces')} bounces",
+                                                                          ref.get("bounces"))) if on)
+        out["reference-only"] = Effect(f"{what} (reference only)", False,
+                                       "[reference] asks Mitsuba for them; the rasterizer has none: "
+                                       "raster validate reports this scene as reference-only")
     out["AOVs"] = Effect(f"AOVs ({', '.join(aovs)})" if aovs else "AOVs", bool(aovs),
                          "asked for with --aov" if aovs else "none asked for (--aov)")
     return out
