@@ -153,7 +153,7 @@ def setup(T: Types, t: Triangles, width: int, height: int) -> ScreenTriangles:
     return st.gather(dr.compress(keep))
 
 
-def candidates(T: Types, st: ScreenTriangles, samples: int):
+def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0):
     """Expand every triangle's bounding box into (triangle, pixel, sample) lanes.
 
     Returns (tri: UInt32, px: Int32, py: Int32, s: UInt32), one lane per sample of
@@ -164,6 +164,8 @@ def candidates(T: Types, st: ScreenTriangles, samples: int):
     count = bw * bh
     total = int(dr.sum(T.UInt64(count))[0]) if len(st) else 0    # 64-bit: checked before any overflow
     lanes = total * samples
+    from .resources import check_candidates
+    check_candidates(total, allocated)
     if lanes >= 2 ** 32:
         raise RasterError(f"this render needs {lanes:,} coverage tests, past the 2^32 limit of one pass: "
                           f"lower the film size or spp")

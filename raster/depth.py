@@ -26,13 +26,13 @@ def view_depth(st: ScreenTriangles, lam):
 
 
 def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: np.ndarray,
-               near: float, far: float):
+               near: float, far: float, allocated: int = 0):
     """The visibility buffer: UInt64 keys, one per sample (index (py W + px) S + s), EMPTY where none."""
     S = len(pattern)
     vis = dr.full(T.UInt64, EMPTY, width * height * S)
     if len(st) == 0:
         return vis
-    tri, px, py, s = coverage.candidates(T, st, S)
+    tri, px, py, s = coverage.candidates(T, st, S, allocated)
     if dr.width(tri) == 0:
         return vis
     X, Y = coverage.sample_position(T, pattern, px, py, s)

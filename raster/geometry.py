@@ -15,10 +15,14 @@ adjacent to v, computed by trimesh.
 from __future__ import annotations
 
 import dataclasses
+import functools
+import hashlib
 import math
 
 import numpy as np
 import trimesh
+
+from pathlib import Path
 
 from .errors import RasterError
 from .scene import Object
@@ -30,6 +34,27 @@ class Mesh:
     faces: np.ndarray
     normals: np.ndarray
     uv: np.ndarray | None
+
+
+def _hash_rows(a: np.ndarray) -> np.ndarray:
+    """A 64-bit hash of each row of a float64 array (bit patterns, -0.0 taken as 0.0)."""
+    bits = np.ascontiguousarray(a + 0.0, dtype=np.float64).view(np.uint64).reshape(len(a), -1)
+    h = np.full(len(a), 0xCBF29CE484222325, dtype=np.uint64)
+    with np.errstate(over="ignore"):
+        for k in range(bits.shape[1]):
+            h = (h ^ bits[:, k]) * np.uint64(0x100000001B3)
+            h ^= h >> np.uint64(29)
+    return h
+
+
+def weld_index(positions: np.ndarray) -> np.ndarray:
+    """For each vertex, one index shared by every vertex at exactly the same position.
+
+    By 64-bit hash of the coordinates' bits (np.unique over rows took 15 s for 5 M
+    vertices); two different positions sharing a hash is a 2^-64 event per pair.
+    """
+    _, weld = np.unique(_hash_rows(positions), return_inverse=True)
+    return weld.ravel()
 
 
 def face_normals(positions: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -51,8 +76,7 @@ def vertex_normals(positions: np.ndarray, faces: np.ndarray, mode: str = "averag
     not a crease. Where the sum cancels (opposite faces), the normal of one adjacent face
     is used; a vertex of no face gets +z: defined, never NaN.
     """
-    _, weld = np.unique(positions + 0.0, axis=0, return_inverse=True)      # + 0.0: -0.0 welds with 0.0
-    weld = weld.ravel()
+    weld = weld_index(positions)
     wfaces = weld[faces]
     n_unique = int(weld.max()) + 1 if len(weld) else 0
     unit, cross = face_normals(positions, faces)
@@ -220,17 +244,75 @@ def model_matrix(obj: Object) -> np.ndarray:
     return t @ rot(2, obj.rotate[2]) @ rot(1, obj.rotate[1]) @ rot(0, obj.rotate[0]) @ s
 
 
+def canonical_order(m: Mesh) -> Mesh:
+    """The same mesh with its triangles sorted by their own vertex positions.
+
+    The z-buffer gives equal depths to the lower triangle index; with the triangles in an
+    order fixed by their content (each triangle's vertices rotated to start at the
+    smallest, keeping the winding, then sorted by a 64-bit hash of the nine coordinates),
+    coplanar overlapping triangles resolve the same way whatever order the file or the
+    caller listed them in.
+    """
+    if len(m.faces) < 2:
+        return m
+    # rotate each triangle so that the vertex with the smallest position hash comes first
+    vh = _hash_rows(m.positions)[m.faces]
+    start = np.argmin(vh, axis=1)
+    roll = (start[:, None] + np.arange(3)[None, :]) % 3
+    faces = np.take_along_axis(m.faces, roll, axis=1)
+    order = np.argsort(_hash_rows(m.positions[faces].reshape(len(faces), 9)), kind="stable")
+    return Mesh(m.positions, faces[order], m.normals, m.uv)
+
+
+def content_key(obj: Object, m: Mesh) -> bytes:
+    """A digest of everything that makes an object look as it does (for an order-free object order)."""
+    h = hashlib.sha1()
+    for a in (m.positions, m.faces, model_matrix(obj)):
+        h.update(np.ascontiguousarray(a).tobytes())
+    h.update(repr((obj.material, obj.shading, obj.normals)).encode())
+    return h.digest()
+
+
+@functools.lru_cache(maxsize=32)
+def _cached_file(path: str, mtime_ns: int, size: int, normals: str, where: str) -> Mesh:
+    from .scene import Object as _O  # a stand-in carrying what load_mesh reads
+    stub = _O(shape=None, mesh=Path(path), radius=1, subdivisions=0, segments=None, size=1, translate=(0, 0, 0),
+              rotate=(0, 0, 0), scale=1, shading=None, normals=normals, material=None, where=where)
+    return canonical_order(load_mesh(stub))
+
+
+@functools.lru_cache(maxsize=64)
+def _cached_builtin(shape, radius, subdivisions, segments, size, normals, where) -> Mesh:
+    from .scene import Object as _O
+    stub = _O(shape=shape, mesh=None, radius=radius, subdivisions=subdivisions, segments=segments, size=size,
+              translate=(0, 0, 0), rotate=(0, 0, 0), scale=1, shading=None, normals=normals, material=None,
+              where=where)
+    return canonical_order(builtin(stub))
+
+
 def object_mesh(obj: Object) -> Mesh:
-    """The object-space mesh of an object: given arrays, a mesh file or a built-in shape."""
+    """The object-space mesh of an object: given arrays, a mesh file or a built-in shape.
+
+    Meshes from files and built-ins are cached (by path, modification time and size, or by
+    parameters), with their triangles in canonical order; treat them as read-only.
+    """
     if obj.data is not None:
         m = obj.data
         if len(m.faces) == 0:
             raise RasterError("the mesh is empty (no triangles)", obj.where)
         check_arrays(m.positions, m.faces, obj.where)
+        if m.uv is not None and not np.isfinite(m.uv).all():
+            raise RasterError("texture coordinates are NaN or Inf", obj.where)
         if m.normals is None:
             m = dataclasses.replace(m, normals=vertex_normals(m.positions, m.faces))
-        return m
-    return load_mesh(obj) if obj.mesh is not None else builtin(obj)
+        return canonical_order(m)
+    if obj.mesh is not None:
+        path = Path(obj.mesh)
+        if not path.is_file():
+            raise RasterError("mesh file not found", f"{obj.where}.mesh ({path})")
+        st = path.stat()
+        return _cached_file(str(path), st.st_mtime_ns, st.st_size, obj.normals, obj.where)
+    return _cached_builtin(obj.shape, obj.radius, obj.subdivisions, obj.segments, obj.size, obj.normals, obj.where)
 
 
 def from_arrays(positions, faces, normals=None, uv=None) -> Mesh:

@@ -18,7 +18,7 @@ import time
 import drjit as dr
 import numpy as np
 
-from . import backend, clip, coverage, depth, effects, geometry, interpolate, resolve, shade, texture, vertex
+from . import backend, clip, coverage, depth, effects, geometry, interpolate, resolve, resources, shade, texture, vertex
 from .errors import RasterError
 from .scene import Scene
 
@@ -43,7 +43,7 @@ class Image:
 @dataclasses.dataclass
 class Geometry:
     """All objects' vertices after the vertex stage, and their triangles, as one batch."""
-    world: object       # Array3f per vertex
+    world: object       # Array3f per vertex, camera-relative: world position minus the eye
     normal: object      # Array3f per vertex
     uv: object          # Array2f per vertex
     clip: object        # Array4f per vertex
@@ -53,13 +53,27 @@ class Geometry:
 
 
 def vertex_stage(T, scene: Scene, meshes: list[geometry.Mesh], view_proj: np.ndarray) -> Geometry:
-    """Model, view and projection transforms of every object's vertices (vertex.py)."""
+    """Model, view and projection transforms of every object's vertices (vertex.py).
+
+    Camera-relative: the matrices are composed in float64 with the eye's translation
+    folded in, M' = T(-eye) M and (P V)' = P V T(eye), so no float32 array ever holds a
+    large world coordinate: a scene a million units from the origin renders as it does at
+    the origin (README, "Hard cases").
+    """
+    to_eye = np.eye(4)
+    to_eye[:3, 3] = -np.asarray(scene.camera.eye, dtype=np.float64)
+    from_eye = np.linalg.inv(to_eye)
+    view_proj = view_proj @ from_eye
     worlds, normals, uvs, clips, faces, objs, vobjs = [], [], [], [], [[], [], []], [], []
     base = 0
-    for i, (obj, mesh) in enumerate(zip(scene.objects, meshes)):
+    # objects (and, in geometry.canonical_order, triangles) in an order fixed by their content,
+    # so that depth ties resolve the same whatever order the scene lists them in
+    order = sorted(range(len(meshes)), key=lambda i: geometry.content_key(scene.objects[i], meshes[i]))
+    for i in order:
+        obj, mesh = scene.objects[i], meshes[i]
         pos = T.Array3f(*mesh.positions.T)
         nrm = T.Array3f(*mesh.normals.T)
-        w, n, c = vertex.transform_vertices(T, pos, nrm, geometry.model_matrix(obj), view_proj)
+        w, n, c = vertex.transform_vertices(T, pos, nrm, to_eye @ geometry.model_matrix(obj), view_proj)
         worlds.append(w); normals.append(n); clips.append(c)
         uv = mesh.uv if mesh.uv is not None else np.zeros((len(mesh.positions), 2))
         uvs.append(T.Array2f(*uv.T))
@@ -107,6 +121,17 @@ def sample_counts(scene: Scene) -> np.ndarray:
     return np.array(counts).reshape(H, W, S)
 
 
+def camera_ray(T, scene: Scene, sx, sy):
+    """The camera ray through screen point (sx, sy) (Float64 pixels), world axes, scaled to unit view depth."""
+    cam, W, H = scene.camera, scene.film.width, scene.film.height
+    t = math.tan(math.radians(cam.fov) / 2)
+    R = vertex.look_at(cam.eye, cam.target, cam.up)[:3, :3]           # rows: right, up, -forward
+    x = T.Float((sx * (2.0 / W) - 1.0) * (t * W / H))
+    y = T.Float((1.0 - sy * (2.0 / H)) * t)
+    r, u, b = (T.Array3f(*[float(v) for v in R[i]]) for i in range(3))
+    return r * x + u * y - b
+
+
 def ray_length(T, scene: Scene, px, py):
     """|d| of the camera ray through pixel centre (px, py) with d scaled to unit view depth."""
     W, H = scene.film.width, scene.film.height
@@ -129,14 +154,18 @@ def fragments(T, scene: Scene, g: Geometry, st, pattern, S: int, vis_tri, idx):
     py = pixel // W
     px = pixel - py * W
     sti = st.gather(tri)
-    lam = coverage.screen_barycentrics(T, sti, *coverage.sample_position_float(T, pattern, px, py, s))
+    sx, sy = coverage.sample_position_float(T, pattern, px, py, s)
+    lam = coverage.screen_barycentrics(T, sti, sx, sy)
     w = depth.view_depth(sti, lam)
     beta = interpolate.barycentrics(sti, lam)
     prim = sti.prim
-    position = interpolate.attribute(T, g.world, g.faces, prim, beta)
-    normal = dr.normalize(interpolate.attribute(T, g.normal, g.faces, prim, beta))
+    # The surface point is where the sample's camera ray meets depth w: exact for any triangle,
+    # where sum(beta_k p_k) loses everything to cancellation on a huge one (vertices at 1e7).
+    position = w * camera_ray(T, scene, sx, sy)
     uv = interpolate.attribute(T, g.uv, g.faces, prim, beta)
-    view = dr.normalize(T.Array3f(*scene.camera.eye) - position)
+    view = shade.safe_normalize(-position, T.Array3f(0, 0, 1))   # camera-relative: the eye is at the origin
+    # interpolated normals can cancel (opposite vertex normals): then face the viewer, never NaN
+    normal = shade.safe_normalize(interpolate.attribute(T, g.normal, g.faces, prim, beta), view)
     obj = dr.gather(T.UInt32, g.obj, prim)
     return shade.Fragment(position, normal, uv, view, w, obj), prim, beta
 
@@ -147,7 +176,7 @@ class Shading:
     def __init__(self, T, scene: Scene, shader=None, prune: bool = True):
         self.T, self.scene = T, scene
         self.shader = shader or shade.resolve_shader(scene)
-        self.lights = shade.Lights.of(scene)
+        self.lights = shade.Lights.of(scene, origin=scene.camera.eye)
         fx = effects.analyse(scene)
         # prune=False traces every term whatever the scene holds (to measure what pruning saves)
         self.specular = fx["specular term"].on or not prune
@@ -187,7 +216,7 @@ def shade_vertices(T, scene: Scene, g: Geometry, sh: Shading, objects: list[int]
         pos = dr.gather(T.Array3f, g.world, idx)
         c = dr.gather(T.Array4f, g.clip, idx)
         frag = shade.Fragment(pos, dr.gather(T.Array3f, g.normal, idx), dr.gather(T.Array2f, g.uv, idx),
-                              dr.normalize(T.Array3f(*scene.camera.eye) - pos), c.w, dr.gather(T.UInt32, g.vobj, idx))
+                              shade.safe_normalize(-pos, T.Array3f(0, 0, 1)), c.w, dr.gather(T.UInt32, g.vobj, idx))
         dr.scatter(colours, sh.run(frag), idx)
     return colours
 
@@ -209,9 +238,10 @@ def shade_faces(T, scene: Scene, g: Geometry, sh: Shading, objects: list[int]):
         cross = dr.cross(p[1] - p[0], p[2] - p[0])
         # a degenerate face has no normal: fall back to the interpolated vertex normals
         vn = dr.gather(T.Array3f, g.normal, f[0]) + dr.gather(T.Array3f, g.normal, f[1]) + dr.gather(T.Array3f, g.normal, f[2])
-        nrm = dr.normalize(dr.select(dr.squared_norm(cross) > 0, cross, vn))
+        view = shade.safe_normalize(-centre, T.Array3f(0, 0, 1))
+        nrm = shade.safe_normalize(dr.select(dr.squared_norm(cross) > 0, cross, vn), view)
         frag = shade.Fragment(centre, nrm, (uv[0] + uv[1] + uv[2]) * (1.0 / 3.0),
-                              dr.normalize(T.Array3f(*scene.camera.eye) - centre), (w[0] + w[1] + w[2]) * (1.0 / 3.0),
+                              view, (w[0] + w[1] + w[2]) * (1.0 / 3.0),
                               dr.gather(T.UInt32, g.obj, idx))
         dr.scatter(colours, sh.run(frag), idx)
     return colours
@@ -246,6 +276,8 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True) -> I
     S = len(pattern)
     centre = S - 1
 
+    n_verts = sum(len(m.positions) for m in meshes)
+    budget = resources.check(n_verts, sum(len(m.faces) for m in meshes), W, H, S, T.precision == "double")
     rgb = dr.zeros(T.Array3f, W * H)
     alpha = dr.zeros(T.Float, W * H)
     z = dr.full(T.Float, math.inf, W * H)
@@ -253,7 +285,7 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True) -> I
     n_tris = sum(len(m.faces) for m in meshes)
     if n_tris:
         g, st = geometry_stages(T, scene, meshes)
-        vis = depth.visibility(T, st, W, H, pattern, cam.near, cam.far)
+        vis = depth.visibility(T, st, W, H, pattern, cam.near, cam.far, budget["total"])
         covered, tri = depth.decode(T, vis)
 
         # ---- shading of the visible colour samples (deferred), by shading frequency
@@ -294,7 +326,7 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True) -> I
             frag, prim, _ = fragments(T, scene, g, st, pattern, S, tri, idx)
             pixel = idx // S
             dr.scatter(z, frag.depth * ray_length(T, scene, pixel % W, pixel // W), pixel)
-            values = {"position": frag.position, "normal": frag.normal, "uv": frag.uv,
+            values = {"position": frag.position + T.Array3f(*scene.camera.eye), "normal": frag.normal, "uv": frag.uv,
                       "triangle": T.Float32(prim + 1)}
             for name in aovs:
                 aov_out[name] = dr.zeros(type(values[name]), W * H)

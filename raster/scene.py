@@ -22,6 +22,7 @@ NORMALS = ("average", "area", "angle", "file", "analytic")
 FILTERS = ("nearest", "bilinear")
 WRAPS = ("repeat", "clamp", "mirror")
 LIGHT_TYPES = ("point", "directional", "ambient")
+MAX_VALUE = 1e15          # any number in a scene file; products of a few stay far from float32's 3e38
 MAX_FILM = 8192           # inside the guard band that keeps fixed-point coordinates exact (clip.py)
 
 
@@ -35,6 +36,8 @@ def _num(v: Any) -> float:
         raise _Bad(f"expected a number, got {_show(v)}")
     if not math.isfinite(v):
         raise _Bad(f"must be finite, got {v}")
+    if abs(v) > MAX_VALUE:
+        raise _Bad(f"is too large ({v:g}; the limit is {MAX_VALUE:g}, past which float32 arithmetic overflows)")
     return float(v)
 
 
@@ -371,6 +374,8 @@ def parse(data: dict, where: str = "scene", base: Path | None = None) -> Scene:
     reference = _table(ctx, top["reference"], REFERENCE_KEYS, "[reference]") if top["reference"] is not None else None
     check = _table(ctx, top["check"], CHECK_KEYS, "[check]") if top["check"] is not None else None
     if check is not None:
+        if not isinstance(check["shadings"], list) or not isinstance(check["subdivisions"], list):
+            ctx.fail("[check]", "shadings and subdivisions must be lists")
         for s_ in check["shadings"]:
             if s_ not in SHADINGS:
                 ctx.fail("[check] shadings", f"unknown shading {s_!r} (choose from: {', '.join(SHADINGS)})")

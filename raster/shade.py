@@ -34,7 +34,7 @@ from .scene import Scene
 @dataclasses.dataclass
 class Fragment:
     """The inputs of one shader invocation per lane (world space)."""
-    position: object    # Array3f, surface point x
+    position: object    # Array3f, surface point x, camera-relative (world minus the eye: the eye is at 0)
     normal: object      # Array3f, unit shading normal n
     uv: object          # Array2f texture coordinates (zeros where the mesh has none)
     view: object        # Array3f, unit vector from x towards the eye, v
@@ -61,21 +61,36 @@ class Lights:
     ambient: tuple | None            # sum of the ambient intensities I_a, or None if there are none
 
     @staticmethod
-    def of(scene: Scene) -> "Lights":
+    def of(scene: Scene, origin=(0.0, 0.0, 0.0)) -> "Lights":
+        """The scene's lights, point light positions relative to ``origin`` (the eye), in float64."""
         vec = lambda a: tuple(float(x) for x in a)      # Dr.Jit takes Python floats as constants
-        point = [(vec(l.position), vec(l.intensity)) for l in scene.lights if l.type == "point"]
+        o = np.asarray(origin, dtype=np.float64)
+        point = [(vec(np.asarray(l.position) - o), vec(l.intensity)) for l in scene.lights if l.type == "point"]
         dirs = [(vec(np.array(l.direction) / np.linalg.norm(l.direction)), vec(l.irradiance))
                 for l in scene.lights if l.type == "directional"]
         amb = [l.intensity for l in scene.lights if l.type == "ambient"]
         return Lights(point, dirs, vec(np.sum(amb, axis=0)) if amb else None)
 
 
+MIN_R2 = 1e-20      # a point light on the surface: E = I / max(r^2, MIN_R2), finite
+
+
+def safe_normalize(v, fallback):
+    """v / |v|, or ``fallback`` where v is (nearly) the zero vector: never NaN."""
+    n2 = dr.squared_norm(v)
+    return dr.select(n2 > 1e-24, v * dr.rsqrt(dr.maximum(n2, 1e-30)), fallback)
+
+
 def incident(frag: Fragment, lights: Lights):
-    """Yield (l, E) for every light: the unit direction to the light and the irradiance it delivers."""
+    """Yield (l, E) for every light: the unit direction to the light and the irradiance it delivers.
+
+    A point light exactly at the surface point has no direction: l = 0 there (it adds
+    nothing), and E = I / max(r^2, 1e-20) stays finite as r -> 0.
+    """
     V = type(frag.position)
     for pos, intensity in lights.point:
         d = V(*pos) - frag.position
-        r2 = dr.squared_norm(d)
+        r2 = dr.maximum(dr.squared_norm(d), MIN_R2)
         yield d * dr.rsqrt(r2), V(*intensity) / r2
     for direction, irradiance in lights.directional:
         yield -V(*direction), V(*irradiance)

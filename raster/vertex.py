@@ -76,7 +76,8 @@ def transform_vertices(T: Types, positions, normals, model: np.ndarray, view_pro
     """
     world = T.Array3f(*_matmul(T, model[:3], positions.x, positions.y, positions.z))
     n = T.Array3f(*_matmul(T, normal_matrix(model), normals.x, normals.y, normals.z))
-    n = dr.normalize(n)
+    n2 = dr.squared_norm(n)
+    n = dr.select(n2 > 0, n * dr.rsqrt(dr.maximum(n2, 1e-30)), T.Array3f(0, 0, 1))   # never NaN
     clip = T.Array4f(*_matmul(T, view_proj, world.x, world.y, world.z))
     return world, n, clip
 

@@ -118,7 +118,7 @@ def test_diffuse_is_view_independent_and_specular_is_not():
                         film={"width": 64, "height": 64}, render={"spp": 1})
         return pipeline.render(sc).rgb
     a, b = shot(0.0, 0.0), shot(2.0, 0.0)          # grid step 2 h tan(45) / 64 = 0.125: 2.0 is 16 steps
-    np.testing.assert_allclose(b[:, :48], a[:, 16:], rtol=2e-6)
+    np.testing.assert_allclose(b[:, :48], a[:, 16:], rtol=1e-5)      # float32 rounding of two cameras
     a, b = shot(0.0, 0.5), shot(2.0, 0.5)
     assert np.abs(b[:, :48] - a[:, 16:]).max() > 1e-2   # the same comparison sees the highlight move
 

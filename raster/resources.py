@@ -1,0 +1,77 @@
+"""The resource guard: estimate a render's memory before allocating it, refuse what cannot fit.
+
+The estimate counts the Dr.Jit arrays the pipeline keeps alive at its peak, per element:
+vertices (positions, normals, UVs, clip coordinates), triangles (assembled, clipped and
+set up: vertices, weights, fixed-point and float screen positions), samples (the 64-bit
+visibility buffer, the colour and coverage samples, the compressed indices), and, once the
+triangles are set up, the coverage candidates (two 32-bit words each). The limit is the
+machine's available memory (``/proc/meminfo``'s MemAvailable), or RASTER_MEMORY_LIMIT
+(bytes, or with a K/M/G suffix) when set.
+"""
+from __future__ import annotations
+
+import os
+
+from .errors import RasterError
+
+VERTEX_BYTES = 64          # float32; double precision doubles the float parts
+TRIANGLE_BYTES = 420
+SAMPLE_BYTES = 36
+CANDIDATE_BYTES = 8
+
+
+def available() -> int:
+    env = os.environ.get("RASTER_MEMORY_LIMIT")
+    if env:
+        units = {"K": 1 << 10, "M": 1 << 20, "G": 1 << 30}
+        env = env.strip().upper().rstrip("B")
+        try:
+            return int(float(env[:-1]) * units[env[-1]]) if env[-1] in units else int(float(env))
+        except (ValueError, IndexError):
+            raise RasterError(f"RASTER_MEMORY_LIMIT={os.environ['RASTER_MEMORY_LIMIT']!r} is not a size "
+                              f"(bytes, or a number with K, M or G)") from None
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def gib(n: float) -> str:
+    return f"{n / (1 << 30):.2f} GiB" if n >= 1 << 28 else f"{n / (1 << 20):.1f} MiB"
+
+
+def estimate(vertices: int, triangles: int, width: int, height: int, slots: int, double: bool) -> dict:
+    f = 2 if double else 1
+    parts = {"vertices": vertices * VERTEX_BYTES * f, "triangles": triangles * TRIANGLE_BYTES * f,
+             "samples": width * height * slots * SAMPLE_BYTES}
+    parts["total"] = sum(parts.values())
+    return parts
+
+
+def check(vertices: int, triangles: int, width: int, height: int, slots: int, double: bool) -> dict:
+    """Raise a RasterError naming the estimate and what to lower when the render cannot fit."""
+    e = estimate(vertices, triangles, width, height, slots, double)
+    limit = available()
+    if e["total"] > limit:
+        biggest = max(("triangles", "samples", "vertices"), key=lambda k: e[k])
+        advice = {"triangles": "use a coarser mesh (fewer triangles)",
+                  "vertices": "use a coarser mesh (fewer vertices)",
+                  "samples": "lower spp or the film size"}[biggest]
+        raise RasterError(f"this render needs about {gib(e['total'])} ({triangles:,} triangles: "
+                          f"{gib(e['triangles'])}; {width}x{height} pixels x {slots} samples: {gib(e['samples'])}), "
+                          f"more than the {gib(limit)} available: {advice}")
+    return e
+
+
+def check_candidates(count: int, base: int) -> None:
+    """After triangle setup: the coverage candidates on top of what is already allocated."""
+    need = base + count * CANDIDATE_BYTES
+    limit = available()
+    if need > limit:
+        raise RasterError(f"the triangles' bounding boxes hold {count:,} (pixel, triangle) candidates: "
+                          f"about {gib(need)} in all, more than the {gib(limit)} available: "
+                          f"lower the film size, or split huge triangles")
