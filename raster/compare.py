@@ -38,7 +38,7 @@ import math
 import numpy as np
 import OpenImageIO as oiio
 
-from .errors import RasterError
+from .errors import RasterError, quiet_stderr
 
 PASS, WARN, FAIL, MISMATCH, FILE_ERROR = 0, 1, 2, 3, 4
 STATUS = {PASS: "PASS", WARN: "WARNING", FAIL: "FAILURE", MISMATCH: "MISMATCH", FILE_ERROR: "FILE ERROR"}
@@ -84,10 +84,11 @@ class Mismatch(RasterError):
 
 def read(path) -> tuple[np.ndarray, list[str], dict]:
     """(H, W, C) float32 pixels, channel names and the metadata of an image file."""
-    buf = oiio.ImageBuf(str(path))
-    if buf.has_error or buf.spec().width == 0:
-        raise FileError(f"cannot read the image: {buf.geterror() or 'unknown format'}", str(path))
-    px = buf.get_pixels(oiio.FLOAT)
+    with quiet_stderr():
+        buf = oiio.ImageBuf(str(path))
+        if buf.has_error or buf.spec().width == 0:
+            raise FileError(f"cannot read the image: {buf.geterror() or 'unknown format'}", str(path))
+        px = buf.get_pixels(oiio.FLOAT)
     if px is None or buf.has_error:
         raise FileError(f"cannot read the image: {buf.geterror()}", str(path))
     spec = buf.spec()

@@ -91,6 +91,12 @@ def geometry_stages(T, scene: Scene, meshes):
     """vertex -> assemble -> cull -> clip -> setup: the screen triangles ready for coverage."""
     cam, W, H = scene.camera, scene.film.width, scene.film.height
     view_proj = vertex.perspective(cam.fov, W / H, cam.near, cam.far) @ vertex.look_at(cam.eye, cam.target, cam.up)
+    if not np.isfinite(view_proj).all():
+        raise RasterError("the camera is degenerate: eye, target and up give no view (too close together or "
+                          "too far apart for float64)", f"{scene.path or 'scene'}: [camera]")
+    for obj in scene.objects:
+        if not np.isfinite(geometry.model_matrix(obj)).all():
+            raise RasterError("the model transform overflows", obj.where)
     g = vertex_stage(T, scene, meshes, view_proj)
     tris = clip.assemble(T, g.clip, g.faces)
     tris = clip.cull(T, tris, scene.render.cull_backfaces)

@@ -340,7 +340,7 @@ def parse(data: dict, where: str = "scene", base: Path | None = None) -> Scene:
         if not isinstance(raw, dict):
             ctx.fail(place, "expected a table")
         kind = raw.get("type")
-        if kind not in LIGHT_KEYS:
+        if not isinstance(kind, str) or kind not in LIGHT_KEYS:
             close = difflib.get_close_matches(str(kind), LIGHT_TYPES, n=1)
             hint = f" (did you mean {close[0]!r}?)" if close else ""
             ctx.fail(f"{place}.type", f"unknown light type {_show(kind)}{hint}; "

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.util
+import math
 import sys
 
 import drjit as dr
@@ -66,7 +67,7 @@ class Lights:
         vec = lambda a: tuple(float(x) for x in a)      # Dr.Jit takes Python floats as constants
         o = np.asarray(origin, dtype=np.float64)
         point = [(vec(np.asarray(l.position) - o), vec(l.intensity)) for l in scene.lights if l.type == "point"]
-        dirs = [(vec(np.array(l.direction) / np.linalg.norm(l.direction)), vec(l.irradiance))
+        dirs = [(vec(np.array(l.direction) / math.hypot(*l.direction)), vec(l.irradiance))   # hypot: no underflow
                 for l in scene.lights if l.type == "directional"]
         amb = [l.intensity for l in scene.lights if l.type == "ambient"]
         return Lights(point, dirs, vec(np.sum(amb, axis=0)) if amb else None)

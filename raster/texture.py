@@ -21,7 +21,7 @@ import numpy as np
 import OpenImageIO as oiio
 
 from .backend import Types
-from .errors import RasterError
+from .errors import RasterError, quiet_stderr
 
 _FILTER = {"nearest": dr.FilterMode.Nearest, "bilinear": dr.FilterMode.Linear}
 _WRAP = {"repeat": dr.WrapMode.Repeat, "clamp": dr.WrapMode.Clamp, "mirror": dr.WrapMode.Mirror}
@@ -31,12 +31,13 @@ def read_linear(path: Path, where: str) -> np.ndarray:
     """(H, W, 3) float32 linear RGB of an image file (grey replicated, alpha dropped)."""
     if not Path(path).is_file():
         raise RasterError("texture file not found", f"{where} ({path})")
-    buf = oiio.ImageBuf(str(path))
-    if buf.has_error or buf.spec().width == 0:
-        raise RasterError(f"cannot read the texture: {buf.geterror() or 'unknown format'}", f"{where} ({path})")
-    spec = buf.spec()
-    is_float = spec.format.basetype in (oiio.FLOAT, oiio.HALF, oiio.DOUBLE)
-    pixels = buf.get_pixels(oiio.FLOAT)
+    with quiet_stderr():
+        buf = oiio.ImageBuf(str(path))
+        if buf.has_error or buf.spec().width == 0:
+            raise RasterError(f"cannot read the texture: {buf.geterror() or 'unknown format'}", f"{where} ({path})")
+        spec = buf.spec()
+        is_float = spec.format.basetype in (oiio.FLOAT, oiio.HALF, oiio.DOUBLE)
+        pixels = buf.get_pixels(oiio.FLOAT)
     if pixels is None or buf.has_error:
         raise RasterError(f"cannot read the texture: {buf.geterror()}", f"{where} ({path})")
     pixels = np.asarray(pixels, dtype=np.float32).reshape(spec.height, spec.width, spec.nchannels)
