@@ -237,6 +237,71 @@ def validate(checks, report_dir):
     return 1 if failed else 0
 
 
+@app.command()
+@click.argument("scene", type=SCENE)
+@click.option("--axis", "axes", multiple=True, metavar="NAME=V1,V2,...",
+              help="A setting to sweep, repeatable; their product is swept. Names: spp, shading, tessellation "
+                   "(sphere subdivisions or uv_sphere segments), precision, filter, normals. NAME alone takes "
+                   "its standard values. [default: spp, shading and, for spheres, tessellation]")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Folder for sweep.csv, sweep.json and sweep.png. [default: sweep-SCENE]")
+@click.option("--repeats", type=click.IntRange(1, 100), default=5, show_default=True,
+              help="Warm renders timed per combination (their median and spread are reported).")
+@click.option("--mitsuba-spp", default="1,4,16,64,256", show_default=True, metavar="LIST",
+              help="Mitsuba's own renders of the scene in the same table (empty: none).")
+def sweep(scene, axes, out_dir, repeats, mitsuba_spp):
+    """Show what accuracy costs in time: error against a converged Mitsuba reference versus the
+    measured time per frame, for every combination of the swept settings, and for Mitsuba itself.
+
+    Error: relative MSE and mean absolute error, interior and edge pixels apart (FLIP where
+    the flip-evaluator package is installed). Cost: warm time per frame (median of --repeats
+    renders, with min and max), the first render's JIT compile time apart, peak Dr.Jit memory.
+    Writes a table, a CSV, a JSON and a log-log plot with the Pareto front marked. Ctrl-C
+    stops early and keeps the rows finished so far.
+
+    \b
+    Examples:
+      raster sweep scenes/highlight.toml
+      raster sweep scenes/spot.toml --axis spp=1,4,16 --axis shading
+    """
+    from references import sweep as sw
+    parsed = dict(sw.parse_axis(a) for a in axes) if axes else None
+    try:
+        m_spp = [int(x) for x in mitsuba_spp.split(",") if x.strip()]
+    except ValueError:
+        raise RasterError(f"--mitsuba-spp {mitsuba_spp!r}: expected integers separated by commas") from None
+    folder = out_dir or Path(f"sweep-{scene.stem}")
+    from raster import scene as scene_mod
+    sc = scene_mod.load(scene)
+    n = len(sw.combinations(parsed or sw.default_axes(sc))) + len(m_spp) + 1
+    header = f"{'renderer':<8} {'settings':<44} {'time ms':>9} {'(min-max)':>15} {'compile ms':>10} " \
+             f"{'peak MB':>8} {'relMSE':>10} {'interior':>10} {'edge':>10}"
+    lines = []
+
+    def show(r):
+        swept = parsed or sw.default_axes(sc)
+        settings = ", ".join(f"{a}={r[a]}" for a in sw.AXES if r.get(a) is not None and
+                             (a in swept if r["renderer"] == "raster" else a == "spp"))
+        lines.append(f"{r['renderer']:<8} {settings:<44} {r['time_ms']:>9.2f} "
+                     f"{'(' + format(r['time_ms_min'], '.1f') + '-' + format(r['time_ms_max'], '.1f') + ')':>15} "
+                     f"{r['compile_ms']:>10.1f} {r['peak_mb']:>8.1f} {r['rel_mse']:>10.3g} "
+                     f"{r['rel_mse_interior']:>10.3g} {r['rel_mse_edge']:>10.3g}")
+
+    with click.progressbar(length=n, label="sweep", show_pos=True, file=sys.stderr) as bar:
+        rows, meta, interrupted = sw.run(scene, parsed, folder, repeats, m_spp, progress=lambda: bar.update(1),
+                                         on_row=show)
+    if not rows:
+        raise RasterError("interrupted before any row was finished; nothing written")
+    paths = sw.write_outputs(rows, meta, folder, f"{scene.name}: error vs time ({meta['machine']})")
+    click.echo(header)
+    for line, r in zip(lines, rows):
+        click.echo(line + ("  *" if r.get("pareto") else ""))
+    click.echo(f"* on the Pareto front. {len(rows)} rows" + (" (interrupted: the rows finished so far)" if interrupted
+                                                            else "") +
+               f"; wrote {paths['csv']}, {paths['json']}, {paths['png']}")
+    return 130 if interrupted else 0
+
+
 def main(argv=None) -> int:
     """Entry point: user errors become one line on stderr and exit code 2, never a traceback."""
     try:

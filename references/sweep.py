@@ -1,0 +1,315 @@
+"""`raster sweep`: what accuracy costs in time. Error against a converged Mitsuba reference versus
+the measured time per frame, for every combination of the chosen settings, with Mitsuba itself
+(rendering the same scene at 1, 4, 16, ... spp) in the same table.
+
+Timing follows the project's rule: warm frames (median and spread of repeated renders) and the
+JIT compile of the first render are reported apart, measured side by side in one run.
+"""
+from __future__ import annotations
+
+import copy
+import csv
+import dataclasses
+import itertools
+import json
+import math
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+
+from raster import compare, image, pipeline, scene as scene_mod
+from raster.errors import RasterError
+
+AXES = {
+    "spp": ("int", [1, 4, 16, 64]),
+    "shading": ("str", ["flat", "gouraud", "phong"]),
+    "tessellation": ("int", [1, 2, 3, 4, 5]),
+    "precision": ("str", ["single", "double"]),
+    "filter": ("str", ["nearest", "bilinear"]),
+    "normals": ("str", ["average", "area", "angle", "analytic"]),
+}
+MITSUBA_SPP = [1, 4, 16, 64, 256]      # Mitsuba on the scene's own triangles, the ray-tracing alternative
+COLUMNS = ["renderer", "spp", "shading", "tessellation", "precision", "filter", "normals",
+           "time_ms", "time_ms_min", "time_ms_max", "compile_ms", "peak_mb",
+           "rel_mse", "rel_mse_interior", "rel_mse_edge", "mae_interior", "mae_edge", "flip", "pareto"]
+
+
+def parse_axis(text: str) -> tuple[str, list]:
+    """'spp=1,4,16' -> ('spp', [1, 4, 16]); a one-line RasterError for anything else."""
+    name, sep, values = text.partition("=")
+    name = name.strip()
+    if name not in AXES:
+        raise RasterError(f"unknown axis {name!r} (axes: {', '.join(AXES)})", f"--axis {text}")
+    kind, allowed = AXES[name]
+    if not sep:
+        return name, list(allowed)
+    out = []
+    for v in values.split(","):
+        v = v.strip()
+        if not v:
+            continue
+        if kind == "int":
+            try:
+                out.append(int(v))
+            except ValueError:
+                raise RasterError(f"{v!r} is not an integer", f"--axis {text}") from None
+        else:
+            if v not in allowed:
+                raise RasterError(f"unknown value {v!r} (choose from: {', '.join(allowed)})", f"--axis {text}")
+            out.append(v)
+    if not out:
+        raise RasterError("no values", f"--axis {text}")
+    return name, out
+
+
+def default_axes(sc) -> dict:
+    axes = {"spp": AXES["spp"][1], "shading": AXES["shading"][1]}
+    if any(o.shape in ("sphere", "uv_sphere") for o in sc.objects):
+        axes["tessellation"] = AXES["tessellation"][1] if any(o.shape == "sphere" for o in sc.objects) \
+            else [8, 16, 32, 64, 128]
+    return axes
+
+
+def combinations(axes: dict) -> list[dict]:
+    names = list(axes)
+    return [dict(zip(names, values)) for values in itertools.product(*(axes[n] for n in names))]
+
+
+def apply(sc, combo: dict):
+    """A copy of the scene with one combination of settings."""
+    v = copy.deepcopy(sc)
+    for name, value in combo.items():
+        if name == "spp":
+            if value not in (1, 2, 4, 8, 16) and math.isqrt(value) ** 2 != value:
+                raise RasterError(f"spp = {value} has no sample pattern", "--axis spp")
+            v.render.spp = value
+        elif name == "shading":
+            v.render.shading = value
+            for o in v.objects:
+                o.shading = None
+        elif name == "precision":
+            v.render.precision = value
+        elif name == "tessellation":
+            for o in v.objects:
+                if o.shape == "sphere":
+                    o.subdivisions = value
+                elif o.shape == "uv_sphere":
+                    o.segments = value
+        elif name == "filter":
+            for o in v.objects:
+                o.material.filter = value
+        elif name == "normals":
+            for o in v.objects:
+                if value != "analytic" or o.shape in ("sphere", "uv_sphere"):
+                    o.normals = value
+    return v
+
+
+def errors(rgb: np.ndarray, ref: dict) -> dict:
+    r = ref["mean"]
+    edge = ref["edge"]
+    d2 = (rgb - r) ** 2 / (r ** 2 + 1e-2)
+    ad = np.abs(rgb - r)
+    out = {"rel_mse": float(d2.mean()),
+           "rel_mse_interior": float(d2[~edge].mean()) if (~edge).any() else float("nan"),
+           "rel_mse_edge": float(d2[edge].mean()) if edge.any() else float("nan"),
+           "mae_interior": float(ad[~edge].mean()) if (~edge).any() else float("nan"),
+           "mae_edge": float(ad[edge].mean()) if edge.any() else float("nan")}
+    flip = compare._flip(rgb, r)
+    out["flip"] = flip if flip is not None else float("nan")
+    return out
+
+
+def converged_reference(sc, cache: Path, progress=None) -> dict:
+    """The scene's converged Mitsuba reference (its [reference], or 256 spp x 16 batches), cached by hash."""
+    from . import mitsuba_scene, store
+    ref_sc = copy.deepcopy(sc)
+    if ref_sc.reference is None:
+        ref_sc.reference = {k: v[0] for k, v in scene_mod.REFERENCE_KEYS.items()}
+        ref_sc.reference.update(spp=256, batches=16)
+    key = store.scene_hash(sc) + json.dumps(ref_sc.reference, sort_keys=True)
+    digest = __import__("hashlib").sha256(key.encode()).hexdigest()[:16]
+    path = cache / f"reference-{digest}.npz"
+    if path.exists():
+        d = dict(np.load(path))
+    else:
+        d = mitsuba_scene.render_batches(ref_sc, progress)
+        d = {k: v for k, v in d.items() if k != "settings"}
+        np.savez_compressed(path, **d)
+    names = ["R", "G", "B", "A", "se.R", "se.G", "se.B", "shape", "depth"]
+    stack = np.concatenate([d["mean"], d["alpha"][..., None], d["se"], d["shape"][..., None],
+                            d["depth"][..., None]], -1)
+    d["edge"] = compare.edge_mask(stack, names)
+    return d
+
+
+def measure_raster(sc, repeats: int) -> tuple[np.ndarray, dict]:
+    import drjit as dr
+    from raster import backend
+    first = pipeline.render(sc)                      # cold: compiles (or loads) the kernels
+    T = backend.get(sc.render.backend, sc.render.precision)
+    dr.sync_thread()
+    dr.flush_malloc_cache()                          # else the watermark counts cached, freed blocks
+    dr.detail.malloc_clear_statistics()
+    times = []
+    for _ in range(repeats):
+        img = pipeline.render(sc)
+        times.append(img.stats["total_s"])
+    peak = dr.detail.malloc_watermark(T.backend)
+    return img.rgb, {"time_ms": 1e3 * statistics.median(times), "time_ms_min": 1e3 * min(times),
+                     "time_ms_max": 1e3 * max(times), "compile_ms": 1e3 * first.stats["compile_s"],
+                     "peak_mb": peak / 2 ** 20}
+
+
+def measure_mitsuba(sc, spp: int, repeats: int) -> tuple[np.ndarray, dict]:
+    import drjit as dr
+    from . import mitsuba_scene
+    mi = mitsuba_scene.set_variant((sc.reference or {}).get("variant", "llvm_ad_rgb"))
+    ref_sc = copy.deepcopy(sc)
+    ref_sc.reference = dict(ref_sc.reference or {k: v[0] for k, v in scene_mod.REFERENCE_KEYS.items()})
+    ref_sc.reference["geometry"] = "mesh"      # the ray-tracing alternative renders the scene's own triangles
+    mscene = mi.load_dict(mitsuba_scene.to_dict(ref_sc, spp))
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    dr.kernel_history()
+    t0 = time.perf_counter()
+    img = np.array(mi.render(mscene, seed=7777, spp=spp))
+    cold = time.perf_counter() - t0
+    hist = dr.kernel_history()
+    compile_s = sum(h.get("codegen_time", 0) + h.get("backend_time", 0) for h in hist) / 1000
+    dr.sync_thread()
+    dr.flush_malloc_cache()
+    dr.detail.malloc_clear_statistics()
+    times = []
+    for k in range(repeats):
+        t0 = time.perf_counter()
+        img = np.array(mi.render(mscene, seed=8888 + k, spp=spp))
+        times.append(time.perf_counter() - t0)
+    peak = dr.detail.malloc_watermark(dr.JitBackend.LLVM)
+    return img[..., :3].astype(np.float64), {
+        "time_ms": 1e3 * statistics.median(times), "time_ms_min": 1e3 * min(times),
+        "time_ms_max": 1e3 * max(times), "compile_ms": 1e3 * min(compile_s, cold), "peak_mb": peak / 2 ** 20}
+
+
+def pareto(rows: list[dict], x="time_ms", y="rel_mse") -> None:
+    """Mark the rows no other row beats on both time and error (smaller is better)."""
+    order = sorted(range(len(rows)), key=lambda i: (rows[i][x], rows[i][y]))
+    best = math.inf
+    for i in order:
+        rows[i]["pareto"] = rows[i][y] < best
+        best = min(best, rows[i][y])
+
+
+def write_outputs(rows: list[dict], meta: dict, folder: Path, title: str) -> dict:
+    folder.mkdir(parents=True, exist_ok=True)
+    pareto(rows)
+    paths = {"csv": folder / "sweep.csv", "json": folder / "sweep.json", "png": folder / "sweep.png"}
+    with open(paths["csv"], "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow(r)
+    paths["json"].write_text(json.dumps({"meta": meta, "rows": rows}, indent=2, default=str))
+    plot(rows, meta, paths["png"], title)
+    return paths
+
+
+def plot(rows, meta, path: Path, title: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(8, 5.5), dpi=110)
+    ras = [r for r in rows if r["renderer"] == "raster"]
+    ax.scatter([r["time_ms"] for r in ras], [r["rel_mse"] for r in ras], s=12, c="#bbbbbb", label="every combination")
+    base = meta.get("baseline", {})
+    for axis, values in meta.get("axes", {}).items():
+        series = [r for r in ras if all(r.get(a) == v for a, v in base.items() if a != axis)]
+        series.sort(key=lambda r: values.index(r[axis]) if r[axis] in values else 0)
+        if len(series) > 1:
+            ax.plot([r["time_ms"] for r in series], [r["rel_mse"] for r in series], "o-", ms=4,
+                    label=f"{axis} ({', '.join(str(r[axis]) for r in series)})")
+    mit = sorted([r for r in rows if r["renderer"] == "mitsuba"], key=lambda r: r["spp"])
+    if mit:
+        ax.plot([r["time_ms"] for r in mit], [r["rel_mse"] for r in mit], "s--", color="black", ms=4,
+                label=f"Mitsuba 3 ({', '.join(str(r['spp']) for r in mit)} spp)")
+    front = sorted([r for r in rows if r.get("pareto")], key=lambda r: r["time_ms"])
+    ax.plot([r["time_ms"] for r in front], [r["rel_mse"] for r in front], color="red", lw=1, alpha=0.6,
+            drawstyle="steps-post", label="Pareto front")
+    ax.scatter([r["time_ms"] for r in front], [r["rel_mse"] for r in front], s=40, facecolors="none",
+               edgecolors="red")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("warm time per frame (ms, median)")
+    ax.set_ylabel("relative MSE against the converged Mitsuba reference")
+    ax.set_title(title, fontsize=10)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def run(path: Path, axes: dict | None, folder: Path, repeats: int = 5, mitsuba_spp=MITSUBA_SPP,
+        progress=None, on_row=None) -> tuple[list, dict, bool]:
+    """Sweep; returns (rows, meta, interrupted). Ctrl-C keeps the rows finished so far."""
+    sc = scene_mod.load(path)
+    axes = axes or default_axes(sc)
+    combos = combinations(axes)
+    for c in combos:                    # bad settings fail before any time is spent
+        apply(sc, c)
+    folder.mkdir(parents=True, exist_ok=True)
+    meta = {"scene": str(path), "axes": axes, "repeats": repeats, "machine": machine(),
+            "baseline": {a: _baseline(sc, a, v) for a, v in axes.items()}}
+    rows, interrupted = [], False
+    total = len(combos) + len(mitsuba_spp) + 1
+    try:
+        ref = converged_reference(sc, folder)
+        if progress:
+            progress()
+        for c in combos:
+            v = apply(sc, c)
+            rgb, cost = measure_raster(v, repeats)
+            row = {"renderer": "raster", **{a: None for a in AXES}, **c, **cost, **errors(rgb, ref)}
+            row.update({a: _value(v, a) for a in AXES if a not in c})
+            rows.append(row)
+            if on_row:
+                on_row(row)
+            if progress:
+                progress()
+        for spp in mitsuba_spp:
+            rgb, cost = measure_mitsuba(sc, spp, repeats)
+            row = {"renderer": "mitsuba", **{a: None for a in AXES}, "spp": spp, **cost, **errors(rgb, ref)}
+            rows.append(row)
+            if on_row:
+                on_row(row)
+            if progress:
+                progress()
+    except KeyboardInterrupt:
+        interrupted = True
+    return rows, meta, interrupted
+
+
+def _value(sc, axis):
+    o = sc.objects[0] if sc.objects else None
+    return {"spp": sc.render.spp, "shading": sc.render.shading, "precision": sc.render.precision,
+            "tessellation": (o.subdivisions if o and o.shape == "sphere" else o.segments if o and o.shape == "uv_sphere"
+                             else None),
+            "filter": o.material.filter if o and o.material.texture else None,
+            "normals": o.normals if o else None}[axis]
+
+
+def _baseline(sc, axis, values):
+    """The value an axis keeps while another one varies: the scene's own, if swept, else the last."""
+    own = _value(sc, axis)
+    return own if own in values else values[-1]
+
+
+def machine() -> str:
+    try:
+        model = next(l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name"))
+    except (OSError, StopIteration):
+        model = platform.processor() or "unknown CPU"
+    import os
+    return f"{model}, {os.cpu_count()} cores, {platform.system()} {platform.release()}"
