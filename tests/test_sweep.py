@@ -1,0 +1,97 @@
+"""raster sweep: its bookkeeping (axes, product, CSV, Pareto front), and the physical expectation that
+error falls as spp and tessellation rise. The timings are measurements, not asserted."""
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import pytest
+
+from cli.main import main
+from raster.errors import RasterError
+from references import sweep as sw
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_axes_parse_with_values_or_defaults():
+    assert sw.parse_axis("spp=1,4,16") == ("spp", [1, 4, 16])
+    assert sw.parse_axis("shading") == ("shading", ["flat", "gouraud", "phong"])
+    assert sw.parse_axis("precision=double") == ("precision", ["double"])
+    for bad, msg in (("colour=1", "unknown axis 'colour'"), ("spp=a", "'a' is not an integer"),
+                     ("shading=toon", "unknown value 'toon'"), ("spp=", "no values")):
+        with pytest.raises(RasterError, match=msg):
+            sw.parse_axis(bad)
+
+
+def test_the_product_is_complete():
+    combos = sw.combinations({"spp": [1, 4], "shading": ["flat", "phong"], "tessellation": [1, 2, 3]})
+    assert len(combos) == 12
+    assert len({tuple(sorted(c.items())) for c in combos}) == 12
+    assert {c["tessellation"] for c in combos} == {1, 2, 3}
+
+
+def test_pareto_front_of_a_hand_made_table():
+    rows = [{"time_ms": t, "rel_mse": e} for t, e in [(1, 10), (2, 5), (3, 7), (4, 1), (5, 1), (0.5, 20), (6, 0.5)]]
+    sw.pareto(rows)
+    assert [r["pareto"] for r in rows] == [True, True, False, True, False, True, True]
+
+
+def test_csv_json_and_plot_are_written(tmp_path):
+    rows = [dict({c: None for c in sw.COLUMNS}, renderer="raster", spp=s, shading="phong", time_ms=t, time_ms_min=t,
+                 time_ms_max=t, compile_ms=1.0, peak_mb=2.0, rel_mse=e, rel_mse_interior=e, rel_mse_edge=e,
+                 mae_interior=e, mae_edge=e, flip=float("nan")) for s, t, e in [(1, 1.0, 1e-2), (4, 3.0, 2e-3)]]
+    rows.append(dict(rows[0], renderer="mitsuba", spp=1, time_ms=2.0, rel_mse=5e-3))
+    paths = sw.write_outputs(rows, {"axes": {"spp": [1, 4]}, "baseline": {"spp": 4}}, tmp_path, "t")
+    with open(paths["csv"]) as f:
+        table = list(csv.DictReader(f))
+    assert list(table[0]) == sw.COLUMNS and len(table) == 3
+    assert [r["pareto"] for r in table] == ["True", "True", "True"]
+    assert len(json.loads(paths["json"].read_text())["rows"]) == 3
+    assert paths["png"].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(scope="module")
+def small_highlight(tmp_path_factory):
+    """The highlight scene, smaller: 64x64 and a 64 spp x 4 batch reference."""
+    d = tmp_path_factory.mktemp("sweep")
+    text = (ROOT / "scenes" / "highlight.toml").read_text()
+    text = text.replace("width = 256", "width = 64").replace("height = 256", "height = 64")
+    text = text.replace("spp = 256\nbatches = 16", "spp = 64\nbatches = 4")
+    p = d / "highlight.toml"
+    p.write_text(text)
+    return p
+
+
+def test_error_falls_as_spp_and_tessellation_rise(small_highlight, tmp_path):
+    rows, _, interrupted = sw.run(small_highlight, {"spp": [1, 4, 16], "tessellation": [1, 2, 4]}, tmp_path,
+                                  repeats=1, mitsuba_spp=[])
+    assert not interrupted and len(rows) == 9
+    err = {(r["spp"], r["tessellation"]): r["rel_mse"] for r in rows}
+    assert err[(1, 4)] > err[(4, 4)] > err[(16, 4)]
+    assert err[(4, 1)] > err[(4, 2)] > err[(4, 4)]
+    for r in rows:
+        assert r["time_ms"] > 0 and r["compile_ms"] >= 0 and r["peak_mb"] > 0
+
+
+def test_interrupt_keeps_the_finished_rows(small_highlight, tmp_path):
+    seen = []
+    def stop_after_two(row):
+        seen.append(row)
+        if len(seen) == 2:
+            raise KeyboardInterrupt
+    rows, _, interrupted = sw.run(small_highlight, {"spp": [1, 4, 16]}, tmp_path, repeats=1, mitsuba_spp=[],
+                                  on_row=stop_after_two)
+    assert interrupted and len(rows) == 2
+
+
+def test_the_command_writes_its_outputs_and_rejects_bad_axes(small_highlight, tmp_path, capsys):
+    out = tmp_path / "o"
+    assert main(["sweep", str(small_highlight), "--axis", "spp=1,4", "--repeats", "1", "--mitsuba-spp", "1",
+                 "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "mitsuba" in text and "Pareto" in text
+    assert {p.name for p in out.iterdir()} >= {"sweep.csv", "sweep.json", "sweep.png"}
+    assert main(["sweep", str(small_highlight), "--axis", "bogus=1"]) == 2
+    assert "unknown axis 'bogus'" in capsys.readouterr().err
