@@ -2,15 +2,18 @@
 # One-time (idempotent) set-up of a fresh Debian 12 machine:
 #   1. libLLVM 19 for Dr.Jit's CPU backend (Debian's default LLVM 15 miscompiles
 #      float min/max and aborts every render, see README "Set-up");
-#   2. a virtual environment in .venv with the project and its test tools.
+#   2. a virtual environment in .venv with the project and its test tools;
+#   3. with --bench: Mesa's llvmpipe through EGL and moderngl, for `raster bench --compare-llvmpipe`.
 set -euo pipefail
 cd "$(dirname "$0")"
+BENCH=0
+[ "${1:-}" = "--bench" ] && BENCH=1
+SUDO=""; [ "$(id -u)" = 0 ] || SUDO="sudo"
 
 have_llvm19() { ldconfig -p 2>/dev/null | grep -q 'libLLVM.so.19\|libLLVM-19.so'; }
 
 if ! have_llvm19; then
     echo "setup: installing libllvm19 (Dr.Jit's LLVM backend needs LLVM >= 19 here)"
-    SUDO=""; [ "$(id -u)" = 0 ] || SUDO="sudo"
     if ! { $SUDO apt-get update -qq && $SUDO apt-get install -y -qq libllvm19; } >/tmp/raster-apt.log 2>&1; then
         echo "setup: could not install libllvm19 (log: /tmp/raster-apt.log)." >&2
         echo "setup: install it by hand: 'apt-get install libllvm19' (Debian 12 package 1:19.1.7-3~deb12u1)," >&2
@@ -29,4 +32,19 @@ if ! .venv/bin/python -c 'import raster, cli, drjit, mitsuba, OpenImageIO, trime
     echo "setup: installing the project into .venv"
     .venv/bin/pip install -q --disable-pip-version-check -e '.[test]'
     touch .venv/.installed
+fi
+
+if [ "$BENCH" = 1 ]; then
+    if ! ldconfig -p 2>/dev/null | grep -q 'libEGL_mesa.so'; then
+        echo "setup: installing Mesa's EGL/OpenGL (llvmpipe) for raster bench --compare-llvmpipe"
+        if ! { $SUDO apt-get update -qq && $SUDO apt-get install -y -qq libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri; } \
+                >/tmp/raster-apt-bench.log 2>&1; then
+            echo "setup: could not install libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri (log: /tmp/raster-apt-bench.log)" >&2
+            exit 1
+        fi
+    fi
+    if ! .venv/bin/python -c 'import moderngl' 2>/dev/null; then
+        echo "setup: installing moderngl into .venv"
+        .venv/bin/pip install -q --disable-pip-version-check -e '.[test,bench]'
+    fi
 fi

@@ -302,6 +302,84 @@ def sweep(scene, axes, out_dir, repeats, mitsuba_spp):
     return 130 if interrupted else 0
 
 
+@app.command()
+@click.option("--compare-llvmpipe", is_flag=True,
+              help="Time the same workloads in OpenGL on Mesa's llvmpipe, alternately in this process "
+                   "(needs pip install '.[bench]' and Debian's libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri).")
+@click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path), help="Write every row as JSON.")
+@click.option("--repeats", type=click.IntRange(1, 1000), default=7, show_default=True,
+              help="Warm frames timed per workload (median, min and max reported).")
+@click.option("--workload", "names", multiple=True, metavar="NAME",
+              help="Only these workloads (repeatable). [default: all]")
+@click.option("--size", "sizes", multiple=True, type=click.Choice(["512", "1024", "1080p"]),
+              help="Only these resolutions (repeatable). [default: 512, 1024, 1080p]")
+def bench(compare_llvmpipe, json_out, repeats, names, sizes):
+    """Time the lecture's workloads: icospheres of 81,920 and 327,680 triangles, the textured Spot,
+    the Stanford Bunny, a full-screen quad, and 4 and 16 spp on the 81,920-triangle sphere, each at
+    512x512, 1024x1024 and 1920x1080, with per-pixel Blinn-Phong under a point light.
+
+    Reports warm frame times (median, min-max) with the cold first frame apart, Mtriangles/s,
+    Mfragments/s, the time per pipeline stage (kernel execution, from Dr.Jit's kernel history),
+    and with --compare-llvmpipe the same frame in OpenGL on llvmpipe, the ratio ours / llvmpipe
+    and how far the two images differ.
+    """
+    import json as json_mod
+    from references import bench as b
+    gl = None
+    if compare_llvmpipe:
+        from references.llvmpipe import LLVMpipe
+        gl = LLVMpipe()
+    wl = b.workloads()
+    chosen = [n for n in wl if not names or n in names]
+    unknown = [n for n in names if n not in wl]
+    if unknown:
+        raise RasterError(f"unknown workload {unknown[0]!r} (workloads: {', '.join(wl)})")
+    rows = []
+    click.echo(f"{'workload':<22} {'size':>5} {'ours ms':>8} {'(min-max)':>15} {'cold ms':>8}"
+               + (f" {'llvmpipe ms':>11} {'(min-max)':>13} {'ratio':>6} {'img diff':>8}" if gl else "")
+               + f" {'Mtri/s':>7} {'Mfrag/s':>8}")
+    try:
+        for name in chosen:
+            doc, spp = wl[name]
+            for size in sizes or ("512", "1024", "1080p"):
+                r = b.run_one(name, doc, spp, size, repeats, gl)
+                rows.append(r)
+                line = (f"{name:<22} {size:>5} {r['ours_ms']:>8.1f} "
+                        f"{'(' + format(r['ours_ms_min'], '.1f') + '-' + format(r['ours_ms_max'], '.1f') + ')':>15} "
+                        f"{r['ours_cold_ms']:>8.0f}")
+                if gl:
+                    if r.get("gl_ms") is not None:
+                        line += (f" {r['gl_ms']:>11.1f} "
+                                 f"{'(' + format(r['gl_ms_min'], '.1f') + '-' + format(r['gl_ms_max'], '.1f') + ')':>13} "
+                                 f"{r['ratio']:>6.2f} {100 * r['image_mean_rel_diff']:>7.2f}%")
+                    else:
+                        line += f" {'n/a':>11} {'':>13} {'':>6} {'':>8}"
+                click.echo(line + f" {r['mtris_per_s']:>7.1f} {r['mfrags_per_s']:>8.1f}")
+    except KeyboardInterrupt:
+        click.echo("interrupted: the rows so far")
+    if rows:
+        click.echo("\nper stage (ms of kernel execution, one profiled frame):")
+        names_ = list(dict.fromkeys(k for r in rows for k in r["stages_ms"]))
+        click.echo(f"{'workload':<22} {'size':>5} " + " ".join(f"{n[:12]:>12}" for n in names_))
+        for r in rows:
+            click.echo(f"{r['workload']:<22} {r['size']:>5} " +
+                       " ".join(f"{r['stages_ms'].get(n, 0.0):>12.1f}" for n in names_))
+    if gl:
+        click.echo(f"llvmpipe: {gl.renderer}")
+    cold = b.cold_start(b.ROOT / "scenes" / "spot.toml")
+    if "error" in cold:
+        click.echo(f"cold start: failed ({cold['error'][0]})")
+    else:
+        click.echo(f"cold start (fresh process, empty kernel cache, raster render scenes/spot.toml): render "
+                   f"{cold['render_s']:.3f} s = compile {cold['compile_s']:.3f} s + run {cold['run_s']:.3f} s; "
+                   f"whole process {cold['process_s']:.2f} s")
+    if json_out:
+        json_out.write_text(json_mod.dumps({"llvmpipe": gl.renderer if gl else None, "rows": rows,
+                                            "cold_start": cold}, indent=2))
+        click.echo(f"wrote {json_out}")
+    return 0
+
+
 def main(argv=None) -> int:
     """Entry point: user errors become one line on stderr and exit code 2, never a traceback."""
     try:

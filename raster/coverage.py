@@ -195,8 +195,8 @@ def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0):
 def sample_position_float(T: Types, pattern: np.ndarray, px, py, s):
     """Float64 screen position of sample s of pixel (px, py) (the same point as sample_position)."""
     F64 = dr.float64_array_t(T.Float)
-    ox = dr.gather(F64, F64(pattern[:, 0]), s)
-    oy = dr.gather(F64, F64(pattern[:, 1]), s)
+    ox = dr.gather(F64, F64(pattern[:, 0].tolist()), s)      # lists: Dr.Jit's own (aligned) memory,
+    oy = dr.gather(F64, F64(pattern[:, 1].tolist()), s)      # so the kernel stays the same frame to frame
     return F64(px) + ox, F64(py) + oy
 
 
@@ -221,8 +221,8 @@ def screen_barycentrics(T: Types, st: ScreenTriangles, sx, sy):
 
 def sample_position(T: Types, pattern: np.ndarray, px, py, s):
     """Fixed-point screen position of sample s of pixel (px, py)."""
-    ox = dr.gather(T.Int64, T.Int64(np.round(pattern[:, 0] * ONE).astype(np.int64)), s)
-    oy = dr.gather(T.Int64, T.Int64(np.round(pattern[:, 1] * ONE).astype(np.int64)), s)
+    ox = dr.gather(T.Int64, T.Int64(np.round(pattern[:, 0] * ONE).astype(np.int64).tolist()), s)
+    oy = dr.gather(T.Int64, T.Int64(np.round(pattern[:, 1] * ONE).astype(np.int64).tolist()), s)
     return (T.Int64(px) << SUBPIXEL_BITS) + ox, (T.Int64(py) << SUBPIXEL_BITS) + oy
 
 

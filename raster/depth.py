@@ -37,8 +37,12 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
         return vis
     X, Y = coverage.sample_position(T, pattern, px, py, s)
     sti = st.gather(tri)
-    _, covered = coverage.edge_functions(sti, X, Y)
-    w = view_depth(sti, coverage.screen_barycentrics(T, sti, *coverage.sample_position_float(T, pattern, px, py, s)))
+    e, covered = coverage.edge_functions(sti, X, Y)
+    # The test's depth from the exact integer edge functions, lambda_i = E_i / (2 area), in the working
+    # precision: ~1e-7 relative, enough to order surfaces (the shading pass recomputes w from the
+    # unsnapped Float64 positions). Cheaper than those Float64 edge functions in this hottest kernel.
+    inv_area = dr.rcp(T.Float(sti.area))
+    w = view_depth(sti, [T.Float(ei) * inv_area for ei in e])
     # The depth test's range: nothing nearer than the near plane or beyond the far one.
     covered &= (w <= far) & (w >= near * (1 - 1e-6))
     key = (T.UInt64(dr.reinterpret_array(T.UInt32, T.Float32(w))) << 32) | T.UInt64(tri)

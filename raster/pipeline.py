@@ -24,6 +24,19 @@ from .scene import Scene
 
 AOVS = ("position", "normal", "uv", "triangle")
 
+# Per-stage timing for `raster bench`: when a list, each stage boundary evaluates the stage's
+# outputs and appends (stage, seconds of kernel execution) from Dr.Jit's kernel history. Off
+# (None) in normal renders, where stages fuse freely.
+PROFILE: list | None = None
+
+
+def mark(stage: str, *arrays) -> None:
+    if PROFILE is None:
+        return
+    dr.eval(*arrays)
+    dr.sync_thread()
+    PROFILE.append((stage, sum(h.get("execution_time", 0.0) for h in dr.kernel_history()) / 1000.0))
+
 
 @dataclasses.dataclass
 class Image:
@@ -98,10 +111,14 @@ def geometry_stages(T, scene: Scene, meshes):
         if not np.isfinite(geometry.model_matrix(obj)).all():
             raise RasterError("the model transform overflows", obj.where)
     g = vertex_stage(T, scene, meshes, view_proj)
+    mark("vertex", g.world, g.normal, g.uv, g.clip)
     tris = clip.assemble(T, g.clip, g.faces)
     tris = clip.cull(T, tris, scene.render.cull_backfaces)
     tris = clip.clip(T, tris, W, H)
-    return g, coverage.setup(T, tris, W, H)
+    mark("clip", *tris.fields())
+    st = coverage.setup(T, tris, W, H)
+    mark("setup", *st.fields())
+    return g, st
 
 
 def sample_counts(scene: Scene) -> np.ndarray:
@@ -190,9 +207,11 @@ class Shading:
         if not prune and self.lights.ambient is None:
             self.lights.ambient = (0.0, 0.0, 0.0)
         mats = [o.material for o in scene.objects]
-        col = lambda key: T.Array3f(*np.array([getattr(m, key) for m in mats], dtype=np.float64).T)
+        # from Python lists, not numpy views: Dr.Jit then owns aligned memory and the traced kernel is
+        # the same every frame (numpy-mapped inputs changed its alignment, and recompiled it, per frame)
+        col = lambda key: T.Array3f(*[[float(getattr(m, key)[c]) for m in mats] for c in range(3)])
         self.table = shade.Material(col("ka"), col("kd"), col("ks"),
-                                    T.Float(np.array([m.p for m in mats], dtype=np.float64)))
+                                    T.Float([float(m.p) for m in mats]))
         self.textures = {i: texture.load(T, m.texture, m.filter, m.wrap, f"{o.where}.material.texture")
                          for i, (o, m) in enumerate(zip(scene.objects, mats)) if m.texture is not None}
 
@@ -292,6 +311,7 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True) -> I
     if n_tris:
         g, st = geometry_stages(T, scene, meshes)
         vis = depth.visibility(T, st, W, H, pattern, cam.near, cam.far, budget["total"])
+        mark("coverage + z-buffer", vis)
         covered, tri = depth.decode(T, vis)
 
         # ---- shading of the visible colour samples (deferred), by shading frequency
@@ -323,8 +343,10 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True) -> I
                 dr.scatter(samples_rgb, colour, sub)
             samples_a = dr.zeros(T.Float, W * H * S)
             dr.scatter(samples_a, T.Float(1.0), idx)
+            mark("shading", samples_rgb, samples_a)
             rgb = T.Array3f(*[resolve.box(samples_rgb[k], spp, S) for k in range(3)])
             alpha = resolve.box(samples_a, spp, S)
+            mark("resolve", rgb, alpha)
 
         # ---- pixel-centre point samples: Z and the AOVs
         idx = dr.compress(covered & (s == centre))
@@ -343,6 +365,7 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True) -> I
                                       "triangle": T.Float32}[name], W * H)
     dr.eval(rgb, alpha, z, *aov_out.values())
     dr.sync_thread()
+    mark("Z and AOVs")
     elapsed = time.perf_counter() - t0
     history = dr.kernel_history()
     compile_s = sum(h.get("codegen_time", 0) + h.get("backend_time", 0) for h in history) / 1000.0

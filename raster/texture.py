@@ -14,6 +14,7 @@ and as Mitsuba's OBJ loader flips them to), so a lookup at (u, v) reads the imag
 from __future__ import annotations
 
 import dataclasses
+import functools
 from pathlib import Path
 
 import drjit as dr
@@ -74,7 +75,17 @@ class Texture:
 
 
 def load(T: Types, path: Path, filter: str, wrap: str, where: str) -> Texture:
-    rgb = read_linear(path, where)
+    """The texture at ``path`` on T's backend; cached by path, modification time and size."""
+    p = Path(path)
+    st = p.stat() if p.is_file() else None
+    if st is None:
+        return _load(T, str(p), 0, 0, filter, wrap, where)          # raises "not found"
+    return _load(T, str(p), st.st_mtime_ns, st.st_size, filter, wrap, where)
+
+
+@functools.lru_cache(maxsize=32)
+def _load(T: Types, path: str, mtime_ns: int, size: int, filter: str, wrap: str, where: str) -> Texture:
+    rgb = read_linear(Path(path), where)
     tensor = T.TensorXf(rgb)
     tex = T.Texture2f(tensor, use_accel=False, migrate=False, filter_mode=_FILTER[filter], wrap_mode=_WRAP[wrap])
     return Texture(tex, Path(path), filter, wrap, (rgb.shape[1], rgb.shape[0]))

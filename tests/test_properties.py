@@ -49,7 +49,11 @@ def test_random_fans_are_watertight(cx, cy, angles, spp):
     ring = c + 80 * np.stack([np.cos(a), np.sin(a)], 1)
     tris = [[c, ring[i], ring[(i + 1) % len(a)]] for i in range(len(a))]
     counts = pipeline.sample_counts(canon_scene([{"data": flat_mesh(tris, N)}], N, spp))
-    assert counts.min() == 1 and counts.max() == 1
+    assert counts.max() == 1                                # never twice
+    inscribed = 80 * np.cos(gaps.max() / 2)                 # inside the fan's inscribed circle: never missed
+    yy, xx = np.mgrid[0:N, 0:N] + 0.5
+    inner = np.hypot(xx - cx, yy - cy) < inscribed - 1
+    assert (counts[inner] == 1).all()
 
 
 light = st.fixed_dictionaries({"type": st.just("point"),

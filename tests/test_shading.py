@@ -151,10 +151,19 @@ def test_shading_frequencies_on_a_coarse_sphere():
 
 
 def test_simulating_only_the_diffuse_term_traces_fewer_operations_for_the_same_image():
-    sc = make_scene([{"shape": "sphere", "subdivisions": 3, "material": {"kd": 0.5, "ks": 0.0}}],
-                    lights=[point((1, 2, 3))], film={"width": 32, "height": 32})
-    pipeline.render(sc)                                  # warm the kernel cache for both
-    pruned = pipeline.render(sc)
-    full = pipeline.render(sc, prune=False)
+    """Two objects, so that their materials are arrays and not constants Dr.Jit could fold away
+    itself: what is saved is the pipeline's own doing."""
+    def scene(ks):
+        return make_scene([{"shape": "sphere", "subdivisions": 3, "material": {"kd": 0.5, "ks": ks}},
+                           {"shape": "sphere", "subdivisions": 2, "translate": [1.5, 0, -1],
+                            "material": {"kd": 0.3, "ks": ks}}],
+                          lights=[point((1, 2, 3))], film={"width": 32, "height": 32})
+    diffuse, specular = scene(0.0), scene(0.5)
+    for sc in (diffuse, specular):
+        pipeline.render(sc)                              # warm the kernel cache
+    pruned = pipeline.render(diffuse)
+    full = pipeline.render(diffuse, prune=False)         # the same scene, every term traced
+    with_ks = pipeline.render(specular)
     np.testing.assert_array_equal(pruned.rgb, full.rgb)
     assert pruned.stats["operations"] < full.stats["operations"] - 20
+    assert pruned.stats["operations"] < with_ks.stats["operations"] - 20
