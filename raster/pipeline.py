@@ -229,14 +229,18 @@ class Shading:
         return self.shader(frag, self.material(frag), self.lights)
 
 
-def shade_vertices(T, scene: Scene, g: Geometry, sh: Shading, objects: list[int]):
-    """Gouraud: the shader at every vertex of ``objects``; returns one colour per vertex (all vertices)."""
-    n = dr.width(g.vobj)
+def of_objects(T, obj_ids, objects: list[int]):
+    """Indices of the entries of ``obj_ids`` (object index per vertex, triangle or sample) in ``objects``."""
     mask = T.Bool(False)
     for i in objects:
-        mask |= g.vobj == i
-    idx = dr.compress(mask)
-    colours = dr.zeros(T.Array3f, n)
+        mask |= obj_ids == i
+    return dr.compress(mask)
+
+
+def shade_vertices(T, scene: Scene, g: Geometry, sh: Shading, objects: list[int]):
+    """Gouraud: the shader at every vertex of ``objects``; returns one colour per vertex (all vertices)."""
+    idx = of_objects(T, g.vobj, objects)
+    colours = dr.zeros(T.Array3f, dr.width(g.vobj))
     if dr.width(idx):
         pos = dr.gather(T.Array3f, g.world, idx)
         c = dr.gather(T.Array4f, g.clip, idx)
@@ -248,12 +252,8 @@ def shade_vertices(T, scene: Scene, g: Geometry, sh: Shading, objects: list[int]
 
 def shade_faces(T, scene: Scene, g: Geometry, sh: Shading, objects: list[int]):
     """Flat: the shader once per triangle of ``objects``, at its centroid with its face normal."""
-    n = dr.width(g.obj)
-    mask = T.Bool(False)
-    for i in objects:
-        mask |= g.obj == i
-    idx = dr.compress(mask)
-    colours = dr.zeros(T.Array3f, n)
+    idx = of_objects(T, g.obj, objects)
+    colours = dr.zeros(T.Array3f, dr.width(g.obj))
     if dr.width(idx):
         f = [dr.gather(T.UInt32, fk, idx) for fk in g.faces]
         p = [dr.gather(T.Array3f, g.world, fk) for fk in f]
@@ -329,10 +329,7 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True) -> I
                     continue
                 sub = idx
                 if len(objects) < len(freq):
-                    mask = T.Bool(False)
-                    for i in objects:
-                        mask |= sample_obj == i
-                    sub = dr.gather(T.UInt32, idx, dr.compress(mask))
+                    sub = dr.gather(T.UInt32, idx, of_objects(T, sample_obj, objects))
                 frag, prim, beta = fragments(T, scene, g, st, pattern, S, tri, sub)
                 if f == "phong":
                     colour = sh.run(frag)

@@ -331,11 +331,14 @@ def parse(data: dict, where: str = "scene", base: Path | None = None) -> Scene:
     film = Film(**_table(ctx, top["film"] or {}, FILM_KEYS, "[film]"))
     render = Render(**_table(ctx, top["render"] or {}, RENDER_KEYS, "[render]"))
 
+    def array_of_tables(key):
+        raw = top[key] if top[key] is not None else []
+        if not isinstance(raw, list):
+            ctx.fail(key, f"expected an array of tables ([[{key}]])")
+        return raw
+
     lights = []
-    raw_lights = top["lights"] if top["lights"] is not None else []
-    if not isinstance(raw_lights, list):
-        ctx.fail("lights", "expected an array of tables ([[lights]])")
-    for i, raw in enumerate(raw_lights):
+    for i, raw in enumerate(array_of_tables("lights")):
         place = f"lights[{i}]"
         if not isinstance(raw, dict):
             ctx.fail(place, "expected a table")
@@ -354,10 +357,7 @@ def parse(data: dict, where: str = "scene", base: Path | None = None) -> Scene:
         lights.append(Light(**vals))
 
     objects = []
-    raw_objects = top["objects"] if top["objects"] is not None else []
-    if not isinstance(raw_objects, list):
-        ctx.fail("objects", "expected an array of tables ([[objects]])")
-    for i, raw in enumerate(raw_objects):
+    for i, raw in enumerate(array_of_tables("objects")):
         place = f"objects[{i}]"
         vals = _table(ctx, raw, OBJECT_KEYS, place)
         if (vals["shape"] is None) == (vals["mesh"] is None):
