@@ -44,10 +44,6 @@ _D3D = {
 }
 
 
-def supported_spp(spp: int) -> bool:
-    return spp in _D3D or math.isqrt(spp) ** 2 == spp
-
-
 def sample_pattern(spp: int) -> np.ndarray:
     """(spp, 2) sample positions inside the unit pixel, in [0, 1)^2 (x right, y down).
 

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import copy
 import csv
-import dataclasses
 import itertools
 import json
 import math
@@ -20,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from raster import compare, image, pipeline, scene as scene_mod
+from raster import compare, pipeline, scene as scene_mod
 from raster.errors import RasterError
 
 AXES = {
@@ -263,7 +262,6 @@ def run(path: Path, axes: dict | None, folder: Path, repeats: int = 5, mitsuba_s
     meta = {"scene": str(path), "axes": axes, "repeats": repeats, "machine": machine(),
             "baseline": {a: _baseline(sc, a, v) for a, v in axes.items()}}
     rows, interrupted = [], False
-    total = len(combos) + len(mitsuba_spp) + 1
     try:
         ref = converged_reference(sc, folder)
         if progress:

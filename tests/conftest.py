@@ -1,7 +1,6 @@
 """Shared helpers: scenes built in Python, and the screen <-> world map of a canonical camera."""
 from __future__ import annotations
 
-import copy
 import math
 
 import numpy as np

@@ -6,10 +6,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 
-from cli.main import app, main
+from cli.main import main
 from raster import image
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from raster import geometry, pipeline
-from conftest import CANON, canon_scene, make_scene
+from conftest import canon_scene, make_scene
 
 N = 64
 

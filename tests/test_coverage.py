@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from raster import coverage, geometry, pipeline
+from raster import coverage, pipeline
 from conftest import canon_scene, flat_mesh
 
 N = 64

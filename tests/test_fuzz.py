@@ -14,7 +14,6 @@ import shutil
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from cli.main import main
 
@@ -124,13 +123,15 @@ def one_case(seed: int, tmp: Path, capsys) -> None:
         assert np.isfinite(rgb).all(), f"seed {seed}: rendered NaN/Inf (silent garbage)\n{text}"
     left = {f.name for f in tmp.iterdir()} - {"spot.obj", "spot.png", "s.toml", "o.exr"}
     assert not left, f"seed {seed}: temporary files left: {left}"
+    return code
 
 
 def test_fuzzed_scenes_never_traceback(tmp_path, capsys):
     outcomes = {0: 0, 2: 0}
     for seed in range(CASES):
-        one_case(seed, tmp_path, capsys)
-    # the generator reaches both sides: some mutants still render, most are refused
+        outcomes[one_case(seed, tmp_path, capsys)] += 1
+    # the generator reaches both sides: some mutants still render, others are refused
+    assert outcomes[0] > CASES // 20 and outcomes[2] > CASES // 4, outcomes
 
 
 def test_the_unmutated_base_renders(tmp_path, capsys):

@@ -3,8 +3,6 @@ the one slow test), and the harness itself: physics, the store's bookkeeping."""
 from __future__ import annotations
 
 import math
-import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
