@@ -35,7 +35,7 @@ def app():
 @click.option("--precision", help="single | double: Float32 or Float64 geometry and shading.")
 @click.option("--aov", "aovs", default="", metavar="LIST",
               help="Extra EXR channels, comma-separated: position (P.X,P.Y,P.Z), normal (N.X,N.Y,N.Z), uv (uv.U,uv.V), "
-                   "triangle (index + 1, 0 where empty); point samples at the pixel centre.")
+                   "triangle (index + 1 in raster's content-sorted order, 0 where empty); point samples at the pixel centre.")
 def render(scene, output, width, height, spp, shading, backend, precision, aovs):
     """Render SCENE to an image.
 
