@@ -149,7 +149,7 @@ def setup(T: Types, t: Triangles, width: int, height: int) -> ScreenTriangles:
     return st.gather(dr.compress(keep))
 
 
-def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0):
+def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0, samples_per_pixel: int | None = None):
     """Expand every triangle's bounding box into (triangle, pixel, sample) lanes.
 
     Returns (tri: UInt32, px: Int32, py: Int32, s: UInt32), one lane per sample of
@@ -162,7 +162,7 @@ def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0):
     lanes = total * samples
     from .resources import check_candidates
     check_candidates(total, allocated)
-    if lanes >= 2 ** 32:
+    if total * (samples_per_pixel or samples) >= 2 ** 32:
         raise RasterError(f"this render needs {lanes:,} coverage tests, past the 2^32 limit of one pass: "
                           f"lower the film size or spp")
     if total == 0:

@@ -32,22 +32,33 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
     vis = dr.full(T.UInt64, EMPTY, width * height * S)
     if len(st) == 0:
         return vis
-    tri, px, py, s = coverage.candidates(T, st, S, allocated)
+    # One lane per (triangle, pixel) candidate; its samples in a symbolic Dr.Jit loop, so that the
+    # triangle's data is gathered once per pixel, not once per sample.
+    tri, px, py, _ = coverage.candidates(T, st, 1, allocated, samples_per_pixel=S)
     if dr.width(tri) == 0:
         return vis
-    X, Y = coverage.sample_position(T, pattern, px, py, s)
     sti = st.gather(tri)
-    e, covered = coverage.edge_functions(sti, X, Y)
-    # The test's depth from the exact integer edge functions, lambda_i = E_i / (2 area), in the working
-    # precision: ~1e-7 relative, enough to order surfaces (the shading pass recomputes w from the
-    # unsnapped Float64 positions). Cheaper than those Float64 edge functions in this hottest kernel.
     inv_area = dr.rcp(T.Float(sti.area))
-    w = view_depth(sti, [T.Float(ei) * inv_area for ei in e])
-    # The depth test's range: nothing nearer than the near plane or beyond the far one.
-    covered &= (w <= far) & (w >= near * (1 - 1e-6))
-    key = (T.UInt64(dr.reinterpret_array(T.UInt32, T.Float32(w))) << 32) | T.UInt64(tri)
-    index = (T.UInt32(py) * width + T.UInt32(px)) * S + s
-    dr.scatter_reduce(dr.ReduceOp.Min, vis, key, index, covered, mode=dr.ReduceMode.Direct)
+    base = (T.UInt32(py) * width + T.UInt32(px)) * S
+    X0, Y0 = T.Int64(px) << coverage.SUBPIXEL_BITS, T.Int64(py) << coverage.SUBPIXEL_BITS
+    OX = T.Int64(np.round(pattern[:, 0] * coverage.ONE).astype(np.int64).tolist())
+    OY = T.Int64(np.round(pattern[:, 1] * coverage.ONE).astype(np.int64).tolist())
+
+    def body(s):
+        X = X0 + dr.gather(T.Int64, OX, s)
+        Y = Y0 + dr.gather(T.Int64, OY, s)
+        e, covered = coverage.edge_functions(sti, X, Y)
+        # The test's depth from the exact integer edge functions, lambda_i = E_i / (2 area), in the
+        # working precision: ~1e-7 relative, enough to order surfaces (the shading pass recomputes w
+        # from the unsnapped Float64 positions), and cheaper than those in this hottest kernel.
+        w = view_depth(sti, [T.Float(ei) * inv_area for ei in e])
+        # The depth test's range: nothing nearer than the near plane or beyond the far one.
+        covered &= (w <= far) & (w >= near * (1 - 1e-6))
+        key = (T.UInt64(dr.reinterpret_array(T.UInt32, T.Float32(w))) << 32) | T.UInt64(tri)
+        dr.scatter_reduce(dr.ReduceOp.Min, vis, key, base + s, covered, mode=dr.ReduceMode.Direct)
+        return (s + 1,)
+
+    dr.while_loop(state=(dr.zeros(T.UInt32, dr.width(tri)),), cond=lambda s: s < S, body=body)
     dr.eval(vis)
     return vis
 

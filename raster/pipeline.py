@@ -345,12 +345,21 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True) -> I
             alpha = resolve.box(samples_a, spp, S)
             mark("resolve", rgb, alpha)
 
-        # ---- pixel-centre point samples: Z and the AOVs
-        idx = dr.compress(covered & (s == centre))
-        if dr.width(idx):
+        # ---- pixel-centre point samples: Z and the AOVs. In single precision Z comes straight from the
+        # depth the z-buffer kept (float32 w from the exact edge functions, ~1e-7 relative: no second
+        # pass over the fragments); double precision interpolates it again from the unsnapped vertices.
+        exact_z = T.precision == "double"
+        if not exact_z:
+            pix = dr.arange(T.UInt32, W * H)
+            key = dr.gather(T.UInt64, vis, pix * S + centre)
+            w_key = T.Float(dr.reinterpret_array(T.Float32, T.UInt32(key >> 32)))
+            z = dr.select(key != depth.EMPTY, w_key * ray_length(T, scene, pix % W, pix // W), math.inf)
+        idx = dr.compress(covered & (s == centre)) if aovs or exact_z else None
+        if idx is not None and dr.width(idx):
             frag, prim, _ = fragments(T, scene, g, st, pattern, S, tri, idx)
             pixel = idx // S
-            dr.scatter(z, frag.depth * ray_length(T, scene, pixel % W, pixel // W), pixel)
+            if exact_z:
+                dr.scatter(z, frag.depth * ray_length(T, scene, pixel % W, pixel // W), pixel)
             values = {"position": frag.position + T.Array3f(*scene.camera.eye), "normal": frag.normal, "uv": frag.uv,
                       "triangle": T.Float32(prim + 1)}
             for name in aovs:
