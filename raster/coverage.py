@@ -149,42 +149,86 @@ def setup(T: Types, t: Triangles, width: int, height: int) -> ScreenTriangles:
     return st.gather(dr.compress(keep))
 
 
-def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0, samples_per_pixel: int | None = None):
-    """Expand every triangle's bounding box into (triangle, pixel, sample) lanes.
+def expand(T: Types, count, total: int):
+    """Lanes 0 .. total-1 for items with count_i > 0 lanes each: (owner item, index within the item).
 
-    Returns (tri: UInt32, px: Int32, py: Int32, s: UInt32), one lane per sample of
-    every pixel of every bounding box.
+    An exclusive prefix sum gives each item's first lane; marking those and an inclusive scan
+    gives every lane its owner.
     """
-    bw = T.UInt32(st.bx1 - st.bx0 + 1)
+    offset = dr.prefix_sum(count)
+    start = dr.zeros(T.UInt32, total)
+    dr.scatter(start, T.UInt32(1), offset, offset > 0)
+    owner = dr.cumsum(start)
+    dr.eval(owner)
+    return owner, dr.arange(T.UInt32, total) - dr.gather(T.UInt32, offset, owner)
+
+
+def row_spans(T: Types, st: ScreenTriangles, tri, py):
+    """The pixels [x0, x1] of row py that triangle ``tri`` can cover: the x-extent of the triangle
+    cut to the row's band of sample heights (its vertices in the band, its edges' crossings of the
+    band's top and bottom), a few fixed-point units wider than exact, clamped to the bounding box."""
+    F64 = dr.float64_array_t(T.Float)
+    t = st.gather(tri)
+    y0 = F64(T.Int64(py) << SUBPIXEL_BITS)
+    y1 = y0 + (ONE - 1)
+    vx = [F64(t.x0), F64(t.x1), F64(t.x2)]
+    vy = [F64(t.y0), F64(t.y1), F64(t.y2)]
+    lo, hi = F64(math.inf), F64(-math.inf)
+    for k in range(3):
+        inside = (vy[k] >= y0) & (vy[k] <= y1)
+        lo = dr.select(inside, dr.minimum(lo, vx[k]), lo)
+        hi = dr.select(inside, dr.maximum(hi, vx[k]), hi)
+        a, b = k, (k + 1) % 3
+        dy = vy[b] - vy[a]
+        for yl in (y0, y1):
+            crosses = (dy != 0) & (dr.minimum(vy[a], vy[b]) <= yl) & (dr.maximum(vy[a], vy[b]) >= yl)
+            x = vx[a] + (yl - vy[a]) * (vx[b] - vx[a]) / dr.select(dy != 0, dy, 1.0)
+            lo = dr.select(crosses, dr.minimum(lo, x), lo)
+            hi = dr.select(crosses, dr.maximum(hi, x), hi)
+    x0 = dr.maximum(T.Int32(dr.floor((lo - 4) * (1.0 / ONE))), t.bx0)
+    x1 = dr.minimum(T.Int32(dr.floor((hi + 4) * (1.0 / ONE))), t.bx1)
+    return x0, x1
+
+
+def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0, samples_per_pixel: int | None = None):
+    """Expand every triangle into (triangle, pixel, sample) lanes: per row of its bounding box, the
+    span of pixels it can reach (row_spans), so that a large triangle does not test its whole box.
+
+    Returns (tri: UInt32, px: Int32, py: Int32, s: UInt32), one lane per sample of every pixel
+    of every span.
+    """
+    if len(st) == 0:
+        z = dr.zeros(T.UInt32, 0)
+        return z, T.Int32(z), T.Int32(z), z
     bh = T.UInt32(st.by1 - st.by0 + 1)
-    count = bw * bh
-    total = int(dr.sum(T.UInt64(count))[0]) if len(st) else 0    # 64-bit: checked before any overflow
+    rows = int(dr.sum(T.UInt64(bh))[0])
+    tri_r, ly = expand(T, bh, rows)
+    py_r = dr.gather(T.Int32, st.by0, tri_r) + T.Int32(ly)
+    x0, x1 = row_spans(T, st, tri_r, py_r)
+    keep = dr.compress(x1 >= x0)
+    tri_r, py_r, x0, x1 = (dr.gather(type(v), v, keep) for v in (tri_r, py_r, x0, x1))
+    width = T.UInt32(x1 - x0 + 1) if dr.width(keep) else dr.zeros(T.UInt32, 0)
+    total = int(dr.sum(T.UInt64(width))[0]) if dr.width(keep) else 0   # 64-bit: checked before any overflow
     lanes = total * samples
     from .resources import check_candidates
     check_candidates(total, allocated)
     if total * (samples_per_pixel or samples) >= 2 ** 32:
-        raise RasterError(f"this render needs {lanes:,} coverage tests, past the 2^32 limit of one pass: "
-                          f"lower the film size or spp")
+        raise RasterError(f"this render needs {total * (samples_per_pixel or samples):,} coverage tests, past the "
+                          f"2^32 limit of one pass: lower the film size or spp")
     if total == 0:
         z = dr.zeros(T.UInt32, 0)
         return z, T.Int32(z), T.Int32(z), z
-    offset = dr.prefix_sum(count)                      # exclusive
-    # The triangle of each candidate: mark where each triangle's run starts, then an inclusive scan.
-    start = dr.zeros(T.UInt32, total)
-    dr.scatter(start, T.UInt32(1), offset, offset > 0)
-    tri_of = dr.cumsum(start)
-    dr.eval(tri_of)
-
-    lane = dr.arange(T.UInt32, lanes)
-    cand = lane // samples
-    s = lane - cand * samples
-    tri = dr.gather(T.UInt32, tri_of, cand)
-    local = cand - dr.gather(T.UInt32, offset, tri)
-    w = dr.maximum(dr.gather(T.UInt32, bw, tri), 1)   # never divide by a masked lane's 0
-    ly = local // w
-    lx = local - ly * w
-    px = dr.gather(T.Int32, st.bx0, tri) + T.Int32(lx)
-    py = dr.gather(T.Int32, st.by0, tri) + T.Int32(ly)
+    row, lx = expand(T, width, total)
+    if samples > 1:
+        lane = dr.arange(T.UInt32, lanes)
+        cand = lane // samples
+        s = lane - cand * samples
+        row, lx = dr.gather(T.UInt32, row, cand), dr.gather(T.UInt32, lx, cand)
+    else:
+        s = dr.zeros(T.UInt32, total)
+    tri = dr.gather(T.UInt32, tri_r, row)
+    px = dr.gather(T.Int32, x0, row) + T.Int32(lx)
+    py = dr.gather(T.Int32, py_r, row)
     return tri, px, py, s
 
 
