@@ -286,3 +286,8 @@ def test_ten_million_triangles_render():
     inside = (np.abs(hit[..., 0]) < 0.99) & (np.abs(hit[..., 2]) < 0.99)
     assert (img.alpha[inside] == 1).all()
     np.testing.assert_allclose(img.rgb[inside], 0.6, rtol=1e-5)       # k_d E cos 0, no crack anywhere
+
+
+if __name__ == "__main__":      # the README's table: python tests/test_hard_cases.py
+    for key in SCALE_TOLERANCE:
+        print(f"{key[0]:>9} by {key[1]:<8g} {key[2]:>6} precision: {scale_error(*key):.3g}")
