@@ -74,7 +74,6 @@ class LLVMpipe:
                 "SAMPLE_SHADING", "color.a += 0.0 * float(gl_SampleID);")),
         }
         self.renderer = self.ctx.info["GL_RENDERER"]
-        self.program = self.programs[False]
 
     def prepare(self, sc):
         ctx, mgl = self.ctx, self.moderngl
@@ -83,6 +82,7 @@ class LLVMpipe:
             return None
         cam = sc.camera
         vp = vertex.perspective(cam.fov, W / H, cam.near, cam.far) @ vertex.look_at(cam.eye, cam.target, cam.up)
+        pr = self.programs[spp > 1]
         draws = []
         for obj in sc.objects:
             m = geometry.object_mesh(obj)
@@ -91,8 +91,8 @@ class LLVMpipe:
             nrm = m.normals @ np.linalg.inv(M[:3, :3])
             uv = m.uv if m.uv is not None else np.zeros((len(pos), 2))
             data = np.concatenate([pos, nrm, uv], 1).astype("f4")
-            vbo = ctx.buffer(data.tobytes())
-            ibo = ctx.buffer(m.faces.astype("i4").tobytes())
+            vao = ctx.vertex_array(pr, [(ctx.buffer(data.tobytes()), "3f 3f 2f", "in_pos", "in_nrm", "in_uv")],
+                                   ctx.buffer(m.faces.astype("i4").tobytes()))
             tex = None
             if obj.material.texture is not None:
                 rgb = texture.read_linear(obj.material.texture, obj.where)
@@ -100,7 +100,7 @@ class LLVMpipe:
                 f = mgl.LINEAR if obj.material.filter == "bilinear" else mgl.NEAREST
                 tex.filter = (f, f)
                 tex.repeat_x = tex.repeat_y = obj.material.wrap == "repeat"
-            draws.append((vbo, ibo, tex, obj.material))
+            draws.append((vao, tex, obj.material))
         samples = spp if spp > 1 else 0
         fbo = ctx.framebuffer(color_attachments=[ctx.renderbuffer((W, H), 4, samples=samples, dtype="f4")],
                               depth_attachment=ctx.depth_renderbuffer((W, H), samples=samples))
@@ -108,9 +108,6 @@ class LLVMpipe:
         lights = [l for l in sc.lights if l.type == "point"][:4]
         amb = np.sum([l.intensity for l in sc.lights if l.type == "ambient"], axis=0) \
             if any(l.type == "ambient" for l in sc.lights) else np.zeros(3)
-        pr = self.programs[spp > 1]
-        draws = [(ctx.vertex_array(pr, [(vbo_, "3f 3f 2f", "in_pos", "in_nrm", "in_uv")], ibo_), tex, mat)
-                 for (vbo_, ibo_, tex, mat) in draws]
         pr["mvp"].write(vp.T.astype("f4").tobytes())           # GL is column-major
         pr["eye"].value = tuple(float(x) for x in cam.eye)
         pr["ambient"].value = tuple(float(x) for x in amb)
