@@ -208,6 +208,16 @@ def test_cancelling_zero_and_backfacing_normals():
         finite(img)
         nrm = img.aovs["normal"][np.isfinite(img.z)]          # the AOV is the pixel centre's
         np.testing.assert_allclose(np.linalg.norm(nrm, axis=-1), 1, atol=1e-5, err_msg=name)
+    # normals that cancel exactly at pixel centres (b_B = 16.5 / 33 = 1/2 on column 24), and zero normals
+    tri = [[8.0, 8.0], [41.0, 8.0], [8.0, 41.0]]
+    for n in ([[0, 0, 1], [0, 0, -1], [0, 0, 1]], [[0, 0, 0]] * 3):
+        m = flat_mesh([tri], N)
+        m.normals = np.array(n, float)
+        img = pipeline.render(canon_scene([{"data": m, "material": {"ks": 0.5, "p": 8.0}}], N, 1,),
+                              aovs=("normal",))
+        finite(img)
+        nrm = img.aovs["normal"][np.isfinite(img.z)]
+        np.testing.assert_allclose(np.linalg.norm(nrm, axis=-1), 1, atol=1e-5)
     # a zero normal in a file falls back to the computed one
     n = geometry.vertex_normals(np.array(pos[:3], float), np.array([[0, 1, 2]]))
     assert np.isfinite(n).all()
