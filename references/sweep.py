@@ -186,7 +186,7 @@ def measure_mitsuba(sc, spp: int, repeats: int) -> tuple[np.ndarray, dict]:
         t0 = time.perf_counter()
         img = np.array(mi.render(mscene, seed=8888 + k, spp=spp))
         times.append(time.perf_counter() - t0)
-    peak = dr.detail.malloc_watermark(dr.JitBackend.LLVM)
+    peak = dr.detail.malloc_watermark(dr.JitBackend.CUDA if mi.variant().startswith("cuda") else dr.JitBackend.LLVM)
     return img[..., :3].astype(np.float64), {
         "time_ms": 1e3 * statistics.median(times), "time_ms_min": 1e3 * min(times),
         "time_ms_max": 1e3 * max(times), "compile_ms": 1e3 * min(compile_s, cold), "peak_mb": peak / 2 ** 20}
