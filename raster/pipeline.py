@@ -272,6 +272,67 @@ def shade_faces(T, scene: Scene, g: Geometry, sh: Shading, objects: list[int]):
     return colours
 
 
+def shade_samples(T, scene: Scene, g: Geometry, st, pattern, S: int, tri, idx, sh: Shading):
+    """The colour of every visible colour sample ``idx``, each by its object's shading frequency.
+
+    Returns the per-sample colour buffer (W H S, zero where nothing is visible).
+    """
+    W, H = scene.film.width, scene.film.height
+    samples_rgb = dr.zeros(T.Array3f, W * H * S)
+    freq = [scene.shading_of(o) for o in scene.objects]
+    if len(set(freq)) > 1:
+        sample_obj = dr.gather(T.UInt32, g.obj, dr.gather(T.UInt32, st.prim, dr.gather(T.UInt32, tri, idx)))
+    for f in ("phong", "gouraud", "flat"):
+        objects = [i for i, fi in enumerate(freq) if fi == f]
+        if not objects:
+            continue
+        sub = idx if len(objects) == len(freq) else dr.gather(T.UInt32, idx, of_objects(T, sample_obj, objects))
+        frag, prim, beta = fragments(T, scene, g, st, pattern, S, tri, sub)
+        if f == "phong":
+            colour = sh.run(frag)
+        elif f == "gouraud":
+            colour = interpolate.attribute(T, shade_vertices(T, scene, g, sh, objects), g.faces, prim, beta)
+        else:
+            colour = dr.gather(T.Array3f, shade_faces(T, scene, g, sh, objects), prim)
+        dr.scatter(samples_rgb, colour, sub)
+    return samples_rgb
+
+
+AOV_TYPES = {"position": "Array3f", "normal": "Array3f", "uv": "Array2f", "triangle": "Float32"}
+
+
+def centre_samples(T, scene: Scene, g: Geometry, st, pattern, S: int, vis, covered, tri, s, aovs):
+    """Z and the AOVs, point-sampled at each pixel centre (the last of the S slots).
+
+    In single precision Z comes straight from the depth the z-buffer kept (float32 w from the
+    exact edge functions, ~1e-7 relative: no second pass over the fragments); double precision
+    interpolates it again from the unsnapped vertices.
+    """
+    W, H = scene.film.width, scene.film.height
+    centre = S - 1
+    z = dr.full(T.Float, math.inf, W * H)
+    out = {name: dr.zeros(getattr(T, AOV_TYPES[name]), W * H) for name in aovs}
+    exact_z = T.precision == "double"
+    if not exact_z:
+        pix = dr.arange(T.UInt32, W * H)
+        key = dr.gather(T.UInt64, vis, pix * S + centre)
+        w_key = T.Float(dr.reinterpret_array(T.Float32, T.UInt32(key >> 32)))
+        z = dr.select(key != depth.EMPTY, w_key * ray_length(T, scene, pix % W, pix // W), math.inf)
+    if not (aovs or exact_z):
+        return z, out
+    idx = dr.compress(covered & (s == centre))
+    if dr.width(idx):
+        frag, prim, _ = fragments(T, scene, g, st, pattern, S, tri, idx)
+        pixel = idx // S
+        if exact_z:
+            dr.scatter(z, frag.depth * ray_length(T, scene, pixel % W, pixel // W), pixel)
+        values = {"position": frag.position + T.Array3f(*scene.camera.eye), "normal": frag.normal, "uv": frag.uv,
+                  "triangle": T.Float32(prim + 1)}
+        for name in aovs:
+            dr.scatter(out[name], values[name], pixel)
+    return z, out
+
+
 def _numpy(a, H, W, k=None):
     arr = np.array(a, dtype=np.float32) if k is None else np.stack([np.array(a[i], dtype=np.float32) for i in range(k)], -1)
     return arr.reshape((H, W) if k is None else (H, W, k))
@@ -288,87 +349,36 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True) -> I
             raise RasterError(f"unknown AOV {a!r} (choose from: {', '.join(AOVS)})")
     T = backend.get(scene.render.backend, scene.render.precision)
     cam, W, H, spp = scene.camera, scene.film.width, scene.film.height, scene.render.spp
-    pattern = coverage.sample_pattern(spp)
     meshes = [geometry.object_mesh(o) for o in scene.objects]
+    # One visibility slot per colour sample, plus one at the pixel centre for Z and the AOVs.
+    pattern = coverage.sample_pattern(spp)
+    if spp > 1:
+        pattern = np.concatenate([pattern, [[0.5, 0.5]]])
+    S = len(pattern)
+    n_tris = sum(len(m.faces) for m in meshes)
+    budget = resources.check(sum(len(m.positions) for m in meshes), n_tris, W, H, S, T.precision == "double")
 
     dr.set_flag(dr.JitFlag.KernelHistory, True)
     dr.kernel_history()                                   # clear
     t0 = time.perf_counter()
-
-    # One visibility slot per colour sample, plus one at the pixel centre for Z and the AOVs.
-    if spp > 1:
-        pattern = np.concatenate([pattern, [[0.5, 0.5]]])
-    S = len(pattern)
-    centre = S - 1
-
-    n_verts = sum(len(m.positions) for m in meshes)
-    budget = resources.check(n_verts, sum(len(m.faces) for m in meshes), W, H, S, T.precision == "double")
-    rgb = dr.zeros(T.Array3f, W * H)
-    alpha = dr.zeros(T.Float, W * H)
-    z = dr.full(T.Float, math.inf, W * H)
-    aov_out = {}
-    n_tris = sum(len(m.faces) for m in meshes)
+    rgb, alpha = dr.zeros(T.Array3f, W * H), dr.zeros(T.Float, W * H)
+    z, aov_out = dr.full(T.Float, math.inf, W * H), {n: dr.zeros(getattr(T, AOV_TYPES[n]), W * H) for n in aovs}
     if n_tris:
-        g, st = geometry_stages(T, scene, meshes)
-        vis = depth.visibility(T, st, W, H, pattern, cam.near, cam.far, budget["total"])
+        g, st = geometry_stages(T, scene, meshes)             # vertex -> clip -> setup
+        vis = depth.visibility(T, st, W, H, pattern, cam.near, cam.far, budget["total"])   # coverage + z-buffer
         mark("coverage + z-buffer", vis)
         covered, tri = depth.decode(T, vis)
-
-        # ---- shading of the visible colour samples (deferred), by shading frequency
-        sh = Shading(T, scene, shader, prune)
         s = dr.arange(T.UInt32, W * H * S) % S
-        idx = dr.compress(covered & (s < spp))
+        idx = dr.compress(covered & (s < spp))                 # the visible colour samples
         if dr.width(idx):
-            samples_rgb = dr.zeros(T.Array3f, W * H * S)
-            freq = [scene.shading_of(o) for o in scene.objects]
-            if len(set(freq)) > 1:
-                sample_obj = dr.gather(T.UInt32, g.obj, dr.gather(T.UInt32, st.prim, dr.gather(T.UInt32, tri, idx)))
-            for f in ("phong", "gouraud", "flat"):
-                objects = [i for i, fi in enumerate(freq) if fi == f]
-                if not objects:
-                    continue
-                sub = idx
-                if len(objects) < len(freq):
-                    sub = dr.gather(T.UInt32, idx, of_objects(T, sample_obj, objects))
-                frag, prim, beta = fragments(T, scene, g, st, pattern, S, tri, sub)
-                if f == "phong":
-                    colour = sh.run(frag)
-                elif f == "gouraud":
-                    colour = interpolate.attribute(T, shade_vertices(T, scene, g, sh, objects), g.faces, prim, beta)
-                else:
-                    colour = dr.gather(T.Array3f, shade_faces(T, scene, g, sh, objects), prim)
-                dr.scatter(samples_rgb, colour, sub)
+            samples_rgb = shade_samples(T, scene, g, st, pattern, S, tri, idx, Shading(T, scene, shader, prune))
             samples_a = dr.zeros(T.Float, W * H * S)
             dr.scatter(samples_a, T.Float(1.0), idx)
             mark("shading", samples_rgb, samples_a)
             rgb = T.Array3f(*[resolve.box(samples_rgb[k], spp, S) for k in range(3)])
             alpha = resolve.box(samples_a, spp, S)
             mark("resolve", rgb, alpha)
-
-        # ---- pixel-centre point samples: Z and the AOVs. In single precision Z comes straight from the
-        # depth the z-buffer kept (float32 w from the exact edge functions, ~1e-7 relative: no second
-        # pass over the fragments); double precision interpolates it again from the unsnapped vertices.
-        exact_z = T.precision == "double"
-        if not exact_z:
-            pix = dr.arange(T.UInt32, W * H)
-            key = dr.gather(T.UInt64, vis, pix * S + centre)
-            w_key = T.Float(dr.reinterpret_array(T.Float32, T.UInt32(key >> 32)))
-            z = dr.select(key != depth.EMPTY, w_key * ray_length(T, scene, pix % W, pix // W), math.inf)
-        idx = dr.compress(covered & (s == centre)) if aovs or exact_z else None
-        if idx is not None and dr.width(idx):
-            frag, prim, _ = fragments(T, scene, g, st, pattern, S, tri, idx)
-            pixel = idx // S
-            if exact_z:
-                dr.scatter(z, frag.depth * ray_length(T, scene, pixel % W, pixel // W), pixel)
-            values = {"position": frag.position + T.Array3f(*scene.camera.eye), "normal": frag.normal, "uv": frag.uv,
-                      "triangle": T.Float32(prim + 1)}
-            for name in aovs:
-                aov_out[name] = dr.zeros(type(values[name]), W * H)
-                dr.scatter(aov_out[name], values[name], pixel)
-    for name in aovs:               # requested, but nothing was visible
-        if name not in aov_out:
-            aov_out[name] = dr.zeros({"position": T.Array3f, "normal": T.Array3f, "uv": T.Array2f,
-                                      "triangle": T.Float32}[name], W * H)
+        z, aov_out = centre_samples(T, scene, g, st, pattern, S, vis, covered, tri, s, aovs)
     dr.eval(rgb, alpha, z, *aov_out.values())
     dr.sync_thread()
     mark("Z and AOVs")
