@@ -259,11 +259,16 @@ def screen_barycentrics(T: Types, st: ScreenTriangles, sx, sy):
     return [T.Float(e0 * inv + third), T.Float(e1 * inv + third), T.Float(e2 * inv + third)]
 
 
+def pattern_offsets(T: Types, pattern: np.ndarray):
+    """The pattern's sample offsets inside the pixel, fixed point (Int64 x, Int64 y, one per sample)."""
+    return tuple(T.Int64(np.round(pattern[:, k] * ONE).astype(np.int64).tolist()) for k in (0, 1))
+
+
 def sample_position(T: Types, pattern: np.ndarray, px, py, s):
     """Fixed-point screen position of sample s of pixel (px, py)."""
-    ox = dr.gather(T.Int64, T.Int64(np.round(pattern[:, 0] * ONE).astype(np.int64).tolist()), s)
-    oy = dr.gather(T.Int64, T.Int64(np.round(pattern[:, 1] * ONE).astype(np.int64).tolist()), s)
-    return (T.Int64(px) << SUBPIXEL_BITS) + ox, (T.Int64(py) << SUBPIXEL_BITS) + oy
+    ox, oy = pattern_offsets(T, pattern)
+    return ((T.Int64(px) << SUBPIXEL_BITS) + dr.gather(T.Int64, ox, s),
+            (T.Int64(py) << SUBPIXEL_BITS) + dr.gather(T.Int64, oy, s))
 
 
 def _edge(ax, ay, bx, by, px, py):

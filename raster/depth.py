@@ -6,7 +6,9 @@ the nearest triangle per sample. Depth is the view-space depth w = -z_camera,
 interpolated perspective-correctly as 1 / sum(lambda_i / w_i); positive floats
 order like their bit patterns, so the 32-bit float's bits sort by depth. w keeps
 float32's relative precision at every distance (no 1/z compression of NDC depth),
-and equal depths fall to the lower triangle index: deterministic.
+and equal depths fall to the lower triangle index, in an order fixed by the
+triangles' content (geometry.canonical_order): deterministic, whatever the
+submission order.
 """
 from __future__ import annotations
 
@@ -41,8 +43,7 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
     inv_area = dr.rcp(T.Float(sti.area))
     base = (T.UInt32(py) * width + T.UInt32(px)) * S
     X0, Y0 = T.Int64(px) << coverage.SUBPIXEL_BITS, T.Int64(py) << coverage.SUBPIXEL_BITS
-    OX = T.Int64(np.round(pattern[:, 0] * coverage.ONE).astype(np.int64).tolist())
-    OY = T.Int64(np.round(pattern[:, 1] * coverage.ONE).astype(np.int64).tolist())
+    OX, OY = coverage.pattern_offsets(T, pattern)
 
     def body(s):
         X = X0 + dr.gather(T.Int64, OX, s)
