@@ -136,10 +136,12 @@ def test_cuda_without_a_gpu_is_a_clear_error(tmp_path, capsys):
 
 
 def test_every_command_has_help(capsys):
-    for args in (["--help"], ["render", "--help"]):
+    for args in (["--help"], ["render", "--help"], ["info", "--help"], ["compare", "--help"], ["validate", "--help"],
+                 ["reference", "--help"], ["reference", "build", "--help"], ["reference", "check", "--help"],
+                 ["sweep", "--help"], ["bench", "--help"]):
         assert main(args) == 0
         out = capsys.readouterr().out
-        assert "Usage:" in out
+        assert "Usage:" in out and len(out.splitlines()) > 4, args
     assert main(["render", "--help"]) == 0
     out = capsys.readouterr().out
     for opt in ("--output", "--width", "--height", "--spp", "--shading", "--backend", "--aov"):
