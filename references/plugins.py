@@ -75,7 +75,8 @@ class LocalShading(mi.SamplingIntegrator):
         L(x, wi) = L_e(x)  +  sum over delta lights  E_j(x) f(wi, l_j) cos(theta_j)  [ V(x, l_j) ]
                    + bounces of indirect light (only when asked)
 
-    L_e carries the ambient term k_a I_a (an area emitter on each shape); the visibility V
+    L_e carries the ambient term k_a I_a (an area emitter on each shape, evaluated on both
+    sides, as the rasterizer adds it to every fragment); the visibility V
     is 1 unless ``shadows`` is true. The alpha channel is the fraction of rays that hit.
     """
 
@@ -106,7 +107,12 @@ class LocalShading(mi.SamplingIntegrator):
         alive = mi.Bool(hit)
         for _ in range(self.bounces + 1):          # a fixed, small number of bounces: unrolled
             bsdf = si.bsdf(ray)
-            L += throughput * dr.select(alive, si.emitter(scene).eval(si, alive), 0.0)
+            # The ambient term, two-sided: Mitsuba's area emitter only emits where the *shading*
+            # normal faces the viewer, which at silhouettes (interpolated normals turning away)
+            # dropped k_a I_a where the rasterizer keeps it.
+            si_amb = mi.SurfaceInteraction3f(si)
+            si_amb.wi = mi.Vector3f(si.wi.x, si.wi.y, dr.abs(si.wi.z))
+            L += throughput * dr.select(alive, si.emitter(scene).eval(si_amb, alive), 0.0)
             L += throughput * self._direct(scene, sampler, si, bsdf, alive)
             if self.bounces == 0:
                 break

@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 STORE = ROOT / "references" / "store"
 CHECKS = ROOT / "scenes" / "checks"
 MANIFEST = STORE / "manifest.json"
-HARNESS_VERSION = 1        # bump when the translation to Mitsuba changes: every reference goes stale
+HARNESS_VERSION = 2        # bump when the translation to Mitsuba changes: every reference goes stale
 CHANNELS = ["R", "G", "B", "A", "se.R", "se.G", "se.B", "shape", "depth"]
 
 
