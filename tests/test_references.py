@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from cli.main import main
-from raster import compare, scene
+from raster import compare, pipeline, scene
 from references import store, validate
 
 CHECKS = store.check_scenes()
@@ -121,3 +121,21 @@ def test_validate_writes_a_report_failures_first(tmp_path, capsys):
     for src in re.findall(r"(?:src|href)='([^']+)'", page):
         assert (tmp_path / "r" / src).exists(), src
     assert "cosine_30.rasterizer.png" in page and "cosine_30.difference.png" in page
+
+
+def test_reference_ambient_counts_on_both_sides_as_the_rasterizers_does():
+    """Ambient only, on a coarse sphere with smooth normals: every hit gets k_a I_a, also at the
+    silhouette where the interpolated normal turns away (Mitsuba's one-sided area emitter did not)."""
+    from conftest import make_scene
+    from references import mitsuba_scene
+    sc = make_scene([{"shape": "sphere", "subdivisions": 1, "material": {"ka": [0.5, 0.4, 0.3]}}],
+                    lights=[{"type": "ambient", "intensity": [0.2, 0.2, 0.2]}],
+                    camera={"eye": [0, 0, 3.0], "target": [0, 0, 0], "fov": 50.0}, film={"width": 32, "height": 32})
+    sc.reference = {"geometry": "mesh", "shadows": False, "bounces": 0, "spp": 16, "batches": 2, "seed": 3,
+                    "variant": "llvm_ad_rgb", "bsdf": "blinn_phong"}
+    r = mitsuba_scene.render_batches(sc)
+    expect = np.array([0.1, 0.08, 0.06])[None, None, :] * r["alpha"][..., None]
+    np.testing.assert_allclose(r["mean"], expect, atol=1e-6)
+    img = pipeline.render(sc)
+    inside = img.rgb[img.alpha == 1]
+    np.testing.assert_allclose(inside, np.broadcast_to(0.2 * np.array([0.5, 0.4, 0.3]), inside.shape), rtol=1e-6)
