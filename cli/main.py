@@ -54,9 +54,7 @@ def render(scene, output, width, height, spp, shading, backend, precision, aovs)
     scene_mod.override(sc, width=width, height=height, spp=spp, shading=shading, backend=backend,
                        precision=precision)
     aov_list = tuple(a.strip() for a in aovs.split(",") if a.strip())
-    out = output or Path(sc.name + ".exr")
-    if out.suffix.lower() not in (".exr", ".png"):
-        raise RasterError(f"cannot write {out.suffix or 'files without an extension'}: use .exr or .png", str(out))
+    out = image.check_output(output or Path(sc.name + ".exr"))     # before the render, not after it
     img = pipeline.render(sc, aovs=aov_list)
     image.write(out, img)
     st = img.stats

@@ -74,6 +74,20 @@ def get(name: str = "llvm", precision: str = "single") -> Types:
     )
 
 
+class Batch:
+    """Mixin for dataclasses of Dr.Jit arrays with one lane per item (a batch of triangles)."""
+
+    def fields(self) -> list:
+        return [getattr(self, f.name) for f in dataclasses.fields(self)]
+
+    def gather(self, index, active=True):
+        """The items at ``index``, every field gathered alike."""
+        return type(self)(*[dr.gather(type(v), v, index, active) for v in self.fields()])
+
+    def __len__(self):
+        return dr.width(self.fields()[0])
+
+
 def cat(arrays: list):
     """Concatenate 1D Dr.Jit arrays, or vectors of them (Array3f, ...) component by component."""
     arrays = [a for a in arrays if dr.width(a) > 0] or arrays[:1]

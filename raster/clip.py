@@ -21,11 +21,11 @@ import dataclasses
 
 import drjit as dr
 
-from .backend import Types, cat
+from .backend import Batch, Types, cat
 
 
 @dataclasses.dataclass
-class Triangles:
+class Triangles(Batch):
     """A batch of (possibly clipped) triangles, one lane each.
 
     c0, c1, c2: Array4f clip-space vertices; q0, q1, q2: Array3f weights of each
@@ -39,14 +39,6 @@ class Triangles:
     q2: object
     prim: object
 
-    def fields(self):
-        return [getattr(self, f.name) for f in dataclasses.fields(self)]
-
-    def gather(self, index, active=True) -> "Triangles":
-        return Triangles(*[dr.gather(type(v), v, index, active) for v in self.fields()])
-
-    def __len__(self):
-        return dr.width(self.prim)
 
 
 def assemble(T: Types, clip, faces) -> Triangles:

@@ -25,7 +25,7 @@ import math
 import drjit as dr
 import numpy as np
 
-from .backend import Types
+from .backend import Batch, Types
 from .clip import Triangles
 from .errors import RasterError
 from .vertex import viewport
@@ -66,7 +66,7 @@ def sample_pattern(spp: int) -> np.ndarray:
 
 
 @dataclasses.dataclass
-class ScreenTriangles:
+class ScreenTriangles(Batch):
     """Triangles after setup, one lane each, wound with positive area.
 
     x0..y2: Int64 fixed-point screen vertices (coverage); fx0..fy2: Float64 unsnapped
@@ -99,14 +99,6 @@ class ScreenTriangles:
     bx1: object
     by1: object
 
-    def fields(self):
-        return [getattr(self, f.name) for f in dataclasses.fields(self)]
-
-    def gather(self, index, active=True) -> "ScreenTriangles":
-        return ScreenTriangles(*[dr.gather(type(v), v, index, active) for v in self.fields()])
-
-    def __len__(self):
-        return dr.width(self.prim)
 
 
 def setup(T: Types, t: Triangles, width: int, height: int) -> ScreenTriangles:

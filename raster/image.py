@@ -37,16 +37,21 @@ def srgb8(rgb: np.ndarray) -> np.ndarray:
     return out.get_pixels(oiio.UINT8)
 
 
+def check_output(path: str | Path) -> Path:
+    """The output path, if raster can write its type (.exr or .png); checked before rendering."""
+    path = Path(path)
+    if path.suffix.lower() not in (".exr", ".png"):
+        raise RasterError(f"cannot write {path.suffix or 'files without an extension'}: use .exr or .png", str(path))
+    return path
+
+
 def write(path: str | Path, image) -> Path:
     """Write ``image`` (pipeline.Image) to ``path``: .exr (all channels) or .png (sRGB preview)."""
-    path = Path(path)
-    ext = path.suffix.lower()
-    if ext == ".exr":
+    path = check_output(path)
+    if path.suffix.lower() == ".exr":
         pixels, names = exr_channels(image)
         return write_channels(path, pixels, names, {"raster:spp": int(image.stats.get("spp", 0))})
-    if ext == ".png":
-        return write_channels(path, srgb8(image.rgb), ["R", "G", "B"])
-    raise RasterError(f"cannot write {ext or 'files without an extension'}: use .exr or .png", str(path))
+    return write_channels(path, srgb8(image.rgb), ["R", "G", "B"])
 
 
 def write_channels(path: str | Path, pixels: np.ndarray, names: list[str], attributes: dict | None = None) -> Path:
