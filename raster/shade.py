@@ -74,6 +74,7 @@ class Lights:
 
 
 MIN_R2 = 1e-20      # a point light on the surface: E = I / max(r^2, MIN_R2), finite
+ROUNDING = 8        # n.l within this many units of rounding of 0 counts as 0 (see cosine)
 
 
 def safe_normalize(v, fallback):
@@ -82,19 +83,41 @@ def safe_normalize(v, fallback):
     return dr.select(n2 > 1e-24, v * dr.rsqrt(dr.maximum(n2, 1e-30)), fallback)
 
 
+def _incident(frag: Fragment, lights: Lights):
+    """(l, E, reach) per light; reach = |x| / r, how far the surface point's own rounding tilts l."""
+    V = type(frag.position)
+    for pos, intensity in lights.point:
+        d = V(*pos) - frag.position
+        r2 = dr.maximum(dr.squared_norm(d), MIN_R2)
+        inv = dr.rsqrt(r2)
+        yield d * inv, V(*intensity) / r2, dr.norm(frag.position) * inv
+    for direction, irradiance in lights.directional:
+        yield -V(*direction), V(*irradiance), 0.0
+
+
 def incident(frag: Fragment, lights: Lights):
     """Yield (l, E) for every light: the unit direction to the light and the irradiance it delivers.
 
     A point light exactly at the surface point has no direction: l = 0 there (it adds
     nothing), and E = I / max(r^2, 1e-20) stays finite as r -> 0.
     """
-    V = type(frag.position)
-    for pos, intensity in lights.point:
-        d = V(*pos) - frag.position
-        r2 = dr.maximum(dr.squared_norm(d), MIN_R2)
-        yield d * dr.rsqrt(r2), V(*intensity) / r2
-    for direction, irradiance in lights.directional:
-        yield -V(*direction), V(*irradiance)
+    for l, E, _ in _incident(frag, lights):
+        yield l, E
+
+
+def cosine(frag: Fragment, l, reach):
+    """n . l, with values within the rounding of the inputs taken as exactly 0.
+
+    The surface point x comes from the camera ray and the depth, with a rounding error of a
+    few units in the last place of |x| (camera-relative); it tilts l = (p - x) / r by about
+    eps |x| / r, and the interpolated normal carries eps of its own. Where |n . l| is below
+    ROUNDING eps (1 + |x| / r) its sign is noise: a light in the surface's own plane (exact
+    answer n . l = 0, so no diffuse and, by the n . l > 0 convention, no specular) would
+    otherwise switch the specular term on at random pixels.
+    """
+    n_l = dr.dot(frag.normal, l)
+    eps = dr.epsilon(type(n_l))
+    return dr.select(dr.abs(n_l) <= ROUNDING * eps * (1.0 + reach), 0.0, n_l)
 
 
 def ambient(frag: Fragment, mat: Material, lights: Lights):
@@ -116,8 +139,8 @@ def specular_lobe(n, v, l, p):
 def blinn_phong(frag: Fragment, mat: Material, lights: Lights):
     """The lecture's model: ambient + sum over lights of diffuse + specular (see the module's docstring)."""
     out = ambient(frag, mat, lights)
-    for l, E in incident(frag, lights):
-        n_l = dr.dot(frag.normal, l)
+    for l, E, reach in _incident(frag, lights):
+        n_l = cosine(frag, l, reach)
         if mat.diffuse:
             out += mat.kd * E * dr.maximum(n_l, 0.0)
         if mat.specular:
@@ -130,8 +153,8 @@ def diffuse_texture(frag: Fragment, mat: Material, lights: Lights):
     """The lecture's diffuseShader: kd (the texture) * clamp(n . l, 0, 1), summed over the lights
     (the light's intensity plays no part, as in the lecture's GLSL)."""
     out = dr.zeros(type(frag.position), dr.width(frag.depth))
-    for l, _ in incident(frag, lights):
-        out += mat.kd * dr.clip(dr.dot(frag.normal, l), 0.0, 1.0)
+    for l, _, reach in _incident(frag, lights):
+        out += mat.kd * dr.clip(cosine(frag, l, reach), 0.0, 1.0)
     return out
 
 

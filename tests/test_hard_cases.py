@@ -181,12 +181,24 @@ def test_specular_exponents_stay_defined(p):
         np.testing.assert_allclose(img.rgb, 1.0, rtol=1e-6)
 
 
-def test_point_light_on_the_surface_stays_finite():
+@pytest.mark.parametrize("precision", ["single", "double"])
+def test_point_light_on_the_surface_is_exactly_dark(precision):
+    """A point light in the plane itself: n.l = 0 at every surface point, so the exact answer is 0
+    (no diffuse, and no specular by the n.l > 0 convention). The reconstructed surface points carry
+    rounding that flipped the sign of n.l (24 of 225 pixels showed up to 0.10 of specular)."""
     cam = {"eye": [0.0, 3.0, 0.0], "target": [0.0, 0.0, 0.0], "up": [0, 0, -1], "fov": 30.0}
-    img = plane_lit({"type": "point", "position": [0.0, 0.0, 0.0], "intensity": [1, 1, 1]},
-                    {"kd": 0.5, "ks": 0.5, "p": 10.0}, cam, n=15)       # pixel (7, 7) looks at the light
-    finite(img)
-    assert img.rgb.max() < 1e30
+    for pos in ([0.0, 0.0, 0.0], [0.37, 0.0, -0.21]):      # pixel (7, 7) looks at the first
+        img = pipeline.render(make_scene([{"shape": "plane", "size": 40.0,
+                                           "material": {"kd": 0.5, "ks": 0.5, "p": 10.0}}],
+                                         lights=[{"type": "point", "position": pos, "intensity": [1, 1, 1]}],
+                                         camera=cam, film={"width": 15, "height": 15},
+                                         render={"spp": 1, "precision": precision}))
+        finite(img)
+        assert (img.rgb == 0).all(), f"{int((img.rgb.max(-1) > 0).sum())} lit pixels, up to {img.rgb.max():.3g}"
+    # just above the plane the light is on again: the tolerance is rounding, not a band of darkness
+    img = plane_lit({"type": "point", "position": [0.37, 1e-3, -0.21], "intensity": [1, 1, 1]},
+                    {"kd": 0.5, "ks": 0.5, "p": 10.0}, cam, n=15)
+    assert (img.rgb > 0).all()
 
 
 def test_zero_intensity_gives_black():
@@ -281,7 +293,32 @@ def test_resource_guard_refuses_before_allocating(monkeypatch):
     with pytest.raises(RasterError, match=r"needs about .* more than the 64.0 MiB available: lower spp or the film"):
         pipeline.render(sc)
     est = resources.estimate(5_000_000, 10_000_000, 512, 512, 1, False)
-    assert 3 << 30 < est["total"] < 6 << 30       # 10 M triangles: a few GiB, stated before allocating
+    assert 3 << 30 < est["total"] < 7 << 30       # 10 M triangles: a few GiB, stated before allocating
+
+
+@pytest.mark.parametrize("width,spp,subdivisions,precision", [
+    (512, 16, 3, "single"), (1024, 4, 3, "single"), (1024, 1, 3, "single"), (256, 1, 7, "single"),
+    (512, 16, 3, "double"), (128, 1024, 2, "single")])
+def test_memory_estimate_matches_the_measured_peak(width, spp, subdivisions, precision):
+    """The guard's estimate against Dr.Jit's own watermark of a warm render (the malloc cache flushed
+    first, or the watermark counts freed blocks): never under (it under-counted by 1.8x at 512^2, 16
+    spp and 1024^2, 4 spp), and not so far over that it refuses renders that fit."""
+    import drjit as dr
+    from raster import backend
+    sc = make_scene([{"shape": "sphere", "subdivisions": subdivisions, "material": {"ks": 0.5}}],
+                    lights=[{"type": "point", "position": [2, 2, 2]}, {"type": "ambient"}],
+                    film={"width": width, "height": width}, render={"spp": spp, "precision": precision})
+    T = backend.get("llvm", precision)
+    pipeline.render(sc)
+    dr.sync_thread()
+    dr.flush_malloc_cache()
+    dr.detail.malloc_clear_statistics()
+    baseline = dr.detail.malloc_watermark(T.backend)     # what other tests keep alive in this process
+    pipeline.render(sc)
+    peak = dr.detail.malloc_watermark(T.backend) - baseline
+    m = geometry.object_mesh(sc.objects[0])
+    est = resources.estimate(len(m.positions), len(m.faces), width, width, spp + (spp > 1), precision == "double")
+    assert 1.0 <= est["total"] / peak <= 1.4, f"estimate {est['total'] / 2**20:.1f} MiB, peak {peak / 2**20:.1f} MiB"
 
 
 @pytest.mark.slow
