@@ -72,7 +72,8 @@ def info(scene, aovs):
     Each effect of the pipeline (light types, ambient, diffuse and specular terms,
     texture fetches, shading frequencies, culling, antialiasing, AOVs) is listed as
     simulated or not, with the object or light that calls for it. What is not listed
-    as simulated is not traced into the kernels at all.
+    as simulated is not traced into the kernels at all. With a user shader program
+    ("module:function"), the shading terms it may compute are listed as unknown.
     """
     from raster import effects, geometry
     from raster import scene as scene_mod
@@ -86,7 +87,8 @@ def info(scene, aovs):
                f"backend {sc.render.backend} ({sc.render.precision} precision)")
     fx = effects.analyse(sc, aov_list)
     width = max(len(e.name) for e in fx.values())
-    for title, on in (("simulated:", True), ("not simulated:", False)):
+    for title, on in (("simulated:", True), ("not simulated:", False),
+                      ("unknown (decided by the user's shader program):", None)):
         rows = [e for e in fx.values() if e.on == on]
         if rows:
             click.echo(title)

@@ -13,8 +13,13 @@ from .scene import Scene
 @dataclasses.dataclass
 class Effect:
     name: str
-    on: bool
+    on: bool | None      # None: raster cannot know (a user shader program decides)
     why: str
+
+
+# What each built-in shader computes of the lecture's terms (and whether it reads k_d).
+_SHADER_TERMS = {"blinn_phong": {"ambient", "diffuse", "specular", "kd"}, "diffuse_texture": {"diffuse", "kd"},
+                 "normal": set(), "depth": set()}
 
 
 def _fmt(c) -> str:
@@ -47,6 +52,7 @@ def analyse(scene: Scene, aovs: tuple = ()) -> dict[str, Effect]:
     tex = [f"{o.where.split(': ')[-1]} ({o.material.texture.name}, {o.material.filter}, {o.material.wrap})"
            for o in scene.objects if o.material.texture is not None]
     out["texture fetch"] = Effect("texture fetch", bool(tex), ", ".join(tex) if tex else "no object has a texture")
+    _apply_shader(out, scene.render.shader)
     for freq in ("flat", "gouraud", "phong"):
         objs = [o.where.split(": ")[-1] for o in scene.objects if scene.shading_of(o) == freq]
         why = ", ".join(objs) if objs else f"no object is shaded {freq}"
@@ -66,3 +72,17 @@ def analyse(scene: Scene, aovs: tuple = ()) -> dict[str, Effect]:
     out["AOVs"] = Effect(f"AOVs ({', '.join(aovs)})" if aovs else "AOVs", bool(aovs),
                          "asked for with --aov" if aovs else "none asked for (--aov)")
     return out
+
+
+def _apply_shader(out: dict, shader: str) -> None:
+    """The terms a shader other than Blinn-Phong computes: fewer for the built-ins, unknown for user code."""
+    terms = _SHADER_TERMS.get(shader)
+    keys = {"ambient": "ambient term", "diffuse": "diffuse term", "specular": "specular term", "kd": "texture fetch"}
+    for term, key in keys.items():
+        e = out[key]
+        if terms is None:           # a "module:function" program: only running it would tell
+            if e.on:
+                out[key] = Effect(e.name, None, f"the shader {shader} is user code: raster cannot tell whether it "
+                                                f"computes this (the scene offers it: {e.why})")
+        elif term not in terms and e.on:
+            out[key] = Effect(e.name, False, f"the {shader} shader does not compute it")

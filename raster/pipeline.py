@@ -202,8 +202,9 @@ class Shading:
         self.lights = shade.Lights.of(scene, origin=scene.camera.eye)
         fx = effects.analyse(scene)
         # prune=False traces every term whatever the scene holds (to measure what pruning saves)
-        self.specular = fx["specular term"].on or not prune
-        self.diffuse = fx["diffuse term"].on or not prune
+        # a term is traced unless the analysis rules it out (on is None: a user shader may use it)
+        self.specular = fx["specular term"].on is not False or not prune
+        self.diffuse = fx["diffuse term"].on is not False or not prune
         if not prune and self.lights.ambient is None:
             self.lights.ambient = (0.0, 0.0, 0.0)
         mats = [o.material for o in scene.objects]

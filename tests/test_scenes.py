@@ -21,11 +21,40 @@ def test_scene_renders_finite_and_visible(path):
     assert img.alpha.sum() > 20 and img.rgb.max() > 0.01
 
 
+def _sections(out: str) -> dict:
+    """raster info's output split into its sections: {title: [effect lines]}."""
+    sections, current = {}, None
+    for line in out.splitlines()[1:]:
+        if not line.startswith("  "):
+            current = line.rstrip(":").split(" (")[0]
+            sections[current] = []
+        else:
+            sections[current].append(line.strip())
+    return sections
+
+
 @pytest.mark.parametrize("path", SCENES, ids=[p.stem for p in SCENES])
 def test_info_explains_the_scene(path, capsys):
+    """Every effect sits in exactly one section, and the shading frequency the scene uses is simulated."""
     assert main(["info", str(path)]) == 0
-    out = capsys.readouterr().out
-    assert "simulated:" in out and "point lights" in out and "shading" in out
+    sec = _sections(capsys.readouterr().out)
+    assert set(sec) <= {"simulated", "not simulated", "unknown"} and sec.get("simulated")
+    lines = [l for rows in sec.values() for l in rows]
+    names = [l.split("  ")[0] for l in lines]
+    assert len(names) == len(set(names)) and any(n.startswith("point lights") for n in names)
+    sc = scene.load(path)
+    for freq in {sc.shading_of(o) for o in sc.objects}:
+        assert any(l.startswith(f"{freq} shading") for l in sec["simulated"]), freq
+
+
+def test_info_with_a_user_shader_says_what_it_cannot_know(capsys):
+    """toon.toml's shader is user code: the terms the scene offers are unknown, not listed as simulated."""
+    path = Path(__file__).resolve().parents[1] / "scenes" / "toon.toml"
+    assert main(["info", str(path)]) == 0
+    sec = _sections(capsys.readouterr().out)
+    unknown = " ".join(sec.get("unknown", []))
+    assert "diffuse term" in unknown and "user code" in unknown
+    assert not any(l.startswith(("diffuse term", "specular term", "ambient term")) for l in sec["simulated"])
 
 
 def test_info_says_why_a_term_is_off(capsys, tmp_path):
