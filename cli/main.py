@@ -96,6 +96,10 @@ def info(scene, aovs):
                 click.echo(f"  {e.name:<{width}}  {e.why}")
 
 
+STORE_OPTION = click.option("--store", "store_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+                            help="The reference store folder. [default: RASTER_STORE, else the shipped references/store]")
+
+
 @app.group()
 def reference():
     """Build and check the stored Mitsuba references (references/store)."""
@@ -104,82 +108,98 @@ def reference():
 @reference.command("build")
 @click.argument("scenes", nargs=-1, type=click.Path(exists=True, dir_okay=False, path_type=Path))
 @click.option("--overwrite", is_flag=True, help="Replace references that exist (never done without it).")
-def reference_build(scenes, overwrite):
-    """Render the Mitsuba reference of each check SCENE (default: every scenes/checks/*.toml).
+@click.option("--seed", type=click.IntRange(0, 1 << 30), default=None,
+              help="First seed of the K batches (batch k uses seed + k). [default: the scene's [reference] seed]")
+@STORE_OPTION
+def reference_build(scenes, overwrite, seed, store_dir):
+    """Render the Mitsuba reference of each check SCENE (default: every shipped check scene).
 
-    K batches of spp samples ([reference] batches, spp) give each pixel's mean and
-    standard error; the EXR and the manifest are written atomically.
+    K batches of spp samples ([reference] batches, spp, sampler) give each pixel's mean and
+    standard error; the EXR is written first and the manifest last, each atomically. A
+    reference is found again by the scene's identity (what it depicts), not by its file name.
     """
     from references import store
+    from raster import scene as scene_mod
+    st = store.Store(store_dir)
     paths = list(scenes) or store.check_scenes()
     if not overwrite:
-        exists = [p for p in paths if store.reference_path(p).exists()]
+        exists = [p for p, look in st.status(paths) if look.state != "missing"]
         if exists:
             raise RasterError(f"{len(exists)} reference(s) exist ({', '.join(p.stem for p in exists)}); "
                               f"pass --overwrite to replace them")
     for p in paths:
-        from raster import scene as scene_mod
         K = (scene_mod.load(p).reference or {}).get("batches", 1)
         with click.progressbar(length=K, label=f"{p.stem:<24}", show_pos=True) as bar:
             last = [0]
             def step(k, n):
                 bar.update(k - last[0]); last[0] = k
-            out = store.build(p, overwrite=overwrite, progress=step)
+            out = st.build(p, overwrite=overwrite, progress=step, seed=seed)
         click.echo(f"wrote {out}")
-    click.echo(f"store: {store.store_size() / 1e6:.2f} MB in {store.STORE}")
+    click.echo(f"store: {st.size() / 1e6:.2f} MB in {st.folder}")
 
 
 @reference.command("check")
-def reference_check():
-    """List the references that are missing or stale (their scene or its files changed); exit 1 if any."""
+@click.argument("scenes", nargs=-1, type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@STORE_OPTION
+def reference_check(scenes, store_dir):
+    """List the references that are missing or stale (their scene, its files or the harness changed); exit 1 if any."""
     from references import store
     bad = 0
-    for p, state in store.status():
-        click.echo(f"{state:<9} {p}")
-        bad += state != "ok"
+    for p, look in store.Store(store_dir).status(list(scenes) or None):
+        click.echo(f"{look.state:<8} {p}" + ("" if look.state == "ok" else f": {look.message}"))
+        bad += look.state != "ok"
     if bad:
         click.echo(f"{bad} reference(s) to build: raster reference build --overwrite SCENE...")
     return 1 if bad else 0
 
 
+_CMP_DEFAULTS = __import__("raster.compare", fromlist=["Options"]).Options()
+
+
 @app.command("compare")
 @click.argument("test", type=click.Path(path_type=Path))
 @click.argument("ref", type=click.Path(path_type=Path))
+@click.option("--coarse", "coarse", type=click.Path(path_type=Path), default=None,
+              help="TEST's renderer at a quarter of the samples: TEST's own integration error is measured from "
+                   "it. [default: none, TEST is taken as converged at interior pixels]")
 @click.option("--diff", "diff_out", type=click.Path(dir_okay=False, path_type=Path),
               help="Write the error map |TEST - REF| to this EXR.")
 @click.option("--json", "as_json", is_flag=True, help="Print the metrics as JSON instead of text.")
-@click.option("--alpha", type=float, default=0.01, show_default=True,
-              help="Family-wise significance of the per-pixel z-test (Sidak-corrected).")
-@click.option("--floor", type=float, default=2e-3, show_default=True,
-              help="Relative noise floor added to REF's standard error.")
-@click.option("--bias-z", type=float, default=5.0, show_default=True, help="Fail past this global bias z-score.")
-@click.option("--bias-floor", type=float, default=5e-4, show_default=True,
-              help="Relative floor of the bias test (the rasterizer's own sampling error).")
-@click.option("--edge-threshold", type=float, default=0.05, show_default=True,
+@click.option("--alpha", type=float, default=_CMP_DEFAULTS.alpha, show_default=True,
+              help="Chance that a correct TEST fails any of the tests (split over the four families).")
+@click.option("--floor", type=float, default=None,
+              help="Relative float32 floor added to REF's standard error. [default: REF's raster:floor, "
+                   "written by raster reference build, else 1e-6]")
+@click.option("--floor-abs", type=float, default=None,
+              help="Absolute floor, as a fraction of REF's peak. [default: REF's raster:floor_abs, else 1e-7]")
+@click.option("--spread", type=float, default=_CMP_DEFAULTS.spread, show_default=True,
+              help="A pixel whose radiance varies inside it by more than this (std / mean) is an edge.")
+@click.option("--edge-threshold", type=float, default=_CMP_DEFAULTS.edge_threshold, show_default=True,
               help="Edge pixels: error allowed, as a fraction of the image's peak.")
-@click.option("--edge-fraction", type=float, default=0.1, show_default=True,
+@click.option("--edge-fraction", type=float, default=_CMP_DEFAULTS.edge_fraction, show_default=True,
               help="Edge pixels: fraction allowed past --edge-threshold.")
-@click.option("--fail", "fail_t", type=float, default=0.01, show_default=True,
+@click.option("--fail", "fail_t", type=float, default=_CMP_DEFAULTS.fail, show_default=True,
               help="Without standard errors in REF: a pixel fails past this absolute error.")
-@click.option("--warn", "warn_t", type=float, default=0.001, show_default=True,
+@click.option("--warn", "warn_t", type=float, default=_CMP_DEFAULTS.warn, show_default=True,
               help="Without standard errors in REF: a pixel warns past this absolute error.")
-@click.option("--failpercent", type=float, default=0.0, show_default=True,
+@click.option("--failpercent", type=float, default=_CMP_DEFAULTS.failpercent, show_default=True,
               help="Without standard errors in REF: the images fail when more than this % of pixels fail.")
-def compare_cmd(test, ref, diff_out, as_json, alpha, floor, bias_z, bias_floor, edge_threshold, edge_fraction,
-                fail_t, warn_t, failpercent):
+def compare_cmd(test, ref, coarse, diff_out, as_json, alpha, floor, floor_abs, spread, edge_threshold,
+                edge_fraction, fail_t, warn_t, failpercent):
     """Compare image TEST against REF (R, G, B channels), with idiff's exit codes.
 
     0 pass, 1 warning, 2 failure, 3 size or channel mismatch, 4 file error. NaN or Inf
     in TEST always fails. When REF holds standard errors (a stored reference), the
-    verdict is a per-pixel z-test, a global bias test and an edge-pixel test; else
-    absolute thresholds as idiff's.
+    verdict is statistical (docs/statistics.md): every interior pixel, a bias and an
+    excess-scatter test per channel and region, and the edge pixels apart, all together
+    at --alpha; else absolute thresholds as idiff's.
     """
     import json as json_mod
     from raster import compare as cmp
-    opts = cmp.Options(alpha=alpha, floor=floor, bias_z=bias_z, bias_floor=bias_floor, edge_threshold=edge_threshold,
+    opts = cmp.Options(alpha=alpha, floor=floor, floor_abs=floor_abs, spread=spread, edge_threshold=edge_threshold,
                        edge_fraction=edge_fraction, fail=fail_t, warn=warn_t, failpercent=failpercent)
     try:
-        res = cmp.compare_files(test, ref, opts)
+        res = cmp.compare_files(test, ref, opts, coarse)
     except cmp.FileError as e:
         click.echo(f"raster compare: error: {e}", err=True)
         return cmp.FILE_ERROR
@@ -198,10 +218,12 @@ def compare_cmd(test, ref, diff_out, as_json, alpha, floor, bias_z, bias_floor, 
         click.echo(f"  mean error {m['mean_error']:.6g}, RMS {m['rms_error']:.6g}, max {m['max_error']:.6g} "
                    f"at x={m['max_pixel'][0]} y={m['max_pixel'][1]} ({m['max_channel']}), rel MSE {m['rel_mse']:.6g}"
                    + (f", FLIP {m['flip']:.6g}" if "flip" in m else ""))
-        if "z_max" in m:
-            click.echo(f"  interior z max {m['z_max']:.3g} (Sidak level {m['z_level']:.2g}, {m['z_failing']} failing), "
-                       f"bias z {m['bias_z']:+.3g} ({100 * m['bias_relative']:+.4f}%), "
-                       f"{m['interior_pixels']} interior / {m['edge_pixels']} edge pixels")
+        if "tests" in m:
+            click.echo(f"  {m['interior_pixels']} interior / {m['edge_pixels']} edge pixels; TEST "
+                       + ("integration error measured from --coarse" if m["test_error_known"] else
+                          "taken as converged (give --coarse to measure its integration error)"))
+            for t in res.tests:
+                click.echo(f"  {t.name:<26} {t.value:>10.4g}  {t.threshold:<22} {'pass' if t.passed else 'FAIL'}")
         for r in res.reasons:
             click.echo(f"  {r}")
         click.echo(res.verdict)
@@ -212,29 +234,117 @@ def compare_cmd(test, ref, diff_out, as_json, alpha, floor, bias_z, bias_floor, 
 @click.argument("checks", nargs=-1, type=click.Path(exists=True, dir_okay=False, path_type=Path))
 @click.option("--report", "report_dir", type=click.Path(file_okay=False, path_type=Path), default=Path("validate-report"),
               show_default=True, help="Folder for the HTML report (index.html) and its images.")
-def validate(checks, report_dir):
-    """Render every check scene (default: scenes/checks/*.toml) and judge it against its reference.
+@STORE_OPTION
+@click.option("--reference", "reference", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
+              help="Judge the one CHECK against this reference EXR, whatever scene it was built from (to measure "
+                   "what a changed scene does against an unchanged reference).")
+@click.option("--thorough", is_flag=True,
+              help="Heavier statistics: a fresh Mitsuba reference with other seeds (it must agree with the stored "
+                   "one, and the render must pass against it), and convergence at 4x the samples.")
+def validate(checks, report_dir, store_dir, reference, thorough):
+    """Render every check scene (default: the shipped checks) and judge it against its reference.
 
     Prints a table (check, metric, value, threshold, verdict), writes an HTML report with
     the rasterizer image, the reference, the difference and the failing pixels of each
-    check (failures first); exits 0 when every check passes, 1 otherwise.
+    check (failures first); exits 0 when every check passes, 1 otherwise, 2 on bad input:
+    a missing or stale reference, no check scenes, a check that tests nothing.
     """
-    from references import validate as val
-    with click.progressbar(length=len(checks) or len(__import__("references.store").store.check_scenes()),
-                           label="checks", show_pos=True, file=sys.stderr) as bar:
-        outcomes = val.run(list(checks) or None, progress=lambda k, n: bar.update(1))
+    from references import store, validate as val
+    st = store.Store(store_dir)
+    paths = list(checks) or store.check_scenes()
+    click.echo(f"{len(paths)} check(s) from {paths[0].parent if not checks else 'the command line'}, references from "
+               f"{reference or st.folder}", err=True)
+    with click.progressbar(length=len(paths), label="checks", show_pos=True, file=sys.stderr) as bar:
+        outcomes = val.run(paths, progress=lambda k, n: bar.update(1), ref_store=st, reference=reference,
+                           thorough=thorough)
     w = max([len(r.check) for o in outcomes for r in o.rows] + [5])
-    click.echo(f"{'check':<{w}}  {'metric':<26} {'value':>12}  {'threshold':<22} verdict")
+    m = max([len(r.metric) for o in outcomes for r in o.rows] + [6])
+    click.echo(f"{'check':<{w}}  {'metric':<{m}} {'value':>12}  {'threshold':<22} verdict")
     for o in outcomes:
         for r in o.rows:
-            click.echo(f"{r.check:<{w}}  {r.metric:<26} {r.value:>12.4g}  {r.threshold:<22} {r.verdict}")
-        if not o.rows:
-            click.echo(f"{o.name:<{w}}  {o.note}")
+            click.echo(f"{r.check:<{w}}  {r.metric:<{m}} {r.value:>12.4g}  {r.threshold:<22} {r.verdict}")
     page = val.report(outcomes, report_dir)
     failed = [o.name for o in outcomes if not o.passed]
     click.echo(f"{len(outcomes) - len(failed)} of {len(outcomes)} checks pass"
                + (f"; failing: {', '.join(failed)}" if failed else "") + f". Report: {page}")
     return 1 if failed else 0
+
+
+@app.command()
+@click.argument("checks", nargs=-1, type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option("--out", "out", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Write the table as Markdown here (docs/power.md is made this way). [default: print it only]")
+@STORE_OPTION
+def power(checks, out, store_dir):
+    """Measure what each check catches: every mutation of the harness-power list (one channel of
+    k_d by 0.5%, k_s by 2%, p by 3%, a point light's intensity by 0.5% and its position by 0.5% of its
+    distance, a directional light turned 0.25 deg, I_a by 1%, the texture filter, the shading
+    frequency, the vertex-normal mode, fov by 0.1 deg) judged against the unmutated scene's
+    reference by validate's and compare's statistics, and, bisected, the smallest error of each
+    parameter that still fails. Mutations a check cannot show are listed with the reason.
+
+    Takes several minutes for all checks (each bisection step renders the check twice).
+    Exits 1 if a mutation at the listed size is not caught.
+    """
+    from references import power as pw, store
+    paths = list(checks) or store.check_scenes()
+    shown = [0]
+
+    def step(name, param):
+        shown[0] += 1
+        click.echo(f"  {name}: {param}", err=True)
+    rows = pw.table(paths, progress=step, ref_store=store.Store(store_dir))
+    command = "raster power" + (" " + " ".join(str(c) for c in checks) if checks else "") + \
+        (f" --out {out}" if out else "")
+    text = pw.markdown(rows, command)
+    click.echo(text)
+    if out:
+        out.write_text(text)
+        click.echo(f"wrote {out}", err=True)
+    missed = [f"{r['check']} {r['param']}" for r in rows if r.get("caught") is False]
+    if missed:
+        click.echo(f"not caught: {', '.join(missed)}", err=True)
+    return 1 if missed else 0
+
+
+@app.command("false-failures")
+@click.argument("checks", nargs=-1, type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option("--sets", type=click.IntRange(1, 1000), default=20, show_default=True,
+              help="How many references to rebuild per check, each with other seeds.")
+@click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path), help="Write the result as JSON.")
+def false_failures(checks, sets, json_out):
+    """Measure the checks' false-failure rate: every unmutated check (default: all) against SETS
+    references rebuilt in memory with other seeds, judged by validate's statistics (its integration
+    error measured) and by compare's (the image taken as converged). Nothing is written to the store.
+    The rate must stay at or below each check's alpha; exits 1 if it does not.
+    """
+    import json as json_mod
+    from references import power as pw, store
+    from raster import scene as scene_mod
+    paths = list(checks) or store.check_scenes()
+    with click.progressbar(length=len(paths) * sets, label="references", show_pos=True, file=sys.stderr) as bar:
+        r = pw.false_failures(paths, sets, progress=lambda *a: bar.update(1))
+    click.echo(f"{'check':<20} {'alpha':>6} {'validate':>9} {'compare':>9}  failing tests")
+    total = {"validate": 0, "compare": 0}
+    alphas = []
+    for p in paths:
+        name = scene_mod.load(p).name
+        f = r["checks"][name]
+        alpha = (scene_mod.load(p).check or {}).get("alpha", 0.01)
+        alphas.append(alpha)
+        tests = sorted({t for how in f for x in f[how] for t in x["tests"]})
+        click.echo(f"{name:<20} {alpha:>6g} {len(f['validate']):>5}/{sets:<3} {len(f['compare']):>5}/{sets:<3}  "
+                   f"{', '.join(tests) or '-'}")
+        for how in total:
+            total[how] += len(f[how])
+    n = len(paths) * sets
+    allowed = sum(alphas) * sets
+    click.echo(f"false failures: validate {total['validate']} of {n} ({100 * total['validate'] / n:.2f}%), compare "
+               f"{total['compare']} of {n} ({100 * total['compare'] / n:.2f}%); alpha {100 * allowed / n:.2g}% "
+               f"(at most {allowed:.3g} expected)")
+    if json_out:
+        json_out.write_text(json_mod.dumps(r, indent=1))
+    return 1 if max(total.values()) > allowed else 0
 
 
 @app.command()

@@ -4,31 +4,44 @@ Metrics come from OpenImageIO's ``ImageBufAlgo.compare`` (mean, RMS and max erro
 its pixel), plus the relative MSE, mean((t - r)^2 / (r^2 + 0.01)), and NVIDIA FLIP
 where the ``flip-evaluator`` package is installed.
 
-When REF carries per-pixel standard errors (channels se.R, se.G, se.B, written by
-``raster reference build``), the verdict is statistical:
+When REF carries per-pixel standard errors (se.R, se.G, se.B, written by
+``raster reference build``), the verdict is statistical (docs/statistics.md gives the
+reasoning and the measured power). Every pixel is either an *edge* (a silhouette or depth
+jump, from REF's A, shape and depth channels, or a jump of the radiance inside the pixel,
+from REF's cut channel: the specular term's cut at n.l = 0, a nearest-filtered texel
+boundary; dilated by one pixel) or *interior*. With t and r the two images, se REF's standard error, q TEST's own
+integration error where it is known (``test_error``: TEST minus the same render at a
+quarter of the samples, or at a coarser tessellation; else taken as 0, TEST converged),
+and a float32 floor f = floor |r| + floor_abs peak:
 
-- interior pixels: z = |t - r| / sigma, judged against Student's t with K - 1 degrees of
-  freedom (K batches made se) at the Sidak-corrected level 1 - (1 - alpha)^(1/n) for n
-  tests, so that alpha is the chance of any false failure. sigma^2 = se^2 + s^2 / m +
-  (floor r)^2: when TEST says it averaged m samples per pixel (its raster:spp), it is
-  itself an estimate of the pixel's area average, whose error is modelled as that of m
-  independent samples of the pixel's radiance, of variance s^2 = se^2 K n_ref (the
-  reference's own measure of the radiance's spread inside the pixel). That spread is
-  large only where the pixel holds an edge (of texture, shading or occlusion), so smooth
-  pixels keep the reference's full sharpness;
-- a global bias z-score over the interior, sum(t - r) / sqrt(sum(se^2 + (floor r)^2)
-  + (bias_floor sum |r|)^2), which catches a small uniform bias no single pixel shows
-  (a 0.5% bias fails; bias_floor = 0.05% leaves room for the rasterizer's own
-  fixed-pattern integration of each pixel, measured at 0.01% on the falloff check);
-- silhouette and depth-discontinuity pixels (from REF's A, shape and depth channels,
-  dilated by one pixel) are judged apart: the fraction of them whose error exceeds
-  edge_threshold x the image's peak must stay under edge_fraction.
+    interior:  sigma^2 = se^2 + q^2 + f^2
+    edge:      sigma^2 = se^2 + s^2 / m + q^2 + f^2 + (c / N)^2
+
+(s: REF's radiance spread inside the pixel, m: TEST's samples per pixel, read from its
+``raster:spp``, 1 if unknown: TEST judged as m independent samples there; c: the range of
+r over the pixel's 3x3 neighbourhood, N: REF's samples per pixel, so that a sliver REF's
+samples all missed is allowed). z = (t - r) / sigma is judged against Student's t with K - 1
+degrees of freedom (se is estimated from K batches; the other terms, fixed, only thin the
+tails, so this is conservative), or the normal where se = 0. Four families of tests, each
+at alpha / 4, so that alpha bounds the chance that a correct TEST fails at all:
+
+- pixels: every interior pixel and channel, Sidak-corrected over their number;
+- edges: every edge pixel and channel as the pixels test, with the edge sigma; and at most
+  ``edge_fraction`` of them may differ by more than ``edge_threshold`` x the image's peak;
+- bias: per channel, per region of the interior (dim, lit, highlight: REF's ``region``
+  channel, from Mitsuba's own partial renders) and over the edge pixels, sum(t - r)
+  against sqrt(sum(sigma^2 - f^2) + (|sum q| + sum f)^2): the floors and TEST's
+  integration error counted as if they all had one sign, the rest as independent;
+- excess: per channel and the same groups (of at least EXCESS_MIN pixels with se > 0),
+  sum(z^2) against its distribution under t_(K-1), a scaled chi-square of matched mean
+  and variance (a change too small for any one pixel, spread over many, of either sign).
 
 Without standard errors, a pixel fails past ``fail`` and warns past ``warn`` (absolute),
 and the images fail when more than ``failpercent`` % of pixels fail, as idiff does.
 
 NaN or Inf anywhere in TEST always fails (OpenImageIO's compare lets NaN through).
-Images of different sizes or colour channels are a mismatch, never padded.
+Images of different sizes or colour channels are a mismatch, never padded. A comparison
+that tests no pixel fails: it would pass with nothing tested.
 """
 from __future__ import annotations
 
@@ -44,21 +57,54 @@ PASS, WARN, FAIL, MISMATCH, FILE_ERROR = 0, 1, 2, 3, 4
 STATUS = {PASS: "PASS", WARN: "WARNING", FAIL: "FAILURE", MISMATCH: "MISMATCH", FILE_ERROR: "FILE ERROR"}
 COLOUR = ("R", "G", "B")
 SE = ("se.R", "se.G", "se.B")
+SPREAD = ("spread.R", "spread.G", "spread.B")
+REGIONS = ("dim", "lit", "highlight")
+FAMILIES = ("pixels", "edges", "bias", "excess")
 
 
 @dataclasses.dataclass
 class Options:
-    alpha: float = 0.01          # family-wise significance of the per-pixel test
-    floor: float = 2e-3          # relative noise floor added to the reference's standard error
-    bias_z: float = 5.0          # fail past this global bias z-score (warn past 3)
-    bias_floor: float = 5e-4     # relative floor of the bias test: the rasterizer's own sampling error
-    edge_threshold: float = 0.05
-    edge_fraction: float = 0.1
+    """The thresholds of a comparison: the one place their defaults are written (the scene's
+    [check] table, ``raster compare`` and ``raster validate`` all start from these)."""
+    alpha: float = 0.01          # chance that a correct TEST fails any test (split over the four families)
+    floor: float | None = None   # relative floor (float32 rounding); None: REF's raster:floor, else FLOOR
+    floor_abs: float | None = None   # absolute floor, x REF's peak; None: REF's raster:floor_abs, else FLOOR_ABS
+    spread: float = 0.05         # radiance std / mean inside a pixel above which it holds an edge
+    edge_threshold: float = 0.05  # edge pixels: error allowed, as a fraction of the image's peak ...
+    edge_fraction: float = 0.1   # ... by at most this fraction of them
     fail: float = 0.01           # without standard errors: absolute per-pixel thresholds
     warn: float = 0.001
     failpercent: float = 0.0
     dof: int | None = None       # degrees of freedom of se (K - 1); None: read from REF, else normal
-    test_spp: int | None = None  # samples per pixel of TEST; None: read from TEST, else TEST is exact
+    test_spp: int | None = None  # samples per pixel of TEST; None: read from TEST, else 1 at edges
+
+
+CHECK_OPTIONS = ("alpha", "floor", "floor_abs", "spread", "edge_threshold", "edge_fraction")
+FLOOR, FLOOR_ABS = 1e-6, 1e-7
+EXCESS_MIN = 30        # pixels: below that the excess test's approximation is poor; the pixel test judges them
+
+
+def float_floor(p: float = 0.0) -> tuple[float, float]:
+    """(floor, floor_abs) for a scene whose largest specular exponent is p (0: none).
+
+    Both renderers work in float32: positions, normals and n.h carry rounding of a few 1e-7,
+    and the lobe (n.h)^p turns a rounding delta of n.h into a relative error p delta. Measured
+    against the float64 closed form on the same triangles (the highlight checks, pixel
+    centres): at most 6e-6 at p = 10, 2e-5 at p = 100, 1.5e-4 at p = 1000, relative to the
+    pixel; so the relative floor is 1e-6 + 2.5e-7 p (docs/statistics.md).
+    """
+    return FLOOR + 2.5e-7 * p, FLOOR_ABS
+
+
+@dataclasses.dataclass
+class Test:
+    """One statistical test of a comparison, for tables and reports."""
+    family: str
+    name: str                    # e.g. "bias R lit"
+    value: float                 # its statistic (a z-score, or a fraction)
+    threshold: str
+    passed: bool
+    n: int                       # pixel channels it covers
 
 
 @dataclasses.dataclass
@@ -68,6 +114,8 @@ class Result:
     reasons: list
     error: np.ndarray            # (H, W, 3) |t - r|
     edge: np.ndarray | None      # (H, W) bool, pixels judged apart
+    tests: list = dataclasses.field(default_factory=list)
+    failing: np.ndarray | None = None   # (H, W) 0 pass, 1 interior pixel fails, 2 edge pixel fails
 
     @property
     def verdict(self) -> str:
@@ -103,8 +151,19 @@ def channels(pixels, names, wanted, where) -> np.ndarray:
     return pixels[..., [names.index(c) for c in wanted]]
 
 
-def edge_mask(ref, names) -> np.ndarray | None:
-    """Silhouette and depth-discontinuity pixels of REF (from A, shape, depth), dilated by one pixel."""
+def _dilate(mask: np.ndarray) -> np.ndarray:
+    grown = mask.copy()
+    grown[1:] |= mask[:-1]; grown[:-1] |= mask[1:]
+    grown[:, 1:] |= mask[:, :-1]; grown[:, :-1] |= mask[:, 1:]
+    return grown
+
+
+def edge_mask(ref, names, spread: float | None = None) -> np.ndarray | None:
+    """The pixels judged as edges, dilated by one pixel: silhouettes and depth discontinuities
+    (from REF's A, shape and depth), and the pixels where the radiance jumps inside the pixel
+    otherwise: REF's ``cut`` channel where it has one (the reference marks the specular cut at
+    n.l = 0 and nearest-filtered texel boundaries), else, with ``spread``, the pixels whose
+    radiance varies inside them by more than that fraction of their mean. None without A."""
     if "A" not in names:
         return None
     a = ref[..., names.index("A")]
@@ -116,10 +175,13 @@ def edge_mask(ref, names) -> np.ndarray | None:
     if "depth" in names:
         d = ref[..., names.index("depth")]
         edge |= _neighbour_diff(d) > 0.05 * np.maximum(np.abs(d), 1e-6)   # a jump, not a slope
-    grown = edge.copy()
-    grown[1:] |= edge[:-1]; grown[:-1] |= edge[1:]
-    grown[:, 1:] |= edge[:, :-1]; grown[:, :-1] |= edge[:, 1:]
-    return grown
+    if "cut" in names:
+        edge |= ref[..., names.index("cut")] > 0.5
+    elif spread is not None and all(c in names for c in SPREAD):
+        s = channels(ref, names, SPREAD, "REF").astype(np.float64)
+        r = np.abs(channels(ref, names, COLOUR, "REF").astype(np.float64))
+        edge |= (s > spread * (r + 1e-7 * max(float(r.max()), 1e-30))).any(-1)
+    return _dilate(edge)
 
 
 def _neighbour_diff(x):
@@ -128,6 +190,14 @@ def _neighbour_diff(x):
     d[:, 1:] = np.maximum(d[:, 1:], np.abs(x[:, 1:] - x[:, :-1]))
     d[:, :-1] = np.maximum(d[:, :-1], np.abs(x[:, 1:] - x[:, :-1]))
     return d
+
+
+def _local_range(r: np.ndarray) -> np.ndarray:
+    """max - min of r over each pixel's 3x3 neighbourhood, per channel."""
+    p = np.pad(r, ((1, 1), (1, 1), (0, 0)), mode="edge")
+    H, W = r.shape[:2]
+    win = [p[i:i + H, j:j + W] for i in range(3) for j in range(3)]
+    return np.max(win, axis=0) - np.min(win, axis=0)
 
 
 def _oiio_metrics(t, r, fail, warn) -> dict:
@@ -155,14 +225,136 @@ def _flip(t, r):
 
 
 def t_sf(z, dof):
-    """Two-sided tail probability of |z| under Student's t (dof None: the normal)."""
+    """Two-sided tail probability of |z| under Student's t (dof None or inf: the normal)."""
     from scipy import stats
-    return 2 * (stats.norm.sf(z) if dof is None else stats.t.sf(z, dof))
+    if dof is None:
+        return 2 * stats.norm.sf(z)
+    dof = np.minimum(np.asarray(dof, np.float64), 1e7)      # past that, t is the normal to 1e-7
+    return 2 * stats.t.sf(z, dof)
+
+
+def sidak(alpha: float, n: int) -> float:
+    """The per-test level 1 - (1 - alpha)^(1/n) that keeps the chance of any false failure at alpha."""
+    return -math.expm1(math.log1p(-alpha) / max(n, 1))
+
+
+def _t_moments(dof: float) -> tuple[float, float]:
+    """Mean and variance of z^2 for z ~ t_dof (dof > 4); the normal's (1, 2) for dof None."""
+    if dof is None or not math.isfinite(dof):
+        return 1.0, 2.0
+    return dof / (dof - 2), 2 * dof ** 2 * (dof - 1) / ((dof - 2) ** 2 * (dof - 4))
+
+
+class Statistics:
+    """The statistical part of a comparison, once per pair (see the module's docstring).
+
+    Arrays: t, r, se (H, W, 3) float64; spread (H, W, 3) or None; region (H, W) ints;
+    edge (H, W) bool; test_error: a list of (H, W, 3) signed estimates of TEST's own error.
+    """
+
+    def __init__(self, t, r, se, opts: Options, dof, n_ref, m, edge, spread=None, region=None, test_error=(),
+                 floors=(FLOOR, FLOOR_ABS)):
+        self.opts, self.dof = opts, dof
+        self.t, self.r, self.se = t, r, se
+        H, W, _ = t.shape
+        self.edge = edge if edge is not None else np.zeros((H, W), bool)
+        self.region = region if region is not None else np.ones((H, W), np.int64)
+        peak = max(float(np.abs(r).max()), 1e-30)
+        f, fa = (opts.floor if opts.floor is not None else floors[0]), \
+            (opts.floor_abs if opts.floor_abs is not None else floors[1])
+        self.floor = f * np.abs(r) + fa * peak
+        d = [np.asarray(e, np.float64) for e in test_error]
+        self.d = d
+        q2 = sum((e ** 2 for e in d), np.zeros_like(t))
+        # only se^2 is estimated (from K batches, K - 1 degrees of freedom); everything else is fixed
+        est = se ** 2
+        known = q2 + self.floor ** 2
+        self.sigma2_interior = est + known
+        # at edges TEST is judged as m independent samples of the pixel (a conservative model of a
+        # fixed sample pattern), and REF may have missed a sliver smaller than 1/N of the pixel
+        s = spread if spread is not None else se * math.sqrt(n_ref or 1)
+        sliver = _local_range(r) / max(n_ref or 1, 1)
+        self.sigma2_edge = est + s ** 2 / max(m or 1, 1) + known + sliver ** 2
+        self.z = (t - r) / np.sqrt(np.where(self.edge[..., None], self.sigma2_edge, self.sigma2_interior) + 1e-300)
+        self.nu = self._dof(est)
+
+    def _dof(self, estimated):
+        """Per pixel: K - 1 where sigma has an estimated part, else (exact: the floors and TEST's own
+        error only) the normal's. Not the Welch-Satterthwaite value: that trusts the estimate, so a
+        pixel whose se came out low by chance would get a normal tail where it needs Student's."""
+        if self.dof is None:
+            return None
+        return np.where(estimated > 0, float(self.dof), np.inf)
+
+    def run(self) -> tuple[list[Test], np.ndarray]:
+        o = self.opts
+        a = o.alpha / len(FAMILIES)
+        tests, failing = [], np.zeros(self.edge.shape, np.int8)
+        inner = ~self.edge
+        absz = np.abs(self.z)
+        for family, mask in (("pixels", inner), ("edges", self.edge)):
+            n = int(mask.sum()) * 3
+            if not n:
+                continue
+            level = sidak(a, n)
+            nu = None if self.nu is None else self.nu[mask]
+            p = t_sf(absz[mask], nu)
+            bad = p < level
+            worst = float(absz[mask].max())
+            tests.append(Test(family, f"{family}: max |z|", worst, f"p >= {level:.1e} (Sidak)", not bad.any(), n))
+            fail_px = np.zeros(self.edge.shape, bool)
+            fail_px[mask] = bad.any(-1)
+            failing[fail_px] = 1 if family == "pixels" else 2
+        # per channel and region of the interior, and over the edge pixels: a bias, and an excess of z^2
+        groups = [(REGIONS[g], c, inner & (self.region == g)) for g in range(len(REGIONS)) for c in range(3)]
+        groups += [("edges", c, self.edge) for c in range(3)]
+        groups = [(g, c, m) for g, c, m in groups if m.any()]
+        excess = self.dof is None or self.dof > 4           # z^2 has a variance under t_dof only past 4
+        mu, var = _t_moments(self.dof) if excess else (0.0, 0.0)
+        lb = sidak(a, len(groups))
+        from scipy import stats
+        for g, c, m in groups:
+            sigma2 = (self.sigma2_edge if g == "edges" else self.sigma2_interior)[..., c][m]
+            diff = (self.t - self.r)[..., c][m]
+            # every term of sigma^2 as independent from pixel to pixel, but the floors: those, and once
+            # more TEST's own error, are counted as if they all had one sign over the group
+            sys_ = sum(abs(e[..., c][m].sum()) for e in self.d) + self.floor[..., c][m].sum()
+            total = float((sigma2 - self.floor[..., c][m] ** 2).sum()) + sys_ ** 2
+            zb = float(diff.sum() / math.sqrt(total + 1e-300))
+            est4 = float((self.se[..., c][m] ** 4).sum())
+            nub = None if self.dof is None or est4 == 0 else total ** 2 / (est4 / self.dof)
+            tests.append(Test("bias", f"bias {COLOUR[c]} {g}", zb, f"p >= {lb:.1e}",
+                              float(t_sf(abs(zb), nub)) >= lb, int(m.sum())))
+            if not excess:
+                continue
+            # pixels whose sigma is all floor (se = 0: the reference is exact there) have no t_(K-1)
+            # distribution of z^2 to test against; the pixel test judges them
+            z2 = self.z[..., c][m & (self.se[..., c] > 0)] ** 2
+            if z2.size < EXCESS_MIN:
+                continue
+            # sum(z^2) as c chi2_nu with its mean and variance under t_(K-1) (Welch-Satterthwaite): the
+            # skew of a sum of squares is the chi-square's, not the normal's
+            scale, nu = var / (2 * mu), 2 * z2.size * mu ** 2 / var
+            px = float(stats.chi2.sf(z2.sum() / scale, nu))
+            zx = float((z2.sum() - mu * z2.size) / math.sqrt(var * z2.size))
+            tests.append(Test("excess", f"excess {COLOUR[c]} {g}", zx, f"p >= {lb:.1e}", px >= lb, int(z2.size)))
+        if self.edge.any():
+            peak = max(float(self.r.max()), 1e-30)
+            err = np.abs(self.t - self.r)[self.edge].max(-1)
+            frac = float(np.mean(err > o.edge_threshold * peak))
+            tests.append(Test("edges", f"edges past {o.edge_threshold:g} x peak", frac, f"<= {o.edge_fraction:g}",
+                              frac <= o.edge_fraction, int(self.edge.sum())))
+        return tests, failing
 
 
 def compare(test, test_names, ref, ref_names, opts: Options = Options(), ref_meta: dict | None = None,
-            where=("TEST", "REF"), test_meta: dict | None = None) -> Result:
-    """Compare two images given as arrays with channel names."""
+            where=("TEST", "REF"), test_meta: dict | None = None, test_error=()) -> Result:
+    """Compare two images given as arrays with channel names.
+
+    ``test_error``: signed estimates of TEST's own integration error, (H, W, 3) each (for
+    example TEST minus the same render at a quarter of the samples); none: TEST is taken as
+    converged at interior pixels.
+    """
     if test.shape[:2] != ref.shape[:2]:
         raise Mismatch(f"sizes differ: TEST is {test.shape[1]}x{test.shape[0]}, REF is {ref.shape[1]}x{ref.shape[0]}")
     t = channels(test, test_names, COLOUR, where[0]).astype(np.float64)
@@ -181,53 +373,42 @@ def compare(test, test_names, ref, ref_names, opts: Options = Options(), ref_met
     flip = _flip(t, r)
     if flip is not None:
         metrics["flip"] = flip
-    edge = None
+    edge, tests, failing = None, [], None
     if all(c in ref_names for c in SE):
+        meta = ref_meta or {}
         se = channels(ref, ref_names, SE, where[1]).astype(np.float64)
-        edge = edge_mask(ref, ref_names)
-        interior = ~edge if edge is not None else np.ones(t.shape[:2], bool)
+        spread = channels(ref, ref_names, SPREAD, where[1]).astype(np.float64) \
+            if all(c in ref_names for c in SPREAD) else None
+        region = np.rint(ref[..., ref_names.index("region")]).astype(np.int64) if "region" in ref_names else None
+        edge = edge_mask(ref, ref_names, opts.spread)
         dof = opts.dof
-        if dof is None and ref_meta and "raster:batches" in ref_meta:
-            dof = int(ref_meta["raster:batches"]) - 1
+        if dof is None and "raster:batches" in meta:
+            dof = int(meta["raster:batches"]) - 1
         m = opts.test_spp or (test_meta or {}).get("raster:spp")
-        n_ref = (ref_meta or {}).get("raster:spp")
-        K = (ref_meta or {}).get("raster:batches")
-        spread = se ** 2 * (K * n_ref / m) if m and n_ref and K else 0.0
-        sigma = np.sqrt(se ** 2 + spread + (opts.floor * np.abs(r)) ** 2 + 1e-12)
-        z = err / sigma
-        n = int(interior.sum()) * 3
+        K, n = meta.get("raster:batches"), meta.get("raster:spp")
+        n_ref = K * n if K and n else None
+        floors = (float(meta.get("raster:floor", FLOOR)), float(meta.get("raster:floor_abs", FLOOR_ABS)))
+        stats_ = Statistics(t, r, se, opts, dof, n_ref, m, edge, spread, region,
+                            [e for e in test_error if e is not None], floors)
+        tests, failing = stats_.run()
+        interior = ~stats_.edge
+        worst = np.unravel_index(np.argmax(np.where(interior[..., None], np.abs(stats_.z), -1)), t.shape)
         metrics.update({"interior_pixels": int(interior.sum()), "edge_pixels": int((~interior).sum()), "dof": dof,
-                        "test_spp": int(m) if m else None})
-        if n:
-            level = -math.expm1(math.log1p(-opts.alpha) / n)            # Sidak: 1 - (1 - alpha)^(1/n)
-            zi = z[interior]
-            p = t_sf(zi, dof)
-            failing = int((p < level).sum())
-            worst = np.unravel_index(np.argmax(np.where(interior[..., None], z, -1)), z.shape)
-            bias = float(np.sum((t - r)[interior]) / math.sqrt(np.sum(sigma[interior] ** 2)
-                                                                + (opts.bias_floor * np.sum(np.abs(r[interior]))) ** 2))
-            metrics.update({"z_max": float(zi.max()), "z_max_pixel": [int(worst[1]), int(worst[0])],
-                            "z_level": level, "z_failing": failing, "bias_z": bias,
-                            "bias_relative": float(np.sum((t - r)[interior]) / max(np.sum(np.abs(r[interior])), 1e-30))})
-            if failing:
-                reasons.append(f"{failing} interior pixel channels differ beyond the reference's noise "
-                               f"(max z = {zi.max():.2f} at x={worst[1]}, y={worst[0]}; Sidak level {level:.1e})")
-                status = max(status, FAIL)
-            if abs(bias) > opts.bias_z:
-                reasons.append(f"global bias z = {bias:+.2f} (|z| > {opts.bias_z:g}): TEST is "
-                               f"{'brighter' if bias > 0 else 'darker'} by {100 * metrics['bias_relative']:+.3f}%")
-                status = max(status, FAIL)
-            elif abs(bias) > 3:
-                reasons.append(f"global bias z = {bias:+.2f} (warning past 3)")
-                status = max(status, WARN)
-        if edge is not None and edge.any():
-            peak = max(float(r.max()), 1e-30)
-            frac = float(np.mean(err[edge].max(-1) > opts.edge_threshold * peak))
-            metrics["edge_fail_fraction"] = frac
-            if frac > opts.edge_fraction:
-                reasons.append(f"{100 * frac:.1f}% of edge pixels differ by more than "
-                               f"{opts.edge_threshold:g} x peak (allowed {100 * opts.edge_fraction:g}%)")
-                status = max(status, FAIL)
+                        "floor": opts.floor if opts.floor is not None else floors[0],
+                        "floor_abs": opts.floor_abs if opts.floor_abs is not None else floors[1],
+                        "test_spp": int(m) if m else None, "test_error_known": bool(stats_.d),
+                        "z_max": float(np.abs(stats_.z)[interior].max()) if interior.any() else float("nan"),
+                        "z_max_pixel": [int(worst[1]), int(worst[0])],
+                        "bias_relative": float(np.sum((t - r)[interior]) / max(np.sum(np.abs(r[interior])), 1e-30)),
+                        "tests": [dataclasses.asdict(x) for x in tests]})
+        if not interior.any():
+            reasons.append("no interior pixel to test: every pixel is an edge (nothing was judged at full precision)")
+            status = FAIL
+        for x in tests:
+            if not x.passed:
+                reasons.append(_reason(x, metrics))
+                status = FAIL
+        metrics["z_failing"] = int((failing == 1).sum())
     else:
         npix = t.shape[0] * t.shape[1]
         fail_pct = 100.0 * metrics["n_fail"] / npix
@@ -237,10 +418,31 @@ def compare(test, test_names, ref, ref_names, opts: Options = Options(), ref_met
         elif metrics["n_warn"] or metrics["n_fail"]:
             reasons.append(f"{metrics['n_warn']} pixels differ by more than {opts.warn:g}")
             status = max(status, WARN)
-    return Result(status, metrics, reasons, err.astype(np.float32), edge)
+    return Result(status, metrics, reasons, err.astype(np.float32), edge, tests, failing)
 
 
-def compare_files(test_path, ref_path, opts: Options = Options()) -> Result:
+def _reason(x: Test, metrics: dict) -> str:
+    if x.family in ("pixels", "edges") and x.name.endswith("|z|"):
+        where = f" (at x={metrics['z_max_pixel'][0]}, y={metrics['z_max_pixel'][1]})" if x.family == "pixels" else ""
+        return f"{x.family}: |z| up to {x.value:.3g}{where}, beyond the reference's noise ({x.threshold})"
+    if x.family == "bias":
+        return f"{x.name}: z = {x.value:+.3g} ({x.threshold}): TEST is {'brighter' if x.value > 0 else 'darker'}"
+    if x.family == "excess":
+        return f"{x.name}: z = {x.value:+.3g} ({x.threshold}): the pixels scatter more than the reference's noise"
+    return f"{x.name}: {x.value:.3g} ({x.threshold})"
+
+
+def compare_files(test_path, ref_path, opts: Options = Options(), coarse_path=None) -> Result:
+    """Compare two image files; ``coarse_path``: TEST's renderer at a quarter of the samples
+    (or any coarser setting), to measure TEST's own integration error."""
     t, tn, tmeta = read(test_path)
     r, rn, meta = read(ref_path)
-    return compare(t, tn, r, rn, opts, meta, (str(test_path), str(ref_path)), tmeta)
+    errors = ()
+    if coarse_path is not None:
+        c, cn, _ = read(coarse_path)
+        if c.shape[:2] != t.shape[:2]:
+            raise Mismatch(f"sizes differ: the coarse image is {c.shape[1]}x{c.shape[0]}, TEST is "
+                           f"{t.shape[1]}x{t.shape[0]}", str(coarse_path))
+        errors = (channels(c, cn, COLOUR, str(coarse_path)).astype(np.float64)
+                  - channels(t, tn, COLOUR, str(test_path)).astype(np.float64),)
+    return compare(t, tn, r, rn, opts, meta, (str(test_path), str(ref_path)), tmeta, errors)

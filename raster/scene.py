@@ -82,7 +82,7 @@ def color(v: Any) -> tuple[float, float, float]:
 
 
 def samples(v: Any) -> int:
-    n = integer(1, 256)(v)
+    n = integer(1, 4096)(v)
     if n not in (1, 2, 4, 8, 16) and math.isqrt(n) ** 2 != n:
         raise _Bad(f"has no sample pattern for {n} (use 1, 2, 4, 8, 16 or a square such as 64)")
     return n
@@ -111,6 +111,11 @@ def string(v: Any) -> str:
 
 
 # --------------------------------------------------------------------------- schema
+def _compare_defaults():
+    from .compare import Options        # the comparison's thresholds are written once, there
+    return Options()
+
+
 # key: (default, check). A default of None means "absent unless given".
 CAMERA_KEYS = {
     "eye": ((0.0, 1.0, 3.0), vec3),
@@ -168,24 +173,29 @@ REFERENCE_KEYS = {
     "shadows": (False, boolean),          # cast shadow rays (the rasterizer has no shadows: reference-only)
     "bounces": (0, integer(0, 16)),       # indirect bounces (reference-only)
     "spp": (64, integer(1, 1 << 16)),     # Mitsuba samples per pixel in each batch
-    "batches": (16, integer(2, 256)),     # K independent batches: the per-pixel standard error
+    "batches": (64, integer(2, 256)),     # K independent batches: the per-pixel standard error
     "seed": (1, integer(0, 1 << 30)),     # batch k uses seed + k
+    # Mitsuba's sampler; each batch is an independent randomization of it. stratified: sharp enough
+    # for every mutation the checks must catch, and not so sharp that the rasterizer needs more than
+    # 1024 spp to be converged against it (docs/statistics.md)
+    "sampler": ("stratified", choice("stratified", "multijitter", "ldsampler", "independent")),
     "variant": ("llvm_ad_rgb", choice("llvm_ad_rgb", "cuda_ad_rgb")),
     "bsdf": ("auto", choice("auto", "diffuse", "blinn_phong")),   # auto: Mitsuba's diffuse where k_s = 0
 }
-# How `raster validate` judges a check scene against its reference.
+# How `raster validate` judges a check scene against its reference (defaults: raster.compare.Options).
+_CMP = _compare_defaults()
 CHECK_KEYS = {
     "kind": ("image", choice("image", "highlight")),
-    "alpha": (0.01, number(0, 1, lo_open=True, hi_open=True)),  # family-wise significance, per-pixel z-test
-    "floor": (2e-3, number(0)),           # relative noise floor added to the reference's standard error
-    "bias_z": (5.0, number(0, lo_open=True)),       # fail when the global bias z-score exceeds it
-    "bias_floor": (5e-4, number(0)),      # relative floor of the bias test
-    "edge_threshold": (0.05, number(0)),  # silhouette pixels: absolute error allowed (x the image's peak)
-    "edge_fraction": (0.1, number(0, 1)), # ... and the fraction of them allowed past it
-    # highlight checks: the variants rendered, the one gated by the tolerances, and the tolerances
+    "alpha": (_CMP.alpha, number(0, 1, lo_open=True, hi_open=True)),  # chance a correct render fails any test
+    "floor": (None, number(0)),          # relative float32 floor (default: the reference's, from its p)
+    "floor_abs": (None, number(0)),      # absolute floor, x the reference's peak (default: the reference's)
+    "spread": (_CMP.spread, number(0, lo_open=True)),   # within-pixel std / mean that makes a pixel an edge
+    "edge_threshold": (_CMP.edge_threshold, number(0)),  # edge pixels: error allowed (x the image's peak) ...
+    "edge_fraction": (_CMP.edge_fraction, number(0, 1)), # ... and the fraction of them allowed past it
+    # highlight checks: the variants reported (the scene as written is the one gated) and the tolerances
     "shadings": (["flat", "gouraud", "phong"], None),
     "subdivisions": ([1, 5], None),
-    "gate": ("phong:5", string),
+    "gate": (None, string),                  # if given, it must name the scene as written ("phong:7")
     "peak_pixels": (1.5, number(0)),      # peak position, pixels
     "peak_value": (0.03, number(0)),      # peak value, relative
     "half_area": (0.05, number(0)),       # area above half the peak, relative

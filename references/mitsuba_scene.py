@@ -97,8 +97,28 @@ def _kd(mi, obj):
     return {"type": "rgb", "value": list(m.kd)}
 
 
-def to_dict(scene: Scene, spp: int) -> dict:
-    """The Mitsuba scene dictionary of ``scene`` (raster's scene object)."""
+def _nearest_texel_size(scene: Scene) -> tuple[int, int] | None:
+    """(W, H) of the scene's nearest-filtered texture (None: none); several sizes are refused."""
+    import OpenImageIO as oiio
+    sizes = set()
+    for o in scene.objects:
+        if o.material.texture is not None and o.material.filter == "nearest":
+            spec = oiio.ImageInput.open(str(o.material.texture)).spec()
+            sizes.add((spec.width, spec.height))
+    if len(sizes) > 1:
+        raise RasterError("the reference marks texel boundaries for one nearest-filtered texture size per scene; "
+                          f"this one has {len(sizes)}", str(scene.path))
+    return sizes.pop() if sizes else None
+
+
+def to_dict(scene: Scene, spp: int, sampler: str | None = None, moments: bool = False, terms: str = "all") -> dict:
+    """The Mitsuba scene dictionary of ``scene`` (raster's scene object).
+
+    ``sampler``: Mitsuba's sampler (default: the scene's [reference] sampler); ``moments``: the
+    integrator also writes the pixel averages of L^2 (L2.R, L2.G, L2.B); ``terms``: "all", or
+    "ambient" (no point or directional light) or "no_specular" (k_s = 0 on every object), the
+    partial images the store uses to split the reference into regions.
+    """
     mi = _mi()
     ref = scene.reference or {}
     cam = scene.camera
@@ -106,21 +126,29 @@ def to_dict(scene: Scene, spp: int) -> dict:
     d = {
         "type": "scene",
         "integrator": {"type": "local_shading", "shadows": bool(ref.get("shadows", False)),
-                       "bounces": int(ref.get("bounces", 0))},
+                       "bounces": int(ref.get("bounces", 0)), "moments": moments},
         "sensor": {
             "type": "perspective", "fov": cam.fov, "fov_axis": "y",
             "near_clip": cam.near, "far_clip": cam.far,
             "to_world": T().look_at(origin=list(cam.eye), target=list(cam.target), up=list(cam.up)),
             "film": {"type": "hdrfilm", "width": scene.film.width, "height": scene.film.height,
                      "rfilter": {"type": "box"}, "pixel_format": "rgba", "component_format": "float32"},
-            "sampler": {"type": "independent", "sample_count": spp},
+            "sampler": {"type": sampler or ref.get("sampler", "stratified"), "sample_count": spp},
         },
     }
     diffuse = uses_mitsuba_diffuse(scene)
+    if moments:       # where the radiance jumps inside a pixel: the specular cut at n.l = 0, texel boundaries
+        if not diffuse and any(max(o.material.ks) > 0 for o in scene.objects):
+            d["integrator"]["cuts"] = sum(l.type in ("point", "directional") for l in scene.lights)
+        texel = _nearest_texel_size(scene)
+        if texel:
+            d["integrator"]["texel_w"], d["integrator"]["texel_h"] = texel
     light_scale = math.pi if diffuse else 1.0
     ambient = np.sum([l.intensity for l in scene.lights if l.type == "ambient"], axis=0) \
         if any(l.type == "ambient" for l in scene.lights) else None
     for i, l in enumerate(scene.lights):
+        if terms == "ambient":
+            break
         if l.type == "point":
             d[f"light_{i}"] = {"type": "point", "position": list(l.position),
                                "intensity": {"type": "rgb", "value": [light_scale * x for x in l.intensity]}}
@@ -130,8 +158,9 @@ def to_dict(scene: Scene, spp: int) -> dict:
     analytic = ref.get("geometry", "mesh") == "analytic"
     for i, obj in enumerate(scene.objects):
         m = obj.material
+        ks = (0.0, 0.0, 0.0) if terms == "no_specular" else m.ks
         children = {"bsdf": {"type": "diffuse", "reflectance": _kd(mi, obj)} if diffuse else
-                    {"type": "blinn_phong", "kd": _kd(mi, obj), "ks": mi.ScalarColor3f(m.ks), "p": float(m.p)}}
+                    {"type": "blinn_phong", "kd": _kd(mi, obj), "ks": mi.ScalarColor3f(ks), "p": float(m.p)}}
         if ambient is not None:
             children["emitter"] = {"type": "area",
                                    "radiance": {"type": "rgb", "value": [float(x) for x in np.array(m.ka) * ambient]}}
@@ -143,30 +172,65 @@ def to_dict(scene: Scene, spp: int) -> dict:
     return d
 
 
-def render_batches(scene: Scene, progress=None) -> dict:
+def _render(mi, mscene, seed: int, spp: int) -> np.ndarray:
+    return np.array(mi.render(mscene, seed=seed, spp=spp), dtype=np.float64)
+
+
+def regions(full: np.ndarray, ambient: np.ndarray, no_specular: np.ndarray) -> np.ndarray:
+    """Per pixel: 2 (highlight: the specular term is at least 10% of the pixel), 0 (dim: the
+    direct light's diffuse and specular terms together are under 10% of it, or it is black),
+    else 1 (lit). From the luminance (mean of R, G, B) of the reference and of its partial
+    renders without direct light and without specular."""
+    F, A, D = full.mean(-1), ambient.mean(-1), no_specular.mean(-1)
+    out = np.ones(F.shape, np.float32)
+    out[F - A <= 0.1 * F] = 0
+    out[F - D >= 0.1 * np.maximum(F, 1e-30)] = 2
+    out[F <= 0] = 0
+    return out
+
+
+def render_batches(scene: Scene, progress=None, seed: int | None = None) -> dict:
     """Render the reference: K batches of spp samples per pixel with seeds seed + k.
 
     Returns numpy arrays: mean (H, W, 3), se (H, W, 3) (the standard error of the mean
-    over the batches), alpha (H, W) (fraction of rays that hit), shape (H, W) and
-    depth (H, W) (pixel averages of Mitsuba's shape_index and depth AOVs), and the
-    settings used.
+    over the batches: the batches are independent randomizations of the scene's sampler,
+    stratified by default, so that se is honest however well the sampler stratifies),
+    spread (H, W, 3) (the standard deviation of the radiance inside each pixel, from
+    E[L^2] - E[L]^2 over all K spp samples), cut (H, W) (1 where the radiance jumps inside the
+    pixel other than at a silhouette: the specular term's cut at n.l = 0, a nearest-filtered
+    texel boundary), alpha (H, W) (fraction of rays that hit),
+    shape (H, W) and depth (H, W) (pixel averages of Mitsuba's shape_index and depth AOVs),
+    region (H, W) (see :func:`regions`), and the settings used.
     """
     ref = scene.reference
     mi = set_variant(ref["variant"])
-    K, spp, seed = ref["batches"], ref["spp"], ref["seed"]
-    mscene = mi.load_dict(to_dict(scene, spp))
+    K, spp = ref["batches"], ref["spp"]
+    seed = ref["seed"] if seed is None else seed
+    mscene = mi.load_dict(to_dict(scene, spp, moments=True))
     batches = []
     for k in range(K):
-        img = np.array(mi.render(mscene, seed=seed + k, spp=spp), dtype=np.float64)
-        batches.append(img)
+        batches.append(_render(mi, mscene, seed + k, spp))
         if progress:
             progress(k + 1, K)
     b = np.stack(batches)
     mean = b.mean(axis=0)
-    se = b.std(axis=0, ddof=1) / math.sqrt(K)
+    se = b[..., :3].std(axis=0, ddof=1) / math.sqrt(K)
+    spread = np.sqrt(np.maximum(mean[..., 4:7] - mean[..., :3] ** 2, 0.0))
+    # a jump inside the pixel: an indicator (n.l > 0, a texel's parity) that is neither 0 nor 1 all over it
+    ind = mean[..., 7:]
+    cut = ((ind > 1e-6) & (ind < 1 - 1e-6)).any(-1) if ind.shape[-1] else np.zeros(mean.shape[:2], bool)
     aov_dict = to_dict(scene, spp)
     aov_dict["integrator"] = {"type": "aov", "aovs": "sid:shape_index,dd:depth"}
-    aovs = np.array(mi.render(mi.load_dict(aov_dict), seed=seed + K, spp=spp), dtype=np.float64)
-    return {"mean": mean[..., :3], "se": se[..., :3], "alpha": mean[..., 3], "shape": aovs[..., 0],
-            "depth": aovs[..., 1], "settings": {"variant": ref["variant"], "spp": spp, "batches": K,
-                                                 "seeds": [seed + k for k in range(K)]}}
+    aovs = _render(mi, mi.load_dict(aov_dict), seed + K, spp)
+    # the partial images that split the reference into regions (one batch each: they only classify)
+    full = mean[..., :3]
+    has_direct = any(l.type in ("point", "directional") for l in scene.lights)
+    ambient = _render(mi, mi.load_dict(to_dict(scene, spp, terms="ambient")), seed + K + 1, spp)[..., :3] \
+        if has_direct else full
+    specular = has_direct and not uses_mitsuba_diffuse(scene) and any(max(o.material.ks) > 0 for o in scene.objects)
+    no_spec = _render(mi, mi.load_dict(to_dict(scene, spp, terms="no_specular")), seed + K + 2, spp)[..., :3] \
+        if specular else full
+    return {"mean": full, "se": se, "spread": spread, "alpha": mean[..., 3], "shape": aovs[..., 0],
+            "depth": aovs[..., 1], "region": regions(full, ambient, no_spec), "cut": cut.astype(np.float32),
+            "settings": {"variant": ref["variant"], "sampler": ref["sampler"], "spp": spp, "batches": K,
+                         "seeds": [seed + k for k in range(K)]}}

@@ -76,16 +76,34 @@ class LocalShading(mi.SamplingIntegrator):
                    + bounces of indirect light (only when asked)
 
     L_e carries the ambient term k_a I_a (an area emitter on each shape, evaluated on both
-    sides, as the rasterizer adds it to every fragment); the visibility V
-    is 1 unless ``shadows`` is true. The alpha channel is the fraction of rays that hit.
+    sides: a convention this project chose, the rasterizer adds k_a I_a to every fragment
+    whichever way its normal faces); the visibility V is 1 unless ``shadows`` is true. The
+    alpha channel is the fraction of rays that hit. With ``moments`` the film also gets
+    L2.R, L2.G, L2.B, the pixel averages of L^2 per channel, from which the store takes the
+    radiance's spread inside each pixel: var = E[L^2] - E[L]^2.
+
+    Two more kinds of AOV find the pixels where the radiance *jumps* inside the pixel other
+    than at a silhouette (the store marks them, for the comparison to judge them as edges):
+    ``cuts = N`` adds cut.0 .. cut.N-1, the fraction of the pixel where n . l_j > 0 for the
+    j-th delta light (the specular term stops there); ``texel = [W, H]`` adds texel.u and
+    texel.v, the parity of floor(u W) and floor(v H) (a nearest-filtered texture jumps at
+    every texel boundary; a pixel whose parity is neither all 0 nor all 1 straddles one).
     """
 
     def __init__(self, props):
         super().__init__(props)
         self.shadows = props.get("shadows", False)
         self.bounces = props.get("bounces", 0)
+        self.moments = props.get("moments", False)
+        self.cuts = props.get("cuts", 0)
+        self.texel = (props.get("texel_w", 0), props.get("texel_h", 0))
 
-    def _direct(self, scene, sampler, si, bsdf, active):
+    def aov_names(self):
+        names = ["L2.R", "L2.G", "L2.B"] if self.moments else []
+        names += [f"cut.{j}" for j in range(self.cuts)]
+        return names + (["texel.u", "texel.v"] if self.texel[0] else [])
+
+    def _direct(self, scene, sampler, si, bsdf, active, lit=None):
         ctx = mi.BSDFContext()
         L = mi.Color3f(0.0)
         for em in scene.emitters():
@@ -95,6 +113,8 @@ class LocalShading(mi.SamplingIntegrator):
             ok = active & (ds.pdf > 0)
             if self.shadows:
                 ok &= ~scene.ray_test(si.spawn_ray_to(ds.p), ok)
+            if lit is not None:
+                lit.append(dr.select(ok & (mi.Frame3f.cos_theta(si.to_local(ds.d)) > 0), 1.0, 0.0))
             L += dr.select(ok, E * bsdf.eval(ctx, si, si.to_local(ds.d), ok), 0.0)
         return L
 
@@ -105,6 +125,13 @@ class LocalShading(mi.SamplingIntegrator):
         L = mi.Color3f(0.0)
         throughput = mi.Color3f(1.0)
         alive = mi.Bool(hit)
+        lit = [] if self.cuts else None
+        texel = []
+        if self.texel[0]:
+            for k in range(2):
+                i = dr.floor(si.uv[k] * self.texel[k])
+                texel.append(dr.select(hit, i - 2.0 * dr.floor(0.5 * i), 0.0))
+        texel_done = False
         for _ in range(self.bounces + 1):          # a fixed, small number of bounces: unrolled
             bsdf = si.bsdf(ray)
             # The ambient term, two-sided: Mitsuba's area emitter only emits where the *shading*
@@ -113,7 +140,8 @@ class LocalShading(mi.SamplingIntegrator):
             si_amb = mi.SurfaceInteraction3f(si)
             si_amb.wi = mi.Vector3f(si.wi.x, si.wi.y, dr.abs(si.wi.z))
             L += throughput * dr.select(alive, si.emitter(scene).eval(si_amb, alive), 0.0)
-            L += throughput * self._direct(scene, sampler, si, bsdf, alive)
+            L += throughput * self._direct(scene, sampler, si, bsdf, alive, lit if not texel_done else None)
+            texel_done = True                       # the first hit's cuts only
             if self.bounces == 0:
                 break
             bs, w = bsdf.sample(mi.BSDFContext(), si, sampler.next_1d(alive), sampler.next_2d(alive), alive)
@@ -121,7 +149,10 @@ class LocalShading(mi.SamplingIntegrator):
             ray = si.spawn_ray(si.to_world(bs.wo))
             si = scene.ray_intersect(ray, alive)
             alive &= si.is_valid()
-        return L, hit, []
+        aovs = [L.x * L.x, L.y * L.y, L.z * L.z] if self.moments else []
+        cuts = (lit or [])[:self.cuts]
+        cuts += [mi.Float(0.0)] * (self.cuts - len(cuts))
+        return L, hit, aovs + [mi.Float(c) for c in cuts] + texel
 
 
 def register() -> None:

@@ -1,17 +1,37 @@
-"""The reference store: one EXR per check scene, and a manifest.
+"""The reference store: one EXR per check scene, found by the scene's identity, and a manifest.
 
-Each ``references/store/NAME.exr`` holds, for ``scenes/checks/NAME.toml``:
-R, G, B (the mean over K Mitsuba batches), se.R, se.G, se.B (the standard error of
-that mean, from the spread of the K batches with different seeds), A (fraction of rays
-that hit), shape (Mitsuba's shape_index AOV) and depth (its depth AOV), pixel averages
-under a box filter. ``manifest.json`` records, per reference, the hash of the scene
-file and of every file it uses, the Mitsuba and Dr.Jit versions, variant, spp, K and
-seeds. A reference is stale when its hash no longer matches.
+A reference depends on what the scene depicts, not on the name of its file: its
+*identity* is the canonical description of everything the Mitsuba render reads (camera,
+film, lights, objects with their effective shading and normal mode, materials, the
+contents of every mesh and texture file, the [reference] settings but its seed) and the
+harness version (:data:`HARNESS_VERSION`, bumped whenever the translation to Mitsuba
+changes). Its SHA-256 names the reference: ``NAME-<hash>.exr`` in the store, and
+``manifest.json`` maps each hash to what was built (scene, identity, Mitsuba and Dr.Jit
+versions, variant, sampler, spp, K, seeds). A check scene whose identity is in the
+manifest has a reference; one whose file has an entry under another identity is *stale*
+(the message says what changed and names ``raster reference build --overwrite``); else it
+is *missing*. The seed is no part of the identity: any seeds give an equally valid
+reference, and ``raster false-failures`` rebuilds them with others.
+
+Each EXR holds R, G, B (the mean over K batches), se.R, se.G, se.B (the standard error of
+that mean, from the spread of the K batches), spread.R, spread.G, spread.B (the standard
+deviation of the radiance inside each pixel), A (fraction of rays that hit), shape and
+depth (Mitsuba's shape_index and depth AOVs), region (0 dim, 1 lit, 2 highlight) and cut (1
+where the radiance jumps inside the pixel other than at a silhouette), pixel averages under a
+box filter. The EXR is written first and the manifest last, each to a
+temporary file renamed into place, so an interrupted build leaves the store as it was.
+
+The store is ``references/store`` beside this file (package data in a non-editable
+install), or the folder in ``RASTER_STORE``, or one given with ``--store``. The check
+scenes are ``scenes/checks`` of the source tree, or of the installed ``raster_scenes``
+package data.
 """
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import hashlib
+import importlib.util
 import json
 import os
 import tempfile
@@ -19,105 +39,224 @@ from pathlib import Path
 
 import numpy as np
 
-from raster import image, scene as scene_mod
+from raster import compare, image, scene as scene_mod
 from raster.errors import RasterError
 
 ROOT = Path(__file__).resolve().parents[1]
 STORE = ROOT / "references" / "store"
-CHECKS = ROOT / "scenes" / "checks"
-MANIFEST = STORE / "manifest.json"
-HARNESS_VERSION = 2        # bump when the translation to Mitsuba changes: every reference goes stale
-CHANNELS = ["R", "G", "B", "A", "se.R", "se.G", "se.B", "shape", "depth"]
+HARNESS_VERSION = 3        # bump when the translation to Mitsuba changes: every reference goes stale
+CHANNELS = ["R", "G", "B", "A", "se.R", "se.G", "se.B", "spread.R", "spread.G", "spread.B", "shape", "depth",
+            "region", "cut"]
 
 
-def check_scenes() -> list[Path]:
-    return sorted(CHECKS.glob("*.toml"))
+def scenes_root() -> Path:
+    """The scenes folder: the source tree's, else the installed package data's."""
+    src = ROOT / "scenes"
+    if (src / "checks").is_dir():
+        return src
+    spec = importlib.util.find_spec("raster_scenes")
+    if spec is not None and spec.submodule_search_locations:
+        return Path(list(spec.submodule_search_locations)[0])
+    return src
 
 
-def reference_path(scene_path: Path) -> Path:
-    return STORE / f"{Path(scene_path).stem}.exr"
+CHECKS = scenes_root() / "checks"
 
 
-def scene_hash(sc: scene_mod.Scene) -> str:
-    """SHA-256 of the scene file, every mesh and texture it names, and the harness version."""
-    h = hashlib.sha256(f"harness {HARNESS_VERSION}\n".encode())
-    files = [sc.path] + [o.mesh for o in sc.objects if o.mesh] + \
-            [o.material.texture for o in sc.objects if o.material.texture]
-    for f in files:
-        h.update(Path(f).name.encode())
-        h.update(Path(f).read_bytes())
-    return h.hexdigest()
+def check_scenes(folder: Path | None = None) -> list[Path]:
+    """Every check scene (``*.toml``) in ``folder`` (default: the shipped checks); none is an error."""
+    folder = Path(folder or CHECKS)
+    found = sorted(folder.glob("*.toml")) if folder.is_dir() else []
+    if not found:
+        raise RasterError("no check scenes found (looked for *.toml); give check scenes as arguments, or "
+                          "run from a source checkout or an installation that ships them", str(folder))
+    return found
 
 
-def load_manifest() -> dict:
-    if not MANIFEST.exists():
-        return {}
-    try:
-        return json.loads(MANIFEST.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise RasterError(f"the reference manifest is unreadable ({e}); rebuild with --overwrite", str(MANIFEST))
+def specular_exponent(sc: scene_mod.Scene) -> float:
+    """The largest Blinn-Phong exponent p among the objects with a specular term (0: none)."""
+    return max([o.material.p for o in sc.objects if max(o.material.ks) > 0], default=0.0)
 
 
-def _write_json_atomic(path: Path, data: dict) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=".manifest.", suffix=".json", dir=path.parent)
-    with os.fdopen(fd, "w") as f:
-        json.dump(data, f, indent=2, sort_keys=True)
-        f.write("\n")
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, path)
+def _file_digest(path: Path) -> dict:
+    return {"file": Path(path).name, "sha256": hashlib.sha256(Path(path).read_bytes()).hexdigest()}
 
 
-def status(paths: list[Path] | None = None) -> list[tuple[Path, str]]:
-    """(scene, 'ok' | 'missing' | 'stale' | 'untracked') for every check scene (or those given)."""
-    manifest = load_manifest()
-    out = []
-    for p in paths or check_scenes():
-        sc = scene_mod.load(p)
-        ref = reference_path(p)
-        entry = manifest.get(Path(p).stem)
-        if not ref.exists():
-            out.append((p, "missing"))
-        elif entry is None:
-            out.append((p, "untracked"))
-        elif entry.get("scene_hash") != scene_hash(sc):
-            out.append((p, "stale"))
-        else:
-            out.append((p, "ok"))
-    return out
+def identity(sc: scene_mod.Scene) -> dict:
+    """The canonical description of what the reference of ``sc`` depicts (see the module's docstring)."""
+    objects = []
+    for o in sc.objects:
+        d = {k: getattr(o, k) for k in ("shape", "radius", "subdivisions", "segments", "size", "translate",
+                                         "rotate", "scale", "normals")}
+        d["shading"] = sc.shading_of(o)
+        if o.mesh is not None:
+            d["mesh"] = _file_digest(o.mesh)
+        if o.data is not None:
+            h = hashlib.sha256()
+            for a in (o.data.positions, o.data.faces, o.data.normals, o.data.uv):
+                if a is not None:
+                    h.update(np.ascontiguousarray(a).tobytes())
+            d["data"] = h.hexdigest()
+        m = o.material
+        d["material"] = {"ka": m.ka, "kd": m.kd, "ks": m.ks, "p": m.p, "filter": m.filter, "wrap": m.wrap,
+                         "texture": _file_digest(m.texture) if m.texture is not None else None}
+        objects.append(d)
+    ref = {k: v for k, v in (sc.reference or {}).items() if k != "seed"}
+    doc = {"harness": HARNESS_VERSION, "camera": dataclasses.asdict(sc.camera), "film": dataclasses.asdict(sc.film),
+           "lights": [{k: v for k, v in dataclasses.asdict(l).items() if v is not None} for l in sc.lights],
+           "objects": objects, "reference": ref}
+    return json.loads(json.dumps(doc))          # tuples -> lists: the form it has in the manifest
 
 
-def build(path: Path, overwrite: bool = False, progress=None) -> Path:
-    """Render the reference of one check scene into the store; refuses to overwrite unless asked."""
-    from . import mitsuba_scene
-    import drjit as dr
-    import mitsuba as mi
-
-    sc = scene_mod.load(path)
-    if sc.reference is None:
-        raise RasterError("has no [reference] table: it is not a check scene", str(path))
-    out = reference_path(path)
-    if out.exists() and not overwrite:
-        raise RasterError(f"a reference exists ({out}); pass --overwrite to replace it", str(path))
-    STORE.mkdir(parents=True, exist_ok=True)
-    r = mitsuba_scene.render_batches(sc, progress)
-    planes = [r["mean"], r["alpha"][..., None], r["se"], r["shape"][..., None], r["depth"][..., None]]
-    pixels = np.concatenate(planes, -1).astype(np.float32)
-    settings = r["settings"]
-    image.write_channels(out, pixels, CHANNELS,
-                         {"raster:batches": settings["batches"], "raster:spp": settings["spp"],
-                          "raster:scene_hash": scene_hash(sc)})
-    manifest = load_manifest()
-    manifest[Path(path).stem] = {
-        "scene": str(Path(path).resolve().relative_to(ROOT)) if Path(path).resolve().is_relative_to(ROOT) else str(path),
-        "scene_hash": scene_hash(sc), "mitsuba": mi.__version__, "drjit": dr.__version__,
-        "variant": settings["variant"], "spp": settings["spp"], "batches": settings["batches"],
-        "seeds": settings["seeds"], "geometry": sc.reference["geometry"],
-        "bsdf": "diffuse" if mitsuba_scene.uses_mitsuba_diffuse(sc) else "blinn_phong",
-        "built": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
-    }
-    _write_json_atomic(MANIFEST, manifest)
-    return out
+def identity_hash(doc: dict) -> str:
+    return hashlib.sha256(json.dumps(doc, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
-def store_size() -> int:
-    return sum(p.stat().st_size for p in STORE.glob("*") if p.is_file()) if STORE.exists() else 0
+def _flatten(x, prefix="") -> dict:
+    if isinstance(x, dict):
+        out = {}
+        for k, v in x.items():
+            out.update(_flatten(v, f"{prefix}.{k}" if prefix else k))
+        return out
+    if isinstance(x, list) and x and isinstance(x[0], dict):
+        out = {}
+        for i, v in enumerate(x):
+            out.update(_flatten(v, f"{prefix}[{i}]"))
+        out[f"{prefix}#"] = len(x)
+        return out
+    return {prefix: x}
+
+
+def changes(old: dict, new: dict) -> list[str]:
+    """The keys in which two identities differ, e.g. ['objects[0].material.ks']."""
+    a, b = _flatten(old), _flatten(new)
+    keys = [k for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+    return [k[:-len(".sha256")] + " (its contents)" if k.endswith(".sha256") else k for k in keys]
+
+
+def _scene_key(path: Path) -> str:
+    p = Path(path).resolve()
+    return str(p.relative_to(ROOT)) if p.is_relative_to(ROOT) else str(p)
+
+
+@dataclasses.dataclass
+class Lookup:
+    state: str                   # "ok" | "missing" | "stale"
+    path: Path | None            # the reference's EXR (when ok)
+    entry: dict | None           # its manifest entry (ok), or the stale one
+    message: str
+
+
+class Store:
+    """A folder of references and its manifest."""
+
+    def __init__(self, folder: str | Path | None = None):
+        self.folder = Path(folder or os.environ.get("RASTER_STORE") or STORE)
+        self.manifest = self.folder / "manifest.json"
+
+    def load(self) -> dict:
+        """{hash: entry} of the references this harness version built; older entries under 'legacy'."""
+        if not self.manifest.exists():
+            return {}
+        try:
+            data = json.loads(self.manifest.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise RasterError(f"the reference manifest is unreadable ({e}); rebuild with --overwrite",
+                              str(self.manifest)) from None
+        if not isinstance(data, dict) or data.get("harness") is None:
+            return {}                             # a harness-2 manifest (keyed by file stem): all stale
+        return data.get("references", {})
+
+    def _write(self, refs: dict) -> None:
+        self.folder.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=".manifest.", suffix=".json", dir=self.folder)
+        with os.fdopen(fd, "w") as f:
+            json.dump({"harness": HARNESS_VERSION, "references": refs}, f, indent=1, sort_keys=True)
+            f.write("\n")
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, self.manifest)
+
+    def lookup(self, path: Path, sc: scene_mod.Scene | None = None) -> Lookup:
+        sc = sc or scene_mod.load(path)
+        doc = identity(sc)
+        h = identity_hash(doc)
+        refs = self.load()
+        rebuild = f"`raster reference build --overwrite {path}`"
+        if h in refs and (self.folder / refs[h]["file"]).exists():
+            return Lookup("ok", self.folder / refs[h]["file"], refs[h], "ok")
+        key = _scene_key(path)
+        old = [e for e in refs.values() if e.get("scene") == key]
+        if old:
+            what = changes(old[0]["identity"], doc)
+            return Lookup("stale", None, old[0], f"the scene changed since its reference was built "
+                          f"({', '.join(what[:4])}{', ...' if len(what) > 4 else ''}): rebuild it with {rebuild}")
+        legacy = self.manifest.exists() and not refs and self._legacy_names()
+        if legacy and Path(path).stem in legacy:
+            return Lookup("stale", None, None, f"its reference was built by an older harness (version "
+                          f"{legacy[Path(path).stem]}; now {HARNESS_VERSION}): rebuild it with {rebuild}")
+        return Lookup("missing", None, None, f"no reference for this scene in {self.folder}: build it with "
+                                             f"`raster reference build {path}`")
+
+    def _legacy_names(self) -> dict:
+        try:
+            data = json.loads(self.manifest.read_text())
+        except (OSError, json.JSONDecodeError):
+            return {}
+        return {k: 2 for k in data} if isinstance(data, dict) and "harness" not in data else {}
+
+    def status(self, paths: list[Path] | None = None) -> list[tuple[Path, Lookup]]:
+        return [(p, self.lookup(p)) for p in (paths or check_scenes())]
+
+    def build(self, path: Path, overwrite: bool = False, progress=None, seed: int | None = None) -> Path:
+        """Render the reference of one check scene into the store; refuses to replace one unless asked."""
+        from . import mitsuba_scene
+        import drjit as dr
+        import mitsuba as mi
+
+        sc = scene_mod.load(path)
+        if sc.reference is None:
+            raise RasterError("has no [reference] table: it is not a check scene", str(path))
+        doc = identity(sc)
+        h = identity_hash(doc)
+        refs = self.load()
+        key = _scene_key(path)
+        replaced = [k for k, e in refs.items() if e.get("scene") == key or k == h]
+        if replaced and not overwrite:
+            state = "up to date" if h in refs else "stale"
+            raise RasterError(f"a reference exists ({state}: {refs[replaced[0]]['file']}); pass --overwrite to "
+                              f"replace it", str(path))
+        self.folder.mkdir(parents=True, exist_ok=True)
+        r = mitsuba_scene.render_batches(sc, progress, seed=seed)
+        planes = [r["mean"], r["alpha"][..., None], r["se"], r["spread"], r["shape"][..., None],
+                  r["depth"][..., None], r["region"][..., None], r["cut"][..., None]]
+        pixels = np.concatenate(planes, -1).astype(np.float32)
+        settings = r["settings"]
+        name = f"{sc.name}-{h[:12]}.exr"
+        floor, floor_abs = compare.float_floor(specular_exponent(sc))
+        image.write_channels(self.folder / name, pixels, CHANNELS,
+                             {"raster:batches": settings["batches"], "raster:spp": settings["spp"],
+                              "raster:identity": h, "raster:harness": HARNESS_VERSION,
+                              "raster:floor": floor, "raster:floor_abs": floor_abs})
+        old_files = {refs[k]["file"] for k in replaced} - {name}
+        for k in replaced:
+            refs.pop(k)
+        refs[h] = {"name": sc.name, "scene": key, "file": name, "identity": doc, "mitsuba": mi.__version__,
+                   "drjit": dr.__version__, "variant": settings["variant"], "sampler": settings["sampler"],
+                   "spp": settings["spp"], "batches": settings["batches"], "seeds": settings["seeds"],
+                   "bsdf": "diffuse" if mitsuba_scene.uses_mitsuba_diffuse(sc) else "blinn_phong",
+                   "built": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")}
+        self._write(refs)                             # the manifest last: a reference exists once it is complete
+        for f in old_files - {e["file"] for e in refs.values()}:
+            (self.folder / f).unlink(missing_ok=True)
+        return self.folder / name
+
+    def size(self) -> int:
+        return sum(p.stat().st_size for p in self.folder.glob("*") if p.is_file()) if self.folder.exists() else 0
+
+
+def reference(path: Path, sc: scene_mod.Scene | None = None, store: Store | None = None) -> Path:
+    """The reference EXR of a check scene; a one-line error naming the command when missing or stale."""
+    found = (store or Store()).lookup(path, sc)
+    if found.state != "ok":
+        raise RasterError(found.message, str(path))
+    return found.path

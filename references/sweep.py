@@ -129,7 +129,7 @@ def converged_reference(sc, cache: Path, progress=None) -> dict:
     if ref_sc.reference is None:
         ref_sc.reference = {k: v[0] for k, v in scene_mod.REFERENCE_KEYS.items()}
         ref_sc.reference.update(spp=256, batches=16)
-    key = store.scene_hash(sc) + json.dumps(ref_sc.reference, sort_keys=True)
+    key = store.identity_hash(store.identity(sc)) + json.dumps(ref_sc.reference, sort_keys=True)
     digest = __import__("hashlib").sha256(key.encode()).hexdigest()[:16]
     path = cache / f"reference-{digest}.npz"
     if path.exists():

@@ -1,14 +1,24 @@
 """`raster validate`: every check scene rendered by the rasterizer and judged against its reference.
 
-Two kinds of check ([check] kind in the scene):
+Each check (docs/statistics.md):
 
-- ``image``: the whole image, with raster.compare's statistical test (interior pixels
-  against the reference's noise, a global bias z-score, edge pixels apart);
-- ``highlight``: a Blinn-Phong sphere under every shading frequency and tessellation of
-  [check] shadings x subdivisions, against an analytic-sphere reference: the peak's
-  position (pixels), its value and the area above half the peak (relative). Only the
-  ``gate`` variant is held to the tolerances; the others measure, and report, what
-  tessellation and shading frequency cost.
+1. renders the scene as written, at its own [render] spp, which a check sets high enough for
+   the rasterizer's integration error to be far below the reference's noise ("converged");
+2. measures that error rather than assuming it: the same render at a quarter of the samples
+   (and, against an analytic reference, at the next coarser tessellation of each sphere)
+   gives signed estimates of it, which raster.compare adds to sigma. The row "integration
+   error / se" is their 99th percentile over the interior pixels, held under CONVERGED;
+3. judges the image with raster.compare's four families of tests at the check's alpha;
+4. where the scene has a closed form (references/analytic.py: planes and spheres), compares
+   the rasterizer's pixel centres and the reference's pixel averages with it too;
+5. for ``kind = "highlight"``, renders every shading frequency x tessellation of [check]
+   shadings x subdivisions and reports the highlight's peak position, peak value and
+   half-peak area against the true sphere's (its closed form); the scene as written is the
+   gated variant.
+
+``thorough`` adds heavier statistics: a fresh Mitsuba render with other seeds (the stored
+reference must agree with it, and the rasterizer must pass against it too), and the
+convergence measured again at four times the samples.
 """
 from __future__ import annotations
 
@@ -23,7 +33,9 @@ import numpy as np
 from raster import compare, image, pipeline, scene as scene_mod
 from raster.errors import RasterError
 
-from . import store
+from . import analytic, store
+
+CONVERGED = 0.5       # the rasterizer's measured integration error, / the reference's se, 99th percentile
 
 
 @dataclasses.dataclass
@@ -50,56 +62,168 @@ class Outcome:
 
 def options(sc) -> compare.Options:
     c = sc.check or {}
-    return compare.Options(alpha=c.get("alpha", 0.01), floor=c.get("floor", 2e-3), bias_z=c.get("bias_z", 5.0),
-                           bias_floor=c.get("bias_floor", 5e-4),
-                           edge_threshold=c.get("edge_threshold", 0.05), edge_fraction=c.get("edge_fraction", 0.1))
+    return compare.Options(**{k: c[k] for k in compare.CHECK_OPTIONS if c.get(k) is not None})
 
 
-def load_reference(path: Path):
-    ref = store.reference_path(path)
-    if not ref.exists():
-        raise RasterError(f"no stored reference: build it with `raster reference build {path}`", str(ref))
-    return compare.read(ref)
+def coarser_spp(spp: int) -> int | None:
+    """The pattern with about a quarter of the samples (for the integration error), None below 4."""
+    if spp < 4:
+        return None
+    for n in range(spp // 4, 0, -1):
+        if n in (1, 2, 4, 8, 16) or math.isqrt(n) ** 2 == n:
+            return n
+    return None
 
 
-def image_check(path: Path, sc) -> Outcome:
-    ref, names, meta = load_reference(path)
-    img = pipeline.render(sc)
-    pixels, tnames = image.exr_channels(img)
-    res = compare.compare(pixels, tnames, ref, names, options(sc), meta, (f"render of {path.name}", "reference"),
-                          {"raster:spp": sc.render.spp})
-    m, o, name = res.metrics, options(sc), path.stem
-    rows = [Row(name, "max interior z", m.get("z_max", float("nan")), f"Sidak level {m.get('z_level', 0):.1e}",
-                m.get("z_failing", 0) == 0),
-            Row(name, "global bias z", m.get("bias_z", float("nan")), f"|z| <= {o.bias_z:g}",
-                abs(m.get("bias_z", 0)) <= o.bias_z),
-            Row(name, "relative bias", m.get("bias_relative", float("nan")), "", None)]
-    if "edge_fail_fraction" in m:
-        rows.append(Row(name, "edge pixels failing", m["edge_fail_fraction"], f"<= {o.edge_fraction:g}",
-                        m["edge_fail_fraction"] <= o.edge_fraction))
+def _with(sc, spp=None, coarser_tessellation=False):
+    v = copy.deepcopy(sc)
+    if spp is not None:
+        v.render.spp = spp
+    if coarser_tessellation:
+        for o in v.objects:
+            if o.shape == "sphere":
+                o.subdivisions = max(o.subdivisions - 1, 0)
+            elif o.shape == "uv_sphere":
+                o.segments = max((o.segments or 32) // 2, 3)
+    return v
+
+
+def converged(sc) -> tuple[np.ndarray, list[tuple[str, np.ndarray]]]:
+    """The rasterizer's image of ``sc`` and signed estimates of its own error: (label, coarser - image)."""
+    img = pipeline.render(sc).rgb.astype(np.float64)
+    errors = []
+    low = coarser_spp(sc.render.spp)
+    if low is None:
+        raise RasterError(f"[render] spp = {sc.render.spp} leaves no coarser pattern to measure the integration "
+                          f"error with: a check needs spp >= 4 (and far more to be converged)", str(sc.path))
+    errors.append((f"spp {low}", pipeline.render(_with(sc, low)).rgb - img))
+    if (sc.reference or {}).get("geometry") == "analytic" and any(o.shape in ("sphere", "uv_sphere")
+                                                                  for o in sc.objects):
+        errors.append(("coarser tessellation", pipeline.render(_with(sc, coarser_tessellation=True)).rgb - img))
+    return img, errors
+
+
+def _rows(name, res: compare.Result) -> list[Row]:
+    rows = []
+    for t in res.tests:
+        v = t.value
+        rows.append(Row(name, t.name, v, t.threshold, t.passed))
+    m = res.metrics
+    rows.append(Row(name, "relative bias (interior)", m.get("bias_relative", float("nan")), "", None))
     rows.append(Row(name, "rel MSE", m["rel_mse"], "", None))
     rows.append(Row(name, "NaN/Inf pixels", m["nonfinite_pixels"], "0", m["nonfinite_pixels"] == 0))
-    err = res.error
-    return Outcome(name, rows, {"rasterizer": img.rgb, "reference": ref[..., :3], "difference": err,
-                                "failing": _failing(res, ref, names, meta, o)}, res.status <= compare.WARN,
-                   "; ".join(res.reasons))
+    return rows
 
 
-def _failing(res, ref, names, meta, o):
-    """A mask image: the pixels that fail (red: interior z-test, yellow: edge threshold)."""
+def _convergence(name, errors, ref, names, res) -> Row:
+    """The measured integration error against the reference's noise, at the interior pixels that
+    are lit (dim and empty ones, mostly exact, would make any percentile look good)."""
     se = compare.channels(ref, names, compare.SE, "reference").astype(np.float64)
     r = ref[..., :3].astype(np.float64)
-    spread = 0.0
-    if res.metrics.get("test_spp") and meta.get("raster:spp") and meta.get("raster:batches"):
-        spread = se ** 2 * meta["raster:batches"] * meta["raster:spp"] / res.metrics["test_spp"]
-    z = res.error / np.sqrt(se ** 2 + spread + (o.floor * np.abs(r)) ** 2 + 1e-12)
-    level = res.metrics.get("z_level", 1e-9)
-    p = compare.t_sf(z, res.metrics.get("dof"))
-    out = np.zeros(r.shape)
-    edge = res.edge if res.edge is not None else np.zeros(r.shape[:2], bool)
-    out[(p < level).any(-1) & ~edge] = (1, 0, 0)
-    out[(res.error.max(-1) > o.edge_threshold * r.max()) & edge] = (1, 1, 0)
+    floor = res.metrics["floor"] * np.abs(r) + res.metrics["floor_abs"] * max(float(np.abs(r).max()), 1e-30)
+    q = np.sqrt(sum(e ** 2 for _, e in errors))
+    inner = ~res.edge if res.edge is not None else np.ones(r.shape[:2], bool)
+    if "region" in names and (inner & (ref[..., names.index("region")] >= 1)).any():
+        inner = inner & (ref[..., names.index("region")] >= 1)
+    ratio = (q / np.sqrt(se ** 2 + floor ** 2))[inner]
+    value = float(np.quantile(ratio, 0.99)) if ratio.size else float("nan")
+    return Row(name, f"integration error / se (p99; {', '.join(l for l, _ in errors)})", value,
+               f"<= {CONVERGED:g}", bool(value <= CONVERGED))
+
+
+def image_check(path: Path, sc, ref_path: Path, thorough: bool = False) -> tuple[list, dict, compare.Result, np.ndarray]:
+    ref, names, meta = compare.read(ref_path)
+    img, errors = converged(sc)
+    o = options(sc)
+    name = sc.name
+    res = compare.compare(img, ["R", "G", "B"], ref, names, o, meta, (f"render of {path.name}", "reference"),
+                          {"raster:spp": sc.render.spp}, [e for _, e in errors])
+    rows = _rows(name, res) + [_convergence(name, errors, ref, names, res)]
+    if thorough:
+        rows += _thorough(path, sc, img, errors, ref, names, res, o)
+    images = {"rasterizer": img, "reference": ref[..., :3], "difference": res.error, "failing": _failing(res)}
+    return rows, images, res, ref
+
+
+def _thorough(path, sc, img, errors, ref, names, first: compare.Result, o) -> list[Row]:
+    """A fresh reference with other seeds: it must agree with the stored one, and judge the image the same."""
+    from . import mitsuba_scene
+    rows, name = [], sc.name
+    fresh = copy.deepcopy(sc)
+    fresh.reference = dict(fresh.reference, batches=16, seed=fresh.reference["seed"] + 100_000)
+    r = mitsuba_scene.render_batches(fresh)
+    se_old = compare.channels(ref, names, compare.SE, "reference").astype(np.float64)
+    edge = compare.edge_mask(ref, names, o.spread)
+    inner = ~edge
+    floor = first.metrics["floor"] * np.abs(ref[..., :3]) + first.metrics["floor_abs"] * float(ref[..., :3].max())
+    z = (r["mean"] - ref[..., :3]) / np.sqrt(r["se"] ** 2 + se_old ** 2 + floor ** 2 + 1e-300)
+    n = int(inner.sum()) * 3
+    p = compare.t_sf(np.abs(z[inner]), 15)
+    level = compare.sidak(o.alpha, n)
+    rows.append(Row(name, "stored vs fresh reference: max |z|", float(np.abs(z[inner]).max()) if n else float("nan"),
+                    f"p >= {level:.1e} (Sidak)", bool(n and (p >= level).all())))
+    stack = np.concatenate([r["mean"], r["alpha"][..., None], r["se"], r["spread"], r["shape"][..., None],
+                            r["depth"][..., None], r["region"][..., None], r["cut"][..., None]], -1).astype(np.float32)
+    res = compare.compare(img, ["R", "G", "B"], stack, store.CHANNELS, o,
+                          {"raster:batches": 16, "raster:spp": fresh.reference["spp"],
+                           "raster:floor": first.metrics["floor"], "raster:floor_abs": first.metrics["floor_abs"]},
+                          (f"render of {path.name}", "fresh reference"), {"raster:spp": sc.render.spp},
+                          [e for _, e in errors])
+    rows.append(Row(name, "against a fresh reference (other seeds)", float(sum(not t.passed for t in res.tests)),
+                    "0 tests failing", res.status <= compare.WARN))
+    hi = sc.render.spp * 4
+    if hi <= 4096 and math.isqrt(hi) ** 2 == hi:
+        img4 = pipeline.render(_with(sc, hi)).rgb.astype(np.float64)
+        se = np.sqrt(se_old ** 2 + (first.metrics["floor"] * np.abs(ref[..., :3])) ** 2 + 1e-300)
+        ratio = (np.abs(img - img4) / se)[inner]
+        v = float(np.quantile(ratio, 0.99)) if ratio.size else float("nan")
+        rows.append(Row(name, f"integration error / se at spp {hi} (p99)", v, f"<= {CONVERGED:g}", bool(v <= CONVERGED)))
+    return rows
+
+
+def _failing(res: compare.Result) -> np.ndarray:
+    """A mask image: the pixels that fail (red: an interior pixel's test, yellow: an edge pixel's)."""
+    f = res.failing if res.failing is not None else np.zeros(res.error.shape[:2], np.int8)
+    out = np.zeros(res.error.shape)
+    out[f == 1] = (1, 0, 0)
+    out[f == 2] = (1, 1, 0)
     return out
+
+
+def analytic_rows(sc, ref, names, res: compare.Result, o: compare.Options) -> list[Row]:
+    """The closed form (references/analytic.py) against the rasterizer's pixel centres and the
+    reference's pixel averages, at interior pixels. Against the rasterizer, the tolerance is its
+    measured tessellation error at the pixel centres (the same check at the next coarser
+    tessellation) and the float floor; against Mitsuba, its se, the closed form's own grid error
+    (16 x 16 points against 8 x 8) and the floor."""
+    name, rows = sc.name, []
+    edge = res.edge
+    floors = (res.metrics["floor"], res.metrics["floor_abs"])
+    inner = ~edge if edge is not None else np.ones((sc.film.height, sc.film.width), bool)
+    spheres = any(ob.shape in ("sphere", "uv_sphere") for ob in sc.objects)
+    A1, _ = analytic.render(sc, 1, surface="mesh")
+    centre = _with(sc, 1)
+    t1 = pipeline.render(centre).rgb.astype(np.float64)
+    zero = np.zeros_like(A1)
+    st = compare.Statistics(t1, A1, zero, o, None, None, None, ~inner, floors=floors)
+    tests, _ = st.run()
+    for t in tests:
+        if t.family in ("pixels", "bias"):
+            rows.append(Row(name, f"closed form at pixel centres vs raster: {t.name}", t.value, t.threshold, t.passed))
+    if spheres and sc.reference["geometry"] == "mesh":
+        return rows        # pixel averages over a tessellated sphere: too slow in numpy for every run
+    A, _ = analytic.render(sc, 16)
+    A8, _ = analytic.render(sc, 8)
+    se = compare.channels(ref, names, compare.SE, "reference").astype(np.float64)
+    dof = int(res.metrics["dof"]) if res.metrics.get("dof") else None
+    st = compare.Statistics(ref[..., :3].astype(np.float64), A, se, o, dof, None, None, ~inner, test_error=[A8 - A],
+                            floors=floors)
+    tests, _ = st.run()
+    for t in tests:
+        if t.family in ("pixels", "bias"):
+            rows.append(Row(name, f"closed form (pixel averages) vs Mitsuba: {t.name}", t.value, t.threshold,
+                            t.passed))
+    return rows
 
 
 def highlight_metrics(rgb: np.ndarray, half_of: float) -> tuple[tuple, float, int]:
@@ -108,50 +232,99 @@ def highlight_metrics(rgb: np.ndarray, half_of: float) -> tuple[tuple, float, in
     return peak, float(lum.max()), int((lum >= 0.5 * half_of).sum())
 
 
-def highlight_check(path: Path, sc) -> Outcome:
-    ref, names, _ = load_reference(path)
+def own_variant(sc) -> str:
+    o = sc.objects[0]
+    return f"{sc.shading_of(o)}:{o.subdivisions}"
+
+
+def highlight_rows(sc, ref) -> tuple[list, dict]:
+    """Every shading x tessellation of the check, its highlight against the true sphere's: the closed
+    form's pixel averages (16 x 16 points a pixel, references/analytic.py). The reference (Mitsuba on
+    the scene's own triangles) is measured the same way, for comparison."""
     c = sc.check
-    rpeak, rvalue, rarea = highlight_metrics(ref[..., :3], ref[..., :3].mean(-1).max())
-    rows, images, ok = [], {"reference": ref[..., :3]}, True
+    exact = copy.deepcopy(sc)
+    exact.objects[0].shading = "phong"
+    truth, _ = analytic.render(exact, 16)
+    rpeak, rvalue, rarea = highlight_metrics(truth, truth.mean(-1).max())
+    rows, images = [], {"true sphere (closed form)": truth}
+    peak, value, area = highlight_metrics(ref[..., :3], rvalue)
+    rows += [Row(f"{sc.name} [Mitsuba, {own_variant(sc)}]", "peak value error", value / rvalue - 1, "", None),
+             Row(f"{sc.name} [Mitsuba, {own_variant(sc)}]", "half-peak area error", area / max(rarea, 1) - 1, "", None)]
+    gate = own_variant(sc)
     for shading in c["shadings"]:
         for sub in c["subdivisions"]:
             v = copy.deepcopy(sc)
             v.objects[0].subdivisions = sub
             v.objects[0].shading = shading
             v.objects[0].data = None
+            v.render.spp = min(v.render.spp, 64)      # reported, not judged pixel by pixel: 64 spp is enough
             img = pipeline.render(v)
             peak, value, area = highlight_metrics(img.rgb, rvalue)
             label = f"{shading}:{sub}"
-            gate = label == c["gate"]
+            gated = label == gate
             dpos = math.hypot(peak[0] - rpeak[0], peak[1] - rpeak[1])
             dval = value / rvalue - 1
             darea = area / max(rarea, 1) - 1
-            name = f"{path.stem} [{label}]"
-            rows += [Row(name, "peak position error (px)", dpos, f"<= {c['peak_pixels']:g}" if gate else "",
-                         dpos <= c["peak_pixels"] if gate else None),
-                     Row(name, "peak value error", dval, f"|.| <= {c['peak_value']:g}" if gate else "",
-                         abs(dval) <= c["peak_value"] if gate else None),
-                     Row(name, "half-peak area error", darea, f"|.| <= {c['half_area']:g}" if gate else "",
-                         abs(darea) <= c["half_area"] if gate else None)]
-            if gate:
-                ok = all(r.passed for r in rows[-3:])
+            name = f"{sc.name} [{label}]"
+            rows += [Row(name, "peak position error (px)", dpos, f"<= {c['peak_pixels']:g}" if gated else "",
+                         dpos <= c["peak_pixels"] if gated else None),
+                     Row(name, "peak value error", dval, f"|.| <= {c['peak_value']:g}" if gated else "",
+                         abs(dval) <= c["peak_value"] if gated else None),
+                     Row(name, "half-peak area error", darea, f"|.| <= {c['half_area']:g}" if gated else "",
+                         abs(darea) <= c["half_area"] if gated else None)]
             images[label] = img.rgb
-    return Outcome(path.stem, rows, images, ok)
+    return rows, images
 
 
-def run(paths: list[Path] | None = None, progress=None) -> list[Outcome]:
+def check_scene(path: Path) -> scene_mod.Scene:
+    """Load a check scene and refuse what cannot be judged, in one line."""
+    sc = scene_mod.load(path)
+    if sc.check is None or sc.reference is None:
+        raise RasterError("is not a check scene (it needs [reference] and [check] tables)", str(path))
+    if sc.render.shader != "blinn_phong":
+        raise RasterError(f"[render] shader = {sc.render.shader!r}: the reference knows only the lecture's "
+                          f"Blinn-Phong", str(path))
+    if sc.check["kind"] == "highlight":
+        variants = [f"{s}:{n}" for s in sc.check["shadings"] for n in sc.check["subdivisions"]]
+        if len(sc.objects) != 1 or sc.objects[0].shape != "sphere":
+            raise RasterError("[check] kind = \"highlight\" needs one object, a sphere", str(path))
+        if own_variant(sc) not in variants:
+            raise RasterError(f"[check]: the scene as written ({own_variant(sc)}) is the gated variant, but shadings "
+                              f"x subdivisions ({', '.join(variants)}) does not include it", str(path))
+        gate = sc.check.get("gate")
+        if gate is not None and gate != own_variant(sc):
+            raise RasterError(f"[check] gate = {gate!r} selects no variant that is judged: the gated variant is the "
+                              f"scene as written, {own_variant(sc)!r}", str(path))
+    return sc
+
+
+def run(paths: list[Path] | None = None, progress=None, ref_store: store.Store | None = None,
+        reference: Path | None = None, thorough: bool = False, analytic_oracle: bool = True) -> list[Outcome]:
+    """Judge check scenes; ``reference`` forces the reference file of a single scene (its identity
+    is then not checked: for measuring what a changed scene does against an unchanged reference)."""
     out = []
     paths = paths or store.check_scenes()
+    ref_store = ref_store or store.Store()
+    if reference is not None and len(paths) != 1:
+        raise RasterError("--reference judges one check scene: give exactly one")
     for i, p in enumerate(paths):
-        sc = scene_mod.load(p)
-        if sc.check is None or sc.reference is None:
-            raise RasterError("is not a check scene (it needs [reference] and [check] tables)", str(p))
+        sc = check_scene(p)
         if sc.reference["shadows"] or sc.reference["bounces"]:
-            out.append(Outcome(p.stem, [], {}, True, "reference-only effects (shadows/bounces): not rasterized"))
-        elif sc.check["kind"] == "highlight":
-            out.append(highlight_check(p, sc))
-        else:
-            out.append(image_check(p, sc))
+            raise RasterError("asks the reference for shadows or bounces, which the rasterizer has none of: it "
+                              "cannot be judged (remove them, or the scene from the checks)", str(p))
+        ref_path = Path(reference) if reference is not None else store.reference(p, sc, ref_store)
+        rows, images, res, ref = image_check(p, sc, ref_path, thorough)
+        names = compare.read(ref_path)[1]
+        if analytic_oracle and analytic.unsupported(sc) is None:
+            rows += analytic_rows(sc, ref, names, res, options(sc))
+        if sc.check["kind"] == "highlight":
+            hrows, himages = highlight_rows(sc, ref)
+            rows += hrows
+            images.update(himages)
+        judged = [r for r in rows if r.passed is not None]
+        if not judged:
+            raise RasterError("no test judged anything (a check must fail or pass on something)", str(p))
+        out.append(Outcome(sc.name, rows, images, all(r.passed for r in judged), "; ".join(res.reasons)))
         if progress:
             progress(i + 1, len(paths))
     return out

@@ -1,8 +1,10 @@
 """raster compare: the right exit code on a matching pair, a biased pair, a NaN image, a size
-mismatch and a file error; and the statistical test's parts."""
+mismatch and a file error; and the statistical test's parts: its size (false failures of a correct
+image, on synthetic data whose truth is known), its power, and the pixel classes."""
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +13,7 @@ import pytest
 
 from cli.main import main
 from raster import compare, image, pipeline, scene
-from references import store
+from references import store, validate
 
 ROOT = Path(__file__).resolve().parents[1]
 CHECK = ROOT / "scenes" / "checks" / "falloff_angle.toml"
@@ -19,13 +21,14 @@ CHECK = ROOT / "scenes" / "checks" / "falloff_angle.toml"
 
 @pytest.fixture(scope="module")
 def rendered(tmp_path_factory):
-    """The rasterizer's image of a check scene, and its stored reference."""
-    ref = store.reference_path(CHECK)
-    assert ref.exists(), f"no stored reference: run `raster reference build {CHECK}`"
-    out = tmp_path_factory.mktemp("cmp") / "test.exr"
-    img = pipeline.render(scene.load(CHECK))
-    image.write(out, img)
-    return out, ref
+    """The rasterizer's image of a check scene (at the check's spp), the same at a quarter of the
+    samples, and the stored reference."""
+    ref = store.reference(CHECK)
+    d = tmp_path_factory.mktemp("cmp")
+    sc = scene.load(CHECK)
+    image.write(d / "test.exr", pipeline.render(sc))
+    image.write(d / "coarse.exr", pipeline.render(validate._with(sc, validate.coarser_spp(sc.render.spp))))
+    return d / "test.exr", ref, d / "coarse.exr"
 
 
 def variant(src, dst, fn):
@@ -42,20 +45,37 @@ def run(args, capsys):
     return code, out.out, out.err
 
 
-def test_matching_pair_passes(rendered, capsys):
-    code, out, _ = run(["compare", *rendered], capsys)
+def test_matching_pair_passes_with_and_without_the_coarse_image(rendered, capsys):
+    test, ref, coarse = rendered
+    code, out, _ = run(["compare", test, ref], capsys)
     assert code == 0, out
-    assert out.strip().endswith("PASS") and "interior z max" in out
+    assert out.strip().endswith("PASS") and "taken as converged" in out
+    code, out, _ = run(["compare", test, ref, "--coarse", coarse], capsys)
+    assert code == 0 and "measured from --coarse" in out
 
 
-def test_half_a_percent_bias_fails_though_no_single_pixel_does(rendered, capsys, tmp_path):
+def test_a_bias_in_one_channel_fails_though_no_single_pixel_does(rendered, capsys, tmp_path):
+    """The old global test pooled R, G and B, so a bias in one channel hid: it is tested per channel.
+    2e-5 of G is about 0.4 se at a typical pixel of this check, so no pixel fails; the bias test does."""
     biased = variant(rendered[0], tmp_path / "b.exr", lambda p, n: p * np.where(
-        np.isin(n, ["R", "G", "B"]), 1.005, 1.0).astype(np.float32))
+        np.array(n) == "G", 1.00002, 1.0).astype(np.float32))
     code, out, _ = run(["compare", biased, rendered[1], "--json"], capsys)
     m = json.loads(out)
     assert code == 2 and m["verdict"] == "FAILURE"
-    assert m["z_failing"] == 0, "the bias is below the per-pixel test's reach"
-    assert m["bias_z"] > 5 and any("global bias" in r for r in m["reasons"])
+    failed = [t["name"] for t in m["tests"] if not t["passed"]]
+    assert failed and all(name.split()[1] == "G" for name in failed), failed
+    assert any(name.startswith("bias G") for name in failed)
+
+
+def test_an_unconverged_image_fails_unless_its_error_is_measured(capsys, tmp_path):
+    """16 spp of the falloff check is not converged against the reference's noise: judged as converged
+    it fails; given its own quarter-spp render (its integration error measured), it passes."""
+    sc = scene.load(CHECK)
+    image.write(tmp_path / "t16.exr", pipeline.render(validate._with(sc, 16)))
+    image.write(tmp_path / "t4.exr", pipeline.render(validate._with(sc, 4)))
+    ref = store.reference(CHECK)
+    assert run(["compare", tmp_path / "t16.exr", ref], capsys)[0] == 2
+    assert run(["compare", tmp_path / "t16.exr", ref, "--coarse", tmp_path / "t4.exr"], capsys)[0] == 0
 
 
 def test_nan_fails_though_openimageio_lets_it_pass(rendered, capsys, tmp_path):
@@ -89,9 +109,10 @@ def test_file_errors_exit_4(rendered, capsys, tmp_path):
 
 
 def test_diff_map_and_json(rendered, capsys, tmp_path):
-    code, out, _ = run(["compare", *rendered, "--json", "--diff", tmp_path / "d.exr"], capsys)
+    code, out, _ = run(["compare", *rendered[:2], "--json", "--diff", tmp_path / "d.exr"], capsys)
     m = json.loads(out)
-    assert code == 0 and set(m) >= {"mean_error", "rms_error", "max_error", "max_pixel", "rel_mse", "bias_z"}
+    assert code == 0 and set(m) >= {"mean_error", "rms_error", "max_error", "max_pixel", "rel_mse", "tests"}
+    assert {t["family"] for t in m["tests"]} == {"pixels", "edges", "bias", "excess"}
     d, names, _ = compare.read(tmp_path / "d.exr")
     t, tn, _ = compare.read(rendered[0])
     r, rn, _ = compare.read(rendered[1])
@@ -111,14 +132,71 @@ def test_plain_images_use_absolute_thresholds(tmp_path, capsys):
     assert run(["compare", pb, pa, "--failpercent", "5"], capsys)[0] == 1   # 1 of 64 pixels: under 5%
 
 
-def test_edge_mask_from_coverage_and_depth():
+NAMES = ["R", "G", "B", "A", "se.R", "se.G", "se.B", "spread.R", "spread.G", "spread.B", "shape", "depth", "region",
+         "cut"]
+
+
+def test_edge_mask_from_coverage_depth_and_the_references_cuts():
     H = W = 12
-    names = ["R", "G", "B", "A", "se.R", "se.G", "se.B", "shape", "depth"]
-    ref = np.zeros((H, W, 9), np.float32)
+    ref = np.zeros((H, W, len(NAMES)), np.float32)
     ref[:, :6, 3] = 1.0
     ref[:, 6, 3] = 0.5                 # a silhouette column
-    ref[:, :6, 8] = 2.0
-    ref[:3, :6, 8] = 4.0               # a depth jump between rows 2 and 3
-    e = compare.edge_mask(ref, names)
+    ref[:, :6, 11] = 2.0
+    ref[:3, :6, 11] = 4.0              # a depth jump between rows 2 and 3
+    ref[9, 2, 13] = 1.0                # a pixel the reference marked as holding a jump (a texel boundary)
+    e = compare.edge_mask(ref, NAMES)
     assert e[:, 5:8].all() and not e[:, 9:].any()          # silhouette, dilated by one pixel
-    assert e[1:5, 0].all() and not e[7:, 0].any()          # depth discontinuity, dilated
+    assert e[1:5, 0].all() and not e[6, 0]                 # depth discontinuity, dilated
+    assert e[8:11, 2].all() and e[9, 1:4].all() and not e[11, 2]
+
+
+def synthetic(truth, se_pixel, K, rng):
+    """A reference of K Gaussian batches around ``truth`` whose mean has standard error se_pixel."""
+    b = truth[None] + rng.standard_normal((K,) + truth.shape) * se_pixel * math.sqrt(K)
+    mean, se = b.mean(0), b.std(0, ddof=1) / math.sqrt(K)
+    H, W, _ = truth.shape
+    ref = np.zeros((H, W, len(NAMES)), np.float32)
+    ref[..., :3], ref[..., 3], ref[..., 4:7] = mean, 1.0, se
+    ref[..., 7:10] = se * math.sqrt(K * 64)
+    ref[..., 10], ref[..., 11], ref[..., 12] = 1.0, 3.0, (np.arange(W)[None, :] * 3 // W)
+    return ref, {"raster:batches": K, "raster:spp": 64}
+
+
+def test_a_correct_image_fails_at_most_alpha_of_the_time():
+    """The size of the whole test, all four families together, on synthetic references whose truth is
+    known: a TEST equal to the truth fails in at most alpha of 400 trials (expected ~alpha or less)."""
+    rng = np.random.default_rng(7)
+    truth = 0.2 + rng.random((24, 24, 3))
+    fails = 0
+    for _ in range(400):
+        ref, meta = synthetic(truth, 1e-3, 16, rng)
+        res = compare.compare(truth.astype(np.float32), list("RGB"), ref, NAMES, compare.Options(), meta)
+        fails += res.status > compare.WARN
+    assert fails <= 0.01 * 400 + 3 * math.sqrt(0.01 * 400), fails     # alpha 1%, 3 sigma of binomial slack
+
+
+def test_small_errors_of_each_kind_fail():
+    """Power on the same synthetic data: a one-pixel error of 8 se (pixels), a 0.3% bias of one channel
+    in one region (bias), and a random scatter of 1.5 se in every pixel of a region (excess)."""
+    rng = np.random.default_rng(8)
+    truth = 0.2 + rng.random((24, 24, 3))
+    ref, meta = synthetic(truth, 1e-3, 16, rng)
+    cases = {"pixels": truth.copy(), "bias": truth.copy(), "excess": truth.copy()}
+    cases["pixels"][5, 5, 0] += 8 * 1e-3
+    region = ref[..., NAMES.index("region")] == 1
+    cases["bias"][..., 2][region] *= 1.003
+    cases["excess"][..., 1][region] += rng.standard_normal(int(region.sum())) * 1.5e-3
+    for family, t in cases.items():
+        res = compare.compare(t.astype(np.float32), list("RGB"), ref, NAMES, compare.Options(), meta)
+        failed = {x.family for x in res.tests if not x.passed}
+        assert family in failed, (family, [(x.name, x.value) for x in res.tests if x.family == family])
+
+
+def test_nothing_tested_is_a_failure():
+    """A reference whose every pixel is an edge leaves no interior pixel: that fails, never passes."""
+    rng = np.random.default_rng(9)
+    truth = 0.5 + rng.random((8, 8, 3))
+    ref, meta = synthetic(truth, 1e-3, 16, rng)
+    ref[..., NAMES.index("cut")] = 1.0
+    res = compare.compare(truth.astype(np.float32), list("RGB"), ref, NAMES, compare.Options(), meta)
+    assert res.status == compare.FAIL and any("no interior pixel" in r for r in res.reasons)

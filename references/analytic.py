@@ -1,0 +1,277 @@
+"""Closed-form images of the scenes with an analytic answer, in numpy, apart from both renderers.
+
+The lecture's model on exact shapes: a pinhole camera built from its look-at definition,
+rays through points of each pixel, their nearest hit with the true shapes (a plane is the
+square of side ``size`` in its object's xz-plane, facing +y; a sphere, of either kind, is
+the true sphere of its radius), the analytic normal there, and
+
+    L = k_a I_a + sum over lights [ k_d E max(0, n.l) + k_s E max(0, n.h)^p  (where n.l > 0) ],
+
+E = I / r^2 for a point light, E = irradiance for a directional one, h = (v + l) / |v + l|.
+Nothing here calls raster or Mitsuba: it is the oracle for both. Three things are a
+convention rather than physics, and are the same in both renderers and here: the
+specular term is zero where n.l <= 0, the ambient term k_a I_a counts on both sides of a
+surface, and Mitsuba's diffuse BSDF (k_d / pi with the lights scaled by pi) is k_d E cos.
+
+``render(sc, n)`` gives pixel averages over an n x n grid of points per pixel (n = 1:
+the pixel centre) and where the pixel's points hit nothing; the grid's own error shows
+in the difference between n and n / 2. With ``surface = "mesh"`` a sphere is instead the
+very triangles both renderers are given (its tessellation and vertex normals), hit by the
+same rays (Moller-Trumbore, in float64) and shaded at the object's shading frequency:
+phong interpolates the vertex normals with the hit's barycentrics (in 3D, so perspective-
+correct) and re-normalizes them; gouraud runs the model at the three vertices (with their
+own normals and view vectors) and interpolates the colours; flat runs it once, at the
+centroid with the face normal. That is the closed form of what a rasterizer of those
+triangles computes, at pixel centres: an oracle for the shading formula and the shading
+frequencies, independent of any renderer.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def unsupported(sc) -> str | None:
+    """Why a scene has no closed form here, or None when it has one."""
+    for o in sc.objects:
+        if o.mesh is not None or o.data is not None:
+            return f"{o.where.split(': ')[-1]} is a mesh file: no closed form"
+        if o.shape not in ("plane", "sphere", "uv_sphere"):
+            return f"{o.where.split(': ')[-1]} is a {o.shape}: only planes and spheres have a closed form here"
+        if o.material.texture is not None:
+            return f"{o.where.split(': ')[-1]} is textured"
+    if sc.render.shader != "blinn_phong":
+        return f"the shader is {sc.render.shader}"
+    return None
+
+
+def camera_rays(cam, width: int, height: int, n: int = 1):
+    """(eye, d): rays through an n x n grid of points of every pixel, d (H, W, n*n, 3) scaled to
+    unit view depth. Built from the look-at definition (forward f, right = f x up, up' = right x f),
+    pixel (i, j) covering [i, i + 1] x [j, j + 1] with row 0 at the top."""
+    eye, target = np.asarray(cam.eye, float), np.asarray(cam.target, float)
+    f = (target - eye) / np.linalg.norm(target - eye)
+    r = np.cross(f, np.asarray(cam.up, float)); r /= np.linalg.norm(r)
+    u = np.cross(r, f)
+    t = math.tan(math.radians(cam.fov) / 2)
+    g = (np.arange(n) + 0.5) / n
+    sx = (np.arange(width)[:, None] + g[None, :]).ravel()            # (W n)
+    sy = (np.arange(height)[:, None] + g[None, :]).ravel()           # (H n)
+    x = (sx * 2 / width - 1) * t * width / height
+    y = (1 - sy * 2 / height) * t
+    X = x.reshape(width, n)[None, :, None, :]                        # (1, W, 1, n)
+    Y = y.reshape(height, n)[:, None, :, None]                       # (H, 1, n, 1)
+    X, Y = np.broadcast_arrays(X, Y)
+    d = f + X.reshape(height, width, n * n)[..., None] * r + Y.reshape(height, width, n * n)[..., None] * u
+    return eye, d
+
+
+def _model(o):
+    from raster.geometry import model_matrix
+    return model_matrix(o)
+
+
+def _hit(o, eye, d):
+    """Ray parameter s (inf where missed) and unit normal at the hit, for one object."""
+    M = _model(o)
+    if o.shape == "plane":
+        n = M[:3, :3] @ np.array([0.0, 1.0, 0.0])
+        n /= np.linalg.norm(n)
+        c = M[:3, 3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = ((c - eye) @ n) / (d @ n)
+        p = eye + s[..., None] * d
+        local = (p - c) @ M[:3, :3] / (o.scale ** 2)              # back to object space (uniform scale)
+        inside = (np.abs(local[..., 0]) <= o.size / 2) & (np.abs(local[..., 2]) <= o.size / 2)
+        s = np.where((s > 0) & inside, s, np.inf)
+        return s, np.broadcast_to(n, d.shape)
+    c, R = M[:3, 3], o.radius * o.scale
+    oc = eye - c
+    a = np.einsum("...k,...k", d, d)
+    b = np.einsum("...k,k", d, oc)
+    disc = b * b - a * (oc @ oc - R * R)
+    root = np.sqrt(np.maximum(disc, 0.0))
+    s0, s1 = (-b - root) / a, (-b + root) / a
+    s = np.where(s0 > 0, s0, s1)
+    s = np.where((disc >= 0) & (s > 0), s, np.inf)
+    p = eye + np.where(np.isfinite(s), s, 0.0)[..., None] * d
+    return s, (p - c) / R
+
+
+def shade(o, lights, p, n, v):
+    """The lecture's Blinn-Phong at points p (..., 3) with unit normals n, unit view vectors v."""
+    m = o.material
+    out = np.zeros(p.shape)
+    amb = [l.intensity for l in lights if l.type == "ambient"]
+    if amb:
+        out += np.asarray(m.ka) * np.sum(amb, axis=0)
+    for l in lights:
+        if l.type == "point":
+            to = np.asarray(l.position, float) - p
+            r2 = np.einsum("...k,...k", to, to)
+            L = to / np.sqrt(r2)[..., None]
+            E = np.asarray(l.intensity, float) / r2[..., None]
+        elif l.type == "directional":
+            dl = np.asarray(l.direction, float)
+            L = np.broadcast_to(-dl / np.linalg.norm(dl), p.shape)
+            E = np.asarray(l.irradiance, float)
+        else:
+            continue
+        nl = np.einsum("...k,...k", n, L)
+        out += np.asarray(m.kd) * E * np.maximum(nl, 0.0)[..., None]
+        if max(m.ks) > 0:
+            h = v + L
+            h = h / np.linalg.norm(h, axis=-1, keepdims=True)
+            nh = np.clip(np.einsum("...k,...k", n, h), 0.0, 1.0)
+            lobe = np.ones_like(nh) if m.p == 0 else nh ** m.p
+            out += np.asarray(m.ks) * E * np.where(nl > 0, lobe, 0.0)[..., None]
+    return out
+
+
+def _world_mesh(o):
+    """The object's triangles as both renderers get them: world positions, faces, unit vertex normals."""
+    from raster import geometry
+    m = geometry.object_mesh(o)
+    M = _model(o)
+    P = m.positions @ M[:3, :3].T + M[:3, 3]
+    N = m.normals @ np.linalg.inv(M[:3, :3])
+    N /= np.linalg.norm(N, axis=1, keepdims=True)
+    return P, np.asarray(m.faces), N
+
+
+def _triangles(P, F, eye, d, cand):
+    """Nearest hit of rays d (R, 3) with candidate faces cand (R, k): (s, face, b1, b2), s = inf on a miss."""
+    a, b, c = P[F[cand, 0]], P[F[cand, 1]], P[F[cand, 2]]            # (R, k, 3)
+    e1, e2 = b - a, c - a
+    dd = d[:, None, :]
+    pv = np.cross(dd, e2)
+    det = np.einsum("rkc,rkc->rk", e1, pv)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / det
+        tv = eye - a
+        u = np.einsum("rkc,rkc->rk", tv, pv) * inv
+        qv = np.cross(tv, e1)
+        v = np.einsum("rkc,rkc->rk", dd, qv) * inv
+        s = np.einsum("rkc,rkc->rk", e2, qv) * inv
+    ok = (np.abs(det) > 1e-300) & (u >= 0) & (v >= 0) & (u + v <= 1) & (s > 0)
+    s = np.where(ok, s, np.inf)
+    j = np.argmin(s, axis=1)
+    pick = lambda x: np.take_along_axis(x, j[:, None], 1)[:, 0]
+    return pick(s), np.take_along_axis(cand, j[:, None], 1)[:, 0], pick(u), pick(v)
+
+
+def _hit_mesh(o, eye, d):
+    """Rays (..., 3) against the object's own triangles (a sphere: candidates from the faces whose
+    centroids point nearest the rays' hits on its inscribed and circumscribed spheres).
+    Returns s (inf on a miss), face index and barycentrics (b0, b1, b2) of the hit."""
+    from scipy.spatial import cKDTree
+    P, F, _ = _world_mesh(o)
+    shape = d.shape[:-1]
+    d = d.reshape(-1, 3)
+    if len(F) <= 256:                                                   # small: every face, 4096 rays at a time
+        out = [_triangles(P, F, eye, d[i:i + 4096], np.broadcast_to(np.arange(len(F)), (len(d[i:i + 4096]), len(F))))
+               for i in range(0, len(d), 4096)]
+        s_best, face, b1, b2 = (np.concatenate([x[k] for x in out]) for k in range(4))
+        b0 = 1 - b1 - b2
+        return s_best.reshape(shape), face.reshape(shape), np.stack([b0, b1, b2], -1).reshape(shape + (3,))
+    c = _model(o)[:3, 3]
+    cen = P[F].mean(axis=1)
+    r_out = np.linalg.norm(P - c, axis=1).max() * (1 + 1e-9)
+    fn = np.cross(P[F[:, 1]] - P[F[:, 0]], P[F[:, 2]] - P[F[:, 0]])
+    fn /= np.linalg.norm(fn, axis=1, keepdims=True)
+    r_in = np.abs(np.einsum("fc,fc->f", P[F[:, 0]] - c, fn)).min() * (1 - 1e-9)
+    dirs = (cen - c) / np.linalg.norm(cen - c, axis=1, keepdims=True)
+    tree = cKDTree(dirs)
+    k = min(12, len(F))
+    s_best = np.full(len(d), np.inf)
+    face, b1, b2 = np.zeros(len(d), np.int64), np.zeros(len(d)), np.zeros(len(d))
+    oc = eye - c
+    aa = np.einsum("rc,rc->r", d, d)
+    bb = d @ oc
+    for radius in (r_out, r_in):
+        disc = bb * bb - aa * (oc @ oc - radius * radius)
+        hit = disc >= 0
+        s0 = (-bb - np.sqrt(np.maximum(disc, 0))) / aa
+        p = eye + s0[:, None] * d
+        q = (p - c) / radius
+        _, cand = tree.query(q[hit], k=k)
+        cand = cand.reshape(-1, k)
+        s, f, u, v = _triangles(P, F, eye, d[hit], cand)
+        idx = np.nonzero(hit)[0]
+        better = s < s_best[idx]
+        s_best[idx[better]], face[idx[better]], b1[idx[better]], b2[idx[better]] = s[better], f[better], u[better], \
+            v[better]
+    b0 = 1 - b1 - b2
+    return s_best.reshape(shape), face.reshape(shape), np.stack([b0, b1, b2], -1).reshape(shape + (3,))
+
+
+def _shade_mesh(o, lights, eye, d, s, face, bary, frequency):
+    """The model on the object's triangles at the hits, at the given shading frequency."""
+    P, F, N = _world_mesh(o)
+    tri = F[face]                                                     # (R, 3)
+    if frequency == "flat":
+        cen = P[tri].mean(axis=1)
+        fn = np.cross(P[tri[:, 1]] - P[tri[:, 0]], P[tri[:, 2]] - P[tri[:, 0]])
+        fn /= np.linalg.norm(fn, axis=1, keepdims=True)
+        v = eye - cen
+        return shade(o, lights, cen, fn, v / np.linalg.norm(v, axis=1, keepdims=True))
+    if frequency == "gouraud":
+        out = 0.0
+        for k in range(3):
+            pk = P[tri[:, k]]
+            v = eye - pk
+            out = out + bary[:, k:k + 1] * shade(o, lights, pk, N[tri[:, k]], v / np.linalg.norm(v, axis=1,
+                                                                                                    keepdims=True))
+        return out
+    p = eye + s[:, None] * d
+    n = np.einsum("rk,rkc->rc", bary, N[tri])
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    v = -d / np.linalg.norm(d, axis=1, keepdims=True)
+    return shade(o, lights, p, n, v)
+
+
+def render(sc, n: int = 16, rows: int = 16, surface: str = "exact") -> tuple[np.ndarray, np.ndarray]:
+    """(L, A): the pixel averages (H, W, 3) of the closed form over an n x n grid per pixel, and
+    the fraction of those points that hit a surface (H, W). Computed ``rows`` image rows at a time.
+    ``surface``: "exact" (true spheres, phong shading), or "mesh" (spheres as their triangles, at
+    each object's shading frequency; see the module's docstring)."""
+    why = unsupported(sc)
+    if why:
+        raise ValueError(f"no closed form: {why}")
+    if surface == "exact" and any(sc.shading_of(o) != "phong" for o in sc.objects):
+        raise ValueError("no closed form: flat and Gouraud shading approximate a true surface; use surface='mesh'")
+    W, H = sc.film.width, sc.film.height
+    L, A = np.zeros((H, W, 3)), np.zeros((H, W))
+    eye, d_all = camera_rays(sc.camera, W, H, n)
+    for y0 in range(0, H, rows):
+        d = d_all[y0:y0 + rows]
+        best, normal, owner = np.full(d.shape[:-1], np.inf), np.zeros(d.shape), np.full(d.shape[:-1], -1)
+        face, bary = np.zeros(d.shape[:-1], np.int64), np.zeros(d.shape)
+        for i, o in enumerate(sc.objects):
+            as_mesh = surface == "mesh" and (o.shape != "plane" or sc.shading_of(o) != "phong")
+            if as_mesh:
+                s, f, b = _hit_mesh(o, eye, d)
+                nrm = np.zeros(d.shape)
+                face = np.where(s < best, f, face)
+                bary = np.where((s < best)[..., None], b, bary)
+            else:
+                s, nrm = _hit(o, eye, d)
+            closer = s < best
+            best = np.where(closer, s, best)
+            normal = np.where(closer[..., None], nrm, normal)
+            owner = np.where(closer, i, owner)
+        p = eye + np.where(np.isfinite(best), best, 0.0)[..., None] * d
+        v = -d / np.linalg.norm(d, axis=-1, keepdims=True)
+        colour = np.zeros(d.shape)
+        for i, o in enumerate(sc.objects):
+            m = owner == i
+            if not m.any():
+                continue
+            if surface == "mesh" and (o.shape != "plane" or sc.shading_of(o) != "phong"):
+                colour[m] = _shade_mesh(o, sc.lights, eye, d[m], best[m], face[m], bary[m], sc.shading_of(o))
+            else:
+                colour[m] = shade(o, sc.lights, p[m], normal[m], v[m])
+        L[y0:y0 + rows] = colour.mean(axis=2)
+        A[y0:y0 + rows] = (owner >= 0).mean(axis=2)
+    return L, A
