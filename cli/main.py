@@ -359,15 +359,21 @@ def false_failures(checks, sets, json_out):
               help="Warm renders timed per combination (their median and spread are reported).")
 @click.option("--mitsuba-spp", default="1,4,16,64,256", show_default=True, metavar="LIST",
               help="Mitsuba's own renders of the scene in the same table (empty: none).")
-def sweep(scene, axes, out_dir, repeats, mitsuba_spp):
+@click.option("--mitsuba-samplers", default="independent,stratified,multijitter,ldsampler", show_default=True,
+              metavar="LIST", help="Mitsuba's samplers to try; the one with the lowest error per millisecond "
+                                   "stands for Mitsuba on the Pareto front and in the plot.")
+def sweep(scene, axes, out_dir, repeats, mitsuba_spp, mitsuba_samplers):
     """Show what accuracy costs in time: error against a converged Mitsuba reference versus the
     measured time per frame, for every combination of the swept settings, and for Mitsuba itself.
 
     Error: relative MSE and mean absolute error, interior and edge pixels apart (FLIP where
     the flip-evaluator package is installed). Cost: warm time per frame (median of --repeats
     renders, with min and max), the first render's JIT compile time apart, peak Dr.Jit memory.
-    Writes a table, a CSV, a JSON and a log-log plot with the Pareto front marked. Ctrl-C
-    stops early and keeps the rows finished so far.
+    Mitsuba is timed with each of its samplers, and the one with the lowest error per
+    millisecond (median of rel MSE x time) stands for it, so that "faster for the same error"
+    compares renderers, not samplers. The Pareto front has a tolerance: a row must be 10%
+    faster or 10% more accurate than another to beat it. Writes a table, a CSV, a JSON and a
+    log-log plot with the Pareto front marked. Ctrl-C stops early and keeps the rows so far.
 
     \b
     Examples:
@@ -380,10 +386,14 @@ def sweep(scene, axes, out_dir, repeats, mitsuba_spp):
         m_spp = [int(x) for x in mitsuba_spp.split(",") if x.strip()]
     except ValueError:
         raise RasterError(f"--mitsuba-spp {mitsuba_spp!r}: expected integers separated by commas") from None
+    samplers = [x.strip() for x in mitsuba_samplers.split(",") if x.strip()]
+    for x in samplers:
+        if x not in sw.MITSUBA_SAMPLERS:
+            raise RasterError(f"--mitsuba-samplers: unknown sampler {x!r} (choose from: {', '.join(sw.MITSUBA_SAMPLERS)})")
     folder = out_dir or Path(f"sweep-{scene.stem}")
     from raster import scene as scene_mod
     sc = scene_mod.load(scene)
-    n = len(sw.combinations(parsed or sw.default_axes(sc))) + len(m_spp) + 1
+    n = len(sw.combinations(parsed or sw.default_axes(sc))) + len(m_spp) * len(samplers) + 1
     header = f"{'renderer':<8} {'settings':<44} {'time ms':>9} {'(min-max)':>15} {'compile ms':>10} " \
              f"{'peak MB':>8} {'relMSE':>10} {'interior':>10} {'edge':>10}"
     lines = []
@@ -392,6 +402,8 @@ def sweep(scene, axes, out_dir, repeats, mitsuba_spp):
         swept = parsed or sw.default_axes(sc)
         settings = ", ".join(f"{a}={r[a]}" for a in sw.AXES if r.get(a) is not None and
                              (a in swept if r["renderer"] == "raster" else a == "spp"))
+        if r["renderer"] == "mitsuba":
+            settings += f", {r['sampler']}"
         lines.append(f"{r['renderer']:<8} {settings:<44} {r['time_ms']:>9.2f} "
                      f"{'(' + format(r['time_ms_min'], '.1f') + '-' + format(r['time_ms_max'], '.1f') + ')':>15} "
                      f"{r['compile_ms']:>10.1f} {r['peak_mb']:>8.1f} {r['rel_mse']:>10.3g} "
@@ -399,15 +411,16 @@ def sweep(scene, axes, out_dir, repeats, mitsuba_spp):
 
     with click.progressbar(length=n, label="sweep", show_pos=True, file=sys.stderr) as bar:
         rows, meta, interrupted = sw.run(scene, parsed, folder, repeats, m_spp, progress=lambda: bar.update(1),
-                                         on_row=show)
+                                         on_row=show, samplers=samplers)
     if not rows:
         raise RasterError("interrupted before any row was finished; nothing written")
     paths = sw.write_outputs(rows, meta, folder, f"{scene.name}: error vs time ({meta['machine']})")
     click.echo(header)
     for line, r in zip(lines, rows):
         click.echo(line + ("  *" if r.get("pareto") else ""))
-    click.echo(f"* on the Pareto front. {len(rows)} rows" + (" (interrupted: the rows finished so far)" if interrupted
-                                                            else "") +
+    click.echo(f"* on the Pareto front (10% tolerance in time and error); Mitsuba's best sampler here: "
+               f"{meta.get('mitsuba_sampler')} (lowest median rel MSE x time). {len(rows)} rows"
+               + (" (interrupted: the rows finished so far)" if interrupted else "") +
                f"; wrote {paths['csv']}, {paths['json']}, {paths['png']}")
     return 130 if interrupted else 0
 

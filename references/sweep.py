@@ -31,7 +31,11 @@ AXES = {
     "normals": ("str", ["average", "area", "angle", "analytic"]),
 }
 MITSUBA_SPP = [1, 4, 16, 64, 256]      # Mitsuba on the scene's own triangles, the ray-tracing alternative
-COLUMNS = ["renderer", "spp", "shading", "tessellation", "precision", "filter", "normals",
+# Mitsuba's samplers: every one is tried, and the rows of the one with the lowest error per millisecond
+# (the median of rel MSE x time over the spp levels: Monte Carlo's inverse efficiency) stand for Mitsuba
+MITSUBA_SAMPLERS = ["independent", "stratified", "multijitter", "ldsampler"]
+PARETO_TIME, PARETO_ERROR = 0.10, 0.10    # a row must be this much faster, or this much more accurate, to count
+COLUMNS = ["renderer", "sampler", "spp", "shading", "tessellation", "precision", "filter", "normals",
            "time_ms", "time_ms_min", "time_ms_max", "compile_ms", "peak_mb",
            "rel_mse", "rel_mse_interior", "rel_mse_edge", "mae_interior", "mae_edge", "flip", "pareto"]
 
@@ -163,14 +167,14 @@ def measure_raster(sc, repeats: int) -> tuple[np.ndarray, dict]:
                      "peak_mb": peak / 2 ** 20}
 
 
-def measure_mitsuba(sc, spp: int, repeats: int) -> tuple[np.ndarray, dict]:
+def measure_mitsuba(sc, spp: int, repeats: int, sampler: str = "independent") -> tuple[np.ndarray, dict]:
     import drjit as dr
     from . import mitsuba_scene
     mi = mitsuba_scene.set_variant((sc.reference or {}).get("variant", "llvm_ad_rgb"))
     ref_sc = copy.deepcopy(sc)
     ref_sc.reference = dict(ref_sc.reference or {k: v[0] for k, v in scene_mod.REFERENCE_KEYS.items()})
     ref_sc.reference["geometry"] = "mesh"      # the ray-tracing alternative renders the scene's own triangles
-    mscene = mi.load_dict(mitsuba_scene.to_dict(ref_sc, spp))
+    mscene = mi.load_dict(mitsuba_scene.to_dict(ref_sc, spp, sampler=sampler))
     dr.set_flag(dr.JitFlag.KernelHistory, True)
     dr.kernel_history()
     t0 = time.perf_counter()
@@ -192,17 +196,40 @@ def measure_mitsuba(sc, spp: int, repeats: int) -> tuple[np.ndarray, dict]:
         "time_ms_max": 1e3 * max(times), "compile_ms": 1e3 * min(compile_s, cold), "peak_mb": peak / 2 ** 20}
 
 
-def pareto(rows: list[dict], x="time_ms", y="rel_mse") -> None:
-    """Mark the rows no other row beats on both time and error (smaller is better)."""
-    order = sorted(range(len(rows)), key=lambda i: (rows[i][x], rows[i][y]))
-    best = math.inf
-    for i in order:
-        rows[i]["pareto"] = rows[i][y] < best
-        best = min(best, rows[i][y])
+def pareto(rows: list[dict], x="time_ms", y="rel_mse", tx: float = PARETO_TIME, ty: float = PARETO_ERROR) -> None:
+    """Mark the rows on the Pareto front of time and error (smaller is better), with tolerances.
+
+    Row b beats row a when it is no worse on either axis beyond the tolerance and clearly better
+    on one: x_b <= x_a (1 + tx), y_b <= y_a (1 + ty), and x_b < x_a / (1 + tx) or y_b < y_a / (1 + ty).
+    So a row 20% slower for a 1e-6 relative gain in error is not on the front. The relation is
+    asymmetric (a row never beats one that beats it), so the front is never empty. Rows with
+    ``pareto`` = None (not competing: other Mitsuba samplers) are left out.
+    """
+    comp = [r for r in rows if r.get("pareto", False) is not None]
+
+    def beats(b, a):
+        return (b[x] <= a[x] * (1 + tx) and b[y] <= a[y] * (1 + ty)
+                and (b[x] < a[x] / (1 + tx) or b[y] < a[y] / (1 + ty)))
+    for a in comp:
+        a["pareto"] = not any(beats(b, a) for b in comp if b is not a)
+
+
+def best_sampler(rows: list[dict]) -> str | None:
+    """The Mitsuba sampler with the lowest median rel MSE x time over its spp levels (Monte Carlo's
+    inverse efficiency: for a 1/N estimator it does not depend on N)."""
+    eff = {}
+    for r in rows:
+        if r["renderer"] == "mitsuba":
+            eff.setdefault(r["sampler"], []).append(r["rel_mse"] * r["time_ms"])
+    return min(eff, key=lambda s: statistics.median(eff[s])) if eff else None
 
 
 def write_outputs(rows: list[dict], meta: dict, folder: Path, title: str) -> dict:
     folder.mkdir(parents=True, exist_ok=True)
+    best = best_sampler(rows)
+    meta["mitsuba_sampler"] = best
+    for r in rows:
+        r["pareto"] = None if r["renderer"] == "mitsuba" and r["sampler"] != best else False
     pareto(rows)
     paths = {"csv": folder / "sweep.csv", "json": folder / "sweep.json", "png": folder / "sweep.png"}
     with open(paths["csv"], "w", newline="") as f:
@@ -229,10 +256,14 @@ def plot(rows, meta, path: Path, title: str) -> None:
         if len(series) > 1:
             ax.plot([r["time_ms"] for r in series], [r["rel_mse"] for r in series], "o-", ms=4,
                     label=f"{axis} ({', '.join(str(r[axis]) for r in series)})")
-    mit = sorted([r for r in rows if r["renderer"] == "mitsuba"], key=lambda r: r["spp"])
-    if mit:
-        ax.plot([r["time_ms"] for r in mit], [r["rel_mse"] for r in mit], "s--", color="black", ms=4,
-                label=f"Mitsuba 3 ({', '.join(str(r['spp']) for r in mit)} spp)")
+    best = meta.get("mitsuba_sampler")
+    for sampler in dict.fromkeys(r["sampler"] for r in rows if r["renderer"] == "mitsuba"):
+        mit = sorted([r for r in rows if r["renderer"] == "mitsuba" and r["sampler"] == sampler],
+                     key=lambda r: r["spp"])
+        ax.plot([r["time_ms"] for r in mit], [r["rel_mse"] for r in mit], "s--" if sampler == best else ":",
+                color="black" if sampler == best else "#999999", ms=4 if sampler == best else 2, lw=1 if sampler == best
+                else 0.7, label=f"Mitsuba 3, {sampler} ({', '.join(str(r['spp']) for r in mit)} spp)"
+                + (": the best, on the front" if sampler == best else ""))
     front = sorted([r for r in rows if r.get("pareto")], key=lambda r: r["time_ms"])
     ax.plot([r["time_ms"] for r in front], [r["rel_mse"] for r in front], color="red", lw=1, alpha=0.6,
             drawstyle="steps-post", label="Pareto front")
@@ -251,7 +282,7 @@ def plot(rows, meta, path: Path, title: str) -> None:
 
 
 def run(path: Path, axes: dict | None, folder: Path, repeats: int = 5, mitsuba_spp=MITSUBA_SPP,
-        progress=None, on_row=None) -> tuple[list, dict, bool]:
+        progress=None, on_row=None, samplers=MITSUBA_SAMPLERS) -> tuple[list, dict, bool]:
     """Sweep; returns (rows, meta, interrupted). Ctrl-C keeps the rows finished so far."""
     sc = scene_mod.load(path)
     axes = axes or default_axes(sc)
@@ -269,21 +300,23 @@ def run(path: Path, axes: dict | None, folder: Path, repeats: int = 5, mitsuba_s
         for c in combos:
             v = apply(sc, c)
             rgb, cost = measure_raster(v, repeats)
-            row = {"renderer": "raster", **{a: None for a in AXES}, **c, **cost, **errors(rgb, ref)}
+            row = {"renderer": "raster", "sampler": None, **{a: None for a in AXES}, **c, **cost, **errors(rgb, ref)}
             row.update({a: _value(v, a) for a in AXES if a not in c})
             rows.append(row)
             if on_row:
                 on_row(row)
             if progress:
                 progress()
-        for spp in mitsuba_spp:
-            rgb, cost = measure_mitsuba(sc, spp, repeats)
-            row = {"renderer": "mitsuba", **{a: None for a in AXES}, "spp": spp, **cost, **errors(rgb, ref)}
-            rows.append(row)
-            if on_row:
-                on_row(row)
-            if progress:
-                progress()
+        for sampler in samplers:
+            for spp in mitsuba_spp:
+                rgb, cost = measure_mitsuba(sc, spp, repeats, sampler)
+                row = {"renderer": "mitsuba", "sampler": sampler, **{a: None for a in AXES}, "spp": spp, **cost,
+                       **errors(rgb, ref)}
+                rows.append(row)
+                if on_row:
+                    on_row(row)
+                if progress:
+                    progress()
     except KeyboardInterrupt:
         interrupted = True
     return rows, meta, interrupted

@@ -38,17 +38,38 @@ def test_pareto_front_of_a_hand_made_table():
     assert [r["pareto"] for r in rows] == [True, True, False, True, False, True, True]
 
 
+def test_pareto_front_has_a_tolerance():
+    """A row 20% slower for a 1e-6 relative gain is not on the front; 20% slower for half the error is;
+    nearly equal rows do not knock each other off."""
+    rows = [{"time_ms": 1.0, "rel_mse": 1e-3}, {"time_ms": 1.2, "rel_mse": 1e-3 * (1 - 1e-6)},
+            {"time_ms": 1.2, "rel_mse": 0.5e-3}, {"time_ms": 1.02, "rel_mse": 1.01e-3}]
+    sw.pareto(rows)
+    assert [r["pareto"] for r in rows] == [True, False, True, True]
+
+
+def test_mitsubas_best_sampler_stands_for_it():
+    """The sampler with the lowest rel MSE x time; the others' rows are not on the front."""
+    base = {c: None for c in sw.COLUMNS}
+    rows = [dict(base, renderer="mitsuba", sampler=s, spp=n, time_ms=t * n, rel_mse=e / n ** k)
+            for s, t, e, k in (("independent", 1.0, 1e-2, 1), ("multijitter", 1.1, 1e-2, 1.5))
+            for n in (1, 4, 16)]
+    assert sw.best_sampler(rows) == "multijitter"
+
+
 def test_csv_json_and_plot_are_written(tmp_path):
-    rows = [dict({c: None for c in sw.COLUMNS}, renderer="raster", spp=s, shading="phong", time_ms=t, time_ms_min=t,
+    rows = [dict({c: None for c in sw.COLUMNS}, renderer="raster", sampler=None, spp=s, shading="phong", time_ms=t,
+                 time_ms_min=t,
                  time_ms_max=t, compile_ms=1.0, peak_mb=2.0, rel_mse=e, rel_mse_interior=e, rel_mse_edge=e,
                  mae_interior=e, mae_edge=e, flip=float("nan")) for s, t, e in [(1, 1.0, 1e-2), (4, 3.0, 2e-3)]]
-    rows.append(dict(rows[0], renderer="mitsuba", spp=1, time_ms=2.0, rel_mse=5e-3))
-    paths = sw.write_outputs(rows, {"axes": {"spp": [1, 4]}, "baseline": {"spp": 4}}, tmp_path, "t")
+    rows.append(dict(rows[0], renderer="mitsuba", sampler="stratified", spp=1, time_ms=2.0, rel_mse=5e-3))
+    rows.append(dict(rows[0], renderer="mitsuba", sampler="independent", spp=1, time_ms=2.0, rel_mse=9e-3))
+    meta = {"axes": {"spp": [1, 4]}, "baseline": {"spp": 4}}
+    paths = sw.write_outputs(rows, meta, tmp_path, "t")
     with open(paths["csv"]) as f:
         table = list(csv.DictReader(f))
-    assert list(table[0]) == sw.COLUMNS and len(table) == 3
-    assert [r["pareto"] for r in table] == ["True", "True", "True"]
-    assert len(json.loads(paths["json"].read_text())["rows"]) == 3
+    assert list(table[0]) == sw.COLUMNS and len(table) == 4
+    assert [r["pareto"] for r in table] == ["True", "True", "True", ""]       # the slower sampler does not compete
+    assert json.loads(paths["json"].read_text())["meta"]["mitsuba_sampler"] == "stratified"
     assert paths["png"].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
@@ -88,10 +109,12 @@ def test_interrupt_keeps_the_finished_rows(small_highlight, tmp_path):
 
 def test_the_command_writes_its_outputs_and_rejects_bad_axes(small_highlight, tmp_path, capsys):
     out = tmp_path / "o"
-    assert main(["sweep", str(small_highlight), "--axis", "spp=1,4", "--repeats", "1", "--mitsuba-spp", "1",
-                 "--out", str(out)]) == 0
+    assert main(["sweep", str(small_highlight), "--axis", "spp=1,4", "--repeats", "1", "--mitsuba-spp", "1,4",
+                 "--mitsuba-samplers", "independent,multijitter", "--out", str(out)]) == 0
     text = capsys.readouterr().out
-    assert "mitsuba" in text and "Pareto" in text
+    assert "mitsuba" in text and "Pareto" in text and "best sampler here:" in text
+    assert main(["sweep", str(small_highlight), "--mitsuba-samplers", "sobol"]) == 2
+    assert "unknown sampler 'sobol'" in capsys.readouterr().err
     assert {p.name for p in out.iterdir()} >= {"sweep.csv", "sweep.json", "sweep.png"}
     assert main(["sweep", str(small_highlight), "--axis", "bogus=1"]) == 2
     assert "unknown axis 'bogus'" in capsys.readouterr().err
