@@ -16,11 +16,12 @@ from .errors import RasterError
 
 # Bytes per element at the pipeline's peak, fitted to Dr.Jit's own watermark
 # (dr.detail.malloc_watermark, tests/test_hard_cases.py::test_memory_estimate_matches_the_measured_peak):
-# a sample holds its 64-bit visibility key, its colour and coverage, their compressed indices and
-# the float64 resolve's temporaries; a triangle its assembled, clipped and set-up forms.
+# a sample holds its 64-bit visibility key, its colour and coverage and their compressed indices
+# (and past 16 spp the float64 resolve's temporaries); a triangle its assembled, clipped and set-up forms.
 VERTEX_BYTES = 64          # float32; double precision doubles the float parts
 TRIANGLE_BYTES = 520
-SAMPLE_BYTES = 84
+SAMPLE_BYTES = 68
+SAMPLE_BYTES_F64_RESOLVE = 84
 SAMPLE_BYTES_DOUBLE = 112
 CANDIDATE_BYTES = 8
 
@@ -51,8 +52,10 @@ def gib(n: float) -> str:
 
 def estimate(vertices: int, triangles: int, width: int, height: int, slots: int, double: bool) -> dict:
     f = 2 if double else 1
+    from .resolve import FLOAT64_PAST
+    per = SAMPLE_BYTES_DOUBLE if double else SAMPLE_BYTES_F64_RESOLVE if slots > FLOAT64_PAST + 1 else SAMPLE_BYTES
     parts = {"vertices": vertices * VERTEX_BYTES * f, "triangles": triangles * TRIANGLE_BYTES,
-             "samples": width * height * slots * (SAMPLE_BYTES_DOUBLE if double else SAMPLE_BYTES)}
+             "samples": width * height * slots * per}
     parts["total"] = sum(parts.values())
     return parts
 

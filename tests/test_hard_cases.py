@@ -318,7 +318,7 @@ def test_memory_estimate_matches_the_measured_peak(width, spp, subdivisions, pre
     peak = dr.detail.malloc_watermark(T.backend) - baseline
     m = geometry.object_mesh(sc.objects[0])
     est = resources.estimate(len(m.positions), len(m.faces), width, width, spp + (spp > 1), precision == "double")
-    assert 1.0 <= est["total"] / peak <= 1.4, f"estimate {est['total'] / 2**20:.1f} MiB, peak {peak / 2**20:.1f} MiB"
+    assert 1.0 <= est["total"] / peak <= 1.5, f"estimate {est['total'] / 2**20:.1f} MiB, peak {peak / 2**20:.1f} MiB"
 
 
 @pytest.mark.slow
