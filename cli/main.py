@@ -370,7 +370,7 @@ def sweep(scene, axes, out_dir, repeats, mitsuba_spp, mitsuba_samplers):
     the flip-evaluator package is installed). Cost: warm time per frame (median of --repeats
     renders, with min and max), the first render's JIT compile time apart, peak Dr.Jit memory.
     Mitsuba is timed with each of its samplers, and the one with the lowest error per
-    millisecond (median of rel MSE x time) stands for it, so that "faster for the same error"
+    millisecond (rel MSE x time, over the spp levels all samplers have) stands for it, so that "faster for the same error"
     compares renderers, not samplers. The Pareto front has a tolerance: a row must be 10%
     faster or 10% more accurate than another to beat it. Writes a table, a CSV, a JSON and a
     log-log plot with the Pareto front marked. Ctrl-C stops early and keeps the rows so far.
@@ -419,7 +419,7 @@ def sweep(scene, axes, out_dir, repeats, mitsuba_spp, mitsuba_samplers):
     for line, r in zip(lines, rows):
         click.echo(line + ("  *" if r.get("pareto") else ""))
     click.echo(f"* on the Pareto front (10% tolerance in time and error); Mitsuba's best sampler here: "
-               f"{meta.get('mitsuba_sampler')} (lowest median rel MSE x time). {len(rows)} rows"
+               f"{meta.get('mitsuba_sampler')} (lowest rel MSE x time). {len(rows)} rows"
                + (" (interrupted: the rows finished so far)" if interrupted else "") +
                f"; wrote {paths['csv']}, {paths['json']}, {paths['png']}")
     return 130 if interrupted else 0

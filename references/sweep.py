@@ -32,7 +32,7 @@ AXES = {
 }
 MITSUBA_SPP = [1, 4, 16, 64, 256]      # Mitsuba on the scene's own triangles, the ray-tracing alternative
 # Mitsuba's samplers: every one is tried, and the rows of the one with the lowest error per millisecond
-# (the median of rel MSE x time over the spp levels: Monte Carlo's inverse efficiency) stand for Mitsuba
+# (rel MSE x time, Monte Carlo's inverse efficiency, over the spp levels all have) stand for Mitsuba
 MITSUBA_SAMPLERS = ["independent", "stratified", "multijitter", "ldsampler"]
 PARETO_TIME, PARETO_ERROR = 0.10, 0.10    # a row must be this much faster, or this much more accurate, to count
 COLUMNS = ["renderer", "sampler", "spp", "shading", "tessellation", "precision", "filter", "normals",
@@ -175,6 +175,8 @@ def measure_mitsuba(sc, spp: int, repeats: int, sampler: str = "independent") ->
     ref_sc.reference = dict(ref_sc.reference or {k: v[0] for k, v in scene_mod.REFERENCE_KEYS.items()})
     ref_sc.reference["geometry"] = "mesh"      # the ray-tracing alternative renders the scene's own triangles
     mscene = mi.load_dict(mitsuba_scene.to_dict(ref_sc, spp, sampler=sampler))
+    # a sampler may take more samples than asked for (ldsampler takes at least 4): report what it took
+    spp = int(mscene.sensors()[0].sampler().sample_count())
     dr.set_flag(dr.JitFlag.KernelHistory, True)
     dr.kernel_history()
     t0 = time.perf_counter()
@@ -192,7 +194,7 @@ def measure_mitsuba(sc, spp: int, repeats: int, sampler: str = "independent") ->
         times.append(time.perf_counter() - t0)
     peak = dr.detail.malloc_watermark(dr.JitBackend.CUDA if mi.variant().startswith("cuda") else dr.JitBackend.LLVM)
     return img[..., :3].astype(np.float64), {
-        "time_ms": 1e3 * statistics.median(times), "time_ms_min": 1e3 * min(times),
+        "spp": spp, "time_ms": 1e3 * statistics.median(times), "time_ms_min": 1e3 * min(times),
         "time_ms_max": 1e3 * max(times), "compile_ms": 1e3 * min(compile_s, cold), "peak_mb": peak / 2 ** 20}
 
 
@@ -215,13 +217,19 @@ def pareto(rows: list[dict], x="time_ms", y="rel_mse", tx: float = PARETO_TIME, 
 
 
 def best_sampler(rows: list[dict]) -> str | None:
-    """The Mitsuba sampler with the lowest median rel MSE x time over its spp levels (Monte Carlo's
-    inverse efficiency: for a 1/N estimator it does not depend on N)."""
+    """The Mitsuba sampler with the lowest rel MSE x time (Monte Carlo's inverse efficiency: for a 1/N
+    estimator it does not depend on N), its geometric mean over the spp levels every sampler has."""
     eff = {}
     for r in rows:
         if r["renderer"] == "mitsuba":
-            eff.setdefault(r["sampler"], []).append(r["rel_mse"] * r["time_ms"])
-    return min(eff, key=lambda s: statistics.median(eff[s])) if eff else None
+            eff.setdefault(r["sampler"], {})[r["spp"]] = r["rel_mse"] * r["time_ms"]
+    if not eff:
+        return None
+    common = set.intersection(*(set(v) for v in eff.values()))
+    if not common:
+        common = set.union(*(set(v) for v in eff.values()))
+    score = {s: statistics.geometric_mean([v[n] for n in common if n in v] or [math.inf]) for s, v in eff.items()}
+    return min(score, key=score.get)
 
 
 def write_outputs(rows: list[dict], meta: dict, folder: Path, title: str) -> dict:
@@ -311,7 +319,10 @@ def run(path: Path, axes: dict | None, folder: Path, repeats: int = 5, mitsuba_s
             for spp in mitsuba_spp:
                 rgb, cost = measure_mitsuba(sc, spp, repeats, sampler)
                 row = {"renderer": "mitsuba", "sampler": sampler, **{a: None for a in AXES}, "spp": spp, **cost,
-                       **errors(rgb, ref)}
+                       **errors(rgb, ref)}          # cost["spp"]: the samples the sampler actually took
+                if any(r["renderer"] == "mitsuba" and r["sampler"] == sampler and r["spp"] == row["spp"]
+                       for r in rows):
+                    continue                        # asked for fewer than it takes: the same row again
                 rows.append(row)
                 if on_row:
                     on_row(row)
