@@ -271,7 +271,7 @@ def plot(rows, meta, path: Path, title: str) -> None:
         ax.plot([r["time_ms"] for r in mit], [r["rel_mse"] for r in mit], "s--" if sampler == best else ":",
                 color="black" if sampler == best else "#999999", ms=4 if sampler == best else 2, lw=1 if sampler == best
                 else 0.7, label=f"Mitsuba 3, {sampler} ({', '.join(str(r['spp']) for r in mit)} spp)"
-                + (": the best, on the front" if sampler == best else ""))
+                + (": its most efficient sampler, the one compared" if sampler == best else ""))
     front = sorted([r for r in rows if r.get("pareto")], key=lambda r: r["time_ms"])
     ax.plot([r["time_ms"] for r in front], [r["rel_mse"] for r in front], color="red", lw=1, alpha=0.6,
             drawstyle="steps-post", label="Pareto front")
