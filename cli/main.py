@@ -250,10 +250,16 @@ def validate(checks, report_dir, store_dir, reference, thorough):
     a missing or stale reference, no check scenes, a check that tests nothing.
     """
     from references import store, validate as val
+    from raster import compare as cmp, scene as scene_mod
     st = store.Store(store_dir)
     paths = list(checks) or store.check_scenes()
     click.echo(f"{len(paths)} check(s) from {paths[0].parent if not checks else 'the command line'}, references from "
                f"{reference or st.folder}", err=True)
+    if reference is not None and len(paths) == 1:
+        built_from = cmp.read(reference)[2].get("raster:identity")
+        if built_from != store.identity_hash(store.identity(scene_mod.load(paths[0]))):
+            click.echo(f"note: {reference} was built from another scene than {paths[0]}; judging against it as "
+                       f"asked (--reference)", err=True)
     with click.progressbar(length=len(paths), label="checks", show_pos=True, file=sys.stderr) as bar:
         outcomes = val.run(paths, progress=lambda k, n: bar.update(1), ref_store=st, reference=reference,
                            thorough=thorough)

@@ -136,9 +136,12 @@ def test_cuda_without_a_gpu_is_a_clear_error(tmp_path, capsys):
 
 
 def test_every_command_has_help(capsys):
-    for args in (["--help"], ["render", "--help"], ["info", "--help"], ["compare", "--help"], ["validate", "--help"],
-                 ["reference", "--help"], ["reference", "build", "--help"], ["reference", "check", "--help"],
-                 ["sweep", "--help"], ["bench", "--help"]):
+    from cli.main import app
+    listed = [["--help"], ["render", "--help"], ["info", "--help"], ["compare", "--help"], ["validate", "--help"],
+              ["reference", "--help"], ["reference", "build", "--help"], ["reference", "check", "--help"],
+              ["sweep", "--help"], ["bench", "--help"], ["power", "--help"], ["false-failures", "--help"]]
+    assert {a[0] for a in listed[1:]} == set(app.commands)       # a new command is added here too
+    for args in listed:
         assert main(args) == 0
         out = capsys.readouterr().out
         assert "Usage:" in out and len(out.splitlines()) > 4, args

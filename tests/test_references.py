@@ -78,6 +78,16 @@ def test_rerendered_reference_is_consistent_with_the_stored_one():
 
 
 @pytest.mark.slow
+def test_thorough_validation_passes(tmp_path, capsys):
+    """`raster validate --thorough`: each stored reference agrees with a fresh one of other seeds, the
+    rasterizer passes against that one too, and it is converged at four times its spp."""
+    assert main(["validate", "--thorough", "--report", str(tmp_path / "r")]) == 0
+    out = capsys.readouterr().out
+    assert out.count("against a fresh reference (other seeds)") == len(CHECKS)
+    assert "integration error / se at spp 4096" in out
+
+
+@pytest.mark.slow
 def test_no_false_failures_against_references_rebuilt_with_other_seeds():
     """Every unmutated check against 2 references rebuilt with other seeds, by validate's statistics and
     compare's (`raster false-failures --sets 20` runs 20; docs/statistics.md has its figures)."""
