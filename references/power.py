@@ -234,10 +234,13 @@ class Judge:
         return {"validate": res_v.status <= compare.WARN, "compare": res_c.status <= compare.WARN,
                 "reasons": res_v.reasons or res_c.reasons}
 
+    LOWEST = 1e-3        # smallest_failing searches down to this fraction of a mutation's size
+
     def smallest_failing(self, m: Mutation, steps: int = 7) -> float | None:
-        """The smallest relative error of a continuous mutation that makes validate and compare both
-        fail (bisected in log scale between 1/1000 and 4 times its size); None if even 4x passes."""
-        lo, hi = 1e-3, 4.0
+        """The smallest error of a continuous mutation (in its unit) that makes validate and compare
+        both fail, bisected in log scale between LOWEST and 4 times its size; None if even 4x passes,
+        LOWEST x size if that already fails (the table then says "<=")."""
+        lo, hi = self.LOWEST, 4.0
         fails = lambda s: not any(v for k, v in self.verdicts(m, s).items() if k != "reasons")
         if not fails(hi):
             return None
@@ -270,6 +273,7 @@ def table(paths: list[Path], progress=None, ref_store: store.Store | None = None
             if ms[0].size is not None:
                 smallest = [j.smallest_failing(m) for m in ms]
                 row["smallest"] = None if any(s is None for s in smallest) else max(smallest)
+                row["at_lowest"] = row["smallest"] is not None and row["smallest"] <= Judge.LOWEST * ms[0].size
             rows.append(row)
             if progress:
                 progress(j.sc.name, param)
@@ -282,8 +286,10 @@ def markdown(rows: list[dict], command: str) -> str:
              "described there and in docs/statistics.md). *caught*: every mutation of the parameter at the size "
              "below, in both directions (and along every axis), fails both `raster validate` and `raster compare` "
              "against the unmutated scene's reference. *smallest failing*: the smallest relative error of the "
-             "parameter that still fails both, bisected, for the worst direction: relative (a light's move as a "
-             "fraction of its distance to the camera's target) or in degrees (turns, the field of view).", "",
+             "parameter that still fails both, bisected down to 1/1000 of the mutation's size (\"<=\": that already "
+             "fails), for the worst direction: relative (a light's move as a fraction of its distance to the "
+             "camera's target) or in degrees (turns, the field of view). Skipped: cannot show in that check, "
+             "for the reason given; not counted.", "",
              "| check | parameter | mutation | caught | smallest failing |", "|---|---|---|---|---|"]
     for r in rows:
         if "skip" in r:
@@ -291,7 +297,7 @@ def markdown(rows: list[dict], command: str) -> str:
             continue
         unit = " deg" if r.get("unit") == "deg" else "%"
         small = "" if r["size"] is None else ("not within 4x" if r.get("smallest") is None
-                                              else f"{r['smallest']:.2g}{unit}")
+                                              else f"{'<= ' if r.get('at_lowest') else ''}{r['smallest']:.2g}{unit}")
         lines.append(f"| {r['check']} | {r['param']} | {', '.join(r['mutations'])} | "
                      f"{'yes' if r['caught'] else '**NO**'} | {small} |")
     return "\n".join(lines) + "\n"
