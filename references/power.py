@@ -55,6 +55,13 @@ def _lights(doc, kind):
     return [l for l in doc.get("lights", []) if l.get("type") == kind]
 
 
+def _scale_lights(d, kind: str, key: str, factor: float, default) -> None:
+    """Multiply the ``key`` colour of every ``kind`` light of the document by ``factor``."""
+    for l in _lights(d, kind):
+        v = l.get(key, default)
+        l[key] = [x * factor for x in ([v] * 3 if isinstance(v, (int, float)) else v)]
+
+
 def _rotate(v, axis, deg):
     """v rotated about the unit axis by deg degrees (Rodrigues)."""
     v, k = np.asarray(v, float), np.asarray(axis, float) / np.linalg.norm(axis)
@@ -109,10 +116,7 @@ def mutations(sc: scene_mod.Scene, doc: dict, ref=None, names=None) -> list[Muta
     why = None if points else "no point light"
     for sign in (+1, -1):
         def edit(d, scale, sign=sign):
-            for l in _lights(d, "point"):
-                v = l.get("intensity", [1.0, 1.0, 1.0])
-                v = [v] * 3 if isinstance(v, (int, float)) else v
-                l["intensity"] = [x * (1 + sign * 0.005 * scale) for x in v]
+            _scale_lights(d, "point", "intensity", 1 + sign * 0.005 * scale, [1.0, 1.0, 1.0])
         out.append(Mutation("intensity", f"intensity {sign * 0.5:+g}%", 0.5, edit, why))
     target = np.asarray(sc.camera.target, float)
     for axis in range(3):
@@ -142,10 +146,7 @@ def mutations(sc: scene_mod.Scene, doc: dict, ref=None, names=None) -> list[Muta
         why = "k_a is 0"
     for sign in (+1, -1):
         def edit(d, scale, sign=sign):
-            for l in _lights(d, "ambient"):
-                v = l.get("intensity", [0.1, 0.1, 0.1])
-                v = [v] * 3 if isinstance(v, (int, float)) else v
-                l["intensity"] = [x * (1 + sign * 0.01 * scale) for x in v]
+            _scale_lights(d, "ambient", "intensity", 1 + sign * 0.01 * scale, [0.1, 0.1, 0.1])
         out.append(Mutation("I_a", f"I_a {sign:+d}%", 1.0, edit, why))
     for f in ("nearest", "bilinear"):
         why = None if textured else "no texture"
@@ -322,9 +323,7 @@ def false_failures(paths: list[Path], sets: int = 20, progress=None, first_seed:
         for j in range(sets):
             seed = first_seed + 10_000 * j
             r = mitsuba_scene.render_batches(sc, seed=seed)
-            stack = np.concatenate([r["mean"], r["alpha"][..., None], r["se"], r["spread"], r["shape"][..., None],
-                                    r["depth"][..., None], r["region"][..., None], r["cut"][..., None]],
-                                   -1).astype(np.float32)
+            stack = store.planes(r)
             meta = {"raster:batches": r["settings"]["batches"], "raster:spp": r["settings"]["spp"],
                     "raster:floor": floors[0], "raster:floor_abs": floors[1]}
             for how, te in (("validate", [e for _, e in errors]), ("compare", [])):

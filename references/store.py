@@ -73,6 +73,12 @@ def check_scenes(folder: Path | None = None) -> list[Path]:
     return found
 
 
+def planes(r: dict) -> np.ndarray:
+    """A rendered reference (mitsuba_scene.render_batches) as one float32 array in CHANNELS order."""
+    return np.concatenate([r["mean"], r["alpha"][..., None], r["se"], r["spread"], r["shape"][..., None],
+                           r["depth"][..., None], r["region"][..., None], r["cut"][..., None]], -1).astype(np.float32)
+
+
 def specular_exponent(sc: scene_mod.Scene) -> float:
     """The largest Blinn-Phong exponent p among the objects with a specular term (0: none)."""
     return max([o.material.p for o in sc.objects if max(o.material.ks) > 0], default=0.0)
@@ -227,9 +233,7 @@ class Store:
                               f"replace it", str(path))
         self.folder.mkdir(parents=True, exist_ok=True)
         r = mitsuba_scene.render_batches(sc, progress, seed=seed)
-        planes = [r["mean"], r["alpha"][..., None], r["se"], r["spread"], r["shape"][..., None],
-                  r["depth"][..., None], r["region"][..., None], r["cut"][..., None]]
-        pixels = np.concatenate(planes, -1).astype(np.float32)
+        pixels = planes(r)
         settings = r["settings"]
         name = f"{sc.name}-{h[:12]}.exr"
         floor, floor_abs = compare.float_floor(specular_exponent(sc))

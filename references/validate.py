@@ -162,9 +162,7 @@ def _thorough(path, sc, img, errors, ref, names, first: compare.Result, o) -> li
     level = compare.sidak(o.alpha, n)
     rows.append(Row(name, "stored vs fresh reference: max |z|", float(np.abs(z[inner]).max()) if n else float("nan"),
                     f"p >= {level:.1e} (Sidak)", bool(n and (p >= level).all())))
-    stack = np.concatenate([r["mean"], r["alpha"][..., None], r["se"], r["spread"], r["shape"][..., None],
-                            r["depth"][..., None], r["region"][..., None], r["cut"][..., None]], -1).astype(np.float32)
-    res = compare.compare(img, ["R", "G", "B"], stack, store.CHANNELS, o,
+    res = compare.compare(img, ["R", "G", "B"], store.planes(r), store.CHANNELS, o,
                           {"raster:batches": 16, "raster:spp": fresh.reference["spp"],
                            "raster:floor": first.metrics["floor"], "raster:floor_abs": first.metrics["floor_abs"]},
                           (f"render of {path.name}", "fresh reference"), {"raster:spp": sc.render.spp},
