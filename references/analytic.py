@@ -129,17 +129,6 @@ def shade(o, lights, p, n, v):
     return out
 
 
-def _world_mesh(o):
-    """The object's triangles as both renderers get them: world positions, faces, unit vertex normals."""
-    from raster import geometry
-    m = geometry.object_mesh(o)
-    M = _model(o)
-    P = m.positions @ M[:3, :3].T + M[:3, 3]
-    N = m.normals @ np.linalg.inv(M[:3, :3])
-    N /= np.linalg.norm(N, axis=1, keepdims=True)
-    return P, np.asarray(m.faces), N
-
-
 def _triangles(P, F, eye, d, cand):
     """Nearest hit of rays d (R, 3) with candidate faces cand (R, k): (s, face, b1, b2), s = inf on a miss."""
     a, b, c = P[F[cand, 0]], P[F[cand, 1]], P[F[cand, 2]]            # (R, k, 3)
@@ -161,74 +150,86 @@ def _triangles(P, F, eye, d, cand):
     return pick(s), np.take_along_axis(cand, j[:, None], 1)[:, 0], pick(u), pick(v)
 
 
-def _hit_mesh(o, eye, d):
-    """Rays (..., 3) against the object's own triangles (a sphere: candidates from the faces whose
-    centroids point nearest the rays' hits on its inscribed and circumscribed spheres).
-    Returns s (inf on a miss), face index and barycentrics (b0, b1, b2) of the hit."""
-    from scipy.spatial import cKDTree
-    P, F, _ = _world_mesh(o)
-    shape = d.shape[:-1]
-    d = d.reshape(-1, 3)
-    if len(F) <= 256:                                                   # small: every face, 4096 rays at a time
-        out = [_triangles(P, F, eye, d[i:i + 4096], np.broadcast_to(np.arange(len(F)), (len(d[i:i + 4096]), len(F))))
-               for i in range(0, len(d), 4096)]
-        s_best, face, b1, b2 = (np.concatenate([x[k] for x in out]) for k in range(4))
+class _Mesh:
+    """An object's triangles as both renderers get them (world positions P, faces F, unit vertex
+    normals N), set up once per render: for more than 256 faces (a sphere), a tree of the faces'
+    centroid directions, whose nearest entries to a ray's hits on the inscribed and circumscribed
+    spheres are the candidate faces."""
+
+    def __init__(self, o):
+        from raster import geometry
+        from scipy.spatial import cKDTree
+        m = geometry.object_mesh(o)
+        M = _model(o)
+        self.P = m.positions @ M[:3, :3].T + M[:3, 3]
+        N = m.normals @ np.linalg.inv(M[:3, :3])
+        self.N = N / np.linalg.norm(N, axis=1, keepdims=True)
+        self.F = F = np.asarray(m.faces)
+        self.tree = None
+        if len(F) > 256:
+            P = self.P
+            self.c = c = M[:3, 3]
+            cen = P[F].mean(axis=1)
+            fn = np.cross(P[F[:, 1]] - P[F[:, 0]], P[F[:, 2]] - P[F[:, 0]])
+            fn /= np.linalg.norm(fn, axis=1, keepdims=True)
+            self.radii = (np.linalg.norm(P - c, axis=1).max() * (1 + 1e-9),
+                          np.abs(np.einsum("fc,fc->f", P[F[:, 0]] - c, fn)).min() * (1 - 1e-9))
+            self.tree = cKDTree((cen - c) / np.linalg.norm(cen - c, axis=1, keepdims=True))
+
+    def hit(self, eye, d):
+        """Rays (..., 3) against the triangles: s (inf on a miss), face index and barycentrics (b0, b1, b2)."""
+        P, F = self.P, self.F
+        shape = d.shape[:-1]
+        d = d.reshape(-1, 3)
+        if self.tree is None:                                           # small: every face, 4096 rays at a time
+            out = [_triangles(P, F, eye, d[i:i + 4096],
+                              np.broadcast_to(np.arange(len(F)), (len(d[i:i + 4096]), len(F))))
+                   for i in range(0, len(d), 4096)]
+            s_best, face, b1, b2 = (np.concatenate([x[k] for x in out]) for k in range(4))
+        else:
+            k = min(12, len(F))
+            s_best = np.full(len(d), np.inf)
+            face, b1, b2 = np.zeros(len(d), np.int64), np.zeros(len(d)), np.zeros(len(d))
+            oc = eye - self.c
+            aa = np.einsum("rc,rc->r", d, d)
+            bb = d @ oc
+            for radius in self.radii:
+                disc = bb * bb - aa * (oc @ oc - radius * radius)
+                hit = disc >= 0
+                s0 = (-bb - np.sqrt(np.maximum(disc, 0))) / aa
+                q = (eye + s0[:, None] * d - self.c) / radius
+                _, cand = self.tree.query(q[hit], k=k)
+                s, f, u, v = _triangles(P, F, eye, d[hit], cand.reshape(-1, k))
+                idx = np.nonzero(hit)[0]
+                better = s < s_best[idx]
+                i = idx[better]
+                s_best[i], face[i], b1[i], b2[i] = s[better], f[better], u[better], v[better]
         b0 = 1 - b1 - b2
         return s_best.reshape(shape), face.reshape(shape), np.stack([b0, b1, b2], -1).reshape(shape + (3,))
-    c = _model(o)[:3, 3]
-    cen = P[F].mean(axis=1)
-    r_out = np.linalg.norm(P - c, axis=1).max() * (1 + 1e-9)
-    fn = np.cross(P[F[:, 1]] - P[F[:, 0]], P[F[:, 2]] - P[F[:, 0]])
-    fn /= np.linalg.norm(fn, axis=1, keepdims=True)
-    r_in = np.abs(np.einsum("fc,fc->f", P[F[:, 0]] - c, fn)).min() * (1 - 1e-9)
-    dirs = (cen - c) / np.linalg.norm(cen - c, axis=1, keepdims=True)
-    tree = cKDTree(dirs)
-    k = min(12, len(F))
-    s_best = np.full(len(d), np.inf)
-    face, b1, b2 = np.zeros(len(d), np.int64), np.zeros(len(d)), np.zeros(len(d))
-    oc = eye - c
-    aa = np.einsum("rc,rc->r", d, d)
-    bb = d @ oc
-    for radius in (r_out, r_in):
-        disc = bb * bb - aa * (oc @ oc - radius * radius)
-        hit = disc >= 0
-        s0 = (-bb - np.sqrt(np.maximum(disc, 0))) / aa
-        p = eye + s0[:, None] * d
-        q = (p - c) / radius
-        _, cand = tree.query(q[hit], k=k)
-        cand = cand.reshape(-1, k)
-        s, f, u, v = _triangles(P, F, eye, d[hit], cand)
-        idx = np.nonzero(hit)[0]
-        better = s < s_best[idx]
-        s_best[idx[better]], face[idx[better]], b1[idx[better]], b2[idx[better]] = s[better], f[better], u[better], \
-            v[better]
-    b0 = 1 - b1 - b2
-    return s_best.reshape(shape), face.reshape(shape), np.stack([b0, b1, b2], -1).reshape(shape + (3,))
 
-
-def _shade_mesh(o, lights, eye, d, s, face, bary, frequency):
-    """The model on the object's triangles at the hits, at the given shading frequency."""
-    P, F, N = _world_mesh(o)
-    tri = F[face]                                                     # (R, 3)
-    if frequency == "flat":
-        cen = P[tri].mean(axis=1)
-        fn = np.cross(P[tri[:, 1]] - P[tri[:, 0]], P[tri[:, 2]] - P[tri[:, 0]])
-        fn /= np.linalg.norm(fn, axis=1, keepdims=True)
-        v = eye - cen
-        return shade(o, lights, cen, fn, v / np.linalg.norm(v, axis=1, keepdims=True))
-    if frequency == "gouraud":
-        out = 0.0
-        for k in range(3):
-            pk = P[tri[:, k]]
-            v = eye - pk
-            out = out + bary[:, k:k + 1] * shade(o, lights, pk, N[tri[:, k]], v / np.linalg.norm(v, axis=1,
-                                                                                                    keepdims=True))
-        return out
-    p = eye + s[:, None] * d
-    n = np.einsum("rk,rkc->rc", bary, N[tri])
-    n /= np.linalg.norm(n, axis=1, keepdims=True)
-    v = -d / np.linalg.norm(d, axis=1, keepdims=True)
-    return shade(o, lights, p, n, v)
+    def shade(self, o, lights, eye, d, s, face, bary, frequency):
+        """The model on the triangles at the hits, at the given shading frequency."""
+        P, N = self.P, self.N
+        tri = self.F[face]                                                # (R, 3)
+        if frequency == "flat":
+            cen = P[tri].mean(axis=1)
+            fn = np.cross(P[tri[:, 1]] - P[tri[:, 0]], P[tri[:, 2]] - P[tri[:, 0]])
+            fn /= np.linalg.norm(fn, axis=1, keepdims=True)
+            v = eye - cen
+            return shade(o, lights, cen, fn, v / np.linalg.norm(v, axis=1, keepdims=True))
+        if frequency == "gouraud":
+            out = 0.0
+            for k in range(3):
+                pk = P[tri[:, k]]
+                v = eye - pk
+                out = out + bary[:, k:k + 1] * shade(o, lights, pk, N[tri[:, k]],
+                                                     v / np.linalg.norm(v, axis=1, keepdims=True))
+            return out
+        p = eye + s[:, None] * d
+        n = np.einsum("rk,rkc->rc", bary, N[tri])
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        v = -d / np.linalg.norm(d, axis=1, keepdims=True)
+        return shade(o, lights, p, n, v)
 
 
 def render(sc, n: int = 16, rows: int = 16, surface: str = "exact") -> tuple[np.ndarray, np.ndarray]:
@@ -244,14 +245,16 @@ def render(sc, n: int = 16, rows: int = 16, surface: str = "exact") -> tuple[np.
     W, H = sc.film.width, sc.film.height
     L, A = np.zeros((H, W, 3)), np.zeros((H, W))
     eye, d_all = camera_rays(sc.camera, W, H, n)
+    # an object as its triangles (a phong plane's are the plane itself), set up once
+    meshes = {i: _Mesh(o) for i, o in enumerate(sc.objects)
+              if surface == "mesh" and (o.shape != "plane" or sc.shading_of(o) != "phong")}
     for y0 in range(0, H, rows):
         d = d_all[y0:y0 + rows]
         best, normal, owner = np.full(d.shape[:-1], np.inf), np.zeros(d.shape), np.full(d.shape[:-1], -1)
         face, bary = np.zeros(d.shape[:-1], np.int64), np.zeros(d.shape)
         for i, o in enumerate(sc.objects):
-            as_mesh = surface == "mesh" and (o.shape != "plane" or sc.shading_of(o) != "phong")
-            if as_mesh:
-                s, f, b = _hit_mesh(o, eye, d)
+            if i in meshes:
+                s, f, b = meshes[i].hit(eye, d)
                 nrm = np.zeros(d.shape)
                 face = np.where(s < best, f, face)
                 bary = np.where((s < best)[..., None], b, bary)
@@ -268,8 +271,8 @@ def render(sc, n: int = 16, rows: int = 16, surface: str = "exact") -> tuple[np.
             m = owner == i
             if not m.any():
                 continue
-            if surface == "mesh" and (o.shape != "plane" or sc.shading_of(o) != "phong"):
-                colour[m] = _shade_mesh(o, sc.lights, eye, d[m], best[m], face[m], bary[m], sc.shading_of(o))
+            if i in meshes:
+                colour[m] = meshes[i].shade(o, sc.lights, eye, d[m], best[m], face[m], bary[m], sc.shading_of(o))
             else:
                 colour[m] = shade(o, sc.lights, p[m], normal[m], v[m])
         L[y0:y0 + rows] = colour.mean(axis=2)
