@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 import raster
+from raster.compare import Options
 from raster.errors import RasterError
 
 SCENE = click.Path(dir_okay=False, path_type=Path)
@@ -153,7 +154,7 @@ def reference_check(scenes, store_dir):
     return 1 if bad else 0
 
 
-_CMP_DEFAULTS = __import__("raster.compare", fromlist=["Options"]).Options()
+_CMP_DEFAULTS = Options()
 
 
 @app.command("compare")

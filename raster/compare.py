@@ -116,6 +116,7 @@ class Result:
     edge: np.ndarray | None      # (H, W) bool, pixels judged apart
     tests: list = dataclasses.field(default_factory=list)
     failing: np.ndarray | None = None   # (H, W) 0 pass, 1 interior pixel fails, 2 edge pixel fails
+    floor: np.ndarray | None = None     # (H, W, 3) the float floor f the statistics used
 
     @property
     def verdict(self) -> str:
@@ -180,7 +181,7 @@ def edge_mask(ref, names, spread: float | None = None) -> np.ndarray | None:
     elif spread is not None and all(c in names for c in SPREAD):
         s = channels(ref, names, SPREAD, "REF").astype(np.float64)
         r = np.abs(channels(ref, names, COLOUR, "REF").astype(np.float64))
-        edge |= (s > spread * (r + 1e-7 * max(float(r.max()), 1e-30))).any(-1)
+        edge |= (s > spread * (r + FLOOR_ABS * max(float(r.max()), 1e-30))).any(-1)
     return _dilate(edge)
 
 
@@ -260,9 +261,9 @@ class Statistics:
         self.edge = edge if edge is not None else np.zeros((H, W), bool)
         self.region = region if region is not None else np.ones((H, W), np.int64)
         peak = max(float(np.abs(r).max()), 1e-30)
-        f, fa = (opts.floor if opts.floor is not None else floors[0]), \
-            (opts.floor_abs if opts.floor_abs is not None else floors[1])
-        self.floor = f * np.abs(r) + fa * peak
+        self.f = opts.floor if opts.floor is not None else floors[0]
+        self.fa = opts.floor_abs if opts.floor_abs is not None else floors[1]
+        self.floor = self.f * np.abs(r) + self.fa * peak
         d = [np.asarray(e, np.float64) for e in test_error]
         self.d = d
         q2 = sum((e ** 2 for e in d), np.zeros_like(t))
@@ -373,7 +374,7 @@ def compare(test, test_names, ref, ref_names, opts: Options = Options(), ref_met
     flip = _flip(t, r)
     if flip is not None:
         metrics["flip"] = flip
-    edge, tests, failing = None, [], None
+    edge, tests, failing, floor = None, [], None, None
     if all(c in ref_names for c in SE):
         meta = ref_meta or {}
         se = channels(ref, ref_names, SE, where[1]).astype(np.float64)
@@ -391,11 +392,11 @@ def compare(test, test_names, ref, ref_names, opts: Options = Options(), ref_met
         stats_ = Statistics(t, r, se, opts, dof, n_ref, m, edge, spread, region,
                             [e for e in test_error if e is not None], floors)
         tests, failing = stats_.run()
+        floor = stats_.floor
         interior = ~stats_.edge
         worst = np.unravel_index(np.argmax(np.where(interior[..., None], np.abs(stats_.z), -1)), t.shape)
         metrics.update({"interior_pixels": int(interior.sum()), "edge_pixels": int((~interior).sum()), "dof": dof,
-                        "floor": opts.floor if opts.floor is not None else floors[0],
-                        "floor_abs": opts.floor_abs if opts.floor_abs is not None else floors[1],
+                        "floor": stats_.f, "floor_abs": stats_.fa,
                         "test_spp": int(m) if m else None, "test_error_known": bool(stats_.d),
                         "z_max": float(np.abs(stats_.z)[interior].max()) if interior.any() else float("nan"),
                         "z_max_pixel": [int(worst[1]), int(worst[0])],
@@ -418,7 +419,7 @@ def compare(test, test_names, ref, ref_names, opts: Options = Options(), ref_met
         elif metrics["n_warn"] or metrics["n_fail"]:
             reasons.append(f"{metrics['n_warn']} pixels differ by more than {opts.warn:g}")
             status = max(status, WARN)
-    return Result(status, metrics, reasons, err.astype(np.float32), edge, tests, failing)
+    return Result(status, metrics, reasons, err.astype(np.float32), edge, tests, failing, floor)
 
 
 def _reason(x: Test, metrics: dict) -> str:

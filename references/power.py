@@ -197,6 +197,16 @@ def _absolute(doc: dict, folder: Path) -> dict:
     return doc
 
 
+def judge_both(sc, img, errors, ref, names, meta) -> dict:
+    """The check ``sc``'s image judged against a reference twice: by raster validate's statistics
+    (its integration error ``errors`` measured) and by raster compare's (the image alone, taken as
+    converged), both with the check's own options. {"validate": Result, "compare": Result}."""
+    o = validate.options(sc)
+    return {how: compare.compare(img, list("RGB"), ref, names, o, meta, test_meta={"raster:spp": sc.render.spp},
+                                 test_error=te)
+            for how, te in (("validate", [e for _, e in errors]), ("compare", []))}
+
+
 class Judge:
     """Mutated copies of one check scene, judged against the unmutated scene's reference."""
 
@@ -227,13 +237,9 @@ class Judge:
         (the image alone, with the check's own options, as `raster compare` reads them from REF)."""
         mutated = validate.check_scene(self.write(m, scale))
         img, errors = validate.converged(mutated)
-        o = validate.options(self.sc)
-        res_v = compare.compare(img, list("RGB"), self.ref, self.names, o, self.meta, test_meta={"raster:spp":
-                                mutated.render.spp}, test_error=[e for _, e in errors])
-        res_c = compare.compare(img, list("RGB"), self.ref, self.names, o, self.meta,
-                                test_meta={"raster:spp": mutated.render.spp})
-        return {"validate": res_v.status <= compare.WARN, "compare": res_c.status <= compare.WARN,
-                "reasons": res_v.reasons or res_c.reasons}
+        res = judge_both(mutated, img, errors, self.ref, self.names, self.meta)
+        return {"validate": res["validate"].status <= compare.WARN, "compare": res["compare"].status <= compare.WARN,
+                "reasons": res["validate"].reasons or res["compare"].reasons}
 
     LOWEST = 1e-3        # smallest_failing searches down to this fraction of a mutation's size
 
@@ -317,18 +323,12 @@ def false_failures(paths: list[Path], sets: int = 20, progress=None, first_seed:
     for p in paths:
         sc = validate.check_scene(p)
         img, errors = validate.converged(sc)
-        o = validate.options(sc)
-        floors = compare.float_floor(store.specular_exponent(sc))
         fails = {"validate": [], "compare": []}
         for j in range(sets):
             seed = first_seed + 10_000 * j
             r = mitsuba_scene.render_batches(sc, seed=seed)
-            stack = store.planes(r)
-            meta = {"raster:batches": r["settings"]["batches"], "raster:spp": r["settings"]["spp"],
-                    "raster:floor": floors[0], "raster:floor_abs": floors[1]}
-            for how, te in (("validate", [e for _, e in errors]), ("compare", [])):
-                res = compare.compare(img, list("RGB"), stack, store.CHANNELS, o, meta,
-                                      test_meta={"raster:spp": sc.render.spp}, test_error=te)
+            judged = judge_both(sc, img, errors, store.planes(r), store.CHANNELS, store.metadata(sc, r["settings"]))
+            for how, res in judged.items():
                 if res.status > compare.WARN:
                     fails[how].append({"seed": seed, "tests": [t.name for t in res.tests if not t.passed]})
             if progress:

@@ -79,6 +79,14 @@ def planes(r: dict) -> np.ndarray:
                            r["depth"][..., None], r["region"][..., None], r["cut"][..., None]], -1).astype(np.float32)
 
 
+def metadata(sc: scene_mod.Scene, settings: dict) -> dict:
+    """The EXR attributes raster.compare reads from a reference of ``sc`` rendered with ``settings``
+    (mitsuba_scene.render_batches'): K, spp per batch and the scene's float floor."""
+    floor, floor_abs = compare.float_floor(specular_exponent(sc))
+    return {"raster:batches": settings["batches"], "raster:spp": settings["spp"], "raster:floor": floor,
+            "raster:floor_abs": floor_abs}
+
+
 def specular_exponent(sc: scene_mod.Scene) -> float:
     """The largest Blinn-Phong exponent p among the objects with a specular term (0: none)."""
     return max([o.material.p for o in sc.objects if max(o.material.ks) > 0], default=0.0)
@@ -236,11 +244,8 @@ class Store:
         pixels = planes(r)
         settings = r["settings"]
         name = f"{sc.name}-{h[:12]}.exr"
-        floor, floor_abs = compare.float_floor(specular_exponent(sc))
         image.write_channels(self.folder / name, pixels, CHANNELS,
-                             {"raster:batches": settings["batches"], "raster:spp": settings["spp"],
-                              "raster:identity": h, "raster:harness": HARNESS_VERSION,
-                              "raster:floor": floor, "raster:floor_abs": floor_abs})
+                             dict(metadata(sc, settings), **{"raster:identity": h, "raster:harness": HARNESS_VERSION}))
         old_files = {refs[k]["file"] for k in replaced} - {name}
         for k in replaced:
             refs.pop(k)

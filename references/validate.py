@@ -115,34 +115,34 @@ def _rows(name, res: compare.Result) -> list[Row]:
     return rows
 
 
-def _convergence(name, errors, ref, names, res) -> Row:
-    """The measured integration error against the reference's noise, at the interior pixels that
-    are lit (dim and empty ones, mostly exact, would make any percentile look good)."""
+def _convergence(name, metric, q, ref, names, res) -> Row:
+    """The rasterizer's measured integration error q (H, W, 3) against the reference's noise: its
+    99th percentile over the interior pixels that are lit (dim and empty ones, mostly exact, would
+    make any percentile look good), held under CONVERGED."""
     se = compare.channels(ref, names, compare.SE, "reference").astype(np.float64)
-    r = ref[..., :3].astype(np.float64)
-    floor = res.metrics["floor"] * np.abs(r) + res.metrics["floor_abs"] * max(float(np.abs(r).max()), 1e-30)
-    q = np.sqrt(sum(e ** 2 for _, e in errors))
-    inner = ~res.edge if res.edge is not None else np.ones(r.shape[:2], bool)
+    inner = ~res.edge if res.edge is not None else np.ones(q.shape[:2], bool)
     if "region" in names and (inner & (ref[..., names.index("region")] >= 1)).any():
         inner = inner & (ref[..., names.index("region")] >= 1)
-    ratio = (q / np.sqrt(se ** 2 + floor ** 2))[inner]
+    ratio = (q / np.sqrt(se ** 2 + res.floor ** 2))[inner]
     value = float(np.quantile(ratio, 0.99)) if ratio.size else float("nan")
-    return Row(name, f"integration error / se (p99; {', '.join(l for l, _ in errors)})", value,
-               f"<= {CONVERGED:g}", bool(value <= CONVERGED))
+    return Row(name, metric, value, f"<= {CONVERGED:g}", bool(value <= CONVERGED))
 
 
-def image_check(path: Path, sc, ref_path: Path, thorough: bool = False) -> tuple[list, dict, compare.Result, np.ndarray]:
+def image_check(path: Path, sc, ref_path: Path, thorough: bool = False) -> tuple:
+    """(rows, images, the comparison, the reference's pixels and channel names) of one check."""
     ref, names, meta = compare.read(ref_path)
     img, errors = converged(sc)
     o = options(sc)
     name = sc.name
     res = compare.compare(img, ["R", "G", "B"], ref, names, o, meta, (f"render of {path.name}", "reference"),
                           {"raster:spp": sc.render.spp}, [e for _, e in errors])
-    rows = _rows(name, res) + [_convergence(name, errors, ref, names, res)]
+    q = np.sqrt(sum(e ** 2 for _, e in errors))
+    rows = _rows(name, res) + [_convergence(name, f"integration error / se (p99; {', '.join(l for l, _ in errors)})",
+                                            q, ref, names, res)]
     if thorough:
         rows += _thorough(path, sc, img, errors, ref, names, res, o)
     images = {"rasterizer": img, "reference": ref[..., :3], "difference": res.error, "failing": _failing(res)}
-    return rows, images, res, ref
+    return rows, images, res, ref, names
 
 
 def _thorough(path, sc, img, errors, ref, names, first: compare.Result, o) -> list[Row]:
@@ -153,18 +153,15 @@ def _thorough(path, sc, img, errors, ref, names, first: compare.Result, o) -> li
     fresh.reference = dict(fresh.reference, batches=16, seed=fresh.reference["seed"] + 100_000)
     r = mitsuba_scene.render_batches(fresh)
     se_old = compare.channels(ref, names, compare.SE, "reference").astype(np.float64)
-    edge = compare.edge_mask(ref, names, o.spread)
-    inner = ~edge
-    floor = first.metrics["floor"] * np.abs(ref[..., :3]) + first.metrics["floor_abs"] * float(ref[..., :3].max())
-    z = (r["mean"] - ref[..., :3]) / np.sqrt(r["se"] ** 2 + se_old ** 2 + floor ** 2 + 1e-300)
+    inner = ~first.edge
+    z = (r["mean"] - ref[..., :3]) / np.sqrt(r["se"] ** 2 + se_old ** 2 + first.floor ** 2 + 1e-300)
     n = int(inner.sum()) * 3
     p = compare.t_sf(np.abs(z[inner]), 15)
     level = compare.sidak(o.alpha, n)
     rows.append(Row(name, "stored vs fresh reference: max |z|", float(np.abs(z[inner]).max()) if n else float("nan"),
                     f"p >= {level:.1e} (Sidak)", bool(n and (p >= level).all())))
     res = compare.compare(img, ["R", "G", "B"], store.planes(r), store.CHANNELS, o,
-                          {"raster:batches": 16, "raster:spp": fresh.reference["spp"],
-                           "raster:floor": first.metrics["floor"], "raster:floor_abs": first.metrics["floor_abs"]},
+                          store.metadata(sc, r["settings"]),
                           (f"render of {path.name}", "fresh reference"), {"raster:spp": sc.render.spp},
                           [e for _, e in errors])
     rows.append(Row(name, "against a fresh reference (other seeds)", float(sum(not t.passed for t in res.tests)),
@@ -172,10 +169,8 @@ def _thorough(path, sc, img, errors, ref, names, first: compare.Result, o) -> li
     hi = sc.render.spp * 4
     if hi <= 4096 and math.isqrt(hi) ** 2 == hi:
         img4 = pipeline.render(_with(sc, hi)).rgb.astype(np.float64)
-        se = np.sqrt(se_old ** 2 + (first.metrics["floor"] * np.abs(ref[..., :3])) ** 2 + 1e-300)
-        ratio = (np.abs(img - img4) / se)[inner]
-        v = float(np.quantile(ratio, 0.99)) if ratio.size else float("nan")
-        rows.append(Row(name, f"integration error / se at spp {hi} (p99)", v, f"<= {CONVERGED:g}", bool(v <= CONVERGED)))
+        rows.append(_convergence(name, f"integration error / se at spp {hi} (p99)", np.abs(img - img4), ref, names,
+                                 first))
     return rows
 
 
@@ -311,8 +306,7 @@ def run(paths: list[Path] | None = None, progress=None, ref_store: store.Store |
             raise RasterError("asks the reference for shadows or bounces, which the rasterizer has none of: it "
                               "cannot be judged (remove them, or the scene from the checks)", str(p))
         ref_path = Path(reference) if reference is not None else store.reference(p, sc, ref_store)
-        rows, images, res, ref = image_check(p, sc, ref_path, thorough)
-        names = compare.read(ref_path)[1]
+        rows, images, res, ref, names = image_check(p, sc, ref_path, thorough)
         if analytic_oracle and analytic.unsupported(sc) is None:
             rows += analytic_rows(sc, ref, names, res, options(sc))
         if sc.check["kind"] == "highlight":
