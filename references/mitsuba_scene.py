@@ -97,6 +97,11 @@ def _kd(mi, obj):
     return {"type": "rgb", "value": list(m.kd)}
 
 
+def has_specular(scene: Scene) -> bool:
+    """Whether the reference evaluates a specular term: the Blinn-Phong BSDF on an object with k_s > 0."""
+    return not uses_mitsuba_diffuse(scene) and any(max(o.material.ks) > 0 for o in scene.objects)
+
+
 def _nearest_texel_size(scene: Scene) -> tuple[int, int] | None:
     """(W, H) of the scene's nearest-filtered texture (None: none); several sizes are refused."""
     import OpenImageIO as oiio
@@ -138,7 +143,7 @@ def to_dict(scene: Scene, spp: int, sampler: str | None = None, moments: bool = 
     }
     diffuse = uses_mitsuba_diffuse(scene)
     if moments:       # where the radiance jumps inside a pixel: the specular cut at n.l = 0, texel boundaries
-        if not diffuse and any(max(o.material.ks) > 0 for o in scene.objects):
+        if has_specular(scene):
             d["integrator"]["cuts"] = sum(l.type in ("point", "directional") for l in scene.lights)
         texel = _nearest_texel_size(scene)
         if texel:
@@ -227,9 +232,8 @@ def render_batches(scene: Scene, progress=None, seed: int | None = None) -> dict
     has_direct = any(l.type in ("point", "directional") for l in scene.lights)
     ambient = _render(mi, mi.load_dict(to_dict(scene, spp, terms="ambient")), seed + K + 1, spp)[..., :3] \
         if has_direct else full
-    specular = has_direct and not uses_mitsuba_diffuse(scene) and any(max(o.material.ks) > 0 for o in scene.objects)
     no_spec = _render(mi, mi.load_dict(to_dict(scene, spp, terms="no_specular")), seed + K + 2, spp)[..., :3] \
-        if specular else full
+        if has_direct and has_specular(scene) else full
     return {"mean": full, "se": se, "spread": spread, "alpha": mean[..., 3], "shape": aovs[..., 0],
             "depth": aovs[..., 1], "region": regions(full, ambient, no_spec), "cut": cut.astype(np.float32),
             "settings": {"variant": ref["variant"], "sampler": ref["sampler"], "spp": spp, "batches": K,

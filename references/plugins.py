@@ -131,7 +131,7 @@ class LocalShading(mi.SamplingIntegrator):
             for k in range(2):
                 i = dr.floor(si.uv[k] * self.texel[k])
                 texel.append(dr.select(hit, i - 2.0 * dr.floor(0.5 * i), 0.0))
-        texel_done = False
+        first = True
         for _ in range(self.bounces + 1):          # a fixed, small number of bounces: unrolled
             bsdf = si.bsdf(ray)
             # The ambient term, two-sided: Mitsuba's area emitter only emits where the *shading*
@@ -140,8 +140,8 @@ class LocalShading(mi.SamplingIntegrator):
             si_amb = mi.SurfaceInteraction3f(si)
             si_amb.wi = mi.Vector3f(si.wi.x, si.wi.y, dr.abs(si.wi.z))
             L += throughput * dr.select(alive, si.emitter(scene).eval(si_amb, alive), 0.0)
-            L += throughput * self._direct(scene, sampler, si, bsdf, alive, lit if not texel_done else None)
-            texel_done = True                       # the first hit's cuts only
+            L += throughput * self._direct(scene, sampler, si, bsdf, alive, lit if first else None)
+            first = False                           # the cuts are the first hit's only
             if self.bounces == 0:
                 break
             bs, w = bsdf.sample(mi.BSDFContext(), si, sampler.next_1d(alive), sampler.next_2d(alive), alive)
