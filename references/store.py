@@ -168,8 +168,8 @@ class Store:
         self.folder = Path(folder or os.environ.get("RASTER_STORE") or STORE)
         self.manifest = self.folder / "manifest.json"
 
-    def load(self) -> dict:
-        """{hash: entry} of the references this harness version built; older entries under 'legacy'."""
+    def _read(self) -> dict:
+        """The manifest as parsed ({} when there is none)."""
         if not self.manifest.exists():
             return {}
         try:
@@ -177,9 +177,16 @@ class Store:
         except (OSError, json.JSONDecodeError) as e:
             raise RasterError(f"the reference manifest is unreadable ({e}); rebuild with --overwrite",
                               str(self.manifest)) from None
-        if not isinstance(data, dict) or data.get("harness") is None:
-            return {}                             # a harness-2 manifest (keyed by file stem): all stale
-        return data.get("references", {})
+        return data if isinstance(data, dict) else {}
+
+    @staticmethod
+    def _references(data: dict) -> dict:
+        """{hash: entry} of a parsed manifest; none from a harness-2 manifest (keyed by file stem)."""
+        return data.get("references", {}) if "harness" in data else {}
+
+    def load(self) -> dict:
+        """{hash: entry} of the references this store holds (an older harness's count as none)."""
+        return self._references(self._read())
 
     def _write(self, refs: dict) -> None:
         self.folder.mkdir(parents=True, exist_ok=True)
@@ -194,7 +201,8 @@ class Store:
         sc = sc or scene_mod.load(path)
         doc = identity(sc)
         h = identity_hash(doc)
-        refs = self.load()
+        data = self._read()
+        refs = self._references(data)
         rebuild = f"`raster reference build --overwrite {path}`"
         if h in refs and (self.folder / refs[h]["file"]).exists():
             return Lookup("ok", self.folder / refs[h]["file"], refs[h], "ok")
@@ -204,19 +212,11 @@ class Store:
             what = changes(old[0]["identity"], doc)
             return Lookup("stale", None, old[0], f"the scene changed since its reference was built "
                           f"({', '.join(what[:4])}{', ...' if len(what) > 4 else ''}): rebuild it with {rebuild}")
-        legacy = self.manifest.exists() and not refs and self._legacy_names()
-        if legacy and Path(path).stem in legacy:
-            return Lookup("stale", None, None, f"its reference was built by an older harness (version "
-                          f"{legacy[Path(path).stem]}; now {HARNESS_VERSION}): rebuild it with {rebuild}")
+        if "harness" not in data and Path(path).stem in data:          # harness 2 keyed its entries by stem
+            return Lookup("stale", None, None, f"its reference was built by an older harness (version 2; now "
+                          f"{HARNESS_VERSION}): rebuild it with {rebuild}")
         return Lookup("missing", None, None, f"no reference for this scene in {self.folder}: build it with "
                                              f"`raster reference build {path}`")
-
-    def _legacy_names(self) -> dict:
-        try:
-            data = json.loads(self.manifest.read_text())
-        except (OSError, json.JSONDecodeError):
-            return {}
-        return {k: 2 for k in data} if isinstance(data, dict) and "harness" not in data else {}
 
     def status(self, paths: list[Path] | None = None) -> list[tuple[Path, Lookup]]:
         return [(p, self.lookup(p)) for p in (paths or check_scenes())]
