@@ -55,11 +55,16 @@ def _lights(doc, kind):
     return [l for l in doc.get("lights", []) if l.get("type") == kind]
 
 
-def _scale_lights(d, kind: str, key: str, factor: float, default) -> None:
+def _rgb(table: dict, key: str, default) -> list:
+    """A TOML colour as 3 numbers (one number is grey), the scene schema's default when absent."""
+    v = table.get(key, default)
+    return [float(v)] * 3 if isinstance(v, (int, float)) else [float(x) for x in v]
+
+
+def _scale_lights(d, kind: str, key: str, factor: float) -> None:
     """Multiply the ``key`` colour of every ``kind`` light of the document by ``factor``."""
     for l in _lights(d, kind):
-        v = l.get(key, default)
-        l[key] = [x * factor for x in ([v] * 3 if isinstance(v, (int, float)) else v)]
+        l[key] = [x * factor for x in _rgb(l, key, scene_mod.LIGHT_KEYS[kind][key][0])]
 
 
 def _rotate(v, axis, deg):
@@ -96,27 +101,26 @@ def mutations(sc: scene_mod.Scene, doc: dict, ref=None, names=None) -> list[Muta
         for sign in (+1, -1):
             def edit(d, scale, c=c, sign=sign):
                 for o in _objects(d):
-                    kd = o.setdefault("material", {}).get("kd", [0.6, 0.6, 0.6])
-                    kd = [kd] * 3 if isinstance(kd, (int, float)) else list(kd)
+                    m = o.setdefault("material", {})
+                    kd = _rgb(m, "kd", scene_mod.MATERIAL_KEYS["kd"][0])
                     kd[c] *= 1 + sign * 0.005 * scale
-                    o["material"]["kd"] = kd
+                    m["kd"] = kd
             out.append(Mutation(f"k_d {ch}", f"k_d {ch} {sign * 0.5:+g}%", 0.5, edit, why))
     for name, key, size in (("k_s", "ks", 0.02), ("p", "p", 0.03)):
         why = None if specular else "no specular term (no object has k_s > 0 under a direct light)"
         for sign in (+1, -1):
             def edit(d, scale, key=key, size=size, sign=sign):
+                f = 1 + sign * size * scale
                 for o in _objects(d):
                     m = o.setdefault("material", {})
-                    v = m.get(key, [0.0] * 3 if key == "ks" else 64.0)
-                    f = 1 + sign * size * scale
-                    m[key] = [x * f for x in ([v] * 3 if isinstance(v, (int, float)) and key == "ks" else v)] \
-                        if key == "ks" else v * f
+                    default = scene_mod.MATERIAL_KEYS[key][0]
+                    m[key] = [x * f for x in _rgb(m, key, default)] if key == "ks" else m.get(key, default) * f
             out.append(Mutation(name, f"{name} {sign * size * 100:+g}%", size * 100, edit, why))
     points = [i for i, l in enumerate(doc.get("lights", [])) if l.get("type") == "point"]
     why = None if points else "no point light"
     for sign in (+1, -1):
         def edit(d, scale, sign=sign):
-            _scale_lights(d, "point", "intensity", 1 + sign * 0.005 * scale, [1.0, 1.0, 1.0])
+            _scale_lights(d, "point", "intensity", 1 + sign * 0.005 * scale)
         out.append(Mutation("intensity", f"intensity {sign * 0.5:+g}%", 0.5, edit, why))
     target = np.asarray(sc.camera.target, float)
     for axis in range(3):
@@ -146,7 +150,7 @@ def mutations(sc: scene_mod.Scene, doc: dict, ref=None, names=None) -> list[Muta
         why = "k_a is 0"
     for sign in (+1, -1):
         def edit(d, scale, sign=sign):
-            _scale_lights(d, "ambient", "intensity", 1 + sign * 0.01 * scale, [0.1, 0.1, 0.1])
+            _scale_lights(d, "ambient", "intensity", 1 + sign * 0.01 * scale)
         out.append(Mutation("I_a", f"I_a {sign:+d}%", 1.0, edit, why))
     for f in ("nearest", "bilinear"):
         why = None if textured else "no texture"
@@ -181,7 +185,8 @@ def mutations(sc: scene_mod.Scene, doc: dict, ref=None, names=None) -> list[Muta
     why = "the reference is uniform: every pixel sees the same radiance" if uniform else None
     for sign in (+1, -1):
         def edit(d, scale, sign=sign):
-            d.setdefault("camera", {})["fov"] = d.get("camera", {}).get("fov", 45.0) + sign * 0.1 * scale
+            cam = d.setdefault("camera", {})
+            cam["fov"] = cam.get("fov", scene_mod.CAMERA_KEYS["fov"][0]) + sign * 0.1 * scale
         out.append(Mutation("fov", f"fov {sign * 0.1:+g} deg", 0.1, edit, why, "deg"))
     return out
 
