@@ -167,7 +167,9 @@ def measure_raster(sc, repeats: int) -> tuple[np.ndarray, dict]:
                      "peak_mb": peak / 2 ** 20}
 
 
-def measure_mitsuba(sc, spp: int, repeats: int, sampler: str = "independent") -> tuple[np.ndarray, dict]:
+def measure_mitsuba(sc, spp: int, repeats: int, sampler: str = "independent", taken=()) -> tuple | None:
+    """Mitsuba's image of the scene's own triangles and its cost; None, unrendered, when the sampler
+    takes a sample count already in ``taken`` (asked for fewer than it takes: the same row again)."""
     import drjit as dr
     from . import mitsuba_scene
     mi = mitsuba_scene.set_variant((sc.reference or {}).get("variant", "llvm_ad_rgb"))
@@ -177,6 +179,8 @@ def measure_mitsuba(sc, spp: int, repeats: int, sampler: str = "independent") ->
     mscene = mi.load_dict(mitsuba_scene.to_dict(ref_sc, spp, sampler=sampler))
     # a sampler may take more samples than asked for (ldsampler takes at least 4): report what it took
     spp = int(mscene.sensors()[0].sampler().sample_count())
+    if spp in taken:
+        return None
     dr.set_flag(dr.JitFlag.KernelHistory, True)
     dr.kernel_history()
     t0 = time.perf_counter()
@@ -317,15 +321,15 @@ def run(path: Path, axes: dict | None, folder: Path, repeats: int = 5, mitsuba_s
                 progress()
         for sampler in samplers:
             for spp in mitsuba_spp:
-                rgb, cost = measure_mitsuba(sc, spp, repeats, sampler)
-                row = {"renderer": "mitsuba", "sampler": sampler, **{a: None for a in AXES}, "spp": spp, **cost,
-                       **errors(rgb, ref)}          # cost["spp"]: the samples the sampler actually took
-                if any(r["renderer"] == "mitsuba" and r["sampler"] == sampler and r["spp"] == row["spp"]
-                       for r in rows):
-                    continue                        # asked for fewer than it takes: the same row again
-                rows.append(row)
-                if on_row:
-                    on_row(row)
+                taken = {r["spp"] for r in rows if r["renderer"] == "mitsuba" and r["sampler"] == sampler}
+                measured = measure_mitsuba(sc, spp, repeats, sampler, taken)
+                if measured is not None:
+                    rgb, cost = measured
+                    row = {"renderer": "mitsuba", "sampler": sampler, **{a: None for a in AXES}, "spp": spp, **cost,
+                           **errors(rgb, ref)}      # cost["spp"]: the samples the sampler actually took
+                    rows.append(row)
+                    if on_row:
+                        on_row(row)
                 if progress:
                     progress()
     except KeyboardInterrupt:
