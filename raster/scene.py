@@ -14,6 +14,7 @@ import tomllib
 from pathlib import Path
 from typing import Any, Callable
 
+from .compare import Options as CompareOptions
 from .errors import RasterError
 
 SHADINGS = ("flat", "gouraud", "phong")
@@ -111,11 +112,6 @@ def string(v: Any) -> str:
 
 
 # --------------------------------------------------------------------------- schema
-def _compare_defaults():
-    from .compare import Options        # the comparison's thresholds are written once, there
-    return Options()
-
-
 # key: (default, check). A default of None means "absent unless given".
 CAMERA_KEYS = {
     "eye": ((0.0, 1.0, 3.0), vec3),
@@ -183,7 +179,7 @@ REFERENCE_KEYS = {
     "bsdf": ("auto", choice("auto", "diffuse", "blinn_phong")),   # auto: Mitsuba's diffuse where k_s = 0
 }
 # How `raster validate` judges a check scene against its reference (defaults: raster.compare.Options).
-_CMP = _compare_defaults()
+_CMP = CompareOptions()                  # the comparison's thresholds are written once, there
 CHECK_KEYS = {
     "kind": ("image", choice("image", "highlight")),
     "alpha": (_CMP.alpha, number(0, 1, lo_open=True, hi_open=True)),  # chance a correct render fails any test
