@@ -154,6 +154,27 @@ def reference_check(scenes, store_dir):
     return 1 if bad else 0
 
 
+@reference.command("samplers")
+@click.argument("scenes", nargs=-1, type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option("--spp", type=click.IntRange(1, 1 << 16), default=None,
+              help="Mitsuba samples per pixel in each batch. [default: the scene's [reference] spp]")
+def reference_samplers(scenes, spp):
+    """For each check SCENE (default: every shipped one), build its reference in memory with each of
+    Mitsuba's samplers (independent, stratified, multijitter, ldsampler) and print how sharp it is
+    (median se / r over the interior pixels), how long its K batches took, and how converged the
+    rasterizer is against it (validate's "integration error / se" row; it must stay <= 0.5).
+    Nothing is written. docs/statistics.md's choice of sampler comes from this table.
+    """
+    from references import power as pw, store
+    rows = pw.samplers(list(scenes) or store.check_scenes(),
+                       progress=lambda name, s: click.echo(f"  {name}: {s}", err=True), spp=spp)
+    click.echo(f"{'check':<18} {'sampler':<12} {'se / r':>9} {'batches s':>10} {'raster error / se':>18}")
+    for r in rows:
+        click.echo(f"{r['check']:<18} {r['sampler']:<12} {r['se_rel']:>9.2g} {r['seconds']:>10.2f} "
+                   f"{r['converged']:>18.3g}")
+    return 0
+
+
 _CMP_DEFAULTS = Options()
 
 
@@ -290,7 +311,7 @@ def power(checks, out, store_dir):
     reference by validate's and compare's statistics, and, bisected, the smallest error of each
     parameter that still fails. Mutations a check cannot show are listed with the reason.
 
-    Takes several minutes for all checks (each bisection step renders the check twice).
+    Takes about 25 minutes for all checks (each bisection step renders the check twice).
     Exits 1 if a mutation at the listed size is not caught.
     """
     from references import power as pw, store

@@ -340,3 +340,40 @@ def false_failures(paths: list[Path], sets: int = 20, progress=None, first_seed:
                 progress(sc.name, j + 1, sets)
         out["checks"][sc.name] = fails
     return out
+
+
+SAMPLERS = ("independent", "stratified", "multijitter", "ldsampler")
+
+
+def samplers(paths: list[Path], progress=None, spp: int | None = None) -> list[dict]:
+    """Per check and Mitsuba sampler: the reference the check's [reference] table would build with it
+    (in memory), its median se / r over the interior pixels with r > 0, the time of its K batches, and
+    how converged the rasterizer is against it: validate's "integration error / se" row (the 99th
+    percentile over the lit interior pixels of the check's spp against a quarter of it). ``spp``
+    replaces the [reference] spp of every batch."""
+    import copy as copy_
+    import time
+    from . import mitsuba_scene
+    out = []
+    for p in paths:
+        sc = validate.check_scene(p)
+        img, errors = validate.converged(sc)
+        q = np.sqrt(sum(e ** 2 for _, e in errors))
+        for sampler in SAMPLERS:
+            v = copy_.deepcopy(sc)
+            v.reference["sampler"] = sampler
+            if spp:
+                v.reference["spp"] = spp
+            t0 = time.perf_counter()
+            r = mitsuba_scene.render_batches(v)
+            seconds = time.perf_counter() - t0
+            ref, names = store.planes(r), store.CHANNELS
+            res = judge_both(v, img, errors, ref, names, store.metadata(v, r["settings"]))["validate"]
+            lit = ~res.edge[..., None] & (r["mean"] > 0)
+            rel = (r["se"] / np.maximum(r["mean"], 1e-30))[np.broadcast_to(lit, r["mean"].shape)]
+            row = validate._convergence(sc.name, "", q, ref, names, res)
+            out.append({"check": sc.name, "sampler": sampler, "seconds": seconds,
+                        "se_rel": float(np.median(rel)) if rel.size else float("nan"), "converged": row.value})
+            if progress:
+                progress(sc.name, sampler)
+    return out
