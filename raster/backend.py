@@ -81,7 +81,12 @@ class Batch:
         return [getattr(self, f.name) for f in dataclasses.fields(self)]
 
     def gather(self, index, active=True):
-        """The items at ``index``, every field gathered alike."""
+        """The items at ``index``, every field gathered alike.
+
+        A gather needs its source evaluated: all fields together are one kernel, where
+        Dr.Jit would otherwise launch one per field.
+        """
+        dr.eval(*self.fields())
         return type(self)(*[dr.gather(type(v), v, index, active) for v in self.fields()])
 
     def __len__(self):

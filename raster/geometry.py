@@ -244,26 +244,6 @@ def model_matrix(obj: Object) -> np.ndarray:
     return t @ rot(2, obj.rotate[2]) @ rot(1, obj.rotate[1]) @ rot(0, obj.rotate[0]) @ s
 
 
-def canonical_order(m: Mesh) -> Mesh:
-    """The same mesh with its triangles sorted by their own vertex positions.
-
-    The z-buffer gives equal depths to the lower triangle index; with the triangles in an
-    order fixed by their content (each triangle's vertices rotated to start at the
-    smallest, keeping the winding, then sorted by a 64-bit hash of the nine coordinates),
-    coplanar overlapping triangles resolve the same way whatever order the file or the
-    caller listed them in.
-    """
-    if len(m.faces) < 2:
-        return m
-    # rotate each triangle so that the vertex with the smallest position hash comes first
-    vh = _hash_rows(m.positions)[m.faces]
-    start = np.argmin(vh, axis=1)
-    roll = (start[:, None] + np.arange(3)[None, :]) % 3
-    faces = np.take_along_axis(m.faces, roll, axis=1)
-    order = np.argsort(_hash_rows(m.positions[faces].reshape(len(faces), 9)), kind="stable")
-    return Mesh(m.positions, faces[order], m.normals, m.uv)
-
-
 def content_key(obj: Object, m: Mesh) -> bytes:
     """A digest of everything that makes an object look as it does (for an order-free object order)."""
     h = hashlib.sha1()
@@ -278,7 +258,7 @@ def _cached_file(path: str, mtime_ns: int, size: int, normals: str, where: str) 
     from .scene import Object as _O  # a stand-in carrying what load_mesh reads
     stub = _O(shape=None, mesh=Path(path), radius=1, subdivisions=0, segments=None, size=1, translate=(0, 0, 0),
               rotate=(0, 0, 0), scale=1, shading=None, normals=normals, material=None, where=where)
-    return canonical_order(load_mesh(stub))
+    return load_mesh(stub)
 
 
 @functools.lru_cache(maxsize=64)
@@ -287,14 +267,14 @@ def _cached_builtin(shape, radius, subdivisions, segments, size, normals, where)
     stub = _O(shape=shape, mesh=None, radius=radius, subdivisions=subdivisions, segments=segments, size=size,
               translate=(0, 0, 0), rotate=(0, 0, 0), scale=1, shading=None, normals=normals, material=None,
               where=where)
-    return canonical_order(builtin(stub))
+    return builtin(stub)
 
 
 def object_mesh(obj: Object) -> Mesh:
     """The object-space mesh of an object: given arrays, a mesh file or a built-in shape.
 
     Meshes from files and built-ins are cached (by path, modification time and size, or by
-    parameters), with their triangles in canonical order; treat them as read-only.
+    parameters), with their triangles in the file's order; treat them as read-only.
     """
     if obj.data is not None:
         m = obj.data
@@ -305,7 +285,7 @@ def object_mesh(obj: Object) -> Mesh:
             raise RasterError("texture coordinates are NaN or Inf", obj.where)
         if m.normals is None:
             m = dataclasses.replace(m, normals=vertex_normals(m.positions, m.faces))
-        return canonical_order(m)
+        return m
     if obj.mesh is not None:
         path = Path(obj.mesh)
         if not path.is_file():

@@ -84,10 +84,14 @@ def test_coplanar_overlapping_triangles_have_one_winner_whatever_the_order():
     np.testing.assert_array_equal(one, two)
     mixed = one[20, 24]
     assert mixed.sum() == 1 and (mixed == 1).any()          # one of them, not a blend
-    # within one object too: the same two triangles listed either way round
-    ab = pipeline.render(canon_scene([{"data": flat_mesh([a, b], N)}], N, 4), aovs=("position",))
-    ba = pipeline.render(canon_scene([{"data": flat_mesh([b, a], N)}], N, 4), aovs=("position",))
-    np.testing.assert_array_equal(ab.rgb, ba.rgb)
+    # within one object ties go to the earlier face of the file, as in GL with a LESS depth test;
+    # the triangle AOV is the file's face number (1-based)
+    ab = pipeline.render(canon_scene([{"data": flat_mesh([a, b], N)}], N, 4), aovs=("triangle",))
+    ba = pipeline.render(canon_scene([{"data": flat_mesh([b, a], N)}], N, 4), aovs=("triangle",))
+    assert ab.aovs["triangle"][20, 24, 0] == 1 and ba.aovs["triangle"][20, 24, 0] == 1
+    only_a, only_b = (8, 8), (38, 38)                      # (row, column) inside one triangle alone
+    assert ab.aovs["triangle"][only_a][0] == 1 and ab.aovs["triangle"][only_b][0] == 2
+    assert ba.aovs["triangle"][only_a][0] == 2 and ba.aovs["triangle"][only_b][0] == 1
 
 
 # --------------------------------------------------------------------------- scale and precision

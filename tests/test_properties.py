@@ -89,12 +89,12 @@ def test_translation_and_scale_invariance(offset, s):
 @SETTINGS
 @given(triangles_3d(6), st.randoms(use_true_random=False))
 def test_submission_order_does_not_change_the_image(tris, rnd):
+    """The scene's objects (here one triangle each) in any order: the same image, bit for bit."""
     order = list(range(len(tris)))
     rnd.shuffle(order)
     def render(ts):
-        pos = ts.reshape(-1, 3)
-        mesh = geometry.from_arrays(pos, np.arange(len(pos)).reshape(-1, 3))
-        sc = make_scene([{"data": mesh, "material": {"kd": 0.5}}], camera=dict(CANON),
+        objs = [{"data": geometry.from_arrays(t, [[0, 1, 2]]), "material": {"kd": 0.5}} for t in ts]
+        sc = make_scene(objs, camera=dict(CANON),
                         lights=[{"type": "directional", "direction": [0.3, -0.5, -1.0]}],
                         film={"width": N, "height": N}, render={"spp": 4})
         return pipeline.render(sc, aovs=("normal",))          # each triangle its own normal and shade
