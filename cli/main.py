@@ -379,7 +379,8 @@ def false_failures(checks, sets, json_out):
 @click.argument("scene", type=SCENE)
 @click.option("--axis", "axes", multiple=True, metavar="NAME=V1,V2,...",
               help="A setting to sweep, repeatable; their product is swept. Names: spp, shading, tessellation "
-                   "(sphere subdivisions or uv_sphere segments), precision, filter, normals. NAME alone takes "
+                   "(sphere subdivisions or uv_sphere segments), precision, filter, normals, shading_rate (sample "
+                   "or pixel: MSAA, the shader once per pixel and triangle). NAME alone takes "
                    "its standard values. [default: spp, shading and, for spheres, tessellation]")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Folder for sweep.csv, sweep.json and sweep.png. [default: sweep-SCENE]")
@@ -455,57 +456,87 @@ def sweep(scene, axes, out_dir, repeats, mitsuba_spp, mitsuba_samplers):
 
 @app.command()
 @click.option("--compare-llvmpipe", is_flag=True,
-              help="Time the same workloads in OpenGL on Mesa's llvmpipe, alternately in this process "
+              help="Time the same workloads in OpenGL on Mesa's llvmpipe, with a program specialised to each "
                    "(needs pip install '.[bench]' and Debian's libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri).")
 @click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path), help="Write every row as JSON.")
+@click.option("--baseline", type=click.Path(dir_okay=False, exists=True, path_type=Path),
+              help="A stored run (--json output, e.g. docs/bench.json): print each row's change against it, "
+                   "flagging changes of 15% or more (these machines are noisy).")
 @click.option("--repeats", type=click.IntRange(1, 1000), default=7, show_default=True,
-              help="Warm frames timed per workload (median, min and max reported).")
+              help="Warm frames timed per workload and phase (median, min and max reported).")
 @click.option("--workload", "names", multiple=True, metavar="NAME",
               help="Only these workloads (repeatable). [default: all]")
 @click.option("--size", "sizes", multiple=True, type=click.Choice(["512", "1024", "1080p"]),
               help="Only these resolutions (repeatable). [default: 512, 1024, 1080p]")
-def bench(compare_llvmpipe, json_out, repeats, names, sizes):
+@click.option("--no-cold-start", is_flag=True, help="Skip the fresh-process cold start measurement.")
+def bench(compare_llvmpipe, json_out, baseline, repeats, names, sizes, no_cold_start):
     """Time the lecture's workloads: icospheres of 81,920 and 327,680 triangles, the textured Spot,
-    the Stanford Bunny, a full-screen quad, and 4 and 16 spp on the 81,920-triangle sphere, each at
-    512x512, 1024x1024 and 1920x1080, with per-pixel Blinn-Phong under a point light.
+    the Stanford Bunny, a full-screen quad, and 4 spp, 4x and 8x MSAA (pixel shading rate) and 16
+    spp on the 81,920-triangle sphere, each at 512x512, 1024x1024 and 1920x1080, with per-pixel
+    Blinn-Phong under a point light.
 
     Reports warm frame times (median, min-max) with the cold first frame apart, Mtriangles/s,
-    Mfragments/s, the time per pipeline stage (kernel execution, from Dr.Jit's kernel history),
-    and with --compare-llvmpipe the same frame in OpenGL on llvmpipe, the ratio ours / llvmpipe
-    and how far the two images differ.
+    Mfragments/s, the time per pipeline stage (kernel execution, from Dr.Jit's kernel history), and
+    the fraction of this machine's limit reached (a roofline bound from its measured peak FLOP/s and
+    memory bandwidth: references/limits.py).
+
+    With --compare-llvmpipe, the same frame in OpenGL on llvmpipe at its honest best: lights and
+    texture use compiled in, RGBA32F, a 4-channel read-back, the same culling, the same shading
+    rate (sample shading or plain MSAA). Each side is timed alone and then alternating frame by
+    frame; the ratio ours / GL is from the alternating frames. GL with RGBA8 and back-face culling
+    is reported as information.
     """
     import json as json_mod
-    from references import bench as b
+    from references import bench as b, limits
     gl = None
     if compare_llvmpipe:
         from references.llvmpipe import LLVMpipe
         gl = LLVMpipe()
+    base = {}
+    if baseline:
+        try:
+            stored = json_mod.loads(baseline.read_text())
+            base = {(r["workload"], r["size"]): r for r in stored["rows"]}
+        except (ValueError, KeyError, TypeError) as e:
+            raise RasterError(f"not a bench run written by --json ({e.__class__.__name__}: {e})",
+                              str(baseline)) from None
     wl = b.workloads()
     chosen = [n for n in wl if not names or n in names]
     unknown = [n for n in names if n not in wl]
     if unknown:
         raise RasterError(f"unknown workload {unknown[0]!r} (workloads: {', '.join(wl)})")
+    peaks = limits.measure()
+    click.echo(f"this machine's limit: {peaks['gflops']:.0f} GFLOP/s (float32 matrix product), "
+               f"{peaks['gbytes']:.1f} GB/s (Dr.Jit y = 2x + 1)")
     rows = []
     click.echo(f"{'workload':<22} {'size':>5} {'ours ms':>8} {'(min-max)':>15} {'cold ms':>8}"
-               + (f" {'llvmpipe ms':>11} {'(min-max)':>13} {'ratio':>6} {'img diff':>8}" if gl else "")
-               + f" {'Mtri/s':>7} {'Mfrag/s':>8}")
+               + (f" {'GL ms':>7} {'(min-max)':>13} {'ratio':>6} {'alone us/GL':>12} {'GL rgba8':>8}"
+                  f" {'img diff':>8}" if gl else "")
+               + f" {'Mtri/s':>7} {'Mfrag/s':>8} {'limit':>6}" + (f" {'vs base':>8}" if base else ""))
     try:
         for name in chosen:
             doc, spp = wl[name]
             for size in sizes or ("512", "1024", "1080p"):
-                r = b.run_one(name, doc, spp, size, repeats, gl)
+                r = b.run_one(name, doc, spp, size, repeats, gl, b.RATES.get(name))
+                r.update(limits.frame_limit_ms(r, peaks=peaks))
+                r["fraction_of_limit"] = r["limit_ms"] / r["ours_ms"]
                 rows.append(r)
                 line = (f"{name:<22} {size:>5} {r['ours_ms']:>8.1f} "
                         f"{'(' + format(r['ours_ms_min'], '.1f') + '-' + format(r['ours_ms_max'], '.1f') + ')':>15} "
                         f"{r['ours_cold_ms']:>8.0f}")
                 if gl:
                     if r.get("gl_ms") is not None:
-                        line += (f" {r['gl_ms']:>11.1f} "
+                        alone = f"{r['ours_ms']:.0f}/{r['gl_alone_ms']:.0f}"
+                        line += (f" {r['gl_ms']:>7.1f} "
                                  f"{'(' + format(r['gl_ms_min'], '.1f') + '-' + format(r['gl_ms_max'], '.1f') + ')':>13} "
-                                 f"{r['ratio']:>6.2f} {100 * r['image_mean_rel_diff']:>7.2f}%")
+                                 f"{r['ratio']:>6.2f} {alone:>12} {r['gl_rgba8_cull_ms']:>8.1f}"
+                                 f" {100 * r['image_mean_rel_diff']:>7.2f}%")
                     else:
-                        line += f" {'n/a':>11} {'':>13} {'':>6} {'':>8}"
-                click.echo(line + f" {r['mtris_per_s']:>7.1f} {r['mfrags_per_s']:>8.1f}")
+                        line += f" {'n/a':>7} {'':>13} {'':>6} {'':>12} {'':>8} {'':>8}"
+                line += f" {r['mtris_per_s']:>7.1f} {r['mfrags_per_s']:>8.1f} {100 * r['fraction_of_limit']:>5.1f}%"
+                if base:
+                    line += " " + _versus(r, base.get((name, size)))
+                click.echo(line)
     except KeyboardInterrupt:
         click.echo("interrupted: the rows so far")
     if rows:
@@ -517,18 +548,41 @@ def bench(compare_llvmpipe, json_out, repeats, names, sizes):
                        " ".join(f"{r['stages_ms'].get(n, 0.0):>12.1f}" for n in names_))
     if gl:
         click.echo(f"llvmpipe: {gl.renderer}")
-    cold = b.cold_start(b.ROOT / "scenes" / "spot.toml")
-    if "error" in cold:
-        click.echo(f"cold start: failed ({cold['error'][0]})")
-    else:
-        click.echo(f"cold start (fresh process, empty kernel cache, raster render scenes/spot.toml): render "
-                   f"{cold['render_s']:.3f} s = compile {cold['compile_s']:.3f} s + run {cold['run_s']:.3f} s; "
-                   f"whole process {cold['process_s']:.2f} s")
+    if base:
+        flagged = [r for r in rows if _change(r, base.get((r["workload"], r["size"])), "ours_ms") is not None
+                   and abs(_change(r, base[(r["workload"], r["size"])], "ours_ms")) >= REGRESSION]
+        click.echo(f"against {baseline}: {len(flagged)} of {len(rows)} rows changed by 15% or more (marked !)")
+    cold = None
+    if not no_cold_start:
+        cold = b.cold_start(b.ROOT / "scenes" / "spot.toml")
+        if "error" in cold:
+            click.echo(f"cold start: failed ({cold['error'][0]})")
+        else:
+            click.echo(f"cold start (fresh process, empty kernel cache, raster render scenes/spot.toml): render "
+                       f"{cold['render_s']:.3f} s = compile {cold['compile_s']:.3f} s + run {cold['run_s']:.3f} s; "
+                       f"whole process {cold['process_s']:.2f} s")
     if json_out:
-        json_out.write_text(json_mod.dumps({"llvmpipe": gl.renderer if gl else None, "rows": rows,
-                                            "cold_start": cold}, indent=2))
+        json_out.write_text(json_mod.dumps({"llvmpipe": gl.renderer if gl else None, "machine": peaks,
+                                            "rows": rows, "cold_start": cold}, indent=2))
         click.echo(f"wrote {json_out}")
     return 0
+
+
+REGRESSION = 0.15      # a change smaller than this is within these machines' noise
+
+
+def _change(row, old, key):
+    if not old or old.get(key) in (None, 0) or row.get(key) is None:
+        return None
+    return row[key] / old[key] - 1.0
+
+
+def _versus(row, old) -> str:
+    """'+23% !' for our time against the stored row (! at 15% or more), 'new' where it has none."""
+    c = _change(row, old, "ours_ms")
+    if c is None:
+        return f"{'new':>8}"
+    return f"{100 * c:>+6.0f}%" + ("!" if abs(c) >= REGRESSION else " ")
 
 
 def main(argv=None) -> int:

@@ -79,9 +79,13 @@ def vertex_stage(T, scene: Scene, meshes: list[geometry.Mesh], view_proj: np.nda
     view_proj = view_proj @ from_eye
     worlds, normals, uvs, clips, faces, objs, vobjs = [], [], [], [], [[], [], []], [], []
     base = 0
-    # objects (and, in geometry.canonical_order, triangles) in an order fixed by their content,
-    # so that depth ties resolve the same whatever order the scene lists them in
-    order = sorted(range(len(meshes)), key=lambda i: geometry.content_key(scene.objects[i], meshes[i]))
+    # Objects in an order fixed by their content, so that depth ties resolve the same whatever
+    # order the scene lists them in; triangles keep their file's order (ties inside a mesh go to
+    # the earlier face, as in GL). Sorting the triangles too (by a content hash) cost ~20% of a
+    # frame of the 81,920-triangle sphere: it scattered neighbouring triangles across the
+    # z-buffer (46 against 56 ms at 1024^2, measured).
+    order = sorted(range(len(meshes)), key=lambda i: geometry.content_key(scene.objects[i], meshes[i])) \
+        if len(meshes) > 1 else [0]
     for i in order:
         obj, mesh = scene.objects[i], meshes[i]
         pos = T.Array3f(*mesh.positions.T)
@@ -96,8 +100,10 @@ def vertex_stage(T, scene: Scene, meshes: list[geometry.Mesh], view_proj: np.nda
         vobjs.append(dr.full(T.UInt32, i, len(mesh.positions)))
         base += len(mesh.positions)
     cat = backend.cat
-    return Geometry(cat(worlds), cat(normals), cat(uvs), cat(clips), tuple(cat(f) for f in faces), cat(objs),
-                    cat(vobjs))
+    g = Geometry(cat(worlds), cat(normals), cat(uvs), cat(clips), tuple(cat(f) for f in faces), cat(objs),
+                 cat(vobjs))
+    dr.eval(g.world, g.normal, g.uv, g.clip, *g.faces, g.obj, g.vobj)     # one kernel: every later stage gathers from these
+    return g
 
 
 def geometry_stages(T, scene: Scene, meshes):
@@ -164,20 +170,24 @@ def ray_length(T, scene: Scene, px, py):
     return dr.sqrt(dr.fma(x, x, dr.fma(y, y, 1.0)))
 
 
-def fragments(T, scene: Scene, g: Geometry, st, pattern, S: int, vis_tri, idx):
-    """Interpolate the fragments of the visible samples ``idx`` (indices into the sample buffer).
+def fragments(T, scene: Scene, g: Geometry, st, pattern, S: int, vis_tri, idx, at=None):
+    """Interpolate the fragments of the visible samples ``idx`` (indices into the sample buffer),
+    at the samples' own positions or, with ``at`` = (sx, sy), at those Float64 screen points.
 
     Returns (Fragment, prim, beta): prim is each fragment's original triangle and beta
     its perspective-correct barycentrics over that triangle's vertices.
     """
     W = scene.film.width
     tri = dr.gather(T.UInt32, vis_tri, idx)
-    pixel = idx // S
-    s = idx - pixel * S
-    py = pixel // W
-    px = pixel - py * W
     sti = st.gather(tri)
-    sx, sy = coverage.sample_position_float(T, pattern, px, py, s)
+    if at is None:
+        pixel = idx // S
+        s = idx - pixel * S
+        py = pixel // W
+        px = pixel - py * W
+        sx, sy = coverage.sample_position_float(T, pattern, px, py, s)
+    else:
+        sx, sy = at
     lam = coverage.screen_barycentrics(T, sti, sx, sy)
     w = depth.view_depth(sti, lam)
     beta = interpolate.barycentrics(sti, lam)
@@ -273,30 +283,69 @@ def shade_faces(T, scene: Scene, g: Geometry, sh: Shading, objects: list[int]):
     return colours
 
 
-def shade_samples(T, scene: Scene, g: Geometry, st, pattern, S: int, tri, idx, sh: Shading):
-    """The colour of every visible colour sample ``idx``, each by its object's shading frequency.
-
-    Returns the per-sample colour buffer (W H S, zero where nothing is visible).
-    """
-    W, H = scene.film.width, scene.film.height
-    samples_rgb = dr.zeros(T.Array3f, W * H * S)
+def shade_samples(T, scene: Scene, g: Geometry, st, pattern, S: int, tri, idx, sh: Shading, at=None):
+    """The colour of every visible colour sample ``idx`` (one lane each), each by its object's
+    shading frequency; ``at``: the screen points to shade at (see fragments)."""
     freq = [scene.shading_of(o) for o in scene.objects]
-    if len(set(freq)) > 1:
+    mixed = len(set(freq)) > 1
+    if mixed:
         sample_obj = dr.gather(T.UInt32, g.obj, dr.gather(T.UInt32, st.prim, dr.gather(T.UInt32, tri, idx)))
+        out = dr.zeros(T.Array3f, dr.width(idx))
     for f in ("phong", "gouraud", "flat"):
         objects = [i for i, fi in enumerate(freq) if fi == f]
         if not objects:
             continue
-        sub = idx if len(objects) == len(freq) else dr.gather(T.UInt32, idx, of_objects(T, sample_obj, objects))
-        frag, prim, beta = fragments(T, scene, g, st, pattern, S, tri, sub)
+        lanes = of_objects(T, sample_obj, objects) if mixed else None
+        sub = idx if lanes is None else dr.gather(T.UInt32, idx, lanes)
+        sub_at = at if lanes is None or at is None else tuple(dr.gather(type(a), a, lanes) for a in at)
+        frag, prim, beta = fragments(T, scene, g, st, pattern, S, tri, sub, sub_at)
         if f == "phong":
             colour = sh.run(frag)
         elif f == "gouraud":
             colour = interpolate.attribute(T, shade_vertices(T, scene, g, sh, objects), g.faces, prim, beta)
         else:
             colour = dr.gather(T.Array3f, shade_faces(T, scene, g, sh, objects), prim)
-        dr.scatter(samples_rgb, colour, sub)
-    return samples_rgb
+        if not mixed:
+            return colour
+        dr.scatter(out, colour, lanes)
+    return out
+
+
+def pixel_rate(T, scene: Scene, pattern, S: int, spp: int, vis, idx):
+    """MSAA's shading rate: of the visible colour samples ``idx``, the first of each (pixel,
+    triangle) shades for all of that triangle's samples in the pixel, at their centroid.
+
+    Returns (lanes, sx, sy, count): the lanes of ``idx`` that shade, the centroid (Float64 screen
+    position; a convex combination of covered samples, so inside the triangle) and how many samples
+    each stands for.
+    """
+    W = scene.film.width
+    F64 = dr.float64_array_t(T.Float)
+    pixel = idx // S
+    s = idx - pixel * S
+    key = dr.gather(T.UInt64, vis, idx)
+    OX, OY = F64(pattern[:, 0].tolist()), F64(pattern[:, 1].tolist())
+
+    def body(k, first, count, cx, cy):
+        other = dr.gather(T.UInt64, vis, pixel * S + k)
+        same = (other & 0xFFFFFFFF) == (key & 0xFFFFFFFF)        # the same triangle (and covered: key is)
+        first = dr.select(same & (k < first), k, first)
+        count += dr.select(same, 1, 0)
+        cx += dr.select(same, dr.gather(F64, OX, k), 0.0)
+        cy += dr.select(same, dr.gather(F64, OY, k), 0.0)
+        return k + 1, first, count, cx, cy
+
+    n = dr.width(idx)
+    _, first, count, cx, cy = dr.while_loop(
+        state=(dr.zeros(T.UInt32, n), dr.full(T.UInt32, spp, n), dr.zeros(T.UInt32, n),
+               dr.zeros(F64, n), dr.zeros(F64, n)),
+        cond=lambda k, *_: k < spp, body=body)
+    lanes = dr.compress(first == s)
+    pix = dr.gather(T.UInt32, pixel, lanes)
+    c = F64(dr.gather(T.UInt32, count, lanes))
+    py = pix // W
+    return (lanes, F64(pix - py * W) + dr.gather(F64, cx, lanes) / c, F64(py) + dr.gather(F64, cy, lanes) / c,
+            dr.gather(T.UInt32, count, lanes))
 
 
 AOV_TYPES = {"position": "Array3f", "normal": "Array3f", "uv": "Array2f", "triangle": "Float32"}
@@ -334,9 +383,24 @@ def centre_samples(T, scene: Scene, g: Geometry, st, pattern, S: int, vis, cover
     return z, out
 
 
-def _numpy(a, H, W, k=None):
-    arr = np.array(a, dtype=np.float32) if k is None else np.stack([np.array(a[i], dtype=np.float32) for i in range(k)], -1)
-    return arr.reshape((H, W) if k is None else (H, W, k))
+def interleave(T, a):
+    """A vector of k channels as one flat Float32 array, pixel-major (r g b r g b ...).
+
+    Dr.Jit stores channels apart; numpy's image wants them together. Doing the shuffle in a
+    kernel costs ~1 ms at 1024^2 against ~10 ms for numpy's stack of three channels.
+    """
+    if dr.depth_v(a) == 1:
+        return T.Float32(a)
+    k = len(a)
+    flat = dr.empty(T.Float32, k * dr.width(a[0]))
+    i = dr.arange(T.UInt32, dr.width(a[0])) * k
+    for c in range(k):
+        dr.scatter(flat, T.Float32(a[c]), i + c)
+    return flat
+
+
+def _numpy(flat, H, W, k=None):
+    return np.array(flat, copy=True).reshape((H, W) if k is None else (H, W, k))
 
 
 def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True) -> Image:
@@ -372,14 +436,27 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True) -> I
         s = dr.arange(T.UInt32, W * H * S) % S
         idx = dr.compress(covered & (s < spp))                 # the visible colour samples
         if dr.width(idx):
-            samples_rgb = shade_samples(T, scene, g, st, pattern, S, tri, idx, Shading(T, scene, shader, prune))
+            sh = Shading(T, scene, shader, prune)
             samples_a = dr.zeros(T.Float, W * H * S)
             dr.scatter(samples_a, T.Float(1.0), idx)
-            mark("shading", samples_rgb, samples_a)
-            rgb = T.Array3f(*[resolve.box(samples_rgb[k], spp, S) for k in range(3)])
+            if spp > 1 and scene.render.shading_rate == "pixel":
+                lanes, sx, sy, count = pixel_rate(T, scene, pattern, S, spp, vis, idx)
+                shading_idx = dr.gather(T.UInt32, idx, lanes)
+                colour = shade_samples(T, scene, g, st, pattern, S, tri, shading_idx, sh, at=(sx, sy))
+                mark("shading", colour, samples_a)
+                # the box filter: each shading lane adds its colour for the samples it stands for
+                rgb = dr.zeros(T.Array3f, W * H)
+                dr.scatter_add(rgb, colour * (T.Float(count) * (1.0 / spp)), shading_idx // S)
+            else:
+                samples_rgb = dr.zeros(T.Array3f, W * H * S)
+                dr.scatter(samples_rgb, shade_samples(T, scene, g, st, pattern, S, tri, idx, sh), idx)
+                mark("shading", samples_rgb, samples_a)
+                rgb = T.Array3f(*[resolve.box(samples_rgb[k], spp, S) for k in range(3)])
             alpha = resolve.box(samples_a, spp, S)
             mark("resolve", rgb, alpha)
         z, aov_out = centre_samples(T, scene, g, st, pattern, S, vis, covered, tri, s, aovs)
+    rgb, alpha, z = interleave(T, rgb), interleave(T, alpha), interleave(T, z)
+    aov_out = {name: interleave(T, a) for name, a in aov_out.items()}
     dr.eval(rgb, alpha, z, *aov_out.values())
     dr.sync_thread()
     mark("Z and AOVs")

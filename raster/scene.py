@@ -131,6 +131,9 @@ RENDER_KEYS = {
     "backend": ("llvm", choice("llvm", "cuda")),
     "precision": ("single", choice("single", "double")),
     "cull_backfaces": (False, boolean),
+    # "sample": the shader runs for every sample (supersampling); "pixel": as MSAA does, coverage
+    # and depth per sample, the shader once per pixel and triangle at the centroid of its samples
+    "shading_rate": ("sample", choice("sample", "pixel")),
     "shader": ("blinn_phong", string),    # a built-in (shade.SHADERS) or "module:function" beside the scene
 }
 LIGHT_KEYS = {
@@ -223,6 +226,7 @@ class Render:
     backend: str
     precision: str
     cull_backfaces: bool
+    shading_rate: str
     shader: str
 
 

@@ -29,13 +29,14 @@ AXES = {
     "precision": ("str", ["single", "double"]),
     "filter": ("str", ["nearest", "bilinear"]),
     "normals": ("str", ["average", "area", "angle", "analytic"]),
+    "shading_rate": ("str", ["sample", "pixel"]),
 }
 MITSUBA_SPP = [1, 4, 16, 64, 256]      # Mitsuba on the scene's own triangles, the ray-tracing alternative
 # Mitsuba's samplers: every one is tried, and the rows of the one with the lowest error per millisecond
 # (rel MSE x time, Monte Carlo's inverse efficiency, over the spp levels all have) stand for Mitsuba
 MITSUBA_SAMPLERS = ["independent", "stratified", "multijitter", "ldsampler"]
 PARETO_TIME, PARETO_ERROR = 0.10, 0.10    # a row must be this much faster, or this much more accurate, to count
-COLUMNS = ["renderer", "sampler", "spp", "shading", "tessellation", "precision", "filter", "normals",
+COLUMNS = ["renderer", "sampler", "spp", "shading", "tessellation", "precision", "filter", "normals", "shading_rate",
            "time_ms", "time_ms_min", "time_ms_max", "compile_ms", "peak_mb",
            "rel_mse", "rel_mse_interior", "rel_mse_edge", "mae_interior", "mae_edge", "flip", "pareto"]
 
@@ -95,6 +96,8 @@ def apply(sc, combo: dict):
                 o.shading = None
         elif name == "precision":
             v.render.precision = value
+        elif name == "shading_rate":
+            v.render.shading_rate = value
         elif name == "tessellation":
             for o in v.objects:
                 if o.shape == "sphere":
@@ -343,7 +346,7 @@ def _value(sc, axis):
             "tessellation": (o.subdivisions if o and o.shape == "sphere" else o.segments if o and o.shape == "uv_sphere"
                              else None),
             "filter": o.material.filter if o and o.material.texture else None,
-            "normals": o.normals if o else None}[axis]
+            "normals": o.normals if o else None, "shading_rate": sc.render.shading_rate}[axis]
 
 
 def _baseline(sc, axis, values):

@@ -118,3 +118,14 @@ def test_the_command_writes_its_outputs_and_rejects_bad_axes(small_highlight, tm
     assert {p.name for p in out.iterdir()} >= {"sweep.csv", "sweep.json", "sweep.png"}
     assert main(["sweep", str(small_highlight), "--axis", "bogus=1"]) == 2
     assert "unknown axis 'bogus'" in capsys.readouterr().err
+
+
+def test_shading_rate_is_an_axis_and_shows_its_accuracy_cost(small_highlight, tmp_path):
+    """Pixel rate (MSAA) antialiases the silhouette as 4 spp does but shades the highlight once per
+    pixel: its error lies between 1 spp and 4 spp at sample rate."""
+    rows, _, _ = sw.run(small_highlight, {"spp": [1, 4], "shading_rate": ["sample", "pixel"]}, tmp_path,
+                        repeats=1, mitsuba_spp=[])
+    err = {(r["spp"], r["shading_rate"]): r for r in rows}
+    assert err[(4, "sample")]["rel_mse"] < err[(4, "pixel")]["rel_mse"] < err[(1, "sample")]["rel_mse"]
+    assert err[(4, "pixel")]["rel_mse_edge"] < 0.5 * err[(1, "sample")]["rel_mse_edge"]
+    assert err[(1, "pixel")]["rel_mse"] == err[(1, "sample")]["rel_mse"]      # one sample: the same render
