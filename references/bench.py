@@ -23,7 +23,8 @@ LIGHTS = [{"type": "point", "position": [2.0, 2.0, 3.0], "intensity": [10.0, 10.
 
 
 def workloads() -> dict:
-    """name -> (scene dict, spp). Each is Phong-frequency Blinn-Phong under one point light."""
+    """name -> (scene dict, spp). Each is Phong-frequency Blinn-Phong under one point light; RATES
+    names the workloads shaded at pixel rate."""
     sphere = lambda sub: {"camera": {"eye": [0, 0, 3], "target": [0, 0, 0], "fov": 45.0},
                           "objects": [{"shape": "sphere", "subdivisions": sub, "material": MATERIAL}]}
     spot = {"camera": {"eye": [2.5, 1.0, -2.0], "target": [0.0, 0.1, 0.15], "fov": 38.0},
@@ -35,14 +36,21 @@ def workloads() -> dict:
             "objects": [{"shape": "plane", "size": 2.5, "rotate": [90.0, 0.0, 0.0], "material": MATERIAL}]}
     return {"sphere 81,920": (sphere(6), 1), "sphere 327,680": (sphere(7), 1), "spot": (spot, 1),
             "bunny": (bunny, 1), "full-screen quad": (quad, 1),
-            "sphere 81,920 4 spp": (sphere(6), 4), "sphere 81,920 16 spp": (sphere(6), 16)}
+            "sphere 81,920 4 spp": (sphere(6), 4), "sphere 81,920 4x MSAA": (sphere(6), 4),
+            "sphere 81,920 8x MSAA": (sphere(6), 8), "sphere 81,920 16 spp": (sphere(6), 16)}
 
 
-def make(doc: dict, size: tuple, spp: int):
+# Pixel shading rate (MSAA: coverage and depth per sample, the shader once per pixel and triangle),
+# against GL's plain MSAA; every other multi-sample workload shades per sample, against GL's sample
+# shading.
+RATES = {"sphere 81,920 4x MSAA": "pixel", "sphere 81,920 8x MSAA": "pixel"}
+
+
+def make(doc: dict, size: tuple, spp: int, rate: str | None = None):
     d = copy.deepcopy(doc)
     d["lights"] = copy.deepcopy(LIGHTS)
     d["film"] = {"width": size[0], "height": size[1]}
-    d["render"] = {"spp": spp}
+    d["render"] = {"spp": spp, **({"shading_rate": rate} if rate else {})}
     return scene_mod.parse(d, "bench", ROOT)
 
 
@@ -69,37 +77,54 @@ def stages(sc) -> dict:
     return out
 
 
-def run_one(name, doc, spp, size_name, repeats, gl=None) -> dict:
-    sc = make(doc, SIZES[size_name], spp)
+def _stats(prefix: str, times: list) -> dict:
+    med = statistics.median(times)
+    return {f"{prefix}_ms": 1e3 * med, f"{prefix}_ms_min": 1e3 * min(times), f"{prefix}_ms_max": 1e3 * max(times)}
+
+
+def run_one(name, doc, spp, size_name, repeats, gl=None, rate: str | None = None) -> dict:
+    """One row: our warm frames, and with ``gl`` llvmpipe's, timed three ways.
+
+    Each side alone (``repeats`` frames of ours, then of GL's), then alternating frame by frame:
+    alone shows whether sharing the process slows either side (Dr.Jit's worker threads and
+    llvmpipe's take the same cores); the ratio is taken from the alternating frames, which see the
+    same machine state. GL's RGBA8 + back-face-culling frame is timed too, as information.
+    """
+    sc = make(doc, SIZES[size_name], spp, rate)
     t0 = time.perf_counter()
     first = pipeline.render(sc)
     cold = time.perf_counter() - t0
     row = {"workload": name, "size": size_name, "width": sc.film.width, "height": sc.film.height, "spp": spp,
+           "shading_rate": sc.render.shading_rate,
            "triangles": first.stats["triangles"], "ours_cold_ms": 1e3 * cold,
            "ours_compile_ms": 1e3 * first.stats["compile_s"]}
-    ours_t, gl_t = [], []
     prep = gl.prepare(sc) if gl else None
-    if gl and prep:
+    img, ours_t = _time(lambda: pipeline.render(sc), repeats)
+    if prep:
         gl.render(prep)                                 # GL's cold frame (shader compile), not timed
-    img = glimg = None
-    for _ in range(repeats):                            # alternate, so both see the same machine state
-        img, t = _time(lambda: pipeline.render(sc), 1)
-        ours_t += t
-        if prep:
+        glimg, gl_alone = _time(lambda: gl.render(prep), repeats)
+        ours_alt, gl_alt = [], []
+        for _ in range(repeats):                        # alternate, so both see the same machine state
+            img, t = _time(lambda: pipeline.render(sc), 1)
+            ours_alt += t
             glimg, t = _time(lambda: gl.render(prep), 1)
-            gl_t += t
+            gl_alt += t
+        fast = gl.prepare(sc, fast=True)
+        gl.render(fast)
+        _, gl_fast = _time(lambda: gl.render(fast), repeats)
     covered = float((img.alpha * sc.render.spp).sum())
     med = statistics.median(ours_t)
-    row.update({"ours_ms": 1e3 * med, "ours_ms_min": 1e3 * min(ours_t), "ours_ms_max": 1e3 * max(ours_t),
-                "mtris_per_s": row["triangles"] / med / 1e6, "mfrags_per_s": covered / med / 1e6,
+    row.update({**_stats("ours", ours_t), "mtris_per_s": row["triangles"] / med / 1e6,
+                "mfrags_per_s": covered / med / 1e6, "fragments": covered,
                 "stages_ms": {k: 1e3 * v for k, v in stages(sc).items()}})
     if prep:
-        gmed = statistics.median(gl_t)
-        row.update({"gl_ms": 1e3 * gmed, "gl_ms_min": 1e3 * min(gl_t), "gl_ms_max": 1e3 * max(gl_t),
-                    "ratio": med / gmed})
+        row.update({**_stats("gl", gl_alt), "gl_alone_ms": 1e3 * statistics.median(gl_alone),
+                    "ours_alternating_ms": 1e3 * statistics.median(ours_alt),
+                    "gl_rgba8_cull_ms": 1e3 * statistics.median(gl_fast),
+                    "ratio": statistics.median(ours_alt) / statistics.median(gl_alt)})
         inside = img.alpha == 1
-        diff = np.abs(img.rgb - glimg)[inside]
-        row["image_mean_rel_diff"] = float(diff.mean() / max(float(glimg[inside].mean()), 1e-12))
+        diff = np.abs(img.rgb - glimg[..., :3])[inside]
+        row["image_mean_rel_diff"] = float(diff.mean() / max(float(glimg[..., :3][inside].mean()), 1e-12))
         row["image_p99_abs_diff"] = float(np.percentile(diff, 99)) if diff.size else 0.0
     elif gl:
         row["gl_ms"] = None

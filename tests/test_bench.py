@@ -13,12 +13,15 @@ from references import bench as b
 def test_workloads_are_the_lecture_ones():
     wl = b.workloads()
     assert set(wl) == {"sphere 81,920", "sphere 327,680", "spot", "bunny", "full-screen quad",
-                       "sphere 81,920 4 spp", "sphere 81,920 16 spp"}
+                       "sphere 81,920 4 spp", "sphere 81,920 16 spp", "sphere 81,920 4x MSAA",
+                       "sphere 81,920 8x MSAA"}
     tris = {n: pipeline.render(b.make(d, (16, 16), 1)).stats["triangles"] for n, (d, _) in wl.items()
-            if "spp" not in n}
+            if "spp" not in n and "MSAA" not in n}
     assert tris == {"sphere 81,920": 81920, "sphere 327,680": 327680, "spot": 5856, "bunny": 69451,
                     "full-screen quad": 2}
     assert wl["sphere 81,920 4 spp"][1] == 4 and wl["sphere 81,920 16 spp"][1] == 16
+    assert wl["sphere 81,920 8x MSAA"][1] == 8 and b.RATES == {"sphere 81,920 4x MSAA": "pixel",
+                                                               "sphere 81,920 8x MSAA": "pixel"}
 
 
 def test_a_row_reports_times_rates_and_stages():
@@ -33,7 +36,7 @@ def test_a_row_reports_times_rates_and_stages():
     assert abs(row["mfrags_per_s"] * row["ours_ms"] * 1e3 - covered) < 1e-3 * covered   # fragments / time
 
 
-@pytest.mark.parametrize("workload", ["sphere 81,920 4 spp", "spot", "full-screen quad"])
+@pytest.mark.parametrize("workload", ["sphere 81,920 4 spp", "sphere 81,920 4x MSAA", "spot", "full-screen quad"])
 def test_llvmpipe_draws_the_same_image(workload):
     pytest.importorskip("moderngl")
     from references.llvmpipe import LLVMpipe
@@ -42,9 +45,11 @@ def test_llvmpipe_draws_the_same_image(workload):
     except Exception as e:
         pytest.skip(f"no EGL context here: {e}")
     doc, spp = b.workloads()[workload]
-    sc = b.make(doc, (96, 80), spp)
+    sc = b.make(doc, (96, 80), spp, b.RATES.get(workload))
     ours = pipeline.render(sc)
-    theirs = gl.render(gl.prepare(sc))
+    rgba = gl.render(gl.prepare(sc))
+    assert rgba.shape == (80, 96, 4) and rgba.dtype == np.float32     # RGBA32F, all four channels read
+    theirs, their_alpha = rgba[..., :3], rgba[..., 3]
     covered = ours.alpha == 1                               # and away from the silhouette, where the
     inside = covered.copy()                                 # two sample patterns differ
     inside[1:] &= covered[:-1]; inside[:-1] &= covered[1:]
@@ -56,3 +61,16 @@ def test_llvmpipe_draws_the_same_image(workload):
     outside = ours.alpha == 0
     if outside.any():
         assert (theirs[outside] == 0).mean() > 0.97         # the same silhouette, up to edge pixels
+    assert np.abs(their_alpha - ours.alpha).mean() < 0.02     # A: the covered fraction, both sides
+    assert (their_alpha[inside] == 1).all()
+
+
+def test_the_gl_program_is_specialised_to_the_scene():
+    """Lights unrolled as constants, and no texture or specular code the scene does not use."""
+    from references.llvmpipe import fragment_source
+    doc, spp = b.workloads()["full-screen quad"]
+    src = fragment_source(b.make(doc, (8, 8), spp), textured=False, specular=True, sample_rate=False)
+    assert "n_lights" not in src and "sampler2D" not in src and src.count("inversesqrt(r2)") == 1
+    assert "gl_SampleID" not in src and "pow(" in src
+    diffuse_only = fragment_source(b.make(doc, (8, 8), spp), textured=True, specular=False, sample_rate=True)
+    assert "pow(" not in diffuse_only and "texture(tex" in diffuse_only and "gl_SampleID" in diffuse_only
