@@ -560,7 +560,8 @@ def bench(compare_llvmpipe, json_out, baseline, repeats, names, sizes, no_cold_s
         else:
             click.echo(f"cold start (fresh process, empty kernel cache, raster render scenes/spot.toml): render "
                        f"{cold['render_s']:.3f} s = compile {cold['compile_s']:.3f} s + run {cold['run_s']:.3f} s; "
-                       f"whole process {cold['process_s']:.2f} s")
+                       f"whole process {cold['process_s']:.2f} s (with -X importtime); imports: "
+                       + ", ".join(f"{k} {v:.2f} s" for k, v in cold["imports_s"].items()))
     if json_out:
         json_out.write_text(json_mod.dumps({"llvmpipe": gl.renderer if gl else None, "machine": peaks,
                                             "rows": rows, "cold_start": cold}, indent=2))

@@ -10,7 +10,7 @@ starts from:
   image's bottom row), or None.
 
 Vertex normals are the lecture's N_v = sum(N_i) / |sum(N_i)| over the faces
-adjacent to v, computed by trimesh.
+adjacent to v.
 """
 from __future__ import annotations
 
@@ -19,13 +19,34 @@ import functools
 import hashlib
 import math
 
-import numpy as np
-import trimesh
-
+import sys
 from pathlib import Path
+
+import numpy as np
 
 from .errors import RasterError
 from .scene import Object
+
+
+@functools.cache
+def _trimesh():
+    """trimesh, imported on first use (scenes of planes and cubes never need it), without SciPy.
+
+    trimesh's package import pulls in scipy.spatial and scipy.sparse for features we do not use
+    (convex hulls, k-d trees, graphs): 0.54 s against 0.18 s without them, a third of a cold
+    `raster render`. What we use (loaders, the icosphere, triangle angles) needs no SciPy, and the
+    meshes load bit for bit the same (tests/test_texture_normals.py). SciPy stays importable for
+    everything after; only trimesh's own optional hooks into it are left unset.
+    """
+    if "scipy" in sys.modules:          # already paid for: let trimesh have it
+        import trimesh
+        return trimesh
+    sys.modules["scipy"] = None         # makes "import scipy..." raise ImportError, which trimesh expects
+    try:
+        import trimesh
+    finally:
+        del sys.modules["scipy"]
+    return trimesh
 
 
 @dataclasses.dataclass
@@ -70,7 +91,7 @@ def vertex_normals(positions: np.ndarray, faces: np.ndarray, mode: str = "averag
 
     - "average": the lecture's N_v = sum(N_i) / |sum(N_i)| over the adjacent faces' unit normals;
     - "area": the same sum of the unnormalized normals (p1 - p0) x (p2 - p0), weighting each face by its area;
-    - "angle": each unit face normal weighted by the face's angle at the vertex (trimesh).
+    - "angle": each unit face normal weighted by the face's angle at the vertex (trimesh's angles).
 
     Vertices at the same position (seams split for UVs) are welded first, so a seam is
     not a crease. Where the sum cancels (opposite faces), the normal of one adjacent face
@@ -81,16 +102,17 @@ def vertex_normals(positions: np.ndarray, faces: np.ndarray, mode: str = "averag
     n_unique = int(weld.max()) + 1 if len(weld) else 0
     unit, cross = face_normals(positions, faces)
     if mode == "average":
-        summed = trimesh.geometry.mean_vertex_normals(n_unique, wfaces, unit)
+        weight, normal = np.ones(faces.shape), unit
     elif mode == "area":
-        summed = np.zeros((n_unique, 3))
-        for k in range(3):
-            np.add.at(summed, wfaces[:, k], cross)
+        weight, normal = np.ones(faces.shape), cross
     elif mode == "angle":
-        angles = trimesh.triangles.angles(positions[faces])
-        summed = trimesh.geometry.weighted_vertex_normals(n_unique, wfaces, unit, np.nan_to_num(angles))
+        weight, normal = np.nan_to_num(_trimesh().triangles.angles(positions[faces])), unit
     else:
         raise ValueError(f"unknown normals mode {mode!r}")
+    # sum over each vertex's corners: weight of the corner times its face's normal
+    corner = wfaces.ravel()
+    summed = np.stack([np.bincount(corner, (weight * normal[:, c:c + 1]).ravel(), minlength=n_unique)
+                       for c in range(3)], 1)
     summed = np.nan_to_num(np.asarray(summed, dtype=np.float64))
     length = np.linalg.norm(summed, axis=1, keepdims=True)
     n = np.divide(summed, length, out=np.zeros_like(summed), where=length > 1e-12)
@@ -163,7 +185,7 @@ def builtin(obj: Object) -> Mesh:
     """Tessellate a built-in shape, centred at the origin."""
     uv = None
     if obj.shape == "sphere":
-        m = trimesh.creation.icosphere(subdivisions=obj.subdivisions, radius=obj.radius)
+        m = _trimesh().creation.icosphere(subdivisions=obj.subdivisions, radius=obj.radius)
         pos, faces = np.asarray(m.vertices, float), np.asarray(m.faces, np.int64)
     elif obj.shape == "uv_sphere":
         pos, faces, uv = _uv_sphere(obj.radius, obj.segments or 32)
@@ -187,6 +209,7 @@ def load_mesh(obj: Object) -> Mesh:
     where = f"{obj.where}.mesh ({path})"
     if not path.is_file():
         raise RasterError("mesh file not found", where)
+    trimesh = _trimesh()
     try:
         # without force="mesh", trimesh keeps the file's own vertex normals
         m = trimesh.load(str(path), process=False)

@@ -134,7 +134,8 @@ def run_one(name, doc, spp, size_name, repeats, gl=None, rate: str | None = None
 
 def cold_start(scene_path: Path) -> dict:
     """`raster render` of a scene in a fresh process with an empty Dr.Jit kernel cache (HOME -> a new
-    folder): the render line's time, and the whole process's wall time (Python start and imports too)."""
+    folder): the render line's time, the whole process's wall time, and where it went: each
+    top-level package's import (python -X importtime, cumulative) and the render's compile and run."""
     import os
     import re
     import subprocess
@@ -143,11 +144,20 @@ def cold_start(scene_path: Path) -> dict:
     with tempfile.TemporaryDirectory() as home:
         env = dict(os.environ, HOME=home)
         t0 = time.perf_counter()
-        r = subprocess.run([sys.executable, "-m", "cli.main", "render", str(scene_path), "-o",
+        r = subprocess.run([sys.executable, "-X", "importtime", "-m", "cli.main", "render", str(scene_path), "-o",
                             str(Path(home) / "cold.exr")], capture_output=True, text=True, env=env, cwd=ROOT)
         wall = time.perf_counter() - t0
     m = re.search(r"render ([0-9.]+) s = compile ([0-9.]+) s \+ run ([0-9.]+) s", r.stdout)
     if r.returncode or not m:
         return {"error": (r.stderr or r.stdout).strip().splitlines()[-1:] or ["no output"]}
+    imports = {}
+    for line in r.stderr.splitlines():                  # "import time: self | cumulative | name"
+        parts = line.split("|")
+        if len(parts) == 3 and parts[1].strip().isdigit():
+            name = parts[2].rstrip()
+            depth = len(name) - len(name.lstrip())
+            if depth == 1:                              # imported by the program itself (top level)
+                top = name.strip().split(".")[0]
+                imports[top] = imports.get(top, 0.0) + int(parts[1]) / 1e6
     return {"render_s": float(m.group(1)), "compile_s": float(m.group(2)), "run_s": float(m.group(3)),
-            "process_s": wall}
+            "process_s": wall, "imports_s": dict(sorted(imports.items(), key=lambda kv: -kv[1])[:8])}

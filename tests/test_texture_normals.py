@@ -165,3 +165,38 @@ def test_analytic_sphere_normals_and_file_normals(tmp_path):
     bare.write_text("v -1 -1 -2\nv 1 -1 -2\nv 0 1 -2\nf 1 2 3\n")
     with pytest.raises(RasterError, match="has no vertex normals"):
         geometry.object_mesh(make_scene([{"mesh": str(bare), "normals": "file"}]).objects[0])
+
+
+def test_meshes_load_the_same_with_trimesh_imported_without_scipy():
+    """geometry imports trimesh without SciPy (0.37 s of a cold start): the loaders and the icosphere
+    give the same arrays as a trimesh that has SciPy, and trimesh warns of no fallback."""
+    import subprocess
+    import sys
+    from pathlib import Path
+    assets = Path(__file__).resolve().parents[1] / "scenes" / "assets"
+    code = """
+import sys, hashlib, logging, numpy as np
+if sys.argv[1] == "scipy":
+    import scipy.spatial, scipy.sparse, trimesh
+else:
+    from raster import geometry
+    trimesh = geometry._trimesh()
+    assert "scipy" not in sys.modules or sys.argv[1] != "ours"
+records = []
+logging.getLogger("trimesh").addHandler(type("H", (logging.Handler,), {"emit": lambda s, r: records.append(r)})())
+h = hashlib.sha1()
+for name in sys.argv[2:]:
+    m = trimesh.load(name, process=False)
+    for a in (m.vertices, m.faces, getattr(m.visual, "uv", None)):
+        if a is not None:
+            h.update(np.ascontiguousarray(a).tobytes())
+ico = trimesh.creation.icosphere(subdivisions=5)
+h.update(np.ascontiguousarray(ico.vertices).tobytes() + np.ascontiguousarray(ico.faces).tobytes())
+h.update(np.ascontiguousarray(trimesh.triangles.angles(ico.vertices[ico.faces])).tobytes())
+assert not records, [r.getMessage() for r in records]
+print(h.hexdigest())
+"""
+    files = [str(assets / "spot_triangulated.obj"), str(assets / "stanford-bunny.obj")]
+    run = lambda mode: subprocess.run([sys.executable, "-c", code, mode, *files], capture_output=True, text=True,
+                                      cwd=Path(__file__).resolve().parents[1], check=True).stdout
+    assert run("ours") == run("scipy")
