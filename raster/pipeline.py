@@ -383,19 +383,24 @@ def centre_samples(T, scene: Scene, g: Geometry, st, pattern, S: int, vis, cover
     return z, out
 
 
-def interleave(T, a):
+def interleave(T, a, scattered: bool = False):
     """A vector of k channels as one flat Float32 array, pixel-major (r g b r g b ...).
+
+    ``scattered``: ``a`` was written by a scatter; it is evaluated first (Dr.Jit 1.5 aborts,
+    "dirty variable encountered", when a pending scatter's target is scattered from).
 
     Dr.Jit stores channels apart; numpy's image wants them together. Doing the shuffle in a
     kernel costs ~1 ms at 1024^2 against ~10 ms for numpy's stack of three channels.
     """
     if dr.depth_v(a) == 1:
         return T.Float32(a)
-    k = len(a)
-    flat = dr.empty(T.Float32, k * dr.width(a[0]))
-    i = dr.arange(T.UInt32, dr.width(a[0])) * k
-    for c in range(k):
-        dr.scatter(flat, T.Float32(a[c]), i + c)
+    if scattered:
+        dr.eval(a)
+    n = dr.width(a[0])
+    flat = dr.empty(T.Float32, len(a) * n)
+    # a vector scattered into a flat array writes flat[k i + c]: one kernel (one scatter per channel
+    # made one kernel each)
+    dr.scatter(flat, dr.float32_array_t(type(a))(a), dr.arange(T.UInt32, n))
     return flat
 
 
@@ -433,30 +438,40 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True) -> I
         vis = depth.visibility(T, st, W, H, pattern, cam.near, cam.far, budget["total"])   # coverage + z-buffer
         mark("coverage + z-buffer", vis)
         covered, tri = depth.decode(T, vis)
-        s = dr.arange(T.UInt32, W * H * S) % S
-        idx = dr.compress(covered & (s < spp))                 # the visible colour samples
+        s = dr.arange(T.UInt32, W * H * S) % S if S > 1 else dr.zeros(T.UInt32, W * H)
+        idx = dr.compress(covered & (s < spp) if S > 1 else covered)     # the visible colour samples
         if dr.width(idx):
             sh = Shading(T, scene, shader, prune)
-            samples_a = dr.zeros(T.Float, W * H * S)
-            dr.scatter(samples_a, T.Float(1.0), idx)
-            if spp > 1 and scene.render.shading_rate == "pixel":
-                lanes, sx, sy, count = pixel_rate(T, scene, pattern, S, spp, vis, idx)
-                shading_idx = dr.gather(T.UInt32, idx, lanes)
-                colour = shade_samples(T, scene, g, st, pattern, S, tri, shading_idx, sh, at=(sx, sy))
-                mark("shading", colour, samples_a)
-                # the box filter: each shading lane adds its colour for the samples it stands for
-                rgb = dr.zeros(T.Array3f, W * H)
-                dr.scatter_add(rgb, colour * (T.Float(count) * (1.0 / spp)), shading_idx // S)
+            if S == 1:
+                # one sample per pixel: the shaded colour is the pixel's, written straight into the
+                # interleaved image (no sample buffer, no resolve: 3-4 ms of a 1024^2 frame)
+                colour = shade_samples(T, scene, g, st, pattern, S, tri, idx, sh)
+                rgb = dr.zeros(T.Float32, 3 * W * H)
+                dr.scatter(rgb, dr.float32_array_t(type(colour))(colour), idx)   # a vector into a flat
+                                                                                 # array: rgb[3 idx + c]
+                alpha = dr.select(covered, T.Float(1.0), T.Float(0.0))
+                mark("shading", rgb, alpha)
             else:
-                samples_rgb = dr.zeros(T.Array3f, W * H * S)
-                dr.scatter(samples_rgb, shade_samples(T, scene, g, st, pattern, S, tri, idx, sh), idx)
-                mark("shading", samples_rgb, samples_a)
-                rgb = T.Array3f(*[resolve.box(samples_rgb[k], spp, S) for k in range(3)])
-            alpha = resolve.box(samples_a, spp, S)
+                if scene.render.shading_rate == "pixel":
+                    lanes, sx, sy, count = pixel_rate(T, scene, pattern, S, spp, vis, idx)
+                    shading_idx = dr.gather(T.UInt32, idx, lanes)
+                    colour = shade_samples(T, scene, g, st, pattern, S, tri, shading_idx, sh, at=(sx, sy))
+                    mark("shading", colour)
+                    # the box filter: each shading lane adds its colour for the samples it stands for
+                    rgb = dr.zeros(T.Array3f, W * H)
+                    dr.scatter_add(rgb, colour * (T.Float(count) * (1.0 / spp)), shading_idx // S)
+                else:
+                    # no memset: the resolve reads only the covered samples' slots
+                    samples_rgb = dr.empty(T.Array3f, W * H * S)
+                    dr.scatter(samples_rgb, shade_samples(T, scene, g, st, pattern, S, tri, idx, sh), idx)
+                    mark("shading", samples_rgb)
+                    rgb = resolve.box(samples_rgb, spp, S, covered)
+                alpha = T.Float(resolve.fraction(covered, spp, S))
             mark("resolve", rgb, alpha)
         z, aov_out = centre_samples(T, scene, g, st, pattern, S, vis, covered, tri, s, aovs)
-    rgb, alpha, z = interleave(T, rgb), interleave(T, alpha), interleave(T, z)
-    aov_out = {name: interleave(T, a) for name, a in aov_out.items()}
+    rgb = interleave(T, rgb, scattered=spp > 1 and scene.render.shading_rate == "pixel")
+    alpha, z = interleave(T, alpha), interleave(T, z)
+    aov_out = {name: interleave(T, a, scattered=True) for name, a in aov_out.items()}
     dr.eval(rgb, alpha, z, *aov_out.values())
     dr.sync_thread()
     mark("Z and AOVs")

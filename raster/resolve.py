@@ -12,17 +12,49 @@ import drjit as dr
 FLOAT64_PAST = 16      # samples per pixel past which the box filter sums in float64
 
 
-def box(values, samples_per_pixel: int, stride: int):
-    """Mean of the first ``samples_per_pixel`` of every ``stride`` consecutive samples.
+def box(values, samples_per_pixel: int, stride: int, covered=None):
+    """Mean of the first ``samples_per_pixel`` of every ``stride`` consecutive samples; with
+    ``covered`` (a mask per sample) the other samples count as zero whatever they hold.
 
-    Slots past ``samples_per_pixel`` (the pixel-centre AOV sample) must hold zeros. Past
-    FLOAT64_PAST samples the sum runs in float64: in float32 its rounding grows with the
+    Past FLOAT64_PAST samples the sum runs in float64: in float32 its rounding grows with the
     sample count (6e-7 of the value at 1024 spp, measured on the cosine checks), which the
     harness would see as error; up to 16 it stays under 2.5e-7, and float64 would cost 15-20%
     of a 4 or 16 spp frame of Spot at 512 x 512 (measured).
     """
     if samples_per_pixel <= FLOAT64_PAST:
-        return dr.block_reduce(dr.ReduceOp.Add, values, stride) * (1.0 / samples_per_pixel)
+        # each pixel gathers its samples, every channel in the same kernel as what reads the image;
+        # dr.block_reduce ran one kernel per channel, 5 ms each for 1024^2 x 5 slots (measured)
+        leaf = type(values) if dr.depth_v(values) == 1 else type(values[0])
+        UInt32 = dr.uint32_array_t(leaf)
+        first = dr.arange(UInt32, dr.width(values) // stride) * stride
+        def sample(k):
+            if covered is None:
+                return dr.gather(type(values), values, first + k)
+            on = dr.gather(type(covered), covered, first + k)
+            return dr.select(on, dr.gather(type(values), values, first + k, on), 0.0)
+        total = sample(0)
+        for k in range(1, samples_per_pixel):
+            total += sample(k)
+        return total * (1.0 / samples_per_pixel)
+    if dr.depth_v(values) > 1:              # a channel at a time: one float64 temporary alive, not three
+        return type(values)(*[box(values[c], samples_per_pixel, stride, covered) for c in range(len(values))])
+    if covered is not None:                 # and the slots past the colour samples (the centre's) as zero
+        slot = dr.arange(dr.uint32_array_t(type(covered)), dr.width(covered)) % stride
+        values = dr.select(covered & (slot < samples_per_pixel), values, 0.0)
     F64 = dr.float64_array_t(type(values))
     out = dr.block_reduce(dr.ReduceOp.Add, F64(values), stride)
     return type(values)(out * (1.0 / samples_per_pixel))
+
+def fraction(covered, samples_per_pixel: int, stride: int):
+    """A: the covered fraction of each pixel's first ``samples_per_pixel`` samples."""
+    UInt32 = dr.uint32_array_t(type(covered))
+    if samples_per_pixel > FLOAT64_PAST:          # an exact integer count, 4 bytes a sample
+        slot = dr.arange(UInt32, dr.width(covered)) % stride
+        count = dr.block_reduce(dr.ReduceOp.Add, dr.select(covered & (slot < samples_per_pixel), UInt32(1),
+                                                           UInt32(0)), stride)
+        return dr.float32_array_t(UInt32)(count) * (1.0 / samples_per_pixel)
+    first = dr.arange(UInt32, dr.width(covered) // stride) * stride
+    count = UInt32(0)
+    for k in range(samples_per_pixel):
+        count += dr.select(dr.gather(type(covered), covered, first + k), 1, 0)
+    return dr.float32_array_t(UInt32)(count) * (1.0 / samples_per_pixel)
