@@ -197,9 +197,11 @@ def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0, 
     tri_r, ly = expand(T, bh, rows)
     py_r = dr.gather(T.Int32, st.by0, tri_r) + T.Int32(ly)
     x0, x1 = row_spans(T, st, tri_r, py_r)
+    dr.eval(py_r, x0, x1)       # one kernel: the gathers below would evaluate each of them apart (3 x the spans)
     keep = dr.compress(x1 >= x0)
     tri_r, py_r, x0, x1 = (dr.gather(type(v), v, keep) for v in (tri_r, py_r, x0, x1))
     width = T.UInt32(x1 - x0 + 1) if dr.width(keep) else dr.zeros(T.UInt32, 0)
+    dr.eval(tri_r, py_r, x0, width)
     total = int(dr.sum(T.UInt64(width))[0]) if dr.width(keep) else 0   # 64-bit: checked before any overflow
     lanes = total * samples
     from .resources import check_candidates
