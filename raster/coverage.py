@@ -155,14 +155,20 @@ def expand(T: Types, count, total: int):
     return owner, dr.arange(T.UInt32, total) - dr.gather(T.UInt32, offset, owner)
 
 
-def row_spans(T: Types, st: ScreenTriangles, tri, py):
+def row_spans(T: Types, st: ScreenTriangles, tri, py, band=(0, ONE - 1), reach=(0, ONE - 1)):
     """The pixels [x0, x1] of row py that triangle ``tri`` can cover: the x-extent of the triangle
     cut to the row's band of sample heights (its vertices in the band, its edges' crossings of the
-    band's top and bottom), a few fixed-point units wider than exact, clamped to the bounding box."""
+    band's top and bottom), a few fixed-point units wider than exact, clamped to the bounding box.
+
+    ``band``: the lowest and highest sample offset in y inside the pixel, fixed point (the
+    pattern's: at 1 spp the single line y = py + 1/2, where the whole row [py, py + 1) would let a
+    small triangle's candidates span pixels no sample of which it can reach); ``reach``: the same
+    for the offsets in x.
+    """
     F64 = dr.float64_array_t(T.Float)
     t = st.gather(tri)
-    y0 = F64(T.Int64(py) << SUBPIXEL_BITS)
-    y1 = y0 + (ONE - 1)
+    row = F64(T.Int64(py) << SUBPIXEL_BITS)
+    y0, y1 = row + band[0], row + band[1]
     vx = [F64(t.x0), F64(t.x1), F64(t.x2)]
     vy = [F64(t.y0), F64(t.y1), F64(t.y2)]
     lo, hi = F64(math.inf), F64(-math.inf)
@@ -177,17 +183,20 @@ def row_spans(T: Types, st: ScreenTriangles, tri, py):
             x = vx[a] + (yl - vy[a]) * (vx[b] - vx[a]) / dr.select(dy != 0, dy, 1.0)
             lo = dr.select(crosses, dr.minimum(lo, x), lo)
             hi = dr.select(crosses, dr.maximum(hi, x), hi)
-    x0 = dr.maximum(T.Int32(dr.floor((lo - 4) * (1.0 / ONE))), t.bx0)
-    x1 = dr.minimum(T.Int32(dr.floor((hi + 4) * (1.0 / ONE))), t.bx1)
+    # pixel px holds samples at px ONE + reach: the pixels with one in [lo, hi] (4 units of slack
+    # for the rounding of the crossings)
+    x0 = dr.maximum(T.Int32(dr.ceil((lo - reach[1] - 4) * (1.0 / ONE))), t.bx0)
+    x1 = dr.minimum(T.Int32(dr.floor((hi - reach[0] + 4) * (1.0 / ONE))), t.bx1)
     return x0, x1
 
 
-def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0, samples_per_pixel: int | None = None):
+def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0, samples_per_pixel: int | None = None,
+               pattern: np.ndarray | None = None):
     """Expand every triangle into (triangle, pixel, sample) lanes: per row of its bounding box, the
     span of pixels it can reach (row_spans), so that a large triangle does not test its whole box.
 
     Returns (tri: UInt32, px: Int32, py: Int32, s: UInt32), one lane per sample of every pixel
-    of every span.
+    of every span. With the sample ``pattern``, spans are cut to the band of its samples' heights.
     """
     if len(st) == 0:
         z = dr.zeros(T.UInt32, 0)
@@ -196,7 +205,12 @@ def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0, 
     rows = int(dr.sum(T.UInt64(bh))[0])
     tri_r, ly = expand(T, bh, rows)
     py_r = dr.gather(T.Int32, st.by0, tri_r) + T.Int32(ly)
-    x0, x1 = row_spans(T, st, tri_r, py_r)
+    if pattern is None:
+        x0, x1 = row_spans(T, st, tri_r, py_r)
+    else:
+        fixed = np.round(np.asarray(pattern) * ONE).astype(np.int64)
+        x0, x1 = row_spans(T, st, tri_r, py_r, band=(int(fixed[:, 1].min()), int(fixed[:, 1].max())),
+                           reach=(int(fixed[:, 0].min()), int(fixed[:, 0].max())))
     dr.eval(py_r, x0, x1)       # one kernel: the gathers below would evaluate each of them apart (3 x the spans)
     keep = dr.compress(x1 >= x0)
     tri_r, py_r, x0, x1 = (dr.gather(type(v), v, keep) for v in (tri_r, py_r, x0, x1))

@@ -36,7 +36,7 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
         return vis
     # One lane per (triangle, pixel) candidate; its samples in a symbolic Dr.Jit loop, so that the
     # triangle's data is gathered once per pixel, not once per sample.
-    tri, px, py, _ = coverage.candidates(T, st, 1, allocated, samples_per_pixel=S)
+    tri, px, py, _ = coverage.candidates(T, st, 1, allocated, samples_per_pixel=S, pattern=pattern)
     if dr.width(tri) == 0:
         return vis
     sti = st.gather(tri)

@@ -141,7 +141,7 @@ def sample_counts(scene: Scene) -> np.ndarray:
     meshes = [geometry.object_mesh(o) for o in scene.objects]
     _, st = geometry_stages(T, scene, meshes)
     if len(st):
-        tri, px, py, s = coverage.candidates(T, st, S)
+        tri, px, py, s = coverage.candidates(T, st, S, pattern=pattern)   # the spans the render uses
         if dr.width(tri):
             X, Y = coverage.sample_position(T, pattern, px, py, s)
             _, inside = coverage.edge_functions(st.gather(tri), X, Y)
@@ -405,7 +405,8 @@ def interleave(T, a, scattered: bool = False):
 
 
 def _numpy(flat, H, W, k=None):
-    return np.array(flat, copy=True).reshape((H, W) if k is None else (H, W, k))
+    # a view of Dr.Jit's buffer, which the array keeps alive: no copy (3 ms of a 1024^2 frame)
+    return flat.numpy().reshape((H, W) if k is None else (H, W, k))
 
 
 def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True) -> Image:

@@ -150,3 +150,43 @@ def test_sample_patterns_lie_inside_the_pixel_and_are_distinct():
         assert p.shape == (spp, 2) and (p > 0).all() and (p < 1).all()
         assert len({tuple(r) for r in p}) == spp
         np.testing.assert_array_equal(p.mean(0), [0.5, 0.5])      # centred: no sub-pixel shift of the image
+
+
+def inside_top_left(tri, pts):
+    """Oracle with the fill rule: a point on an edge belongs to the triangle when the edge is a top
+    edge (horizontal, the triangle below it on the y-down screen) or a left edge (exact rationals)."""
+    from fractions import Fraction as Fr
+    v = [(Fr(x), Fr(y)) for x, y in tri]
+    E = lambda a, b, x, y: (b[0] - a[0]) * (y - a[1]) - (b[1] - a[1]) * (x - a[0])
+    if E(v[0], v[1], *v[2]) < 0:                      # the rasterizer's winding: E_01(v2) > 0
+        v = [v[0], v[2], v[1]]
+    out = []
+    for x, y in pts:
+        x, y = Fr(x), Fr(y)
+        ok = True
+        for a, b in ((v[1], v[2]), (v[2], v[0]), (v[0], v[1])):
+            e, dx, dy = E(a, b, x, y), b[0] - a[0], b[1] - a[1]
+            ok &= e > 0 or (e == 0 and (dy < 0 or (dy == 0 and dx > 0)))
+        out.append(ok)
+    return np.array(out)
+
+
+@pytest.mark.parametrize("spp", [1, 4])
+def test_edges_and_vertices_exactly_on_samples_follow_the_fill_rule(spp):
+    """Triangles whose edges run exactly along rows and columns of samples (at 1 spp the pixel centres):
+    the candidate spans, cut to the pattern's band of sample heights, must keep every such sample."""
+    pat = coverage.sample_pattern(spp)
+    ox, oy = pat[:, 0].min(), pat[:, 1].min()
+    n = 24
+    tris = [[(2 + ox, 3 + oy), (20 + ox, 3 + oy), (8 + ox, 15 + oy)],        # a top edge on a sample row
+            [(2 + ox, 20 + oy), (20 + ox, 20 + oy), (8 + ox, 9 + oy)],       # a bottom edge on one
+            [(4 + ox, 2 + oy), (4 + ox, 21 + oy), (17 + ox, 11 + oy)],       # a vertical edge on a column
+            [(11 + ox, 5 + oy), (11 + ox, 5 + oy + 1e-3), (11.001 + ox, 5 + oy)]]   # a tiny one at a sample
+    py, px, s = np.meshgrid(np.arange(n), np.arange(n), np.arange(spp), indexing="ij")
+    pts = np.stack([px + pat[s, 0], py + pat[s, 1]], -1).reshape(-1, 2)
+    for i, tri in enumerate(tris):
+        tri = snapped(tri)
+        counts = pipeline.sample_counts(canon_scene([{"data": flat_mesh([tri], n)}], n, spp))
+        expected = inside_top_left(tri, pts).reshape(n, n, spp)
+        assert expected.sum() > 0 or i == 3
+        np.testing.assert_array_equal(counts, expected.astype(counts.dtype), err_msg=str(tri))
