@@ -219,7 +219,7 @@ def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0, 
     total = int(dr.sum(T.UInt64(width))[0]) if dr.width(keep) else 0   # 64-bit: checked before any overflow
     lanes = total * samples
     from .resources import check_candidates
-    check_candidates(total, allocated)
+    check_candidates(total, allocated, T.name)
     if total * (samples_per_pixel or samples) >= 2 ** 32:
         raise RasterError(f"this render needs {total * (samples_per_pixel or samples):,} coverage tests, past the "
                           f"2^32 limit of one pass: lower the film size or spp")

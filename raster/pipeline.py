@@ -323,29 +323,35 @@ def pixel_rate(T, scene: Scene, pattern, S: int, spp: int, vis, idx):
     F64 = dr.float64_array_t(T.Float)
     pixel = idx // S
     s = idx - pixel * S
-    key = dr.gather(T.UInt64, vis, idx)
+    tri = dr.gather(T.UInt64, vis, idx) & 0xFFFFFFFF
+    n = dr.width(idx)
+
+    # a sample leads when no earlier sample of its pixel shows its triangle (s / 2 gathers on average)
+    def earlier(k, lead):
+        lead &= (dr.gather(T.UInt64, vis, pixel * S + k) & 0xFFFFFFFF) != tri
+        return k + 1, lead
+
+    _, lead = dr.while_loop(state=(dr.zeros(T.UInt32, n), dr.full(T.Bool, True, n)),
+                            cond=lambda k, lead: k < s, body=earlier)
+    lanes = dr.compress(lead)
+    lpixel, ltri = dr.gather(T.UInt32, pixel, lanes), dr.gather(T.UInt64, tri, lanes)
     OX, OY = F64(pattern[:, 0].tolist()), F64(pattern[:, 1].tolist())
 
-    def body(k, first, count, cx, cy):
-        other = dr.gather(T.UInt64, vis, pixel * S + k)
-        same = (other & 0xFFFFFFFF) == (key & 0xFFFFFFFF)        # the same triangle (and covered: key is)
-        first = dr.select(same & (k < first), k, first)
+    # the leaders only: how many of the pixel's samples show the triangle, and their centroid
+    def gather_same(k, count, cx, cy):
+        same = (dr.gather(T.UInt64, vis, lpixel * S + k) & 0xFFFFFFFF) == ltri   # covered: EMPTY never matches
         count += dr.select(same, 1, 0)
         cx += dr.select(same, dr.gather(F64, OX, k), 0.0)
         cy += dr.select(same, dr.gather(F64, OY, k), 0.0)
-        return k + 1, first, count, cx, cy
+        return k + 1, count, cx, cy
 
-    n = dr.width(idx)
-    _, first, count, cx, cy = dr.while_loop(
-        state=(dr.zeros(T.UInt32, n), dr.full(T.UInt32, spp, n), dr.zeros(T.UInt32, n),
-               dr.zeros(F64, n), dr.zeros(F64, n)),
-        cond=lambda k, *_: k < spp, body=body)
-    lanes = dr.compress(first == s)
-    pix = dr.gather(T.UInt32, pixel, lanes)
-    c = F64(dr.gather(T.UInt32, count, lanes))
-    py = pix // W
-    return (lanes, F64(pix - py * W) + dr.gather(F64, cx, lanes) / c, F64(py) + dr.gather(F64, cy, lanes) / c,
-            dr.gather(T.UInt32, count, lanes))
+    m = dr.width(lanes)
+    _, count, cx, cy = dr.while_loop(state=(dr.zeros(T.UInt32, m), dr.zeros(T.UInt32, m), dr.zeros(F64, m),
+                                            dr.zeros(F64, m)),
+                                     cond=lambda k, *_: k < spp, body=gather_same)
+    c = F64(count)
+    py = lpixel // W
+    return lanes, F64(lpixel - py * W) + cx / c, F64(py) + cy / c, count
 
 
 AOV_TYPES = {"position": "Array3f", "normal": "Array3f", "uv": "Array2f", "triangle": "Float32"}
@@ -427,7 +433,8 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True) -> I
         pattern = np.concatenate([pattern, [[0.5, 0.5]]])
     S = len(pattern)
     n_tris = sum(len(m.faces) for m in meshes)
-    budget = resources.check(sum(len(m.positions) for m in meshes), n_tris, W, H, S, T.precision == "double")
+    budget = resources.check(sum(len(m.positions) for m in meshes), n_tris, W, H, S, T.precision == "double",
+                             T.name)
 
     dr.set_flag(dr.JitFlag.KernelHistory, True)
     dr.kernel_history()                                   # clear
@@ -455,12 +462,16 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True) -> I
             else:
                 if scene.render.shading_rate == "pixel":
                     lanes, sx, sy, count = pixel_rate(T, scene, pattern, S, spp, vis, idx)
-                    shading_idx = dr.gather(T.UInt32, idx, lanes)
-                    colour = shade_samples(T, scene, g, st, pattern, S, tri, shading_idx, sh, at=(sx, sy))
-                    mark("shading", colour)
-                    # the box filter: each shading lane adds its colour for the samples it stands for
-                    rgb = dr.zeros(T.Array3f, W * H)
-                    dr.scatter_add(rgb, colour * (T.Float(count) * (1.0 / spp)), shading_idx // S)
+                    lead = dr.gather(T.UInt32, idx, lanes)
+                    colour = shade_samples(T, scene, g, st, pattern, S, tri, lead, sh, at=(sx, sy))
+                    # each leader's colour, weighted by the samples it stands for, in its own slot; the
+                    # resolve sums the leaders' slots in order (deterministic, no atomics)
+                    samples_rgb = dr.empty(T.Array3f, W * H * S)
+                    dr.scatter(samples_rgb, colour * T.Float(count), lead)
+                    leaders = dr.zeros(T.Bool, W * H * S)
+                    dr.scatter(leaders, True, lead)
+                    mark("shading", samples_rgb, leaders)
+                    rgb = resolve.box(samples_rgb, spp, S, leaders)
                 else:
                     # no memset: the resolve reads only the covered samples' slots
                     samples_rgb = dr.empty(T.Array3f, W * H * S)
@@ -470,7 +481,7 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True) -> I
                 alpha = T.Float(resolve.fraction(covered, spp, S))
             mark("resolve", rgb, alpha)
         z, aov_out = centre_samples(T, scene, g, st, pattern, S, vis, covered, tri, s, aovs)
-    rgb = interleave(T, rgb, scattered=spp > 1 and scene.render.shading_rate == "pixel")
+    rgb = interleave(T, rgb)
     alpha, z = interleave(T, alpha), interleave(T, z)
     aov_out = {name: interleave(T, a, scattered=True) for name, a in aov_out.items()}
     dr.eval(rgb, alpha, z, *aov_out.values())

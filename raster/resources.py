@@ -5,8 +5,10 @@ vertices (positions, normals, UVs, clip coordinates), triangles (assembled, clip
 set up: vertices, weights, fixed-point and float screen positions), samples (the 64-bit
 visibility buffer, the colour and coverage samples, the compressed indices), and, once the
 triangles are set up, the coverage candidates (two 32-bit words each). The limit is the
-machine's available memory (``/proc/meminfo``'s MemAvailable), or RASTER_MEMORY_LIMIT
-(bytes, or with a K/M/G suffix) when set.
+memory the arrays will live in: on the llvm (CPU) backend the machine's available memory
+(``/proc/meminfo``'s MemAvailable), on cuda the GPU's free memory (``cuMemGetInfo``, after Dr.Jit
+has handed its cached blocks back); RASTER_MEMORY_LIMIT (bytes, or with a K/M/G suffix)
+overrides both.
 """
 from __future__ import annotations
 
@@ -26,7 +28,46 @@ SAMPLE_BYTES_DOUBLE = 112
 CANDIDATE_BYTES = 8
 
 
-def available() -> int:
+def cuda_free() -> int | None:
+    """Free memory of the GPU Dr.Jit renders on (device 0, its primary context), or None if the
+    driver cannot say."""
+    import ctypes
+    try:
+        cuda = ctypes.CDLL("libcuda.so.1")
+    except OSError:
+        return None
+    import drjit as dr
+    dr.flush_malloc_cache()                    # blocks Dr.Jit keeps for reuse count as free
+    ctx, dev = ctypes.c_void_p(), ctypes.c_int(0)
+    if cuda.cuInit(0) != 0 or cuda.cuDeviceGet(ctypes.byref(dev), 0) != 0:
+        return None
+    if cuda.cuDevicePrimaryCtxRetain(ctypes.byref(ctx), dev) != 0:
+        return None
+    try:
+        if cuda.cuCtxPushCurrent_v2(ctx) != 0:
+            return None
+        free, total = ctypes.c_size_t(), ctypes.c_size_t()
+        ok = cuda.cuMemGetInfo_v2(ctypes.byref(free), ctypes.byref(total)) == 0
+        cuda.cuCtxPopCurrent_v2(ctypes.byref(ctypes.c_void_p()))
+        return free.value if ok else None
+    finally:
+        cuda.cuDevicePrimaryCtxRelease_v2(dev)
+
+
+def host_available() -> int:
+    """The machine's available memory (MemAvailable), or all of it where /proc/meminfo is absent."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def available(backend: str = "llvm") -> int:
+    """Bytes the render may use on ``backend`` (see the module's docstring)."""
     env = os.environ.get("RASTER_MEMORY_LIMIT")
     if env:
         units = {"K": 1 << 10, "M": 1 << 20, "G": 1 << 30}
@@ -36,14 +77,11 @@ def available() -> int:
         except (ValueError, IndexError):
             raise RasterError(f"RASTER_MEMORY_LIMIT={os.environ['RASTER_MEMORY_LIMIT']!r} is not a size "
                               f"(bytes, or a number with K, M or G)") from None
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    if backend == "cuda":
+        free = cuda_free()
+        if free is not None:
+            return free
+    return host_available()
 
 
 def gib(n: float) -> str:
@@ -60,10 +98,15 @@ def estimate(vertices: int, triangles: int, width: int, height: int, slots: int,
     return parts
 
 
-def check(vertices: int, triangles: int, width: int, height: int, slots: int, double: bool) -> dict:
+def _where(backend: str) -> str:
+    return "available on the GPU" if backend == "cuda" else "available"
+
+
+def check(vertices: int, triangles: int, width: int, height: int, slots: int, double: bool,
+          backend: str = "llvm") -> dict:
     """Raise a RasterError naming the estimate and what to lower when the render cannot fit."""
     e = estimate(vertices, triangles, width, height, slots, double)
-    limit = available()
+    limit = available(backend)
     if e["total"] > limit:
         biggest = max(("triangles", "samples", "vertices"), key=lambda k: e[k])
         advice = {"triangles": "use a coarser mesh (fewer triangles)",
@@ -71,15 +114,15 @@ def check(vertices: int, triangles: int, width: int, height: int, slots: int, do
                   "samples": "lower spp or the film size"}[biggest]
         raise RasterError(f"this render needs about {gib(e['total'])} ({triangles:,} triangles: "
                           f"{gib(e['triangles'])}; {width}x{height} pixels x {slots} samples: {gib(e['samples'])}), "
-                          f"more than the {gib(limit)} available: {advice}")
+                          f"more than the {gib(limit)} {_where(backend)}: {advice}")
     return e
 
 
-def check_candidates(count: int, base: int) -> None:
+def check_candidates(count: int, base: int, backend: str = "llvm") -> None:
     """After triangle setup: the coverage candidates on top of what is already allocated."""
     need = base + count * CANDIDATE_BYTES
-    limit = available()
+    limit = available(backend)
     if need > limit:
         raise RasterError(f"the triangles' bounding boxes hold {count:,} (pixel, triangle) candidates: "
-                          f"about {gib(need)} in all, more than the {gib(limit)} available: "
+                          f"about {gib(need)} in all, more than the {gib(limit)} {_where(backend)}: "
                           f"lower the film size, or split huge triangles")

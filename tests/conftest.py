@@ -9,6 +9,26 @@ import pytest
 from raster import geometry, pipeline, scene
 
 
+# The backend scenes are built for: each_backend (below) sets it per test.
+BACKEND = {"name": "llvm"}
+
+
+def _has(name: str) -> bool:
+    import drjit as dr
+    return dr.has_backend(dr.JitBackend.CUDA if name == "cuda" else dr.JitBackend.LLVM)
+
+
+@pytest.fixture(params=["llvm", "cuda"])
+def each_backend(request):
+    """Run a test on every backend (cuda where this machine has a GPU and driver): modules opt in
+    with ``pytestmark = pytest.mark.usefixtures("each_backend")``; their scenes get the backend."""
+    if not _has(request.param):
+        pytest.skip(f"no {request.param} backend on this machine")
+    BACKEND["name"] = request.param
+    yield request.param
+    BACKEND["name"] = "llvm"
+
+
 def make_scene(objects=(), lights=None, **tables) -> scene.Scene:
     """A Scene from TOML-like dicts. ``objects`` items may carry 'data': a geometry.Mesh."""
     objs, datas = [], []
@@ -19,6 +39,8 @@ def make_scene(objects=(), lights=None, **tables) -> scene.Scene:
             o.setdefault("shape", "plane")       # placeholder, replaced by the arrays
         objs.append(o)
     doc = {k: v for k, v in tables.items()}
+    if BACKEND["name"] != "llvm":
+        doc["render"] = {"backend": BACKEND["name"], **doc.get("render", {})}
     doc["objects"] = objs
     doc["lights"] = list(lights) if lights is not None else [{"type": "ambient", "intensity": [1, 1, 1]}]
     sc = scene.parse(doc, "test")

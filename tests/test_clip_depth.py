@@ -9,6 +9,8 @@ import pytest
 from raster import geometry, pipeline
 from conftest import canon_scene, make_scene
 
+pytestmark = pytest.mark.usefixtures("each_backend")   # on llvm, and on cuda where there is a GPU
+
 N = 64
 
 

@@ -7,6 +7,8 @@ import pytest
 from raster import coverage, pipeline
 from conftest import canon_scene, flat_mesh
 
+pytestmark = pytest.mark.usefixtures("each_backend")   # on llvm, and on cuda where there is a GPU
+
 N = 64
 
 

@@ -342,3 +342,22 @@ def test_ten_million_triangles_render():
 if __name__ == "__main__":      # the README's table: python tests/test_hard_cases.py
     for key in SCALE_TOLERANCE:
         print(f"{key[0]:>9} by {key[1]:<8g} {key[2]:>6} precision: {scale_error(*key):.3g}")
+
+
+def test_on_cuda_the_memory_guard_counts_the_gpus_free_memory(monkeypatch):
+    """A GPU render must fit the device's free memory, not the host's (cuda_free is the driver's
+    cuMemGetInfo; here replaced by a small GPU)."""
+    import drjit as dr
+    from raster.errors import RasterError
+    monkeypatch.delenv("RASTER_MEMORY_LIMIT", raising=False)
+    monkeypatch.setattr(resources, "cuda_free", lambda: 256 << 20)
+    assert resources.available("cuda") == 256 << 20
+    assert resources.available("llvm") == resources.host_available() > 256 << 20
+    with pytest.raises(RasterError, match=r"more than the 0.25 GiB available on the GPU: lower spp"):
+        resources.check(1000, 1000, 2048, 2048, 17, False, "cuda")
+    resources.check(1000, 1000, 2048, 2048, 17, False, "llvm")          # fits the host
+    monkeypatch.setattr(resources, "cuda_free", lambda: None)            # a driver that cannot say
+    assert resources.available("cuda") == resources.host_available()
+    monkeypatch.undo()
+    free = resources.cuda_free()
+    assert (free is None) if not dr.has_backend(dr.JitBackend.CUDA) else free > 0

@@ -10,6 +10,8 @@ import pytest
 from raster import geometry, pipeline
 from conftest import make_scene, plane_hits
 
+pytestmark = pytest.mark.usefixtures("each_backend")   # on llvm, and on cuda where there is a GPU
+
 PLANE = {"shape": "plane", "size": 200.0}
 
 
