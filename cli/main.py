@@ -482,9 +482,9 @@ def bench(compare_llvmpipe, json_out, baseline, repeats, names, sizes, no_cold_s
 
     With --compare-llvmpipe, the same frame in OpenGL on llvmpipe at its honest best: lights and
     texture use compiled in, RGBA32F, a 4-channel read-back, the same culling, the same shading
-    rate (sample shading or plain MSAA). Each side is timed alone and then alternating frame by
-    frame; the ratio ours / GL is from the alternating frames. GL with RGBA8 and back-face culling
-    is reported as information.
+    rate (sample shading or plain MSAA). Each side is timed alone, then alternating frame by frame
+    (which slows GL: both thread pools share the cores); the ratio ours / GL is from each alone,
+    the alternating one is shown beside it. GL with RGBA8 and back-face culling is information.
     """
     import json as json_mod
     from references import bench as b, limits
@@ -510,7 +510,7 @@ def bench(compare_llvmpipe, json_out, baseline, repeats, names, sizes, no_cold_s
                f"{peaks['gbytes']:.1f} GB/s (Dr.Jit y = 2x + 1)")
     rows = []
     click.echo(f"{'workload':<22} {'size':>5} {'ours ms':>8} {'(min-max)':>15} {'cold ms':>8}"
-               + (f" {'GL ms':>7} {'(min-max)':>13} {'ratio':>6} {'alone us/GL':>12} {'GL rgba8':>8}"
+               + (f" {'GL ms':>7} {'(min-max)':>13} {'ratio':>6} {'alternating':>15} {'GL rgba8':>8}"
                   f" {'img diff':>8}" if gl else "")
                + f" {'Mtri/s':>7} {'Mfrag/s':>8} {'limit':>6}" + (f" {'vs base':>8}" if base else ""))
     try:
@@ -526,13 +526,14 @@ def bench(compare_llvmpipe, json_out, baseline, repeats, names, sizes, no_cold_s
                         f"{r['ours_cold_ms']:>8.0f}")
                 if gl:
                     if r.get("gl_ms") is not None:
-                        alone = f"{r['ours_ms']:.0f}/{r['gl_alone_ms']:.0f}"
+                        alt = (f"{r['ours_alternating_ms']:.0f}/{r['gl_alternating_ms']:.0f}="
+                               f"{r['ratio_alternating']:.2f}")
                         line += (f" {r['gl_ms']:>7.1f} "
                                  f"{'(' + format(r['gl_ms_min'], '.1f') + '-' + format(r['gl_ms_max'], '.1f') + ')':>13} "
-                                 f"{r['ratio']:>6.2f} {alone:>12} {r['gl_rgba8_cull_ms']:>8.1f}"
+                                 f"{r['ratio']:>6.2f} {alt:>15} {r['gl_rgba8_cull_ms']:>8.1f}"
                                  f" {100 * r['image_mean_rel_diff']:>7.2f}%")
                     else:
-                        line += f" {'n/a':>7} {'':>13} {'':>6} {'':>12} {'':>8} {'':>8}"
+                        line += f" {'n/a':>7} {'':>13} {'':>6} {'':>15} {'':>8} {'':>8}"
                 line += f" {r['mtris_per_s']:>7.1f} {r['mfrags_per_s']:>8.1f} {100 * r['fraction_of_limit']:>5.1f}%"
                 if base:
                     line += " " + _versus(r, base.get((name, size)))

@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 
 import drjit as dr
+import numpy as np
 
 from .backend import Batch, Types, cat
 
@@ -157,10 +158,19 @@ def clip(T: Types, t: Triangles, width: int, height: int) -> Triangles:
     planes = [(0.0, 0.0, 1.0, 1.0),                     # near: z + w >= 0
               (1.0, 0.0, 0.0, gx), (-1.0, 0.0, 0.0, gx),  # guard band, x
               (0.0, 1.0, 0.0, gy), (0.0, -1.0, 0.0, gy)]  # guard band, y
-    for plane in planes:
-        if len(t) == 0:
-            break
+    if len(t) == 0:
+        return t
+    # which planes any triangle crosses, in one reduction (one read back, not one per plane); a
+    # triangle clipped by one plane lies inside the others' half-spaces if it did before (its new
+    # vertices are on its edges), so the set does not grow while clipping
+    mask = T.UInt32(0)
+    for k, plane in enumerate(planes):
         crosses = (_dist(plane, t.c0) < 0) | (_dist(plane, t.c1) < 0) | (_dist(plane, t.c2) < 0)
-        if dr.any(crosses):
+        mask |= dr.select(crosses, T.UInt32(1 << k), T.UInt32(0))
+    # (numpy's OR over the evaluated masks: Dr.Jit 1.5's reduce(Or) is not a reduction)
+    dr.eval(mask)
+    crossed = int(np.bitwise_or.reduce(mask.numpy())) if dr.width(mask) else 0
+    for k, plane in enumerate(planes):
+        if crossed >> k & 1 and len(t):
             t = clip_plane(T, t, plane)
     return t

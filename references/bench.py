@@ -85,10 +85,11 @@ def _stats(prefix: str, times: list) -> dict:
 def run_one(name, doc, spp, size_name, repeats, gl=None, rate: str | None = None) -> dict:
     """One row: our warm frames, and with ``gl`` llvmpipe's, timed three ways.
 
-    Each side alone (``repeats`` frames of ours, then of GL's), then alternating frame by frame:
-    alone shows whether sharing the process slows either side (Dr.Jit's worker threads and
-    llvmpipe's take the same cores); the ratio is taken from the alternating frames, which see the
-    same machine state. GL's RGBA8 + back-face-culling frame is timed too, as information.
+    Each side alone (``repeats`` frames of ours, then of GL's), then alternating frame by frame.
+    Alternating slowed GL by up to 1.6x here (the full-screen quad: 11 ms alone, 18 alternating),
+    and ours by little: Dr.Jit's worker threads and llvmpipe's share the same cores. The ratio is
+    therefore taken from each side alone, each at its best; the alternating one is kept beside it.
+    GL's RGBA8 + back-face-culling frame is timed too, as information.
     """
     sc = make(doc, SIZES[size_name], spp, rate)
     t0 = time.perf_counter()
@@ -118,10 +119,11 @@ def run_one(name, doc, spp, size_name, repeats, gl=None, rate: str | None = None
                 "mfrags_per_s": covered / med / 1e6, "fragments": covered,
                 "stages_ms": {k: 1e3 * v for k, v in stages(sc).items()}})
     if prep:
-        row.update({**_stats("gl", gl_alt), "gl_alone_ms": 1e3 * statistics.median(gl_alone),
+        row.update({**_stats("gl", gl_alone), "gl_alternating_ms": 1e3 * statistics.median(gl_alt),
                     "ours_alternating_ms": 1e3 * statistics.median(ours_alt),
                     "gl_rgba8_cull_ms": 1e3 * statistics.median(gl_fast),
-                    "ratio": statistics.median(ours_alt) / statistics.median(gl_alt)})
+                    "ratio": statistics.median(ours_t) / statistics.median(gl_alone),
+                    "ratio_alternating": statistics.median(ours_alt) / statistics.median(gl_alt)})
         inside = img.alpha == 1
         diff = np.abs(img.rgb - glimg[..., :3])[inside]
         row["image_mean_rel_diff"] = float(diff.mean() / max(float(glimg[..., :3][inside].mean()), 1e-12))
