@@ -1,8 +1,12 @@
 """Z-buffer visibility: the nearest surface at every sample, in one atomic pass.
 
 Each covered sample proposes the key  (depth bits << 32) | triangle  and the
-buffer keeps the minimum (``scatter_reduce(Min)``): a visibility buffer holding
-the nearest triangle per sample. Depth is the view-space depth w = -z_camera,
+buffer keeps the minimum: a visibility buffer holding the nearest triangle per
+sample. Small triangles go through (triangle, pixel) candidates and an atomic
+``scatter_reduce(Min)``; big ones (BIG_TRIANGLE) through tiles, as hardware and
+llvmpipe bin them: each 8 x 8 tile lists the big triangles not trivially outside it,
+and one lane per pixel keeps its samples' minimum in registers, with no atomics.
+Both passes compute the same key for a sample, so the buffer is the same either way. Depth is the view-space depth w = -z_camera,
 interpolated perspective-correctly as 1 / sum(lambda_i / w_i); positive floats
 order like their bit patterns, so the 32-bit float's bits sort by depth. w keeps
 float32's relative precision at every distance (no 1/z compression of NDC depth),
@@ -27,6 +31,28 @@ def view_depth(st: ScreenTriangles, lam):
     return dr.rcp(dr.fma(lam[0], st.iw0, dr.fma(lam[1], st.iw1, lam[2] * st.iw2)))
 
 
+def sample_key(T: Types, sti, tri, X, Y, near: float, far: float):
+    """(key, covered) of fixed-point sample (X, Y) against the (gathered) triangles sti, index tri."""
+    e, covered = coverage.edge_functions(sti, X, Y)
+    # The test's depth from the exact integer edge functions, lambda_i = E_i / (2 area), in the
+    # working precision: ~1e-7 relative, enough to order surfaces (the shading pass recomputes w
+    # from the unsnapped Float64 positions), and cheaper than those in this hottest kernel.
+    inv_area = dr.rcp(T.Float(sti.area))
+    w = view_depth(sti, [T.Float(ei) * inv_area for ei in e])
+    # The depth test's range: nothing nearer than the near plane or beyond the far one.
+    covered &= (w <= far) & (w >= near * (1 - 1e-6))
+    return (T.UInt64(dr.reinterpret_array(T.UInt32, T.Float32(w))) << 32) | T.UInt64(tri), covered
+
+
+# Triangles whose bounding box holds at least this many pixels take the tiled pass (TILE x TILE
+# pixel bins, each pixel's lane keeping its own minimum: no atomics); the rest go through
+# per-(triangle, pixel) candidates and an atomic minimum. The z-buffer's atomics were most of the
+# coverage kernel (4.1 of 8.4 ms for the full-screen quad at 1024^2).
+BIG_TRIANGLE = 32 * 32
+TILE = 8
+TILED_SLOTS = 17            # the tiled pass keeps a lane's S keys in registers: up to 16 spp + the centre
+
+
 def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: np.ndarray,
                near: float, far: float, allocated: int = 0):
     """The visibility buffer: UInt64 keys, one per sample (index (py W + px) S + s), EMPTY where none."""
@@ -34,32 +60,109 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
     vis = dr.full(T.UInt64, EMPTY, width * height * S)
     if len(st) == 0:
         return vis
+    area = (T.Int64(st.bx1 - st.bx0) + 1) * (T.Int64(st.by1 - st.by0) + 1)
+    big = (area >= BIG_TRIANGLE) if S <= TILED_SLOTS else dr.full(T.Bool, False, len(st))
+    big_idx, small_idx = dr.compress(big), dr.compress(~big)
+    if dr.width(big_idx):
+        vis = _tiled(T, st, big_idx, vis, width, height, pattern, near, far)
+    if dr.width(small_idx) == 0:
+        return vis
     # One lane per (triangle, pixel) candidate; its samples in a symbolic Dr.Jit loop, so that the
     # triangle's data is gathered once per pixel, not once per sample.
-    tri, px, py, _ = coverage.candidates(T, st, 1, allocated, samples_per_pixel=S, pattern=pattern)
+    small = st.gather(small_idx) if dr.width(big_idx) else st
+    tri, px, py, _ = coverage.candidates(T, small, 1, allocated, samples_per_pixel=S, pattern=pattern)
     if dr.width(tri) == 0:
         return vis
+    if dr.width(big_idx):
+        tri = dr.gather(T.UInt32, small_idx, tri)          # back to indices into st
     sti = st.gather(tri)
-    inv_area = dr.rcp(T.Float(sti.area))
     base = (T.UInt32(py) * width + T.UInt32(px)) * S
     X0, Y0 = T.Int64(px) << coverage.SUBPIXEL_BITS, T.Int64(py) << coverage.SUBPIXEL_BITS
     OX, OY = coverage.pattern_offsets(T, pattern)
 
     def body(s):
-        X = X0 + dr.gather(T.Int64, OX, s)
-        Y = Y0 + dr.gather(T.Int64, OY, s)
-        e, covered = coverage.edge_functions(sti, X, Y)
-        # The test's depth from the exact integer edge functions, lambda_i = E_i / (2 area), in the
-        # working precision: ~1e-7 relative, enough to order surfaces (the shading pass recomputes w
-        # from the unsnapped Float64 positions), and cheaper than those in this hottest kernel.
-        w = view_depth(sti, [T.Float(ei) * inv_area for ei in e])
-        # The depth test's range: nothing nearer than the near plane or beyond the far one.
-        covered &= (w <= far) & (w >= near * (1 - 1e-6))
-        key = (T.UInt64(dr.reinterpret_array(T.UInt32, T.Float32(w))) << 32) | T.UInt64(tri)
+        key, covered = sample_key(T, sti, tri, X0 + dr.gather(T.Int64, OX, s), Y0 + dr.gather(T.Int64, OY, s),
+                                  near, far)
         dr.scatter_reduce(dr.ReduceOp.Min, vis, key, base + s, covered, mode=dr.ReduceMode.Direct)
         return (s + 1,)
 
     dr.while_loop(state=(dr.zeros(T.UInt32, dr.width(tri)),), cond=lambda s: s < S, body=body)
+    dr.eval(vis)
+    return vis
+
+
+def _tiled(T: Types, st: ScreenTriangles, big_idx, vis, width: int, height: int, pattern, near, far):
+    """The big triangles' z-buffer: each is binned to the TILE x TILE tiles its bounding box overlaps;
+    one lane per pixel (tile by tile, so that a SIMD packet shares its tile's triangles) runs through
+    its tile's bin keeping the nearest key of each sample in registers, and writes it once."""
+    S = len(pattern)
+    tx, ty = -(-width // TILE), -(-height // TILE)
+    b = st.gather(big_idx)
+    t0x, t0y = b.bx0 // TILE, b.by0 // TILE
+    ntx, nty = b.bx1 // TILE - t0x + 1, b.by1 // TILE - t0y + 1
+    count = T.UInt32(ntx * nty)
+    total = int(dr.sum(T.UInt64(count))[0])
+    owner, k = coverage.expand(T, count, total)             # one lane per (triangle, tile) pair
+    w = dr.maximum(dr.gather(T.UInt32, T.UInt32(ntx), owner), 1)     # (masked tail lanes gather 0: no SIGFPE)
+    cx = dr.gather(T.UInt32, T.UInt32(t0x), owner) + k % w
+    cy = dr.gather(T.UInt32, T.UInt32(t0y), owner) + k // w
+    # trivial reject (as llvmpipe's and nvdiffrast's binners do): a tile whose samples all lie
+    # strictly outside one edge, judged exactly at the corners of its samples' extent
+    fixed = np.round(np.asarray(pattern) * coverage.ONE).astype(np.int64)
+    xs = [(T.Int64(cx * TILE) << coverage.SUBPIXEL_BITS) + int(fixed[:, 0].min()),
+          (T.Int64(cx * TILE + TILE - 1) << coverage.SUBPIXEL_BITS) + int(fixed[:, 0].max())]
+    ys = [(T.Int64(cy * TILE) << coverage.SUBPIXEL_BITS) + int(fixed[:, 1].min()),
+          (T.Int64(cy * TILE + TILE - 1) << coverage.SUBPIXEL_BITS) + int(fixed[:, 1].max())]
+    bt = b.gather(owner)
+    keep = T.Bool(True)
+    for ax, ay, bx, by in ((bt.x1, bt.y1, bt.x2, bt.y2), (bt.x2, bt.y2, bt.x0, bt.y0), (bt.x0, bt.y0, bt.x1, bt.y1)):
+        reach = None
+        for X in xs:
+            for Y in ys:
+                e = (bx - ax) * (Y - ay) - (by - ay) * (X - ax)
+                reach = e if reach is None else dr.maximum(reach, e)
+        keep &= reach >= 0
+    kept = dr.compress(keep)
+    total = dr.width(kept)
+    if total == 0:
+        return vis
+    owner = dr.gather(T.UInt32, owner, kept)
+    tile = dr.gather(T.UInt32, cy, kept) * tx + dr.gather(T.UInt32, cx, kept)
+    # counting sort of the pairs by tile: the bins' sizes, their starts, each pair's slot in its bin
+    size = dr.zeros(T.UInt32, tx * ty)
+    slot = dr.scatter_inc(size, tile)
+    dr.eval(slot, size)                                    # (scatter_inc's result is evaluated once)
+    start = dr.prefix_sum(size)
+    bins = dr.empty(T.UInt32, total)
+    dr.scatter(bins, dr.gather(T.UInt32, big_idx, owner), dr.gather(T.UInt32, start, tile) + slot)
+    dr.eval(bins, start, size)
+    # one lane per pixel of every tile, tile-major
+    lane = dr.arange(T.UInt32, tx * ty * TILE * TILE)
+    t, inner = lane // (TILE * TILE), lane % (TILE * TILE)
+    px = T.Int32((t % tx) * TILE + inner % TILE)
+    py = T.Int32((t // tx) * TILE + inner // TILE)
+    on = (px < width) & (py < height)
+    X0, Y0 = T.Int64(px) << coverage.SUBPIXEL_BITS, T.Int64(py) << coverage.SUBPIXEL_BITS
+    OX, OY = coverage.pattern_offsets(T, pattern)
+    first = dr.gather(T.UInt32, start, t)
+    end = first + dr.gather(T.UInt32, size, t)
+
+    def body(i, *keys):
+        tri = dr.gather(T.UInt32, bins, i)
+        sti = st.gather(tri)
+        out = []
+        for s in range(S):
+            key, covered = sample_key(T, sti, tri, X0 + int(OX_[s]), Y0 + int(OY_[s]), near, far)
+            out.append(dr.select(covered & (key < keys[s]), key, keys[s]))
+        return (i + 1, *out)
+
+    OX_, OY_ = np.round(np.asarray(pattern)[:, 0] * coverage.ONE), np.round(np.asarray(pattern)[:, 1] * coverage.ONE)
+    n = dr.width(lane)
+    state = (first, *[dr.full(T.UInt64, EMPTY, n) for _ in range(S)])
+    _, *keys = dr.while_loop(state=state, cond=lambda i, *_: on & (i < end), body=body)
+    base = (T.UInt32(py) * width + T.UInt32(px)) * S
+    for s in range(S):
+        dr.scatter(vis, keys[s], base + s, on)
     dr.eval(vis)
     return vis
 

@@ -22,7 +22,7 @@ from .errors import RasterError
 # (and past 16 spp the float64 resolve's temporaries); a triangle its assembled, clipped and set-up forms.
 VERTEX_BYTES = 64          # float32; double precision doubles the float parts
 TRIANGLE_BYTES = 560
-SAMPLE_BYTES = 68
+SAMPLE_BYTES = 62
 SAMPLE_BYTES_F64_RESOLVE = 84
 SAMPLE_BYTES_DOUBLE = 112
 CANDIDATE_BYTES = 8

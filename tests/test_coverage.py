@@ -192,3 +192,31 @@ def test_edges_and_vertices_exactly_on_samples_follow_the_fill_rule(spp):
         expected = inside_top_left(tri, pts).reshape(n, n, spp)
         assert expected.sum() > 0 or i == 3
         np.testing.assert_array_equal(counts, expected.astype(counts.dtype), err_msg=str(tri))
+
+
+@pytest.mark.parametrize("spp", [1, 4, 16])
+@pytest.mark.parametrize("seed", range(3))
+def test_the_tiled_pass_and_the_candidate_pass_build_the_same_zbuffer(spp, seed, monkeypatch):
+    """Big triangles take a tiled pass (bins of TILE x TILE pixels, trivial reject at the tiles'
+    corners, a per-pixel minimum in registers), small ones candidates and an atomic minimum: both
+    must give every sample the same key, bit for bit, on overlapping triangles at random depths."""
+    from raster import backend, depth
+    rng = np.random.default_rng(seed)
+    n = 70                                                  # not a multiple of the tile: partial tiles
+    tris = rng.uniform(-20, n + 20, size=(12, 3, 2))
+    tris[6:] = tris[6:, :1] + rng.uniform(-4, 4, size=(6, 3, 2))        # and some small ones
+    objs = [{"data": flat_mesh([t], n, depth=float(d))} for t, d in zip(tris, rng.uniform(1.0, 5.0, len(tris)))]
+    sc = canon_scene(objs, n, spp)
+    T = backend.get(sc.render.backend, "single")
+    pattern = coverage.sample_pattern(spp)
+    if spp > 1:
+        pattern = np.concatenate([pattern, [[0.5, 0.5]]])
+    meshes = [pipeline.geometry.object_mesh(o) for o in sc.objects]
+    _, st = pipeline.geometry_stages(T, sc, meshes)
+    def vis(big):
+        monkeypatch.setattr(depth, "BIG_TRIANGLE", big)
+        return np.array(depth.visibility(T, st, n, n, pattern, 0.1, 100.0))
+    tiled, candidates, mixed = vis(0), vis(1 << 40), vis(40 * 40)
+    assert (tiled != depth.EMPTY).mean() > 0.3
+    np.testing.assert_array_equal(tiled, candidates)
+    np.testing.assert_array_equal(mixed, candidates)
