@@ -1,6 +1,7 @@
 """raster: render scene files with the lecture's rasterization pipeline."""
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -588,7 +589,8 @@ def _versus(row, old) -> str:
 
 
 def main(argv=None) -> int:
-    """Entry point: user errors become one line on stderr and exit code 2, never a traceback."""
+    """Entry point: user errors become one line on stderr and exit code 2, never a traceback; an
+    unexpected exception (a bug) one line and exit code 70, its traceback only with RASTER_DEBUG=1."""
     try:
         code = app.main(args=argv, prog_name="raster", standalone_mode=False)
     except RasterError as e:
@@ -601,9 +603,17 @@ def main(argv=None) -> int:
     except click.ClickException as e:
         click.echo(f"raster: error: {e.format_message()}", err=True)
         return 2
-    except click.Abort:
+    except (click.Abort, KeyboardInterrupt):
         click.echo("raster: interrupted", err=True)
         return 130
+    except Exception as e:     # the last line of defence: a bug, said in one line (RASTER_DEBUG=1: traceback)
+        if os.environ.get("RASTER_DEBUG") == "1":
+            raise
+        detail = " ".join(str(e).split()) or "no detail"
+        click.echo(f"raster: internal error: {e.__class__.__name__}: {detail[:300]} -- this is a bug in raster; "
+                   f"please report it with the scene and the command (RASTER_DEBUG=1 shows the traceback)",
+                   err=True)
+        return 70                  # EX_SOFTWARE
     return code if isinstance(code, int) else 0
 
 

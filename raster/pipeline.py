@@ -109,7 +109,9 @@ def vertex_stage(T, scene: Scene, meshes: list[geometry.Mesh], view_proj: np.nda
 def geometry_stages(T, scene: Scene, meshes):
     """vertex -> assemble -> cull -> clip -> setup: the screen triangles ready for coverage."""
     cam, W, H = scene.camera, scene.film.width, scene.film.height
-    view_proj = vertex.perspective(cam.fov, W / H, cam.near, cam.far) @ vertex.look_at(cam.eye, cam.target, cam.up)
+    with np.errstate(all="ignore"):        # checked just below: a warning would be a second line of output
+        view_proj = vertex.perspective(cam.fov, W / H, cam.near, cam.far) @ vertex.look_at(cam.eye, cam.target,
+                                                                                           cam.up)
     if not np.isfinite(view_proj).all():
         raise RasterError("the camera is degenerate: eye, target and up give no view (too close together or "
                           "too far apart for float64)", f"{scene.path or 'scene'}: [camera]")

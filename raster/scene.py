@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import math
+import os
 import tomllib
 from pathlib import Path
 from typing import Any, Callable
@@ -108,7 +109,29 @@ def boolean(v: Any) -> bool:
 def string(v: Any) -> str:
     if not isinstance(v, str) or not v:
         raise _Bad(f"expected a non-empty string, got {_show(v)}")
+    if "\x00" in v:                    # no file system, library or shell takes one
+        raise _Bad(f"holds a NUL character: {_show(v)}")
     return v
+
+
+def file_path(ctx: "_Ctx", base: Path, value: str, place: str) -> Path:
+    """A file named by the scene, relative to its folder, checked where it is parsed: a name the
+    file system can take, and, where it exists, a regular file (not a folder, a device or a pipe).
+    A missing file is reported by its loader, which says what it looked for."""
+    try:
+        os.fsencode(value)
+    except UnicodeError:
+        ctx.fail(place, f"the path has characters the file system cannot take: {_show(value)}")
+    try:
+        path = (base / value).resolve()
+        exists = path.exists()
+    except (OSError, ValueError) as e:
+        ctx.fail(place, f"not a usable path ({e}): {_show(value)}")
+    if exists and path.is_dir():
+        ctx.fail(place, f"is a folder, not a file ({path})")
+    if exists and not path.is_file():
+        ctx.fail(place, f"is not a regular file (a device, pipe or socket: {path})")
+    return path
 
 
 # --------------------------------------------------------------------------- schema
@@ -374,10 +397,10 @@ def parse(data: dict, where: str = "scene", base: Path | None = None) -> Scene:
             ctx.fail(place, "give exactly one of 'shape' (a built-in) or 'mesh' (a file)")
         mat = _table(ctx, vals["material"], MATERIAL_KEYS, f"{place}.material")
         if mat["texture"] is not None:
-            mat["texture"] = (base / mat["texture"]).resolve()
+            mat["texture"] = file_path(ctx, base, mat["texture"], f"{place}.material.texture")
         vals["material"] = Material(**mat)
         if vals["mesh"] is not None:
-            vals["mesh"] = (base / vals["mesh"]).resolve()
+            vals["mesh"] = file_path(ctx, base, vals["mesh"], f"{place}.mesh")
         if vals["normals"] == "analytic" and vals["shape"] not in ("sphere", "uv_sphere"):
             ctx.fail(f"{place}.normals", "'analytic' normals exist for the built-in sphere and uv_sphere only")
         objects.append(Object(**vals, where=f"{where}: {place}"))

@@ -105,6 +105,14 @@ BAD = {
     "bad output type": (GOOD, ["-o", "x.jpg"], "use .exr or .png"),
     "unknown aov": (GOOD, ["--aov", "albedo"], "unknown AOV 'albedo'"),
     "unknown option": (GOOD, ["--bogus"], "No such option"),
+    "nul in texture": ('[[objects]]\nshape = "plane"\n[objects.material]\ntexture = "a\\u0000b.png"\n', [],
+                       "objects[0].material.texture: holds a NUL character"),
+    "nul in mesh": ('[[objects]]\nmesh = "a\\u0000b.obj"\n', [], "objects[0].mesh: holds a NUL character"),
+    "nul in shader": ('[render]\nshader = "m\\u0000:f"\n', [], "shader: holds a NUL character"),
+    "texture is a folder": ('[[objects]]\nshape = "plane"\n[objects.material]\ntexture = "."\n', [],
+                            "objects[0].material.texture: is a folder, not a file"),
+    "mesh is a device": ('[[objects]]\nmesh = "/dev/zero"\n', [], "objects[0].mesh: is not a regular file"),
+    "mesh is a folder": ('[[objects]]\nmesh = ".."\n', [], "objects[0].mesh: is a folder, not a file"),
 }
 
 
@@ -158,3 +166,24 @@ def test_console_script_exits_2_without_traceback(tmp_path):
     r = subprocess.run(cmd + ["render", str(tmp_path / "none.toml")], capture_output=True, text=True,
                        cwd=tmp_path)
     assert r.returncode == 2 and "Traceback" not in r.stderr and "scene file not found" in r.stderr
+
+
+def test_a_bug_is_one_line_and_exit_70(tmp_path, capsys, monkeypatch):
+    """The last line of defence: an unexpected exception is a bug, reported in one line with exit code
+    70 (EX_SOFTWARE), and its traceback only with RASTER_DEBUG=1; nothing is written."""
+    from raster import pipeline
+    def broken(*a, **k):
+        raise ZeroDivisionError("float division\nby zero")
+    monkeypatch.setattr(pipeline, "render", broken)
+    monkeypatch.delenv("RASTER_DEBUG", raising=False)
+    scene = write(tmp_path, GOOD)
+    code, out, err = run(["render", scene], tmp_path, capsys)
+    assert code == 70
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert lines[0].startswith("raster: internal error: ZeroDivisionError: float division by zero")
+    assert "this is a bug" in lines[0] and "report" in lines[0] and "RASTER_DEBUG=1" in lines[0]
+    assert sorted(os.listdir(tmp_path)) == ["s.toml"]
+    monkeypatch.setenv("RASTER_DEBUG", "1")
+    with pytest.raises(ZeroDivisionError):
+        run(["render", scene], tmp_path, capsys)

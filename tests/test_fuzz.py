@@ -1,7 +1,8 @@
 """Fuzzed input: mutated scene files, truncated meshes and images. Every case renders or fails with
 exit code 2 and one line: never a traceback, never a partial output file.
 
-A bounded run is part of the suite; RASTER_FUZZ_CASES=5000 python -m pytest tests/test_fuzz.py runs longer.
+Every run of the suite tries 10,000 cases (about 80 s on this project's 2-core machine; marked slow,
+and CI runs it); RASTER_FUZZ_CASES=N changes the count, and a failure names its seed.
 """
 from __future__ import annotations
 
@@ -14,11 +15,12 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from cli.main import main
 
 ROOT = Path(__file__).resolve().parents[1]
-CASES = int(os.environ.get("RASTER_FUZZ_CASES", "160"))
+CASES = int(os.environ.get("RASTER_FUZZ_CASES", "10000"))
 
 BASE = {
     "camera": {"eye": [2.5, 1.0, -2.0], "target": [0.0, 0.1, 0.15], "up": [0.0, 1.0, 0.0], "fov": 38.0,
@@ -126,10 +128,14 @@ def one_case(seed: int, tmp: Path, capsys) -> None:
     return code
 
 
+@pytest.mark.slow
 def test_fuzzed_scenes_never_traceback(tmp_path, capsys):
     outcomes = {0: 0, 2: 0}
     for seed in range(CASES):
         outcomes[one_case(seed, tmp_path, capsys)] += 1
+    with capsys.disabled():                     # what was tried, in the test log
+        print(f"\nfuzz: seeds 0..{CASES - 1}: {outcomes[0]} rendered, {outcomes[2]} refused with exit 2, "
+              f"no traceback, no exit 70, nothing left behind")
     # the generator reaches both sides: some mutants still render, others are refused
     assert outcomes[0] > CASES // 20 and outcomes[2] > CASES // 4, outcomes
 
