@@ -591,6 +591,12 @@ def _versus(row, old) -> str:
 def main(argv=None) -> int:
     """Entry point: user errors become one line on stderr and exit code 2, never a traceback; an
     unexpected exception (a bug) one line and exit code 70, its traceback only with RASTER_DEBUG=1."""
+    for stream in (sys.stdout, sys.stderr):
+        # a file name that is not UTF-8 (Linux names are bytes) prints as \udcff, not as a traceback
+        try:
+            stream.reconfigure(errors="backslashreplace")
+        except (AttributeError, ValueError, OSError):
+            pass
     try:
         code = app.main(args=argv, prog_name="raster", standalone_mode=False)
     except RasterError as e:

@@ -133,8 +133,10 @@ class Mismatch(RasterError):
 
 def read(path) -> tuple[np.ndarray, list[str], dict]:
     """(H, W, C) float32 pixels, channel names and the metadata of an image file."""
-    with quiet_stderr():
-        buf = oiio.ImageBuf(str(path))
+    from .image import oiio_path
+    with quiet_stderr(), oiio_path(path) as name:
+        buf = oiio.ImageBuf(name)
+        buf.read(force=True)                # now: the name may not outlive this block
         if buf.has_error or buf.spec().width == 0:
             raise FileError(f"cannot read the image: {buf.geterror() or 'unknown format'}", str(path))
         px = buf.get_pixels(oiio.FLOAT)

@@ -5,6 +5,7 @@ so a failed or interrupted write never leaves a truncated file.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import tempfile
 from pathlib import Path
@@ -15,6 +16,26 @@ import OpenImageIO as oiio
 from .errors import RasterError
 
 AOV_CHANNELS = {"position": ["P.X", "P.Y", "P.Z"], "normal": ["N.X", "N.Y", "N.Z"], "uv": ["uv.U", "uv.V"], "triangle": ["triangle"]}
+
+
+@contextlib.contextmanager
+def oiio_path(path):
+    """A name of ``path`` that OpenImageIO's binding takes.
+
+    Linux file names are bytes; Python spells one that is not UTF-8 with surrogate escapes, which
+    the binding cannot encode (a TypeError, not a message). Such a path is reached through a
+    symlink with an ASCII name in a temporary folder; any other is passed as it is.
+    """
+    name = str(path)
+    try:
+        name.encode("utf-8")
+    except UnicodeEncodeError:
+        with tempfile.TemporaryDirectory(prefix="raster-") as folder:
+            link = os.path.join(folder, "file" + "".join(c for c in Path(name).suffix if c.isascii()))
+            os.symlink(os.path.abspath(name), link)
+            yield link
+        return
+    yield name
 
 
 def exr_channels(image) -> tuple[np.ndarray, list[str]]:
@@ -74,15 +95,17 @@ def write_channels(path: str | Path, pixels: np.ndarray, names: list[str], attri
         spec.attribute(key, value)
     if not path.parent.exists():
         raise RasterError("the output folder does not exist", str(path))
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=ext, dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=".raster-", suffix=ext, dir=path.parent)
     os.close(fd)
     try:
-        out = oiio.ImageOutput.create(tmp)
-        if out is None or not out.open(tmp, spec):
-            raise RasterError(f"cannot write the image: {oiio.geterror() or (out.geterror() if out else '')}", str(path))
-        ok = out.write_image(np.ascontiguousarray(pixels))
-        err = out.geterror()
-        out.close()
+        with oiio_path(tmp) as name:
+            out = oiio.ImageOutput.create(name)
+            if out is None or not out.open(name, spec):
+                raise RasterError(f"cannot write the image: {oiio.geterror() or (out.geterror() if out else '')}",
+                                  str(path))
+            ok = out.write_image(np.ascontiguousarray(pixels))
+            err = out.geterror()
+            out.close()
         if not ok:
             raise RasterError(f"cannot write the image: {err}", str(path))
         umask = os.umask(0); os.umask(umask)
@@ -96,7 +119,9 @@ def write_channels(path: str | Path, pixels: np.ndarray, names: list[str], attri
 
 def read(path: str | Path) -> tuple[np.ndarray, list[str]]:
     """(H, W, C) float32 pixels and channel names of any image OpenImageIO reads."""
-    buf = oiio.ImageBuf(str(path))
+    with oiio_path(path) as name:
+        buf = oiio.ImageBuf(name)
+        buf.read(force=True)                # now: the name may not outlive this block
     if buf.has_error:
         raise RasterError(f"cannot read the image: {buf.geterror()}", str(path))
     return buf.get_pixels(oiio.FLOAT), list(buf.spec().channelnames)

@@ -32,8 +32,10 @@ def read_linear(path: Path, where: str) -> np.ndarray:
     """(H, W, 3) float32 linear RGB of an image file (grey replicated, alpha dropped)."""
     if not Path(path).is_file():
         raise RasterError("texture file not found", f"{where} ({path})")
-    with quiet_stderr():
-        buf = oiio.ImageBuf(str(path))
+    from .image import oiio_path
+    with quiet_stderr(), oiio_path(path) as name:
+        buf = oiio.ImageBuf(name)
+        buf.read(force=True)                # now: the name may not outlive this block
         if buf.has_error or buf.spec().width == 0:
             raise RasterError(f"cannot read the texture: {buf.geterror() or 'unknown format'}", f"{where} ({path})")
         spec = buf.spec()

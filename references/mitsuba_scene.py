@@ -108,7 +108,9 @@ def _nearest_texel_size(scene: Scene) -> tuple[int, int] | None:
     sizes = set()
     for o in scene.objects:
         if o.material.texture is not None and o.material.filter == "nearest":
-            spec = oiio.ImageInput.open(str(o.material.texture)).spec()
+            from raster.image import oiio_path
+            with oiio_path(o.material.texture) as name:
+                spec = oiio.ImageInput.open(name).spec()
             sizes.add((spec.width, spec.height))
     if len(sizes) > 1:
         raise RasterError("the reference marks texel boundaries for one nearest-filtered texture size per scene; "
