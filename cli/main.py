@@ -609,7 +609,11 @@ def main(argv=None) -> int:
     except click.ClickException as e:
         click.echo(f"raster: error: {e.format_message()}", err=True)
         return 2
-    except (click.Abort, KeyboardInterrupt):
+    except (click.Abort, KeyboardInterrupt) as e:
+        # click turns KeyboardInterrupt (and so SIGTERM's Terminated) into Abort, keeping it as the cause
+        if isinstance(e, Terminated) or isinstance(e.__cause__, Terminated):
+            click.echo("raster: terminated (SIGTERM)", err=True)
+            return 143
         click.echo("raster: interrupted", err=True)
         return 130
     except Exception as e:     # the last line of defence: a bug, said in one line (RASTER_DEBUG=1: traceback)
@@ -623,8 +627,22 @@ def main(argv=None) -> int:
     return code if isinstance(code, int) else 0
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the program is, so that every clean-up (temporary files, the store's
+    lock) runs as it does for Ctrl-C."""
+
+
+def _terminate(signum, frame):
+    raise Terminated()
+
+
 def run() -> None:
-    """Console-script entry point."""
+    """Console-script entry point: SIGTERM unwinds like Ctrl-C; a file-size limit (RLIMIT_FSIZE) is a
+    write error with a message, not SIGXFSZ's silent kill."""
+    import signal
+    signal.signal(signal.SIGTERM, _terminate)
+    if hasattr(signal, "SIGXFSZ"):
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     sys.exit(main())
 
 

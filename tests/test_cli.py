@@ -187,3 +187,66 @@ def test_a_bug_is_one_line_and_exit_70(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("RASTER_DEBUG", "1")
     with pytest.raises(ZeroDivisionError):
         run(["render", scene], tmp_path, capsys)
+
+
+SLOW_SHADER = '''
+import time
+def shade(frag, mat, lights):
+    time.sleep(60)              # runs while the kernel is traced: the render is "in progress" for a minute
+    return frag.normal
+'''
+
+
+def _raster(args, cwd, **kw):
+    return subprocess.Popen([sys.executable, "-m", "cli.main", *map(str, args)], cwd=cwd, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONPATH=str(ROOT)), **kw)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig,code", [("SIGINT", 130), ("SIGTERM", 143)])
+def test_a_signal_during_render_leaves_nothing_behind(sig, code, tmp_path):
+    """A real signal to a rendering process: it stops with 130 (Ctrl-C) or 143 (SIGTERM), one line,
+    and the previous output, the only file there, is untouched; no temporary is left."""
+    import signal
+    import time
+    (tmp_path / "slow.py").write_text(SLOW_SHADER)
+    scene = write(tmp_path, GOOD.replace("spp = 1", 'spp = 1\nshader = "slow:shade"'))
+    (tmp_path / "o.exr").write_bytes(b"the previous render")
+    before = sorted(os.listdir(tmp_path))
+    p = _raster(["render", scene, "-o", tmp_path / "o.exr"], tmp_path)
+    time.sleep(3.0)                                          # past the imports, inside the render
+    assert p.poll() is None, p.communicate()
+    p.send_signal(getattr(signal, sig))
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == code, err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    assert sorted(os.listdir(tmp_path)) == before
+    assert (tmp_path / "o.exr").read_bytes() == b"the previous render"
+
+
+@pytest.mark.slow
+def test_a_full_disk_is_one_line_and_keeps_the_previous_output(tmp_path):
+    """RLIMIT_FSIZE stands for a full disk: the write fails with a message (exit 2), the previous
+    output stays as it was and no temporary is left."""
+    import resource
+    scene = write(tmp_path, GOOD.replace("width = 32", "width = 256").replace("height = 24", "height = 256"))
+    (tmp_path / "o.exr").write_bytes(b"the previous render")
+    limit = lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (20000, 20000))
+    p = _raster(["render", scene, "-o", tmp_path / "o.exr"], tmp_path, preexec_fn=limit)
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == 2, err
+    assert len(err.strip().splitlines()) == 1 and "cannot write the image" in err, err
+    assert (tmp_path / "o.exr").read_bytes() == b"the previous render"
+    assert sorted(os.listdir(tmp_path)) == ["o.exr", "s.toml"]
+
+
+@pytest.mark.slow
+def test_two_renders_to_one_output_leave_one_complete_image(tmp_path):
+    scene = write(tmp_path, GOOD.replace("width = 32", "width = 128").replace("height = 24", "height = 96"))
+    ps = [_raster(["render", scene, "-o", tmp_path / "o.exr"], tmp_path) for _ in range(2)]
+    for p in ps:
+        p.communicate(timeout=120)
+        assert p.returncode == 0
+    px, names = image.read(tmp_path / "o.exr")
+    assert px.shape == (96, 128, 5) and names[:5] == ["R", "G", "B", "A", "Z"]
+    assert sorted(os.listdir(tmp_path)) == ["o.exr", "s.toml"]
