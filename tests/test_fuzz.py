@@ -49,14 +49,28 @@ def toml(v) -> str:
     if isinstance(v, float):
         return "nan" if math.isnan(v) else ("inf" if v > 0 else "-inf") if math.isinf(v) else repr(v)
     if isinstance(v, str):
-        return json.dumps(v)
+        return toml_string(v)
     if isinstance(v, list):
         return "[" + ", ".join(toml(x) for x in v) + "]"
-    return "{" + ", ".join(f"{json.dumps(str(k))} = {toml(x)}" for k, x in v.items()) + "}"
+    return "{" + ", ".join(f"{toml_string(str(k))} = {toml(x)}" for k, x in v.items()) + "}"
+
+
+def toml_string(v: str) -> str:
+    """A TOML basic string: quotes, backslashes and control characters escaped, everything else as it
+    is (json.dumps spells a character past U+FFFF as a surrogate pair, which TOML rejects)."""
+    out = []
+    for ch in v:
+        if ch in '"\\':
+            out.append("\\" + ch)
+        elif ord(ch) < 0x20 or ord(ch) == 0x7F:
+            out.append(f"\\u{ord(ch):04x}")
+        else:
+            out.append(ch)
+    return '"' + "".join(out) + '"'
 
 
 def document(d: dict) -> str:
-    return "\n".join(f"{json.dumps(str(k))} = {toml(v)}" for k, v in d.items()) + "\n"
+    return "\n".join(f"{toml_string(str(k))} = {toml(v)}" for k, v in d.items()) + "\n"
 
 
 def paths(d, prefix=()):
