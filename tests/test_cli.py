@@ -250,3 +250,25 @@ def test_two_renders_to_one_output_leave_one_complete_image(tmp_path):
     px, names = image.read(tmp_path / "o.exr")
     assert px.shape == (96, 128, 5) and names[:5] == ["R", "G", "B", "A", "Z"]
     assert sorted(os.listdir(tmp_path)) == ["o.exr", "s.toml"]
+
+
+@pytest.mark.slow
+def test_sigterm_during_reference_build_leaves_the_store_as_it_was(tmp_path):
+    """The store holds a reference once its EXR and then its manifest are written, each atomically:
+    a SIGTERM while Mitsuba renders leaves the store as it was (here: empty), exit 143, one line."""
+    import signal
+    import time
+    text = (ROOT / "scenes" / "checks" / "checkerboard.toml").read_text()
+    text = text.replace('texture = "../assets/checker.png"', f'texture = "{ROOT / "scenes" / "assets" / "checker.png"}"')
+    text = text.replace("width = 96", "width = 384").replace("height = 72", "height = 288")
+    text = text.replace("spp = 64\nbatches = 64", "spp = 1024\nbatches = 64")     # a minute or more of Mitsuba
+    scene = write(tmp_path, text, "check.toml")
+    store = tmp_path / "store"
+    p = _raster(["reference", "build", "--store", store, scene], tmp_path)
+    time.sleep(6.0)
+    assert p.poll() is None, p.communicate()
+    p.send_signal(signal.SIGTERM)
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == 143, err
+    assert "Traceback" not in err and err.strip().splitlines()[-1] == "raster: terminated (SIGTERM)", err
+    assert not store.exists() or sorted(os.listdir(store)) == []
