@@ -247,14 +247,34 @@ def write_outputs(rows: list[dict], meta: dict, folder: Path, title: str) -> dic
         r["pareto"] = None if r["renderer"] == "mitsuba" and r["sampler"] != best else False
     pareto(rows)
     paths = {"csv": folder / "sweep.csv", "json": folder / "sweep.json", "png": folder / "sweep.png"}
-    with open(paths["csv"], "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
-        w.writeheader()
-        for r in rows:
-            w.writerow(r)
-    paths["json"].write_text(json.dumps({"meta": meta, "rows": rows}, indent=2, default=str))
-    plot(rows, meta, paths["png"], title)
+
+    def table(tmp):
+        with open(tmp, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
+            w.writeheader()
+            for r in rows:
+                w.writerow(r)
+    _atomic(paths["csv"], table)
+    _atomic(paths["json"], lambda tmp: Path(tmp).write_text(json.dumps({"meta": meta, "rows": rows}, indent=2,
+                                                                       default=str)))
+    _atomic(paths["png"], lambda tmp: plot(rows, meta, Path(tmp), title))
     return paths
+
+
+def _atomic(path: Path, write) -> None:
+    """``write(tmp)`` to a temporary beside ``path``, then rename: a signal or a full disk mid-write
+    leaves the previous file, never a truncated one."""
+    import os
+    import tempfile
+    fd, tmp = tempfile.mkstemp(prefix=".raster-", suffix=path.suffix, dir=path.parent)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
 
 
 def plot(rows, meta, path: Path, title: str) -> None:
