@@ -144,7 +144,7 @@ def converged_reference(sc, cache: Path, progress=None) -> dict:
     else:
         d = mitsuba_scene.render_batches(ref_sc, progress)
         d = {k: v for k, v in d.items() if k != "settings"}
-        np.savez_compressed(path, **d)
+        _atomic(path, lambda tmp: np.savez_compressed(tmp, **d))     # a cut-short cache would fail to load
     names = ["R", "G", "B", "A", "se.R", "se.G", "se.B", "shape", "depth"]
     stack = np.concatenate([d["mean"], d["alpha"][..., None], d["se"], d["shape"][..., None],
                             d["depth"][..., None]], -1)

@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from cli.main import main
@@ -253,9 +254,10 @@ def test_two_renders_to_one_output_leave_one_complete_image(tmp_path):
 
 
 @pytest.mark.slow
-def test_sigterm_during_reference_build_leaves_the_store_as_it_was(tmp_path):
+@pytest.mark.parametrize("sig,code", [("SIGINT", 130), ("SIGTERM", 143)])
+def test_a_signal_during_reference_build_leaves_the_store_as_it_was(sig, code, tmp_path):
     """The store holds a reference once its EXR and then its manifest are written, each atomically:
-    a SIGTERM while Mitsuba renders leaves the store as it was (here: empty), exit 143, one line."""
+    a signal while Mitsuba renders leaves the store as it was (here: empty), one line."""
     import signal
     import time
     text = (ROOT / "scenes" / "checks" / "checkerboard.toml").read_text()
@@ -267,8 +269,56 @@ def test_sigterm_during_reference_build_leaves_the_store_as_it_was(tmp_path):
     p = _raster(["reference", "build", "--store", store, scene], tmp_path)
     time.sleep(6.0)
     assert p.poll() is None, p.communicate()
-    p.send_signal(signal.SIGTERM)
+    p.send_signal(getattr(signal, sig))
     out, err = p.communicate(timeout=120)
-    assert p.returncode == 143, err
-    assert "Traceback" not in err and err.strip().splitlines()[-1] == "raster: terminated (SIGTERM)", err
+    assert p.returncode == code, err
+    assert "Traceback" not in err and err.strip().splitlines()[-1].startswith("raster: "), err
     assert not store.exists() or sorted(os.listdir(store)) == []
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_a_signal_during_validate_writes_no_report(sig, tmp_path):
+    """validate writes its report when every check is judged: stopped before, it leaves no report
+    folder and no temporary, with one line and 130 or 143."""
+    import signal
+    import time
+    p = _raster(["validate", "--report", tmp_path / "report"], tmp_path)
+    time.sleep(5.0)
+    assert p.poll() is None, p.communicate()
+    p.send_signal(getattr(signal, sig))
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == {"SIGINT": 130, "SIGTERM": 143}[sig], err
+    assert "Traceback" not in err and err.strip().splitlines()[-1].startswith("raster: "), err
+    assert os.listdir(tmp_path) == []
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_a_signal_during_sweep_keeps_complete_files_only(sig, tmp_path):
+    """sweep keeps the rows finished before a signal: its CSV, JSON and plot are then whole (each
+    written to a temporary and renamed), or not there at all; nothing half-written is left."""
+    import json
+    import signal
+    import time
+    scene = write(tmp_path, GOOD.replace("width = 32", "width = 128").replace("height = 24", "height = 96")
+                  + "[reference]\nspp = 64\nbatches = 4\n")
+    p = _raster(["sweep", scene, "--out", tmp_path / "sweep", "--axis", "spp=1,4,16,64", "--axis", "tessellation",
+                 "--axis", "shading", "--repeats", "20", "--mitsuba-spp", "1,4,16,64,256,1024"], tmp_path)
+    time.sleep(8.0)                                          # past the reference, some rows done
+    if p.poll() is not None:
+        pytest.skip(f"the sweep finished before the signal ({p.returncode})")
+    p.send_signal(getattr(signal, sig))
+    out, err = p.communicate(timeout=180)
+    assert p.returncode in (2, 130, 143), err                  # 2: stopped before any row was finished
+    assert "Traceback" not in err, err
+    folder = tmp_path / "sweep"
+    files = sorted(os.listdir(folder)) if folder.exists() else []
+    assert not [f for f in files if f.startswith(".")], files
+    for cached in [f for f in files if f.startswith("reference-")]:
+        np.load(folder / cached)                             # the converged reference it caches, whole
+    files = [f for f in files if not f.startswith("reference-")]
+    if files:
+        assert files == ["sweep.csv", "sweep.json", "sweep.png"]
+        json.loads((folder / "sweep.json").read_text())
+        assert (folder / "sweep.csv").read_text().count("\n") >= 2

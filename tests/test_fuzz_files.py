@@ -150,14 +150,16 @@ def test_damaged_textures(case, truncate, tmp_path, capsys):
         assert f"t.{ext}" in err
 
 
-def test_a_png_of_zero_width(tmp_path, capsys):
-    """A PNG whose header says 0 x 4 (libpng refuses it): one line, exit 2."""
+@pytest.mark.parametrize("w,h", [(0, 4), (4, 0), (0, 0)])
+def test_a_png_with_no_pixels(w, h, tmp_path, capsys):
+    """A PNG whose header says 0 x 4, 4 x 0 or 0 x 0 (libpng refuses it): one line, exit 2."""
     image(tmp_path / "t.png", 4, 4, 3)
     data = bytearray((tmp_path / "t.png").read_bytes())
-    data[16:20] = (0).to_bytes(4, "big")                     # IHDR width
+    data[16:20] = w.to_bytes(4, "big")                       # IHDR width
+    data[20:24] = h.to_bytes(4, "big")                       # and height
     (tmp_path / "t.png").write_bytes(bytes(data))
     code, err, out = render(tmp_path, 'shape = "plane"\nmaterial = { texture = "t.png" }', capsys)
-    check(code, err, out, "0x4 png")
+    check(code, err, out, f"{w}x{h} png")
     assert code == 2
 
 
