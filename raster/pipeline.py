@@ -24,6 +24,10 @@ from .scene import Scene
 
 AOVS = ("position", "normal", "uv", "triangle")
 
+# At 1 spp, when at least this fraction of the pixels is covered, every pixel is shaded and the
+# uncovered ones masked: cheaper than compressing the covered ones and clearing the image.
+DENSE = 0.75
+
 # Per-stage timing for `raster bench`: when a list, each stage boundary evaluates the stage's
 # outputs and appends (stage, seconds of kernel execution) from Dr.Jit's kernel history. Off
 # (None) in normal renders, where stages fuse freely.
@@ -449,10 +453,22 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True) -> I
         mark("coverage + z-buffer", vis)
         covered, tri = depth.decode(T, vis)
         s = dr.arange(T.UInt32, W * H * S) % S if S > 1 else dr.zeros(T.UInt32, W * H)
-        idx = dr.compress(covered & (s < spp) if S > 1 else covered)     # the visible colour samples
+        dense = S == 1 and int(dr.count(covered)[0]) >= DENSE * W * H
+        if dense:
+            idx = dr.arange(T.UInt32, W * H)
+        else:
+            idx = dr.compress(covered & (s < spp) if S > 1 else covered)     # the visible colour samples
         if dr.width(idx):
             sh = Shading(T, scene, shader, prune)
-            if S == 1:
+            if dense:
+                # nearly every pixel covered: shade them all (an uncovered one as if it showed triangle
+                # 0, then black), no compress, and every pixel of the image written, so no clearing
+                safe = dr.select(covered, tri, 0)
+                colour = dr.select(covered, shade_samples(T, scene, g, st, pattern, S, safe, idx, sh), 0.0)
+                rgb = interleave(T, colour)
+                alpha = dr.select(covered, T.Float(1.0), T.Float(0.0))
+                mark("shading", rgb, alpha)
+            elif S == 1:
                 # one sample per pixel: the shaded colour is the pixel's, written straight into the
                 # interleaved image (no sample buffer, no resolve: 3-4 ms of a 1024^2 frame)
                 colour = shade_samples(T, scene, g, st, pattern, S, tri, idx, sh)

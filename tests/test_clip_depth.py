@@ -165,3 +165,22 @@ def test_exr_round_trips_through_openimageio(tmp_path):
     assert np.isinf(ch("Z")[0, 0, 0]) and ch("triangle")[0, 0, 0] == 0   # corner: empty
     assert img.aovs["triangle"].max() >= 1
     assert [p.name for p in tmp_path.iterdir()] == ["x.exr"]           # no temporary left behind
+
+
+@pytest.mark.parametrize("shading", ["phong", "gouraud", "flat"])
+def test_the_dense_and_the_compressed_1spp_paths_give_the_same_image(shading, monkeypatch):
+    """At 1 spp a mostly covered film shades every pixel and masks the empty ones; otherwise the
+    covered pixels are compressed first. Both must give the same image, bit for bit, AOVs too."""
+    sc = make_scene([{"shape": "sphere", "subdivisions": 2, "material": {"ks": 0.5, "p": 30.0}},
+                     {"shape": "plane", "size": 3.0, "translate": [0, -1, 0], "shading": "flat"}],
+                    lights=[{"type": "point", "position": [1, 2, 3], "intensity": [5, 5, 5]}, {"type": "ambient"}],
+                    film={"width": 40, "height": 30}, render={"spp": 1, "shading": shading})
+    from raster import pipeline as pl
+    def render(dense):
+        monkeypatch.setattr(pl, "DENSE", dense)
+        return pl.render(sc, aovs=("normal", "triangle"))
+    a, b = render(0.0), render(2.0)
+    assert 0 < (a.alpha > 0).mean() < 1
+    for x, y in ((a.rgb, b.rgb), (a.alpha, b.alpha), (a.z, b.z), (a.aovs["normal"], b.aovs["normal"]),
+                 (a.aovs["triangle"], b.aovs["triangle"])):
+        np.testing.assert_array_equal(x, y)
