@@ -18,6 +18,21 @@ from .errors import RasterError
 AOV_CHANNELS = {"position": ["P.X", "P.Y", "P.Z"], "normal": ["N.X", "N.Y", "N.Z"], "uv": ["uv.U", "uv.V"], "triangle": ["triangle"]}
 
 
+def atomic_write(path: Path, write) -> None:
+    """``write(tmp)`` to a temporary file beside ``path``, then rename it into place: a failure, a
+    signal or a full disk mid-write leaves the previous file (or none), never a truncated one."""
+    fd, tmp = tempfile.mkstemp(prefix=".raster-", suffix=Path(path).suffix, dir=Path(path).parent)
+    os.close(fd)
+    try:
+        write(tmp)
+        umask = os.umask(0); os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)                  # mkstemp makes it private; give it the usual mode
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
 @contextlib.contextmanager
 def oiio_path(path):
     """A name of ``path`` that OpenImageIO's binding takes.
@@ -95,9 +110,7 @@ def write_channels(path: str | Path, pixels: np.ndarray, names: list[str], attri
         spec.attribute(key, value)
     if not path.parent.exists():
         raise RasterError("the output folder does not exist", str(path))
-    fd, tmp = tempfile.mkstemp(prefix=".raster-", suffix=ext, dir=path.parent)
-    os.close(fd)
-    try:
+    def write(tmp):
         with oiio_path(tmp) as name:
             out = oiio.ImageOutput.create(name)
             if out is None or not out.open(name, spec):
@@ -108,12 +121,7 @@ def write_channels(path: str | Path, pixels: np.ndarray, names: list[str], attri
             out.close()
         if not ok:
             raise RasterError(f"cannot write the image: {err}", str(path))
-        umask = os.umask(0); os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)                  # mkstemp makes it private; give it the usual mode
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    atomic_write(path, write)
     return path
 
 

@@ -34,7 +34,6 @@ import hashlib
 import importlib.util
 import json
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -190,12 +189,11 @@ class Store:
 
     def _write(self, refs: dict) -> None:
         self.folder.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=".manifest.", suffix=".json", dir=self.folder)
-        with os.fdopen(fd, "w") as f:
-            json.dump({"harness": HARNESS_VERSION, "references": refs}, f, indent=1, sort_keys=True)
-            f.write("\n")
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, self.manifest)
+        def write(tmp):
+            with open(tmp, "w") as f:
+                json.dump({"harness": HARNESS_VERSION, "references": refs}, f, indent=1, sort_keys=True)
+                f.write("\n")
+        image.atomic_write(self.manifest, write)
 
     def lookup(self, path: Path, sc: scene_mod.Scene | None = None) -> Lookup:
         sc = sc or scene_mod.load(path)

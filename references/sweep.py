@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from raster import compare, pipeline, scene as scene_mod
+from raster import compare, image, pipeline, scene as scene_mod
 from raster.errors import RasterError
 
 AXES = {
@@ -144,7 +144,7 @@ def converged_reference(sc, cache: Path, progress=None) -> dict:
     else:
         d = mitsuba_scene.render_batches(ref_sc, progress)
         d = {k: v for k, v in d.items() if k != "settings"}
-        _atomic(path, lambda tmp: np.savez_compressed(tmp, **d))     # a cut-short cache would fail to load
+        image.atomic_write(path, lambda tmp: np.savez_compressed(tmp, **d))     # a cut-short cache would fail to load
     names = ["R", "G", "B", "A", "se.R", "se.G", "se.B", "shape", "depth"]
     stack = np.concatenate([d["mean"], d["alpha"][..., None], d["se"], d["shape"][..., None],
                             d["depth"][..., None]], -1)
@@ -254,27 +254,11 @@ def write_outputs(rows: list[dict], meta: dict, folder: Path, title: str) -> dic
             w.writeheader()
             for r in rows:
                 w.writerow(r)
-    _atomic(paths["csv"], table)
-    _atomic(paths["json"], lambda tmp: Path(tmp).write_text(json.dumps({"meta": meta, "rows": rows}, indent=2,
-                                                                       default=str)))
-    _atomic(paths["png"], lambda tmp: plot(rows, meta, Path(tmp), title))
+    image.atomic_write(paths["csv"], table)
+    text = json.dumps({"meta": meta, "rows": rows}, indent=2, default=str)
+    image.atomic_write(paths["json"], lambda tmp: Path(tmp).write_text(text))
+    image.atomic_write(paths["png"], lambda tmp: plot(rows, meta, Path(tmp), title))
     return paths
-
-
-def _atomic(path: Path, write) -> None:
-    """``write(tmp)`` to a temporary beside ``path``, then rename: a signal or a full disk mid-write
-    leaves the previous file, never a truncated one."""
-    import os
-    import tempfile
-    fd, tmp = tempfile.mkstemp(prefix=".raster-", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def plot(rows, meta, path: Path, title: str) -> None:
