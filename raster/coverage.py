@@ -208,7 +208,7 @@ def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0, 
     if pattern is None:
         x0, x1 = row_spans(T, st, tri_r, py_r)
     else:
-        fixed = np.round(np.asarray(pattern) * ONE).astype(np.int64)
+        fixed = fixed_pattern(pattern)
         x0, x1 = row_spans(T, st, tri_r, py_r, band=(int(fixed[:, 1].min()), int(fixed[:, 1].max())),
                            reach=(int(fixed[:, 0].min()), int(fixed[:, 0].max())))
     dr.eval(py_r, x0, x1)       # one kernel: the gathers below would evaluate each of them apart (3 x the spans)
@@ -267,9 +267,15 @@ def screen_barycentrics(T: Types, st: ScreenTriangles, sx, sy):
     return [T.Float(e0 * inv + third), T.Float(e1 * inv + third), T.Float(e2 * inv + third)]
 
 
+def fixed_pattern(pattern: np.ndarray) -> np.ndarray:
+    """(S, 2) int64: the pattern's sample offsets inside the pixel in fixed point (x, y)."""
+    return np.round(np.asarray(pattern) * ONE).astype(np.int64)
+
+
 def pattern_offsets(T: Types, pattern: np.ndarray):
     """The pattern's sample offsets inside the pixel, fixed point (Int64 x, Int64 y, one per sample)."""
-    return tuple(T.Int64(np.round(pattern[:, k] * ONE).astype(np.int64).tolist()) for k in (0, 1))
+    fixed = fixed_pattern(pattern)
+    return tuple(T.Int64(fixed[:, k].tolist()) for k in (0, 1))
 
 
 def sample_position(T: Types, pattern: np.ndarray, px, py, s):

@@ -108,7 +108,7 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, vis, width: int, height: int,
     cy = dr.gather(T.UInt32, T.UInt32(t0y), owner) + k // w
     # trivial reject (as llvmpipe's and nvdiffrast's binners do): a tile whose samples all lie
     # strictly outside one edge, judged exactly at the corners of its samples' extent
-    fixed = np.round(np.asarray(pattern) * coverage.ONE).astype(np.int64)
+    fixed = coverage.fixed_pattern(pattern)
     xs = [(T.Int64(cx * TILE) << coverage.SUBPIXEL_BITS) + int(fixed[:, 0].min()),
           (T.Int64(cx * TILE + TILE - 1) << coverage.SUBPIXEL_BITS) + int(fixed[:, 0].max())]
     ys = [(T.Int64(cy * TILE) << coverage.SUBPIXEL_BITS) + int(fixed[:, 1].min()),
@@ -143,7 +143,6 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, vis, width: int, height: int,
     py = T.Int32((t // tx) * TILE + inner // TILE)
     on = (px < width) & (py < height)
     X0, Y0 = T.Int64(px) << coverage.SUBPIXEL_BITS, T.Int64(py) << coverage.SUBPIXEL_BITS
-    OX, OY = coverage.pattern_offsets(T, pattern)
     first = dr.gather(T.UInt32, start, t)
     end = first + dr.gather(T.UInt32, size, t)
 
@@ -152,11 +151,10 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, vis, width: int, height: int,
         sti = st.gather(tri)
         out = []
         for s in range(S):
-            key, covered = sample_key(T, sti, tri, X0 + int(OX_[s]), Y0 + int(OY_[s]), near, far)
+            key, covered = sample_key(T, sti, tri, X0 + int(fixed[s, 0]), Y0 + int(fixed[s, 1]), near, far)
             out.append(dr.select(covered & (key < keys[s]), key, keys[s]))
         return (i + 1, *out)
 
-    OX_, OY_ = np.round(np.asarray(pattern)[:, 0] * coverage.ONE), np.round(np.asarray(pattern)[:, 1] * coverage.ONE)
     n = dr.width(lane)
     state = (first, *[dr.full(T.UInt64, EMPTY, n) for _ in range(S)])
     _, *keys = dr.while_loop(state=state, cond=lambda i, *_: on & (i < end), body=body)
