@@ -460,21 +460,20 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True) -> I
             idx = dr.compress(covered & (s < spp) if S > 1 else covered)     # the visible colour samples
         if dr.width(idx):
             sh = Shading(T, scene, shader, prune)
-            if dense:
-                # nearly every pixel covered: shade them all (an uncovered one as if it showed triangle
-                # 0, then black), no compress, and every pixel of the image written, so no clearing
-                safe = dr.select(covered, tri, 0)
-                colour = dr.select(covered, shade_samples(T, scene, g, st, pattern, S, safe, idx, sh), 0.0)
-                rgb = interleave(T, colour)
-                alpha = dr.select(covered, T.Float(1.0), T.Float(0.0))
-                mark("shading", rgb, alpha)
-            elif S == 1:
+            if S == 1:
                 # one sample per pixel: the shaded colour is the pixel's, written straight into the
                 # interleaved image (no sample buffer, no resolve: 3-4 ms of a 1024^2 frame)
-                colour = shade_samples(T, scene, g, st, pattern, S, tri, idx, sh)
-                rgb = dr.zeros(T.Float32, 3 * W * H)
-                dr.scatter(rgb, dr.float32_array_t(type(colour))(colour), idx)   # a vector into a flat
-                                                                                 # array: rgb[3 idx + c]
+                if dense:
+                    # nearly every pixel covered: shade them all (an uncovered one as if it showed
+                    # triangle 0, then black); every pixel of the image is written, so no clearing
+                    safe = dr.select(covered, tri, 0)
+                    rgb = interleave(T, dr.select(covered, shade_samples(T, scene, g, st, pattern, S, safe, idx,
+                                                                         sh), 0.0))
+                else:
+                    colour = shade_samples(T, scene, g, st, pattern, S, tri, idx, sh)
+                    rgb = dr.zeros(T.Float32, 3 * W * H)
+                    dr.scatter(rgb, dr.float32_array_t(type(colour))(colour), idx)   # a vector into a flat
+                                                                                     # array: rgb[3 idx + c]
                 alpha = dr.select(covered, T.Float(1.0), T.Float(0.0))
                 mark("shading", rgb, alpha)
             else:

@@ -37,9 +37,14 @@ def _vec(v) -> str:
     return "vec3(" + ", ".join(f"{float(x):.9g}" for x in v) + ")"
 
 
+def centroid(sc, sample_rate: bool) -> str:
+    """The varyings' qualifier: plain MSAA samples them inside the covered part of the pixel."""
+    return "centroid " if sc.render.spp > 1 and not sample_rate else ""
+
+
 def fragment_source(sc, textured: bool, specular: bool, sample_rate: bool) -> str:
     """The fragment shader for one scene: its lights unrolled as constants."""
-    q = "centroid " if sc.render.spp > 1 and not sample_rate else ""
+    q = centroid(sc, sample_rate)
     lines = ["#version 400", "uniform vec3 ka; uniform vec3 kd; uniform vec3 ks; uniform float p;",
              f"const vec3 eye = {_vec(sc.camera.eye)};",
              f"{q}in vec3 v_pos; {q}in vec3 v_nrm;" + (f" {q}in vec2 v_uv; uniform sampler2D tex;" if textured else ""),
@@ -101,12 +106,10 @@ class LLVMpipe:
         for obj in sc.objects:
             textured = obj.material.texture is not None
             if textured not in programs:
-                uv = ("", "", "") if not textured else (
-                    " in vec2 in_uv;", f" {'centroid ' if spp > 1 and not sample_rate else ''}out vec2 v_uv;",
-                    " v_uv = in_uv;")
+                q = centroid(sc, sample_rate)
+                uv = ("", "", "") if not textured else (" in vec2 in_uv;", f" {q}out vec2 v_uv;", " v_uv = in_uv;")
                 programs[textured] = ctx.program(
-                    vertex_shader=VERTEX.format(uv_in=uv[0], uv_out=uv[1], uv_set=uv[2],
-                                                q="centroid " if spp > 1 and not sample_rate else ""),
+                    vertex_shader=VERTEX.format(uv_in=uv[0], uv_out=uv[1], uv_set=uv[2], q=q),
                     fragment_shader=fragment_source(sc, textured, specular, sample_rate))
             pr = programs[textured]
             m = geometry.object_mesh(obj)

@@ -13,23 +13,12 @@ import pytest
 
 from cli.main import main
 from raster import geometry
+from test_cli import GOOD
 
 ROOT = Path(__file__).resolve().parents[1]
-SCENE = """
-[camera]
-eye = [0.0, 0.5, 3.0]
-[film]
-width = 16
-height = 12
-[render]
-spp = 1
-[[lights]]
-type = "point"
-position = [2.0, 3.0, 2.0]
-intensity = [10.0, 10.0, 10.0]
-[[objects]]
-{object}
-"""
+# test_cli's scene, with its object left to each case
+SCENE = GOOD.replace('shape = "sphere"\nsubdivisions = 2\n', "{object}\n")
+assert "{object}" in SCENE
 
 
 def _mesh():
@@ -173,7 +162,7 @@ def test_file_names_that_are_not_utf8(tmp_path, capsys):
     (folder / "m.obj").write_bytes(obj_text(TRI, [(1, 2, 3)]))
     scene = folder / (os.fsdecode(b"s\xfe") + ".toml")
     scene.write_text(SCENE.format(object='mesh = "m.obj"\nmaterial = { texture = "t.png" }')
-                     .replace("[0.0, 0.5, 3.0]", "[0.3, 0.3, 3.0]\ntarget = [0.3, 0.3, 0.0]"))
+                     .replace("[0.0, 1.0, 3.0]", "[0.3, 0.3, 3.0]\ntarget = [0.3, 0.3, 0.0]"))
     out = folder / (os.fsdecode(b"o\xfd") + ".exr")
     code = main(["render", str(scene), "-o", str(out)])
     err = capsys.readouterr().err
