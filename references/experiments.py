@@ -1,0 +1,171 @@
+"""The one-off measurements behind docs/performance.md, as commands anyone can rerun.
+
+    python -m references.experiments frame "full-screen quad|sphere 81,920" [--size 1024] [--repeats 25]
+    python -m references.experiments coverage base|noedge|noatomic "full-screen quad|sphere 81,920"
+    python -m references.experiments shading f64|f32
+    python -m references.experiments gathers
+    python -m references.experiments width 16|8
+
+Each prints medians; compare variants run one after the other, in one sitting (these machines are
+noisy). A variant that changes the pipeline (noedge, noatomic, f32, width 8) does so by patching it
+in this process only: it measures what a step could save, it is not a way to render.
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import drjit as dr
+
+from raster import coverage, pipeline, shade
+from references import bench as b
+
+
+def frame(names: str, size: str = "1024", repeats: int = 25) -> None:
+    """Median whole-frame time of pipeline.render (what `raster bench` reports as "ours ms")."""
+    for n in names.split("|"):
+        doc, spp = b.workloads()[n]
+        sc = b.make(doc, b.SIZES[size], spp, b.RATES.get(n))
+        pipeline.render(sc)
+        ts = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            img = pipeline.render(sc)
+            ts.append(time.perf_counter() - t0)
+        print(f"{n:<22} {size}: median {1e3 * statistics.median(ts):.1f} ms, min {1e3 * min(ts):.1f} ms, "
+              f"{img.stats['kernels']} kernels")
+
+
+def _stage(sc, stage: str, shader=None, repeats: int = 7) -> float:
+    """Median seconds of kernel execution of one profiled stage."""
+    ts = []
+    for _ in range(repeats):
+        pipeline.PROFILE = []
+        pipeline.render(sc, shader=shader)
+        ts.append(dict(pipeline.PROFILE).get(stage, 0.0))
+    pipeline.PROFILE = None
+    return statistics.median(ts)
+
+
+def coverage_variant(variant: str, names: str) -> None:
+    """The coverage + z-buffer stage as it is, without edge tests (every candidate covered: an upper
+    bound on what skipping them in full blocks saves) or with plain scatters instead of the atomic
+    minimum (what the atomics cost). The images of the last two are wrong by design."""
+    if variant == "noedge":
+        real = coverage.edge_functions
+        def edge_functions(st, px, py):
+            e, inside = real(st, px, py)
+            return e, dr.full(type(inside), True, dr.width(px))
+        coverage.edge_functions = edge_functions
+    elif variant == "noatomic":
+        dr.scatter_reduce = lambda op, target, value, index, active=True, mode=None: \
+            dr.scatter(target, value, index, active)
+    for n in names.split("|"):
+        doc, spp = b.workloads()[n]
+        sc = b.make(doc, (1024, 1024), spp)
+        pipeline.render(sc)
+        print(f"{variant} {n}: coverage + z-buffer {1e3 * _stage(sc, 'coverage + z-buffer'):.2f} ms")
+
+
+def shading_variant(variant: str) -> None:
+    """The quad's shading kernel with Blinn-Phong, with the normal shader (interpolation, almost no
+    shading) and with a constant (no interpolation), and with Float32 screen barycentrics (f32)."""
+    if variant == "f32":
+        def sample_position_float(T, pattern, px, py, s):
+            ox = dr.gather(T.Float32, T.Float32(pattern[:, 0].tolist()), s)
+            oy = dr.gather(T.Float32, T.Float32(pattern[:, 1].tolist()), s)
+            return T.Float32(px) + ox, T.Float32(py) + oy
+
+        def screen_barycentrics(T, st, sx, sy):
+            F = T.Float32
+            def e(ax, ay, bx, by):
+                ax, ay, bx, by = F(ax), F(ay), F(bx), F(by)
+                return dr.maximum((bx - ax) * (sy - ay) - (by - ay) * (sx - ax), 0.0)
+            e0, e1, e2 = e(st.fx1, st.fy1, st.fx2, st.fy2), e(st.fx2, st.fy2, st.fx0, st.fy0), \
+                e(st.fx0, st.fy0, st.fx1, st.fy1)
+            total = e0 + e1 + e2
+            inv = dr.select(total > 0, dr.rcp(total), 0.0)
+            third = dr.select(total > 0, 0.0, 1.0 / 3.0)
+            return [e0 * inv + third, e1 * inv + third, e2 * inv + third]
+        coverage.sample_position_float = sample_position_float
+        coverage.screen_barycentrics = screen_barycentrics
+    doc, _ = b.workloads()["full-screen quad"]
+    sc = b.make(doc, (1024, 1024), 1)
+    for name, fn in {"blinn_phong": None, "normal": shade.normal,
+                     "zero": lambda f, m, l: type(f.position)(0, 0, 0)}.items():
+        pipeline.render(sc, shader=fn)
+        print(f"{variant} {name}: shading kernel {1e3 * _stage(sc, 'shading', fn, 5):.2f} ms")
+
+
+def gathers() -> None:
+    """16 scalar gathers against 4 packet gathers of Array4f, 2^20 lanes from 50,000 entries."""
+    from drjit.llvm import Array4f, Float, UInt32
+    n, v = 1 << 20, 50000
+    flat = dr.arange(Float, 4 * v) * 0.5
+    soa = [dr.gather(Float, flat, dr.arange(UInt32, v) * 4 + k) for k in range(4)]
+    idx = dr.arange(UInt32, n) % v
+    dr.eval(flat, soa, idx)
+
+    def scalar():
+        r = Float(0)
+        for rep in range(4):
+            for s_ in soa:
+                r += dr.gather(Float, s_, idx + rep)
+        dr.eval(r); dr.sync_thread()
+
+    def packet():
+        r = Float(0)
+        for rep in range(4):
+            a = dr.gather(Array4f, flat, idx + rep)
+            r += a.x + a.y + a.z + a.w
+        dr.eval(r); dr.sync_thread()
+
+    for name, fn in (("16 scalar gathers", scalar), ("4 packet gathers (Array4f)", packet)):
+        fn()
+        ts = []
+        for _ in range(15):
+            t0 = time.perf_counter(); fn(); ts.append(time.perf_counter() - t0)
+        print(f"{name}: {1e3 * statistics.median(ts):.2f} ms")
+
+
+def width(lanes: int) -> None:
+    """Frames with Dr.Jit's LLVM vector width forced (libdrjit-core's jit_llvm_set_target)."""
+    import ctypes
+    import os
+    core = ctypes.CDLL(os.path.join(os.path.dirname(dr.__file__), "libdrjit-core.so"))
+    if lanes != 16:
+        f = core._Z19jit_llvm_set_targetPKcS0_j
+        f.argtypes = [ctypes.c_char_p, ctypes.c_char_p, ctypes.c_uint32]
+        f(b"skylake-avx512", b"+avx2,+fma,+avx512f,+avx512dq,+avx512vl,+avx512bw,+prefer-256-bit", lanes)
+    get = core._Z21jit_llvm_vector_widthv
+    get.restype = ctypes.c_uint32
+    print(f"vector width {get()}")
+    frame("full-screen quad|sphere 81,920|spot")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="what", required=True)
+    f = sub.add_parser("frame"); f.add_argument("names"); f.add_argument("--size", default="1024")
+    f.add_argument("--repeats", type=int, default=25)
+    c = sub.add_parser("coverage"); c.add_argument("variant", choices=["base", "noedge", "noatomic"])
+    c.add_argument("names")
+    s = sub.add_parser("shading"); s.add_argument("variant", choices=["f64", "f32"])
+    sub.add_parser("gathers")
+    w = sub.add_parser("width"); w.add_argument("lanes", type=int, choices=[8, 16])
+    a = ap.parse_args()
+    if a.what == "frame":
+        frame(a.names, a.size, a.repeats)
+    elif a.what == "coverage":
+        coverage_variant(a.variant, a.names)
+    elif a.what == "shading":
+        shading_variant(a.variant)
+    elif a.what == "gathers":
+        gathers()
+    else:
+        width(a.lanes)
+
+
+if __name__ == "__main__":
+    main()
