@@ -637,12 +637,10 @@ def _terminate(signum, frame):
 
 
 def run() -> None:
-    """Console-script entry point: SIGTERM unwinds like Ctrl-C; a file-size limit (RLIMIT_FSIZE) is a
-    write error with a message, not SIGXFSZ's silent kill."""
+    """Console-script entry point: SIGTERM unwinds like Ctrl-C. (A file-size limit is already a write
+    error with a message: Python ignores SIGXFSZ from start-up.)"""
     import signal
     signal.signal(signal.SIGTERM, _terminate)
-    if hasattr(signal, "SIGXFSZ"):
-        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     sys.exit(main())
 
 
