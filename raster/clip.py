@@ -152,14 +152,17 @@ def guard_band(width: int, height: int) -> tuple[float, float]:
     return 2.0 ** 14 / width, 2.0 ** 14 / height
 
 
-def clip(T: Types, t: Triangles, width: int, height: int) -> Triangles:
-    """Clip against the near plane and the guard band, skipping planes no triangle crosses."""
+def clip(T: Types, t: Triangles, width: int, height: int) -> tuple[Triangles, bool]:
+    """Clip against the near plane and the guard band, skipping planes no triangle crosses.
+
+    Returns the triangles and whether any was clipped (if none, every q is a unit vector).
+    """
     gx, gy = guard_band(width, height)
     planes = [(0.0, 0.0, 1.0, 1.0),                     # near: z + w >= 0
               (1.0, 0.0, 0.0, gx), (-1.0, 0.0, 0.0, gx),  # guard band, x
               (0.0, 1.0, 0.0, gy), (0.0, -1.0, 0.0, gy)]  # guard band, y
     if len(t) == 0:
-        return t
+        return t, False
     # which planes any triangle crosses, in one reduction (one read back, not one per plane); a
     # triangle clipped by one plane lies inside the others' half-spaces if it did before (its new
     # vertices are on its edges), so the set does not grow while clipping
@@ -173,4 +176,4 @@ def clip(T: Types, t: Triangles, width: int, height: int) -> Triangles:
     for k, plane in enumerate(planes):
         if crossed >> k & 1 and len(t):
             t = clip_plane(T, t, plane)
-    return t
+    return t, crossed != 0

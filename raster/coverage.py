@@ -72,7 +72,8 @@ class ScreenTriangles(Batch):
     x0..y2: Int64 fixed-point screen vertices (coverage); fx0..fy2: Float64 unsnapped
     screen vertices (interpolation); iw0..iw2: 1/w_clip per vertex;
     q0..q2, prim: as in clip.Triangles; area: Int64 twice the signed area;
-    bx0, by0, bx1, by1: Int32 inclusive pixel bounding box, clamped to the film.
+    bx0, by0, bx1, by1: Int32 inclusive pixel bounding box, clamped to the film;
+    flip: Bool, vertices 1 and 2 swapped to make the area positive.
     """
     x0: object
     y0: object
@@ -98,7 +99,7 @@ class ScreenTriangles(Batch):
     by0: object
     bx1: object
     by1: object
-
+    flip: object
 
 
 def setup(T: Types, t: Triangles, width: int, height: int) -> ScreenTriangles:
@@ -106,7 +107,7 @@ def setup(T: Types, t: Triangles, width: int, height: int) -> ScreenTriangles:
     if len(t) == 0:
         I, F, V = T.Int64, T.Float, T.Array3f
         F64 = dr.float64_array_t(T.Float)
-        types = [I] * 6 + [F64] * 6 + [F] * 3 + [V] * 3 + [T.UInt32, I] + [T.Int32] * 4
+        types = [I] * 6 + [F64] * 6 + [F] * 3 + [V] * 3 + [T.UInt32, I] + [T.Int32] * 4 + [T.Bool]
         return ScreenTriangles(*[dr.zeros(k, 0) for k in types])
     F64 = dr.float64_array_t(T.Float)
     xs, ys, fxs, fys, iws = [], [], [], [], []
@@ -136,7 +137,7 @@ def setup(T: Types, t: Triangles, width: int, height: int) -> ScreenTriangles:
     bx1 = dr.minimum(T.Int32(dr.maximum(dr.maximum(x0, x1), x2) >> SUBPIXEL_BITS), width - 1)
     by1 = dr.minimum(T.Int32(dr.maximum(dr.maximum(y0, y1), y2) >> SUBPIXEL_BITS), height - 1)
     st = ScreenTriangles(x0, y0, x1, y1, x2, y2, fxs[0], fys[0], fx1, fy1, fx2, fy2, iws[0], iw1, iw2, t.q0, q1, q2, t.prim, area,
-                         bx0, by0, bx1, by1)
+                         bx0, by0, bx1, by1, flip)
     keep = (area > 0) & (bx0 <= bx1) & (by0 <= by1)
     return st.gather(dr.compress(keep))
 

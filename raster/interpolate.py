@@ -18,11 +18,19 @@ from .backend import Types
 from .coverage import ScreenTriangles
 
 
-def barycentrics(st: ScreenTriangles, lam):
-    """Perspective-correct barycentrics (Array3f) over the original triangles of the (gathered) st."""
+def barycentrics(st: ScreenTriangles, lam, clipped: bool = True):
+    """Perspective-correct barycentrics (Array3f) over the original triangles of the (gathered) st.
+
+    ``clipped=False`` (no triangle of the frame was clipped): every q is a unit vector, vertices 1
+    and 2 swapped where setup flipped the winding, so beta is b itself in the original order (9 fewer
+    gathers per fragment, 13-19% of Spot's shading).
+    """
     b = [lam[0] * st.iw0, lam[1] * st.iw1, lam[2] * st.iw2]
     inv = dr.rcp(b[0] + b[1] + b[2])
-    return (b[0] * inv) * st.q0 + (b[1] * inv) * st.q1 + (b[2] * inv) * st.q2
+    b = [bk * inv for bk in b]
+    if not clipped:
+        return type(st.q0)(b[0], dr.select(st.flip, b[2], b[1]), dr.select(st.flip, b[1], b[2]))
+    return b[0] * st.q0 + b[1] * st.q1 + b[2] * st.q2
 
 
 def attribute(T: Types, values, faces, prim, beta, kind=None):

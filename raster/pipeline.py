@@ -67,6 +67,7 @@ class Geometry:
     faces: tuple        # 3 x UInt32 per triangle
     obj: object         # UInt32 per triangle: its object's index
     vobj: object        # UInt32 per vertex: its object's index
+    clipped: bool = True    # whether clipping cut any triangle (set by geometry_stages)
 
 
 def vertex_stage(T, scene: Scene, meshes: list[geometry.Mesh], view_proj: np.ndarray) -> Geometry:
@@ -126,7 +127,7 @@ def geometry_stages(T, scene: Scene, meshes):
     mark("vertex", g.world, g.normal, g.uv, g.clip)
     tris = clip.assemble(T, g.clip, g.faces)
     tris = clip.cull(T, tris, scene.render.cull_backfaces)
-    tris = clip.clip(T, tris, W, H)
+    tris, g.clipped = clip.clip(T, tris, W, H)
     mark("clip", *tris.fields())
     st = coverage.setup(T, tris, W, H)
     mark("setup", *st.fields())
@@ -196,7 +197,7 @@ def fragments(T, scene: Scene, g: Geometry, st, pattern, S: int, vis_tri, idx, a
         sx, sy = at
     lam = coverage.screen_barycentrics(T, sti, sx, sy)
     w = depth.view_depth(sti, lam)
-    beta = interpolate.barycentrics(sti, lam)
+    beta = interpolate.barycentrics(sti, lam, g.clipped)
     prim = sti.prim
     # The surface point is where the sample's camera ray meets depth w: exact for any triangle,
     # where sum(beta_k p_k) loses everything to cancellation on a huge one (vertices at 1e7).
@@ -211,6 +212,10 @@ def fragments(T, scene: Scene, g: Geometry, st, pattern, S: int, vis_tri, idx, a
 
 class Shading:
     """The fragment stage's fixed inputs: shader, per-object materials and textures, lights, effects."""
+
+    # compile in the material values every object shares (off in tests that measure the pruning alone:
+    # Dr.Jit folds a constant k_s = 0 away by itself)
+    constants = True
 
     def __init__(self, T, scene: Scene, shader=None, prune: bool = True):
         self.T, self.scene = T, scene
@@ -229,18 +234,33 @@ class Shading:
         col = lambda key: T.Array3f(*[[float(getattr(m, key)[c]) for m in mats] for c in range(3)])
         self.table = shade.Material(col("ka"), col("kd"), col("ks"),
                                     T.Float([float(m.p) for m in mats]))
+        # a value every object shares is compiled in as a constant: no gather per fragment (one object,
+        # the common case, gathers nothing), and a shared exponent makes the power a few multiplications
+        self.uniform = {key: tuple(float(x) for x in np.atleast_1d(getattr(mats[0], key)))
+                        for key in ("ka", "kd", "ks", "p")
+                        if all(np.array_equal(getattr(m, key), getattr(mats[0], key)) for m in mats)} \
+            if prune and self.constants else {}
         self.textures = {i: texture.load(T, m.texture, m.filter, m.wrap, f"{o.where}.material.texture")
                          for i, (o, m) in enumerate(zip(scene.objects, mats)) if m.texture is not None}
 
+    def value(self, key: str, frag: shade.Fragment):
+        """The material value ``key`` at the fragments: a constant if every object shares it, else gathered."""
+        column = getattr(self.table, key)
+        if key in self.uniform:
+            n = dr.width(frag.depth)
+            return type(column)(*[dr.full(self.T.Float, v, n) for v in self.uniform[key]]) \
+                if dr.depth_v(column) > 1 else dr.full(self.T.Float, self.uniform[key][0], n)
+        return dr.gather(type(column), column, frag.obj)
+
     def material(self, frag: shade.Fragment) -> shade.Material:
-        """Material values at the fragments: gathered by object, k_d from the texture where there is one."""
-        t = self.table
-        kd = dr.gather(type(t.kd), t.kd, frag.obj)
+        """Material values at the fragments: by object, k_d from the texture where there is one."""
+        only = len(self.scene.objects) == 1
+        kd = None if only and self.textures else self.value("kd", frag)
         for i, tex in self.textures.items():
-            only = len(self.scene.objects) == 1
             kd = tex.fetch(frag.uv) if only else dr.select(frag.obj == i, tex.fetch(frag.uv), kd)
-        return shade.Material(dr.gather(type(t.ka), t.ka, frag.obj), kd, dr.gather(type(t.ks), t.ks, frag.obj),
-                              dr.gather(type(t.p), t.p, frag.obj), diffuse=self.diffuse, specular=self.specular)
+        return shade.Material(self.value("ka", frag), kd, self.value("ks", frag), self.value("p", frag),
+                              diffuse=self.diffuse, specular=self.specular,
+                              exponent=self.uniform["p"][0] if "p" in self.uniform else None)
 
     def run(self, frag: shade.Fragment):
         return self.shader(frag, self.material(frag), self.lights)

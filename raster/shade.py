@@ -52,6 +52,7 @@ class Material:
     p: object
     diffuse: bool = True       # False: no object has k_d > 0 or a texture: no diffuse code is traced
     specular: bool = True      # False: no object has k_s > 0: no specular code is traced
+    exponent: float | None = None   # p as a Python number where every object has the same one
 
 
 @dataclasses.dataclass
@@ -129,10 +130,16 @@ def ambient(frag: Fragment, mat: Material, lights: Lights):
 
 
 def specular_lobe(n, v, l, p):
-    """max(0, n . h)^p with h = (v + l)/|v + l|; 0 where v = -l (no half vector), 1 where p = 0."""
+    """max(0, n . h)^p with h = (v + l)/|v + l|; 0 where v = -l (no half vector), 1 where p = 0.
+
+    ``p`` an array: exp2(p log2 c) per lane; a Python number: compiled in (an integral one is a
+    few multiplications, which Dr.Jit's power does by repeated squaring).
+    """
     s = v + l
     h = s * dr.rsqrt(dr.maximum(dr.squared_norm(s), 1e-30))
     c = dr.clip(dr.dot(n, h), 0.0, 1.0)
+    if isinstance(p, (int, float)):
+        return dr.power(c, float(p)) if p != 0 else dr.full(type(c), 1.0, dr.width(c))
     return dr.select(p == 0, 1.0, dr.power(c, p))
 
 
@@ -144,7 +151,7 @@ def blinn_phong(frag: Fragment, mat: Material, lights: Lights):
         if mat.diffuse:
             out += mat.kd * E * dr.maximum(n_l, 0.0)
         if mat.specular:
-            lobe = specular_lobe(frag.normal, frag.view, l, mat.p)
+            lobe = specular_lobe(frag.normal, frag.view, l, mat.p if mat.exponent is None else mat.exponent)
             out += dr.select(n_l > 0, mat.ks * E * lobe, 0.0)
     return out
 

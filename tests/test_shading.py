@@ -152,9 +152,10 @@ def test_shading_frequencies_on_a_coarse_sphere():
     np.testing.assert_array_equal(res["flat"].alpha, res["phong"].alpha)
 
 
-def test_simulating_only_the_diffuse_term_traces_fewer_operations_for_the_same_image():
-    """Two objects, so that their materials are arrays and not constants Dr.Jit could fold away
-    itself: what is saved is the pipeline's own doing."""
+def test_simulating_only_the_diffuse_term_traces_fewer_operations_for_the_same_image(monkeypatch):
+    """Materials as arrays, not constants Dr.Jit could fold away itself: what is saved is the
+    pipeline's own doing."""
+    monkeypatch.setattr(pipeline.Shading, "constants", False)
     def scene(ks):
         return make_scene([{"shape": "sphere", "subdivisions": 3, "material": {"kd": 0.5, "ks": ks}},
                            {"shape": "sphere", "subdivisions": 2, "translate": [1.5, 0, -1],
@@ -169,3 +170,26 @@ def test_simulating_only_the_diffuse_term_traces_fewer_operations_for_the_same_i
     np.testing.assert_array_equal(pruned.rgb, full.rgb)
     assert pruned.stats["operations"] < full.stats["operations"] - 20
     assert pruned.stats["operations"] < with_ks.stats["operations"] - 20
+
+
+def test_shared_material_values_are_compiled_in_and_give_the_table_s_image(monkeypatch):
+    """Values every object shares are constants (no gather per fragment; an integral shared p is a
+    power by repeated squaring): the same image as gathering them from the material table, to
+    float32 rounding, in fewer operations. A value the objects do not share (k_d) is still gathered:
+    taken as shared, the second object would show the first one's k_d."""
+    def scene(p):
+        return make_scene([{"shape": "sphere", "subdivisions": 3, "material": {"kd": 0.5, "ks": 0.5, "p": p}},
+                           {"shape": "sphere", "subdivisions": 2, "translate": [1.5, 0, -1],
+                            "material": {"kd": 0.3, "ks": 0.5, "p": p}}],
+                          lights=[point((1, 2, 3))], film={"width": 48, "height": 48})
+    for p in (64.0, 20.5):
+        sc = scene(p)
+        pipeline.render(sc)
+        const = pipeline.render(sc)
+        monkeypatch.setattr(pipeline.Shading, "constants", False)
+        pipeline.render(sc)
+        table = pipeline.render(sc)
+        monkeypatch.setattr(pipeline.Shading, "constants", True)
+        assert const.rgb.max() > 0.2
+        np.testing.assert_allclose(const.rgb, table.rgb, rtol=2e-5, atol=1e-7)
+        assert const.stats["operations"] < table.stats["operations"]
