@@ -69,7 +69,8 @@ def sample_pattern(spp: int) -> np.ndarray:
 class ScreenTriangles(Batch):
     """Triangles after setup, one lane each, wound with positive area.
 
-    x0..y2: Int64 fixed-point screen vertices (coverage); fx0..fy2: Float64 unsnapped
+    x0..y2: fixed-point screen vertices (coverage), Int32 (the guard band keeps them under 2^23;
+    gathered at half the cost of Int64, and widened to Int64 for the edge functions); fx0..fy2: Float64 unsnapped
     screen vertices (interpolation); iw0..iw2: 1/w_clip per vertex;
     q0..q2, prim: as in clip.Triangles; area: Int64 twice the signed area;
     bx0, by0, bx1, by1: Int32 inclusive pixel bounding box, clamped to the film;
@@ -107,7 +108,7 @@ def setup(T: Types, t: Triangles, width: int, height: int) -> ScreenTriangles:
     if len(t) == 0:
         I, F, V = T.Int64, T.Float, T.Array3f
         F64 = dr.float64_array_t(T.Float)
-        types = [I] * 6 + [F64] * 6 + [F] * 3 + [V] * 3 + [T.UInt32, I] + [T.Int32] * 4 + [T.Bool]
+        types = [T.Int32] * 6 + [F64] * 6 + [F] * 3 + [V] * 3 + [T.UInt32, I] + [T.Int32] * 4 + [T.Bool]
         return ScreenTriangles(*[dr.zeros(k, 0) for k in types])
     F64 = dr.float64_array_t(T.Float)
     xs, ys, fxs, fys, iws = [], [], [], [], []
@@ -136,7 +137,8 @@ def setup(T: Types, t: Triangles, width: int, height: int) -> ScreenTriangles:
     by0 = dr.maximum(T.Int32(dr.minimum(dr.minimum(y0, y1), y2) >> SUBPIXEL_BITS), 0)
     bx1 = dr.minimum(T.Int32(dr.maximum(dr.maximum(x0, x1), x2) >> SUBPIXEL_BITS), width - 1)
     by1 = dr.minimum(T.Int32(dr.maximum(dr.maximum(y0, y1), y2) >> SUBPIXEL_BITS), height - 1)
-    st = ScreenTriangles(x0, y0, x1, y1, x2, y2, fxs[0], fys[0], fx1, fy1, fx2, fy2, iws[0], iw1, iw2, t.q0, q1, q2, t.prim, area,
+    I32 = T.Int32
+    st = ScreenTriangles(I32(x0), I32(y0), I32(x1), I32(y1), I32(x2), I32(y2), fxs[0], fys[0], fx1, fy1, fx2, fy2, iws[0], iw1, iw2, t.q0, q1, q2, t.prim, area,
                          bx0, by0, bx1, by1, flip)
     keep = (area > 0) & (bx0 <= bx1) & (by0 <= by1)
     return st.gather(dr.compress(keep))
@@ -286,6 +288,12 @@ def sample_position(T: Types, pattern: np.ndarray, px, py, s):
             (T.Int64(py) << SUBPIXEL_BITS) + dr.gather(T.Int64, oy, s))
 
 
+def fixed_vertices(st: ScreenTriangles):
+    """x0, y0, x1, y1, x2, y2 of the (gathered) triangles as Int64: their products need 64 bits."""
+    I = dr.int64_array_t(type(st.x0))
+    return [I(v) for v in (st.x0, st.y0, st.x1, st.y1, st.x2, st.y2)]
+
+
 def _edge(ax, ay, bx, by, px, py):
     """E_ab(p) and whether a sample with E = 0 belongs to the triangle (top-left rule)."""
     dx, dy = bx - ax, by - ay
@@ -300,7 +308,8 @@ def edge_functions(st: ScreenTriangles, px, py):
     E_12 weighs vertex 0 (it is twice the area of the sub-triangle opposite v0), etc.;
     their sum is twice the triangle's area.
     """
-    e0, in0 = _edge(st.x1, st.y1, st.x2, st.y2, px, py)
-    e1, in1 = _edge(st.x2, st.y2, st.x0, st.y0, px, py)
-    e2, in2 = _edge(st.x0, st.y0, st.x1, st.y1, px, py)
+    x0, y0, x1, y1, x2, y2 = fixed_vertices(st)
+    e0, in0 = _edge(x1, y1, x2, y2, px, py)
+    e1, in1 = _edge(x2, y2, x0, y0, px, py)
+    e2, in2 = _edge(x0, y0, x1, y1, px, py)
     return (e0, e1, e2), in0 & in1 & in2

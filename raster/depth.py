@@ -57,14 +57,15 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
                near: float, far: float, allocated: int = 0):
     """The visibility buffer: UInt64 keys, one per sample (index (py W + px) S + s), EMPTY where none."""
     S = len(pattern)
-    vis = dr.full(T.UInt64, EMPTY, width * height * S)
     if len(st) == 0:
-        return vis
+        return dr.full(T.UInt64, EMPTY, width * height * S)
     area = (T.Int64(st.bx1 - st.bx0) + 1) * (T.Int64(st.by1 - st.by0) + 1)
     big = (area >= BIG_TRIANGLE) if S <= TILED_SLOTS else dr.full(T.Bool, False, len(st))
     big_idx, small_idx = dr.compress(big), dr.compress(~big)
-    if dr.width(big_idx):
-        vis = _tiled(T, st, big_idx, vis, width, height, pattern, near, far)
+    # the tiled pass writes every sample (EMPTY where none of its triangles is): no clearing first
+    # (1.2 ms of the full-screen quad's 4.9 at 1024^2)
+    vis = _tiled(T, st, big_idx, width, height, pattern, near, far) if dr.width(big_idx) else \
+        dr.full(T.UInt64, EMPTY, width * height * S)
     if dr.width(small_idx) == 0:
         return vis
     # One lane per (triangle, pixel) candidate; its samples in a symbolic Dr.Jit loop, so that the
@@ -91,10 +92,13 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
     return vis
 
 
-def _tiled(T: Types, st: ScreenTriangles, big_idx, vis, width: int, height: int, pattern, near, far):
+def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, pattern, near, far):
     """The big triangles' z-buffer: each is binned to the TILE x TILE tiles its bounding box overlaps;
     one lane per pixel (tile by tile, so that a SIMD packet shares its tile's triangles) runs through
-    its tile's bin keeping the nearest key of each sample in registers, and writes it once."""
+    its tile's bin keeping the nearest key of each sample in registers, and writes it once.
+
+    Returns a new visibility buffer with every sample written (EMPTY where no triangle covers it).
+    """
     S = len(pattern)
     tx, ty = -(-width // TILE), -(-height // TILE)
     b = st.gather(big_idx)
@@ -115,7 +119,8 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, vis, width: int, height: int,
           (T.Int64(cy * TILE + TILE - 1) << coverage.SUBPIXEL_BITS) + int(fixed[:, 1].max())]
     bt = b.gather(owner)
     keep = T.Bool(True)
-    for ax, ay, bx, by in ((bt.x1, bt.y1, bt.x2, bt.y2), (bt.x2, bt.y2, bt.x0, bt.y0), (bt.x0, bt.y0, bt.x1, bt.y1)):
+    vx0, vy0, vx1, vy1, vx2, vy2 = coverage.fixed_vertices(bt)
+    for ax, ay, bx, by in ((vx1, vy1, vx2, vy2), (vx2, vy2, vx0, vy0), (vx0, vy0, vx1, vy1)):
         reach = None
         for X in xs:
             for Y in ys:
@@ -125,7 +130,7 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, vis, width: int, height: int,
     kept = dr.compress(keep)
     total = dr.width(kept)
     if total == 0:
-        return vis
+        return dr.full(T.UInt64, EMPTY, width * height * S)
     owner = dr.gather(T.UInt32, owner, kept)
     tile = dr.gather(T.UInt32, cy, kept) * tx + dr.gather(T.UInt32, cx, kept)
     # counting sort of the pairs by tile: the bins' sizes, their starts, each pair's slot in its bin
@@ -159,6 +164,7 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, vis, width: int, height: int,
     state = (first, *[dr.full(T.UInt64, EMPTY, n) for _ in range(S)])
     _, *keys = dr.while_loop(state=state, cond=lambda i, *_: on & (i < end), body=body)
     base = (T.UInt32(py) * width + T.UInt32(px)) * S
+    vis = dr.empty(T.UInt64, width * height * S)
     for s in range(S):
         dr.scatter(vis, keys[s], base + s, on)
     dr.eval(vis)
