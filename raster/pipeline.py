@@ -48,7 +48,8 @@ class Image:
 
     rgb: (H, W, 3) linear radiance; alpha: (H, W) covered fraction of the samples;
     z: (H, W) distance from the eye to the surface at the pixel centre (inf where empty);
-    aovs: name -> (H, W, k) point samples at the pixel centre; stats: timings in seconds.
+    aovs: name -> (H, W, k) point samples at the pixel centre; stats: timings in seconds (and
+    kernel counts, see render).
     """
     rgb: np.ndarray
     alpha: np.ndarray
@@ -441,11 +442,13 @@ def _numpy(flat, H, W, k=None):
     return flat.numpy().reshape((H, W) if k is None else (H, W, k))
 
 
-def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True) -> Image:
+def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True, kernel_stats: bool = True) -> Image:
     """Render ``scene``; ``aovs`` is a subset of AOVS; ``shader`` replaces the scene's shader.
 
     ``prune=False`` traces every shading term even where the scene does not call for it
-    (for measuring what simulating only the scene's effects saves).
+    (for measuring what simulating only the scene's effects saves). ``kernel_stats``: count the
+    kernels and their compile time into ``stats`` (Dr.Jit's kernel history, which costs 0.3-0.6 ms
+    a frame here: timing loops turn it off).
     """
     for a in aovs:
         if a not in AOVS:
@@ -462,8 +465,10 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True) -> I
     budget = resources.check(sum(len(m.positions) for m in meshes), n_tris, W, H, S, T.precision == "double",
                              T.name)
 
-    dr.set_flag(dr.JitFlag.KernelHistory, True)
-    dr.kernel_history()                                   # clear
+    kernel_stats = kernel_stats or PROFILE is not None
+    dr.set_flag(dr.JitFlag.KernelHistory, kernel_stats)
+    if kernel_stats:
+        dr.kernel_history()                               # clear
     t0 = time.perf_counter()
     rgb, alpha = dr.zeros(T.Array3f, W * H), dr.zeros(T.Float, W * H)
     z, aov_out = dr.full(T.Float, math.inf, W * H), {n: dr.zeros(getattr(T, AOV_TYPES[n]), W * H) for n in aovs}
@@ -525,14 +530,15 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True) -> I
     dr.sync_thread()
     mark("Z and AOVs")
     elapsed = time.perf_counter() - t0
-    history = dr.kernel_history()
-    compile_s = sum(h.get("codegen_time", 0) + h.get("backend_time", 0) for h in history) / 1000.0
+    stats = {"total_s": elapsed, "triangles": n_tris, "spp": spp}
+    if kernel_stats:
+        history = dr.kernel_history()
+        compile_s = sum(h.get("codegen_time", 0) + h.get("backend_time", 0) for h in history) / 1000.0
+        stats.update({"compile_s": min(compile_s, elapsed), "run_s": max(elapsed - compile_s, 0.0),
+                      "kernels": len(history), "operations": sum(h.get("operation_count", 0) for h in history)})
 
     out_aovs = {}
     for name, arr in aov_out.items():
         k = {"position": 3, "normal": 3, "uv": 2}.get(name)
         out_aovs[name] = _numpy(arr, H, W, k) if k else _numpy(arr, H, W)[..., None]
-    return Image(_numpy(rgb, H, W, 3), _numpy(alpha, H, W), _numpy(z, H, W), out_aovs,
-                 {"total_s": elapsed, "compile_s": min(compile_s, elapsed), "run_s": max(elapsed - compile_s, 0.0),
-                  "kernels": len(history), "operations": sum(h.get("operation_count", 0) for h in history),
-                  "triangles": n_tris, "spp": spp})
+    return Image(_numpy(rgb, H, W, 3), _numpy(alpha, H, W), _numpy(z, H, W), out_aovs, stats)

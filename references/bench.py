@@ -100,13 +100,13 @@ def run_one(name, doc, spp, size_name, repeats, gl=None, rate: str | None = None
            "triangles": first.stats["triangles"], "ours_cold_ms": 1e3 * cold,
            "ours_compile_ms": 1e3 * first.stats["compile_s"]}
     prep = gl.prepare(sc) if gl else None
-    img, ours_t = _time(lambda: pipeline.render(sc), repeats)
+    img, ours_t = _time(lambda: pipeline.render(sc, kernel_stats=False), repeats)
     if prep:
         gl.render(prep)                                 # GL's cold frame (shader compile), not timed
         glimg, gl_alone = _time(lambda: gl.render(prep), repeats)
         ours_alt, gl_alt = [], []
         for _ in range(repeats):                        # alternate, so both see the same machine state
-            img, t = _time(lambda: pipeline.render(sc), 1)
+            img, t = _time(lambda: pipeline.render(sc, kernel_stats=False), 1)
             ours_alt += t
             glimg, t = _time(lambda: gl.render(prep), 1)
             gl_alt += t

@@ -31,8 +31,9 @@ def frame(names: str, size: str = "1024", repeats: int = 25) -> None:
         ts = []
         for _ in range(repeats):
             t0 = time.perf_counter()
-            img = pipeline.render(sc)
+            pipeline.render(sc, kernel_stats=False)
             ts.append(time.perf_counter() - t0)
+        img = pipeline.render(sc)                   # the kernel count (its history costs time: not timed)
         print(f"{n:<22} {size}: median {1e3 * statistics.median(ts):.1f} ms, min {1e3 * min(ts):.1f} ms, "
               f"{img.stats['kernels']} kernels")
 

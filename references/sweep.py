@@ -162,7 +162,7 @@ def measure_raster(sc, repeats: int) -> tuple[np.ndarray, dict]:
     dr.detail.malloc_clear_statistics()
     times = []
     for _ in range(repeats):
-        img = pipeline.render(sc)
+        img = pipeline.render(sc, kernel_stats=False)
         times.append(img.stats["total_s"])
     peak = dr.detail.malloc_watermark(T.backend)
     return img.rgb, {"time_ms": 1e3 * statistics.median(times), "time_ms_min": 1e3 * min(times),

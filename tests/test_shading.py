@@ -193,3 +193,17 @@ def test_shared_material_values_are_compiled_in_and_give_the_table_s_image(monke
         assert const.rgb.max() > 0.2
         np.testing.assert_allclose(const.rgb, table.rgb, rtol=2e-5, atol=1e-7)
         assert const.stats["operations"] < table.stats["operations"]
+
+
+def test_kernel_stats_off_renders_the_same_image_and_keeps_no_history():
+    """Timing loops turn Dr.Jit's kernel history off: the same image, no kernel counts, and no
+    history left to grow frame after frame."""
+    import drjit as dr
+    sc = make_scene([{"shape": "sphere", "subdivisions": 2, "material": {"kd": 0.5, "ks": 0.5}}],
+                    lights=[point((1, 2, 3))], film={"width": 24, "height": 24})
+    on = pipeline.render(sc)
+    off = pipeline.render(sc, kernel_stats=False)
+    np.testing.assert_array_equal(on.rgb, off.rgb)
+    assert on.stats["kernels"] > 0 and "kernels" not in off.stats
+    pipeline.render(sc, kernel_stats=False)
+    assert dr.kernel_history() == []
