@@ -479,7 +479,7 @@ def bench(compare_llvmpipe, json_out, baseline, repeats, names, sizes, no_cold_s
     Reports warm frame times (median, min-max) with the cold first frame apart, Mtriangles/s,
     Mfragments/s, the time per pipeline stage (kernel execution, from Dr.Jit's kernel history), and
     the fraction of this machine's limit reached (a roofline bound from its measured peak FLOP/s and
-    memory bandwidth: references/limits.py).
+    memory bandwidth: bench/limits.py).
 
     With --compare-llvmpipe, the same frame in OpenGL on llvmpipe at its honest best: lights and
     texture use compiled in, RGBA32F, a 4-channel read-back, the same culling, the same shading
@@ -488,10 +488,10 @@ def bench(compare_llvmpipe, json_out, baseline, repeats, names, sizes, no_cold_s
     the alternating one is shown beside it. GL with RGBA8 and back-face culling is information.
     """
     import json as json_mod
-    from references import bench as b, limits
+    from bench import workloads as b, limits
     gl = None
     if compare_llvmpipe:
-        from references.llvmpipe import LLVMpipe
+        from bench.llvmpipe import LLVMpipe
         gl = LLVMpipe()
     base = {}
     if baseline:

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from raster import pipeline
-from references import bench as b
+from bench import workloads as b
 
 
 def test_workloads_are_the_lecture_ones():
@@ -39,7 +39,7 @@ def test_a_row_reports_times_rates_and_stages():
 @pytest.mark.parametrize("workload", ["sphere 81,920 4 spp", "sphere 81,920 4x MSAA", "spot", "full-screen quad"])
 def test_llvmpipe_draws_the_same_image(workload):
     pytest.importorskip("moderngl")
-    from references.llvmpipe import LLVMpipe
+    from bench.llvmpipe import LLVMpipe
     try:
         gl = LLVMpipe()
     except Exception as e:
@@ -67,7 +67,7 @@ def test_llvmpipe_draws_the_same_image(workload):
 
 def test_the_gl_program_is_specialised_to_the_scene():
     """Lights unrolled as constants, and no texture or specular code the scene does not use."""
-    from references.llvmpipe import fragment_source
+    from bench.llvmpipe import fragment_source
     doc, spp = b.workloads()["full-screen quad"]
     src = fragment_source(b.make(doc, (8, 8), spp), textured=False, specular=True, sample_rate=False)
     assert "n_lights" not in src and "sampler2D" not in src and src.count("inversesqrt(r2)") == 1

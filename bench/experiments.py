@@ -1,10 +1,10 @@
 """The one-off measurements behind docs/performance.md, as commands anyone can rerun.
 
-    python -m references.experiments frame "full-screen quad|sphere 81,920" [--size 1024] [--repeats 25]
-    python -m references.experiments coverage base|noedge|noatomic "full-screen quad|sphere 81,920"
-    python -m references.experiments shading f64|f32
-    python -m references.experiments gathers
-    python -m references.experiments width 16|8
+    python -m bench.experiments frame "full-screen quad|sphere 81,920" [--size 1024] [--repeats 25]
+    python -m bench.experiments coverage base|noedge|noatomic "full-screen quad|sphere 81,920"
+    python -m bench.experiments shading f64|f32
+    python -m bench.experiments gathers
+    python -m bench.experiments width 16|8
 
 Each prints medians; compare variants run one after the other, in one sitting (these machines are
 noisy). A variant that changes the pipeline (noedge, noatomic, f32, width 8) does so by patching it
@@ -19,7 +19,7 @@ import time
 import drjit as dr
 
 from raster import coverage, pipeline, shade
-from references import bench as b
+from bench import workloads as b
 
 
 def frame(names: str, size: str = "1024", repeats: int = 25) -> None:

@@ -1,5 +1,5 @@
 """`raster bench`: the lecture's workloads timed on our pipeline and, alternately in the same process,
-on Mesa's llvmpipe (references/llvmpipe.py), with the same shading and resolution, both reading the
+on Mesa's llvmpipe (bench/llvmpipe.py), with the same shading and resolution, both reading the
 image back. Warm frames (median, min, max) and the cold first frame are reported apart.
 """
 from __future__ import annotations

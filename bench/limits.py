@@ -14,7 +14,7 @@ The work a frame must do, at the least (counted from the lecture's pipeline, not
 - per shaded fragment: perspective-correct interpolation of position, normal and uv and the
   Blinn-Phong model for each point light (normalize n and v, l, 1/r^2, n.l, h, (n.h)^p with
   pow = exp2(p log2 x)), FRAGMENT_FLOPS + LIGHT_FLOPS per light, counted from the GLSL of
-  references/llvmpipe.py;
+  bench/llvmpipe.py;
 - bytes: the z-buffer (8-byte key read and written per sample), the samples' colour (12 bytes per
   sample at spp > 1, resolved after), and the image written once: RGBA + Z in float32, 20 bytes per
   pixel. Triangles' vertex data (~100 bytes each) are read once.
