@@ -10,6 +10,7 @@ import click
 import raster
 from raster.compare import Options
 from raster.errors import RasterError
+from raster.scene import BACKENDS, PRECISIONS, SHADINGS
 
 SCENE = click.Path(dir_okay=False, path_type=Path)
 
@@ -32,9 +33,10 @@ def app():
 @click.option("--width", type=int, help="Film width in pixels (overrides [film] width).")
 @click.option("--height", type=int, help="Film height in pixels (overrides [film] height).")
 @click.option("--spp", type=int, help="Samples per pixel: 1, 2, 4, 8, 16 or a square (overrides [render] spp).")
-@click.option("--shading", help="flat | gouraud | phong (overrides [render] shading).")
-@click.option("--backend", help="llvm (CPU) | cuda (GPU) (overrides [render] backend).")
-@click.option("--precision", help="single | double: Float32 or Float64 geometry and shading.")
+@click.option("--shading", type=click.Choice(SHADINGS), help="Shading frequency (overrides [render] shading).")
+@click.option("--backend", type=click.Choice(BACKENDS), help="llvm (CPU) or cuda (GPU) (overrides [render] backend).")
+@click.option("--precision", type=click.Choice(PRECISIONS),
+              help="Float32 or Float64 geometry and shading (overrides [render] precision).")
 @click.option("--aov", "aovs", default="", metavar="LIST",
               help="Extra EXR channels, comma-separated: position (P.X,P.Y,P.Z), normal (N.X,N.Y,N.Z), uv (uv.U,uv.V), "
                    "triangle (index + 1 in raster's content-sorted order, 0 where empty); point samples at the pixel centre.")
@@ -288,10 +290,12 @@ def validate(checks, report_dir, store_dir, reference, thorough):
                            thorough=thorough)
     w = max([len(r.check) for o in outcomes for r in o.rows] + [5])
     m = max([len(r.metric) for o in outcomes for r in o.rows] + [6])
-    click.echo(f"{'check':<{w}}  {'metric':<{m}} {'value':>12}  {'threshold':<22} verdict")
+    c = max([len(r.threshold) for o in outcomes for r in o.rows] + [9])
+    # the threshold names the critical value of each statistic, and its p-value
+    click.echo(f"{'check':<{w}}  {'metric':<{m}} {'value':>12}  {'threshold':<{c}} verdict")
     for o in outcomes:
         for r in o.rows:
-            click.echo(f"{r.check:<{w}}  {r.metric:<{m}} {r.value:>12.4g}  {r.threshold:<22} {r.verdict}")
+            click.echo(f"{r.check:<{w}}  {r.metric:<{m}} {r.value:>12.4g}  {r.threshold:<{c}} {r.verdict}")
     page = val.report(outcomes, report_dir)
     failed = [o.name for o in outcomes if not o.passed]
     click.echo(f"{len(outcomes) - len(failed)} of {len(outcomes)} checks pass"
@@ -423,7 +427,7 @@ def sweep(scene, axes, out_dir, repeats, mitsuba_spp, mitsuba_samplers):
     folder = out_dir or Path(f"sweep-{scene.stem}")
     from raster import scene as scene_mod
     sc = scene_mod.load(scene)
-    n = len(sw.combinations(parsed or sw.default_axes(sc))) + len(m_spp) * len(samplers) + 1
+    n = sw.steps(sc, parsed, m_spp, samplers)     # the converged reference's batches count, one step each
     header = f"{'renderer':<8} {'settings':<44} {'time ms':>9} {'(min-max)':>15} {'compile ms':>10} " \
              f"{'peak MB':>8} {'relMSE':>10} {'interior':>10} {'edge':>10}"
     lines = []
@@ -440,7 +444,7 @@ def sweep(scene, axes, out_dir, repeats, mitsuba_spp, mitsuba_samplers):
                      f"{r['rel_mse_interior']:>10.3g} {r['rel_mse_edge']:>10.3g}")
 
     with click.progressbar(length=n, label="sweep", show_pos=True, file=sys.stderr) as bar:
-        rows, meta, interrupted = sw.run(scene, parsed, folder, repeats, m_spp, progress=lambda: bar.update(1),
+        rows, meta, interrupted = sw.run(scene, parsed, folder, repeats, m_spp, progress=bar.update,
                                          on_row=show, samplers=samplers)
     if not rows:
         raise RasterError("interrupted before any row was finished; nothing written")
@@ -469,8 +473,10 @@ def sweep(scene, axes, out_dir, repeats, mitsuba_spp, mitsuba_samplers):
               help="Only these workloads (repeatable). [default: all]")
 @click.option("--size", "sizes", multiple=True, type=click.Choice(["512", "1024", "1080p"]),
               help="Only these resolutions (repeatable). [default: 512, 1024, 1080p]")
-@click.option("--no-cold-start", is_flag=True, help="Skip the fresh-process cold start measurement.")
-def bench(compare_llvmpipe, json_out, baseline, repeats, names, sizes, no_cold_start):
+@click.option("--cold-start", is_flag=True,
+              help="Also measure the first render in a fresh process with an empty kernel cache (scenes/spot.toml), "
+                   "and what its imports take.")
+def bench(compare_llvmpipe, json_out, baseline, repeats, names, sizes, cold_start):
     """Time the lecture's workloads: icospheres of 81,920 and 327,680 triangles, the textured Spot,
     the Stanford Bunny, a full-screen quad, and 4 spp, 4x and 8x MSAA (pixel shading rate) and 16
     spp on the 81,920-triangle sphere, each at 512x512, 1024x1024 and 1920x1080, with per-pixel
@@ -555,7 +561,7 @@ def bench(compare_llvmpipe, json_out, baseline, repeats, names, sizes, no_cold_s
                    and abs(_change(r, base[(r["workload"], r["size"])], "ours_ms")) >= REGRESSION]
         click.echo(f"against {baseline}: {len(flagged)} of {len(rows)} rows changed by 15% or more (marked !)")
     cold = None
-    if not no_cold_start:
+    if cold_start:
         cold = b.cold_start(b.ROOT / "scenes" / "spot.toml")
         if "error" in cold:
             click.echo(f"cold start: failed ({cold['error'][0]})")

@@ -12,8 +12,8 @@ import functools
 import drjit as dr
 
 from .errors import RasterError
+from .scene import BACKENDS, PRECISIONS
 
-BACKENDS = ("llvm", "cuda")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,7 +47,7 @@ def get(name: str = "llvm", precision: str = "single") -> Types:
     """Return the types for backend ``name``, or raise a RasterError saying why not."""
     if name not in BACKENDS:
         raise RasterError(f"unknown backend {name!r} (choose one of: {', '.join(BACKENDS)})")
-    if precision not in ("single", "double"):
+    if precision not in PRECISIONS:
         raise RasterError(f"unknown precision {precision!r} (choose single or double)")
     if name == "cuda":
         if not dr.has_backend(dr.JitBackend.CUDA):

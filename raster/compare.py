@@ -236,6 +236,14 @@ def t_sf(z, dof):
     return 2 * stats.t.sf(z, dof)
 
 
+def t_isf(level: float, dof) -> float:
+    """The critical |z|: the two-sided tail t_sf(|z|, dof) equals ``level`` there (dof None: the normal)."""
+    from scipy import stats
+    if dof is None or not np.isfinite(dof):
+        return float(stats.norm.isf(level / 2))
+    return float(stats.t.isf(level / 2, min(float(dof), 1e7)))
+
+
 def sidak(alpha: float, n: int) -> float:
     """The per-test level 1 - (1 - alpha)^(1/n) that keeps the chance of any false failure at alpha."""
     return -math.expm1(math.log1p(-alpha) / max(n, 1))
@@ -304,7 +312,10 @@ class Statistics:
             p = t_sf(absz[mask], nu)
             bad = p < level
             worst = float(absz[mask].max())
-            tests.append(Test(family, f"{family}: max |z|", worst, f"p >= {level:.1e} (Sidak)", not bad.any(), n))
+            # the critical value for the pixels with the fewest degrees of freedom (the estimated se's)
+            crit = t_isf(level, None if nu is None else float(np.min(nu)))
+            tests.append(Test(family, f"{family}: max |z|", worst, f"|z| <= {crit:.3g} (p >= {level:.1e}, Sidak)",
+                              not bad.any(), n))
             fail_px = np.zeros(self.edge.shape, bool)
             fail_px[mask] = bad.any(-1)
             failing[fail_px] = 1 if family == "pixels" else 2
@@ -326,7 +337,7 @@ class Statistics:
             zb = float(diff.sum() / math.sqrt(total + 1e-300))
             est4 = float((self.se[..., c][m] ** 4).sum())
             nub = None if self.dof is None or est4 == 0 else total ** 2 / (est4 / self.dof)
-            tests.append(Test("bias", f"bias {COLOUR[c]} {g}", zb, f"p >= {lb:.1e}",
+            tests.append(Test("bias", f"bias {COLOUR[c]} {g}", zb, f"|z| <= {t_isf(lb, nub):.3g} (p >= {lb:.1e})",
                               float(t_sf(abs(zb), nub)) >= lb, int(m.sum())))
             if not excess:
                 continue
@@ -340,7 +351,9 @@ class Statistics:
             scale, nu = var / (2 * mu), 2 * z2.size * mu ** 2 / var
             px = float(stats.chi2.sf(z2.sum() / scale, nu))
             zx = float((z2.sum() - mu * z2.size) / math.sqrt(var * z2.size))
-            tests.append(Test("excess", f"excess {COLOUR[c]} {g}", zx, f"p >= {lb:.1e}", px >= lb, int(z2.size)))
+            crit = (float(stats.chi2.isf(lb, nu)) * scale - mu * z2.size) / math.sqrt(var * z2.size)
+            tests.append(Test("excess", f"excess {COLOUR[c]} {g}", zx, f"z <= {crit:.3g} (p >= {lb:.1e})", px >= lb,
+                              int(z2.size)))
         if self.edge.any():
             peak = max(float(self.r.max()), 1e-30)
             err = np.abs(self.t - self.r)[self.edge].max(-1)

@@ -74,10 +74,19 @@ def srgb8(rgb: np.ndarray) -> np.ndarray:
 
 
 def check_output(path: str | Path) -> Path:
-    """The output path, if raster can write its type (.exr or .png); checked before rendering."""
+    """The output path, if raster can write it: its type (.exr or .png), and a folder that exists
+    and is writable. Checked before rendering, so that a long render is not lost at the end."""
     path = Path(path)
     if path.suffix.lower() not in (".exr", ".png"):
         raise RasterError(f"cannot write {path.suffix or 'files without an extension'}: use .exr or .png", str(path))
+    if path.is_dir():
+        raise RasterError("the output is a folder: name a file in it", str(path))   # (the CLI says so first)
+    folder = path.parent
+    if not folder.is_dir():
+        raise RasterError("the output folder does not exist" if not folder.exists() else
+                          "the output folder is not a folder", str(folder))
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise RasterError("the output folder is not writable", str(folder))
     return path
 
 

@@ -19,6 +19,8 @@ from .compare import Options as CompareOptions
 from .errors import RasterError
 
 SHADINGS = ("flat", "gouraud", "phong")
+BACKENDS = ("llvm", "cuda")
+PRECISIONS = ("single", "double")
 SHAPES = ("sphere", "uv_sphere", "plane", "cube")
 NORMALS = ("average", "area", "angle", "file", "analytic")
 FILTERS = ("nearest", "bilinear")
@@ -151,8 +153,8 @@ FILM_KEYS = {
 RENDER_KEYS = {
     "spp": (4, samples),
     "shading": ("phong", choice(*SHADINGS)),
-    "backend": ("llvm", choice("llvm", "cuda")),
-    "precision": ("single", choice("single", "double")),
+    "backend": ("llvm", choice(*BACKENDS)),
+    "precision": ("single", choice(*PRECISIONS)),
     "cull_backfaces": (False, boolean),
     # "sample": the shader runs for every sample (supersampling); "pixel": as MSAA does, coverage
     # and depth per sample, the shader once per pixel and triangle at the centroid of its samples

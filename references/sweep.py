@@ -129,18 +129,28 @@ def errors(rgb: np.ndarray, ref: dict) -> dict:
     return out
 
 
+def reference_settings(sc) -> dict:
+    """The [reference] the sweep's converged reference is rendered with: the scene's, or 256 spp x 16 batches."""
+    if sc.reference is not None:
+        return dict(sc.reference)
+    ref = {k: v[0] for k, v in scene_mod.REFERENCE_KEYS.items()}
+    ref.update(spp=256, batches=16)
+    return ref
+
+
 def converged_reference(sc, cache: Path, progress=None) -> dict:
-    """The scene's converged Mitsuba reference (its [reference], or 256 spp x 16 batches), cached by hash."""
+    """The scene's converged Mitsuba reference (reference_settings), cached by hash; ``progress(k, K)``
+    after each of its K batches (all K at once when it comes from the cache)."""
     from . import mitsuba_scene, store
     ref_sc = copy.deepcopy(sc)
-    if ref_sc.reference is None:
-        ref_sc.reference = {k: v[0] for k, v in scene_mod.REFERENCE_KEYS.items()}
-        ref_sc.reference.update(spp=256, batches=16)
+    ref_sc.reference = reference_settings(sc)
     key = store.identity_hash(store.identity(sc)) + json.dumps(ref_sc.reference, sort_keys=True)
     digest = __import__("hashlib").sha256(key.encode()).hexdigest()[:16]
     path = cache / f"reference-{digest}.npz"
     if path.exists():
         d = dict(np.load(path))
+        if progress:
+            progress(ref_sc.reference["batches"], ref_sc.reference["batches"])
     else:
         d = mitsuba_scene.render_batches(ref_sc, progress)
         d = {k: v for k, v in d.items() if k != "settings"}
@@ -300,9 +310,18 @@ def plot(rows, meta, path: Path, title: str) -> None:
     plt.close(fig)
 
 
+def steps(sc, axes: dict | None, mitsuba_spp, samplers) -> int:
+    """How many progress steps run() reports: the reference's batches, then one per row."""
+    return reference_settings(sc)["batches"] + len(combinations(axes or default_axes(sc))) + \
+        len(mitsuba_spp) * len(samplers)
+
+
 def run(path: Path, axes: dict | None, folder: Path, repeats: int = 5, mitsuba_spp=MITSUBA_SPP,
         progress=None, on_row=None, samplers=MITSUBA_SAMPLERS) -> tuple[list, dict, bool]:
-    """Sweep; returns (rows, meta, interrupted). Ctrl-C keeps the rows finished so far."""
+    """Sweep; returns (rows, meta, interrupted). Ctrl-C keeps the rows finished so far.
+
+    ``progress(steps)``: called as work finishes, with how many steps it was (one per batch of the
+    converged reference, one per row); steps(sc, axes, ...) gives their total."""
     sc = scene_mod.load(path)
     axes = axes or default_axes(sc)
     combos = combinations(axes)
@@ -313,9 +332,12 @@ def run(path: Path, axes: dict | None, folder: Path, repeats: int = 5, mitsuba_s
             "baseline": {a: _baseline(sc, a, v) for a, v in axes.items()}}
     rows, interrupted = [], False
     try:
-        ref = converged_reference(sc, folder)
-        if progress:
-            progress()
+        done = [0]
+        def batch(k, n):
+            if progress:
+                progress(k - done[0])
+            done[0] = k
+        ref = converged_reference(sc, folder, batch)
         for c in combos:
             v = apply(sc, c)
             rgb, cost = measure_raster(v, repeats)
@@ -325,7 +347,7 @@ def run(path: Path, axes: dict | None, folder: Path, repeats: int = 5, mitsuba_s
             if on_row:
                 on_row(row)
             if progress:
-                progress()
+                progress(1)
         for sampler in samplers:
             for spp in mitsuba_spp:
                 taken = {r["spp"] for r in rows if r["renderer"] == "mitsuba" and r["sampler"] == sampler}
@@ -338,7 +360,7 @@ def run(path: Path, axes: dict | None, folder: Path, repeats: int = 5, mitsuba_s
                     if on_row:
                         on_row(row)
                 if progress:
-                    progress()
+                    progress(1)
     except KeyboardInterrupt:
         interrupted = True
     return rows, meta, interrupted

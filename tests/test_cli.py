@@ -102,7 +102,9 @@ BAD = {
     "nan vertices": ("[[objects]]\nmesh = \"bad.obj\"\n", [], "vertices are NaN or Inf"),
     "empty mesh": ("[[objects]]\nmesh = \"empty.obj\"\n", [], "the mesh is empty"),
     "unknown backend": ("[render]\nbackend = \"metal\"\n", [], "unknown value 'metal'"),
-    "unknown backend option": (GOOD, ["--backend", "vulkan"], "--backend: unknown value 'vulkan'"),
+    "unknown backend option": (GOOD, ["--backend", "vulkan"], "Invalid value for '--backend': 'vulkan' is not one of"),
+    "unknown shading option": (GOOD, ["--shading", "glossy"], "Invalid value for '--shading'"),
+    "missing output folder": (GOOD, ["-o", "nope/x.exr"], "nope: the output folder does not exist"),
     "bad output type": (GOOD, ["-o", "x.jpg"], "use .exr or .png"),
     "unknown aov": (GOOD, ["--aov", "albedo"], "unknown AOV 'albedo'"),
     "unknown option": (GOOD, ["--bogus"], "No such option"),
@@ -130,9 +132,24 @@ def test_bad_input_is_one_line_exit_2_and_no_file(case, tmp_path, capsys):
     assert len(lines) == 1, err
     assert message in lines[0]
     assert "Traceback" not in err
-    if case not in ("unknown option", "unknown aov", "bad output type"):     # those are the command line's
+    if case not in ("unknown option", "unknown aov", "bad output type", "unknown backend option",
+                    "unknown shading option", "missing output folder"):     # those are the command line's
         assert str(scene) in lines[0], "the message must name the file"
     assert set(os.listdir(tmp_path)) == before, "a file was left behind"
+
+
+def test_the_output_is_checked_before_the_render_starts(tmp_path, capsys, monkeypatch):
+    """A missing output folder, or an output that is a folder, is said before any time is spent."""
+    from raster import pipeline
+    def render(*a, **k):
+        raise AssertionError("the render started before the output was checked")
+    monkeypatch.setattr(pipeline, "render", render)
+    p = write(tmp_path, GOOD)
+    (tmp_path / "folder.exr").mkdir()
+    for out, message in (("nope/x.exr", "the output folder does not exist"),
+                         ("folder.exr", "is a directory"), ("s.toml/x.exr", "is not a folder")):
+        code, _, err = run(["render", p, "-o", out, "--spp", "16"], tmp_path, capsys)
+        assert code == 2 and message in err and "internal error" not in err, err
 
 
 def test_cuda_without_a_gpu_is_a_clear_error(tmp_path, capsys):

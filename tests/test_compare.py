@@ -200,3 +200,36 @@ def test_nothing_tested_is_a_failure():
     ref[..., NAMES.index("cut")] = 1.0
     res = compare.compare(truth.astype(np.float32), list("RGB"), ref, NAMES, compare.Options(), meta)
     assert res.status == compare.FAIL and any("no interior pixel" in r for r in res.reasons)
+
+
+def test_the_printed_critical_value_agrees_with_every_verdict():
+    """Each test prints its critical value beside its statistic ("|z| <= c" or "z <= c"): over
+    passing and failing synthetic cases, a verdict is a pass exactly when the statistic is within it.
+    (A two-sided level in the excess test's one-sided critical value, or twice the bias test's level,
+    fail this: tried.)"""
+    import re
+    rng = np.random.default_rng(11)
+    truth = 0.2 + rng.random((24, 24, 3))
+    seen = {True: 0, False: 0}
+    near = {"bias": 0, "excess": 0}
+    for k in range(150):
+        ref, meta = synthetic(truth, 1e-3, 16, rng)
+        t = truth.copy()
+        region = ref[..., NAMES.index("region")] == 1
+        t[..., k % 3][region] *= 1 + rng.uniform(0, 4e-4)                          # biases around the critical value
+        t[..., 1][region] += rng.standard_normal(int(region.sum())) * rng.uniform(0, 8e-4)   # scatter likewise
+        res = compare.compare(t.astype(np.float32), list("RGB"), ref, NAMES, compare.Options(), meta)
+        for x in res.tests:
+            m = re.match(r"(\|z\||z) <= ([-0-9.e+]+) ", x.threshold)
+            if x.family == "edges" and m is None:
+                continue
+            assert m, x.threshold
+            stat = abs(x.value) if m.group(1) == "|z|" else x.value
+            crit = float(m.group(2))
+            if abs(stat - crit) > 2e-3 * crit:                                     # the printed value's rounding
+                assert x.passed == (stat <= crit), (x.name, x.value, x.threshold, x.passed)
+                seen[x.passed] += 1
+                if x.family in near and 0 < stat - crit < 0.3:
+                    near[x.family] += 1
+    assert seen[True] > 50 and seen[False] > 10, seen
+    assert min(near.values()) >= 3, near          # statistics just past the critical value, in both families

@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from cli.main import main
+from raster import scene
 from raster.errors import RasterError
 from references import sweep as sw
 
@@ -86,8 +87,16 @@ def small_highlight(tmp_path_factory):
 
 
 def test_error_falls_as_spp_and_tessellation_rise(small_highlight, tmp_path):
-    rows, _, interrupted = sw.run(small_highlight, {"spp": [1, 4, 16], "tessellation": [1, 2, 4]}, tmp_path,
-                                  repeats=1, mitsuba_spp=[])
+    """(And the progress counts every batch of the converged reference, then every row: it adds up
+    to what the progress bar is sized for, rendered or from the cache.)"""
+    axes = {"spp": [1, 4, 16], "tessellation": [1, 2, 4]}
+    total = sw.steps(scene.load(small_highlight), axes, [], sw.MITSUBA_SAMPLERS)
+    assert total == 4 + 9                           # 4 reference batches (the scene's [reference]), 9 rows
+    for _ in range(2):                              # rendered, then from the cache
+        steps = []
+        rows, _, interrupted = sw.run(small_highlight, axes, tmp_path, repeats=1, mitsuba_spp=[],
+                                      progress=steps.append)
+        assert sum(steps) == total and len(steps) >= 9
     assert not interrupted and len(rows) == 9
     err = {(r["spp"], r["tessellation"]): r["rel_mse"] for r in rows}
     assert err[(1, 4)] > err[(4, 4)] > err[(16, 4)]
