@@ -18,7 +18,7 @@ import time
 
 import drjit as dr
 
-from raster import coverage, pipeline, shade
+from raster import coverage, pipeline, profile, shade
 from bench import workloads as b
 
 
@@ -42,10 +42,10 @@ def _stage(sc, stage: str, shader=None, repeats: int = 7) -> float:
     """Median seconds of kernel execution of one profiled stage."""
     ts = []
     for _ in range(repeats):
-        pipeline.PROFILE = []
+        profile.PROFILE = []
         pipeline.render(sc, shader=shader)
-        ts.append(dict(pipeline.PROFILE).get(stage, 0.0))
-    pipeline.PROFILE = None
+        ts.append(dict(profile.PROFILE).get(stage, 0.0))
+    profile.PROFILE = None
     return statistics.median(ts)
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from raster import pipeline, scene as scene_mod
+from raster import pipeline, profile, scene as scene_mod
 
 ROOT = Path(__file__).resolve().parents[1]
 ASSETS = ROOT / "scenes" / "assets"
@@ -65,12 +65,12 @@ def _time(fn, repeats):
 
 def stages(sc) -> dict:
     """Seconds of kernel execution per pipeline stage (one extra, profiled render)."""
-    pipeline.PROFILE = []
+    profile.PROFILE = []
     try:
         pipeline.render(sc)
-        prof = pipeline.PROFILE
+        prof = profile.PROFILE
     finally:
-        pipeline.PROFILE = None
+        profile.PROFILE = None
     out = {}
     for name, secs in prof:
         out[name] = out.get(name, 0.0) + secs

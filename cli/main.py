@@ -352,7 +352,7 @@ def false_failures(checks, sets, json_out):
     The rate must stay at or below each check's alpha; exits 1 if it does not.
     """
     import json as json_mod
-    from references import power as pw, store
+    from references import power as pw, store, validate as val
     from raster import scene as scene_mod
     paths = list(checks) or store.check_scenes()
     with click.progressbar(length=len(paths) * sets, label="references", show_pos=True, file=sys.stderr) as bar:
@@ -363,7 +363,7 @@ def false_failures(checks, sets, json_out):
     for p in paths:
         name = scene_mod.load(p).name
         f = r["checks"][name]
-        alpha = (scene_mod.load(p).check or {}).get("alpha", 0.01)
+        alpha = val.options(scene_mod.load(p)).alpha            # the check's, else compare.Options'
         alphas.append(alpha)
         tests = sorted({t for how in f for x in f[how] for t in x["tests"]})
         click.echo(f"{name:<20} {alpha:>6g} {len(f['validate']):>5}/{sets:<3} {len(f['compare']):>5}/{sets:<3}  "

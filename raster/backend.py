@@ -102,3 +102,29 @@ def cat(arrays: list):
     if dr.depth_v(first) > 1:
         return type(first)(*[dr.concat([a[i] for a in arrays]) for i in range(len(first))])
     return dr.concat(arrays)
+
+
+def interleave(T, a, scattered: bool = False):
+    """A vector of k channels as one flat Float32 array, pixel-major (r g b r g b ...).
+
+    ``scattered``: ``a`` was written by a scatter; it is evaluated first (Dr.Jit 1.5 aborts,
+    "dirty variable encountered", when a pending scatter's target is scattered from).
+
+    Dr.Jit stores channels apart; numpy's image wants them together. Doing the shuffle in a
+    kernel costs ~1 ms at 1024^2 against ~10 ms for numpy's stack of three channels.
+    """
+    if dr.depth_v(a) == 1:
+        return T.Float32(a)
+    if scattered:
+        dr.eval(a)
+    n = dr.width(a[0])
+    flat = dr.empty(T.Float32, len(a) * n)
+    # a vector scattered into a flat array writes flat[k i + c]: one kernel (one scatter per channel
+    # made one kernel each)
+    dr.scatter(flat, dr.float32_array_t(type(a))(a), dr.arange(T.UInt32, n))
+    return flat
+
+
+def to_numpy(flat, H, W, k=None):
+    # a view of Dr.Jit's buffer, which the array keeps alive: no copy (3 ms of a 1024^2 frame)
+    return flat.numpy().reshape((H, W) if k is None else (H, W, k))

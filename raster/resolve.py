@@ -4,10 +4,16 @@ A pixel's value is the mean of its spp colour samples (each sample an equal shar
 of the pixel's area); uncovered samples count as black, so the pixel is its area
 average over the film, and A is the covered fraction of its samples.
 Samples are stored pixel-major (index = pixel * S + s), so the mean is a block sum.
+Z and the AOVs are not averaged: they are point samples at the pixel centre (centre_samples).
 """
 from __future__ import annotations
 
+import math
+
 import drjit as dr
+
+from . import depth
+from .interpolate import fragments, ray_length
 
 FLOAT64_PAST = 16      # samples per pixel past which the box filter sums in float64
 
@@ -58,3 +64,38 @@ def fraction(covered, samples_per_pixel: int, stride: int):
     for k in range(samples_per_pixel):
         count += dr.select(dr.gather(type(covered), covered, first + k), 1, 0)
     return dr.float32_array_t(UInt32)(count) * (1.0 / samples_per_pixel)
+
+
+AOV_TYPES = {"position": "Array3f", "normal": "Array3f", "uv": "Array2f", "triangle": "Float32"}
+
+
+def centre_samples(T, scene, g, st, pattern, S: int, vis, covered, tri, s, aovs):
+    """Z and the AOVs, point-sampled at each pixel centre (the last of the S slots).
+
+    In single precision Z comes straight from the depth the z-buffer kept (float32 w from the
+    exact edge functions, ~1e-7 relative: no second pass over the fragments); double precision
+    interpolates it again from the unsnapped vertices.
+    """
+    W, H = scene.film.width, scene.film.height
+    centre = S - 1
+    z = dr.full(T.Float, math.inf, W * H)
+    out = {name: dr.zeros(getattr(T, AOV_TYPES[name]), W * H) for name in aovs}
+    exact_z = T.precision == "double"
+    if not exact_z:
+        pix = dr.arange(T.UInt32, W * H)
+        key = dr.gather(T.UInt64, vis, pix * S + centre)
+        w_key = T.Float(dr.reinterpret_array(T.Float32, T.UInt32(key >> 32)))
+        z = dr.select(key != depth.EMPTY, w_key * ray_length(T, scene, pix % W, pix // W), math.inf)
+    if not (aovs or exact_z):
+        return z, out
+    idx = dr.compress(covered & (s == centre))
+    if dr.width(idx):
+        frag, prim, _ = fragments(T, scene, g, st, pattern, S, tri, idx)
+        pixel = idx // S
+        if exact_z:
+            dr.scatter(z, frag.depth * ray_length(T, scene, pixel % W, pixel // W), pixel)
+        values = {"position": frag.position + T.Array3f(*scene.camera.eye), "normal": frag.normal, "uv": frag.uv,
+                  "triangle": T.Float32(prim + 1)}
+        for name in aovs:
+            dr.scatter(out[name], values[name], pixel)
+    return z, out

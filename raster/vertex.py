@@ -1,5 +1,7 @@
 """Vertex stage: model, view and projection transforms, then the viewport transform.
 
+vertex_stage runs them over every object of a scene into one batch (Geometry).
+
 Conventions (as in the lecture and OpenGL): right-handed world, the camera looks
 down its -z axis, clip space is the projection's output (x, y, z, w) and NDC =
 (x, y, z) / w lies in [-1, 1]^3 inside the view frustum (z = -1 on the near
@@ -13,9 +15,12 @@ from __future__ import annotations
 
 import math
 
+import dataclasses
+
 import drjit as dr
 import numpy as np
 
+from . import backend, geometry
 from .backend import Types
 
 
@@ -85,3 +90,57 @@ def transform_vertices(T: Types, positions, normals, model: np.ndarray, view_pro
 def viewport(ndc_x, ndc_y, width: int, height: int):
     """NDC -> screen (pixels): x_s = (x + 1) W / 2, y_s = (1 - y) H / 2 (row 0 at the top)."""
     return (ndc_x + 1.0) * (0.5 * width), (1.0 - ndc_y) * (0.5 * height)
+
+
+@dataclasses.dataclass
+class Geometry:
+    """All objects' vertices after the vertex stage, and their triangles, as one batch."""
+    world: object       # Array3f per vertex, camera-relative: world position minus the eye
+    normal: object      # Array3f per vertex
+    uv: object          # Array2f per vertex
+    clip: object        # Array4f per vertex
+    faces: tuple        # 3 x UInt32 per triangle
+    obj: object         # UInt32 per triangle: its object's index
+    vobj: object        # UInt32 per vertex: its object's index
+    clipped: bool = True    # whether clipping cut any triangle (set by geometry_stages)
+
+
+def vertex_stage(T, scene, meshes: list[geometry.Mesh], view_proj: np.ndarray) -> Geometry:
+    """Model, view and projection transforms of every object's vertices (vertex.py).
+
+    Camera-relative: the matrices are composed in float64 with the eye's translation
+    folded in, M' = T(-eye) M and (P V)' = P V T(eye), so no float32 array ever holds a
+    large world coordinate: a scene a million units from the origin renders as it does at
+    the origin (README, "Hard cases").
+    """
+    to_eye = np.eye(4)
+    to_eye[:3, 3] = -np.asarray(scene.camera.eye, dtype=np.float64)
+    from_eye = np.linalg.inv(to_eye)
+    view_proj = view_proj @ from_eye
+    worlds, normals, uvs, clips, faces, objs, vobjs = [], [], [], [], [[], [], []], [], []
+    base = 0
+    # Objects in an order fixed by their content, so that depth ties resolve the same whatever
+    # order the scene lists them in; triangles keep their file's order (ties inside a mesh go to
+    # the earlier face, as in GL). Sorting the triangles too (by a content hash) cost ~20% of a
+    # frame of the 81,920-triangle sphere: it scattered neighbouring triangles across the
+    # z-buffer (46 against 56 ms at 1024^2, measured).
+    order = sorted(range(len(meshes)), key=lambda i: geometry.content_key(scene.objects[i], meshes[i])) \
+        if len(meshes) > 1 else [0]
+    for i in order:
+        obj, mesh = scene.objects[i], meshes[i]
+        pos = T.Array3f(*mesh.positions.T)
+        nrm = T.Array3f(*mesh.normals.T)
+        w, n, c = transform_vertices(T, pos, nrm, to_eye @ geometry.model_matrix(obj), view_proj)
+        worlds.append(w); normals.append(n); clips.append(c)
+        uv = mesh.uv if mesh.uv is not None else np.zeros((len(mesh.positions), 2))
+        uvs.append(T.Array2f(*uv.T))
+        for k in range(3):
+            faces[k].append(T.UInt32((mesh.faces[:, k] + base).astype(np.uint32)))
+        objs.append(dr.full(T.UInt32, i, len(mesh.faces)))
+        vobjs.append(dr.full(T.UInt32, i, len(mesh.positions)))
+        base += len(mesh.positions)
+    cat = backend.cat
+    g = Geometry(cat(worlds), cat(normals), cat(uvs), cat(clips), tuple(cat(f) for f in faces), cat(objs),
+                 cat(vobjs))
+    dr.eval(g.world, g.normal, g.uv, g.clip, *g.faces, g.obj, g.vobj)     # one kernel: every later stage gathers from these
+    return g

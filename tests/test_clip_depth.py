@@ -175,9 +175,9 @@ def test_the_dense_and_the_compressed_1spp_paths_give_the_same_image(shading, mo
                      {"shape": "plane", "size": 3.0, "translate": [0, -1, 0], "shading": "flat"}],
                     lights=[{"type": "point", "position": [1, 2, 3], "intensity": [5, 5, 5]}, {"type": "ambient"}],
                     film={"width": 40, "height": 30}, render={"spp": 1, "shading": shading})
-    from raster import pipeline as pl
+    from raster import fragment, pipeline as pl
     def render(dense):
-        monkeypatch.setattr(pl, "DENSE", dense)
+        monkeypatch.setattr(fragment, "DENSE", dense)
         return pl.render(sc, aovs=("normal", "triangle"))
     a, b = render(0.0), render(2.0)
     assert 0 < (a.alpha > 0).mean() < 1

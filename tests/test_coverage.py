@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+import oracles
 from raster import coverage, pipeline
 from conftest import canon_scene, flat_mesh
 
@@ -40,7 +41,7 @@ def snapped(tri):
 def test_single_triangle_covers_exactly_the_samples_inside_it(spp, seed):
     rng = np.random.default_rng(seed)
     tri = snapped(rng.uniform(-8, N + 8, size=(3, 2)) + rng.uniform(0, 1e-3, size=(3, 2)))
-    counts = pipeline.sample_counts(canon_scene([{"data": flat_mesh([tri], N)}], N, spp))
+    counts = oracles.sample_counts(canon_scene([{"data": flat_mesh([tri], N)}], N, spp))
     pat = coverage.sample_pattern(spp)
     py, px, s = np.meshgrid(np.arange(N), np.arange(N), np.arange(spp), indexing="ij")
     pts = np.stack([px + pat[s, 0], py + pat[s, 1]], -1).reshape(-1, 2)
@@ -105,7 +106,7 @@ def test_grid_of_shared_edges_covers_every_sample_exactly_once(spp, jitter, seed
     tris = grid_mesh(9, jitter, seed)
     signed = [(t[1][0] - t[0][0]) * (t[2][1] - t[0][1]) - (t[1][1] - t[0][1]) * (t[2][0] - t[0][0]) for t in tris]
     assert min(signed) > 0 or max(signed) < 0, "the jittered grid must not fold over itself"
-    counts = pipeline.sample_counts(canon_scene([{"data": flat_mesh(tris, N)}], N, spp))
+    counts = oracles.sample_counts(canon_scene([{"data": flat_mesh(tris, N)}], N, spp))
     assert counts.min() == 1 and counts.max() == 1
 
 
@@ -115,7 +116,7 @@ def test_fan_around_a_sample_covers_it_once():
     ang = np.radians(np.arange(0, 360, 45) + 0.0)
     ring = c + 30 * np.stack([np.cos(ang), np.sin(ang)], 1)
     tris = [[c, ring[i], ring[(i + 1) % 8]] for i in range(8)]
-    counts = pipeline.sample_counts(canon_scene([{"data": flat_mesh(tris, N)}], N, 1))[..., 0]
+    counts = oracles.sample_counts(canon_scene([{"data": flat_mesh(tris, N)}], N, 1))[..., 0]
     assert counts[32, 32] == 1
     # inside the octagon, every sample exactly once
     yy, xx = np.mgrid[0:N, 0:N] + 0.5
@@ -131,8 +132,8 @@ def sphere_scene(cull, spp, subdivisions=3):
 
 @pytest.mark.parametrize("spp", [1, 4])
 def test_closed_mesh_covers_each_sample_once_from_the_front_and_twice_in_all(spp):
-    front = pipeline.sample_counts(sphere_scene(True, spp))
-    both = pipeline.sample_counts(sphere_scene(False, spp))
+    front = oracles.sample_counts(sphere_scene(True, spp))
+    both = oracles.sample_counts(sphere_scene(False, spp))
     assert set(np.unique(front)) == {0, 1}
     assert set(np.unique(both)) == {0, 2}          # front and back surface, never a crack or overlap
     np.testing.assert_array_equal(both, 2 * front)
@@ -142,7 +143,7 @@ def test_degenerate_triangles_cover_nothing():
     tris = [[[10, 10], [20, 20], [30, 30]],          # collinear
             [[10, 40], [10, 40], [30, 50]],          # two vertices equal
             [[5, 5], [5, 5], [5, 5]]]
-    counts = pipeline.sample_counts(canon_scene([{"data": flat_mesh(tris, N)}], N, 4))
+    counts = oracles.sample_counts(canon_scene([{"data": flat_mesh(tris, N)}], N, 4))
     assert counts.sum() == 0
 
 
@@ -188,7 +189,7 @@ def test_edges_and_vertices_exactly_on_samples_follow_the_fill_rule(spp):
     pts = np.stack([px + pat[s, 0], py + pat[s, 1]], -1).reshape(-1, 2)
     for i, tri in enumerate(tris):
         tri = snapped(tri)
-        counts = pipeline.sample_counts(canon_scene([{"data": flat_mesh([tri], n)}], n, spp))
+        counts = oracles.sample_counts(canon_scene([{"data": flat_mesh([tri], n)}], n, spp))
         expected = inside_top_left(tri, pts).reshape(n, n, spp)
         assert expected.sum() > 0 or i == 3
         np.testing.assert_array_equal(counts, expected.astype(counts.dtype), err_msg=str(tri))

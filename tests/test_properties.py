@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 from hypothesis import HealthCheck, given, settings, strategies as st
 
+import oracles
 from raster import geometry, pipeline
 from conftest import CANON, canon_scene, flat_mesh, make_scene
 
@@ -48,7 +49,7 @@ def test_random_fans_are_watertight(cx, cy, angles, spp):
     c = np.array([cx, cy])
     ring = c + 80 * np.stack([np.cos(a), np.sin(a)], 1)
     tris = [[c, ring[i], ring[(i + 1) % len(a)]] for i in range(len(a))]
-    counts = pipeline.sample_counts(canon_scene([{"data": flat_mesh(tris, N)}], N, spp))
+    counts = oracles.sample_counts(canon_scene([{"data": flat_mesh(tris, N)}], N, spp))
     assert counts.max() == 1                                # never twice
     inscribed = 80 * np.cos(gaps.max() / 2)                 # inside the fan's inscribed circle: never missed
     yy, xx = np.mgrid[0:N, 0:N] + 0.5

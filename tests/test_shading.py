@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from raster import geometry, pipeline
+from raster import fragment, geometry, pipeline
 from conftest import make_scene, plane_hits
 
 pytestmark = pytest.mark.usefixtures("each_backend")   # on llvm, and on cuda where there is a GPU
@@ -155,7 +155,7 @@ def test_shading_frequencies_on_a_coarse_sphere():
 def test_simulating_only_the_diffuse_term_traces_fewer_operations_for_the_same_image(monkeypatch):
     """Materials as arrays, not constants Dr.Jit could fold away itself: what is saved is the
     pipeline's own doing."""
-    monkeypatch.setattr(pipeline.Shading, "constants", False)
+    monkeypatch.setattr(fragment.Shading, "constants", False)
     def scene(ks):
         return make_scene([{"shape": "sphere", "subdivisions": 3, "material": {"kd": 0.5, "ks": ks}},
                            {"shape": "sphere", "subdivisions": 2, "translate": [1.5, 0, -1],
@@ -186,10 +186,10 @@ def test_shared_material_values_are_compiled_in_and_give_the_table_s_image(monke
         sc = scene(p)
         pipeline.render(sc)
         const = pipeline.render(sc)
-        monkeypatch.setattr(pipeline.Shading, "constants", False)
+        monkeypatch.setattr(fragment.Shading, "constants", False)
         pipeline.render(sc)
         table = pipeline.render(sc)
-        monkeypatch.setattr(pipeline.Shading, "constants", True)
+        monkeypatch.setattr(fragment.Shading, "constants", True)
         assert const.rgb.max() > 0.2
         np.testing.assert_allclose(const.rgb, table.rgb, rtol=2e-5, atol=1e-7)
         assert const.stats["operations"] < table.stats["operations"]

@@ -8,7 +8,7 @@ import drjit as dr
 import numpy as np
 import pytest
 
-from raster import backend, coverage, depth, pipeline
+from raster import backend, coverage, depth, fragment, pipeline
 from conftest import canon_scene, flat_mesh, make_scene
 
 N = 24
@@ -70,7 +70,7 @@ def test_one_shader_run_per_pixel_and_triangle():
     covered, _ = depth.decode(T, vis)
     s = dr.arange(T.UInt32, N * N * S) % S
     idx = dr.compress(covered & (s < 8))
-    lanes, sx, sy, count = pipeline.pixel_rate(T, sc, pattern, S, 8, vis, idx)
+    lanes, sx, sy, count = fragment.pixel_rate(T, sc, pattern, S, 8, vis, idx)
     keys = np.array(vis).reshape(N * N, S)[:, :8]
     pairs = {(p, int(k) & 0xFFFFFFFF) for p in range(N * N) for k in keys[p] if k != depth.EMPTY}
     assert dr.width(lanes) == len(pairs)

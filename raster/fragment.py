@@ -1,0 +1,253 @@
+"""The fragment stage: which objects shade at which frequency, with what material.
+
+Deferred shading: the z-buffer kept the nearest triangle of every sample; only the visible
+samples are interpolated (interpolate.fragments) and shaded, once each. The shading frequency
+decides where the shader runs: per sample (phong, with interpolated, re-normalized normals),
+per vertex with the colours interpolated (gouraud), or once per triangle with its face normal
+(flat). Shading holds what every invocation shares: the shader program, the materials (a value
+every object shares compiled in as a constant), the textures and the lights. pixel_rate picks,
+for MSAA's shading rate, the one sample per pixel and triangle that shades.
+"""
+from __future__ import annotations
+
+import drjit as dr
+import numpy as np
+
+from . import backend, depth, effects, interpolate, resolve, shade, texture
+from .interpolate import fragments
+from .profile import mark
+from .scene import Scene
+
+
+class Shading:
+    """The fragment stage's fixed inputs: shader, per-object materials and textures, lights, effects."""
+
+    # compile in the material values every object shares (off in tests that measure the pruning alone:
+    # Dr.Jit folds a constant k_s = 0 away by itself)
+    constants = True
+
+    def __init__(self, T, scene: Scene, shader=None, prune: bool = True):
+        self.T, self.scene = T, scene
+        self.shader = shader or shade.resolve_shader(scene)
+        self.lights = shade.Lights.of(scene, origin=scene.camera.eye)
+        fx = effects.analyse(scene)
+        # prune=False traces every term whatever the scene holds (to measure what pruning saves)
+        # a term is traced unless the analysis rules it out (on is None: a user shader may use it)
+        self.specular = fx["specular term"].on is not False or not prune
+        self.diffuse = fx["diffuse term"].on is not False or not prune
+        if not prune and self.lights.ambient is None:
+            self.lights.ambient = (0.0, 0.0, 0.0)
+        mats = [o.material for o in scene.objects]
+        # from Python lists, not numpy views: Dr.Jit then owns aligned memory and the traced kernel is
+        # the same every frame (numpy-mapped inputs changed its alignment, and recompiled it, per frame)
+        col = lambda key: T.Array3f(*[[float(getattr(m, key)[c]) for m in mats] for c in range(3)])
+        self.table = shade.Material(col("ka"), col("kd"), col("ks"),
+                                    T.Float([float(m.p) for m in mats]))
+        # a value every object shares is compiled in as a constant: no gather per fragment (one object,
+        # the common case, gathers nothing), and a shared exponent makes the power a few multiplications
+        self.uniform = {key: tuple(float(x) for x in np.atleast_1d(getattr(mats[0], key)))
+                        for key in ("ka", "kd", "ks", "p")
+                        if all(np.array_equal(getattr(m, key), getattr(mats[0], key)) for m in mats)} \
+            if prune and self.constants else {}
+        self.textures = {i: texture.load(T, m.texture, m.filter, m.wrap, f"{o.where}.material.texture")
+                         for i, (o, m) in enumerate(zip(scene.objects, mats)) if m.texture is not None}
+
+    def value(self, key: str, frag: shade.Fragment):
+        """The material value ``key`` at the fragments: a constant if every object shares it, else gathered."""
+        column = getattr(self.table, key)
+        if key in self.uniform:
+            n = dr.width(frag.depth)
+            return type(column)(*[dr.full(self.T.Float, v, n) for v in self.uniform[key]]) \
+                if dr.depth_v(column) > 1 else dr.full(self.T.Float, self.uniform[key][0], n)
+        return dr.gather(type(column), column, frag.obj)
+
+    def material(self, frag: shade.Fragment) -> shade.Material:
+        """Material values at the fragments: by object, k_d from the texture where there is one."""
+        only = len(self.scene.objects) == 1
+        kd = None if only and self.textures else self.value("kd", frag)
+        for i, tex in self.textures.items():
+            kd = tex.fetch(frag.uv) if only else dr.select(frag.obj == i, tex.fetch(frag.uv), kd)
+        return shade.Material(self.value("ka", frag), kd, self.value("ks", frag), self.value("p", frag),
+                              diffuse=self.diffuse, specular=self.specular,
+                              exponent=self.uniform["p"][0] if "p" in self.uniform else None)
+
+    def run(self, frag: shade.Fragment):
+        return self.shader(frag, self.material(frag), self.lights)
+
+
+def of_objects(T, obj_ids, objects: list[int]):
+    """Indices of the entries of ``obj_ids`` (object index per vertex, triangle or sample) in ``objects``."""
+    mask = T.Bool(False)
+    for i in objects:
+        mask |= obj_ids == i
+    return dr.compress(mask)
+
+
+def shade_vertices(T, scene: Scene, g, sh: Shading, objects: list[int]):
+    """Gouraud: the shader at every vertex of ``objects``; returns one colour per vertex (all vertices)."""
+    idx = of_objects(T, g.vobj, objects)
+    colours = dr.zeros(T.Array3f, dr.width(g.vobj))
+    if dr.width(idx):
+        pos = dr.gather(T.Array3f, g.world, idx)
+        c = dr.gather(T.Array4f, g.clip, idx)
+        frag = shade.Fragment(pos, dr.gather(T.Array3f, g.normal, idx), dr.gather(T.Array2f, g.uv, idx),
+                              shade.safe_normalize(-pos, T.Array3f(0, 0, 1)), c.w, dr.gather(T.UInt32, g.vobj, idx))
+        dr.scatter(colours, sh.run(frag), idx)
+    return colours
+
+
+def shade_faces(T, scene: Scene, g, sh: Shading, objects: list[int]):
+    """Flat: the shader once per triangle of ``objects``, at its centroid with its face normal."""
+    idx = of_objects(T, g.obj, objects)
+    colours = dr.zeros(T.Array3f, dr.width(g.obj))
+    if dr.width(idx):
+        f = [dr.gather(T.UInt32, fk, idx) for fk in g.faces]
+        p = [dr.gather(T.Array3f, g.world, fk) for fk in f]
+        uv = [dr.gather(T.Array2f, g.uv, fk) for fk in f]
+        w = [dr.gather(T.Array4f, g.clip, fk).w for fk in f]
+        centre = (p[0] + p[1] + p[2]) * (1.0 / 3.0)
+        cross = dr.cross(p[1] - p[0], p[2] - p[0])
+        # a degenerate face has no normal: fall back to the interpolated vertex normals
+        vn = dr.gather(T.Array3f, g.normal, f[0]) + dr.gather(T.Array3f, g.normal, f[1]) + dr.gather(T.Array3f, g.normal, f[2])
+        view = shade.safe_normalize(-centre, T.Array3f(0, 0, 1))
+        nrm = shade.safe_normalize(dr.select(dr.squared_norm(cross) > 0, cross, vn), view)
+        frag = shade.Fragment(centre, nrm, (uv[0] + uv[1] + uv[2]) * (1.0 / 3.0),
+                              view, (w[0] + w[1] + w[2]) * (1.0 / 3.0),
+                              dr.gather(T.UInt32, g.obj, idx))
+        dr.scatter(colours, sh.run(frag), idx)
+    return colours
+
+
+def shade_samples(T, scene: Scene, g, st, pattern, S: int, tri, idx, sh: Shading, at=None):
+    """The colour of every visible colour sample ``idx`` (one lane each), each by its object's
+    shading frequency; ``at``: the screen points to shade at (see fragments)."""
+    freq = [scene.shading_of(o) for o in scene.objects]
+    mixed = len(set(freq)) > 1
+    if mixed:
+        sample_obj = dr.gather(T.UInt32, g.obj, dr.gather(T.UInt32, st.prim, dr.gather(T.UInt32, tri, idx)))
+        out = dr.zeros(T.Array3f, dr.width(idx))
+    for f in ("phong", "gouraud", "flat"):
+        objects = [i for i, fi in enumerate(freq) if fi == f]
+        if not objects:
+            continue
+        lanes = of_objects(T, sample_obj, objects) if mixed else None
+        sub = idx if lanes is None else dr.gather(T.UInt32, idx, lanes)
+        sub_at = at if lanes is None or at is None else tuple(dr.gather(type(a), a, lanes) for a in at)
+        frag, prim, beta = fragments(T, scene, g, st, pattern, S, tri, sub, sub_at)
+        if f == "phong":
+            colour = sh.run(frag)
+        elif f == "gouraud":
+            colour = interpolate.attribute(T, shade_vertices(T, scene, g, sh, objects), g.faces, prim, beta)
+        else:
+            colour = dr.gather(T.Array3f, shade_faces(T, scene, g, sh, objects), prim)
+        if not mixed:
+            return colour
+        dr.scatter(out, colour, lanes)
+    return out
+
+
+def pixel_rate(T, scene: Scene, pattern, S: int, spp: int, vis, idx):
+    """MSAA's shading rate: of the visible colour samples ``idx``, the first of each (pixel,
+    triangle) shades for all of that triangle's samples in the pixel, at their centroid.
+
+    Returns (lanes, sx, sy, count): the lanes of ``idx`` that shade, the centroid (Float64 screen
+    position; a convex combination of covered samples, so inside the triangle) and how many samples
+    each stands for.
+    """
+    W = scene.film.width
+    F64 = dr.float64_array_t(T.Float)
+    pixel = idx // S
+    s = idx - pixel * S
+    tri = dr.gather(T.UInt64, vis, idx) & 0xFFFFFFFF
+    n = dr.width(idx)
+
+    # a sample leads when no earlier sample of its pixel shows its triangle (s / 2 gathers on average)
+    def earlier(k, lead):
+        lead &= (dr.gather(T.UInt64, vis, pixel * S + k) & 0xFFFFFFFF) != tri
+        return k + 1, lead
+
+    _, lead = dr.while_loop(state=(dr.zeros(T.UInt32, n), dr.full(T.Bool, True, n)),
+                            cond=lambda k, lead: k < s, body=earlier)
+    lanes = dr.compress(lead)
+    lpixel, ltri = dr.gather(T.UInt32, pixel, lanes), dr.gather(T.UInt64, tri, lanes)
+    OX, OY = F64(pattern[:, 0].tolist()), F64(pattern[:, 1].tolist())
+
+    # the leaders only: how many of the pixel's samples show the triangle, and their centroid
+    def gather_same(k, count, cx, cy):
+        same = (dr.gather(T.UInt64, vis, lpixel * S + k) & 0xFFFFFFFF) == ltri   # covered: EMPTY never matches
+        count += dr.select(same, 1, 0)
+        cx += dr.select(same, dr.gather(F64, OX, k), 0.0)
+        cy += dr.select(same, dr.gather(F64, OY, k), 0.0)
+        return k + 1, count, cx, cy
+
+    m = dr.width(lanes)
+    _, count, cx, cy = dr.while_loop(state=(dr.zeros(T.UInt32, m), dr.zeros(T.UInt32, m), dr.zeros(F64, m),
+                                            dr.zeros(F64, m)),
+                                     cond=lambda k, *_: k < spp, body=gather_same)
+    c = F64(count)
+    py = lpixel // W
+    return lanes, F64(lpixel - py * W) + cx / c, F64(py) + cy / c, count
+
+
+# At 1 spp, when at least this fraction of the pixels is covered, every pixel is shaded and the
+# uncovered ones masked: cheaper than compressing the covered ones and clearing the image.
+DENSE = 0.75
+
+
+def stage(T, scene: Scene, g, st, pattern, vis, shader=None, prune: bool = True):
+    """Interpolate, shade and resolve the visible samples of the visibility buffer ``vis``.
+
+    Returns (rgb, alpha, covered, tri, s): the pixels' colour (Array3f, or at 1 spp already the
+    interleaved Float32 image) and covered fraction, and per sample whether it is covered, its
+    triangle and its slot s within the pixel.
+    """
+    W, H, spp = scene.film.width, scene.film.height, scene.render.spp
+    S = len(pattern)
+    rgb, alpha = dr.zeros(T.Array3f, W * H), dr.zeros(T.Float, W * H)
+    covered, tri = depth.decode(T, vis)
+    s = dr.arange(T.UInt32, W * H * S) % S if S > 1 else dr.zeros(T.UInt32, W * H)
+    dense = S == 1 and int(dr.count(covered)[0]) >= DENSE * W * H
+    if dense:
+        idx = dr.arange(T.UInt32, W * H)
+    else:
+        idx = dr.compress(covered & (s < spp) if S > 1 else covered)     # the visible colour samples
+    if dr.width(idx):
+        sh = Shading(T, scene, shader, prune)
+        if S == 1:
+            # one sample per pixel: the shaded colour is the pixel's, written straight into the
+            # interleaved image (no sample buffer, no resolve: 3-4 ms of a 1024^2 frame)
+            if dense:
+                # nearly every pixel covered: shade them all (an uncovered one as if it showed
+                # triangle 0, then black); every pixel of the image is written, so no clearing
+                safe = dr.select(covered, tri, 0)
+                rgb = backend.interleave(T, dr.select(covered, shade_samples(T, scene, g, st, pattern, S, safe, idx,
+                                                                     sh), 0.0))
+            else:
+                colour = shade_samples(T, scene, g, st, pattern, S, tri, idx, sh)
+                rgb = dr.zeros(T.Float32, 3 * W * H)
+                dr.scatter(rgb, dr.float32_array_t(type(colour))(colour), idx)   # a vector into a flat
+                                                                                 # array: rgb[3 idx + c]
+            alpha = dr.select(covered, T.Float(1.0), T.Float(0.0))
+            mark("shading", rgb, alpha)
+        else:
+            if scene.render.shading_rate == "pixel":
+                lanes, sx, sy, count = pixel_rate(T, scene, pattern, S, spp, vis, idx)
+                lead = dr.gather(T.UInt32, idx, lanes)
+                colour = shade_samples(T, scene, g, st, pattern, S, tri, lead, sh, at=(sx, sy))
+                # each leader's colour, weighted by the samples it stands for, in its own slot; the
+                # resolve sums the leaders' slots in order (deterministic, no atomics)
+                samples_rgb = dr.empty(T.Array3f, W * H * S)
+                dr.scatter(samples_rgb, colour * T.Float(count), lead)
+                leaders = dr.zeros(T.Bool, W * H * S)
+                dr.scatter(leaders, True, lead)
+                mark("shading", samples_rgb, leaders)
+                rgb = resolve.box(samples_rgb, spp, S, leaders)
+            else:
+                # no memset: the resolve reads only the covered samples' slots
+                samples_rgb = dr.empty(T.Array3f, W * H * S)
+                dr.scatter(samples_rgb, shade_samples(T, scene, g, st, pattern, S, tri, idx, sh), idx)
+                mark("shading", samples_rgb)
+                rgb = resolve.box(samples_rgb, spp, S, covered)
+            alpha = T.Float(resolve.fraction(covered, spp, S))
+        mark("resolve", rgb, alpha)
+    return rgb, alpha, covered, tri, s
