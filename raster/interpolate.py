@@ -10,7 +10,9 @@ carries weights q over the original triangle (clip.py), so the original
 triangle's barycentrics are sum_i b_i q_i and every attribute is interpolated from
 the original vertices: a = sum_k beta_k a_k.
 
-fragments() puts it together for the visible samples: their barycentrics, the surface point
+``raster.interpolate(attr, rast)`` is the primitive: any per-vertex attributes at the samples of a
+rasterize() result, with their screen-space derivatives when asked. fragments() puts it together
+for the renderer's visible samples: their barycentrics, the surface point
 rebuilt from the camera ray and the depth, and the interpolated, re-normalized normal and uv.
 """
 from __future__ import annotations
@@ -18,10 +20,13 @@ from __future__ import annotations
 import math
 
 import drjit as dr
+import numpy as np
 
 from . import coverage, depth, shade, vertex
 from .backend import Types
 from .coverage import ScreenTriangles
+from .errors import RasterError
+from .primitive import callable_module
 
 
 def barycentrics(st: ScreenTriangles, lam, clipped: bool = True):
@@ -67,6 +72,58 @@ def ray_length(T, scene, px, py):
     return dr.sqrt(dr.fma(x, x, dr.fma(y, y, 1.0)))
 
 
+def sample_barycentrics(T, st, pattern, S: int, width: int, vis_tri, idx, clipped: bool = True, at=None):
+    """The visible samples ``idx`` (indices into the sample buffer) at their own positions or, with
+    ``at`` = (sx, sy), at those Float64 screen points: (prim, beta, w, sx, sy, sti), with prim each
+    sample's original triangle, beta its perspective-correct barycentrics over that triangle's
+    vertices, w its view depth and sti its (gathered) screen triangle."""
+    tri = dr.gather(T.UInt32, vis_tri, idx)
+    sti = st.gather(tri)
+    if at is None:
+        pixel = idx // S
+        s = idx - pixel * S
+        py = pixel // width
+        px = pixel - py * width
+        sx, sy = coverage.sample_position_float(T, pattern, px, py, s)
+    else:
+        sx, sy = at
+    lam = coverage.screen_barycentrics(T, sti, sx, sy)
+    return sti.prim, barycentrics(sti, lam, clipped), depth.view_depth(sti, lam), sx, sy, sti
+
+
+def derivatives_at(T, sti, sx, sy, clipped: bool = True):
+    """d beta / dx and d beta / dy (Array3f each, per screen pixel, x right and y down) at screen
+    points (sx, sy) of the (gathered) screen triangles sti.
+
+    lambda_i = E_i / E is affine on the screen (E twice the area), so with u_i = lambda_i / w_i,
+    D = sum u_j and b_i = u_i / D: d b_i = (d u_i - b_i d D) / D; beta = sum_i b_i q_i.
+    """
+    F64 = type(sx)
+    x = [F64(sti.fx0), F64(sti.fx1), F64(sti.fx2)]
+    y = [F64(sti.fy0), F64(sti.fy1), F64(sti.fy2)]
+    iw = [F64(sti.iw0), F64(sti.iw1), F64(sti.iw2)]
+    E = (x[1] - x[0]) * (y[2] - y[0]) - (y[1] - y[0]) * (x[2] - x[0])
+    inv_E = dr.select(E != 0, dr.rcp(E), 0.0)
+    # E_i = (b - a) x (p - a) over the edge (a, b) opposite vertex i
+    edges = [(1, 2), (2, 0), (0, 1)]
+    lam = [((x[b] - x[a]) * (sy - y[a]) - (y[b] - y[a]) * (sx - x[a])) * inv_E for a, b in edges]
+    dlx = [-(y[b] - y[a]) * inv_E for a, b in edges]
+    dly = [(x[b] - x[a]) * inv_E for a, b in edges]
+    u = [lam[i] * iw[i] for i in range(3)]
+    D = u[0] + u[1] + u[2]
+    inv_D = dr.select(D != 0, dr.rcp(D), 0.0)
+    out = []
+    for dl in (dlx, dly):
+        du = [dl[i] * iw[i] for i in range(3)]
+        dD = du[0] + du[1] + du[2]
+        db = [T.Float((du[i] - u[i] * inv_D * dD) * inv_D) for i in range(3)]
+        if not clipped:
+            out.append(T.Array3f(db[0], dr.select(sti.flip, db[2], db[1]), dr.select(sti.flip, db[1], db[2])))
+        else:
+            out.append(db[0] * sti.q0 + db[1] * sti.q1 + db[2] * sti.q2)
+    return out[0], out[1]
+
+
 def fragments(T, scene, g, st, pattern, S: int, vis_tri, idx, at=None):
     """Interpolate the fragments of the visible samples ``idx`` (indices into the sample buffer),
     at the samples' own positions or, with ``at`` = (sx, sy), at those Float64 screen points.
@@ -74,21 +131,7 @@ def fragments(T, scene, g, st, pattern, S: int, vis_tri, idx, at=None):
     Returns (Fragment, prim, beta): prim is each fragment's original triangle and beta
     its perspective-correct barycentrics over that triangle's vertices.
     """
-    W = scene.film.width
-    tri = dr.gather(T.UInt32, vis_tri, idx)
-    sti = st.gather(tri)
-    if at is None:
-        pixel = idx // S
-        s = idx - pixel * S
-        py = pixel // W
-        px = pixel - py * W
-        sx, sy = coverage.sample_position_float(T, pattern, px, py, s)
-    else:
-        sx, sy = at
-    lam = coverage.screen_barycentrics(T, sti, sx, sy)
-    w = depth.view_depth(sti, lam)
-    beta = barycentrics(sti, lam, g.clipped)
-    prim = sti.prim
+    prim, beta, w, sx, sy, _ = sample_barycentrics(T, st, pattern, S, scene.film.width, vis_tri, idx, g.clipped, at)
     # The surface point is where the sample's camera ray meets depth w: exact for any triangle,
     # where sum(beta_k p_k) loses everything to cancellation on a huge one (vertices at 1e7).
     position = w * camera_ray(T, scene, sx, sy)
@@ -98,3 +141,44 @@ def fragments(T, scene, g, st, pattern, S: int, vis_tri, idx, at=None):
     normal = shade.safe_normalize(attribute(T, g.normal, g.faces, prim, beta), view)
     obj = dr.gather(T.UInt32, g.obj, prim)
     return shade.Fragment(position, normal, uv, view, w, obj), prim, beta
+
+
+def interpolate(attr, rast, derivatives: bool = False):
+    """Per-vertex attributes at every sample of ``rast`` (a rasterize() result), perspective-correct.
+
+    attr: (N,) or (N, k) values per vertex (numpy, or a Dr.Jit array or vector of arrays), indexed
+    like the vertices rast's triangles refer to. Returns a float32 numpy array (H, W, S, k) (k = 1
+    for (N,) input), 0 where no triangle covers the sample; with ``derivatives=True`` also
+    (H, W, S, k, 2): d/dx and d/dy per pixel (x right, y down), exact for the interpolant.
+    """
+    T = rast.T
+    if isinstance(attr, np.ndarray) or not hasattr(attr, "__len__") or not dr.is_array_v(attr):
+        a = np.asarray(attr, dtype=np.float64)
+        a = a[:, None] if a.ndim == 1 else a
+        if a.ndim != 2:
+            raise RasterError(f"attr must be (N,) or (N, k) per-vertex values, got shape {a.shape}")
+        if not np.isfinite(a).all():
+            raise RasterError("attr holds NaN or Inf")
+        channels = [T.Float(a[:, c].tolist()) for c in range(a.shape[1])]
+    else:
+        channels = [attr] if dr.depth_v(attr) == 1 else [attr[c] for c in range(len(attr))]
+        channels = [T.Float(c) for c in channels]
+    n = dr.width(channels[0])
+    idx, prim, beta, w, sx, sy, sti = rast.samples()
+    if prim is not None and n <= int(dr.max(dr.maximum(dr.maximum(rast.faces[0], rast.faces[1]),
+                                                      rast.faces[2]))[0]):
+        raise RasterError(f"attr has {n} entries, fewer than the vertices the triangles use")
+    values = [rast._full(attribute(T, c, rast.faces, prim, beta) if prim is not None else T.Float(), 0.0)
+              for c in channels]
+    out = np.stack(values, -1).astype(np.float32)
+    if not derivatives:
+        return out
+    if prim is None:
+        return out, np.zeros(out.shape + (2,), np.float32)
+    dx, dy = derivatives_at(T, sti, sx, sy, rast.clipped)
+    grads = [np.stack([rast._full(attribute(T, c, rast.faces, prim, d), 0.0) for d in (dx, dy)], -1)
+             for c in channels]
+    return out, np.stack(grads, -2).astype(np.float32)
+
+
+callable_module(__name__, interpolate)

@@ -17,7 +17,7 @@ import time
 import drjit as dr
 import numpy as np
 
-from . import backend, clip, coverage, depth, fragment, geometry, profile, resolve, resources, vertex
+from . import backend, coverage, fragment, geometry, profile, rasterize, resolve, resources, vertex
 from .errors import RasterError
 from .profile import mark
 from .resolve import AOV_TYPES
@@ -40,9 +40,14 @@ class Image:
     aovs: dict
     stats: dict
 
+    def preview(self) -> np.ndarray:
+        """(H, W, 3) uint8: the sRGB-encoded image, clamped (what a .png output holds; for imshow)."""
+        from .image import srgb8
+        return srgb8(self.rgb)
 
-def geometry_stages(T, scene: Scene, meshes):
-    """vertex -> assemble -> cull -> clip -> setup: the screen triangles ready for coverage."""
+
+def vertex_stage(T, scene: Scene, meshes) -> vertex.Geometry:
+    """The scene's camera and model transforms checked, then every object's vertices transformed."""
     cam, W, H = scene.camera, scene.film.width, scene.film.height
     with np.errstate(all="ignore"):        # checked just below: a warning would be a second line of output
         view_proj = vertex.perspective(cam.fov, W / H, cam.near, cam.far) @ vertex.look_at(cam.eye, cam.target,
@@ -55,12 +60,14 @@ def geometry_stages(T, scene: Scene, meshes):
             raise RasterError("the model transform overflows", obj.where)
     g = vertex.vertex_stage(T, scene, meshes, view_proj)
     mark("vertex", g.world, g.normal, g.uv, g.clip)
-    tris = clip.assemble(T, g.clip, g.faces)
-    tris = clip.cull(T, tris, scene.render.cull_backfaces)
-    tris, g.clipped = clip.clip(T, tris, W, H)
-    mark("clip", *tris.fields())
-    st = coverage.setup(T, tris, W, H)
-    mark("setup", *st.fields())
+    return g
+
+
+def geometry_stages(T, scene: Scene, meshes):
+    """vertex -> assemble -> cull -> clip -> setup: the screen triangles ready for coverage."""
+    g = vertex_stage(T, scene, meshes)
+    st, g.clipped = rasterize.triangles(T, g.clip, g.faces, scene.film.width, scene.film.height,
+                                        scene.render.cull_backfaces)
     return g, st
 
 
@@ -95,11 +102,12 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True, kern
     rgb, alpha = dr.zeros(T.Array3f, W * H), dr.zeros(T.Float, W * H)
     z, aov_out = dr.full(T.Float, math.inf, W * H), {n: dr.zeros(getattr(T, AOV_TYPES[n]), W * H) for n in aovs}
     if n_tris:
-        g, st = geometry_stages(T, scene, meshes)             # vertex -> clip -> setup
-        vis = depth.visibility(T, st, W, H, pattern, cam.near, cam.far, budget["total"])   # coverage + z-buffer
-        mark("coverage + z-buffer", vis)
-        rgb, alpha, covered, tri, s = fragment.stage(T, scene, g, st, pattern, vis, shader, prune)   # -> resolve
-        z, aov_out = resolve.centre_samples(T, scene, g, st, pattern, S, vis, covered, tri, s, aovs)
+        g = vertex_stage(T, scene, meshes)                                          # vertex
+        rast = rasterize.run(T, g.clip, g.faces, W, H, pattern, scene.render.cull_backfaces, cam.near, cam.far,
+                             budget["total"])                                       # clip -> coverage + z-buffer
+        g.clipped = rast.clipped
+        rgb, alpha, covered, tri, s = fragment.stage(T, scene, g, rast.st, pattern, rast.vis, shader, prune)
+        z, aov_out = resolve.centre_samples(T, scene, g, rast.st, pattern, S, rast.vis, covered, tri, s, aovs)
     rgb = backend.interleave(T, rgb)
     alpha, z = backend.interleave(T, alpha), backend.interleave(T, z)
     aov_out = {name: backend.interleave(T, a, scattered=True) for name, a in aov_out.items()}

@@ -5,14 +5,18 @@ of the pixel's area); uncovered samples count as black, so the pixel is its area
 average over the film, and A is the covered fraction of its samples.
 Samples are stored pixel-major (index = pixel * S + s), so the mean is a block sum.
 Z and the AOVs are not averaged: they are point samples at the pixel centre (centre_samples).
+``raster.resolve(samples)`` is the primitive: the box filter over (H, W, S, C) numpy samples.
 """
 from __future__ import annotations
 
 import math
 
 import drjit as dr
+import numpy as np
 
 from . import depth
+from .errors import RasterError
+from .primitive import callable_module
 from .interpolate import fragments, ray_length
 
 FLOAT64_PAST = 16      # samples per pixel past which the box filter sums in float64
@@ -99,3 +103,27 @@ def centre_samples(T, scene, g, st, pattern, S: int, vis, covered, tri, s, aovs)
         for name in aovs:
             dr.scatter(out[name], values[name], pixel)
     return z, out
+
+
+def resolve(samples, covered=None, backend: str = "llvm"):
+    """The box filter: (H, W, S, C) samples (numpy) to (H, W, C) pixels, each the mean of its S
+    samples; with ``covered`` (H, W, S) booleans the uncovered samples count as 0 (black)."""
+    from .backend import get
+    a = np.asarray(samples, dtype=np.float32)
+    if a.ndim != 4:
+        raise RasterError(f"samples must be (H, W, S, C), got shape {a.shape}")
+    H, W, S, C = a.shape
+    T = get(backend, "single")
+    flat = a.reshape(-1, C)
+    values = [T.Float(flat[:, c].tolist()) for c in range(C)]
+    mask = None
+    if covered is not None:
+        m = np.asarray(covered, dtype=bool)
+        if m.shape != (H, W, S):
+            raise RasterError(f"covered must be (H, W, S) = {(H, W, S)}, got shape {m.shape}")
+        mask = T.Bool(m.reshape(-1).tolist())
+    out = [np.array(box(v, S, S, mask)) for v in values]
+    return np.stack(out, -1).reshape(H, W, C).astype(np.float32)
+
+
+callable_module(__name__, resolve)

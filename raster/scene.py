@@ -419,6 +419,14 @@ def parse(data: dict, where: str = "scene", base: Path | None = None) -> Scene:
     return Scene(cam, film, render, lights, objects, reference=reference, check=check)
 
 
+def load_scene(source, base: str | Path | None = None) -> Scene:
+    """A scene from a file (a path) or from a dict with a scene file's tables (``base``: the folder
+    its relative paths start from, default the current one). Errors as for a file: one RasterError."""
+    if isinstance(source, dict):
+        return parse(source, "scene", Path(base) if base is not None else Path("."))
+    return load(source)
+
+
 def load(path: str | Path) -> Scene:
     """Read and validate a scene file; every problem is a RasterError naming the file."""
     path = Path(path)

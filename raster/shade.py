@@ -17,6 +17,8 @@ reference uses the same convention). Colours are RGB; nothing is clamped.
 Only what the scene holds is traced into the kernel: no ambient light, no ambient
 term; no k_s > 0 on any object, no specular code; an absent light type, no loop
 over it (see effects.py, and ``raster info``).
+
+``raster.shade(position, normal, ...)`` is the primitive: a shader over numpy fragments.
 """
 from __future__ import annotations
 
@@ -29,6 +31,7 @@ import drjit as dr
 import numpy as np
 
 from .errors import RasterError
+from .primitive import callable_module
 from .scene import Scene
 
 
@@ -202,3 +205,58 @@ def resolve_shader(scene: Scene):
     if not callable(fn):
         raise RasterError(f"{path} has no function {func!r}", where)
     return fn
+
+
+def shade(position, normal, uv=None, *, material: dict | None = None, lights=(), shader="blinn_phong",
+          eye=(0.0, 0.0, 0.0), backend: str = "llvm"):
+    """Run a shader program once per fragment, on numpy arrays.
+
+    position, normal: (..., 3) world-space surface points and normals (normalized here); uv:
+    (..., 2) or None (zeros); material: "ka", "kd", "ks", "p" as in a scene's [objects.material]
+    (defaults the same), each a scalar, an RGB triple or one value per fragment, (..., 3) or (...,)
+    (k_d of a textured surface: raster.texture's output); lights: [[lights]] tables of a scene
+    file, as dicts; shader: a built-in's name (SHADERS) or a function shader(frag, material,
+    lights); eye: the viewer, v = (eye - x) / |eye - x|. Returns (..., 3) float32.
+    """
+    from . import scene as scene_mod
+    from .backend import get
+    pos = np.asarray(position, dtype=np.float64)
+    if pos.shape[-1:] != (3,) or np.shape(normal) != pos.shape:
+        raise RasterError(f"position and normal must both be (..., 3), got {pos.shape} and {np.shape(normal)}")
+    lead = pos.shape[:-1]
+    n = int(np.prod(lead))
+    sc = scene_mod.parse({"lights": [dict(l) for l in lights]}, "shade()")
+    mat = dict(material or {})
+    unknown = set(mat) - {"ka", "kd", "ks", "p"}
+    if unknown:
+        raise RasterError(f"unknown material key {sorted(unknown)[0]!r} (ka, kd, ks, p)")
+    fn = SHADERS.get(shader) if isinstance(shader, str) else shader
+    if not callable(fn):
+        raise RasterError(f"unknown shader {shader!r} (built-ins: {', '.join(SHADERS)}; or a function)")
+    T = get(backend, "single")
+
+    def vec3(v):
+        a = np.broadcast_to(np.asarray(v, dtype=np.float64), lead + (3,)).reshape(n, 3)
+        return T.Array3f(*[a[:, c].tolist() for c in range(3)])
+
+    def value(key):
+        v = np.asarray(mat.get(key, scene_mod.MATERIAL_KEYS[key][0]), dtype=np.float64)
+        if key == "p":
+            return T.Float(np.broadcast_to(v, lead).reshape(n).tolist())
+        return vec3(v[..., None] if v.shape[-1:] != (3,) else v)
+
+    rel = pos - np.asarray(eye, dtype=np.float64)            # the renderer's convention: the eye at the origin
+    x = vec3(rel)
+    view = safe_normalize(-x, T.Array3f(0, 0, 1))
+    nrm = safe_normalize(vec3(normal), view)
+    uvs = np.zeros(lead + (2,)) if uv is None else np.broadcast_to(np.asarray(uv, dtype=np.float64), lead + (2,))
+    uvs = uvs.reshape(n, 2)
+    frag = Fragment(x, nrm, T.Array2f(uvs[:, 0].tolist(), uvs[:, 1].tolist()), view, dr.norm(x),
+                    dr.zeros(T.UInt32, n))
+    p = np.asarray(mat.get("p", scene_mod.MATERIAL_KEYS["p"][0]), dtype=np.float64)
+    m = Material(value("ka"), value("kd"), value("ks"), value("p"), exponent=float(p) if p.ndim == 0 else None)
+    out = fn(frag, m, Lights.of(sc, origin=eye))
+    return np.stack([np.array(c) for c in out], -1).reshape(lead + (3,)).astype(np.float32)
+
+
+callable_module(__name__, shade)

@@ -10,6 +10,8 @@ texel centres, and ``repeat`` / ``clamp`` / ``mirror`` extend the image past [0,
 UVs follow the OBJ convention (v = 0 at the image's bottom row, as trimesh gives them
 and as Mitsuba's OBJ loader flips them to), so a lookup at (u, v) reads the image at
 (u, 1 - v) with row 0 at the top.
+
+``raster.texture(tex, uv)`` is the primitive: an image (numpy or a file) looked up at any UVs.
 """
 from __future__ import annotations
 
@@ -23,6 +25,7 @@ import OpenImageIO as oiio
 
 from .backend import Types
 from .errors import RasterError, quiet_stderr
+from .primitive import callable_module
 
 _FILTER = {"nearest": dr.FilterMode.Nearest, "bilinear": dr.FilterMode.Linear}
 _WRAP = {"repeat": dr.WrapMode.Repeat, "clamp": dr.WrapMode.Clamp, "mirror": dr.WrapMode.Mirror}
@@ -100,3 +103,36 @@ def _load(T: Types, path: str, mtime_ns: int, size: int, filter: str, wrap: str,
     tensor = T.TensorXf(rgb)
     tex = T.Texture2f(tensor, use_accel=False, migrate=False, filter_mode=_FILTER[filter], wrap_mode=_WRAP[wrap])
     return Texture(tex, Path(path), filter, wrap, (rgb.shape[1], rgb.shape[0]))
+
+
+def texture(tex, uv, filter: str = "bilinear", wrap: str = "repeat", backend: str = "llvm"):
+    """The texture ``tex`` at texture coordinates ``uv``, with the renderer's filters and wraps.
+
+    tex: (h, w, c) linear values, row 0 at the top (numpy; c = 1 to 4), or an image file (8-bit
+    images decoded from sRGB, as for a scene's texture); uv: (..., 2) in the OBJ convention (v = 0
+    at the bottom row). Returns (..., c) float32 numpy.
+    """
+    from .backend import get
+    if filter not in _FILTER or wrap not in _WRAP:
+        raise RasterError(f"unknown filter {filter!r} or wrap {wrap!r} (filters: {', '.join(_FILTER)}; "
+                          f"wraps: {', '.join(_WRAP)})")
+    if isinstance(tex, (str, Path)):
+        tex = read_linear(Path(tex), "texture")
+    tex = np.asarray(tex, dtype=np.float32)
+    tex = tex[..., None] if tex.ndim == 2 else tex
+    if tex.ndim != 3 or not 1 <= tex.shape[2] <= 4 or tex.shape[0] < 1 or tex.shape[1] < 1:
+        raise RasterError(f"tex must be (h, w, c) with 1 to 4 channels, got shape {tex.shape}")
+    uv = np.asarray(uv, dtype=np.float64)
+    if uv.shape[-1:] != (2,):
+        raise RasterError(f"uv must be (..., 2), got shape {uv.shape}")
+    if not (np.isfinite(tex).all() and np.isfinite(uv).all()):
+        raise RasterError("tex or uv holds NaN or Inf")
+    T = get(backend, "single")
+    t = T.Texture2f(T.TensorXf(np.ascontiguousarray(tex)), use_accel=False, migrate=False,
+                    filter_mode=_FILTER[filter], wrap_mode=_WRAP[wrap])
+    flat = uv.reshape(-1, 2)
+    out = t.eval(T.Array2f(flat[:, 0].tolist(), (1.0 - flat[:, 1]).tolist()))
+    return np.stack([np.array(c) for c in out], -1).reshape(uv.shape[:-1] + (tex.shape[2],)).astype(np.float32)
+
+
+callable_module(__name__, texture)
