@@ -95,6 +95,9 @@ class LLVMpipe:
     def prepare(self, sc, fast: bool = False):
         """Upload ``sc`` and compile its program; None where llvmpipe has no such MSAA mode."""
         ctx, mgl = self.ctx, self.moderngl
+        if sc.render.vertex_shader or sc.render.shader != "blinn_phong":
+            raise RasterError("the GL peer is written for the lecture's Blinn-Phong, without a vertex shader",
+                              str(sc.path or "scene"))
         W, H, spp = sc.film.width, sc.film.height, sc.render.spp
         if spp > 1 and spp > ctx.max_samples:
             return None

@@ -53,6 +53,12 @@ def analyse(scene: Scene, aovs: tuple = ()) -> dict[str, Effect]:
            for o in scene.objects if o.material.texture is not None]
     out["texture fetch"] = Effect("texture fetch", bool(tex), ", ".join(tex) if tex else "no object has a texture")
     _apply_shader(out, scene.render.shader)
+    vs = scene.render.vertex_shader
+    out["vertex shader"] = Effect("vertex shader", bool(vs), f"[render] vertex_shader = {vs!r} (time = "
+                                  f"{scene.render.time:g})" if vs else "no [render] vertex_shader")
+    attrs = [f"{o.where.split(': ')[-1]} ({', '.join(o.attributes)})" for o in scene.objects if o.attributes]
+    out["custom attributes"] = Effect("custom attributes (interpolated for the shader)", bool(attrs),
+                                      ", ".join(attrs) if attrs else "no object has [objects.attributes]")
     for freq in ("flat", "gouraud", "phong"):
         objs = [o.where.split(": ")[-1] for o in scene.objects if scene.shading_of(o) == freq]
         why = ", ".join(objs) if objs else f"no object is shaded {freq}"

@@ -91,7 +91,8 @@ def shade_vertices(T, scene: Scene, g, sh: Shading, objects: list[int]):
         pos = dr.gather(T.Array3f, g.world, idx)
         c = dr.gather(T.Array4f, g.clip, idx)
         frag = shade.Fragment(pos, dr.gather(T.Array3f, g.normal, idx), dr.gather(T.Array2f, g.uv, idx),
-                              shade.safe_normalize(-pos, T.Array3f(0, 0, 1)), c.w, dr.gather(T.UInt32, g.vobj, idx))
+                              shade.safe_normalize(-pos, T.Array3f(0, 0, 1)), c.w, dr.gather(T.UInt32, g.vobj, idx),
+                              {name: dr.gather(type(a), a, idx) for name, a in g.attributes.items()})
         dr.scatter(colours, sh.run(frag), idx)
     return colours
 
@@ -111,9 +112,11 @@ def shade_faces(T, scene: Scene, g, sh: Shading, objects: list[int]):
         vn = dr.gather(T.Array3f, g.normal, f[0]) + dr.gather(T.Array3f, g.normal, f[1]) + dr.gather(T.Array3f, g.normal, f[2])
         view = shade.safe_normalize(-centre, T.Array3f(0, 0, 1))
         nrm = shade.safe_normalize(dr.select(dr.squared_norm(cross) > 0, cross, vn), view)
+        attrs = {name: sum((dr.gather(type(a), a, fk) for fk in f), dr.zeros(type(a), dr.width(idx))) * (1.0 / 3.0)
+                 for name, a in g.attributes.items()}
         frag = shade.Fragment(centre, nrm, (uv[0] + uv[1] + uv[2]) * (1.0 / 3.0),
                               view, (w[0] + w[1] + w[2]) * (1.0 / 3.0),
-                              dr.gather(T.UInt32, g.obj, idx))
+                              dr.gather(T.UInt32, g.obj, idx), attrs)
         dr.scatter(colours, sh.run(frag), idx)
     return colours
 

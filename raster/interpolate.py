@@ -140,7 +140,8 @@ def fragments(T, scene, g, st, pattern, S: int, vis_tri, idx, at=None):
     # interpolated normals can cancel (opposite vertex normals): then face the viewer, never NaN
     normal = shade.safe_normalize(attribute(T, g.normal, g.faces, prim, beta), view)
     obj = dr.gather(T.UInt32, g.obj, prim)
-    return shade.Fragment(position, normal, uv, view, w, obj), prim, beta
+    attributes = {name: attribute(T, a, g.faces, prim, beta) for name, a in g.attributes.items()}
+    return shade.Fragment(position, normal, uv, view, w, obj, attributes), prim, beta
 
 
 def interpolate(attr, rast, derivatives: bool = False):

@@ -160,6 +160,8 @@ RENDER_KEYS = {
     # and depth per sample, the shader once per pixel and triangle at the centroid of its samples
     "shading_rate": ("sample", choice("sample", "pixel")),
     "shader": ("blinn_phong", string),    # a built-in (shade.SHADERS) or "module:function" beside the scene
+    "vertex_shader": (None, string),      # "module:function" beside the scene, run on every vertex (vertex.py)
+    "time": (0.0, number()),              # seconds, handed to the vertex shader (for animation)
 }
 LIGHT_KEYS = {
     "point": {"type": ("point", string), "position": (None, vec3), "intensity": ((1.0, 1.0, 1.0), color)},
@@ -181,6 +183,7 @@ OBJECT_KEYS = {
     "shading": (None, choice(*SHADINGS)),     # overrides [render] shading for this object
     "normals": ("average", choice(*NORMALS)),
     "material": ({}, None),     # checked against MATERIAL_KEYS
+    "attributes": ({}, None),   # name -> one row per mesh vertex: a .npy file (or, from Python, an array)
 }
 MATERIAL_KEYS = {
     "ka": ((1.0, 1.0, 1.0), color),
@@ -253,6 +256,8 @@ class Render:
     cull_backfaces: bool
     shading_rate: str
     shader: str
+    vertex_shader: str | None = None
+    time: float = 0.0
 
 
 @dataclasses.dataclass
@@ -291,6 +296,7 @@ class Object:
     material: Material
     where: str          # "objects[0]" for messages
     data: Any = None    # a geometry.Mesh given from Python instead of shape/mesh (tests, the harness)
+    attributes: dict = dataclasses.field(default_factory=dict)   # name -> (N, k) float64, k 1..4
 
 
 @dataclasses.dataclass
@@ -303,6 +309,7 @@ class Scene:
     path: Path | None = None
     reference: dict | None = None     # REFERENCE_KEYS values; None when the file has no [reference]
     check: dict | None = None         # CHECK_KEYS values; None when the file has no [check]
+    base: Path | None = None          # where relative names start when there is no file (load_scene(dict, base))
 
     @property
     def name(self) -> str:
@@ -310,7 +317,7 @@ class Scene:
 
     @property
     def folder(self) -> Path:
-        return self.path.parent if self.path else Path(".")
+        return self.path.parent if self.path else (self.base or Path("."))
 
     def shading_of(self, obj: Object) -> str:
         return obj.shading or self.render.shading
@@ -403,6 +410,7 @@ def parse(data: dict, where: str = "scene", base: Path | None = None) -> Scene:
         vals["material"] = Material(**mat)
         if vals["mesh"] is not None:
             vals["mesh"] = file_path(ctx, base, vals["mesh"], f"{place}.mesh")
+        vals["attributes"] = _attributes(ctx, base, vals["attributes"], f"{place}.attributes")
         if vals["normals"] == "analytic" and vals["shape"] not in ("sphere", "uv_sphere"):
             ctx.fail(f"{place}.normals", "'analytic' normals exist for the built-in sphere and uv_sphere only")
         objects.append(Object(**vals, where=f"{where}: {place}"))
@@ -416,7 +424,43 @@ def parse(data: dict, where: str = "scene", base: Path | None = None) -> Scene:
                 ctx.fail("[check] shadings", f"unknown shading {s_!r} (choose from: {', '.join(SHADINGS)})")
         if not all(isinstance(n, int) and not isinstance(n, bool) and 0 <= n <= 8 for n in check["subdivisions"]):
             ctx.fail("[check] subdivisions", "expected a list of integers 0..8")
-    return Scene(cam, film, render, lights, objects, reference=reference, check=check)
+    return Scene(cam, film, render, lights, objects, reference=reference, check=check, base=base)
+
+
+def _attributes(ctx: "_Ctx", base: Path, table: Any, place: str) -> dict:
+    """An object's custom per-vertex attributes: name -> (N, k) float64 array, k = 1 to 4 channels.
+    A value is a .npy file relative to the scene, or (from Python) an array or a list of rows."""
+    import numpy as np
+    if not isinstance(table, dict):
+        ctx.fail(place, f"expected a table of name = \"file.npy\", got {_show(table)}")
+    out = {}
+    for name, value in table.items():
+        where = f"{place}.{name}"
+        if not name.isidentifier():
+            ctx.fail(where, "an attribute's name must be an identifier (letters, digits, _)")
+        if isinstance(value, str):
+            try:
+                string(value)
+            except _Bad as e:
+                ctx.fail(where, str(e))
+            path = file_path(ctx, base, value, where)
+            try:
+                value = np.load(path, allow_pickle=False)
+            except FileNotFoundError:
+                ctx.fail(where, f"attribute file not found ({path})")
+            except (OSError, ValueError) as e:
+                ctx.fail(where, f"cannot read the attribute file as .npy ({e})")
+        try:
+            a = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            ctx.fail(where, f"expected numbers, one row per vertex, got {_show(value)}")
+        a = a[:, None] if a.ndim == 1 else a
+        if a.ndim != 2 or not 1 <= a.shape[1] <= 4 or len(a) == 0:
+            ctx.fail(where, f"expected (N,) or (N, k) values with k = 1 to 4, got shape {a.shape}")
+        if not np.isfinite(a).all():
+            ctx.fail(where, "holds NaN or Inf")
+        out[name] = a
+    return out
 
 
 def load_scene(source, base: str | Path | None = None) -> Scene:

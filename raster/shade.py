@@ -44,6 +44,7 @@ class Fragment:
     view: object        # Array3f, unit vector from x towards the eye, v
     depth: object       # Float, view-space depth w
     obj: object         # UInt32, object index
+    attributes: dict = dataclasses.field(default_factory=dict)   # the scene's custom attributes, interpolated
 
 
 @dataclasses.dataclass
@@ -184,12 +185,17 @@ SHADERS = {"blinn_phong": blinn_phong, "diffuse_texture": diffuse_texture, "norm
 def resolve_shader(scene: Scene):
     """The shader a scene names: a built-in, or "module:function" imported from the scene's folder."""
     name = scene.render.shader
-    where = f"{scene.path or 'scene'}: [render] shader"
     if name in SHADERS:
         return SHADERS[name]
+    return user_function(scene, name, "shader", f"built-ins: {', '.join(SHADERS)}; or ")
+
+
+def user_function(scene: Scene, name: str, key: str, alternatives: str = ""):
+    """The function "module:function" of ``module.py`` beside the scene, named by [render] ``key``."""
+    where = f"{scene.path or 'scene'}: [render] {key}"
     if ":" not in name:
-        raise RasterError(f"unknown shader {name!r} (built-ins: {', '.join(SHADERS)}; "
-                          f"or \"module:function\" from a .py file beside the scene)", where)
+        raise RasterError(f"unknown {key.replace('_', ' ')} {name!r} ({alternatives}"
+                          f"\"module:function\" from a .py file beside the scene)", where)
     module, _, func = name.partition(":")
     path = scene.folder / f"{module}.py"
     if not path.is_file():

@@ -22,6 +22,7 @@ import numpy as np
 
 from . import backend, geometry
 from .backend import Types
+from .errors import RasterError
 
 
 def look_at(eye, target, up) -> np.ndarray:
@@ -103,6 +104,24 @@ class Geometry:
     obj: object         # UInt32 per triangle: its object's index
     vobj: object        # UInt32 per vertex: its object's index
     clipped: bool = True    # whether clipping cut any triangle (set by geometry_stages)
+    attributes: dict = dataclasses.field(default_factory=dict)   # name -> Float / Array2f..4f per vertex
+
+
+@dataclasses.dataclass
+class Vertex:
+    """A vertex shader's input and output, one lane per vertex of every object (world space).
+
+    A vertex shader, ``[render] vertex_shader = "module:function"``, is ``function(v: Vertex) ->
+    Vertex``: it may move positions, turn normals (re-normalized after it) and change or add
+    attributes, before clipping; the fragment shader reads them interpolated, as
+    ``frag.attributes[name]``.
+    """
+    position: object    # Array3f, world position
+    normal: object      # Array3f, unit world normal
+    uv: object          # Array2f
+    attributes: dict    # name -> Float or Array2f/3f/4f: the objects' custom attributes
+    obj: object         # UInt32, the object's index in the scene
+    time: float         # [render] time, seconds
 
 
 def vertex_stage(T, scene, meshes: list[geometry.Mesh], view_proj: np.ndarray) -> Geometry:
@@ -118,6 +137,16 @@ def vertex_stage(T, scene, meshes: list[geometry.Mesh], view_proj: np.ndarray) -
     from_eye = np.linalg.inv(to_eye)
     view_proj = view_proj @ from_eye
     worlds, normals, uvs, clips, faces, objs, vobjs = [], [], [], [], [[], [], []], [], []
+    names = {}                                    # attribute name -> channels, over every object
+    for i, obj in enumerate(scene.objects):
+        for name, a in obj.attributes.items():
+            if len(a) != len(meshes[i].positions):
+                raise RasterError(f"{len(a)} rows, but the mesh has {len(meshes[i].positions)} vertices (one row "
+                                  f"per vertex, in the mesh's order)", f"{obj.where}.attributes.{name}")
+            if names.setdefault(name, a.shape[1]) != a.shape[1]:
+                raise RasterError(f"{a.shape[1]} channels here, {names[name]} on another object",
+                                  f"{obj.where}.attributes.{name}")
+    attrs = {name: [] for name in names}
     base = 0
     # Objects in an order fixed by their content, so that depth ties resolve the same whatever
     # order the scene lists them in; triangles keep their file's order (ties inside a mesh go to
@@ -138,9 +167,43 @@ def vertex_stage(T, scene, meshes: list[geometry.Mesh], view_proj: np.ndarray) -
             faces[k].append(T.UInt32((mesh.faces[:, k] + base).astype(np.uint32)))
         objs.append(dr.full(T.UInt32, i, len(mesh.faces)))
         vobjs.append(dr.full(T.UInt32, i, len(mesh.positions)))
+        for name, k in names.items():             # an object without the attribute has zeros
+            a = obj.attributes.get(name, np.zeros((len(mesh.positions), k)))
+            attrs[name].append([T.Float(a[:, c].tolist()) for c in range(k)])
         base += len(mesh.positions)
     cat = backend.cat
+    vector = {1: lambda c: c[0], 2: lambda c: T.Array2f(*c), 3: lambda c: T.Array3f(*c), 4: lambda c: T.Array4f(*c)}
+    attributes = {name: vector[k]([cat([o[c] for o in attrs[name]]) for c in range(k)]) for name, k in names.items()}
     g = Geometry(cat(worlds), cat(normals), cat(uvs), cat(clips), tuple(cat(f) for f in faces), cat(objs),
-                 cat(vobjs))
-    dr.eval(g.world, g.normal, g.uv, g.clip, *g.faces, g.obj, g.vobj)     # one kernel: every later stage gathers from these
-    return g
+                 cat(vobjs), attributes=attributes)
+    if scene.render.vertex_shader:
+        run_vertex_shader(T, scene, g, view_proj)
+    dr.eval(g.world, g.normal, g.uv, g.clip, *g.faces, g.obj, g.vobj, *g.attributes.values())   # one kernel:
+    return g                                                             # every later stage gathers from these
+
+
+def run_vertex_shader(T, scene, g: Geometry, view_proj: np.ndarray) -> None:
+    """The scene's vertex shader on every vertex, in world space; then clip space again.
+
+    The shader sees world positions (the eye added back to the camera-relative ones): a scene far
+    from the origin (1e6) loses float32 digits there that the camera-relative path keeps.
+    """
+    from .shade import user_function
+    fn = user_function(scene, scene.render.vertex_shader, "vertex_shader")
+    eye = T.Array3f(*[float(x) for x in scene.camera.eye])
+    v = fn(Vertex(g.world + eye, g.normal, g.uv, dict(g.attributes), g.vobj, float(scene.render.time)))
+    where = f"{scene.path or 'scene'}: [render] vertex_shader"
+    if not isinstance(v, Vertex):
+        raise RasterError(f"{scene.render.vertex_shader} returned {type(v).__name__}, not the Vertex it was given",
+                          where)
+    n = dr.width(g.world)
+    for name, value in (("position", v.position), ("normal", v.normal), ("uv", v.uv)):
+        if dr.width(value) not in (1, n):
+            raise RasterError(f"{scene.render.vertex_shader} returned a {name} of {dr.width(value)} lanes for "
+                              f"{n} vertices", where)
+    g.world = T.Array3f(v.position) - eye
+    n2 = dr.squared_norm(T.Array3f(v.normal))
+    g.normal = dr.select(n2 > 0, T.Array3f(v.normal) * dr.rsqrt(dr.maximum(n2, 1e-30)), T.Array3f(0, 0, 1))
+    g.uv = T.Array2f(v.uv)
+    g.attributes = dict(v.attributes)
+    g.clip = T.Array4f(*_matmul(T, view_proj, g.world.x, g.world.y, g.world.z))

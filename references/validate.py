@@ -277,6 +277,12 @@ def check_scene(path: Path) -> scene_mod.Scene:
     if sc.render.shader != "blinn_phong":
         raise RasterError(f"[render] shader = {sc.render.shader!r}: the reference knows only the lecture's "
                           f"Blinn-Phong", str(path))
+    if sc.render.vertex_shader:
+        raise RasterError(f"[render] vertex_shader = {sc.render.vertex_shader!r}: the reference renders the scene's "
+                          f"meshes as they are, it cannot run a vertex shader", str(path))
+    if any(o.attributes for o in sc.objects):
+        raise RasterError("custom attributes: only a user shader reads them, and the reference knows only the "
+                          "lecture's Blinn-Phong", str(path))
     if sc.check["kind"] == "highlight":
         variants = [f"{s}:{n}" for s in sc.check["shadings"] for n in sc.check["subdivisions"]]
         if len(sc.objects) != 1 or sc.objects[0].shape != "sphere":
