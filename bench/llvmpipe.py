@@ -116,9 +116,7 @@ class LLVMpipe:
                     fragment_shader=fragment_source(sc, textured, specular, sample_rate))
             pr = programs[textured]
             m = geometry.object_mesh(obj)
-            M = geometry.model_matrix(obj)
-            pos = m.positions @ M[:3, :3].T + M[:3, 3]
-            nrm = m.normals @ np.linalg.inv(M[:3, :3])
+            pos, nrm = vertex.to_world(geometry.model_matrix(obj), m.positions, m.normals)
             cols, fmt, names = [pos, nrm], "3f 3f", ["in_pos", "in_nrm"]
             if textured:
                 cols, fmt, names = cols + [m.uv], fmt + " 2f", names + ["in_uv"]

@@ -63,6 +63,18 @@ def normal_matrix(model: np.ndarray) -> np.ndarray:
     return np.linalg.inv(model[:3, :3]).T
 
 
+def to_world(model: np.ndarray, positions: np.ndarray, normals: np.ndarray | None = None):
+    """The model transform in float64 numpy, for the renderers we compare with (Mitsuba, GL, the
+    closed form): world = M p and n_world = normalize((M^-1)^T n) (zero normals stay zero), the same
+    maths as transform_vertices, so every renderer sees the same surface."""
+    pos = positions @ model[:3, :3].T + model[:3, 3]
+    if normals is None:
+        return pos, None
+    n = normals @ normal_matrix(model).T
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    return pos, np.divide(n, length, out=np.zeros_like(n), where=length > 0)
+
+
 def _matmul(T: Types, m: np.ndarray, x, y, z, w=None):
     """Rows of the constant matrix m applied to the vector (x, y, z[, w])."""
     rows = []

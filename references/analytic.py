@@ -157,13 +157,11 @@ class _Mesh:
     spheres are the candidate faces."""
 
     def __init__(self, o):
-        from raster import geometry
+        from raster import geometry, vertex
         from scipy.spatial import cKDTree
         m = geometry.object_mesh(o)
         M = _model(o)
-        self.P = m.positions @ M[:3, :3].T + M[:3, 3]
-        N = m.normals @ np.linalg.inv(M[:3, :3])
-        self.N = N / np.linalg.norm(N, axis=1, keepdims=True)
+        self.P, self.N = vertex.to_world(M, m.positions, m.normals)
         self.F = F = np.asarray(m.faces)
         self.tree = None
         if len(F) > 256:

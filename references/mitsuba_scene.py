@@ -23,7 +23,7 @@ import math
 
 import numpy as np
 
-from raster import geometry
+from raster import geometry, vertex
 from raster.errors import RasterError
 from raster.scene import Scene
 
@@ -55,8 +55,7 @@ def uses_mitsuba_diffuse(scene: Scene) -> bool:
 def _world_mesh(mi, name: str, obj, mesh: geometry.Mesh, with_normals: bool, children: dict):
     """An mi.Mesh holding the object's triangles in world space (raster's model transform);
     ``children`` (bsdf, emitter) are Mitsuba dicts attached to it."""
-    M = geometry.model_matrix(obj)
-    pos = mesh.positions @ M[:3, :3].T + M[:3, 3]
+    pos, nrm = vertex.to_world(geometry.model_matrix(obj), mesh.positions, mesh.normals)
     has_uv = mesh.uv is not None
     props = mi.Properties()
     for key, child in children.items():
@@ -67,8 +66,6 @@ def _world_mesh(mi, name: str, obj, mesh: geometry.Mesh, with_normals: bool, chi
     params["vertex_positions"] = np.ravel(pos.astype(np.float32))
     params["faces"] = np.ravel(mesh.faces.astype(np.uint32))
     if with_normals:
-        nrm = mesh.normals @ np.linalg.inv(M[:3, :3])         # (M^-T n), as raster.vertex
-        nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
         params["vertex_normals"] = np.ravel(nrm.astype(np.float32))
     if has_uv:
         uv = np.stack([mesh.uv[:, 0], 1.0 - mesh.uv[:, 1]], 1)
