@@ -23,6 +23,7 @@ import numpy as np
 
 from raster import effects, geometry, texture, vertex
 from raster.errors import RasterError
+from raster.lights import ambient_sum
 
 VERTEX = """
 #version 330
@@ -52,17 +53,12 @@ def fragment_source(sc, textured: bool, specular: bool, sample_rate: bool) -> st
     if specular:
         lines.append("    vec3 v = normalize(eye - v_pos);")
     lines.append("    vec3 k = " + ("texture(tex, vec2(v_uv.x, 1.0 - v_uv.y)).rgb;" if textured else "kd;"))
-    amb = [l.intensity for l in sc.lights if l.type == "ambient"]
-    lines.append("    vec3 c = " + (f"ka * {_vec(np.sum(amb, axis=0))};" if amb else "vec3(0.0);"))
+    amb = ambient_sum(sc.lights)
+    lines.append("    vec3 c = " + (f"ka * {_vec(amb)};" if amb else "vec3(0.0);"))
     for l in sc.lights:
-        if l.type == "point":
-            lines += [f"    {{ vec3 d = {_vec(l.position)} - v_pos; float r2 = max(dot(d, d), 1e-20);",
-                      f"      vec3 l = d * inversesqrt(r2); vec3 E = {_vec(l.intensity)} / r2;"]
-        elif l.type == "directional":
-            d = -np.asarray(l.direction, float) / np.linalg.norm(l.direction)
-            lines += [f"    {{ vec3 l = {_vec(d)}; vec3 E = {_vec(l.irradiance)};"]
-        else:
+        if not l.direct:
             continue
+        lines.append(f"    {{ {l.glsl()}")                 # each type its own term (lights.py)
         lines.append("      float nl = dot(n, l); c += k * E * max(nl, 0.0);")
         if specular:
             lines.append("      if (nl > 0.0) { vec3 s = v + l; vec3 h = s * inversesqrt(max(dot(s, s), 1e-30));"

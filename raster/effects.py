@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 
+from .lights import TYPES
 from .scene import Scene
 
 
@@ -30,15 +31,17 @@ def analyse(scene: Scene, aovs: tuple = ()) -> dict[str, Effect]:
     """One Effect per switchable part of the pipeline, keyed by a short name."""
     out = {}
     idx = lambda kind: [i for i, l in enumerate(scene.lights) if l.type == kind]
-    for kind in ("point", "directional"):
+    for kind, cls in TYPES.items():                 # each direct light type: a loop in the kernel, or none
+        if not cls.direct:
+            continue
         ids = idx(kind)
         out[f"{kind} lights"] = Effect(f"{kind} lights", bool(ids),
                                        ", ".join(f"lights[{i}]" for i in ids) if ids else f"no {kind} light")
-    amb = idx("ambient")
+    amb = [i for i, l in enumerate(scene.lights) if not l.direct]
     out["ambient term"] = Effect("ambient term k_a I_a", bool(amb),
                                  ", ".join(f"lights[{i}] (I_a = {_fmt(scene.lights[i].intensity)})" for i in amb)
                                  if amb else "no ambient light")
-    direct = bool(idx("point") or idx("directional"))
+    direct = any(l.direct for l in scene.lights)
     spec = [f"{o.where.split(': ')[-1]} (k_s = {_fmt(o.material.ks)}, p = {o.material.p:g})"
             for o in scene.objects if max(o.material.ks) > 0]
     diff = [o.where.split(": ")[-1] for o in scene.objects

@@ -13,10 +13,12 @@ import math
 import os
 import tomllib
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
+from . import lights as light_types
 from .compare import Options as CompareOptions
 from .errors import RasterError
+from .schema import _Bad, _show, boolean, choice, color, integer, number, samples, string, vec3  # noqa: F401
 
 SHADINGS = ("flat", "gouraud", "phong")
 BACKENDS = ("llvm", "cuda")
@@ -25,95 +27,7 @@ SHAPES = ("sphere", "uv_sphere", "plane", "cube")
 NORMALS = ("average", "area", "angle", "file", "analytic")
 FILTERS = ("nearest", "bilinear")
 WRAPS = ("repeat", "clamp", "mirror")
-LIGHT_TYPES = ("point", "directional", "ambient")
-MAX_VALUE = 1e15          # any number in a scene file; products of a few stay far from float32's 3e38
 MAX_FILM = 8192           # inside the guard band that keeps fixed-point coordinates exact (clip.py)
-
-
-# --------------------------------------------------------------------------- checks
-class _Bad(Exception):
-    """A value failed its check; the message says what was expected."""
-
-
-def _num(v: Any) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise _Bad(f"expected a number, got {_show(v)}")
-    if not math.isfinite(v):
-        raise _Bad(f"must be finite, got {v}")
-    if abs(v) > MAX_VALUE:
-        raise _Bad(f"is too large ({v:g}; the limit is {MAX_VALUE:g}, past which float32 arithmetic overflows)")
-    return float(v)
-
-
-def _show(v: Any) -> str:
-    s = repr(v)
-    return s if len(s) <= 40 else s[:37] + "..."
-
-
-def number(lo: float | None = None, hi: float | None = None, lo_open=False, hi_open=False) -> Callable:
-    def check(v):
-        x = _num(v)
-        if lo is not None and (x < lo or (lo_open and x == lo)):
-            raise _Bad(f"must be {'>' if lo_open else '>='} {lo:g}, got {x:g}")
-        if hi is not None and (x > hi or (hi_open and x == hi)):
-            raise _Bad(f"must be {'<' if hi_open else '<='} {hi:g}, got {x:g}")
-        return x
-    return check
-
-
-def integer(lo: int, hi: int | None = None) -> Callable:
-    def check(v):
-        if isinstance(v, bool) or not isinstance(v, int):
-            raise _Bad(f"expected an integer, got {_show(v)}")
-        if v < lo or (hi is not None and v > hi):
-            raise _Bad(f"must be between {lo} and {hi}, got {v}" if hi is not None else f"must be >= {lo}, got {v}")
-        return v
-    return check
-
-
-def vec3(v: Any) -> tuple[float, float, float]:
-    if not isinstance(v, list) or len(v) != 3:
-        raise _Bad(f"expected a list of 3 numbers, got {_show(v)}")
-    return tuple(_num(x) for x in v)
-
-
-def color(v: Any) -> tuple[float, float, float]:
-    """An RGB triple, or one number for grey; never negative."""
-    c = (_num(v),) * 3 if isinstance(v, (int, float)) and not isinstance(v, bool) else vec3(v)
-    if min(c) < 0:
-        raise _Bad(f"must not be negative, got {list(c)}")
-    return c
-
-
-def samples(v: Any) -> int:
-    n = integer(1, 4096)(v)
-    if n not in (1, 2, 4, 8, 16) and math.isqrt(n) ** 2 != n:
-        raise _Bad(f"has no sample pattern for {n} (use 1, 2, 4, 8, 16 or a square such as 64)")
-    return n
-
-
-def choice(*options: str) -> Callable:
-    def check(v):
-        if not isinstance(v, str):
-            raise _Bad(f"expected a string, got {_show(v)}")
-        if v not in options:
-            raise _Bad(f"unknown value {v!r} (choose one of: {', '.join(options)})")
-        return v
-    return check
-
-
-def boolean(v: Any) -> bool:
-    if not isinstance(v, bool):
-        raise _Bad(f"expected true or false, got {_show(v)}")
-    return v
-
-
-def string(v: Any) -> str:
-    if not isinstance(v, str) or not v:
-        raise _Bad(f"expected a non-empty string, got {_show(v)}")
-    if "\x00" in v:                    # no file system, library or shell takes one
-        raise _Bad(f"holds a NUL character: {_show(v)}")
-    return v
 
 
 def file_path(ctx: "_Ctx", base: Path, value: str, place: str) -> Path:
@@ -163,13 +77,8 @@ RENDER_KEYS = {
     "vertex_shader": (None, string),      # "module:function" beside the scene, run on every vertex (vertex.py)
     "time": (0.0, number()),              # seconds, handed to the vertex shader (for animation)
 }
-LIGHT_KEYS = {
-    "point": {"type": ("point", string), "position": (None, vec3), "intensity": ((1.0, 1.0, 1.0), color)},
-    "directional": {"type": ("directional", string), "direction": (None, vec3),
-                    "irradiance": ((1.0, 1.0, 1.0), color)},
-    "ambient": {"type": ("ambient", string), "intensity": ((0.1, 0.1, 0.1), color)},
-}
-LIGHT_REQUIRED = {"point": ("position",), "directional": ("direction",), "ambient": ()}
+# the light types' keys live with each type (lights.py)
+LIGHT_KEYS = {kind: cls.KEYS for kind, cls in light_types.TYPES.items()}     # (for tools that edit scene files)
 OBJECT_KEYS = {
     "shape": (None, choice(*SHAPES)),
     "mesh": (None, string),
@@ -260,13 +169,7 @@ class Render:
     time: float = 0.0
 
 
-@dataclasses.dataclass
-class Light:
-    type: str
-    position: tuple | None = None
-    intensity: tuple | None = None
-    direction: tuple | None = None
-    irradiance: tuple | None = None
+Light = light_types.Light
 
 
 @dataclasses.dataclass
@@ -385,18 +288,21 @@ def parse(data: dict, where: str = "scene", base: Path | None = None) -> Scene:
         if not isinstance(raw, dict):
             ctx.fail(place, "expected a table")
         kind = raw.get("type")
-        if not isinstance(kind, str) or kind not in LIGHT_KEYS:
-            close = difflib.get_close_matches(str(kind), LIGHT_TYPES, n=1)
+        if not isinstance(kind, str) or kind not in light_types.TYPES:
+            close = difflib.get_close_matches(str(kind), list(light_types.TYPES), n=1)
             hint = f" (did you mean {close[0]!r}?)" if close else ""
             ctx.fail(f"{place}.type", f"unknown light type {_show(kind)}{hint}; "
-                                      f"choose one of: {', '.join(LIGHT_TYPES)}")
-        vals = _table(ctx, raw, LIGHT_KEYS[kind], place)
-        for req in LIGHT_REQUIRED[kind]:
+                                      f"choose one of: {', '.join(light_types.TYPES)}")
+        cls = light_types.TYPES[kind]
+        vals = _table(ctx, raw, cls.KEYS, place)
+        for req in cls.REQUIRED:
             if req not in raw:
                 ctx.fail(place, f"a {kind} light needs {req!r}")
-        if kind == "directional" and math.hypot(*vals["direction"]) == 0:
-            ctx.fail(f"{place}.direction", "must not be the zero vector")
-        lights.append(Light(**vals))
+        light = cls(**vals)
+        problem = light.validate()
+        if problem:
+            ctx.fail(f"{place}.{problem[0]}", problem[1])
+        lights.append(light)
 
     objects = []
     for i, raw in enumerate(array_of_tables("objects")):

@@ -24,13 +24,13 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.util
-import math
 import sys
 
 import drjit as dr
 import numpy as np
 
 from .errors import RasterError
+from .lights import ambient_sum
 from .primitive import callable_module
 from .scene import Scene
 
@@ -61,25 +61,28 @@ class Material:
 
 @dataclasses.dataclass
 class Lights:
-    """The scene's lights as constants: lists of (position, intensity) and (direction, irradiance)."""
-    point: list
-    directional: list
+    """The scene's lights as a shader sees them: the direct ones (lights.py, each with its own
+    incident term), positions relative to ``origin`` (the eye), and the ambient sum."""
+    direct: list                     # lights.PointLight, lights.DirectionalLight, ...
+    origin: tuple                    # the camera-relative frame's origin (world), float64
     ambient: tuple | None            # sum of the ambient intensities I_a, or None if there are none
 
     @staticmethod
     def of(scene: Scene, origin=(0.0, 0.0, 0.0)) -> "Lights":
-        """The scene's lights, point light positions relative to ``origin`` (the eye), in float64."""
-        vec = lambda a: tuple(float(x) for x in a)      # Dr.Jit takes Python floats as constants
-        o = np.asarray(origin, dtype=np.float64)
-        point = [(vec(np.asarray(l.position) - o), vec(l.intensity)) for l in scene.lights if l.type == "point"]
-        dirs = [(vec(np.array(l.direction) / math.hypot(*l.direction)), vec(l.irradiance))   # hypot: no underflow
-                for l in scene.lights if l.type == "directional"]
-        amb = [l.intensity for l in scene.lights if l.type == "ambient"]
-        return Lights(point, dirs, vec(np.sum(amb, axis=0)) if amb else None)
+        """The scene's lights, seen from ``origin``."""
+        return Lights([l for l in scene.lights if l.direct], tuple(float(o) for o in origin),
+                      ambient_sum(scene.lights))
 
+    @property
+    def point(self) -> list:
+        """(position relative to the origin, intensity) of every point light."""
+        return [(tuple(p - o for p, o in zip(l.position, self.origin)), l.intensity)
+                for l in self.direct if l.type == "point"]
 
-MIN_R2 = 1e-20      # a point light on the surface: E = I / max(r^2, MIN_R2), finite
-ROUNDING = 8        # n.l within this many units of rounding of 0 counts as 0 (see cosine)
+    @property
+    def directional(self) -> list:
+        """(unit direction of travel, irradiance) of every directional light."""
+        return [(tuple(-x for x in l.unit()), l.irradiance) for l in self.direct if l.type == "directional"]
 
 
 def safe_normalize(v, fallback):
@@ -88,16 +91,13 @@ def safe_normalize(v, fallback):
     return dr.select(n2 > 1e-24, v * dr.rsqrt(dr.maximum(n2, 1e-30)), fallback)
 
 
+ROUNDING = 8        # n.l within this many units of rounding of 0 counts as 0 (see cosine)
+
+
 def _incident(frag: Fragment, lights: Lights):
-    """(l, E, reach) per light; reach = |x| / r, how far the surface point's own rounding tilts l."""
-    V = type(frag.position)
-    for pos, intensity in lights.point:
-        d = V(*pos) - frag.position
-        r2 = dr.maximum(dr.squared_norm(d), MIN_R2)
-        inv = dr.rsqrt(r2)
-        yield d * inv, V(*intensity) / r2, dr.norm(frag.position) * inv
-    for direction, irradiance in lights.directional:
-        yield -V(*direction), V(*irradiance), 0.0
+    """(l, E, reach) per direct light; reach = |x| / r, how far the surface point's own rounding tilts l."""
+    for light in lights.direct:
+        yield light.incident(frag, lights.origin)
 
 
 def incident(frag: Fragment, lights: Lights):

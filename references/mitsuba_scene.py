@@ -24,6 +24,7 @@ import math
 import numpy as np
 
 from raster import geometry, vertex
+from raster.lights import ambient_sum
 from raster.errors import RasterError
 from raster.scene import Scene
 
@@ -146,22 +147,16 @@ def to_dict(scene: Scene, spp: int, sampler: str | None = None, moments: bool = 
     diffuse = uses_mitsuba_diffuse(scene)
     if moments:       # where the radiance jumps inside a pixel: the specular cut at n.l = 0, texel boundaries
         if has_specular(scene):
-            d["integrator"]["cuts"] = sum(l.type in ("point", "directional") for l in scene.lights)
+            d["integrator"]["cuts"] = sum(l.direct for l in scene.lights)
         texel = _nearest_texel_size(scene)
         if texel:
             d["integrator"]["texel_w"], d["integrator"]["texel_h"] = texel
     light_scale = math.pi if diffuse else 1.0
-    ambient = np.sum([l.intensity for l in scene.lights if l.type == "ambient"], axis=0) \
-        if any(l.type == "ambient" for l in scene.lights) else None
+    ambient = ambient_sum(scene.lights)
     for i, l in enumerate(scene.lights):
-        if terms == "ambient":
-            break
-        if l.type == "point":
-            d[f"light_{i}"] = {"type": "point", "position": list(l.position),
-                               "intensity": {"type": "rgb", "value": [light_scale * x for x in l.intensity]}}
-        elif l.type == "directional":
-            d[f"light_{i}"] = {"type": "directional", "direction": list(l.direction),
-                               "irradiance": {"type": "rgb", "value": [light_scale * x for x in l.irradiance]}}
+        emitter = l.mitsuba(light_scale) if terms != "ambient" else None   # each type its own (lights.py)
+        if emitter is not None:
+            d[f"light_{i}"] = emitter
     analytic = ref.get("geometry", "mesh") == "analytic"
     for i, obj in enumerate(scene.objects):
         m = obj.material
@@ -231,7 +226,7 @@ def render_batches(scene: Scene, progress=None, seed: int | None = None) -> dict
     aovs = _render(mi, mi.load_dict(aov_dict), seed + K, spp)
     # the partial images that split the reference into regions (one batch each: they only classify)
     full = mean[..., :3]
-    has_direct = any(l.type in ("point", "directional") for l in scene.lights)
+    has_direct = any(l.direct for l in scene.lights)
     ambient = _render(mi, mi.load_dict(to_dict(scene, spp, terms="ambient")), seed + K + 1, spp)[..., :3] \
         if has_direct else full
     no_spec = _render(mi, mi.load_dict(to_dict(scene, spp, terms="no_specular")), seed + K + 2, spp)[..., :3] \

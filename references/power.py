@@ -32,7 +32,8 @@ from typing import Callable
 
 import numpy as np
 
-from raster import compare, pipeline, scene as scene_mod
+from raster import compare, scene as scene_mod
+from raster.lights import TYPES
 
 from . import store, validate
 
@@ -64,7 +65,7 @@ def _rgb(table: dict, key: str, default) -> list:
 def _scale_lights(d, kind: str, key: str, factor: float) -> None:
     """Multiply the ``key`` colour of every ``kind`` light of the document by ``factor``."""
     for l in _lights(d, kind):
-        l[key] = [x * factor for x in _rgb(l, key, scene_mod.LIGHT_KEYS[kind][key][0])]
+        l[key] = [x * factor for x in _rgb(l, key, TYPES[kind].KEYS[key][0])]
 
 
 def _rotate(v, axis, deg):
@@ -84,7 +85,7 @@ def mutations(sc: scene_mod.Scene, doc: dict, ref=None, names=None) -> list[Muta
     """Every mutation of the issue's list for one check scene, with skip reasons."""
     out = []
     objs = sc.objects
-    direct = any(l.type in ("point", "directional") for l in sc.lights)
+    direct = any(l.direct for l in sc.lights)
     textured = [o for o in objs if o.material.texture is not None]
     specular = direct and any(max(o.material.ks) > 0 for o in objs)
     planes = all(o.shape == "plane" for o in objs)

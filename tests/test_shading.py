@@ -207,3 +207,43 @@ def test_kernel_stats_off_renders_the_same_image_and_keeps_no_history():
     assert on.stats["kernels"] > 0 and "kernels" not in off.stats
     pipeline.render(sc, kernel_stats=False)
     assert dr.kernel_history() == []
+
+
+def test_a_new_light_type_is_one_class(monkeypatch):
+    """A light type is its class in raster/lights.py: registered there, the scene file takes it,
+    the shader lights with it, raster info lists it, and it reaches Mitsuba and the GL peer. Here a
+    'sky' light, directional from straight above, must light a plane as that directional light does."""
+    import dataclasses as dc
+    from raster import effects, lights
+    from raster.schema import color, string
+
+    @dc.dataclass
+    class SkyLight(lights.Light):
+        irradiance: tuple = (1.0, 1.0, 1.0)
+        type: str = "sky"
+        KEYS = {"type": ("sky", string), "irradiance": ((1.0, 1.0, 1.0), color)}     # (not a field)
+
+        def incident(self, frag, origin):
+            V = type(frag.position)
+            return V(0.0, 1.0, 0.0), V(*self.irradiance), 0.0
+
+        def mitsuba(self, scale):
+            return {"type": "directional", "direction": [0.0, -1.0, 0.0],
+                    "irradiance": {"type": "rgb", "value": [scale * x for x in self.irradiance]}}
+
+        def glsl(self):
+            return "vec3 l = vec3(0.0, 1.0, 0.0); vec3 E = vec3(2.0);"
+
+    monkeypatch.setitem(lights.TYPES, "sky", SkyLight)
+    objects = [{"shape": "plane", "size": 4.0, "material": {"kd": 0.5, "ks": 0.2, "p": 8.0}}]
+    sky = make_scene(objects, lights=[{"type": "sky", "irradiance": [2.0, 2.0, 2.0]}], film={"width": 24, "height": 24})
+    sun = make_scene(objects, lights=[{"type": "directional", "direction": [0.0, -1.0, 0.0],
+                                       "irradiance": [2.0, 2.0, 2.0]}], film={"width": 24, "height": 24})
+    a, b = pipeline.render(sky), pipeline.render(sun)
+    assert a.rgb.max() > 0.5
+    np.testing.assert_allclose(a.rgb, b.rgb, rtol=1e-6)
+    fx = effects.analyse(sky)
+    assert fx["sky lights"].on and fx["directional lights"].on is False
+    from bench import llvmpipe
+    assert sky.lights[0].mitsuba(1.0)["type"] == "directional"
+    assert "vec3 E = vec3(2.0);" in llvmpipe.fragment_source(sky, False, True, False)
