@@ -20,7 +20,7 @@ SCENE = click.Path(dir_okay=False, path_type=Path)
 def app():
     """A physically-checked rasterizer: the shading lecture's pipeline in Dr.Jit.
 
-    Scene files are TOML (see README.md, "Scene files"). Every command exits with
+    Scene files are TOML (docs/scene-format.md). Every command exits with
     code 2 and a one-line message on bad input.
     """
 
@@ -266,7 +266,9 @@ def compare_cmd(test, ref, coarse, diff_out, as_json, alpha, floor, floor_abs, s
 @click.option("--thorough", is_flag=True,
               help="Heavier statistics: a fresh Mitsuba reference with other seeds (it must agree with the stored "
                    "one, and the render must pass against it), and convergence at 4x the samples.")
-def validate(checks, report_dir, store_dir, reference, thorough):
+@click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path),
+              help="Also write every row (check, metric, value, threshold, verdict) as JSON here.")
+def validate(checks, report_dir, store_dir, reference, thorough, json_out):
     """Render every check scene (default: the shipped checks) and judge it against its reference.
 
     Prints a table (check, metric, value, threshold, verdict), writes an HTML report with
@@ -297,6 +299,12 @@ def validate(checks, report_dir, store_dir, reference, thorough):
         for r in o.rows:
             click.echo(f"{r.check:<{w}}  {r.metric:<{m}} {r.value:>12.4g}  {r.threshold:<{c}} {r.verdict}")
     page = val.report(outcomes, report_dir)
+    if json_out:
+        import json as json_mod
+        from raster.image import atomic_write
+        rows = [{"check": r.check, "metric": r.metric, "value": r.value, "threshold": r.threshold,
+                 "verdict": r.verdict} for o in outcomes for r in o.rows]
+        atomic_write(json_out, lambda tmp: Path(tmp).write_text(json_mod.dumps({"rows": rows}, indent=1)))
     failed = [o.name for o in outcomes if not o.passed]
     click.echo(f"{len(outcomes) - len(failed)} of {len(outcomes)} checks pass"
                + (f"; failing: {', '.join(failed)}" if failed else "") + f". Report: {page}")

@@ -142,7 +142,7 @@ def vertex_stage(T, scene, meshes: list[geometry.Mesh], view_proj: np.ndarray) -
     Camera-relative: the matrices are composed in float64 with the eye's translation
     folded in, M' = T(-eye) M and (P V)' = P V T(eye), so no float32 array ever holds a
     large world coordinate: a scene a million units from the origin renders as it does at
-    the origin (README, "Hard cases").
+    the origin (docs/hard-cases.md).
     """
     to_eye = np.eye(4)
     to_eye[:3, 3] = -np.asarray(scene.camera.eye, dtype=np.float64)

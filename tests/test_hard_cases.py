@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -110,7 +111,7 @@ def lit_scene(offset=(0.0, 0.0, 0.0), s=1.0, precision="single", near=0.1, far=1
 
 
 SCALE_TOLERANCE = {  # max |difference| / peak; measured 0 for translations and ~1.5e-6 for single-precision
-    # scaling (README, "Hard cases"). World-space float32 (no camera-relative vertex stage) measured 0.14 at 1e4.
+    # scaling (docs/hard-cases.md). World-space float32 (no camera-relative vertex stage) measured 0.14 at 1e4.
     ("translate", 1e4, "single"): 1e-6, ("translate", 1e6, "single"): 1e-6,
     ("translate", 1e4, "double"): 1e-9, ("translate", 1e6, "double"): 1e-9,
     ("scale", 1e-4, "single"): 1e-5, ("scale", 1e4, "single"): 1e-5,
@@ -340,9 +341,15 @@ def test_ten_million_triangles_render():
     np.testing.assert_allclose(img.rgb[inside], 0.6, rtol=1e-5)       # k_d E cos 0, no crack anywhere
 
 
-if __name__ == "__main__":      # the README's table: python tests/test_hard_cases.py
+if __name__ == "__main__":      # docs/hard-cases.md's table: python tests/test_hard_cases.py [--json FILE]
+    import json
+    import sys
+    rows = []
     for key in SCALE_TOLERANCE:
-        print(f"{key[0]:>9} by {key[1]:<8g} {key[2]:>6} precision: {scale_error(*key):.3g}")
+        rows.append({"change": key[0], "by": key[1], "precision": key[2], "error": scale_error(*key)})
+        print(f"{key[0]:>9} by {key[1]:<8g} {key[2]:>6} precision: {rows[-1]['error']:.3g}")
+    if "--json" in sys.argv:
+        Path(sys.argv[sys.argv.index("--json") + 1]).write_text(json.dumps({"rows": rows}, indent=1))
 
 
 def test_on_cuda_the_memory_guard_counts_the_gpus_free_memory(monkeypatch):

@@ -1,0 +1,137 @@
+"""Every table of figures in docs/ is generated here from the data file it comes from.
+
+    .venv/bin/python scripts/tables.py            # rewrite the tables in place
+    .venv/bin/python scripts/tables.py --check    # exit 1 and name each table that disagrees with its data
+
+A table sits between ``<!-- table:NAME -->`` and ``<!-- /table -->`` in its Markdown file; the text
+in between is this script's output and nothing else. The data files come from commands (named
+in each table's caption in the docs), so a figure in the docs can always be traced and rerun.
+tests/test_docs.py runs --check.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import re
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = ROOT / "docs"
+
+
+def _ratio_cell(cur, prev) -> str:
+    if cur is None:
+        return "n/a"
+    return f"{cur:.2f}" + (f" ({prev:.2f})" if prev is not None else "")
+
+
+def bench_ratios() -> str:
+    """Ours / GL per workload and size, the stored run with the run before it in brackets."""
+    def load(name):
+        path = DOCS / name
+        if not path.exists():
+            return {}
+        return {(r["workload"], r["size"]): r.get("ratio") for r in json.loads(path.read_text())["rows"]}
+    cur, prev = load("bench.json"), load("bench-previous.json")
+    workloads = list(dict.fromkeys(w for (w, _), v in cur.items() if v is not None))
+    lines = ["| workload | 512 | 1024 | 1080p |", "|---|---|---|---|"]
+    for w in workloads:
+        lines.append(f"| {w} | " + " | ".join(_ratio_cell(cur.get((w, s)), prev.get((w, s)))
+                                             for s in ("512", "1024", "1080p")) + " |")
+    return "\n".join(lines)
+
+
+def steps() -> str:
+    """What each pipeline step bought, from the record kept as each was measured."""
+    with open(DOCS / "data" / "steps.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    lines = ["| step | before -> after | commit |", "|---|---|---|"]
+    lines += [f"| {r['step']} | {r['measured']} | {r['commit']} |" for r in rows]
+    return "\n".join(lines)
+
+
+def highlight_variants() -> str:
+    """The highlight check's variants against the true sphere (raster validate --json)."""
+    rows = json.loads((DOCS / "data" / "highlight_p100.json").read_text())["rows"]
+    faces = {1: "80", 5: "20,480"}
+    names = {"flat": "flat", "gouraud": "Gouraud", "phong": "Phong"}
+    table = {}
+    for r in rows:
+        m = re.match(r".*\[(flat|gouraud|phong):(\d+)\]$", r["check"])
+        if m and "Mitsuba" not in r["check"]:
+            table.setdefault((int(m.group(2)), m.group(1)), {})[r["metric"]] = r["value"]
+    lines = ["| variant | peak position error | peak value error | half-peak area error |", "|---|---|---|---|"]
+    for (sub, shading), v in sorted(table.items(), key=lambda kv: (kv[0][0], list(names).index(kv[0][1]))):
+        value = v["peak value error"]
+        missed = " (the highlight is missed)" if value < -0.99 else ""
+        lines.append(f"| {names[shading]}, {faces.get(sub, f'subdivision {sub}')} faces "
+                     f"| {v['peak position error (px)']:.3g} px | {100 * value:+.3g}%{missed} "
+                     f"| {100 * v['half-peak area error']:+.3g}% |")
+    return "\n".join(lines)
+
+
+def hard_cases() -> str:
+    """Image error against the same scene at the origin, max |difference| / peak."""
+    rows = json.loads((DOCS / "data" / "hard_cases.json").read_text())["rows"]
+    cells = {}
+    for r in rows:
+        cells.setdefault((r["change"], r["by"]), {})[r["precision"]] = r["error"]
+    fmt = lambda e: "0" if e == 0 else f"{e:.2g}"
+    lines = ["| change | single precision | double precision |", "|---|---|---|"]
+    for (change, by), v in cells.items():
+        verb = {"translate": "translated", "scale": "scaled"}.get(change, change)
+        lines.append(f"| {verb} by {by:g} | {fmt(v['single'])} | {fmt(v['double'])} |")
+    return "\n".join(lines)
+
+
+TABLES = {"bench-ratios": ("performance.md", bench_ratios), "steps": ("performance.md", steps),
+          "highlight-p100": ("validation.md", highlight_variants), "hard-cases": ("hard-cases.md", hard_cases)}
+MARK = re.compile(r"(<!-- table:(?P<name>[\w-]+) -->\n)(?P<body>.*?)(\n<!-- /table -->)", re.S)
+
+
+def render(text: str) -> tuple[str, list[str]]:
+    """``text`` with every table regenerated, and the names of the tables it holds."""
+    seen = []
+
+    def sub(m):
+        name = m.group("name")
+        if name not in TABLES:
+            raise SystemExit(f"scripts/tables.py: unknown table {name!r}")
+        seen.append(name)
+        return m.group(1) + TABLES[name][1]() + m.group(4)
+    return MARK.sub(sub, text), seen
+
+
+def run(check: bool) -> list[str]:
+    """Regenerate (or, with ``check``, compare) every table; returns the names that differ."""
+    differ, found = [], set()
+    for md in sorted({f for f, _ in TABLES.values()}):
+        path = DOCS / md
+        text = path.read_text()
+        new, seen = render(text)
+        found.update(seen)
+        if new != text:
+            differ += [n for n in seen if render_one(text, n) != TABLES[n][1]()]
+            if not check:
+                path.write_text(new)
+    missing = set(TABLES) - found
+    if missing:
+        raise SystemExit(f"scripts/tables.py: no place in docs/ for the table(s) {', '.join(sorted(missing))}")
+    return differ
+
+
+def render_one(text: str, name: str) -> str | None:
+    for m in MARK.finditer(text):
+        if m.group("name") == name:
+            return m.group("body")
+    return None
+
+
+if __name__ == "__main__":
+    check = "--check" in sys.argv
+    differ = run(check)
+    if check and differ:
+        print(f"tables that disagree with their data: {', '.join(differ)} (run: .venv/bin/python scripts/tables.py)")
+        sys.exit(1)
+    print(("checked" if check else "wrote") + f" {len(TABLES)} tables" + (f"; rewrote {', '.join(differ)}" if differ and not check else ""))

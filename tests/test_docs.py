@@ -1,0 +1,66 @@
+"""The docs stay true: every generated table equals what its data gives, the README stays a page
+whose links resolve and whose Python snippet runs."""
+from __future__ import annotations
+
+import importlib.util
+import json
+import re
+import shutil
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def tables():
+    spec = importlib.util.spec_from_file_location("doc_tables", ROOT / "scripts" / "tables.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_every_committed_table_equals_its_data():
+    assert tables().run(check=True) == [], "run: .venv/bin/python scripts/tables.py"
+
+
+def test_a_table_that_disagrees_with_its_data_is_named(tmp_path, monkeypatch):
+    """Change one figure in a copy of the data: --check must name that table and no other."""
+    t = tables()
+    docs = tmp_path / "docs"
+    shutil.copytree(ROOT / "docs", docs, ignore=shutil.ignore_patterns("images", "sweeps"))
+    monkeypatch.setattr(t, "DOCS", docs)
+    data = json.loads((docs / "data" / "hard_cases.json").read_text())
+    data["rows"][4]["error"] = 9.9e-6
+    (docs / "data" / "hard_cases.json").write_text(json.dumps(data))
+    assert t.run(check=True) == ["hard-cases"]
+    t.run(check=False)
+    assert "9.9e-06" in (docs / "hard-cases.md").read_text() and t.run(check=True) == []
+
+
+def test_the_readme_is_a_page_and_its_links_resolve():
+    text = (ROOT / "README.md").read_text()
+    assert len(text.splitlines()) <= 150
+    links = re.findall(r"\]\(([^)#]+)\)", text)
+    assert len(links) > 8
+    for link in links:
+        if not link.startswith("http"):
+            assert (ROOT / link).exists(), link
+    for md in (ROOT / "docs").glob("*.md"):
+        for link in re.findall(r"\]\(([^)#]+)\)", md.read_text()):
+            if not link.startswith("http"):
+                assert (md.parent / link).exists(), f"{md.name}: {link}"
+
+
+def test_the_readme_python_snippet_runs(monkeypatch):
+    """The quick start's library lines, as written (the figure shown to no screen; the two
+    primitive lines given a triangle)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import numpy as np
+    text = (ROOT / "README.md").read_text()
+    code = re.search(r"```python\n(.*?)```", text, re.S).group(1)
+    monkeypatch.chdir(ROOT)
+    env = {"clip_pos": np.array([[-0.5, -0.5, 0, 1], [0.5, -0.5, 0, 1], [0, 0.5, 0, 1]]),
+           "triangles": [[0, 1, 2]], "uv_per_vertex": np.array([[0, 0], [1, 0], [0.5, 1]])}
+    exec(compile(code, "README.md", "exec"), env)
+    assert env["img"].rgb.shape == (512, 512, 3) and env["uv"].shape == (480, 640, 4, 2)
+    assert (env["rast"].triangle > 0).sum() > 1000
