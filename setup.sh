@@ -1,13 +1,20 @@
 #!/usr/bin/env bash
 # One-time (idempotent) set-up of a fresh Debian 12 machine:
 #   1. libLLVM 19 for Dr.Jit's CPU backend (Debian's default LLVM 15 miscompiles
-#      float min/max and aborts every render, see README "Set-up");
+#      float min/max and aborts every render, see README.md "Set-up");
 #   2. a virtual environment in .venv with the project and its test tools;
-#   3. with --bench: Mesa's llvmpipe through EGL and moderngl, for `raster bench --compare-llvmpipe`.
+#   3. with --bench: Mesa's llvmpipe through EGL and moderngl, for `raster bench --compare-llvmpipe`;
+#   4. with --browser: Chromium and playwright, for the test that opens validate's HTML report.
 set -euo pipefail
 cd "$(dirname "$0")"
-BENCH=0
-[ "${1:-}" = "--bench" ] && BENCH=1
+BENCH=0; BROWSER=0
+for arg in "$@"; do
+    case "$arg" in
+        --bench) BENCH=1 ;;
+        --browser) BROWSER=1 ;;
+        *) echo "setup: unknown option $arg (options: --bench, --browser)" >&2; exit 2 ;;
+    esac
+done
 SUDO=""; [ "$(id -u)" = 0 ] || SUDO="sudo"
 
 have_llvm19() { ldconfig -p 2>/dev/null | grep -q 'libLLVM.so.19\|libLLVM-19.so'; }
@@ -46,5 +53,19 @@ if [ "$BENCH" = 1 ]; then
     if ! .venv/bin/python -c 'import moderngl' 2>/dev/null; then
         echo "setup: installing moderngl into .venv"
         .venv/bin/pip install -q --disable-pip-version-check -e '.[test,bench]'
+    fi
+fi
+
+if [ "$BROWSER" = 1 ]; then
+    if ! command -v chromium >/dev/null 2>&1; then
+        echo "setup: installing chromium for the report test (tests/test_report.py)"
+        if ! { $SUDO apt-get update -qq && $SUDO apt-get install -y -qq chromium; } >/tmp/raster-apt-browser.log 2>&1; then
+            echo "setup: could not install chromium (log: /tmp/raster-apt-browser.log)" >&2
+            exit 1
+        fi
+    fi
+    if ! .venv/bin/python -c 'import playwright' 2>/dev/null; then
+        echo "setup: installing playwright into .venv (it drives the system chromium)"
+        .venv/bin/pip install -q --disable-pip-version-check -e '.[test,bench,browser]'
     fi
 fi

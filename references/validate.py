@@ -339,18 +339,40 @@ def _false_colour(err: np.ndarray, peak: float) -> np.ndarray:
     return np.concatenate([np.clip(3 * x, 0, 1), np.clip(3 * x - 1, 0, 1), np.clip(3 * x - 2, 0, 1)], -1)
 
 
+_STYLE = ("body{font:14px sans-serif;margin:2em}table{border-collapse:collapse}td,th{padding:2px 8px;"
+          "border-bottom:1px solid #ddd;text-align:left}.FAIL{color:#b00;font-weight:bold}.pass{color:#070}"
+          "img{image-rendering:pixelated;width:192px;margin:4px}figure{display:inline-block;margin:0;"
+          "vertical-align:top}figcaption{font-size:12px;max-width:200px}"
+          ".slider{position:relative;width:192px;margin:4px}.slider img{position:absolute;left:0;top:0;margin:0}"
+          "img.ramp{width:192px;height:12px;margin:4px 4px 0 4px}.legend span{font-size:12px}")
+# the slider: the rasterizer's image over the reference's, clipped at the slider's position
+_SCRIPT = ("document.querySelectorAll('figure.flip').forEach(f=>{const top=f.querySelector('img.top');"
+           "const r=f.querySelector('input');const set=()=>{top.style.clipPath='inset(0 '+(100-r.value)+'% 0 0)'};"
+           "r.addEventListener('input',set);set();});")
+
+
 def report(outcomes: list[Outcome], folder: Path) -> Path:
-    """An HTML page: per check its table and images, failures first."""
+    """An HTML page: a summary (failing checks first), then per check its table, a slider between
+    the rasterizer's image and the reference's, the difference map with its legend and the
+    failing pixels."""
     folder.mkdir(parents=True, exist_ok=True)
-    parts = ["<!doctype html><meta charset='utf-8'><title>raster validate</title>",
-             "<style>body{font:14px sans-serif;margin:2em}table{border-collapse:collapse}td,th{padding:2px 8px;"
-             "border-bottom:1px solid #ddd;text-align:left}.FAIL{color:#b00;font-weight:bold}.pass{color:#070}"
-             "img{image-rendering:pixelated;width:192px;margin:4px}figure{display:inline-block;margin:0}"
-             "figcaption{font-size:12px}</style>",
-             f"<h1>raster validate: {sum(not o.passed for o in outcomes)} failing of {len(outcomes)} checks</h1>"]
-    for o in sorted(outcomes, key=lambda o: (o.passed, o.name)):
-        parts.append(f"<h2 class='{'pass' if o.passed else 'FAIL'}'>{html.escape(o.name)}: "
-                     f"{'pass' if o.passed else 'FAIL'}</h2>")
+    ordered = sorted(outcomes, key=lambda o: (o.passed, o.name))
+    failing = sum(not o.passed for o in outcomes)
+    parts = ["<!doctype html><meta charset='utf-8'><title>raster validate</title>", f"<style>{_STYLE}</style>",
+             f"<h1>raster validate: {failing} failing of {len(outcomes)} checks</h1>",
+             "<table id='summary'><tr><th>check</th><th>verdict</th><th>failing tests</th><th>note</th></tr>"]
+    for o in ordered:
+        bad = [r.metric for r in o.rows if r.passed is False]
+        parts.append(f"<tr><td><a href='#{html.escape(o.name)}'>{html.escape(o.name)}</a></td>"
+                     f"<td class='{'pass' if o.passed else 'FAIL'}'>{'pass' if o.passed else 'FAIL'}</td>"
+                     f"<td>{html.escape(', '.join(bad)) or '-'}</td><td>{html.escape(o.note)}</td></tr>")
+    parts.append("</table>")
+    # the difference map's ramp, through the same colouring and PNG encoding as the maps
+    ramp = np.repeat(np.linspace(0.0, 0.05, 256)[None, :, None], 12, axis=0).repeat(3, axis=2)
+    legend = _png(_false_colour(ramp, 1.0), folder / "legend.png")
+    for o in ordered:
+        parts.append(f"<h2 id='{html.escape(o.name)}' class='{'pass' if o.passed else 'FAIL'}'>"
+                     f"{html.escape(o.name)}: {'pass' if o.passed else 'FAIL'}</h2>")
         if o.note:
             parts.append(f"<p>{html.escape(o.note)}</p>")
         parts.append("<table><tr><th>check</th><th>metric</th><th>value</th><th>threshold</th><th></th></tr>")
@@ -359,6 +381,7 @@ def report(outcomes: list[Outcome], folder: Path) -> Path:
                          f"<td>{html.escape(r.threshold)}</td><td class='{r.verdict}'>{r.verdict}</td></tr>")
         parts.append("</table><div>")
         peak = max(float(np.nan_to_num(v).max()) for v in o.images.values()) if o.images else 1.0
+        pngs = {}
         for label, rgb in o.images.items():
             stem = f"{o.name}.{label.replace(':', '_')}"
             if label == "difference":
@@ -368,9 +391,23 @@ def report(outcomes: list[Outcome], folder: Path) -> Path:
                 link = f"<a href='{stem}.exr'>EXR</a>"
             else:
                 link = ""
-            png = _png(rgb, folder / f"{stem}.png")
-            parts.append(f"<figure><img src='{png}'><figcaption>{html.escape(label)} {link}</figcaption></figure>")
+            pngs[label] = _png(rgb, folder / f"{stem}.png")
+            parts.append(f"<figure class='image'><img src='{pngs[label]}' alt='{html.escape(label)}'>"
+                         f"<figcaption>{html.escape(label)} {link}</figcaption></figure>")
+            if label == "difference":
+                parts.append(f"<figure class='legend'><img class='ramp' src='{legend}' alt='legend'><br>"
+                             f"<span>|rasterizer - reference|: 0 (black) to {0.05 * peak:.3g} and above (white), "
+                             f"5% of the image's peak</span></figure>")
+        if "rasterizer" in pngs and "reference" in pngs:
+            h, w = o.images["rasterizer"].shape[:2]
+            parts.append(f"<figure class='flip'><div class='slider' style='height:{192 * h / w:.0f}px'>"
+                         f"<img class='bottom' src='{pngs['reference']}' alt='reference'>"
+                         f"<img class='top' src='{pngs['rasterizer']}' alt='rasterizer'></div>"
+                         f"<input type='range' min='0' max='100' value='50' aria-label='slider'>"
+                         f"<figcaption>slide: the rasterizer left of the cut, the reference right of it</figcaption>"
+                         f"</figure>")
         parts.append("</div>")
+    parts.append(f"<script>{_SCRIPT}</script>")
     page = folder / "index.html"
     page.write_text("\n".join(parts))
     return page
