@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import Any
 
 from . import lights as light_types
-from .compare import Options as CompareOptions
 from .errors import RasterError
 from .schema import _Bad, _show, boolean, choice, color, integer, number, samples, string, vec3  # noqa: F401
 
@@ -103,39 +102,17 @@ MATERIAL_KEYS = {
     "filter": ("bilinear", choice(*FILTERS)),
     "wrap": ("repeat", choice(*WRAPS)),
 }
-# The Mitsuba reference of a check scene (references/, `raster reference build`).
-REFERENCE_KEYS = {
-    "geometry": ("mesh", choice("mesh", "analytic")),   # our triangles, or Mitsuba's exact shapes
-    "shadows": (False, boolean),          # cast shadow rays (the rasterizer has no shadows: reference-only)
-    "bounces": (0, integer(0, 16)),       # indirect bounces (reference-only)
-    "spp": (64, integer(1, 1 << 16)),     # Mitsuba samples per pixel in each batch
-    "batches": (64, integer(2, 256)),     # K independent batches: the per-pixel standard error
-    "seed": (1, integer(0, 1 << 30)),     # batch k uses seed + k
-    # Mitsuba's sampler; each batch is an independent randomization of it. stratified: sharp enough
-    # for every mutation the checks must catch, and not so sharp that the rasterizer needs more than
-    # 1024 spp to be converged against it (docs/statistics.md)
-    "sampler": ("stratified", choice("stratified", "multijitter", "ldsampler", "independent")),
-    "variant": ("llvm_ad_rgb", choice("llvm_ad_rgb", "cuda_ad_rgb")),
-    "bsdf": ("auto", choice("auto", "diffuse", "blinn_phong")),   # auto: Mitsuba's diffuse where k_s = 0
-}
-# How `raster validate` judges a check scene against its reference (defaults: raster.compare.Options).
-_CMP = CompareOptions()                  # the comparison's thresholds are written once, there
-CHECK_KEYS = {
-    "kind": ("image", choice("image", "highlight")),
-    "alpha": (_CMP.alpha, number(0, 1, lo_open=True, hi_open=True)),  # chance a correct render fails any test
-    "floor": (None, number(0)),          # relative float32 floor (default: the reference's, from its p)
-    "floor_abs": (None, number(0)),      # absolute floor, x the reference's peak (default: the reference's)
-    "spread": (_CMP.spread, number(0, lo_open=True)),   # within-pixel std / mean that makes a pixel an edge
-    "edge_threshold": (_CMP.edge_threshold, number(0)),  # edge pixels: error allowed (x the image's peak) ...
-    "edge_fraction": (_CMP.edge_fraction, number(0, 1)), # ... and the fraction of them allowed past it
-    # highlight checks: the variants reported (the scene as written is the one gated) and the tolerances
-    "shadings": (["flat", "gouraud", "phong"], None),
-    "subdivisions": ([1, 5], None),
-    "gate": (None, string),                  # if given, it must name the scene as written ("phong:7")
-    "peak_pixels": (1.5, number(0)),      # peak position, pixels
-    "peak_value": (0.03, number(0)),      # peak value, relative
-    "half_area": (0.05, number(0)),       # area above half the peak, relative
-}
+# The Mitsuba harness's tables: the core keeps them as written, and references/ parses their keys
+# (references/tables.py registers its parsers here when it is imported).
+HARNESS_TABLES = ("reference", "check")
+TABLE_PARSERS: dict = {}
+
+
+def register_table(name: str, parse) -> None:
+    """``parse(ctx, raw) -> dict`` validates the harness table ``name`` of every scene parsed after."""
+    TABLE_PARSERS[name] = parse
+
+
 TOP_KEYS = ("camera", "film", "render", "lights", "objects", "reference", "check")
 
 
@@ -210,9 +187,10 @@ class Scene:
     lights: list[Light]
     objects: list[Object]
     path: Path | None = None
-    reference: dict | None = None     # REFERENCE_KEYS values; None when the file has no [reference]
-    check: dict | None = None         # CHECK_KEYS values; None when the file has no [check]
+    reference: dict | None = None     # [reference] (references/tables.py); None when the file has none
+    check: dict | None = None         # [check] (references/tables.py); None when the file has none
     base: Path | None = None          # where relative names start when there is no file (load_scene(dict, base))
+    harness_parsed: bool = False      # [reference] and [check] validated by the harness (else as written)
 
     @property
     def name(self) -> str:
@@ -233,6 +211,11 @@ class _Ctx:
 
     def fail(self, place: str, msg: str):
         raise RasterError(f"{place}: {msg}", self.where)
+
+
+def table(ctx: "_Ctx", data: Any, keys: dict, place: str) -> dict:
+    """``data`` checked against ``keys`` ({key: (default, check)}), defaults filled in."""
+    return _table(ctx, data, keys, place)
 
 
 def _table(ctx: _Ctx, data: Any, keys: dict, place: str) -> dict:
@@ -320,17 +303,14 @@ def parse(data: dict, where: str = "scene", base: Path | None = None) -> Scene:
         if vals["normals"] == "analytic" and vals["shape"] not in ("sphere", "uv_sphere"):
             ctx.fail(f"{place}.normals", "'analytic' normals exist for the built-in sphere and uv_sphere only")
         objects.append(Object(**vals, where=f"{where}: {place}"))
-    reference = _table(ctx, top["reference"], REFERENCE_KEYS, "[reference]") if top["reference"] is not None else None
-    check = _table(ctx, top["check"], CHECK_KEYS, "[check]") if top["check"] is not None else None
-    if check is not None:
-        if not isinstance(check["shadings"], list) or not isinstance(check["subdivisions"], list):
-            ctx.fail("[check]", "shadings and subdivisions must be lists")
-        for s_ in check["shadings"]:
-            if s_ not in SHADINGS:
-                ctx.fail("[check] shadings", f"unknown shading {s_!r} (choose from: {', '.join(SHADINGS)})")
-        if not all(isinstance(n, int) and not isinstance(n, bool) and 0 <= n <= 8 for n in check["subdivisions"]):
-            ctx.fail("[check] subdivisions", "expected a list of integers 0..8")
-    return Scene(cam, film, render, lights, objects, reference=reference, check=check, base=base)
+    harness = {}
+    for name in HARNESS_TABLES:
+        raw = top[name]
+        if raw is not None and not isinstance(raw, dict):
+            ctx.fail(f"[{name}]", f"expected a table, got {_show(raw)}")
+        harness[name] = None if raw is None else TABLE_PARSERS[name](ctx, raw) if name in TABLE_PARSERS else dict(raw)
+    return Scene(cam, film, render, lights, objects, reference=harness["reference"], check=harness["check"],
+                 base=base, harness_parsed=all(n in TABLE_PARSERS for n in HARNESS_TABLES))
 
 
 def _attributes(ctx: "_Ctx", base: Path, table: Any, place: str) -> dict:

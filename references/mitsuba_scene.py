@@ -28,6 +28,8 @@ from raster.lights import ambient_sum
 from raster.errors import RasterError
 from raster.scene import Scene
 
+from . import tables
+
 
 def _mi():
     import mitsuba as mi
@@ -124,6 +126,7 @@ def to_dict(scene: Scene, spp: int, sampler: str | None = None, moments: bool = 
     "ambient" (no point or directional light) or "no_specular" (k_s = 0 on every object), the
     partial images the store uses to split the reference into regions.
     """
+    tables.ensure(scene)
     if scene.render.vertex_shader:
         raise RasterError(f"[render] vertex_shader = {scene.render.vertex_shader!r}: Mitsuba renders the scene's "
                           f"meshes as they are, it cannot run a vertex shader", str(scene.path or "scene"))

@@ -41,6 +41,8 @@ import numpy as np
 from raster import compare, image, scene as scene_mod
 from raster.errors import RasterError
 
+from . import tables
+
 ROOT = Path(__file__).resolve().parents[1]
 STORE = ROOT / "references" / "store"
 HARNESS_VERSION = 3        # bump when the translation to Mitsuba changes: every reference goes stale
@@ -97,6 +99,7 @@ def _file_digest(path: Path) -> dict:
 
 def identity(sc: scene_mod.Scene) -> dict:
     """The canonical description of what the reference of ``sc`` depicts (see the module's docstring)."""
+    tables.ensure(sc)
     objects = []
     for o in sc.objects:
         d = {k: getattr(o, k) for k in ("shape", "radius", "subdivisions", "segments", "size", "translate",

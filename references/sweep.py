@@ -22,6 +22,8 @@ import numpy as np
 from raster import compare, image, pipeline, scene as scene_mod
 from raster.errors import RasterError
 
+from . import tables
+
 AXES = {
     "spp": ("int", [1, 4, 16, 64]),
     "shading": ("str", ["flat", "gouraud", "phong"]),
@@ -131,9 +133,10 @@ def errors(rgb: np.ndarray, ref: dict) -> dict:
 
 def reference_settings(sc) -> dict:
     """The [reference] the sweep's converged reference is rendered with: the scene's, or 256 spp x 16 batches."""
+    tables.ensure(sc)
     if sc.reference is not None:
         return dict(sc.reference)
-    ref = {k: v[0] for k, v in scene_mod.REFERENCE_KEYS.items()}
+    ref = tables.defaults()
     ref.update(spp=256, batches=16)
     return ref
 
@@ -187,7 +190,7 @@ def measure_mitsuba(sc, spp: int, repeats: int, sampler: str = "independent", ta
     from . import mitsuba_scene
     mi = mitsuba_scene.set_variant((sc.reference or {}).get("variant", "llvm_ad_rgb"))
     ref_sc = copy.deepcopy(sc)
-    ref_sc.reference = dict(ref_sc.reference or {k: v[0] for k, v in scene_mod.REFERENCE_KEYS.items()})
+    ref_sc.reference = dict(ref_sc.reference or tables.defaults())
     ref_sc.reference["geometry"] = "mesh"      # the ray-tracing alternative renders the scene's own triangles
     mscene = mi.load_dict(mitsuba_scene.to_dict(ref_sc, spp, sampler=sampler))
     # a sampler may take more samples than asked for (ldsampler takes at least 4): report what it took

@@ -33,7 +33,7 @@ import numpy as np
 from raster import compare, image, pipeline, scene as scene_mod
 from raster.errors import RasterError
 
-from . import analytic, store
+from . import analytic, store, tables
 
 CONVERGED = 0.5       # the rasterizer's measured integration error, / the reference's se, 99th percentile
 
@@ -61,7 +61,7 @@ class Outcome:
 
 
 def options(sc) -> compare.Options:
-    c = sc.check or {}
+    c = tables.ensure(sc).check or {}
     return compare.Options(**{k: c[k] for k in compare.CHECK_OPTIONS if c.get(k) is not None})
 
 
@@ -271,7 +271,7 @@ def highlight_rows(sc, ref) -> tuple[list, dict]:
 
 def check_scene(path: Path) -> scene_mod.Scene:
     """Load a check scene and refuse what cannot be judged, in one line."""
-    sc = scene_mod.load(path)
+    sc = tables.ensure(scene_mod.load(path))
     if sc.check is None or sc.reference is None:
         raise RasterError("is not a check scene (it needs [reference] and [check] tables)", str(path))
     if sc.render.shader != "blinn_phong":

@@ -187,7 +187,10 @@ def test_validate_writes_a_report_failures_first(tmp_path, capsys):
     assert code == 0 and "2 of 2 checks pass" in out
     page = (tmp_path / "r" / "index.html").read_text()
     for src in re.findall(r"(?:src|href)='([^']+)'", page):
-        assert (tmp_path / "r" / src).exists(), src
+        if src.startswith("#"):                       # the summary's links to each check's section
+            assert f"id='{src[1:]}'" in page, src
+        else:
+            assert (tmp_path / "r" / src).exists(), src
     assert "cosine_30.rasterizer.png" in page and "cosine_30.difference.png" in page
 
 
@@ -228,3 +231,22 @@ def test_reference_ambient_counts_on_both_sides_as_the_rasterizers_does():
     img = pipeline.render(sc)
     inside = img.rgb[img.alpha == 1]
     np.testing.assert_allclose(inside, np.broadcast_to(0.2 * np.array([0.5, 0.4, 0.3]), inside.shape), rtol=1e-6)
+
+
+def test_the_harness_parses_its_own_tables(tmp_path, monkeypatch):
+    """[reference] and [check] are the harness's: the core scene parser keeps them as written and
+    validates them only through the parsers references/tables.py registers."""
+    from raster import scene as scene_mod
+    from references import tables
+    p = tmp_path / "s.toml"
+    p.write_text('[reference]\nspp = 16\nbatchez = 4\n[[objects]]\nshape = "sphere"\n')
+    with pytest.raises(RasterError, match=r"s.toml: \[reference\].*batchez"):
+        scene_mod.load(p)
+    monkeypatch.setattr(scene_mod, "TABLE_PARSERS", {})           # the core alone
+    sc = scene_mod.load(p)
+    assert sc.reference == {"spp": 16, "batchez": 4} and not sc.harness_parsed
+    with pytest.raises(RasterError, match=r"s.toml: \[reference\].*batchez"):
+        tables.ensure(sc)
+    p.write_text('[reference]\nspp = 16\n[[objects]]\nshape = "sphere"\n')
+    sc = tables.ensure(scene_mod.load(p))
+    assert sc.reference["batches"] == tables.REFERENCE_KEYS["batches"][0] and sc.harness_parsed
