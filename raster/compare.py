@@ -236,6 +236,13 @@ def t_sf(z, dof):
     return 2 * stats.t.sf(z, dof)
 
 
+def sigma2(se, floor, errors=()):
+    """A pixel's variance under the test: the reference's se^2, the float floor^2 and each known
+    error term's square (TEST's own integration errors, another reference's se). The one place this
+    sum is written: compare's z, validate's convergence row and its reference-against-reference row."""
+    return se ** 2 + floor ** 2 + sum((np.asarray(e, np.float64) ** 2 for e in errors), 0.0)
+
+
 def t_isf(level: float, dof) -> float:
     """The critical |z|: the two-sided tail t_sf(|z|, dof) equals ``level`` there (dof None: the normal)."""
     from scipy import stats
@@ -276,11 +283,10 @@ class Statistics:
         self.floor = self.f * np.abs(r) + self.fa * peak
         d = [np.asarray(e, np.float64) for e in test_error]
         self.d = d
-        q2 = sum((e ** 2 for e in d), np.zeros_like(t))
         # only se^2 is estimated (from K batches, K - 1 degrees of freedom); everything else is fixed
         est = se ** 2
-        known = q2 + self.floor ** 2
-        self.sigma2_interior = est + known
+        self.sigma2_interior = sigma2(se, self.floor, d) + np.zeros_like(t)
+        known = self.sigma2_interior - est
         # at edges TEST is judged as m independent samples of the pixel (a conservative model of a
         # fixed sample pattern), and REF may have missed a sliver smaller than 1/N of the pixel
         s = spread if spread is not None else se * math.sqrt(n_ref or 1)

@@ -123,7 +123,7 @@ def _convergence(name, metric, q, ref, names, res) -> Row:
     inner = ~res.edge if res.edge is not None else np.ones(q.shape[:2], bool)
     if "region" in names and (inner & (ref[..., names.index("region")] >= 1)).any():
         inner = inner & (ref[..., names.index("region")] >= 1)
-    ratio = (q / np.sqrt(se ** 2 + res.floor ** 2))[inner]
+    ratio = (q / np.sqrt(compare.sigma2(se, res.floor)))[inner]
     value = float(np.quantile(ratio, 0.99)) if ratio.size else float("nan")
     return Row(name, metric, value, f"<= {CONVERGED:g}", bool(value <= CONVERGED))
 
@@ -154,7 +154,7 @@ def _thorough(path, sc, img, errors, ref, names, first: compare.Result, o) -> li
     r = mitsuba_scene.render_batches(fresh)
     se_old = compare.channels(ref, names, compare.SE, "reference").astype(np.float64)
     inner = ~first.edge
-    z = (r["mean"] - ref[..., :3]) / np.sqrt(r["se"] ** 2 + se_old ** 2 + first.floor ** 2 + 1e-300)
+    z = (r["mean"] - ref[..., :3]) / np.sqrt(compare.sigma2(r["se"], first.floor, [se_old]) + 1e-300)
     n = int(inner.sum()) * 3
     p = compare.t_sf(np.abs(z[inner]), 15)
     level = compare.sidak(o.alpha, n)
