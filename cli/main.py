@@ -330,11 +330,15 @@ def power(checks, out, store_dir):
     from references import power as pw, store
     paths = list(checks) or store.check_scenes()
     shown = [0]
+    tty = sys.stderr.isatty()
 
-    def step(name, param):
+    def step(name, param):          # a status line on a terminal, quiet otherwise
         shown[0] += 1
-        click.echo(f"  {name}: {param}", err=True)
+        if tty:
+            click.echo(f"\r\033[K  {shown[0]} measured, last: {name}: {param}", err=True, nl=False)
     rows = pw.table(paths, progress=step, ref_store=store.Store(store_dir))
+    if tty and shown[0]:
+        click.echo("", err=True)
     command = "raster power" + (" " + " ".join(str(c) for c in checks) if checks else "") + \
         (f" --out {out}" if out else "")
     text = pw.markdown(rows, command)
