@@ -214,7 +214,7 @@ def user_function(scene: Scene, name: str, key: str, alternatives: str = ""):
 
 
 def shade(position, normal, uv=None, *, material: dict | None = None, lights=(), shader="blinn_phong",
-          eye=(0.0, 0.0, 0.0), backend: str = "llvm"):
+          eye=(0.0, 0.0, 0.0), attributes: dict | None = None, backend: str = "llvm"):
     """Run a shader program once per fragment, on numpy arrays.
 
     position, normal: (..., 3) world-space surface points and normals (normalized here); uv:
@@ -222,7 +222,8 @@ def shade(position, normal, uv=None, *, material: dict | None = None, lights=(),
     (defaults the same), each a scalar, an RGB triple or one value per fragment, (..., 3) or (...,)
     (k_d of a textured surface: raster.texture's output); lights: [[lights]] tables of a scene
     file, as dicts; shader: a built-in's name (SHADERS) or a function shader(frag, material,
-    lights); eye: the viewer, v = (eye - x) / |eye - x|. Returns (..., 3) float32.
+    lights); eye: the viewer, v = (eye - x) / |eye - x|; attributes: name -> (...,) or (..., k)
+    values (k <= 4), the shader's frag.attributes. Returns (..., 3) float32.
     """
     from . import scene as scene_mod
     from .backend import get
@@ -257,8 +258,17 @@ def shade(position, normal, uv=None, *, material: dict | None = None, lights=(),
     nrm = safe_normalize(vec3(normal), view)
     uvs = np.zeros(lead + (2,)) if uv is None else np.broadcast_to(np.asarray(uv, dtype=np.float64), lead + (2,))
     uvs = uvs.reshape(n, 2)
+    attrs = {}
+    for name, a in (attributes or {}).items():
+        a = np.asarray(a, dtype=np.float64)
+        a = a.reshape(n, -1) if a.shape[:len(lead)] == lead else None
+        if a is None or not 1 <= a.shape[1] <= 4:
+            raise RasterError(f"attribute {name!r} must be (...,) or (..., k) with k <= 4 over the fragments")
+        channels = [T.Float(a[:, c].tolist()) for c in range(a.shape[1])]
+        attrs[name] = channels[0] if len(channels) == 1 else [None, None, T.Array2f, T.Array3f, T.Array4f][
+            len(channels)](*channels)
     frag = Fragment(x, nrm, T.Array2f(uvs[:, 0].tolist(), uvs[:, 1].tolist()), view, dr.norm(x),
-                    dr.zeros(T.UInt32, n))
+                    dr.zeros(T.UInt32, n), attrs)
     p = np.asarray(mat.get("p", scene_mod.MATERIAL_KEYS["p"][0]), dtype=np.float64)
     m = Material(value("ka"), value("kd"), value("ks"), value("p"), exponent=float(p) if p.ndim == 0 else None)
     out = fn(frag, m, Lights.of(sc, origin=eye))

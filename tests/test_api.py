@@ -225,3 +225,13 @@ def test_bad_arrays_are_one_clear_error(bad, message):
     args = dict(pos=np.c_[TRI_NDC, np.zeros(3), np.ones(3)], tri=[[0, 1, 2]], resolution=(H, W)) | bad
     with pytest.raises(RasterError, match=message):
         raster.rasterize(**args)
+
+
+def test_shade_passes_custom_attributes_to_the_shader():
+    def tint(frag, mat, lights):
+        t = frag.attributes["t"]
+        return type(frag.position)(t, 2.0 * t, frag.attributes["v"].y)
+    x = np.zeros((4, 3))
+    n = np.tile([0.0, 0.0, 1.0], (4, 1))
+    out = raster.shade(x, n, shader=tint, attributes={"t": [0.1, 0.2, 0.3, 0.4], "v": np.arange(8.0).reshape(4, 2)})
+    np.testing.assert_allclose(out, [[0.1, 0.2, 1], [0.2, 0.4, 3], [0.3, 0.6, 5], [0.4, 0.8, 7]], rtol=1e-6)
