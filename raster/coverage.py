@@ -20,6 +20,7 @@ times the samples of each pixel: no Python loop over triangles, pixels or sample
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import drjit as dr
@@ -47,12 +48,19 @@ _D3D = {
 def sample_pattern(spp: int) -> np.ndarray:
     """(spp, 2) sample positions inside the unit pixel, in [0, 1)^2 (x right, y down).
 
+    (Computed once per spp: a copy of the cached pattern.)
+
     1, 2, 4, 8, 16: Direct3D's fixed patterns; other squares n = k^2: the k x k grid of
     cell centres. All are snapped to the fixed-point grid and centred on the pixel centre:
     Direct3D's 16-sample pattern has its mean at -1/32 pixel in x and y, which shifted the
     whole image by that much and showed as a 0.2% bias against Mitsuba's area averages on
     the Spot check; it is moved by +1/32 (which also takes its sample off the pixel's edge).
     """
+    return _sample_pattern(int(spp)).copy()
+
+
+@functools.lru_cache(maxsize=32)
+def _sample_pattern(spp: int) -> np.ndarray:
     if spp in _D3D:
         pts = np.array(_D3D[spp], dtype=np.float64) / 16.0
         pts = 0.5 + pts - pts.mean(axis=0)

@@ -54,8 +54,24 @@ def cuda_free() -> int | None:
         cuda.cuDevicePrimaryCtxRelease_v2(dev)
 
 
+_HOST_READ = [-1.0, 0]        # (monotonic time, bytes) of the last /proc/meminfo read
+
+
 def host_available() -> int:
-    """The machine's available memory (MemAvailable), or all of it where /proc/meminfo is absent."""
+    """The machine's available memory (MemAvailable), or all of it where /proc/meminfo is absent.
+
+    Read at most every half second: every render checks it twice (0.16 ms a frame), and a figure
+    half a second old is as good a guide to what will fit.
+    """
+    import time
+    now = time.monotonic()
+    if now - _HOST_READ[0] < 0.5:
+        return _HOST_READ[1]
+    _HOST_READ[:] = [now, _read_host_available()]
+    return _HOST_READ[1]
+
+
+def _read_host_available() -> int:
     try:
         with open("/proc/meminfo") as f:
             for line in f:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 
 import dataclasses
+import functools
 
 import drjit as dr
 import numpy as np
@@ -30,6 +31,12 @@ def look_at(eye, target, up) -> np.ndarray:
 
     f = (target - eye)/|.|, r = f x up / |.|, u = r x f; rows (r, u, -f), then -R eye.
     """
+    # the same camera every frame: numpy's small-matrix calls cost 0.1 ms a frame, so keep it
+    return _look_at(*(tuple(float(x) for x in v) for v in (eye, target, up))).copy()
+
+
+@functools.lru_cache(maxsize=64)
+def _look_at(eye, target, up) -> np.ndarray:
     eye, target, up = (np.asarray(v, dtype=np.float64) for v in (eye, target, up))
     f = target - eye
     f /= np.linalg.norm(f)
@@ -48,6 +55,11 @@ def perspective(fov_y_deg: float, aspect: float, near: float, far: float) -> np.
     With t = tan(fov/2): x_c = x / (aspect t), y_c = y / t, w_c = -z and
     z_c = ((far + near) z + 2 far near) / (near - far).
     """
+    return _perspective(float(fov_y_deg), float(aspect), float(near), float(far)).copy()
+
+
+@functools.lru_cache(maxsize=64)
+def _perspective(fov_y_deg: float, aspect: float, near: float, far: float) -> np.ndarray:
     t = math.tan(math.radians(fov_y_deg) / 2)
     p = np.zeros((4, 4))
     p[0, 0] = 1.0 / (aspect * t)

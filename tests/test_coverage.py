@@ -221,3 +221,18 @@ def test_the_tiled_pass_and_the_candidate_pass_build_the_same_zbuffer(spp, seed,
     assert (tiled != depth.EMPTY).mean() > 0.3
     np.testing.assert_array_equal(tiled, candidates)
     np.testing.assert_array_equal(mixed, candidates)
+
+
+def test_cached_patterns_and_matrices_cannot_be_changed_by_a_caller():
+    """sample_pattern, look_at and perspective are computed once and handed out as copies: a caller
+    that edits what it got does not change the next render's pattern or camera."""
+    from raster import vertex
+    p = coverage.sample_pattern(4)
+    p[:] = 0.0
+    assert coverage.sample_pattern(4).min() > 0
+    v = vertex.look_at((0, 1, 3), (0, 0, 0), (0, 1, 0))
+    v[:] = 0.0
+    assert vertex.look_at((0, 1, 3), (0, 0, 0), (0, 1, 0))[3, 3] == 1.0
+    m = vertex.perspective(45.0, 1.0, 0.1, 100.0)
+    m[:] = 0.0
+    assert vertex.perspective(45.0, 1.0, 0.1, 100.0)[3, 2] == -1.0
