@@ -131,7 +131,7 @@ def fragments(T, scene, g, st, pattern, S: int, vis_tri, idx, at=None):
     Returns (Fragment, prim, beta): prim is each fragment's original triangle and beta
     its perspective-correct barycentrics over that triangle's vertices.
     """
-    prim, beta, w, sx, sy, _ = sample_barycentrics(T, st, pattern, S, scene.film.width, vis_tri, idx, g.clipped, at)
+    prim, beta, w, sx, sy, sti = sample_barycentrics(T, st, pattern, S, scene.film.width, vis_tri, idx, g.clipped, at)
     # The surface point is where the sample's camera ray meets depth w: exact for any triangle,
     # where sum(beta_k p_k) loses everything to cancellation on a huge one (vertices at 1e7).
     position = w * camera_ray(T, scene, sx, sy)
@@ -141,7 +141,12 @@ def fragments(T, scene, g, st, pattern, S: int, vis_tri, idx, at=None):
     normal = shade.safe_normalize(attribute(T, g.normal, g.faces, prim, beta), view)
     obj = dr.gather(T.UInt32, g.obj, prim)
     attributes = {name: attribute(T, a, g.faces, prim, beta) for name, a in g.attributes.items()}
-    return shade.Fragment(position, normal, uv, view, w, obj, attributes), prim, beta
+
+    def derivative(name):           # traced only when a shader asks
+        values = {"uv": g.uv, "normal": g.normal, **g.attributes}[name]
+        dx, dy = derivatives_at(T, sti, sx, sy, g.clipped)
+        return attribute(T, values, g.faces, prim, dx), attribute(T, values, g.faces, prim, dy)
+    return shade.Fragment(position, normal, uv, view, w, obj, attributes, derivative), prim, beta
 
 
 def interpolate(attr, rast, derivatives: bool = False):

@@ -45,6 +45,15 @@ class Fragment:
     depth: object       # Float, view-space depth w
     obj: object         # UInt32, object index
     attributes: dict = dataclasses.field(default_factory=dict)   # the scene's custom attributes, interpolated
+    derivative: object = None   # name -> (d/dx, d/dy) of "uv", "normal" or an attribute (interpolate.fragments)
+
+    def uv_derivatives(self):
+        """(d uv / dx, d uv / dy) per screen pixel (x right, y down) at the fragment: analytic and
+        perspective-correct, from the triangle's barycentric derivatives; only the shaders that call
+        it trace it. Per-sample (Phong) shading only."""
+        if self.derivative is None:
+            raise RasterError("screen-space derivatives exist at per-sample (phong) fragments only")
+        return self.derivative("uv")
 
 
 @dataclasses.dataclass

@@ -235,3 +235,35 @@ def test_shade_passes_custom_attributes_to_the_shader():
     n = np.tile([0.0, 0.0, 1.0], (4, 1))
     out = raster.shade(x, n, shader=tint, attributes={"t": [0.1, 0.2, 0.3, 0.4], "v": np.arange(8.0).reshape(4, 2)})
     np.testing.assert_allclose(out, [[0.1, 0.2, 1], [0.2, 0.4, 3], [0.3, 0.6, 5], [0.4, 0.8, 7]], rtol=1e-6)
+
+
+def test_a_shader_reads_perspective_correct_uv_derivatives(tmp_path):
+    """frag.uv_derivatives() on a receding textured plane equals the Richardson-extrapolated
+    differences of the uv AOV between neighbouring pixels (the LOD of a mip-map needs them)."""
+    (tmp_path / "d.py").write_text(
+        "def duv(frag, mat, lights):\n"
+        "    dx, dy = frag.uv_derivatives()\n"
+        "    return type(frag.position)(dx.x, dy.y, dy.x)\n")
+    sc = raster.load_scene({"camera": {"eye": [0.0, 1.0, 3.0], "target": [0.0, 0.0, -2.0], "fov": 50.0},
+                            "film": {"width": W, "height": H}, "render": {"spp": 1, "shader": "d:duv"},
+                            "objects": [{"shape": "plane", "size": 8.0}]}, base=tmp_path)
+    img = raster.render(sc, aovs=("uv", "triangle"))
+    uv, ids = img.aovs["uv"], img.aovs["triangle"][..., 0]
+    k = 2
+    core = ids[k:-k, k:-k]
+    same = core > 0
+    for d in (1, 2):
+        for a, b in (((d, 0), (-d, 0)), ((0, d), (0, -d))):
+            for (r, c) in (a, b):
+                same &= ids[k + r:ids.shape[0] - k + r, k + c:ids.shape[1] - k + c] == core
+    def diff(h, axis):
+        return (np.roll(uv, -h, axis) - np.roll(uv, h, axis))[k:-k, k:-k] / (2 * h)
+    ddx = (4 * diff(1, 1) - diff(2, 1)) / 3
+    ddy = (4 * diff(1, 0) - diff(2, 0)) / 3
+    got = img.rgb[k:-k, k:-k]
+    assert same.sum() > 100
+    scale = np.abs(ddy[same]).max()
+    np.testing.assert_allclose(got[..., 0][same], ddx[..., 0][same], atol=5e-3 * scale)
+    np.testing.assert_allclose(got[..., 1][same], ddy[..., 1][same], atol=5e-3 * scale)
+    np.testing.assert_allclose(got[..., 2][same], ddy[..., 0][same], atol=5e-3 * scale)
+    assert np.abs(ddy[..., 1][same]).max() > 3 * np.abs(ddy[..., 1][same]).min()   # it recedes: the LOD varies
