@@ -91,6 +91,8 @@ class LLVMpipe:
     def prepare(self, sc, fast: bool = False):
         """Upload ``sc`` and compile its program; None where llvmpipe has no such MSAA mode."""
         ctx, mgl = self.ctx, self.moderngl
+        if any(o.material.texture is not None and o.material.filter not in ("nearest", "bilinear") for o in sc.objects):
+            raise RasterError("the GL peer is written for nearest and bilinear textures", str(sc.path or "scene"))
         if sc.render.vertex_shader or sc.render.shader != "blinn_phong":
             raise RasterError("the GL peer is written for the lecture's Blinn-Phong, without a vertex shader",
                               str(sc.path or "scene"))

@@ -66,7 +66,13 @@ class Shading:
         only = len(self.scene.objects) == 1
         kd = None if only and self.textures else self.value("kd", frag)
         for i, tex in self.textures.items():
-            kd = tex.fetch(frag.uv) if only else dr.select(frag.obj == i, tex.fetch(frag.uv), kd)
+            # the mip filters' level of detail from the fragment's UV derivatives (per-sample shading)
+            d = frag.uv_derivatives() if tex.mip is not None and frag.derivative is not None else None
+            # a periodic wrap reads uv less whole periods: UVs at 1e6 keep their fraction
+            period = {"repeat": 1.0, "mirror": 2.0}.get(tex.wrap)
+            uv = frag.uv_local(period) if period and frag.uv_local is not None else frag.uv
+            value = tex.fetch(uv, d, self.scene.objects[i].material.lod_bias)
+            kd = value if only else dr.select(frag.obj == i, value, kd)
         return shade.Material(self.value("ka", frag), kd, self.value("ks", frag), self.value("p", frag),
                               diffuse=self.diffuse, specular=self.specular,
                               exponent=self.uniform["p"][0] if "p" in self.uniform else None)

@@ -142,11 +142,19 @@ def fragments(T, scene, g, st, pattern, S: int, vis_tri, idx, at=None):
     obj = dr.gather(T.UInt32, g.obj, prim)
     attributes = {name: attribute(T, a, g.faces, prim, beta) for name, a in g.attributes.items()}
 
+    def uv_local(period: float):
+        """uv less a multiple of ``period`` taken per triangle (the floor of its first vertex's): the
+        same lookup under a periodic wrap, without float32 losing the fraction of UVs far from 0."""
+        f = [dr.gather(T.UInt32, fk, prim) for fk in g.faces]
+        shift = period * dr.floor(dr.gather(T.Array2f, g.uv, f[0]) * (1.0 / period))
+        v = [dr.gather(T.Array2f, g.uv, fk) - shift for fk in f]
+        return beta.x * v[0] + beta.y * v[1] + beta.z * v[2]
+
     def derivative(name):           # traced only when a shader asks
         values = {"uv": g.uv, "normal": g.normal, **g.attributes}[name]
         dx, dy = derivatives_at(T, sti, sx, sy, g.clipped)
         return attribute(T, values, g.faces, prim, dx), attribute(T, values, g.faces, prim, dy)
-    return shade.Fragment(position, normal, uv, view, w, obj, attributes, derivative), prim, beta
+    return shade.Fragment(position, normal, uv, view, w, obj, attributes, derivative, uv_local), prim, beta
 
 
 def interpolate(attr, rast, derivatives: bool = False):

@@ -24,7 +24,7 @@ BACKENDS = ("llvm", "cuda")
 PRECISIONS = ("single", "double")
 SHAPES = ("sphere", "uv_sphere", "plane", "cube")
 NORMALS = ("average", "area", "angle", "file", "analytic")
-FILTERS = ("nearest", "bilinear")
+FILTERS = ("nearest", "bilinear", "trilinear", "anisotropic")
 WRAPS = ("repeat", "clamp", "mirror")
 MAX_FILM = 8192           # inside the guard band that keeps fixed-point coordinates exact (clip.py)
 
@@ -101,6 +101,7 @@ MATERIAL_KEYS = {
     "texture": (None, string),                 # image file for k_d, relative to the scene file
     "filter": ("bilinear", choice(*FILTERS)),
     "wrap": ("repeat", choice(*WRAPS)),
+    "lod_bias": (0.0, number(-16, 16)),          # added to the mip-map level of detail (trilinear, anisotropic)
 }
 # The Mitsuba harness's tables: the core keeps them as written, and references/ parses their keys
 # (references/tables.py registers its parsers here when it is imported).
@@ -158,6 +159,7 @@ class Material:
     texture: Path | None
     filter: str
     wrap: str
+    lod_bias: float = 0.0
 
 
 @dataclasses.dataclass

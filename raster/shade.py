@@ -46,6 +46,7 @@ class Fragment:
     obj: object         # UInt32, object index
     attributes: dict = dataclasses.field(default_factory=dict)   # the scene's custom attributes, interpolated
     derivative: object = None   # name -> (d/dx, d/dy) of "uv", "normal" or an attribute (interpolate.fragments)
+    uv_local: object = None     # period -> uv shifted by whole periods per triangle (for periodic lookups)
 
     def uv_derivatives(self):
         """(d uv / dx, d uv / dy) per screen pixel (x right, y down) at the fragment: analytic and

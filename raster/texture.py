@@ -7,6 +7,14 @@ conventions are Mitsuba's: texel (i, j) has its centre at ((i + 0.5)/W, (j + 0.5
 ``nearest`` takes the texel containing the point, ``bilinear`` blends the four nearest
 texel centres, and ``repeat`` / ``clamp`` / ``mirror`` extend the image past [0, 1].
 
+Minification (one pixel covering many texels) uses a mip-map: a pyramid of the image, each level
+half the last (floor, down to 1 x 1), every texel the exact area average of level 0 in linear
+space (any size, not only powers of two). ``trilinear`` picks the level of detail from the
+fragment's screen-space UV derivatives with GL's formula, lambda = log2(max(rho_x, rho_y)) +
+lod_bias with rho = |(du/d., dv/d.)| in texels, and blends bilinear lookups of the two levels
+around it; ``anisotropic``, as GL's EXT_texture_filter_anisotropic, takes N = ceil(rho_max /
+rho_min) trilinear taps (up to 16) along the major axis at lambda = log2(rho_max / N).
+
 UVs follow the OBJ convention (v = 0 at the image's bottom row, as trimesh gives them
 and as Mitsuba's OBJ loader flips them to), so a lookup at (u, v) reads the image at
 (u, 1 - v) with row 0 at the top.
@@ -74,17 +82,147 @@ def srgb_to_linear(c: np.ndarray) -> np.ndarray:
 _SRGB8 = srgb_to_linear(np.arange(256).astype(np.float32) * np.float32(1 / 255))
 
 
+MIP_FILTERS = ("trilinear", "anisotropic")
+MAX_ANISOTROPY = 16
+
+
+def _box_matrix(n: int, m: int) -> np.ndarray:
+    """(m, n): row i averages the part of [0, n) that output texel i of m covers (exact areas)."""
+    edges = np.arange(m + 1) * (n / m)
+    lo, hi = edges[:-1, None], edges[1:, None]
+    j = np.arange(n)[None, :]
+    return np.clip(np.minimum(hi, j + 1) - np.maximum(lo, j), 0, None) / (n / m)
+
+
+def pyramid(rgb: np.ndarray) -> list:
+    """The mip levels of (h, w, c) linear texels: level k is (max(1, h >> k), max(1, w >> k)), each
+    texel the area average of the level-0 texels under it (computed from level 0, not chained)."""
+    h, w = rgb.shape[:2]
+    levels, k = [np.asarray(rgb, np.float64)], 1
+    while levels[-1].shape[:2] != (1, 1):
+        hk, wk = max(1, h >> k), max(1, w >> k)
+        R, C = _box_matrix(h, hk), _box_matrix(w, wk)
+        levels.append(np.einsum("ih,hwc,jw->ijc", R, levels[0], C))
+        k += 1
+    return [lv.astype(np.float32) for lv in levels]
+
+
+class MipMap:
+    """The pyramid packed into one flat array (level after level, row-major, c floats a texel), and the
+    lookups the mip filters make: bilinear at a per-lane level, trilinear, anisotropic."""
+
+    def __init__(self, T: Types, rgb: np.ndarray, wrap: str):
+        self.T, self.wrap = T, wrap
+        levels = pyramid(rgb)
+        self.levels, self.channels = len(levels), rgb.shape[2]
+        sizes = [lv.shape[:2] for lv in levels]
+        offsets = np.cumsum([0] + [h * w for h, w in sizes[:-1]])
+        self.data = T.Float32(np.concatenate([lv.reshape(-1) for lv in levels]).tolist())
+        self.offset = T.UInt32([int(o) for o in offsets])
+        self.width = T.Float32([float(w) for _, w in sizes])
+        self.height = T.Float32([float(h) for h, _ in sizes])
+        self.size0 = (sizes[0][1], sizes[0][0])
+
+    def _wrap(self, i, n):
+        """Integer texel index i (Float32, whole numbers) into [0, n) by the wrap mode (Dr.Jit's rules)."""
+        if self.wrap == "clamp":
+            return dr.clip(i, 0.0, n - 1.0)
+        if self.wrap == "repeat":
+            return i - n * dr.floor(i / n)
+        m = i - 2.0 * n * dr.floor(i / (2.0 * n))           # mirror: period 2n, the second half reversed
+        return dr.select(m < n, m, 2.0 * n - 1.0 - m)
+
+    def bilinear(self, level, u, v):
+        """The four texel centres around (u, v) blended, at mip ``level`` (UInt32 per lane)."""
+        T, F = self.T, self.T.Float32
+        w, h = dr.gather(F, self.width, level), dr.gather(F, self.height, level)
+        # the period first, in texture coordinates: u = 1e6 + 1/4 keeps its quarter (u w would not)
+        if self.wrap == "repeat":
+            u, v = u - dr.floor(u), v - dr.floor(v)
+        elif self.wrap == "mirror":
+            u, v = u - 2.0 * dr.floor(0.5 * u), v - 2.0 * dr.floor(0.5 * v)
+        x, y = u * w - 0.5, (1.0 - v) * h - 0.5              # row 0 at the top: v = 1
+        x0, y0 = dr.floor(x), dr.floor(y)
+        fx, fy = x - x0, y - y0
+        xs = [self._wrap(x0, w), self._wrap(x0 + 1.0, w)]
+        ys = [self._wrap(y0, h), self._wrap(y0 + 1.0, h)]
+        base = dr.gather(T.UInt32, self.offset, level)
+        F3 = dr.float32_array_t(T.Array3f)
+        V = {1: F, 3: F3}.get(self.channels)
+        c = self.channels
+
+        def texel(ix, iy):
+            i = base + T.UInt32(iy) * T.UInt32(w) + T.UInt32(ix)
+            if c == 3:
+                return dr.gather(F3, self.data, i)          # three floats in a row: one packet
+            if c == 1:
+                return dr.gather(F, self.data, i)
+            return [dr.gather(F, self.data, i * c + k) for k in range(c)]
+
+        t = [[texel(xs[a], ys[b]) for a in (0, 1)] for b in (0, 1)]
+        if V is None:
+            return [(t[0][0][k] * (1 - fx) + t[0][1][k] * fx) * (1 - fy) + (t[1][0][k] * (1 - fx) + t[1][1][k] * fx) * fy
+                    for k in range(c)]
+        return (t[0][0] * (1 - fx) + t[0][1] * fx) * (1 - fy) + (t[1][0] * (1 - fx) + t[1][1] * fx) * fy
+
+    def trilinear(self, lod, u, v):
+        """Bilinear at the two levels around ``lod`` (clamped to the pyramid), blended by its fraction."""
+        T = self.T
+        # -inf (no footprint: magnified) is level 0, +inf and NaN (an edge-on triangle) the coarsest
+        lod = dr.clip(dr.select(dr.isnan(lod), float(self.levels - 1), lod), 0.0, float(self.levels - 1))
+        l0 = dr.floor(lod)
+        t = lod - l0
+        i0 = T.UInt32(l0)
+        i1 = dr.minimum(i0 + 1, self.levels - 1)
+        return self.bilinear(i0, u, v) * (1.0 - t) + self.bilinear(i1, u, v) * t
+
+    def rho(self, d):
+        """|(du, dv)| in level-0 texels."""
+        return dr.sqrt(dr.square(d.x * self.size0[0]) + dr.square(d.y * self.size0[1]))
+
+    def lookup(self, uv, dx, dy, filter: str, bias: float = 0.0):
+        """k_d at ``uv`` with screen-space derivatives dx, dy (Array2f each) by ``filter``."""
+        F = self.T.Float32
+        u, v = F(uv.x), F(uv.y)
+        rx, ry = self.rho(dx), self.rho(dy)
+        if filter == "trilinear":
+            return self.trilinear(dr.log2(dr.maximum(rx, ry)) + bias, u, v)
+        major = dr.select(rx >= ry, dx, dy)
+        hi, lo = dr.maximum(rx, ry), dr.minimum(rx, ry)
+        n = dr.clip(dr.ceil(hi / dr.maximum(lo, 1e-30)), 1.0, float(MAX_ANISOTROPY))
+        n = dr.select(dr.isfinite(n), n, float(MAX_ANISOTROPY))
+        lod = dr.log2(hi / n) + bias
+        total = self.trilinear(lod, u, v) * 0.0
+        for k in range(MAX_ANISOTROPY):         # taps at the centres of n equal steps along the major axis
+            on = F(k) < n
+            s = (F(k) + 0.5) / n - 0.5
+            tap = self.trilinear(lod, u + s * F(major.x), v + s * F(major.y))
+            total += dr.select(on, tap, 0.0)
+        return total / n
+
+
 @dataclasses.dataclass
 class Texture:
-    """A loaded texture: the Dr.Jit texture object and what it was made from."""
+    """A loaded texture: the Dr.Jit texture object (and, for the mip filters, its mip-map) and what
+    it was made from."""
     tex: object
     path: Path
     filter: str
     wrap: str
     size: tuple
+    mip: MipMap | None = None
 
-    def fetch(self, uv):
-        """k_d at texture coordinates uv (Array2f): the texture at (u, 1 - v)."""
+    def fetch(self, uv, derivatives=None, bias: float = 0.0):
+        """k_d at texture coordinates uv (Array2f): the texture at (u, 1 - v). The mip filters need
+        ``derivatives`` = (d uv/dx, d uv/dy); without them (per-vertex, per-face shading) they read
+        level 0 bilinearly."""
+        if self.mip is not None:
+            T = self.mip.T
+            if derivatives is None:
+                out = self.mip.bilinear(dr.zeros(T.UInt32, dr.width(uv)), T.Float32(uv.x), T.Float32(uv.y))
+            else:
+                out = self.mip.lookup(uv, derivatives[0], derivatives[1], self.filter, bias)
+            return T.Array3f(out)
         return self.tex.eval(type(uv)(uv.x, 1.0 - uv.y))
 
 
@@ -100,21 +238,28 @@ def load(T: Types, path: Path, filter: str, wrap: str, where: str) -> Texture:
 @functools.lru_cache(maxsize=32)
 def _load(T: Types, path: str, mtime_ns: int, size: int, filter: str, wrap: str, where: str) -> Texture:
     rgb = read_linear(Path(path), where)
+    if filter in MIP_FILTERS:
+        return Texture(None, Path(path), filter, wrap, (rgb.shape[1], rgb.shape[0]), MipMap(T, rgb, wrap))
     tensor = T.TensorXf(rgb)
     tex = T.Texture2f(tensor, use_accel=False, migrate=False, filter_mode=_FILTER[filter], wrap_mode=_WRAP[wrap])
     return Texture(tex, Path(path), filter, wrap, (rgb.shape[1], rgb.shape[0]))
 
 
-def texture(tex, uv, filter: str = "bilinear", wrap: str = "repeat", backend: str = "llvm"):
+def texture(tex, uv, filter: str = "bilinear", wrap: str = "repeat", uv_dx=None, uv_dy=None,
+            lod_bias: float = 0.0, backend: str = "llvm"):
     """The texture ``tex`` at texture coordinates ``uv``, with the renderer's filters and wraps.
 
     tex: (h, w, c) linear values, row 0 at the top (numpy; c = 1 to 4), or an image file (8-bit
     images decoded from sRGB, as for a scene's texture); uv: (..., 2) in the OBJ convention (v = 0
-    at the bottom row). Returns (..., c) float32 numpy.
+    at the bottom row); uv_dx, uv_dy: (..., 2) screen-space derivatives, which the mip filters
+    (trilinear, anisotropic) take their level of detail from (without them: level 0). Returns
+    (..., c) float32 numpy.
     """
     from .backend import get
+    if filter in MIP_FILTERS and wrap in _WRAP:
+        return _mip_texture(tex, uv, filter, wrap, uv_dx, uv_dy, lod_bias, get(backend, "single"))
     if filter not in _FILTER or wrap not in _WRAP:
-        raise RasterError(f"unknown filter {filter!r} or wrap {wrap!r} (filters: {', '.join(_FILTER)}; "
+        raise RasterError(f"unknown filter {filter!r} or wrap {wrap!r} (filters: {', '.join([*_FILTER, *MIP_FILTERS])}; "
                           f"wraps: {', '.join(_WRAP)})")
     if isinstance(tex, (str, Path)):
         tex = read_linear(Path(tex), "texture")
@@ -133,6 +278,28 @@ def texture(tex, uv, filter: str = "bilinear", wrap: str = "repeat", backend: st
     flat = uv.reshape(-1, 2)
     out = t.eval(T.Array2f(flat[:, 0].tolist(), (1.0 - flat[:, 1]).tolist()))
     return np.stack([np.array(c) for c in out], -1).reshape(uv.shape[:-1] + (tex.shape[2],)).astype(np.float32)
+
+
+def _mip_texture(tex, uv, filter, wrap, uv_dx, uv_dy, lod_bias, T):
+    """raster.texture for the mip filters."""
+    if isinstance(tex, (str, Path)):
+        tex = read_linear(Path(tex), "texture")
+    tex = np.asarray(tex, dtype=np.float32)
+    tex = tex[..., None] if tex.ndim == 2 else tex
+    if tex.ndim != 3 or tex.shape[2] not in (1, 3):
+        raise RasterError(f"the mip filters take (h, w, 1) or (h, w, 3) textures, got shape {tex.shape}")
+    uv = np.asarray(uv, dtype=np.float64)
+    flat = uv.reshape(-1, 2)
+    mip = MipMap(T, tex, wrap)
+    u, v = T.Float32(flat[:, 0].tolist()), T.Float32(flat[:, 1].tolist())
+    if uv_dx is None or uv_dy is None:
+        out = mip.bilinear(dr.zeros(T.UInt32, len(flat)), u, v)
+    else:
+        d = [np.broadcast_to(np.asarray(a, dtype=np.float64), uv.shape).reshape(-1, 2) for a in (uv_dx, uv_dy)]
+        out = mip.lookup(T.Array2f(u, v), *[T.Array2f(x[:, 0].tolist(), x[:, 1].tolist()) for x in d], filter,
+                         float(lod_bias))
+    chans = [out] if tex.shape[2] == 1 else [out[k] for k in range(3)]
+    return np.stack([np.array(c) for c in chans], -1).reshape(uv.shape[:-1] + (tex.shape[2],)).astype(np.float32)
 
 
 callable_module(__name__, texture)

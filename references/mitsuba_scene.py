@@ -93,7 +93,9 @@ def _analytic(mi, obj):
 def _kd(mi, obj):
     m = obj.material
     if m.texture is not None:
-        return {"type": "bitmap", "filename": str(m.texture), "filter_type": m.filter, "wrap_mode": m.wrap}
+        # the mip filters' truth is the pixel average, which Mitsuba's bilinear bitmap at high spp converges to
+        filt = "nearest" if m.filter == "nearest" else "bilinear"
+        return {"type": "bitmap", "filename": str(m.texture), "filter_type": filt, "wrap_mode": m.wrap}
     return {"type": "rgb", "value": list(m.kd)}
 
 

@@ -29,7 +29,7 @@ AXES = {
     "shading": ("str", ["flat", "gouraud", "phong"]),
     "tessellation": ("int", [1, 2, 3, 4, 5]),
     "precision": ("str", ["single", "double"]),
-    "filter": ("str", ["nearest", "bilinear"]),
+    "filter": ("str", ["nearest", "bilinear", "trilinear", "anisotropic"]),
     "normals": ("str", ["average", "area", "angle", "analytic"]),
     "shading_rate": ("str", ["sample", "pixel"]),
 }
