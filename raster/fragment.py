@@ -49,6 +49,10 @@ class Shading:
                         for key in ("ka", "kd", "ks", "p")
                         if all(np.array_equal(getattr(m, key), getattr(mats[0], key)) for m in mats)} \
             if prune and self.constants else {}
+        # a sample's footprint for the mip level: 1/sqrt(spp) of the pixel when each sample shades (the
+        # samples' average then filters the rest, as supersampling does); the pixel's at MSAA's rate
+        r = scene.render
+        self.footprint = 1.0 / r.spp ** 0.5 if r.spp > 1 and r.shading_rate == "sample" else 1.0
         self.textures = {i: texture.load(T, m.texture, m.filter, m.wrap, f"{o.where}.material.texture")
                          for i, (o, m) in enumerate(zip(scene.objects, mats)) if m.texture is not None}
 
@@ -68,6 +72,8 @@ class Shading:
         for i, tex in self.textures.items():
             # the mip filters' level of detail from the fragment's UV derivatives (per-sample shading)
             d = frag.uv_derivatives() if tex.mip is not None and frag.derivative is not None else None
+            if d is not None and self.footprint != 1.0:
+                d = (d[0] * self.footprint, d[1] * self.footprint)
             # a periodic wrap reads uv less whole periods: UVs at 1e6 keep their fraction
             period = {"repeat": 1.0, "mirror": 2.0}.get(tex.wrap)
             uv = frag.uv_local(period) if period and frag.uv_local is not None else frag.uv

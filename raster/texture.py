@@ -102,7 +102,8 @@ def pyramid(rgb: np.ndarray) -> list:
     while levels[-1].shape[:2] != (1, 1):
         hk, wk = max(1, h >> k), max(1, w >> k)
         R, C = _box_matrix(h, hk), _box_matrix(w, wk)
-        levels.append(np.einsum("ih,hwc,jw->ijc", R, levels[0], C))
+        # separable: rows then columns (two matrix products per channel, not one 4-index contraction)
+        levels.append(np.stack([R @ levels[0][..., c] @ C.T for c in range(rgb.shape[2])], -1))
         k += 1
     return [lv.astype(np.float32) for lv in levels]
 
