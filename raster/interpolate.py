@@ -38,7 +38,13 @@ def barycentrics(st: ScreenTriangles, lam, clipped: bool = True):
     """
     b = [lam[0] * st.iw0, lam[1] * st.iw1, lam[2] * st.iw2]
     inv = dr.rcp(b[0] + b[1] + b[2])
-    b = [bk * inv for bk in b]
+    return over_original(st, [bk * inv for bk in b], clipped)
+
+
+def over_original(st: ScreenTriangles, b, clipped: bool = True):
+    """Weights (or their derivatives) b_i over the clipped triangle's vertices, as weights over the
+    original triangle's: sum_i b_i q_i, or without clipping b in the file's vertex order (setup's
+    flip undone)."""
     if not clipped:
         return type(st.q0)(b[0], dr.select(st.flip, b[2], b[1]), dr.select(st.flip, b[1], b[2]))
     return b[0] * st.q0 + b[1] * st.q1 + b[2] * st.q2
@@ -117,10 +123,7 @@ def derivatives_at(T, sti, sx, sy, clipped: bool = True):
         du = [dl[i] * iw[i] for i in range(3)]
         dD = du[0] + du[1] + du[2]
         db = [T.Float((du[i] - u[i] * inv_D * dD) * inv_D) for i in range(3)]
-        if not clipped:
-            out.append(T.Array3f(db[0], dr.select(sti.flip, db[2], db[1]), dr.select(sti.flip, db[1], db[2])))
-        else:
-            out.append(db[0] * sti.q0 + db[1] * sti.q1 + db[2] * sti.q2)
+        out.append(over_original(sti, db, clipped))
     return out[0], out[1]
 
 

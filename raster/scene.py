@@ -215,12 +215,8 @@ class _Ctx:
         raise RasterError(f"{place}: {msg}", self.where)
 
 
-def table(ctx: "_Ctx", data: Any, keys: dict, place: str) -> dict:
-    """``data`` checked against ``keys`` ({key: (default, check)}), defaults filled in."""
-    return _table(ctx, data, keys, place)
-
-
 def _table(ctx: _Ctx, data: Any, keys: dict, place: str) -> dict:
+    """``data`` checked against ``keys`` ({key: (default, check)}), defaults filled in."""
     if not isinstance(data, dict):
         ctx.fail(place, f"expected a table, got {_show(data)}")
     for k in data:
@@ -242,6 +238,9 @@ def _table(ctx: _Ctx, data: Any, keys: dict, place: str) -> dict:
             out[k] = default
     return out
 
+
+
+table = _table          # for the harness's own tables (references/tables.py)
 
 def parse(data: dict, where: str = "scene", base: Path | None = None) -> Scene:
     """Validate a TOML document (already parsed) into a Scene; ``base`` resolves mesh paths."""

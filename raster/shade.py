@@ -83,17 +83,6 @@ class Lights:
         return Lights([l for l in scene.lights if l.direct], tuple(float(o) for o in origin),
                       ambient_sum(scene.lights))
 
-    @property
-    def point(self) -> list:
-        """(position relative to the origin, intensity) of every point light."""
-        return [(tuple(p - o for p, o in zip(l.position, self.origin)), l.intensity)
-                for l in self.direct if l.type == "point"]
-
-    @property
-    def directional(self) -> list:
-        """(unit direction of travel, irradiance) of every directional light."""
-        return [(tuple(-x for x in l.unit()), l.irradiance) for l in self.direct if l.type == "directional"]
-
 
 def safe_normalize(v, fallback):
     """v / |v|, or ``fallback`` where v is (nearly) the zero vector: never NaN."""

@@ -257,9 +257,7 @@ def texture(tex, uv, filter: str = "bilinear", wrap: str = "repeat", uv_dx=None,
     (..., c) float32 numpy.
     """
     from .backend import get
-    if filter in MIP_FILTERS and wrap in _WRAP:
-        return _mip_texture(tex, uv, filter, wrap, uv_dx, uv_dy, lod_bias, get(backend, "single"))
-    if filter not in _FILTER or wrap not in _WRAP:
+    if (filter not in _FILTER and filter not in MIP_FILTERS) or wrap not in _WRAP:
         raise RasterError(f"unknown filter {filter!r} or wrap {wrap!r} (filters: {', '.join([*_FILTER, *MIP_FILTERS])}; "
                           f"wraps: {', '.join(_WRAP)})")
     if isinstance(tex, (str, Path)):
@@ -274,33 +272,29 @@ def texture(tex, uv, filter: str = "bilinear", wrap: str = "repeat", uv_dx=None,
     if not (np.isfinite(tex).all() and np.isfinite(uv).all()):
         raise RasterError("tex or uv holds NaN or Inf")
     T = get(backend, "single")
-    t = T.Texture2f(T.TensorXf(np.ascontiguousarray(tex)), use_accel=False, migrate=False,
-                    filter_mode=_FILTER[filter], wrap_mode=_WRAP[wrap])
     flat = uv.reshape(-1, 2)
-    out = t.eval(T.Array2f(flat[:, 0].tolist(), (1.0 - flat[:, 1]).tolist()))
-    return np.stack([np.array(c) for c in out], -1).reshape(uv.shape[:-1] + (tex.shape[2],)).astype(np.float32)
+    if filter in MIP_FILTERS:
+        chans = _mip_lookup(T, tex, flat, uv.shape, filter, wrap, uv_dx, uv_dy, lod_bias)
+    else:
+        t = T.Texture2f(T.TensorXf(np.ascontiguousarray(tex)), use_accel=False, migrate=False,
+                        filter_mode=_FILTER[filter], wrap_mode=_WRAP[wrap])
+        chans = t.eval(T.Array2f(flat[:, 0].tolist(), (1.0 - flat[:, 1]).tolist()))
+    return np.stack([np.array(c) for c in chans], -1).reshape(uv.shape[:-1] + (tex.shape[2],)).astype(np.float32)
 
 
-def _mip_texture(tex, uv, filter, wrap, uv_dx, uv_dy, lod_bias, T):
-    """raster.texture for the mip filters."""
-    if isinstance(tex, (str, Path)):
-        tex = read_linear(Path(tex), "texture")
-    tex = np.asarray(tex, dtype=np.float32)
-    tex = tex[..., None] if tex.ndim == 2 else tex
-    if tex.ndim != 3 or tex.shape[2] not in (1, 3):
+def _mip_lookup(T, tex, flat, shape, filter, wrap, uv_dx, uv_dy, lod_bias) -> list:
+    """raster.texture's mip filters: the channels at the (n, 2) UVs ``flat``."""
+    if tex.shape[2] not in (1, 3):
         raise RasterError(f"the mip filters take (h, w, 1) or (h, w, 3) textures, got shape {tex.shape}")
-    uv = np.asarray(uv, dtype=np.float64)
-    flat = uv.reshape(-1, 2)
     mip = MipMap(T, tex, wrap)
     u, v = T.Float32(flat[:, 0].tolist()), T.Float32(flat[:, 1].tolist())
     if uv_dx is None or uv_dy is None:
         out = mip.bilinear(dr.zeros(T.UInt32, len(flat)), u, v)
     else:
-        d = [np.broadcast_to(np.asarray(a, dtype=np.float64), uv.shape).reshape(-1, 2) for a in (uv_dx, uv_dy)]
+        d = [np.broadcast_to(np.asarray(a, dtype=np.float64), shape).reshape(-1, 2) for a in (uv_dx, uv_dy)]
         out = mip.lookup(T.Array2f(u, v), *[T.Array2f(x[:, 0].tolist(), x[:, 1].tolist()) for x in d], filter,
                          float(lod_bias))
-    chans = [out] if tex.shape[2] == 1 else [out[k] for k in range(3)]
-    return np.stack([np.array(c) for c in chans], -1).reshape(uv.shape[:-1] + (tex.shape[2],)).astype(np.float32)
+    return [out] if tex.shape[2] == 1 else [out[k] for k in range(3)]
 
 
 callable_module(__name__, texture)
