@@ -23,6 +23,7 @@ over it (see effects.py, and ``raster info``).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import importlib.util
 import sys
 
@@ -199,17 +200,25 @@ def user_function(scene: Scene, name: str, key: str, alternatives: str = ""):
     path = scene.folder / f"{module}.py"
     if not path.is_file():
         raise RasterError(f"shader module {module!r} not found (looked for {path})", where)
+    st = path.stat()
+    mod = _user_module(str(path.resolve()), module, st.st_mtime_ns, st.st_size, str(path), where)
+    fn = getattr(mod, func, None)
+    if not callable(fn):
+        raise RasterError(f"{path} has no function {func!r}", where)
+    return fn
+
+
+@functools.lru_cache(maxsize=32)
+def _user_module(path: str, module: str, mtime_ns: int, size: int, shown: str, where: str):
+    """The user's module at ``path``, imported once per version of the file (not once per frame)."""
     try:
         spec = importlib.util.spec_from_file_location(f"raster_user_shader_{module}", path)
         mod = importlib.util.module_from_spec(spec)
         sys.modules[spec.name] = mod
         spec.loader.exec_module(mod)
     except Exception as e:  # the user's module failed to import: say where and why, in one line
-        raise RasterError(f"shader module {path} failed to import ({e.__class__.__name__}: {e})", where) from None
-    fn = getattr(mod, func, None)
-    if not callable(fn):
-        raise RasterError(f"{path} has no function {func!r}", where)
-    return fn
+        raise RasterError(f"shader module {shown} failed to import ({e.__class__.__name__}: {e})", where) from None
+    return mod
 
 
 def shade(position, normal, uv=None, *, material: dict | None = None, lights=(), shader="blinn_phong",

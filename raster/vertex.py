@@ -98,6 +98,12 @@ def _matmul(T: Types, m: np.ndarray, x, y, z, w=None):
     return rows
 
 
+def unit(T: Types, n):
+    """n / |n|, and +z for a zero normal: never NaN."""
+    n2 = dr.squared_norm(n)
+    return dr.select(n2 > 0, n * dr.rsqrt(dr.maximum(n2, 1e-30)), T.Array3f(0, 0, 1))
+
+
 def transform_vertices(T: Types, positions, normals, model: np.ndarray, view_proj: np.ndarray):
     """world = M p, n_world = normalize((M^-1)^T n), clip = (P V) world.
 
@@ -106,8 +112,7 @@ def transform_vertices(T: Types, positions, normals, model: np.ndarray, view_pro
     """
     world = T.Array3f(*_matmul(T, model[:3], positions.x, positions.y, positions.z))
     n = T.Array3f(*_matmul(T, normal_matrix(model), normals.x, normals.y, normals.z))
-    n2 = dr.squared_norm(n)
-    n = dr.select(n2 > 0, n * dr.rsqrt(dr.maximum(n2, 1e-30)), T.Array3f(0, 0, 1))   # never NaN
+    n = unit(T, n)
     clip = T.Array4f(*_matmul(T, view_proj, world.x, world.y, world.z))
     return world, n, clip
 
@@ -226,8 +231,7 @@ def run_vertex_shader(T, scene, g: Geometry, view_proj: np.ndarray) -> None:
             raise RasterError(f"{scene.render.vertex_shader} returned a {name} of {dr.width(value)} lanes for "
                               f"{n} vertices", where)
     g.world = T.Array3f(v.position) - eye
-    n2 = dr.squared_norm(T.Array3f(v.normal))
-    g.normal = dr.select(n2 > 0, T.Array3f(v.normal) * dr.rsqrt(dr.maximum(n2, 1e-30)), T.Array3f(0, 0, 1))
+    g.normal = unit(T, T.Array3f(v.normal))
     g.uv = T.Array2f(v.uv)
     g.attributes = dict(v.attributes)
     g.clip = T.Array4f(*_matmul(T, view_proj, g.world.x, g.world.y, g.world.z))

@@ -148,3 +148,22 @@ def test_info_lists_the_vertex_shader_and_the_attributes(tmp_path, capsys):
     simulated = out.split("not simulated:")[0]
     assert "vertex shader" in simulated and "progs:wobble" in simulated
     assert "custom attributes" in simulated and "objects[0] (temp)" in simulated
+
+
+def test_a_shader_module_is_imported_once_per_version_of_its_file(tmp_path):
+    """Renders reuse the imported module; an edited file is imported again (its new code is used)."""
+    import os
+    sc = scene(tmp_path, [SPHERE], {"shader": "progs:show_temp"})
+    (tmp_path / "progs.py").write_text("N = []\ndef grey(frag, mat, lights):\n    N.append(1)\n"
+                                       "    return type(frag.position)(0.25, 0.25, 0.25)\n")
+    sc.render.shader = "progs:grey"
+    a = raster.render(sc)
+    raster.render(sc)
+    from raster import shade
+    fn = shade.resolve_shader(sc)
+    assert len(fn.__globals__["N"]) == 2                     # one module, run by both renders
+    (tmp_path / "progs.py").write_text("def grey(frag, mat, lights):\n    return type(frag.position)(0.5, 0.5, 0.5)\n")
+    st = (tmp_path / "progs.py").stat()
+    os.utime(tmp_path / "progs.py", ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    b = raster.render(sc)
+    assert a.rgb.max() == pytest.approx(0.25) and b.rgb.max() == pytest.approx(0.5)
