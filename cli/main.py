@@ -290,25 +290,122 @@ def validate(checks, report_dir, store_dir, reference, thorough, json_out):
     with click.progressbar(length=len(paths), label="checks", show_pos=True, file=sys.stderr) as bar:
         outcomes = val.run(paths, progress=lambda k, n: bar.update(1), ref_store=st, reference=reference,
                            thorough=thorough)
-    w = max([len(r.check) for o in outcomes for r in o.rows] + [5])
-    m = max([len(r.metric) for o in outcomes for r in o.rows] + [6])
-    c = max([len(r.threshold) for o in outcomes for r in o.rows] + [9])
-    # the threshold names the critical value of each statistic, and its p-value
-    click.echo(f"{'check':<{w}}  {'metric':<{m}} {'value':>12}  {'threshold':<{c}} verdict")
-    for o in outcomes:
-        for r in o.rows:
-            click.echo(f"{r.check:<{w}}  {r.metric:<{m}} {r.value:>12.4g}  {r.threshold:<{c}} {r.verdict}")
+    _table(outcomes)         # the threshold names the critical value of each statistic, and its p-value
     page = val.report(outcomes, report_dir)
     if json_out:
-        import json as json_mod
-        from raster.image import atomic_write
-        rows = [{"check": r.check, "metric": r.metric, "value": r.value, "threshold": r.threshold,
-                 "verdict": r.verdict} for o in outcomes for r in o.rows]
-        atomic_write(json_out, lambda tmp: Path(tmp).write_text(json_mod.dumps({"rows": rows}, indent=1)))
+        _rows_json(outcomes, json_out)
     failed = [o.name for o in outcomes if not o.passed]
     click.echo(f"{len(outcomes) - len(failed)} of {len(outcomes)} checks pass"
                + (f"; failing: {', '.join(failed)}" if failed else "") + f". Report: {page}")
     return 1 if failed else 0
+
+
+@app.group()
+def suite():
+    """The checks as a reference test suite for any renderer: export them, run a renderer, judge it."""
+
+
+@suite.command("export")
+@click.argument("folder", type=click.Path(file_okay=False, path_type=Path))
+@click.argument("checks", nargs=-1, type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option("--format", "formats", default="json,gltf,obj", show_default=True, metavar="LIST",
+              help="Comma-separated: json (arrays, matrices, conventions), gltf (.glb with KHR_lights_punctual "
+                   "and the Blinn-Phong constants in extras), obj (.obj + .mtl, the camera and lights as "
+                   "'# raster' comments).")
+@click.option("--overwrite", is_flag=True, help="Replace files that exist in FOLDER (never done without it).")
+def suite_export(folder, checks, formats, overwrite):
+    """Write every check scene (default: the shipped checks) into FOLDER as NAME.json, NAME.glb and
+    NAME.obj + NAME.mtl, with its textures. Each file is complete on its own: geometry in world space,
+    the camera's exact view and projection matrices, the lights with their units, the Blinn-Phong
+    constants, the shading frequency, the sample count and the output conventions (docs/suite.md).
+    """
+    from references import export, store, validate as val
+    fmts = [f.strip() for f in formats.split(",") if f.strip()]
+    bad = [f for f in fmts if f not in export.FORMATS]
+    if bad or not fmts:
+        raise click.BadParameter(f"{', '.join(bad) or 'nothing'}: choose from {', '.join(export.FORMATS)}",
+                                 param_hint="--format")
+    if folder.exists() and not folder.is_dir():
+        raise RasterError("is not a folder", str(folder))
+    paths = list(checks) or store.check_scenes()
+    scenes = [val.check_scene(p) for p in paths]
+    if not overwrite:
+        there = [folder / f"{sc.name}{export.SUFFIX[f]}" for sc in scenes for f in fmts]
+        there = [p for p in there if p.exists()]
+        if there:
+            raise RasterError(f"{len(there)} file(s) exist ({there[0].name}{', ...' if len(there) > 1 else ''}); "
+                              f"pass --overwrite to replace them", str(folder))
+    for sc in scenes:
+        files = export.export(sc, folder, fmts)
+        click.echo("  ".join(str(p) for p in files.values()))
+    click.echo(f"{len(scenes)} check(s) exported to {folder}")
+
+
+@suite.command("run")
+@click.argument("checks", nargs=-1, type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option("--renderer", "template", required=True, metavar="'CMD {scene} {out}'",
+              help="The renderer's command line, run by the shell once per check: {scene} is the exported scene "
+                   "file, {out} the image it must write.")
+@click.option("--format", "fmt", type=click.Choice(["json", "gltf", "obj"]), default="json", show_default=True,
+              help="Which export {scene} is.")
+@click.option("--output-format", type=click.Choice(["exr", "pfm", "png"]), default="exr", show_default=True,
+              help="The extension of {out}. PNG is read as 8-bit sRGB (its rounding is allowed for).")
+@click.option("--report", "report_dir", type=click.Path(file_okay=False, path_type=Path), default=Path("suite-report"),
+              show_default=True, help="Folder of the HTML report, the exported scenes and the images.")
+@click.option("--timeout", type=click.FloatRange(0.1, 86400), default=300.0, show_default=True,
+              help="Seconds one render may take; past it the check fails.")
+@click.option("--spp", type=click.IntRange(1, 1 << 20), default=None,
+              help="Samples per pixel the renderer takes, where its image does not say (EXR attribute raster:spp). "
+                   "[default: the export's samples_per_pixel, 16]")
+@click.option("--judge-edges", is_flag=True,
+              help="Judge edge pixels too (silhouettes, cuts, texel boundaries). [default: reported apart]")
+@click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path), help="Write every row as JSON.")
+@STORE_OPTION
+def suite_run(checks, template, fmt, output_format, report_dir, timeout, spp, judge_edges, json_out, store_dir):
+    """Run another renderer on every check (default: the shipped checks) and judge its images
+    against the stored Mitsuba references, with validate's statistics: each pixel as the renderer's
+    spp samples of the pixel's area average (docs/suite.md). Prints a table and writes the HTML
+    report; exits 0 when every check passes, 1 otherwise (a renderer that fails, times out or writes
+    no image fails its check), 2 on bad input.
+
+    Example: raster suite run --renderer 'python examples/gl_renderer.py {scene} {out}'
+    """
+    from references import store, suite as su, validate as val
+    st = store.Store(store_dir)
+    paths = list(checks) or store.check_scenes()
+    su.command(template, Path("scene"), Path("out"))     # both placeholders, before the bar starts
+    with click.progressbar(length=len(paths), label="checks", show_pos=True, file=sys.stderr) as bar:
+        outcomes = su.run(template, paths, report_dir, fmt, output_format, timeout, spp, judge_edges, st,
+                          progress=lambda k, n: bar.update(1))
+    _table(outcomes)
+    page = val.report(outcomes, report_dir, "raster suite run", "renderer")
+    if json_out:
+        _rows_json(outcomes, json_out)
+    failed = [o.name for o in outcomes if not o.passed]
+    click.echo(f"{len(outcomes) - len(failed)} of {len(outcomes)} checks pass"
+               + (f"; failing: {', '.join(failed)}" if failed else "") + f". Report: {page}")
+    return 1 if failed else 0
+
+
+def _table(outcomes) -> None:
+    """validate's table: check, metric, value, threshold (its critical value), verdict."""
+    w = max([len(r.check) for o in outcomes for r in o.rows] + [5])
+    m = max([len(r.metric) for o in outcomes for r in o.rows] + [6])
+    c = max([len(r.threshold) for o in outcomes for r in o.rows] + [9])
+    click.echo(f"{'check':<{w}}  {'metric':<{m}} {'value':>12}  {'threshold':<{c}} verdict")
+    for o in outcomes:
+        for r in o.rows:
+            click.echo(f"{r.check:<{w}}  {r.metric:<{m}} {r.value:>12.4g}  {r.threshold:<{c}} {r.verdict}")
+        if o.note and not o.passed:
+            click.echo(f"{o.name:<{w}}  {o.note}")
+
+
+def _rows_json(outcomes, path: Path) -> None:
+    import json as json_mod
+    from raster.image import atomic_write
+    rows = [{"check": r.check, "metric": r.metric, "value": r.value, "threshold": r.threshold,
+             "verdict": r.verdict} for o in outcomes for r in o.rows]
+    atomic_write(path, lambda tmp: Path(tmp).write_text(json_mod.dumps({"rows": rows}, indent=1)))
 
 
 @app.command()

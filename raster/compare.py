@@ -133,9 +133,9 @@ class Mismatch(RasterError):
 
 def read(path) -> tuple[np.ndarray, list[str], dict]:
     """(H, W, C) float32 pixels, channel names and the metadata of an image file."""
-    from .image import oiio_path
+    from .image import image_buf, oiio_path
     with quiet_stderr(), oiio_path(path) as name:
-        buf = oiio.ImageBuf(name)
+        buf = image_buf(name)
         buf.read(force=True)                # now: the name may not outlive this block
         if buf.has_error or buf.spec().width == 0:
             raise FileError(f"cannot read the image: {buf.geterror() or 'unknown format'}", str(path))
@@ -271,7 +271,7 @@ class Statistics:
     """
 
     def __init__(self, t, r, se, opts: Options, dof, n_ref, m, edge, spread=None, region=None, test_error=(),
-                 floors=(FLOOR, FLOOR_ABS)):
+                 floors=(FLOOR, FLOOR_ABS), sampled_interior=False):
         self.opts, self.dof = opts, dof
         self.t, self.r, self.se = t, r, se
         H, W, _ = t.shape
@@ -285,13 +285,17 @@ class Statistics:
         self.d = d
         # only se^2 is estimated (from K batches, K - 1 degrees of freedom); everything else is fixed
         est = se ** 2
-        self.sigma2_interior = sigma2(se, self.floor, d) + np.zeros_like(t)
-        known = self.sigma2_interior - est
+        base = sigma2(se, self.floor, d) + np.zeros_like(t)
+        known = base - est
         # at edges TEST is judged as m independent samples of the pixel (a conservative model of a
-        # fixed sample pattern), and REF may have missed a sliver smaller than 1/N of the pixel
+        # fixed sample pattern), and REF may have missed a sliver smaller than 1/N of the pixel;
+        # ``sampled_interior`` judges the interior so too (a renderer whose own integration error is
+        # not measured: `raster suite run`)
         s = spread if spread is not None else se * math.sqrt(n_ref or 1)
+        sampling = s ** 2 / max(m or 1, 1)
         sliver = _local_range(r) / max(n_ref or 1, 1)
-        self.sigma2_edge = est + s ** 2 / max(m or 1, 1) + known + sliver ** 2
+        self.sigma2_interior = base + sampling if sampled_interior else base
+        self.sigma2_edge = est + sampling + known + sliver ** 2
         self.z = (t - r) / np.sqrt(np.where(self.edge[..., None], self.sigma2_edge, self.sigma2_interior) + 1e-300)
         self.nu = self._dof(est)
 
@@ -370,12 +374,15 @@ class Statistics:
 
 
 def compare(test, test_names, ref, ref_names, opts: Options = Options(), ref_meta: dict | None = None,
-            where=("TEST", "REF"), test_meta: dict | None = None, test_error=()) -> Result:
+            where=("TEST", "REF"), test_meta: dict | None = None, test_error=(),
+            sampled_interior: bool = False) -> Result:
     """Compare two images given as arrays with channel names.
 
     ``test_error``: signed estimates of TEST's own integration error, (H, W, 3) each (for
     example TEST minus the same render at a quarter of the samples); none: TEST is taken as
-    converged at interior pixels.
+    converged at interior pixels. ``sampled_interior``: interior
+    pixels too are judged as TEST's m samples of the pixel (s^2 / m added to sigma^2), for a
+    renderer whose integration error is not measured.
     """
     if test.shape[:2] != ref.shape[:2]:
         raise Mismatch(f"sizes differ: TEST is {test.shape[1]}x{test.shape[0]}, REF is {ref.shape[1]}x{ref.shape[0]}")
@@ -411,7 +418,7 @@ def compare(test, test_names, ref, ref_names, opts: Options = Options(), ref_met
         n_ref = K * n if K and n else None
         floors = (float(meta.get("raster:floor", FLOOR)), float(meta.get("raster:floor_abs", FLOOR_ABS)))
         stats_ = Statistics(t, r, se, opts, dof, n_ref, m, edge, spread, region,
-                            [e for e in test_error if e is not None], floors)
+                            [e for e in test_error if e is not None], floors, sampled_interior)
         tests, failing = stats_.run()
         floor = stats_.floor
         interior = ~stats_.edge

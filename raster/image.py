@@ -53,6 +53,15 @@ def oiio_path(path):
     yield name
 
 
+def image_buf(name: str):
+    """An OpenImageIO ImageBuf of file ``name``, PFM rows in the format's order: its rows run bottom
+    to top, and OpenImageIO's reader keeps them so unless asked (pnm:pfmflip; its writer flips)."""
+    import OpenImageIO as oiio
+    config = oiio.ImageSpec()
+    config.attribute("pnm:pfmflip", 1)
+    return oiio.ImageBuf(name, 0, 0, config=config)
+
+
 def exr_channels(image) -> tuple[np.ndarray, list[str]]:
     """(H, W, C) float32 pixels and channel names: R, G, B, A, Z, then the AOVs."""
     planes = [image.rgb, image.alpha[..., None], image.z[..., None]]

@@ -283,6 +283,9 @@ def check_scene(path: Path) -> scene_mod.Scene:
     if any(o.attributes for o in sc.objects):
         raise RasterError("custom attributes: only a user shader reads them, and the reference knows only the "
                           "lecture's Blinn-Phong", str(path))
+    if sc.reference["shadows"] or sc.reference["bounces"]:
+        raise RasterError("asks the reference for shadows or bounces, which the rasterizer has none of: it "
+                          "cannot be judged (remove them, or the scene from the checks)", str(path))
     if sc.check["kind"] == "highlight":
         variants = [f"{s}:{n}" for s in sc.check["shadings"] for n in sc.check["subdivisions"]]
         if len(sc.objects) != 1 or sc.objects[0].shape != "sphere":
@@ -308,9 +311,6 @@ def run(paths: list[Path] | None = None, progress=None, ref_store: store.Store |
         raise RasterError("--reference judges one check scene: give exactly one")
     for i, p in enumerate(paths):
         sc = check_scene(p)
-        if sc.reference["shadows"] or sc.reference["bounces"]:
-            raise RasterError("asks the reference for shadows or bounces, which the rasterizer has none of: it "
-                              "cannot be judged (remove them, or the scene from the checks)", str(p))
         ref_path = Path(reference) if reference is not None else store.reference(p, sc, ref_store)
         rows, images, res, ref, names = image_check(p, sc, ref_path, thorough)
         if analytic_oracle and analytic.unsupported(sc) is None:
@@ -351,15 +351,16 @@ _SCRIPT = ("document.querySelectorAll('figure.flip').forEach(f=>{const top=f.que
            "r.addEventListener('input',set);set();});")
 
 
-def report(outcomes: list[Outcome], folder: Path) -> Path:
+def report(outcomes: list[Outcome], folder: Path, title: str = "raster validate", test: str = "rasterizer") -> Path:
     """An HTML page: a summary (failing checks first), then per check its table, a slider between
     the rasterizer's image and the reference's, the difference map with its legend and the
-    failing pixels."""
+    failing pixels. ``test``: the images' key and caption of the image judged (the rasterizer's, or
+    another renderer's for `raster suite run`)."""
     folder.mkdir(parents=True, exist_ok=True)
     ordered = sorted(outcomes, key=lambda o: (o.passed, o.name))
     failing = sum(not o.passed for o in outcomes)
-    parts = ["<!doctype html><meta charset='utf-8'><title>raster validate</title>", f"<style>{_STYLE}</style>",
-             f"<h1>raster validate: {failing} failing of {len(outcomes)} checks</h1>",
+    parts = [f"<!doctype html><meta charset='utf-8'><title>{html.escape(title)}</title>", f"<style>{_STYLE}</style>",
+             f"<h1>{html.escape(title)}: {failing} failing of {len(outcomes)} checks</h1>",
              "<table id='summary'><tr><th>check</th><th>verdict</th><th>failing tests</th><th>note</th></tr>"]
     for o in ordered:
         bad = [r.metric for r in o.rows if r.passed is False]
@@ -396,15 +397,15 @@ def report(outcomes: list[Outcome], folder: Path) -> Path:
                          f"<figcaption>{html.escape(label)} {link}</figcaption></figure>")
             if label == "difference":
                 parts.append(f"<figure class='legend'><img class='ramp' src='{legend}' alt='legend'><br>"
-                             f"<span>|rasterizer - reference|: 0 (black) to {0.05 * peak:.3g} and above (white), "
+                             f"<span>|{test} - reference|: 0 (black) to {0.05 * peak:.3g} and above (white), "
                              f"5% of the image's peak</span></figure>")
-        if "rasterizer" in pngs and "reference" in pngs:
-            h, w = o.images["rasterizer"].shape[:2]
+        if test in pngs and "reference" in pngs:
+            h, w = o.images[test].shape[:2]
             parts.append(f"<figure class='flip'><div class='slider' style='height:{192 * h / w:.0f}px'>"
                          f"<img class='bottom' src='{pngs['reference']}' alt='reference'>"
-                         f"<img class='top' src='{pngs['rasterizer']}' alt='rasterizer'></div>"
+                         f"<img class='top' src='{pngs[test]}' alt='{test}'></div>"
                          f"<input type='range' min='0' max='100' value='50' aria-label='slider'>"
-                         f"<figcaption>slide: the rasterizer left of the cut, the reference right of it</figcaption>"
+                         f"<figcaption>slide: the {test} left of the cut, the reference right of it</figcaption>"
                          f"</figure>")
         parts.append("</div>")
     parts.append(f"<script>{_SCRIPT}</script>")

@@ -1,0 +1,252 @@
+"""`raster suite run`: someone else's renderer on every check, judged against the stored references.
+
+For each check the exported scene (references/export.py) is handed to the renderer's command,
+``CMD {scene} {out}``, which must write the image ``{out}``. The image is judged against the
+check's stored Mitsuba reference with validate's statistics (raster.compare, docs/statistics.md),
+with what is not known about a foreign renderer modelled, not assumed:
+
+- its integration error is not measured (validate renders ours again at a quarter of the
+  samples): every pixel, interior or edge, is judged as m independent samples of the pixel, the
+  reference's within-pixel spread s adding s^2 / m to sigma^2. m is the image's ``raster:spp``
+  attribute, else ``--spp``, else the export's samples_per_pixel. A renderer that samples the
+  pixel centre only says m = 1, and is judged fairly at interior pixels: there the pixel's
+  radiance varies smoothly, and its centre lies within s of the average;
+- edges (silhouettes, the specular cut, texel boundaries) hold what antialiasing decides: their
+  tests are reported apart, and judged only with ``judge_edges``;
+- a PNG (read by OpenImageIO, 8 or 16 bits) is taken as sRGB, decoded to linear by the curve's
+  formula; its rounding, up to half a code step (q / 2, q the step's linear size at that pixel),
+  is allowed as an error of TEST of one sign (a flat region rounds every pixel the same way), and
+  a pixel stored at the top code (255) may hide any value above 1 (the reference's excess over 1
+  is allowed there). At 8 bits q / 2 is 0.1% to 0.7% of the linear value from bright to dark: a
+  PNG cannot show an error smaller than that;
+- a highlight check's peak position, peak value and half-peak area are measured on the image
+  against the true sphere's, as validate measures its gated variant.
+
+Exit codes as validate: 0 every check passes, 1 one fails (a renderer that crashed, timed out
+or wrote no image fails its check), 2 bad input.
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import os
+import shlex
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+
+from raster import compare
+from raster.errors import RasterError
+
+from . import analytic, export, store, validate
+
+OUTPUT_FORMATS = ("exr", "pfm", "png")
+DEFAULT_TIMEOUT = 300.0
+
+
+@dataclasses.dataclass
+class Rendered:
+    """A renderer's image of one check, or why there is none."""
+    rgb: np.ndarray | None          # (H, W, 3) float64, linear
+    spp: int | None                 # samples per pixel it says it took (raster:spp), None: not said
+    rounding: np.ndarray | None     # (H, W, 3) half a code step of its encoding (PNG), linear; None: float
+    clipped: np.ndarray | None      # (H, W) bool: stored at the encoding's maximum (PNG's 255)
+    seconds: float
+    error: str = ""
+
+
+def command(template: str, scene: Path, out: Path) -> str:
+    """The renderer's command line for one check: {scene} and {out} quoted for the shell."""
+    for key in ("{scene}", "{out}"):
+        if key not in template:
+            raise RasterError(f"--renderer must contain {key} (for example 'my_renderer {{scene}} {{out}}')")
+    return template.replace("{scene}", shlex.quote(str(scene))).replace("{out}", shlex.quote(str(out)))
+
+
+def read_image(path: Path) -> Rendered:
+    """An output image as linear float RGB (PNG: 8-bit sRGB decoded, its rounding and clipping noted)."""
+    import OpenImageIO as oiio
+    from raster.image import image_buf, oiio_path
+    from raster.errors import quiet_stderr
+    with quiet_stderr(), oiio_path(path) as name:
+        buf = image_buf(name)
+        buf.read(force=True)
+        if buf.has_error or buf.spec().width == 0:
+            raise compare.FileError(f"cannot read the image: {buf.geterror() or 'unknown format'}", str(path))
+        spec = buf.spec()
+        meta = {a.name: a.value for a in spec.extra_attribs}
+        names = list(spec.channelnames)
+        # integer pixels (PNG, 8 or 16 bits) are sRGB-encoded, float ones (EXR, PFM) linear
+        encoded = spec.format.basetype in (oiio.UINT8, oiio.UINT16)
+        top = 255 if spec.format.basetype == oiio.UINT8 else 65535
+        rounding = clipped = None
+        if encoded:
+            # decoded by the curve's formula: OpenImageIO's colorconvert keeps 8 bits (then rounds the
+            # linear values to 1/255) or, in float, differs from the curve by up to 2.4e-5
+            codes = np.asarray(buf.get_pixels(oiio.UINT16 if top > 255 else oiio.UINT8))
+            codes = codes.reshape(spec.height, spec.width, spec.nchannels)
+            px = _srgb_to_linear(codes / top)
+        else:
+            px = np.asarray(buf.get_pixels(oiio.FLOAT)).reshape(spec.height, spec.width, spec.nchannels)
+    if spec.nchannels < 3:
+        raise compare.Mismatch(f"has {spec.nchannels} channel(s): R, G, B are needed", str(path))
+    idx = [names.index(c) for c in compare.COLOUR] if all(c in names for c in compare.COLOUR) else [0, 1, 2]
+    rgb = px[..., idx].astype(np.float64)
+    if encoded:
+        c = codes[..., idx].astype(np.float64)
+        step = _srgb_to_linear(np.minimum(c + 0.5, top) / top) - _srgb_to_linear(np.maximum(c - 0.5, 0) / top)
+        rounding = step / 2
+        clipped = (codes[..., idx] == top).any(-1)
+    spp = meta.get("raster:spp")
+    try:
+        spp = int(spp) if spp is not None else None
+    except (TypeError, ValueError):
+        raise compare.FileError(f"raster:spp = {spp!r} is not a whole number of samples", str(path)) from None
+    return Rendered(rgb, spp if spp and spp > 0 else None, rounding, clipped, 0.0)
+
+
+def _srgb_to_linear(x):
+    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
+
+
+def render(template: str, scene_file: Path, out: Path, timeout: float) -> Rendered:
+    """Run the renderer on one exported scene; the image it wrote, or why there is none."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if out.exists():
+        out.unlink()             # an image left by an earlier run must not pass for this one's
+    cmd = command(template, scene_file, out)
+    t0 = time.perf_counter()
+    # its own process group, so that a timeout stops the shell and everything it started
+    p = subprocess.Popen(cmd, shell=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         start_new_session=True, env=dict(os.environ, RASTER_SUITE_CHECK=scene_file.stem))
+    try:
+        stdout, stderr = p.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(p.pid, signal.SIGKILL)
+        p.communicate()
+        return Rendered(None, None, None, None, timeout, f"timed out after {timeout:g} s: {cmd}")
+    except BaseException:          # Ctrl-C: take the renderer down too
+        os.killpg(p.pid, signal.SIGKILL)
+        raise
+    dt = time.perf_counter() - t0
+    if p.returncode != 0:
+        tail = " | ".join((stderr or stdout).strip().splitlines()[-3:])
+        return Rendered(None, None, None, None, dt, f"exit code {p.returncode}: {tail or 'no output'}")
+    if not out.is_file():
+        return Rendered(None, None, None, None, dt, f"wrote no image at {out}")
+    try:
+        r = read_image(out)
+    except RasterError as e:
+        return Rendered(None, None, None, None, dt, str(e))
+    r.seconds = dt
+    return r
+
+
+def _edge_test(t: compare.Test) -> bool:
+    return t.family == "edges" or t.name.endswith(" edges")
+
+
+def judge(sc, rendered: Rendered, ref_path: Path, spp: int, judge_edges: bool = False) -> validate.Outcome:
+    """One check's image against its reference: validate's statistics, TEST as ``spp`` samples a pixel."""
+    name = sc.name
+    if rendered.rgb is None:
+        return validate.Outcome(name, [validate.Row(name, "renderer wrote an image", 0.0, "yes", False)], {},
+                                False, rendered.error)
+    ref, names, meta = compare.read(ref_path)
+    rgb = rendered.rgb
+    if rgb.shape[:2] != ref.shape[:2]:
+        return validate.Outcome(name, [validate.Row(name, "image size is the film's", 0.0, "yes", False)], {}, False,
+                                f"the image is {rgb.shape[1]}x{rgb.shape[0]}, the film {ref.shape[1]}x{ref.shape[0]}")
+    errors = []
+    if rendered.rounding is not None:
+        # the encoding's rounding, up to half a code step: a bound, counted as of one sign over a
+        # region (a flat region rounds every pixel the same way), and at the top code the truth may
+        # be anything above 1
+        r = ref[..., :3].astype(np.float64)
+        errors.append(rendered.rounding + np.where(rendered.clipped[..., None], np.maximum(r - 1.0, 0.0), 0.0))
+    res = compare.compare(rgb.astype(np.float32), ["R", "G", "B"], ref, names, validate.options(sc), meta,
+                          ("renderer", "reference"), {"raster:spp": spp}, errors, sampled_interior=True)
+    rows = []
+    for t in res.tests:
+        apart = _edge_test(t) and not judge_edges
+        rows.append(validate.Row(name, t.name + (" [edges: reported apart]" if apart else ""), t.value,
+                                 t.threshold, None if apart else t.passed))
+    m = res.metrics
+    rows.append(validate.Row(name, "relative bias (interior)", m.get("bias_relative", float("nan")), "", None))
+    rows.append(validate.Row(name, "rel MSE", m["rel_mse"], "", None))
+    rows.append(validate.Row(name, "NaN/Inf pixels", m["nonfinite_pixels"], "0", m["nonfinite_pixels"] == 0))
+    rows.append(validate.Row(name, f"samples per pixel judged ({'image' if rendered.spp else 'assumed'})", spp, "",
+                             None))
+    rows.append(validate.Row(name, "render time (s)", rendered.seconds, "", None))
+    if sc.check["kind"] == "highlight":
+        rows += highlight_rows(sc, rgb, rendered.clipped is not None and bool(rendered.clipped.any()))
+    judged = [r for r in rows if r.passed is not None]
+    images = {"renderer": rgb, "reference": ref[..., :3], "difference": res.error,
+              "failing": validate._failing(res)}
+    reasons = [x for x in res.reasons if judge_edges or not x.startswith("edges")]
+    return validate.Outcome(name, rows, images, all(r.passed for r in judged), "; ".join(reasons))
+
+
+def highlight_rows(sc, rgb: np.ndarray, clipped: bool = False) -> list:
+    """The highlight's peak position, peak value and half-peak area against the true sphere's;
+    reported, not judged, where the image clipped its peak (a PNG stores nothing above 1)."""
+    c = sc.check
+    exact = copy.deepcopy(sc)
+    exact.objects[0].shading = "phong"
+    truth, _ = analytic.render(exact, 16)
+    rpeak, rvalue, rarea = validate.highlight_metrics(truth, truth.mean(-1).max())
+    peak, value, area = validate.highlight_metrics(rgb, rvalue)
+    dpos = math.hypot(peak[0] - rpeak[0], peak[1] - rpeak[1])
+    dval, darea = value / rvalue - 1, area / max(rarea, 1) - 1
+    n, tag = sc.name, " [clipped at 1: reported]" if clipped else ""
+    rows = [validate.Row(n, "highlight peak position error (px)" + tag, dpos, f"<= {c['peak_pixels']:g}",
+                         dpos <= c["peak_pixels"]),
+            validate.Row(n, "highlight peak value error" + tag, dval, f"|.| <= {c['peak_value']:g}",
+                         abs(dval) <= c["peak_value"]),
+            validate.Row(n, "highlight half-peak area error" + tag, darea, f"|.| <= {c['half_area']:g}",
+                         abs(darea) <= c["half_area"])]
+    if clipped:
+        for r in rows:
+            r.passed = None
+    return rows
+
+
+def run(template: str, paths: list[Path] | None = None, folder: Path = Path("suite-report"), fmt: str = "json",
+        output_format: str = "exr", timeout: float = DEFAULT_TIMEOUT, spp: int | None = None,
+        judge_edges: bool = False, ref_store: store.Store | None = None, progress=None) -> list[validate.Outcome]:
+    """Export every check, run the renderer on each and judge its image; the outcomes in check order."""
+    if fmt not in export.FORMATS:
+        raise RasterError(f"--format {fmt!r}: choose from {', '.join(export.FORMATS)}")
+    if output_format not in OUTPUT_FORMATS:
+        raise RasterError(f"output format {output_format!r}: choose from {', '.join(OUTPUT_FORMATS)}")
+    paths = paths or store.check_scenes()
+    ref_store = ref_store or store.Store()
+    command(template, Path("scene"), Path("out"))          # both placeholders, before anything runs
+    scenes = []
+    for p in paths:          # every check and its reference first: bad input stops before any render
+        sc = validate.check_scene(p)
+        scenes.append((sc, store.reference(p, sc, ref_store)))
+    out = []
+    for i, (sc, ref_path) in enumerate(scenes):
+        files = export.export(sc, folder / "scenes", (fmt,))
+        rendered = render(template, files[fmt].resolve(), (folder / "images" / f"{sc.name}.{output_format}").resolve(),
+                          timeout)
+        m = rendered.spp or spp or export.DEFAULT_SPP
+        out.append(judge(sc, rendered, ref_path, m, judge_edges))
+        if progress:
+            progress(i + 1, len(scenes))
+    return out
+
+
+def checks() -> list[Path]:
+    """The shipped check scenes (for parametrizing a user's own tests)."""
+    return store.check_scenes()
+
+
+def load_check(path: Path):
+    return validate.check_scene(Path(path))
+
