@@ -359,9 +359,13 @@ def suite_export(folder, checks, formats, overwrite):
                    "[default: the export's samples_per_pixel, 16]")
 @click.option("--judge-edges", is_flag=True,
               help="Judge edge pixels too (silhouettes, cuts, texel boundaries). [default: reported apart]")
+@click.option("--power", is_flag=True,
+              help="Also find, per check, the smallest brightness error (a gain 1 +- e on the renderer's own image) "
+                   "that the check catches: what the suite can tell about this renderer, given its noise.")
 @click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path), help="Write every row as JSON.")
 @STORE_OPTION
-def suite_run(checks, template, fmt, output_format, report_dir, timeout, spp, judge_edges, json_out, store_dir):
+def suite_run(checks, template, fmt, output_format, report_dir, timeout, spp, judge_edges, power, json_out,
+              store_dir):
     """Run another renderer on every check (default: the shipped checks) and judge its images
     against the stored Mitsuba references, with validate's statistics: each pixel as the renderer's
     spp samples of the pixel's area average (docs/suite.md). Prints a table and writes the HTML
@@ -376,11 +380,11 @@ def suite_run(checks, template, fmt, output_format, report_dir, timeout, spp, ju
     su.command(template, Path("scene"), Path("out"))     # both placeholders, before the bar starts
     with click.progressbar(length=len(paths), label="checks", show_pos=True, file=sys.stderr) as bar:
         outcomes = su.run(template, paths, report_dir, fmt, output_format, timeout, spp, judge_edges, st,
-                          progress=lambda k, n: bar.update(1))
+                          progress=lambda k, n: bar.update(1), power=power)
     _table(outcomes)
     page = val.report(outcomes, report_dir, "raster suite run", "renderer")
     if json_out:
-        _rows_json(outcomes, json_out)
+        _rows_json(outcomes, json_out, renderer=template, format=fmt, output_format=output_format)
     failed = [o.name for o in outcomes if not o.passed]
     click.echo(f"{len(outcomes) - len(failed)} of {len(outcomes)} checks pass"
                + (f"; failing: {', '.join(failed)}" if failed else "") + f". Report: {page}")
@@ -400,12 +404,15 @@ def _table(outcomes) -> None:
             click.echo(f"{o.name:<{w}}  {o.note}")
 
 
-def _rows_json(outcomes, path: Path) -> None:
+def _rows_json(outcomes, path: Path, **about) -> None:
+    """Every row as JSON, with what produced it (``about``: the command, for `raster suite run`)."""
     import json as json_mod
     from raster.image import atomic_write
     rows = [{"check": r.check, "metric": r.metric, "value": r.value, "threshold": r.threshold,
              "verdict": r.verdict} for o in outcomes for r in o.rows]
-    atomic_write(path, lambda tmp: Path(tmp).write_text(json_mod.dumps({"rows": rows}, indent=1)))
+    checks = {o.name: "pass" if o.passed else "FAIL" for o in outcomes}
+    data = dict(about, checks=checks, rows=rows)
+    atomic_write(path, lambda tmp: Path(tmp).write_text(json_mod.dumps(data, indent=1)))
 
 
 @app.command()

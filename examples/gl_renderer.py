@@ -2,7 +2,7 @@
 
     raster suite run --renderer 'python examples/gl_renderer.py {scene} {out}'
 
-It reads NAME.json (`raster suite export`), draws it with moderngl (Mesa's llvmpipe on a machine
+It reads NAME.json, NAME.glb or NAME.obj (`raster suite export`, any one), draws it with moderngl (Mesa's llvmpipe on a machine
 without a GPU) and writes a linear float EXR. Antialiasing by supersampling: the film is drawn
 at k times its size and each pixel is the mean of its k x k samples, a box filter, written as
 the EXR attribute raster:spp = k^2 so that the judge knows the sample count.
@@ -89,9 +89,83 @@ def srgb_to_linear(x: np.ndarray) -> np.ndarray:
 
 
 def load(path: Path) -> dict:
+    """The scene as NAME.json holds it, from any of the three exports."""
+    if path.suffix == ".glb":
+        return load_gltf(path)
+    if path.suffix == ".obj":
+        return load_obj(path)
     scene = json.loads(path.read_text())
     if scene.get("format") != "raster-suite":
         sys.exit(f"{path}: not a raster suite scene")
+    return scene
+
+
+def load_gltf(path: Path) -> dict:
+    """NAME.glb: meshes through trimesh; camera, lights and materials from the glTF tree itself."""
+    import struct
+    import trimesh
+    data = path.read_bytes()
+    length = struct.unpack_from("<I", data, 12)[0]             # the first chunk is the JSON
+    tree = json.loads(data[20:20 + length])
+    scene = dict(tree["scenes"][0]["extras"]["raster"])        # film, camera, lights, ambient, conventions
+    meshes = trimesh.load(path, process=False).geometry
+    scene["objects"] = []
+    for node in tree["nodes"]:
+        if "mesh" not in node:
+            continue
+        mesh = tree["meshes"][node["mesh"]]
+        m = meshes[mesh["name"]]
+        bp = tree["materials"][mesh["primitives"][0]["material"]]["extras"]["blinn_phong"]
+        obj = {"positions": m.vertices, "normals": m.vertex_normals, "triangles": m.faces, "material": dict(bp)}
+        uv = getattr(m.visual, "uv", None)
+        if uv is not None:
+            obj["uv"] = uv                       # trimesh turns glTF's 1 - v back into v
+        if "kd_texture" in bp:                   # the image embedded in the .glb
+            image = m.visual.material.baseColorTexture
+            obj["material"]["kd_texture"] = dict(bp["kd_texture"], image=np.asarray(image.convert("RGB")))
+        scene["objects"].append(obj)
+    return scene
+
+
+def load_obj(path: Path) -> dict:
+    """NAME.obj: geometry through trimesh; the '# raster KEY value' lines and the MTL by hand."""
+    import trimesh
+    scene, mtl = {}, {}
+    for line in path.read_text().splitlines():
+        if line.startswith("# raster "):
+            key, value = line[len("# raster "):].split(" ", 1)
+            scene[key] = json.loads(value)
+        elif line.startswith("mtllib "):
+            name = None
+            for m in (path.parent / line.split(None, 1)[1]).read_text().splitlines():
+                word = m.split()
+                if not word:
+                    continue
+                if word[0] == "newmtl":
+                    name = word[1]
+                    mtl[name] = {}
+                elif word[0] in ("Ka", "Kd", "Ks"):
+                    mtl[name][word[0].lower()] = [float(x) for x in word[1:4]]
+                elif word[0] == "Ns":
+                    mtl[name]["p"] = float(word[1])
+                elif word[0] == "map_Kd":
+                    mtl[name]["file"] = word[1]
+                elif m.startswith("# filter"):          # "# filter bilinear, wrap repeat"
+                    mtl[name]["filter"], mtl[name]["wrap"] = word[2].rstrip(","), word[4]
+    shading = scene.pop("shading")
+    loaded = trimesh.load(path, process=False, group_material=False, split_object=True, maintain_order=True)
+    geometry = loaded.geometry if hasattr(loaded, "geometry") else {"object0": loaded}
+    scene["objects"] = []
+    for i, name in enumerate(sorted(geometry, key=lambda n: int("".join(c for c in n if c.isdigit()) or 0))):
+        m, props = geometry[name], mtl[f"object{i}"]
+        mat = {"ka": props["ka"], "kd": props["kd"], "ks": props["ks"], "p": props["p"], "shading": shading[i]}
+        if "file" in props:
+            mat["kd_texture"] = {"file": props["file"], "filter": props["filter"], "wrap": props["wrap"]}
+        obj = {"positions": m.vertices, "normals": m.vertex_normals, "triangles": m.faces, "material": mat}
+        uv = getattr(m.visual, "uv", None)
+        if uv is not None:
+            obj["uv"] = uv
+        scene["objects"].append(obj)
     return scene
 
 
@@ -145,8 +219,11 @@ def draw(scene: dict, folder: Path, k: int, bug: str | None, gl_srgb: bool = Fal
         prog["textured"].value = "kd_texture" in mat
         if "kd_texture" in mat:
             t = mat["kd_texture"]
-            img = oiio.ImageBuf(str(folder / t["file"]))
-            texels = np.asarray(img.get_pixels(oiio.UINT8)).reshape(img.spec().height, img.spec().width, -1)
+            if "image" in t:
+                texels = t["image"]
+            else:
+                img = oiio.ImageBuf(str(folder / t["file"]))
+                texels = np.asarray(img.get_pixels(oiio.UINT8)).reshape(img.spec().height, img.spec().width, -1)
             rgb = np.ascontiguousarray(np.repeat(texels[..., :1], 3, 2) if texels.shape[2] < 3 else texels[..., :3])
             if not gl_srgb:                  # decoded exactly, to linear float texels
                 rgb = srgb_to_linear(rgb / 255.0).astype("f4")
@@ -168,7 +245,7 @@ def draw(scene: dict, folder: Path, k: int, bug: str | None, gl_srgb: bool = Fal
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("scene", type=Path, help="NAME.json from raster suite export")
+    ap.add_argument("scene", type=Path, help="NAME.json, NAME.glb or NAME.obj from raster suite export")
     ap.add_argument("out", type=Path, help="the EXR to write")
     ap.add_argument("--supersample", type=int, default=4, help="k: k x k samples per pixel (default 4)")
     ap.add_argument("--bug", choices=["reflect", "no-falloff", "gouraud"], default=None)

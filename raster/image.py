@@ -75,7 +75,10 @@ def exr_channels(image) -> tuple[np.ndarray, list[str]]:
 def srgb8(rgb: np.ndarray) -> np.ndarray:
     """Linear RGB -> 8-bit sRGB (clipped to [0, 1]; NaN shows as black) through OpenImageIO's colour management."""
     buf = oiio.ImageBuf(oiio.ImageSpec(rgb.shape[1], rgb.shape[0], 3, oiio.FLOAT))
-    buf.set_pixels(oiio.ROI(), np.nan_to_num(np.clip(rgb, 0.0, 1.0)).astype(np.float32))
+    # contiguous: a channel slice (ref[..., :3]) keeps its strides through clip and astype, and
+    # set_pixels refuses it with an error it only prints when the buffer is destroyed
+    if not buf.set_pixels(oiio.ROI(), np.ascontiguousarray(np.nan_to_num(np.clip(rgb, 0.0, 1.0)), np.float32)):
+        raise RasterError(f"sRGB conversion failed: {buf.geterror()}")
     out = oiio.ImageBufAlgo.colorconvert(buf, "lin_rec709", "srgb_rec709_scene")
     if out.has_error:
         raise RasterError(f"sRGB conversion failed: {out.geterror()}")

@@ -264,7 +264,7 @@ def write_obj(sc, obs, folder: Path, textures: dict) -> Path:
             body += [f"f {a}//{a} {b}//{b} {c}//{c}" for a, b, c in f]
         base += n
     desc = description(sc)
-    head = [f"# raster suite export of check {name} (format version {FORMAT_VERSION}): each '# raster KEY' line "
+    head = [f"# raster-suite export of check {name}, format version {FORMAT_VERSION}. Each line '# raster KEY VALUE' "
             f"holds one JSON value; the geometry is in world space", f"mtllib {name}.mtl"]
     for key in ("film", "camera", "lights", "ambient", "samples_per_pixel", "cull_backfaces", "conventions"):
         head.append(f"# raster {key} {json.dumps(desc[key], separators=(',', ':'))}")

@@ -150,7 +150,8 @@ def _edge_test(t: compare.Test) -> bool:
     return t.family == "edges" or t.name.endswith(" edges")
 
 
-def judge(sc, rendered: Rendered, ref_path: Path, spp: int, judge_edges: bool = False) -> validate.Outcome:
+def judge(sc, rendered: Rendered, ref_path: Path, spp: int, judge_edges: bool = False,
+          highlight: bool = True) -> validate.Outcome:
     """One check's image against its reference: validate's statistics, TEST as ``spp`` samples a pixel."""
     name = sc.name
     if rendered.rgb is None:
@@ -182,13 +183,39 @@ def judge(sc, rendered: Rendered, ref_path: Path, spp: int, judge_edges: bool = 
     rows.append(validate.Row(name, f"samples per pixel judged ({'image' if rendered.spp else 'assumed'})", spp, "",
                              None))
     rows.append(validate.Row(name, "render time (s)", rendered.seconds, "", None))
-    if sc.check["kind"] == "highlight":
+    if highlight and sc.check["kind"] == "highlight":
         rows += highlight_rows(sc, rgb, rendered.clipped is not None and bool(rendered.clipped.any()))
     judged = [r for r in rows if r.passed is not None]
     images = {"renderer": rgb, "reference": ref[..., :3], "difference": res.error,
               "failing": validate._failing(res)}
     reasons = [x for x in res.reasons if judge_edges or not x.startswith("edges")]
     return validate.Outcome(name, rows, images, all(r.passed for r in judged), "; ".join(reasons))
+
+
+def smallest_gain(sc, rendered: Rendered, ref_path: Path, spp: int, judge_edges: bool = False,
+                  steps: int = 14) -> tuple[float, float]:
+    """The power of one check on this renderer's image: the smallest brightness errors, a gain
+    1 + e and 1 - e on the image itself, that its statistical tests catch (bisected in log e
+    between 1e-6 and 1, to 7%; 1e-6 where even that fails, as where the reference is exact, 1.0
+    where no gain fails). The renderer's own noise and antialiasing are
+    in the image, so this is what the check can tell about *this* renderer."""
+    def fails(g):
+        r = dataclasses.replace(rendered, rgb=rendered.rgb * g)
+        return not judge(sc, r, ref_path, spp, judge_edges, highlight=False).passed
+    out = []
+    for sign in (1, -1):
+        lo, hi = math.log(1e-6), math.log(1.0)
+        if not fails(1 + sign * 1.0 * (0.999 if sign < 0 else 1)):
+            out.append(1.0)
+            continue
+        if fails(1 + sign * 1e-6):
+            out.append(1e-6)
+            continue
+        for _ in range(steps):
+            mid = (lo + hi) / 2
+            lo, hi = (lo, mid) if fails(1 + sign * math.exp(mid)) else (mid, hi)
+        out.append(math.exp(hi))
+    return out[0], out[1]
 
 
 def highlight_rows(sc, rgb: np.ndarray, clipped: bool = False) -> list:
@@ -217,7 +244,8 @@ def highlight_rows(sc, rgb: np.ndarray, clipped: bool = False) -> list:
 
 def run(template: str, paths: list[Path] | None = None, folder: Path = Path("suite-report"), fmt: str = "json",
         output_format: str = "exr", timeout: float = DEFAULT_TIMEOUT, spp: int | None = None,
-        judge_edges: bool = False, ref_store: store.Store | None = None, progress=None) -> list[validate.Outcome]:
+        judge_edges: bool = False, ref_store: store.Store | None = None, progress=None,
+        power: bool = False) -> list[validate.Outcome]:
     """Export every check, run the renderer on each and judge its image; the outcomes in check order."""
     if fmt not in export.FORMATS:
         raise RasterError(f"--format {fmt!r}: choose from {', '.join(export.FORMATS)}")
@@ -232,14 +260,27 @@ def run(template: str, paths: list[Path] | None = None, folder: Path = Path("sui
         scenes.append((sc, store.reference(p, sc, ref_store)))
     out = []
     for i, (sc, ref_path) in enumerate(scenes):
-        files = export.export(sc, folder / "scenes", (fmt,))
-        rendered = render(template, files[fmt].resolve(), (folder / "images" / f"{sc.name}.{output_format}").resolve(),
-                          timeout)
-        m = rendered.spp or spp or export.DEFAULT_SPP
-        out.append(judge(sc, rendered, ref_path, m, judge_edges))
+        out.append(one(sc, ref_path, template, folder, fmt, output_format, timeout, spp, judge_edges, power))
         if progress:
             progress(i + 1, len(scenes))
     return out
+
+
+def one(sc, ref_path: Path, template: str, folder: Path, fmt: str = "json", output_format: str = "exr",
+        timeout: float = DEFAULT_TIMEOUT, spp: int | None = None, judge_edges: bool = False,
+        power: bool = False) -> validate.Outcome:
+    """Export one check, run the renderer on it and judge the image (``power``: and the smallest
+    brightness error the check would catch on it, :func:`smallest_gain`)."""
+    files = export.export(sc, folder / "scenes", (fmt,))
+    rendered = render(template, files[fmt].resolve(), (folder / "images" / f"{sc.name}.{output_format}").resolve(),
+                      timeout)
+    m = rendered.spp or spp or export.DEFAULT_SPP
+    o = judge(sc, rendered, ref_path, m, judge_edges)
+    if power and rendered.rgb is not None and o.images:
+        up, down = smallest_gain(sc, rendered, ref_path, m, judge_edges)
+        o.rows += [validate.Row(sc.name, "smallest brightness error caught: gain 1 + e", up, "", None),
+                   validate.Row(sc.name, "smallest brightness error caught: gain 1 - e", down, "", None)]
+    return o
 
 
 def checks() -> list[Path]:
@@ -247,6 +288,23 @@ def checks() -> list[Path]:
     return store.check_scenes()
 
 
-def load_check(path: Path):
-    return validate.check_scene(Path(path))
+def assert_passes(check: Path, renderer, ref_store: store.Store | None = None) -> validate.Outcome:
+    """Run ``renderer`` (a pytest_plugin.Renderer, or a command line) on one check; AssertionError
+    naming every failing test unless it passes. Writes the check's HTML report into the renderer's
+    folder."""
+    from .pytest_plugin import Renderer
+    if isinstance(renderer, str):
+        renderer = Renderer(renderer)
+    command(renderer.template, Path("scene"), Path("out"))
+    sc = validate.check_scene(Path(check))
+    ref_path = store.reference(Path(check), sc, ref_store or store.Store())
+    folder = renderer.folder / sc.name
+    o = one(sc, ref_path, renderer.template, folder, renderer.fmt, renderer.output_format, renderer.timeout,
+            renderer.spp, renderer.judge_edges)
+    page = validate.report([o], folder, "raster suite", "renderer")
+    if not o.passed:
+        bad = [f"{r.metric} = {r.value:.4g} ({r.threshold})" for r in o.rows if r.passed is False]
+        raise AssertionError(f"{sc.name} fails: {'; '.join(bad)}" + (f". {o.note}" if o.note else "")
+                             + f". Report: {page}")
+    return o
 

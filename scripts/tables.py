@@ -85,8 +85,43 @@ def hard_cases() -> str:
     return "\n".join(lines)
 
 
+SUITE_RUNS = ["gl", "gl-gltf", "gl-obj", "gl-png", "gl-1spp", "mitsuba-64", "gl-bug-reflect", "gl-bug-no-falloff",
+              "gl-bug-gouraud", "gl-srgb"]
+
+
+def _suite(name: str) -> dict:
+    return json.loads((DOCS / "data" / "suite" / f"{name}.json").read_text())
+
+
+def suite_renderers() -> str:
+    """Each renderer run through `raster suite run --json docs/data/suite/NAME.json`: what failed."""
+    lines = ["| renderer (`--renderer`) | scene / image | checks failing | passing |", "|---|---|---|---|"]
+    for name in SUITE_RUNS:
+        d = _suite(name)
+        bad = [c for c, v in d["checks"].items() if v != "pass"]
+        lines.append(f"| `{d['renderer']}` | {d['format']} / {d['output_format']} | {', '.join(bad) or 'none'} | "
+                     f"{len(d['checks']) - len(bad)} of {len(d['checks'])} |")
+    return "\n".join(lines)
+
+
+def suite_power() -> str:
+    """The smallest brightness error each check catches on a renderer's own image (`--power`)."""
+    runs = {"GL, 16 spp": _suite("gl"), "Mitsuba, 64 spp": _suite("mitsuba-64")}
+    cells = {}
+    for label, d in runs.items():
+        for r in d["rows"]:
+            if r["metric"].startswith("smallest brightness error caught"):
+                cells.setdefault(r["check"], {}).setdefault(label, []).append(r["value"])
+    fmt = lambda v: f"{100 * min(v):.2g}%"
+    lines = ["| check | " + " | ".join(runs) + " |", "|---" * (len(runs) + 1) + "|"]
+    for check, v in cells.items():
+        lines.append(f"| {check} | " + " | ".join(fmt(v[k]) if k in v else "n/a" for k in runs) + " |")
+    return "\n".join(lines)
+
+
 TABLES = {"bench-ratios": ("performance.md", bench_ratios), "steps": ("performance.md", steps),
-          "highlight-p100": ("validation.md", highlight_variants), "hard-cases": ("hard-cases.md", hard_cases)}
+          "highlight-p100": ("validation.md", highlight_variants), "hard-cases": ("hard-cases.md", hard_cases),
+          "suite-renderers": ("suite.md", suite_renderers), "suite-power": ("suite.md", suite_power)}
 MARK = re.compile(r"(<!-- table:(?P<name>[\w-]+) -->\n)(?P<body>.*?)(\n<!-- /table -->)", re.S)
 
 
