@@ -196,8 +196,72 @@ def regions(full: np.ndarray, ambient: np.ndarray, no_specular: np.ndarray) -> n
     return out
 
 
-def render_batches(scene: Scene, progress=None, seed: int | None = None) -> dict:
+FLUSH = 1e-28       # pixel values below this are 0 in every unit (render_unit)
+
+
+def units(scene: Scene, seed: int | None = None) -> list[tuple[str, int]]:
+    """The reference's independent work units, (kind, seed), in the fixed order they are combined:
+    K batches of the moments integrator, then the AOVs, then the partial renders that split the image
+    into regions (one batch each: they only classify)."""
+    ref = scene.reference
+    K = ref["batches"]
+    seed = ref["seed"] if seed is None else seed
+    out = [("moments", seed + k) for k in range(K)] + [("aov", seed + K)]
+    if any(l.direct for l in scene.lights):
+        out.append(("ambient", seed + K + 1))
+        if has_specular(scene):
+            out.append(("no_specular", seed + K + 2))
+    return out
+
+
+def unit_dict(scene: Scene, kind: str) -> dict:
+    """The Mitsuba scene of one kind of unit."""
+    spp = scene.reference["spp"]
+    if kind == "moments":
+        return to_dict(scene, spp, moments=True)
+    if kind == "aov":
+        d = to_dict(scene, spp)
+        d["integrator"] = {"type": "shape_depth"}     # plugins.ShapeDepth: the shape's place in the scene
+        return d
+    return to_dict(scene, spp, terms=kind)          # "ambient", "no_specular"
+
+
+def render_unit(scene: Scene, kind: str, seed: int, cache: dict | None = None) -> np.ndarray:
+    """One unit's image, (H, W, C) float64; ``cache`` keeps each kind's loaded Mitsuba scene."""
+    mi = set_variant(scene.reference["variant"])
+    if cache is None or kind not in cache:
+        mscene = mi.load_dict(unit_dict(scene, kind))
+        if cache is not None:
+            cache[kind] = mscene
+    else:
+        mscene = cache[kind]
+    img = _render(mi, mscene, seed, scene.reference["spp"])
+    # Samples in the denormal range (a lobe (n.h)^p underflowing, its square) are flushed to zero
+    # or not depending on the process (a fresh Dask worker did, the CLI after its imports did not),
+    # which changes a pixel's sum by up to spp x 1.2e-38: visible in the float32 bits only of
+    # pixels below about 4e-31. Below FLUSH, physically nothing, every unit says 0, so that a
+    # build is bit for bit the same wherever its units ran.
+    img[np.abs(img) < FLUSH] = 0.0
+    return img[..., -2:] if kind == "aov" else img          # shape, depth (after R, G, B, A)
+
+
+def serial(scene: Scene, specs: list[tuple[str, int]], progress=None) -> list[np.ndarray]:
+    """Run the units here, in order; ``progress(k, K)`` after each moments batch."""
+    cache, out = {}, []
+    K = sum(kind == "moments" for kind, _ in specs)
+    for kind, seed in specs:
+        out.append(render_unit(scene, kind, seed, cache))
+        if progress and kind == "moments":
+            progress(len(out), K)
+    return out
+
+
+def render_batches(scene: Scene, progress=None, seed: int | None = None, runner=None) -> dict:
     """Render the reference: K batches of spp samples per pixel with seeds seed + k.
+
+    ``runner(scene, units, progress)`` renders the units (:func:`units`) and returns their images
+    in the units' order: :func:`serial` by default, or references.distributed's on a Dask cluster.
+    They are combined here in that fixed order, so a build is the same wherever its units ran.
 
     Returns numpy arrays: mean (H, W, 3), se (H, W, 3) (the standard error of the mean
     over the batches: the batches are independent randomizations of the scene's sampler,
@@ -206,36 +270,27 @@ def render_batches(scene: Scene, progress=None, seed: int | None = None) -> dict
     E[L^2] - E[L]^2 over all K spp samples), cut (H, W) (1 where the radiance jumps inside the
     pixel other than at a silhouette: the specular term's cut at n.l = 0, a nearest-filtered
     texel boundary), alpha (H, W) (fraction of rays that hit),
-    shape (H, W) and depth (H, W) (pixel averages of Mitsuba's shape_index and depth AOVs),
+    shape (H, W) and depth (H, W) (pixel averages of the shape hit, by its place in the scene, and
+    of the distance to it: plugins.ShapeDepth),
     region (H, W) (see :func:`regions`), and the settings used.
     """
     ref = scene.reference
-    mi = set_variant(ref["variant"])
     K, spp = ref["batches"], ref["spp"]
     seed = ref["seed"] if seed is None else seed
-    mscene = mi.load_dict(to_dict(scene, spp, moments=True))
-    batches = []
-    for k in range(K):
-        batches.append(_render(mi, mscene, seed + k, spp))
-        if progress:
-            progress(k + 1, K)
-    b = np.stack(batches)
+    specs = units(scene, seed)
+    rendered = (runner or serial)(scene, specs, progress)
+    images = {kind: img for (kind, _), img in zip(specs[K:], rendered[K:])}
+    b = np.stack(rendered[:K])
     mean = b.mean(axis=0)
     se = b[..., :3].std(axis=0, ddof=1) / math.sqrt(K)
     spread = np.sqrt(np.maximum(mean[..., 4:7] - mean[..., :3] ** 2, 0.0))
     # a jump inside the pixel: an indicator (n.l > 0, a texel's parity) that is neither 0 nor 1 all over it
     ind = mean[..., 7:]
     cut = ((ind > 1e-6) & (ind < 1 - 1e-6)).any(-1) if ind.shape[-1] else np.zeros(mean.shape[:2], bool)
-    aov_dict = to_dict(scene, spp)
-    aov_dict["integrator"] = {"type": "aov", "aovs": "sid:shape_index,dd:depth"}
-    aovs = _render(mi, mi.load_dict(aov_dict), seed + K, spp)
-    # the partial images that split the reference into regions (one batch each: they only classify)
+    aovs = images["aov"]
     full = mean[..., :3]
-    has_direct = any(l.direct for l in scene.lights)
-    ambient = _render(mi, mi.load_dict(to_dict(scene, spp, terms="ambient")), seed + K + 1, spp)[..., :3] \
-        if has_direct else full
-    no_spec = _render(mi, mi.load_dict(to_dict(scene, spp, terms="no_specular")), seed + K + 2, spp)[..., :3] \
-        if has_direct and has_specular(scene) else full
+    ambient = images["ambient"][..., :3] if "ambient" in images else full
+    no_spec = images["no_specular"][..., :3] if "no_specular" in images else full
     return {"mean": full, "se": se, "spread": spread, "alpha": mean[..., 3], "shape": aovs[..., 0],
             "depth": aovs[..., 1], "region": regions(full, ambient, no_spec), "cut": cut.astype(np.float32),
             "settings": {"variant": ref["variant"], "sampler": ref["sampler"], "spp": spp, "batches": K,

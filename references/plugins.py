@@ -155,6 +155,28 @@ class LocalShading(mi.SamplingIntegrator):
         return L, hit, aovs + [mi.Float(c) for c in cuts] + texel
 
 
+class ShapeDepth(mi.SamplingIntegrator):
+    """The AOVs that find silhouettes: per sample, which shape it hits, as its 1-based position in the
+    scene's list of shapes (0: none), and the distance to the hit (0: none); their pixel averages.
+
+    Mitsuba's own ``aov`` integrator writes the shape's registry index, which counts every object
+    the process created before: a worker that rendered other scenes first gave other values than a
+    fresh process, so a reference built on a cluster differed in that channel. The position in
+    the scene's list is the scene's own.
+    """
+
+    def aov_names(self):
+        return ["shape", "depth"]
+
+    def sample(self, scene, sampler, ray, medium=None, active=True):
+        si = scene.ray_intersect(mi.Ray3f(ray), active)
+        hit = active & si.is_valid()
+        order = mi.Float(0.0)
+        for i, shape in enumerate(scene.shapes()):
+            order = dr.select(hit & (si.shape == mi.ShapePtr(shape)), float(i + 1), order)
+        return mi.Color3f(0.0), hit, [order, dr.select(hit, si.t, 0.0)]
+
+
 def register() -> None:
     """Register the plugins with the current variant (once)."""
     variant = mi.variant()
@@ -162,4 +184,5 @@ def register() -> None:
         return
     mi.register_bsdf("blinn_phong", lambda props: BlinnPhong(props))
     mi.register_integrator("local_shading", lambda props: LocalShading(props))
+    mi.register_integrator("shape_depth", lambda props: ShapeDepth(props))
     _REGISTERED.add(variant)

@@ -45,7 +45,7 @@ from . import tables
 
 ROOT = Path(__file__).resolve().parents[1]
 STORE = ROOT / "references" / "store"
-HARNESS_VERSION = 3        # bump when the translation to Mitsuba changes: every reference goes stale
+HARNESS_VERSION = 4        # bump when the translation to Mitsuba changes: every reference goes stale
 CHANNELS = ["R", "G", "B", "A", "se.R", "se.G", "se.B", "spread.R", "spread.G", "spread.B", "shape", "depth",
             "region", "cut"]
 
@@ -222,8 +222,10 @@ class Store:
     def status(self, paths: list[Path] | None = None) -> list[tuple[Path, Lookup]]:
         return [(p, self.lookup(p)) for p in (paths or check_scenes())]
 
-    def build(self, path: Path, overwrite: bool = False, progress=None, seed: int | None = None) -> Path:
-        """Render the reference of one check scene into the store; refuses to replace one unless asked."""
+    def build(self, path: Path, overwrite: bool = False, progress=None, seed: int | None = None,
+              runner=None) -> Path:
+        """Render the reference of one check scene into the store; refuses to replace one unless asked.
+        ``runner``: where its units render (references.distributed.runner; default: here)."""
         from . import mitsuba_scene
         import drjit as dr
         import mitsuba as mi
@@ -241,7 +243,7 @@ class Store:
             raise RasterError(f"a reference exists ({state}: {refs[replaced[0]]['file']}); pass --overwrite to "
                               f"replace it", str(path))
         self.folder.mkdir(parents=True, exist_ok=True)
-        r = mitsuba_scene.render_batches(sc, progress, seed=seed)
+        r = mitsuba_scene.render_batches(sc, progress, seed=seed, runner=runner)
         pixels = planes(r)
         settings = r["settings"]
         name = f"{sc.name}-{h[:12]}.exr"
