@@ -34,10 +34,10 @@ if [ ! -x .venv/bin/python ]; then
     echo "setup: creating .venv"
     "$PY" -m venv .venv
 fi
-if ! .venv/bin/python -c 'import raster, cli, drjit, mitsuba, OpenImageIO, trimesh, pytest, hypothesis' 2>/dev/null \
+if ! .venv/bin/python -c 'import raster, cli, drjit, mitsuba, OpenImageIO, trimesh, pytest, hypothesis, distributed' 2>/dev/null \
    || [ pyproject.toml -nt .venv/.installed ]; then
     echo "setup: installing the project into .venv"
-    .venv/bin/pip install -q --disable-pip-version-check -e '.[test]'
+    .venv/bin/pip install -q --disable-pip-version-check -e '.[test,distributed]'   # Dask: the tests start clusters
     touch .venv/.installed
 fi
 
@@ -52,7 +52,7 @@ if [ "$BENCH" = 1 ]; then
     fi
     if ! .venv/bin/python -c 'import moderngl' 2>/dev/null; then
         echo "setup: installing moderngl into .venv"
-        .venv/bin/pip install -q --disable-pip-version-check -e '.[test,bench]'
+        .venv/bin/pip install -q --disable-pip-version-check -e '.[test,distributed,bench]'
     fi
 fi
 
@@ -66,6 +66,6 @@ if [ "$BROWSER" = 1 ]; then
     fi
     if ! .venv/bin/python -c 'import playwright' 2>/dev/null; then
         echo "setup: installing playwright into .venv (it drives the system chromium)"
-        .venv/bin/pip install -q --disable-pip-version-check -e '.[test,bench,browser]'
+        .venv/bin/pip install -q --disable-pip-version-check -e '.[test,distributed,bench,browser]'
     fi
 fi

@@ -1,6 +1,7 @@
 """raster: render scene files with the lecture's rasterization pipeline."""
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 from pathlib import Path
@@ -104,6 +105,24 @@ STORE_OPTION = click.option("--store", "store_dir", type=click.Path(file_okay=Fa
                             help="The reference store folder. [default: RASTER_STORE, else the shipped references/store]")
 
 
+SCHEDULER_OPTION = click.option("--scheduler", default=None, metavar="ADDRESS",
+                                help="Run the work units on this Dask scheduler, e.g. tcp://host:8786 "
+                                     "(pip install '.[distributed]'). [default: in this process]")
+WORKERS_OPTION = click.option("--workers", type=click.IntRange(1, 1024), default=None,
+                              help="Run the work units on a local Dask cluster of N worker processes.")
+
+
+@contextlib.contextmanager
+def _cluster(scheduler, workers):
+    """The references' runner on the cluster asked for, or None (in-process)."""
+    from references import distributed
+    with distributed.cluster(scheduler, workers) as client:
+        if client is not None:
+            n = len(client.scheduler_info()["workers"])
+            click.echo(f"Dask: {n} worker(s) at {client.scheduler.address}", err=True)
+        yield distributed.runner(client) if client is not None else None
+
+
 @app.group()
 def reference():
     """Build and check the stored Mitsuba references (references/store)."""
@@ -115,29 +134,38 @@ def reference():
 @click.option("--seed", type=click.IntRange(0, 1 << 30), default=None,
               help="First seed of the K batches (batch k uses seed + k). [default: the scene's [reference] seed]")
 @STORE_OPTION
-def reference_build(scenes, overwrite, seed, store_dir):
+@SCHEDULER_OPTION
+@WORKERS_OPTION
+def reference_build(scenes, overwrite, seed, store_dir, scheduler, workers):
     """Render the Mitsuba reference of each check SCENE (default: every shipped check scene).
 
     K batches of spp samples ([reference] batches, spp, sampler) give each pixel's mean and
     standard error; the EXR is written first and the manifest last, each atomically. A
     reference is found again by the scene's identity (what it depicts), not by its file name.
+    With --scheduler or --workers the batches render on a Dask cluster, combined in the same
+    order: the same reference, bit for bit (docs/distributed.md).
     """
     from references import store
-    from raster import scene as scene_mod
     st = store.Store(store_dir)
     paths = list(scenes) or store.check_scenes()
-    if not overwrite:
+    if not overwrite:           # before any cluster starts
         exists = [p for p, look in st.status(paths) if look.state != "missing"]
         if exists:
             raise RasterError(f"{len(exists)} reference(s) exist ({', '.join(p.stem for p in exists)}); "
                               f"pass --overwrite to replace them")
+    with _cluster(scheduler, workers) as runner:
+        _build(paths, overwrite, seed, st, runner)
+
+
+def _build(paths, overwrite, seed, st, runner):
+    from raster import scene as scene_mod
     for p in paths:
         K = (scene_mod.load(p).reference or {}).get("batches", 1)
         with click.progressbar(length=K, label=f"{p.stem:<24}", show_pos=True) as bar:
             last = [0]
             def step(k, n):
                 bar.update(k - last[0]); last[0] = k
-            out = st.build(p, overwrite=overwrite, progress=step, seed=seed)
+            out = st.build(p, overwrite=overwrite, progress=step, seed=seed, runner=runner)
         click.echo(f"wrote {out}")
     click.echo(f"store: {st.size() / 1e6:.2f} MB in {st.folder}")
 
@@ -512,7 +540,11 @@ def false_failures(checks, sets, json_out):
 @click.option("--mitsuba-samplers", default="independent,stratified,multijitter,ldsampler", show_default=True,
               metavar="LIST", help="Mitsuba's samplers to try; the one with the lowest error per millisecond "
                                    "stands for Mitsuba on the Pareto front and in the plot.")
-def sweep(scene, axes, out_dir, repeats, mitsuba_spp, mitsuba_samplers):
+@SCHEDULER_OPTION
+@WORKERS_OPTION
+@click.option("--pool-machines", is_flag=True,
+              help="On a cluster: one Pareto front over rows timed on different machines. [default: one per machine]")
+def sweep(scene, axes, out_dir, repeats, mitsuba_spp, mitsuba_samplers, scheduler, workers, pool_machines):
     """Show what accuracy costs in time: error against a converged Mitsuba reference versus the
     measured time per frame, for every combination of the swept settings, and for Mitsuba itself.
 
@@ -524,6 +556,10 @@ def sweep(scene, axes, out_dir, repeats, mitsuba_spp, mitsuba_samplers):
     compares renderers, not samplers. The Pareto front has a tolerance: a row must be 10%
     faster or 10% more accurate than another to beat it. Writes a table, a CSV, a JSON and a
     log-log plot with the Pareto front marked. Ctrl-C stops early and keeps the rows so far.
+
+    With --scheduler or --workers the reference's batches and each setting's image render on a
+    Dask cluster; the timings follow, one at a time per machine, each row naming where it ran
+    (docs/distributed.md).
 
     \b
     Examples:
@@ -559,9 +595,12 @@ def sweep(scene, axes, out_dir, repeats, mitsuba_spp, mitsuba_samplers):
                      f"{r['compile_ms']:>10.1f} {r['peak_mb']:>8.1f} {r['rel_mse']:>10.3g} "
                      f"{r['rel_mse_interior']:>10.3g} {r['rel_mse_edge']:>10.3g}")
 
-    with click.progressbar(length=n, label="sweep", show_pos=True, file=sys.stderr) as bar:
+    from references import distributed
+    with distributed.cluster(scheduler, workers) as client, \
+            click.progressbar(length=n, label="sweep", show_pos=True, file=sys.stderr) as bar:
         rows, meta, interrupted = sw.run(scene, parsed, folder, repeats, m_spp, progress=bar.update,
-                                         on_row=show, samplers=samplers)
+                                         on_row=show, samplers=samplers, client=client,
+                                         pool_machines=pool_machines)
     if not rows:
         raise RasterError("interrupted before any row was finished; nothing written")
     paths = sw.write_outputs(rows, meta, folder, f"{scene.name}: error vs time ({meta['machine']})")

@@ -40,7 +40,8 @@ MITSUBA_SAMPLERS = ["independent", "stratified", "multijitter", "ldsampler"]
 PARETO_TIME, PARETO_ERROR = 0.10, 0.10    # a row must be this much faster, or this much more accurate, to count
 COLUMNS = ["renderer", "sampler", "spp", "shading", "tessellation", "precision", "filter", "normals", "shading_rate",
            "time_ms", "time_ms_min", "time_ms_max", "compile_ms", "peak_mb",
-           "rel_mse", "rel_mse_interior", "rel_mse_edge", "mae_interior", "mae_edge", "flip", "pareto"]
+           "rel_mse", "rel_mse_interior", "rel_mse_edge", "mae_interior", "mae_edge", "flip", "pareto", "host",
+           "machine"]
 
 
 def parse_axis(text: str) -> tuple[str, list]:
@@ -141,9 +142,10 @@ def reference_settings(sc) -> dict:
     return ref
 
 
-def converged_reference(sc, cache: Path, progress=None) -> dict:
+def converged_reference(sc, cache: Path, progress=None, runner=None) -> dict:
     """The scene's converged Mitsuba reference (reference_settings), cached by hash; ``progress(k, K)``
-    after each of its K batches (all K at once when it comes from the cache)."""
+    after each of its K batches (all K at once when it comes from the cache); ``runner``: where its
+    units render (mitsuba_scene.render_batches)."""
     from . import mitsuba_scene, store
     ref_sc = copy.deepcopy(sc)
     ref_sc.reference = reference_settings(sc)
@@ -155,7 +157,7 @@ def converged_reference(sc, cache: Path, progress=None) -> dict:
         if progress:
             progress(ref_sc.reference["batches"], ref_sc.reference["batches"])
     else:
-        d = mitsuba_scene.render_batches(ref_sc, progress)
+        d = mitsuba_scene.render_batches(ref_sc, progress, runner=runner)
         d = {k: v for k, v in d.items() if k != "settings"}
         image.atomic_write(path, lambda tmp: np.savez_compressed(tmp, **d))     # a cut-short cache would fail to load
     names = ["R", "G", "B", "A", "se.R", "se.G", "se.B", "shape", "depth"]
@@ -183,9 +185,29 @@ def measure_raster(sc, repeats: int) -> tuple[np.ndarray, dict]:
                      "peak_mb": peak / 2 ** 20}
 
 
-def measure_mitsuba(sc, spp: int, repeats: int, sampler: str = "independent", taken=()) -> tuple | None:
-    """Mitsuba's image of the scene's own triangles and its cost; None, unrendered, when the sampler
-    takes a sample count already in ``taken`` (asked for fewer than it takes: the same row again)."""
+def spp_taken(sampler: str, spp: int) -> int:
+    """The samples per pixel Mitsuba's ``sampler`` takes when asked for ``spp`` (ldsampler takes at least 4)."""
+    from . import mitsuba_scene
+    mi = mitsuba_scene.set_variant("llvm_ad_rgb")
+    return int(mi.load_dict({"type": sampler, "sample_count": spp}).sample_count())
+
+
+def mitsuba_rows(samplers, mitsuba_spp) -> list[tuple[str, int]]:
+    """(sampler, spp asked) of each Mitsuba row: an spp a sampler rounds up to one it already took
+    would be the same row again, and is left out."""
+    out = []
+    for sampler in samplers:
+        taken = set()
+        for spp in mitsuba_spp:
+            n = spp_taken(sampler, spp)
+            if n not in taken:
+                taken.add(n)
+                out.append((sampler, spp))
+    return out
+
+
+def measure_mitsuba(sc, spp: int, repeats: int, sampler: str = "independent") -> tuple:
+    """Mitsuba's image of the scene's own triangles and its cost."""
     import drjit as dr
     from . import mitsuba_scene
     mi = mitsuba_scene.set_variant((sc.reference or {}).get("variant", "llvm_ad_rgb"))
@@ -195,8 +217,6 @@ def measure_mitsuba(sc, spp: int, repeats: int, sampler: str = "independent", ta
     mscene = mi.load_dict(mitsuba_scene.to_dict(ref_sc, spp, sampler=sampler))
     # a sampler may take more samples than asked for (ldsampler takes at least 4): report what it took
     spp = int(mscene.sensors()[0].sampler().sample_count())
-    if spp in taken:
-        return None
     dr.set_flag(dr.JitFlag.KernelHistory, True)
     dr.kernel_history()
     t0 = time.perf_counter()
@@ -258,7 +278,14 @@ def write_outputs(rows: list[dict], meta: dict, folder: Path, title: str) -> dic
     meta["mitsuba_sampler"] = best
     for r in rows:
         r["pareto"] = None if r["renderer"] == "mitsuba" and r["sampler"] != best else False
-    pareto(rows)
+    # times from different machines are not compared unless the sweep says so: one front per machine
+    groups = {}
+    for r in rows:
+        groups.setdefault(None if meta.get("pool_machines") else r.get("machine"), []).append(r)
+    for group in groups.values():
+        pareto(group)
+    if len(groups) > 1:
+        meta["pareto"] = f"one front per machine ({len(groups)} machines; --pool-machines pools them)"
     paths = {"csv": folder / "sweep.csv", "json": folder / "sweep.json", "png": folder / "sweep.png"}
 
     def table(tmp):
@@ -320,11 +347,15 @@ def steps(sc, axes: dict | None, mitsuba_spp, samplers) -> int:
 
 
 def run(path: Path, axes: dict | None, folder: Path, repeats: int = 5, mitsuba_spp=MITSUBA_SPP,
-        progress=None, on_row=None, samplers=MITSUBA_SAMPLERS) -> tuple[list, dict, bool]:
+        progress=None, on_row=None, samplers=MITSUBA_SAMPLERS, client=None,
+        pool_machines: bool = False) -> tuple[list, dict, bool]:
     """Sweep; returns (rows, meta, interrupted). Ctrl-C keeps the rows finished so far.
 
     ``progress(steps)``: called as work finishes, with how many steps it was (one per batch of the
-    converged reference, one per row); steps(sc, axes, ...) gives their total."""
+    converged reference, one per row); steps(sc, axes, ...) gives their total. ``client``: a Dask
+    client (references.distributed): the reference's batches and each setting's image render on
+    its workers, then the timings, one at a time per machine; ``pool_machines``: one Pareto front
+    over rows timed on different machines (else one front per machine)."""
     sc = scene_mod.load(path)
     axes = axes or default_axes(sc)
     combos = combinations(axes)
@@ -332,41 +363,57 @@ def run(path: Path, axes: dict | None, folder: Path, repeats: int = 5, mitsuba_s
         apply(sc, c)
     folder.mkdir(parents=True, exist_ok=True)
     meta = {"scene": str(path), "axes": axes, "repeats": repeats, "machine": machine(),
-            "baseline": {a: _baseline(sc, a, v) for a, v in axes.items()}}
+            "baseline": {a: _baseline(sc, a, v) for a, v in axes.items()}, "pool_machines": pool_machines}
+    done = [0]
+
+    def batch(k, n):
+        if progress:
+            progress(k - done[0])
+        done[0] = k
+    if client is not None:
+        from . import distributed
+        rows, interrupted = distributed.sweep(client, sc, combos, folder, repeats, mitsuba_spp, samplers, batch,
+                                              progress, on_row)
+        meta["machines"] = sorted({r["machine"] for r in rows})
+        return rows, meta, interrupted
     rows, interrupted = [], False
+    here = {"host": platform.node(), "machine": meta["machine"]}
     try:
-        done = [0]
-        def batch(k, n):
-            if progress:
-                progress(k - done[0])
-            done[0] = k
         ref = converged_reference(sc, folder, batch)
         for c in combos:
             v = apply(sc, c)
             rgb, cost = measure_raster(v, repeats)
-            row = {"renderer": "raster", "sampler": None, **{a: None for a in AXES}, **c, **cost, **errors(rgb, ref)}
-            row.update({a: _value(v, a) for a in AXES if a not in c})
-            rows.append(row)
+            rows.append(raster_row(v, c, cost, errors(rgb, ref), here))
             if on_row:
-                on_row(row)
+                on_row(rows[-1])
             if progress:
                 progress(1)
+        kept = set(mitsuba_rows(samplers, mitsuba_spp))
         for sampler in samplers:
             for spp in mitsuba_spp:
-                taken = {r["spp"] for r in rows if r["renderer"] == "mitsuba" and r["sampler"] == sampler}
-                measured = measure_mitsuba(sc, spp, repeats, sampler, taken)
-                if measured is not None:
-                    rgb, cost = measured
-                    row = {"renderer": "mitsuba", "sampler": sampler, **{a: None for a in AXES}, "spp": spp, **cost,
-                           **errors(rgb, ref)}      # cost["spp"]: the samples the sampler actually took
-                    rows.append(row)
+                if (sampler, spp) in kept:
+                    rgb, cost = measure_mitsuba(sc, spp, repeats, sampler)
+                    rows.append(mitsuba_row(sampler, spp, cost, errors(rgb, ref), here))
                     if on_row:
-                        on_row(row)
+                        on_row(rows[-1])
                 if progress:
                     progress(1)
     except KeyboardInterrupt:
         interrupted = True
     return rows, meta, interrupted
+
+
+def raster_row(v, combo: dict, cost: dict, err: dict, where: dict) -> dict:
+    """A raster row: the setting, its cost and error, and where it was timed."""
+    row = {"renderer": "raster", "sampler": None, **{a: None for a in AXES}, **combo, **cost, **err, **where}
+    row.update({a: _value(v, a) for a in AXES if a not in combo})
+    return row
+
+
+def mitsuba_row(sampler: str, spp: int, cost: dict, err: dict, where: dict) -> dict:
+    # cost["spp"]: the samples the sampler actually took
+    return {"renderer": "mitsuba", "sampler": sampler, **{a: None for a in AXES}, "spp": spp, **cost, **err,
+            **where}
 
 
 def _value(sc, axis):
