@@ -234,8 +234,13 @@ def draw(scene: dict, folder: Path, k: int, bug: str | None, gl_srgb: bool = Fal
             else:
                 tex = ctx.texture((rgb.shape[1], rgb.shape[0]), 3, data, dtype="f4")
             f = moderngl.NEAREST if t["filter"] == "nearest" else moderngl.LINEAR
-            tex.filter = (f, f)
-            tex.repeat_x = tex.repeat_y = t["wrap"] == "repeat"
+            if t["filter"] in ("trilinear", "anisotropic"):        # GL's own mip-map of the linear texels
+                tex.build_mipmaps()
+                tex.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
+                tex.anisotropy = 16.0 if t["filter"] == "anisotropic" else 1.0
+            else:
+                tex.filter = (f, f)
+            tex.repeat_x = tex.repeat_y = t["wrap"] == "repeat"      # (mirror: not written here)
             tex.use(0)
             prog["tex"].value = 0
         vao.render()

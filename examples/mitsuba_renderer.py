@@ -47,6 +47,7 @@ def build(scene: dict, folder: Path, spp: int, sampler: str) -> dict:
         if "kd_texture" in mat:
             t = mat["kd_texture"]
             kd = mi.load_dict({"type": "bitmap", "filename": str(folder / t["file"]), "wrap_mode": t["wrap"],
+                               # no mip-maps in Mitsuba: at high spp its bilinear bitmap is the true average
                                "filter_type": "nearest" if t["filter"] == "nearest" else "bilinear"})
         else:
             kd = mi.load_dict({"type": "rgb", "value": mat["kd"]})

@@ -77,9 +77,10 @@ class Options:
     failpercent: float = 0.0
     dof: int | None = None       # degrees of freedom of se (K - 1); None: read from REF, else normal
     test_spp: int | None = None  # samples per pixel of TEST; None: read from TEST, else 1 at edges
+    bands: int | None = None     # judge the means of this many bands of distance instead of pixels (see BANDS)
 
 
-CHECK_OPTIONS = ("alpha", "floor", "floor_abs", "spread", "edge_threshold", "edge_fraction")
+CHECK_OPTIONS = ("alpha", "floor", "floor_abs", "spread", "edge_threshold", "edge_fraction", "bands")
 FLOOR, FLOOR_ABS = 1e-6, 1e-7
 EXCESS_MIN = 30        # pixels: below that the excess test's approximation is poor; the pixel test judges them
 
@@ -187,6 +188,23 @@ def edge_mask(ref, names, spread: float | None = None) -> np.ndarray | None:
     return _dilate(edge)
 
 
+def distance_bands(ref, names, n: int) -> np.ndarray:
+    """(H, W) band of each pixel, 0 nearest to n - 1 farthest, -1 for none: the pixels fully covered
+    by a surface (REF's A = 1; a receding plane's depth slope, which edge_mask calls a jump near the
+    horizon, stays in), split at quantiles of log depth into n bands of equal pixel counts."""
+    if "A" not in names or "depth" not in names:
+        raise Mismatch("judging bands of distance needs REF's A and depth channels", "REF")
+    a, d = ref[..., names.index("A")], ref[..., names.index("depth")]
+    cov = (a > 1 - 1e-6) & (d > 0)
+    out = np.full(a.shape, -1, np.int64)
+    if cov.sum() < n:
+        return out
+    ld = np.log(d[cov])
+    cuts = np.quantile(ld, np.linspace(0, 1, n + 1)[1:-1])
+    out[cov] = np.searchsorted(cuts, ld, side="right")
+    return out
+
+
 def _neighbour_diff(x):
     d = np.zeros_like(x)
     d[1:] = np.maximum(d[1:], np.abs(x[1:] - x[:-1])); d[:-1] = np.maximum(d[:-1], np.abs(x[1:] - x[:-1]))
@@ -271,7 +289,7 @@ class Statistics:
     """
 
     def __init__(self, t, r, se, opts: Options, dof, n_ref, m, edge, spread=None, region=None, test_error=(),
-                 floors=(FLOOR, FLOOR_ABS), sampled_interior=False):
+                 floors=(FLOOR, FLOOR_ABS), sampled_interior=False, bands=None):
         self.opts, self.dof = opts, dof
         self.t, self.r, self.se = t, r, se
         H, W, _ = t.shape
@@ -298,6 +316,7 @@ class Statistics:
         self.sigma2_edge = est + sampling + known + sliver ** 2
         self.z = (t - r) / np.sqrt(np.where(self.edge[..., None], self.sigma2_edge, self.sigma2_interior) + 1e-300)
         self.nu = self._dof(est)
+        self.bands = bands
 
     def _dof(self, estimated):
         """Per pixel: K - 1 where sigma has an estimated part, else (exact: the floors and TEST's own
@@ -307,7 +326,42 @@ class Statistics:
             return None
         return np.where(estimated > 0, float(self.dof), np.inf)
 
+    def bias(self, m, c: int, edge: bool = False) -> tuple[float, float | None]:
+        """(z, its degrees of freedom): sum(t - r) over the pixels ``m`` in channel c against its sigma."""
+        sigma2 = (self.sigma2_edge if edge else self.sigma2_interior)[..., c][m]
+        diff = (self.t - self.r)[..., c][m]
+        # every term of sigma^2 as independent from pixel to pixel, but the floors: those, and once
+        # more TEST's own error, are counted as if they all had one sign over the group
+        sys_ = sum(abs(e[..., c][m].sum()) for e in self.d) + self.floor[..., c][m].sum()
+        total = float((sigma2 - self.floor[..., c][m] ** 2).sum()) + sys_ ** 2
+        zb = float(diff.sum() / math.sqrt(total + 1e-300))
+        est4 = float((self.se[..., c][m] ** 4).sum())
+        return zb, (None if self.dof is None or est4 == 0 else total ** 2 / (est4 / self.dof))
+
+    def _run_bands(self) -> tuple[list[Test], np.ndarray]:
+        """Options.bands: per band of distance and channel, the band's mean against the reference's,
+        by the bias test, at alpha over all of them (Sidak). A mip-map of exact area averages keeps
+        a region's mean however much it blurs, so the means are judged at full precision where the
+        pixels themselves (biased by the filter's blur, by design) are not."""
+        groups = [(b, c, self.bands == b) for b in range(int(self.bands.max()) + 1) for c in range(3)]
+        groups = [(b, c, m) for b, c, m in groups if m.any()]
+        failing = np.zeros(self.edge.shape, np.int8)
+        if not groups:
+            return [], failing
+        level = sidak(self.opts.alpha, len(groups))
+        tests = []
+        for b, c, m in groups:
+            zb, nub = self.bias(m, c)
+            ok = float(t_sf(abs(zb), nub)) >= level
+            tests.append(Test("bands", f"band {b} mean {COLOUR[c]}", zb,
+                              f"|z| <= {t_isf(level, nub):.3g} (p >= {level:.1e})", ok, int(m.sum())))
+            if not ok:
+                failing[m] = 1
+        return tests, failing
+
     def run(self) -> tuple[list[Test], np.ndarray]:
+        if self.bands is not None:
+            return self._run_bands()
         o = self.opts
         a = o.alpha / len(FAMILIES)
         tests, failing = [], np.zeros(self.edge.shape, np.int8)
@@ -338,15 +392,7 @@ class Statistics:
         lb = sidak(a, len(groups))
         from scipy import stats
         for g, c, m in groups:
-            sigma2 = (self.sigma2_edge if g == "edges" else self.sigma2_interior)[..., c][m]
-            diff = (self.t - self.r)[..., c][m]
-            # every term of sigma^2 as independent from pixel to pixel, but the floors: those, and once
-            # more TEST's own error, are counted as if they all had one sign over the group
-            sys_ = sum(abs(e[..., c][m].sum()) for e in self.d) + self.floor[..., c][m].sum()
-            total = float((sigma2 - self.floor[..., c][m] ** 2).sum()) + sys_ ** 2
-            zb = float(diff.sum() / math.sqrt(total + 1e-300))
-            est4 = float((self.se[..., c][m] ** 4).sum())
-            nub = None if self.dof is None or est4 == 0 else total ** 2 / (est4 / self.dof)
+            zb, nub = self.bias(m, c, g == "edges")
             tests.append(Test("bias", f"bias {COLOUR[c]} {g}", zb, f"|z| <= {t_isf(lb, nub):.3g} (p >= {lb:.1e})",
                               float(t_sf(abs(zb), nub)) >= lb, int(m.sum())))
             if not excess:
@@ -417,8 +463,9 @@ def compare(test, test_names, ref, ref_names, opts: Options = Options(), ref_met
         K, n = meta.get("raster:batches"), meta.get("raster:spp")
         n_ref = K * n if K and n else None
         floors = (float(meta.get("raster:floor", FLOOR)), float(meta.get("raster:floor_abs", FLOOR_ABS)))
+        bands = distance_bands(ref, ref_names, opts.bands) if opts.bands else None
         stats_ = Statistics(t, r, se, opts, dof, n_ref, m, edge, spread, region,
-                            [e for e in test_error if e is not None], floors, sampled_interior)
+                            [e for e in test_error if e is not None], floors, sampled_interior, bands)
         tests, failing = stats_.run()
         floor = stats_.floor
         interior = ~stats_.edge
@@ -438,6 +485,13 @@ def compare(test, test_names, ref, ref_names, opts: Options = Options(), ref_met
                 reasons.append(_reason(x, metrics))
                 status = FAIL
         metrics["z_failing"] = int((failing == 1).sum())
+        if bands is not None:
+            d = ref[..., ref_names.index("depth")]
+            metrics["bands"] = [{"depth": [float(d[bands == b].min()), float(d[bands == b].max())],
+                                 "pixels": int((bands == b).sum()),
+                                 "mean_error": float((t - r)[bands == b].sum() / max(np.abs(r[bands == b]).sum(), 1e-30)),
+                                 "mae": float(np.abs(t - r)[bands == b].mean() / max(np.abs(r[bands == b]).mean(), 1e-30))}
+                                for b in range(opts.bands) if (bands == b).any()]
     else:
         npix = t.shape[0] * t.shape[1]
         fail_pct = 100.0 * metrics["n_fail"] / npix
@@ -455,6 +509,8 @@ def _reason(x: Test, metrics: dict) -> str:
         where = f" (at x={metrics['z_max_pixel'][0]}, y={metrics['z_max_pixel'][1]})" if x.family == "pixels" else ""
         return f"{x.family}: |z| up to {x.value:.3g}{where}, beyond the reference's noise ({x.threshold})"
     if x.family == "bias":
+        return f"{x.name}: z = {x.value:+.3g} ({x.threshold}): TEST is {'brighter' if x.value > 0 else 'darker'}"
+    if x.family == "bands":
         return f"{x.name}: z = {x.value:+.3g} ({x.threshold}): TEST is {'brighter' if x.value > 0 else 'darker'}"
     if x.family == "excess":
         return f"{x.name}: z = {x.value:+.3g} ({x.threshold}): the pixels scatter more than the reference's noise"

@@ -61,6 +61,12 @@ CONVENTIONS = {
 }
 
 
+FILTERS = ("nearest: the texel holding the point; bilinear: the 4 nearest texels; trilinear: a mip-map "
+           "(each level the area average of the one below, in linear space), GL's level of detail from the "
+           "screen-space UV derivatives, two levels blended; anisotropic: up to 16 trilinear taps along the "
+           "footprint's major axis (EXT_texture_filter_anisotropic)")
+
+
 def _lights(sc) -> list[dict]:
     out = []
     for l in sc.lights:
@@ -102,9 +108,6 @@ def objects(sc) -> list[dict]:
     """Per object: world-space arrays and its material (texture as its source path)."""
     out = []
     for i, o in enumerate(sc.objects):
-        if o.material.texture is not None and o.material.filter not in ("nearest", "bilinear"):
-            raise RasterError(f"the suite export writes nearest and bilinear textures, not {o.material.filter!r}",
-                              f"{sc.path} {o.where}")
         m = geometry.object_mesh(o)
         pos, nrm = vertex.to_world(geometry.model_matrix(o), m.positions, m.normals)
         mat = o.material
@@ -130,7 +133,8 @@ def _material(o: dict, texture_file: str | None) -> dict:
     d = {"ka": o["ka"], "kd": o["kd"], "ks": o["ks"], "p": o["p"], "shading": o["shading"]}
     if texture_file:
         d["kd_texture"] = {"file": texture_file, "filter": o["filter"], "wrap": o["wrap"],
-                           "meaning": "k_d = the filtered texel (linear); the kd constant is ignored"}
+                           "meaning": "k_d = the filtered texel (linear); the kd constant is ignored",
+                           "filters": FILTERS}
     return d
 
 
@@ -197,10 +201,11 @@ def write_gltf(sc, obs, folder: Path) -> Path:
             m["doubleSided"] = not sc.render.cull_backfaces
             m["extras"] = {"blinn_phong": _material(o, "embedded (baseColorTexture)" if o["texture"] else None)}
             if o["texture"] is not None:
-                filt = 9728 if o["filter"] == "nearest" else 9729          # NEAREST, LINEAR
-                wrap = 10497 if o["wrap"] == "repeat" else 33071           # REPEAT, CLAMP_TO_EDGE
-                tree.setdefault("samplers", []).append({"magFilter": filt, "minFilter": filt, "wrapS": wrap,
-                                                        "wrapT": wrap})
+                mag = 9728 if o["filter"] == "nearest" else 9729           # NEAREST, LINEAR
+                mip = o["filter"] in ("trilinear", "anisotropic")
+                wrap = {"repeat": 10497, "mirror": 33648}.get(o["wrap"], 33071)   # REPEAT, MIRRORED, CLAMP
+                tree.setdefault("samplers", []).append({"magFilter": mag, "minFilter": 9987 if mip else mag,
+                                                        "wrapS": wrap, "wrapT": wrap})   # 9987: LINEAR_MIPMAP_LINEAR
                 tex = tree["textures"][pbr["baseColorTexture"]["index"]]
                 tex["sampler"] = len(tree["samplers"]) - 1
         nodes, root = tree["nodes"], tree["scenes"][0]["nodes"]

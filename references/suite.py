@@ -177,6 +177,7 @@ def judge(sc, rendered: Rendered, ref_path: Path, spp: int, judge_edges: bool = 
         rows.append(validate.Row(name, t.name + (" [edges: reported apart]" if apart else ""), t.value,
                                  t.threshold, None if apart else t.passed))
     m = res.metrics
+    rows += validate.band_rows(name, m)
     rows.append(validate.Row(name, "relative bias (interior)", m.get("bias_relative", float("nan")), "", None))
     rows.append(validate.Row(name, "rel MSE", m["rel_mse"], "", None))
     rows.append(validate.Row(name, "NaN/Inf pixels", m["nonfinite_pixels"], "0", m["nonfinite_pixels"] == 0))

@@ -36,6 +36,9 @@ CHECK_KEYS = {
     "spread": (_CMP.spread, number(0, lo_open=True)),   # within-pixel std / mean that makes a pixel an edge
     "edge_threshold": (_CMP.edge_threshold, number(0)),  # edge pixels: error allowed (x the image's peak) ...
     "edge_fraction": (_CMP.edge_fraction, number(0, 1)), # ... and the fraction of them allowed past it
+    # judge the means of this many bands of distance instead of the pixels (mip-mapped textures,
+    # biased per pixel by design: raster.compare.Options.bands)
+    "bands": (None, integer(2, 64)),
     # highlight checks: the variants reported (the scene as written is the one gated) and the tolerances
     "shadings": (["flat", "gouraud", "phong"], None),
     "subdivisions": ([1, 5], None),

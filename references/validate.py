@@ -109,10 +109,17 @@ def _rows(name, res: compare.Result) -> list[Row]:
         v = t.value
         rows.append(Row(name, t.name, v, t.threshold, t.passed))
     m = res.metrics
+    rows += band_rows(name, m)
     rows.append(Row(name, "relative bias (interior)", m.get("bias_relative", float("nan")), "", None))
     rows.append(Row(name, "rel MSE", m["rel_mse"], "", None))
     rows.append(Row(name, "NaN/Inf pixels", m["nonfinite_pixels"], "0", m["nonfinite_pixels"] == 0))
     return rows
+
+
+def band_rows(name, metrics: dict) -> list[Row]:
+    """Each band of distance's pixel error (a check judged by bands): what the filter's blur costs."""
+    return [Row(name, f"band {b} (depth {band['depth'][0]:.3g} to {band['depth'][1]:.3g}): mean |t - r| / mean r",
+                band["mae"], "", None) for b, band in enumerate(metrics.get("bands", []))]
 
 
 def _convergence(name, metric, q, ref, names, res) -> Row:
@@ -128,6 +135,25 @@ def _convergence(name, metric, q, ref, names, res) -> Row:
     return Row(name, metric, value, f"<= {CONVERGED:g}", bool(value <= CONVERGED))
 
 
+def _band_convergence(name, metric, errors, ref, names, res, o) -> Row:
+    """For a check judged by bands of distance: the rasterizer's measured integration error of each
+    band's mean against the reference's se of it, the largest over bands and channels. Reported,
+    not held under CONVERGED: a mip-map is engaged only at low spp, where the band means' se
+    (thousands of pixels) is far below that error, and the band test has the error in its sigma,
+    counted as of one sign (docs/validation.md gives the smallest error it catches)."""
+    se = compare.channels(ref, names, compare.SE, "reference").astype(np.float64)
+    bands = compare.distance_bands(ref, names, o.bands)
+    worst = 0.0
+    for b in range(o.bands):
+        m = bands == b
+        if not m.any():
+            continue
+        for c in range(3):
+            q = math.sqrt(sum(float(e[..., c][m].mean()) ** 2 for _, e in errors))
+            worst = max(worst, q / max(math.sqrt(float((se[..., c][m] ** 2).sum())) / m.sum(), 1e-30))
+    return Row(name, metric, worst, "reported (in sigma)", None)
+
+
 def image_check(path: Path, sc, ref_path: Path, thorough: bool = False) -> tuple:
     """(rows, images, the comparison, the reference's pixels and channel names) of one check."""
     ref, names, meta = compare.read(ref_path)
@@ -137,8 +163,10 @@ def image_check(path: Path, sc, ref_path: Path, thorough: bool = False) -> tuple
     res = compare.compare(img, ["R", "G", "B"], ref, names, o, meta, (f"render of {path.name}", "reference"),
                           {"raster:spp": sc.render.spp}, [e for _, e in errors])
     q = np.sqrt(sum(e ** 2 for _, e in errors))
-    rows = _rows(name, res) + [_convergence(name, f"integration error / se (p99; {', '.join(l for l, _ in errors)})",
-                                            q, ref, names, res)]
+    label = ", ".join(l for l, _ in errors)
+    rows = _rows(name, res) + [_band_convergence(name, f"integration error / se of the band means (max; {label})",
+                                                 errors, ref, names, res, o) if o.bands else
+                               _convergence(name, f"integration error / se (p99; {label})", q, ref, names, res)]
     if thorough:
         rows += _thorough(path, sc, img, errors, ref, names, res, o)
     images = {"rasterizer": img, "reference": ref[..., :3], "difference": res.error, "failing": _failing(res)}
@@ -167,7 +195,7 @@ def _thorough(path, sc, img, errors, ref, names, first: compare.Result, o) -> li
     rows.append(Row(name, "against a fresh reference (other seeds)", float(sum(not t.passed for t in res.tests)),
                     "0 tests failing", res.status <= compare.WARN))
     hi = sc.render.spp * 4
-    if hi <= 4096 and math.isqrt(hi) ** 2 == hi:
+    if hi <= 4096 and math.isqrt(hi) ** 2 == hi and not o.bands:
         img4 = pipeline.render(_with(sc, hi)).rgb.astype(np.float64)
         rows.append(_convergence(name, f"integration error / se at spp {hi} (p99)", np.abs(img - img4), ref, names,
                                  first))

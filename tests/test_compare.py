@@ -233,3 +233,27 @@ def test_the_printed_critical_value_agrees_with_every_verdict():
                     near[x.family] += 1
     assert seen[True] > 50 and seen[False] > 10, seen
     assert min(near.values()) >= 3, near          # statistics just past the critical value, in both families
+
+
+def test_bands_judge_the_means_of_distance_bands_not_the_pixels():
+    """Options.bands: a TEST blurred along each row (a mip-map's blur: every row's mean kept) fails the
+    pixel tests and passes the band means; 1% more light in the farthest band fails that band alone."""
+    rng = np.random.default_rng(5)
+    H, W = 64, 64
+    depth = np.repeat(np.geomspace(1.0, 20.0, H)[:, None], W, 1)
+    r = 0.5 + 0.4 * (rng.random((H, W, 1)) > 0.5) * np.ones((1, 1, 3))
+    se = np.full((H, W, 3), 1e-3)
+    ref = np.concatenate([r, np.ones((H, W, 1)), se, np.zeros((H, W, 3)), np.zeros((H, W, 1)), depth[..., None]], -1)
+    names = ["R", "G", "B", "A", "se.R", "se.G", "se.B", "spread.R", "spread.G", "spread.B", "shape", "depth"]
+    bands = compare.distance_bands(ref, names, 4)
+    assert sorted(np.bincount(bands.ravel())) == [H * W // 4] * 4 and (bands[0] == 0).all() and (bands[-1] == 3).all()
+    blurred = r.mean(axis=1, keepdims=True) * np.ones((1, W, 1))        # each row's mean, everywhere in it
+    meta = {"raster:batches": 16, "raster:spp": 64}
+    pixels = compare.compare(blurred, ["R", "G", "B"], ref, names, compare.Options(), meta)
+    assert pixels.status == compare.FAIL
+    by_band = compare.compare(blurred, ["R", "G", "B"], ref, names, compare.Options(bands=4), meta)
+    assert by_band.status == compare.PASS and {t.family for t in by_band.tests} == {"bands"}
+    far = blurred.copy()
+    far[bands == 3] *= 1.01
+    res = compare.compare(far, ["R", "G", "B"], ref, names, compare.Options(bands=4), meta)
+    assert {t.name for t in res.tests if not t.passed} == {"band 3 mean R", "band 3 mean G", "band 3 mean B"}

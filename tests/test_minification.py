@@ -145,3 +145,55 @@ def test_the_texture_primitive_takes_the_mip_filters():
     np.testing.assert_allclose(far, 0.5, rtol=1e-5)                     # 4 texels a pixel: level 2, the mean
     # the same lookup as Dr.Jit's Texture2f, to the rounding of u w - 1/2 near 32 (ulp 4e-6)
     np.testing.assert_allclose(raster.texture(ij, uv, "trilinear"), raster.texture(ij, uv, "bilinear"), atol=1e-5)
+
+
+def test_at_silhouettes_the_level_of_detail_stays_finite_and_in_the_pyramid(tmp_path):
+    """A textured sphere: at its silhouette the UV derivatives grow without bound (the surface turns
+    edge-on); the level is clamped to the pyramid, so every pixel is a convex combination of texels,
+    finite, and the silhouette ring is blurred towards the texture's mean (by trilinear more than by
+    anisotropic)."""
+    rng = np.random.default_rng(4)
+    tex = write_png(tmp_path / "n.png", rng.integers(0, 256, (64, 64, 3), dtype=np.uint8))
+    lin = texture.read_linear(tex, "t")
+    (tmp_path / "p.py").write_text("def kd(frag, mat, lights):\n    return mat.kd\n")
+    ratios = {}
+    for f in ("trilinear", "anisotropic"):
+        doc = {"camera": {"eye": [0.0, 0.0, 3.0], "target": [0.0, 0.0, 0.0], "fov": 40.0},
+               "film": {"width": 96, "height": 96}, "render": {"spp": 1, "shader": "p:kd"},
+               "objects": [{"shape": "uv_sphere", "segments": 48, "material": {"texture": str(tex), "filter": f}}]}
+        img = raster.render(raster.load_scene(doc, base=tmp_path))
+        inside = img.alpha > 0
+        v = img.rgb[inside]
+        assert np.isfinite(img.rgb).all()
+        assert (v >= lin.min(axis=(0, 1)) - 1e-6).all() and (v <= lin.max(axis=(0, 1)) + 1e-6).all()
+        # the ring at the silhouette: pixels whose 3 x 3 neighbourhood is partly empty
+        pad = np.pad(inside, 1)
+        ring = inside & ~np.all([pad[1 + dy:97 + dy, 1 + dx:97 + dx] for dy in (-1, 0, 1) for dx in (-1, 0, 1)], axis=0)
+        mean = lin.mean(axis=(0, 1))
+        centre = inside & (np.hypot(*np.mgrid[-48:48, -48:48] + 0.5) < 15)
+        ratios[f] = np.abs(img.rgb[ring] - mean).mean() / np.abs(img.rgb[centre] - mean).mean()
+    # measured: trilinear 0.68, anisotropic 0.81 (its level from the footprint's short axis keeps more)
+    assert ratios["trilinear"] < 0.8 and ratios["trilinear"] < ratios["anisotropic"] < 1.0, ratios
+
+
+def test_the_horizon_check_catches_a_pyramid_averaged_in_srgb(monkeypatch):
+    """The mip-map must average in linear space: the same pyramid built from the sRGB-encoded texels
+    (a common mistake: averaging the PNG's bytes) darkens the far field, where a black and white
+    checker averages to 0.21 instead of 0.5; the horizon check's far band fails it, its near bands
+    (level 0 only) do not move."""
+    from references import store, validate
+    orig = texture.pyramid
+
+    def srgb_pyramid(rgb):
+        enc = np.where(rgb <= 0.0031308, 12.92 * rgb, 1.055 * np.power(np.maximum(rgb, 0), 1 / 2.4) - 0.055)
+        dec = lambda x: np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4).astype(np.float32)
+        return [rgb] + [dec(lv) for lv in orig(enc.astype(np.float32))[1:]]
+    texture._load.cache_clear()
+    monkeypatch.setattr(texture, "pyramid", srgb_pyramid)
+    try:
+        (o,) = validate.run([store.CHECKS / "horizon.toml"], analytic_oracle=False)
+    finally:
+        texture._load.cache_clear()
+    failed = {r.metric for r in o.rows if r.passed is False}
+    assert not o.passed and {"band 3 mean R", "band 3 mean G", "band 3 mean B"} <= failed
+    assert not any(m.startswith(("band 0", "band 1")) for m in failed)

@@ -21,7 +21,7 @@ CHECKS = store.check_scenes()
 def test_there_are_check_scenes_of_every_kind():
     names = {p.stem for p in CHECKS}
     assert {"falloff_above", "falloff_angle", "cosine_00", "cosine_30", "cosine_60", "cosine_75",
-            "highlight_p10", "highlight_p100", "highlight_p1000", "checkerboard", "spot"} <= names
+            "highlight_p10", "highlight_p100", "highlight_p1000", "checkerboard", "spot", "horizon"} <= names
 
 
 @pytest.mark.parametrize("path", CHECKS, ids=[p.stem for p in CHECKS])
@@ -34,7 +34,10 @@ def test_check_passes_against_its_stored_reference(path):
     failing = [f"{r.check} {r.metric} = {r.value:.4g} ({r.threshold})" for r in outcome.rows if r.passed is False]
     assert outcome.passed, "; ".join(failing) + " " + outcome.note
     judged = [r for r in outcome.rows if r.passed is not None]
-    assert any(r.metric.startswith("pixels") for r in judged) and any(r.metric.startswith("bias") for r in judged)
+    if outcome and validate.check_scene(path).check.get("bands"):      # a mip-mapped texture: band means
+        assert sum(r.metric.startswith("band ") and " mean " in r.metric for r in judged) == 3 * 4
+    else:
+        assert any(r.metric.startswith("pixels") for r in judged) and any(r.metric.startswith("bias") for r in judged)
 
 
 @pytest.mark.parametrize("name", ["falloff_above", "falloff_angle", "cosine_00", "cosine_30", "cosine_60", "cosine_75"])

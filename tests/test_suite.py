@@ -144,7 +144,11 @@ def test_an_opengl_renderer_passes_every_check_from_any_format(fmt, tmp_path):
     out = suite.run(f"{GL} {{scene}} {{out}}", folder=tmp_path, fmt=fmt)
     assert len(out) == len(CHECKS) and failing(out) == set(), [o.note for o in out if not o.passed]
     judged = {o.name: {r.metric for r in o.rows if r.passed is not None} for o in out}
-    assert all("pixels: max |z|" in m for m in judged.values())          # something was judged in each
+    bands = {n for n in CHECKS if scene(n).check.get("bands")}
+    assert bands == {"horizon"}
+    # something was judged in each: its pixels, or (a mip-mapped texture) its bands' means
+    assert all(("pixels: max |z|" in m) != (n in bands) for n, m in judged.items())
+    assert all(any(x.startswith("band 3 mean") for x in judged[n]) for n in bands)
     assert all(any(m.startswith("highlight peak") for m in judged[n]) for n in judged if n.startswith("highlight"))
 
 
