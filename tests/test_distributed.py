@@ -153,3 +153,18 @@ def test_an_unreachable_scheduler_is_one_line_and_exit_2(serial, tmp_path, capsy
     err = capsys.readouterr().err
     assert code == 2 and "cannot reach the Dask scheduler" in err and len(err.strip().splitlines()) == 1
     assert not list(tmp_path.glob("*"))
+
+
+def test_a_unit_that_fails_on_a_worker_stops_the_build_with_one_clear_error(tmp_path):
+    """The client's scene differs from the file the workers read (edited after loading): every unit
+    is refused, and the build stops with the worker's message (the store writes nothing before
+    every unit is back)."""
+    from raster import scene as scene_mod
+    from references import tables
+    path = small_check(tmp_path)
+    sc = tables.ensure(scene_mod.load(path))
+    sc.lights[0].intensity = tuple(2 * x for x in sc.lights[0].intensity)
+    from references import mitsuba_scene
+    with dist.cluster(workers=1) as client:
+        with pytest.raises(RasterError, match="same checkout"):
+            mitsuba_scene.render_batches(sc, runner=dist.runner(client))
