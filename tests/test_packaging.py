@@ -36,4 +36,5 @@ def test_a_non_editable_install_validates_its_shipped_checks(tmp_path):
     done = subprocess.run([sys.executable, "-m", "cli.main", "validate"], cwd=work, env=env, capture_output=True,
                           text=True)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
-    assert "11 of 11 checks pass" in done.stdout and (work / "validate-report" / "index.html").exists()
+    n = len(list((ROOT / "scenes" / "checks").glob("*.toml")))
+    assert f"{n} of {n} checks pass" in done.stdout and (work / "validate-report" / "index.html").exists()
