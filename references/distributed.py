@@ -80,7 +80,7 @@ def cluster(scheduler: str | None = None, workers: int | None = None):
             # and lose its threads (../shared/FACTS.md)
             stack.enter_context(dask.config.set({"distributed.worker.multiprocessing-method": "spawn"}))
             local = stack.enter_context(d.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                                       dashboard_address=None, silence_logs=40,
+                                                       dashboard_address=":0", silence_logs=40,
                                                        scheduler_kwargs={"dashboard": False}))
             client = stack.enter_context(d.Client(local))
         info = client.scheduler_info()["workers"]
