@@ -508,9 +508,7 @@ def _reason(x: Test, metrics: dict) -> str:
     if x.family in ("pixels", "edges") and x.name.endswith("|z|"):
         where = f" (at x={metrics['z_max_pixel'][0]}, y={metrics['z_max_pixel'][1]})" if x.family == "pixels" else ""
         return f"{x.family}: |z| up to {x.value:.3g}{where}, beyond the reference's noise ({x.threshold})"
-    if x.family == "bias":
-        return f"{x.name}: z = {x.value:+.3g} ({x.threshold}): TEST is {'brighter' if x.value > 0 else 'darker'}"
-    if x.family == "bands":
+    if x.family in ("bias", "bands"):
         return f"{x.name}: z = {x.value:+.3g} ({x.threshold}): TEST is {'brighter' if x.value > 0 else 'darker'}"
     if x.family == "excess":
         return f"{x.name}: z = {x.value:+.3g} ({x.threshold}): the pixels scatter more than the reference's noise"

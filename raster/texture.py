@@ -69,14 +69,14 @@ def read_linear(path: Path, where: str) -> np.ndarray:
     return np.ascontiguousarray(rgb)
 
 
-def srgb_to_linear(c: np.ndarray) -> np.ndarray:
+def srgb_to_linear(c: np.ndarray, dtype=np.float32) -> np.ndarray:
     """The exact sRGB decoding curve (IEC 61966-2-1), as Mitsuba applies it to 8-bit bitmaps.
 
     Not OpenImageIO's colorconvert: its OCIO processor was measured here off by up to
     2.4e-5 (255 decodes to 1.000024), enough to show in a comparison with Mitsuba.
     """
     c = np.asarray(c, dtype=np.float64)
-    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4).astype(np.float32)
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4).astype(dtype)
 
 
 _SRGB8 = srgb_to_linear(np.arange(256).astype(np.float32) * np.float32(1 / 255))

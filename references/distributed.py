@@ -108,12 +108,14 @@ def _plugin(inner: Setup):
 
 
 # --------------------------------------------------------------------------- references
-def _load(path: str, reference: dict, identity: str):
-    """The scene at ``path`` with the client's [reference] settings; refused if it depicts another scene."""
+def _load(path: str, reference: dict | None, identity: str):
+    """The scene at ``path`` (with the client's [reference] settings, where given); refused if it
+    depicts another scene than the client's."""
     from raster import scene as scene_mod
     from . import store, tables
     sc = tables.ensure(scene_mod.load(Path(path)))
-    sc.reference = dict(reference)
+    if reference is not None:
+        sc.reference = dict(reference)
     mine = store.identity_hash(store.identity(sc))
     if mine != identity:
         raise RasterError(f"the scene on worker {socket.gethostname()} is not the client's (identity "
@@ -181,22 +183,11 @@ def gather(futures, specs, name: str, progress=None) -> list:
 
 
 # --------------------------------------------------------------------------- sweeps
-def _sweep_scene(path: str, identity: str):
-    from raster import scene as scene_mod
-    from . import store
-    sc = scene_mod.load(Path(path))
-    mine = store.identity_hash(store.identity(sc))
-    if mine != identity:
-        raise RasterError(f"the scene on worker {socket.gethostname()} is not the client's (identity "
-                          f"{mine[:12]} against {identity[:12]}): give every machine the same checkout", path)
-    return sc
-
-
 def raster_image(path: str, identity: str, combo: dict):
     """The error side of one sweep setting: its image (untimed)."""
     from raster import pipeline
     from . import sweep
-    return pipeline.render(sweep.apply(_sweep_scene(path, identity), combo)).rgb
+    return pipeline.render(sweep.apply(_load(path, None, identity), combo)).rgb
 
 
 def _where() -> dict:
@@ -208,7 +199,7 @@ def raster_timing(path: str, identity: str, combo: dict, repeats: int) -> dict:
     """One setting's timing, the machine's only timed render while it runs (a lock per host)."""
     import distributed
     from . import sweep
-    v = sweep.apply(_sweep_scene(path, identity), combo)
+    v = sweep.apply(_load(path, None, identity), combo)
     with distributed.Lock(f"raster-timing-{socket.gethostname()}"):
         _, cost = sweep.measure_raster(v, repeats)
     return dict(cost, **_where())
@@ -218,7 +209,7 @@ def mitsuba_timing(path: str, identity: str, sampler: str, spp: int, repeats: in
     """A Mitsuba row: its image and timing, the machine's only timed render while it runs."""
     import distributed
     from . import sweep
-    sc = _sweep_scene(path, identity)
+    sc = _load(path, None, identity)
     with distributed.Lock(f"raster-timing-{socket.gethostname()}"):
         rgb, cost = sweep.measure_mitsuba(sc, spp, repeats, sampler)
     return rgb, dict(cost, **_where())

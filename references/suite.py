@@ -27,7 +27,6 @@ or wrote no image fails its check), 2 bad input.
 """
 from __future__ import annotations
 
-import copy
 import dataclasses
 import math
 import os
@@ -40,9 +39,10 @@ from pathlib import Path
 import numpy as np
 
 from raster import compare
+from raster.texture import srgb_to_linear
 from raster.errors import RasterError
 
-from . import analytic, export, store, validate
+from . import export, store, validate
 
 OUTPUT_FORMATS = ("exr", "pfm", "png")
 DEFAULT_TIMEOUT = 300.0
@@ -89,7 +89,7 @@ def read_image(path: Path) -> Rendered:
             # linear values to 1/255) or, in float, differs from the curve by up to 2.4e-5
             codes = np.asarray(buf.get_pixels(oiio.UINT16 if top > 255 else oiio.UINT8))
             codes = codes.reshape(spec.height, spec.width, spec.nchannels)
-            px = _srgb_to_linear(codes / top)
+            px = srgb_to_linear(codes / top, np.float64)
         else:
             px = np.asarray(buf.get_pixels(oiio.FLOAT)).reshape(spec.height, spec.width, spec.nchannels)
     if spec.nchannels < 3:
@@ -98,7 +98,8 @@ def read_image(path: Path) -> Rendered:
     rgb = px[..., idx].astype(np.float64)
     if encoded:
         c = codes[..., idx].astype(np.float64)
-        step = _srgb_to_linear(np.minimum(c + 0.5, top) / top) - _srgb_to_linear(np.maximum(c - 0.5, 0) / top)
+        step = srgb_to_linear(np.minimum(c + 0.5, top) / top, np.float64) - \
+            srgb_to_linear(np.maximum(c - 0.5, 0) / top, np.float64)
         rounding = step / 2
         clipped = (codes[..., idx] == top).any(-1)
     spp = meta.get("raster:spp")
@@ -107,10 +108,6 @@ def read_image(path: Path) -> Rendered:
     except (TypeError, ValueError):
         raise compare.FileError(f"raster:spp = {spp!r} is not a whole number of samples", str(path)) from None
     return Rendered(rgb, spp if spp and spp > 0 else None, rounding, clipped, 0.0)
-
-
-def _srgb_to_linear(x):
-    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
 
 
 def render(template: str, scene_file: Path, out: Path, timeout: float) -> Rendered:
@@ -153,11 +150,16 @@ def _edge_test(t: compare.Test) -> bool:
 def judge(sc, rendered: Rendered, ref_path: Path, spp: int, judge_edges: bool = False,
           highlight: bool = True) -> validate.Outcome:
     """One check's image against its reference: validate's statistics, TEST as ``spp`` samples a pixel."""
-    name = sc.name
     if rendered.rgb is None:
-        return validate.Outcome(name, [validate.Row(name, "renderer wrote an image", 0.0, "yes", False)], {},
+        return validate.Outcome(sc.name, [validate.Row(sc.name, "renderer wrote an image", 0.0, "yes", False)], {},
                                 False, rendered.error)
-    ref, names, meta = compare.read(ref_path)
+    return _judge(sc, rendered, compare.read(ref_path), spp, judge_edges, highlight)
+
+
+def _judge(sc, rendered: Rendered, reference: tuple, spp: int, judge_edges: bool, highlight: bool):
+    """judge, with the reference read: (pixels, channel names, metadata)."""
+    name = sc.name
+    ref, names, meta = reference
     rgb = rendered.rgb
     if rgb.shape[:2] != ref.shape[:2]:
         return validate.Outcome(name, [validate.Row(name, "image size is the film's", 0.0, "yes", False)], {}, False,
@@ -171,16 +173,10 @@ def judge(sc, rendered: Rendered, ref_path: Path, spp: int, judge_edges: bool = 
         errors.append(rendered.rounding + np.where(rendered.clipped[..., None], np.maximum(r - 1.0, 0.0), 0.0))
     res = compare.compare(rgb.astype(np.float32), ["R", "G", "B"], ref, names, validate.options(sc), meta,
                           ("renderer", "reference"), {"raster:spp": spp}, errors, sampled_interior=True)
-    rows = []
-    for t in res.tests:
-        apart = _edge_test(t) and not judge_edges
-        rows.append(validate.Row(name, t.name + (" [edges: reported apart]" if apart else ""), t.value,
-                                 t.threshold, None if apart else t.passed))
-    m = res.metrics
-    rows += validate.band_rows(name, m)
-    rows.append(validate.Row(name, "relative bias (interior)", m.get("bias_relative", float("nan")), "", None))
-    rows.append(validate.Row(name, "rel MSE", m["rel_mse"], "", None))
-    rows.append(validate.Row(name, "NaN/Inf pixels", m["nonfinite_pixels"], "0", m["nonfinite_pixels"] == 0))
+    rows = validate._rows(name, res)          # one row per test first, in the tests' order
+    for r, t in zip(rows, res.tests):
+        if _edge_test(t) and not judge_edges:
+            r.metric, r.passed = r.metric + " [edges: reported apart]", None
     rows.append(validate.Row(name, f"samples per pixel judged ({'image' if rendered.spp else 'assumed'})", spp, "",
                              None))
     rows.append(validate.Row(name, "render time (s)", rendered.seconds, "", None))
@@ -200,9 +196,11 @@ def smallest_gain(sc, rendered: Rendered, ref_path: Path, spp: int, judge_edges:
     between 1e-6 and 1, to 7%; 1e-6 where even that fails, as where the reference is exact, 1.0
     where no gain fails). The renderer's own noise and antialiasing are
     in the image, so this is what the check can tell about *this* renderer."""
+    reference = compare.read(ref_path)
+
     def fails(g):
         r = dataclasses.replace(rendered, rgb=rendered.rgb * g)
-        return not judge(sc, r, ref_path, spp, judge_edges, highlight=False).passed
+        return not _judge(sc, r, reference, spp, judge_edges, highlight=False).passed
     out = []
     for sign in (1, -1):
         lo, hi = math.log(1e-6), math.log(1.0)
@@ -220,27 +218,12 @@ def smallest_gain(sc, rendered: Rendered, ref_path: Path, spp: int, judge_edges:
 
 
 def highlight_rows(sc, rgb: np.ndarray, clipped: bool = False) -> list:
-    """The highlight's peak position, peak value and half-peak area against the true sphere's;
-    reported, not judged, where the image clipped its peak (a PNG stores nothing above 1)."""
-    c = sc.check
-    exact = copy.deepcopy(sc)
-    exact.objects[0].shading = "phong"
-    truth, _ = analytic.render(exact, 16)
-    rpeak, rvalue, rarea = validate.highlight_metrics(truth, truth.mean(-1).max())
-    peak, value, area = validate.highlight_metrics(rgb, rvalue)
-    dpos = math.hypot(peak[0] - rpeak[0], peak[1] - rpeak[1])
-    dval, darea = value / rvalue - 1, area / max(rarea, 1) - 1
-    n, tag = sc.name, " [clipped at 1: reported]" if clipped else ""
-    rows = [validate.Row(n, "highlight peak position error (px)" + tag, dpos, f"<= {c['peak_pixels']:g}",
-                         dpos <= c["peak_pixels"]),
-            validate.Row(n, "highlight peak value error" + tag, dval, f"|.| <= {c['peak_value']:g}",
-                         abs(dval) <= c["peak_value"]),
-            validate.Row(n, "highlight half-peak area error" + tag, darea, f"|.| <= {c['half_area']:g}",
-                         abs(darea) <= c["half_area"])]
-    if clipped:
-        for r in rows:
-            r.passed = None
-    return rows
+    """The highlight's peak position, peak value and half-peak area against the true sphere's, as
+    validate gates them; reported, not judged, where the image clipped its peak (a PNG stores
+    nothing above 1)."""
+    _, true = validate.true_highlight(sc)
+    return validate.highlight_gate_rows(sc.name, sc.check, rgb, true, gated=not clipped, prefix="highlight ",
+                                        tag=" [clipped at 1: reported]" if clipped else "")
 
 
 def run(template: str, paths: list[Path] | None = None, folder: Path = Path("suite-report"), fmt: str = "json",

@@ -258,15 +258,38 @@ def own_variant(sc) -> str:
     return f"{sc.shading_of(o)}:{o.subdivisions}"
 
 
-def highlight_rows(sc, ref) -> tuple[list, dict]:
-    """Every shading x tessellation of the check, its highlight against the true sphere's: the closed
-    form's pixel averages (16 x 16 points a pixel, references/analytic.py). The reference (Mitsuba on
-    the scene's own triangles) is measured the same way, for comparison."""
-    c = sc.check
+def true_highlight(sc) -> tuple[np.ndarray, tuple]:
+    """The true sphere's image (the closed form's pixel averages, 16 x 16 points a pixel,
+    references/analytic.py) and its highlight's (peak, peak value, half-peak area)."""
     exact = copy.deepcopy(sc)
     exact.objects[0].shading = "phong"
     truth, _ = analytic.render(exact, 16)
-    rpeak, rvalue, rarea = highlight_metrics(truth, truth.mean(-1).max())
+    return truth, highlight_metrics(truth, truth.mean(-1).max())
+
+
+def highlight_gate_rows(name: str, c: dict, rgb: np.ndarray, true: tuple, gated: bool = True,
+                        prefix: str = "", tag: str = "") -> list[Row]:
+    """The highlight of ``rgb`` against the true one: its peak position, peak value and half-peak
+    area errors, held to the check's tolerances where ``gated``."""
+    (rpeak, rvalue, rarea) = true
+    peak, value, area = highlight_metrics(rgb, rvalue)
+    dpos = math.hypot(peak[0] - rpeak[0], peak[1] - rpeak[1])
+    dval, darea = value / rvalue - 1, area / max(rarea, 1) - 1
+    return [Row(name, f"{prefix}peak position error (px){tag}", dpos, f"<= {c['peak_pixels']:g}" if gated else "",
+                dpos <= c["peak_pixels"] if gated else None),
+            Row(name, f"{prefix}peak value error{tag}", dval, f"|.| <= {c['peak_value']:g}" if gated else "",
+                abs(dval) <= c["peak_value"] if gated else None),
+            Row(name, f"{prefix}half-peak area error{tag}", darea, f"|.| <= {c['half_area']:g}" if gated else "",
+                abs(darea) <= c["half_area"] if gated else None)]
+
+
+def highlight_rows(sc, ref) -> tuple[list, dict]:
+    """Every shading x tessellation of the check, its highlight against the true sphere's
+    (true_highlight). The reference (Mitsuba on the scene's own triangles) is measured the same
+    way, for comparison."""
+    c = sc.check
+    truth, true = true_highlight(sc)
+    _, rvalue, rarea = true
     rows, images = [], {"true sphere (closed form)": truth}
     peak, value, area = highlight_metrics(ref[..., :3], rvalue)
     rows += [Row(f"{sc.name} [Mitsuba, {own_variant(sc)}]", "peak value error", value / rvalue - 1, "", None),
@@ -280,19 +303,8 @@ def highlight_rows(sc, ref) -> tuple[list, dict]:
             v.objects[0].data = None
             v.render.spp = min(v.render.spp, 64)      # reported, not judged pixel by pixel: 64 spp is enough
             img = pipeline.render(v)
-            peak, value, area = highlight_metrics(img.rgb, rvalue)
             label = f"{shading}:{sub}"
-            gated = label == gate
-            dpos = math.hypot(peak[0] - rpeak[0], peak[1] - rpeak[1])
-            dval = value / rvalue - 1
-            darea = area / max(rarea, 1) - 1
-            name = f"{sc.name} [{label}]"
-            rows += [Row(name, "peak position error (px)", dpos, f"<= {c['peak_pixels']:g}" if gated else "",
-                         dpos <= c["peak_pixels"] if gated else None),
-                     Row(name, "peak value error", dval, f"|.| <= {c['peak_value']:g}" if gated else "",
-                         abs(dval) <= c["peak_value"] if gated else None),
-                     Row(name, "half-peak area error", darea, f"|.| <= {c['half_area']:g}" if gated else "",
-                         abs(darea) <= c["half_area"] if gated else None)]
+            rows += highlight_gate_rows(f"{sc.name} [{label}]", c, img.rgb, true, gated=label == gate)
             images[label] = img.rgb
     return rows, images
 
