@@ -138,8 +138,8 @@ def _material(o: dict, texture_file: str | None) -> dict:
     return d
 
 
-def write_json(sc, obs, folder: Path, textures: dict) -> Path:
-    d = description(sc)
+def write_json(sc, desc: dict, obs, folder: Path, textures: dict) -> Path:
+    d = dict(desc)
     d["objects"] = []
     for i, o in enumerate(obs):
         e = {"material": _material(o, textures.get(i)), "normals_mode": o["normals_mode"],
@@ -181,9 +181,8 @@ def _quaternion_to(d) -> list[float]:
     return q.tolist()
 
 
-def write_gltf(sc, obs, folder: Path) -> Path:
+def write_gltf(sc, desc: dict, obs, folder: Path) -> Path:
     trimesh = geometry._trimesh()
-    desc = description(sc)
 
     def post(tree):
         mats = tree.setdefault("materials", [])
@@ -249,7 +248,7 @@ def _rows(prefix: str, a: np.ndarray) -> list[str]:
     return [prefix + " " + " ".join(f"{x:.9g}" for x in row) for row in a]
 
 
-def write_obj(sc, obs, folder: Path, textures: dict) -> Path:
+def write_obj(sc, desc: dict, obs, folder: Path, textures: dict) -> Path:
     """OBJ written here: trimesh's exporter merges the objects of a scene and recomputes their
     normals on the way (its own angle-weighted ones, 1.5 s on a 20k-triangle sphere), where this
     file must hold the scene's normals as they are."""
@@ -268,7 +267,6 @@ def write_obj(sc, obs, folder: Path, textures: dict) -> Path:
         else:
             body += [f"f {a}//{a} {b}//{b} {c}//{c}" for a, b, c in f]
         base += n
-    desc = description(sc)
     head = [f"# raster-suite export of check {name}, format version {FORMAT_VERSION}. Each line '# raster KEY VALUE' "
             f"holds one JSON value; the geometry is in world space", f"mtllib {name}.mtl"]
     for key in ("film", "camera", "lights", "ambient", "samples_per_pixel", "cull_backfaces", "conventions"):
@@ -298,11 +296,11 @@ def export(sc, folder: Path, formats=FORMATS) -> dict:
                 raise RasterError("a texture on a mesh without UVs", f"{sc.path} objects[{i}]")
             textures[i] = _texture_name(sc.name, i, Path(o["texture"]))
             shutil.copyfile(o["texture"], folder / textures[i])
-    out = {}
+    out, desc = {}, description(sc)         # the settings every format carries, once
     if "json" in formats:
-        out["json"] = write_json(sc, obs, folder, textures)
+        out["json"] = write_json(sc, desc, obs, folder, textures)
     if "gltf" in formats:
-        out["gltf"] = write_gltf(sc, obs, folder)
+        out["gltf"] = write_gltf(sc, desc, obs, folder)
     if "obj" in formats:
-        out["obj"] = write_obj(sc, obs, folder, textures)
+        out["obj"] = write_obj(sc, desc, obs, folder, textures)
     return out
