@@ -153,7 +153,8 @@ def test_at_silhouettes_the_level_of_detail_stays_finite_and_in_the_pyramid(tmp_
     finite, and the silhouette ring is blurred towards the texture's mean (by trilinear more than by
     anisotropic)."""
     rng = np.random.default_rng(4)
-    tex = write_png(tmp_path / "n.png", rng.integers(0, 256, (64, 64, 3), dtype=np.uint8))
+    # texels away from 0: a lookup outside the pyramid (Dr.Jit's gather gives 0 there) leaves the range
+    tex = write_png(tmp_path / "n.png", rng.integers(64, 192, (64, 64, 3), dtype=np.uint8))
     lin = texture.read_linear(tex, "t")
     (tmp_path / "p.py").write_text("def kd(frag, mat, lights):\n    return mat.kd\n")
     ratios = {}
