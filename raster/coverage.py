@@ -310,6 +310,34 @@ def _edge(ax, ay, bx, by, px, py):
     return e, (e > 0) | ((e == 0) & top_left)
 
 
+def edge_functions_f64(x0, y0, x1, y1, x2, y2, px, py):
+    """The same (E_12, E_20, E_01) and inside test as edge_functions, in Float64 from Int32 vertices and
+    sample positions: every difference is an integer below 2^31, so exact in Float64, and each
+    E = dx dy' - dy dx' is Kahan's 2 x 2 determinant with an FMA (w = dy dx'; err = fma(dy, dx', -w)
+    = dy dx' - w exactly; E = fma(dx, dy', -w) - err), whose error is at most 2 ulp of E itself
+    (Jeannerod, Louvet and Muller 2013): the sign, and E = 0, are exact, as in 64-bit integers.
+
+    Why not Int64: this CPU's vector units (AVX2) have no 64-bit integer multiply nor conversion to
+    float, which LLVM emulates or does lane by lane; Float64 multiplies and FMAs are native, here and
+    on a GPU. The values are E to within 2 ulp of Float64, for the depth.
+    """
+    F64 = dr.float64_array_t(type(x0)) if not dr.is_float_v(x0) else type(x0)
+    X, Y = F64(px), F64(py)
+    v = [(F64(x0), F64(y0)), (F64(x1), F64(y1)), (F64(x2), F64(y2))]
+    es, inside = [], True
+    for a, b in ((1, 2), (2, 0), (0, 1)):
+        (ax, ay), (bx, by) = v[a], v[b]
+        dx, dy = bx - ax, by - ay
+        rx, ry = X - ax, Y - ay
+        w = dy * rx
+        err = dr.fma(dy, rx, -w)
+        e = dr.fma(dx, ry, -w) - err
+        top_left = (dy < 0) | ((dy == 0) & (dx > 0))
+        es.append(e)
+        inside = inside & ((e > 0) | ((e == 0) & top_left))
+    return es, inside
+
+
 def edge_functions(st: ScreenTriangles, px, py):
     """(E_12, E_20, E_01) at fixed-point sample positions, and whether all three pass.
 

@@ -31,14 +31,39 @@ def view_depth(st: ScreenTriangles, lam):
     return dr.rcp(dr.fma(lam[0], st.iw0, dr.fma(lam[1], st.iw1, lam[2] * st.iw2)))
 
 
-def sample_key(T: Types, sti, tri, X, Y, near: float, far: float):
-    """(key, covered) of fixed-point sample (X, Y) against the (gathered) triangles sti, index tri."""
-    e, covered = coverage.edge_functions(sti, X, Y)
-    # The test's depth from the exact integer edge functions, lambda_i = E_i / (2 area), in the
-    # working precision: ~1e-7 relative, enough to order surfaces (the shading pass recomputes w
-    # from the unsnapped Float64 positions), and cheaper than those in this hottest kernel.
-    inv_area = dr.rcp(T.Float(sti.area))
-    w = view_depth(sti, [T.Float(ei) * inv_area for ei in e])
+# The z-buffer's per-triangle inputs read as one packed row (interpolate.py's tables): one packet
+# gather instead of ten.
+PACKED = True
+
+
+def coverage_rows(T: Types, st: ScreenTriangles, tri=None):
+    """(x0, y0, x1, y1, x2, y2 as Int32, 1 / (2 area), iw0, iw1, iw2) of the screen triangles ``tri``
+    (None: only build the table, outside the symbolic loops that read it)."""
+    from .interpolate import packed_rows
+    def columns():
+        bits = lambda v: dr.reinterpret_array(T.Float32, T.Int32(v))
+        return [bits(v) for v in (st.x0, st.y0, st.x1, st.y1, st.x2, st.y2)] + \
+            [T.Float32(dr.rcp(T.Float(st.area))), T.Float32(st.iw0), T.Float32(st.iw1), T.Float32(st.iw2)]
+    r = packed_rows(T, st, "coverage", columns, tri)
+    if tri is None:
+        return None
+    return [dr.reinterpret_array(T.Int32, r[k]) for k in range(6)] + [T.Float(r[k]) for k in range(6, 10)]
+
+
+def sample_key(T: Types, st: ScreenTriangles, tri, X, Y, near: float, far: float):
+    """(key, covered) of fixed-point sample (X, Y) against screen triangles ``tri`` of st."""
+    if PACKED:
+        x0, y0, x1, y1, x2, y2, inv_area, iw0, iw1, iw2 = coverage_rows(T, st, tri)
+        e, covered = coverage.edge_functions_f64(x0, y0, x1, y1, x2, y2, X, Y)
+    else:
+        sti = st.gather(tri)
+        e, covered = coverage.edge_functions(sti, X, Y)
+        inv_area, iw0, iw1, iw2 = dr.rcp(T.Float(sti.area)), sti.iw0, sti.iw1, sti.iw2
+    # The test's depth from the exact edge functions, lambda_i = E_i / (2 area), in the working
+    # precision: ~1e-7 relative, enough to order surfaces (the shading pass recomputes w from the
+    # unsnapped Float64 positions), and cheaper than those in this hottest kernel.
+    lam = [T.Float(ei) * inv_area for ei in e]
+    w = dr.rcp(dr.fma(lam[0], iw0, dr.fma(lam[1], iw1, lam[2] * iw2)))
     # The depth test's range: nothing nearer than the near plane or beyond the far one.
     covered &= (w <= far) & (w >= near * (1 - 1e-6))
     return (T.UInt64(dr.reinterpret_array(T.UInt32, T.Float32(w))) << 32) | T.UInt64(tri), covered
@@ -62,6 +87,8 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
     area = (T.Int64(st.bx1 - st.bx0) + 1) * (T.Int64(st.by1 - st.by0) + 1)
     big = (area >= BIG_TRIANGLE) if S <= TILED_SLOTS else dr.full(T.Bool, False, len(st))
     big_idx, small_idx = dr.compress(big), dr.compress(~big)
+    if PACKED:
+        coverage_rows(T, st)
     # the tiled pass writes every sample (EMPTY where none of its triangles is): no clearing first
     # (1.2 ms of the full-screen quad's 4.9 at 1024^2)
     vis = _tiled(T, st, big_idx, width, height, pattern, near, far) if dr.width(big_idx) else \
@@ -76,13 +103,14 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
         return vis
     if dr.width(big_idx):
         tri = dr.gather(T.UInt32, small_idx, tri)          # back to indices into st
-    sti = st.gather(tri)
     base = (T.UInt32(py) * width + T.UInt32(px)) * S
-    X0, Y0 = T.Int64(px) << coverage.SUBPIXEL_BITS, T.Int64(py) << coverage.SUBPIXEL_BITS
-    OX, OY = coverage.pattern_offsets(T, pattern)
+    # fixed-point sample positions fit Int32 (the guard band keeps them under 2^30)
+    I = T.Int32 if PACKED else T.Int64
+    X0, Y0 = I(px) << coverage.SUBPIXEL_BITS, I(py) << coverage.SUBPIXEL_BITS
+    OX, OY = (I(o) for o in coverage.pattern_offsets(T, pattern))
 
     def body(s):
-        key, covered = sample_key(T, sti, tri, X0 + dr.gather(T.Int64, OX, s), Y0 + dr.gather(T.Int64, OY, s),
+        key, covered = sample_key(T, st, tri, X0 + dr.gather(I, OX, s), Y0 + dr.gather(I, OY, s),
                                   near, far)
         dr.scatter_reduce(dr.ReduceOp.Min, vis, key, base + s, covered, mode=dr.ReduceMode.Direct)
         return (s + 1,)
@@ -147,16 +175,16 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, patt
     px = T.Int32((t % tx) * TILE + inner % TILE)
     py = T.Int32((t // tx) * TILE + inner // TILE)
     on = (px < width) & (py < height)
-    X0, Y0 = T.Int64(px) << coverage.SUBPIXEL_BITS, T.Int64(py) << coverage.SUBPIXEL_BITS
+    I = T.Int32 if PACKED else T.Int64
+    X0, Y0 = I(px) << coverage.SUBPIXEL_BITS, I(py) << coverage.SUBPIXEL_BITS
     first = dr.gather(T.UInt32, start, t)
     end = first + dr.gather(T.UInt32, size, t)
 
     def body(i, *keys):
         tri = dr.gather(T.UInt32, bins, i)
-        sti = st.gather(tri)
         out = []
         for s in range(S):
-            key, covered = sample_key(T, sti, tri, X0 + int(fixed[s, 0]), Y0 + int(fixed[s, 1]), near, far)
+            key, covered = sample_key(T, st, tri, X0 + int(fixed[s, 0]), Y0 + int(fixed[s, 1]), near, far)
             out.append(dr.select(covered & (key < keys[s]), key, keys[s]))
         return (i + 1, *out)
 

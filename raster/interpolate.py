@@ -17,6 +17,7 @@ rebuilt from the camera ray and the depth, and the interpolated, re-normalized n
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import drjit as dr
@@ -48,6 +49,72 @@ def over_original(st: ScreenTriangles, b, clipped: bool = True):
     if not clipped:
         return type(st.q0)(b[0], dr.select(st.flip, b[2], b[1]), dr.select(st.flip, b[1], b[2]))
     return b[0] * st.q0 + b[1] * st.q1 + b[2] * st.q2
+
+
+# Per screen triangle, the values its fragments read, packed side by side (one row per triangle) and
+# read with Dr.Jit's packet gathers: one row load per lane instead of one gather per value.
+PACKED = True
+
+
+def _packed(T, st: ScreenTriangles, key, build):
+    """The table ``key`` of st (built by ``build`` on first use, kept with st for the frame)."""
+    tables = st.__dict__.setdefault("_tables", {})
+    if key not in tables:
+        tables[key] = build()
+    return tables[key]
+
+
+def _rows(T, columns):
+    """Flat Float32 table of the columns side by side, padded to a packet's size (a multiple of 4 or 8)."""
+    k = len(columns)
+    P = 4 if k <= 4 else 8 if k <= 8 else -(-k // 4) * 4
+    n = dr.width(columns[0])
+    X = dr.llvm.ArrayXf if T.name == "llvm" else dr.cuda.ArrayXf
+    zero = dr.zeros(T.Float32, n)
+    table = dr.empty(T.Float32, P * n)
+    # a vector scattered into a flat array writes table[P i + j]: one kernel (a scatter per column
+    # was one kernel each)
+    dr.scatter(table, X(*columns, *[zero] * (P - k)), dr.arange(T.UInt32, n))
+    dr.eval(table)
+    return table, P
+
+
+def packed_rows(T, st: ScreenTriangles, key, columns, tri):
+    """The rows ``tri`` of st's table ``key`` (made from ``columns()``, Float32 arrays, on first use;
+    ``tri`` None only makes it, outside a symbolic loop that will read it), one value per column."""
+    table, P = _packed(T, st, key, lambda: _rows(T, columns()))
+    if tri is None:
+        return None
+    X = dr.llvm.ArrayXf if T.name == "llvm" else dr.cuda.ArrayXf
+    return dr.gather(X, table, tri, shape=(P, dr.width(tri)))
+
+
+def core_rows(T, st: ScreenTriangles, tri):
+    """(iw0, iw1, iw2, flip, prim) of screen triangles ``tri``."""
+    bits = lambda u: dr.reinterpret_array(T.Float32, T.UInt32(u))
+    r = packed_rows(T, st, "core", lambda: [st.iw0, st.iw1, st.iw2, dr.select(st.flip, T.Float32(1), T.Float32(0)),
+                                            bits(st.prim)], tri)
+    return r[0], r[1], r[2], r[3] != 0, dr.reinterpret_array(T.UInt32, r[4])
+
+
+def vertex_rows(T, st: ScreenTriangles, values, faces, tri):
+    """The vertex attribute ``values`` at the three vertices (file order) of the original triangle of
+    each screen triangle ``tri``: three values of type(values)."""
+    scalar = dr.depth_v(values) == 1
+    k = 1 if scalar else len(values)
+
+    def columns():
+        f = [dr.gather(T.UInt32, fi, st.prim) for fi in faces]
+        a = [dr.gather(type(values), values, fi) for fi in f]
+        return [T.Float32(a[v] if scalar else a[v][c]) for v in range(3) for c in range(k)]
+    r = packed_rows(T, st, ("vertex", id(values)), columns, tri)
+    return [type(values)(r[v]) if scalar else type(values)(*[r[v * k + c] for c in range(k)]) for v in range(3)]
+
+
+def attribute_rows(T, st, tri, values, faces, beta):
+    """sum_k beta_k a_k of the vertex attribute ``values`` at screen triangles ``tri`` (packed rows)."""
+    a = vertex_rows(T, st, values, faces, tri)
+    return beta.x * a[0] + beta.y * a[1] + beta.z * a[2]
 
 
 def attribute(T: Types, values, faces, prim, beta, kind=None):
@@ -85,6 +152,10 @@ def sample_barycentrics(T, st, pattern, S: int, width: int, vis_tri, idx, clippe
     vertices, w its view depth and sti its (gathered) screen triangle."""
     tri = dr.gather(T.UInt32, vis_tri, idx)
     sti = st.gather(tri)
+    if PACKED and T.precision == "single":
+        iw0, iw1, iw2, flip, prim = core_rows(T, st, tri)
+        sti = dataclasses.replace(sti, iw0=iw0, iw1=iw1, iw2=iw2, flip=flip, prim=prim)
+        sti._tri = tri
     if at is None:
         pixel = idx // S
         s = idx - pixel * S
@@ -138,19 +209,25 @@ def fragments(T, scene, g, st, pattern, S: int, vis_tri, idx, at=None):
     # The surface point is where the sample's camera ray meets depth w: exact for any triangle,
     # where sum(beta_k p_k) loses everything to cancellation on a huge one (vertices at 1e7).
     position = w * camera_ray(T, scene, sx, sy)
-    uv = attribute(T, g.uv, g.faces, prim, beta)
+    packed = getattr(sti, "_tri", None) is not None
+    attr = (lambda values: attribute_rows(T, st, sti._tri, values, g.faces, beta)) if packed else \
+        (lambda values: attribute(T, values, g.faces, prim, beta))
+    uv = shade.Deferred(lambda: attr(g.uv))             # read by textures and some shaders only
     view = shade.safe_normalize(-position, T.Array3f(0, 0, 1))   # camera-relative: the eye is at the origin
     # interpolated normals can cancel (opposite vertex normals): then face the viewer, never NaN
-    normal = shade.safe_normalize(attribute(T, g.normal, g.faces, prim, beta), view)
+    normal = shade.safe_normalize(attr(g.normal), view)
     obj = dr.gather(T.UInt32, g.obj, prim)
-    attributes = {name: attribute(T, a, g.faces, prim, beta) for name, a in g.attributes.items()}
+    attributes = {name: attr(a) for name, a in g.attributes.items()}
 
     def uv_local(period: float):
         """uv less a multiple of ``period`` taken per triangle (the floor of its first vertex's): the
         same lookup under a periodic wrap, without float32 losing the fraction of UVs far from 0."""
-        f = [dr.gather(T.UInt32, fk, prim) for fk in g.faces]
-        shift = period * dr.floor(dr.gather(T.Array2f, g.uv, f[0]) * (1.0 / period))
-        v = [dr.gather(T.Array2f, g.uv, fk) - shift for fk in f]
+        if packed:
+            v = vertex_rows(T, st, g.uv, g.faces, sti._tri)
+        else:
+            v = [dr.gather(T.Array2f, g.uv, dr.gather(T.UInt32, fk, prim)) for fk in g.faces]
+        shift = period * dr.floor(v[0] * (1.0 / period))
+        v = [vk - shift for vk in v]
         return beta.x * v[0] + beta.y * v[1] + beta.z * v[2]
 
     def derivative(name):           # traced only when a shader asks

@@ -36,6 +36,15 @@ from .primitive import callable_module
 from .scene import Scene
 
 
+class Deferred:
+    """A Fragment value computed on first read (Fragment.__getattribute__): what no shader reads costs
+    nothing, not even the per-triangle table it would be read from (interpolate.vertex_rows)."""
+    __slots__ = ("make",)
+
+    def __init__(self, make):
+        self.make = make
+
+
 @dataclasses.dataclass
 class Fragment:
     """The inputs of one shader invocation per lane (world space)."""
@@ -48,6 +57,13 @@ class Fragment:
     attributes: dict = dataclasses.field(default_factory=dict)   # the scene's custom attributes, interpolated
     derivative: object = None   # name -> (d/dx, d/dy) of "uv", "normal" or an attribute (interpolate.fragments)
     uv_local: object = None     # period -> uv shifted by whole periods per triangle (for periodic lookups)
+
+    def __getattribute__(self, name):
+        value = object.__getattribute__(self, name)
+        if type(value) is Deferred:
+            value = value.make()
+            object.__setattr__(self, name, value)
+        return value
 
     def uv_derivatives(self):
         """(d uv / dx, d uv / dy) per screen pixel (x right, y down) at the fragment: analytic and

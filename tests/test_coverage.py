@@ -236,3 +236,80 @@ def test_cached_patterns_and_matrices_cannot_be_changed_by_a_caller():
     m = vertex.perspective(45.0, 1.0, 0.1, 100.0)
     m[:] = 0.0
     assert vertex.perspective(45.0, 1.0, 0.1, 100.0)[3, 2] == -1.0
+
+
+def _edge_cases(rng, n, scale):
+    """Random fixed-point triangles and sample points, a third of the points exactly on an edge's line
+    and a third one unit off it: the cases where a rounded E would get the sign or the zero wrong."""
+    v = rng.integers(-scale, scale, size=(n, 3, 2))
+    p = rng.integers(-scale, scale, size=(n, 2))
+    a, b = v[:, 1], v[:, 2]                                 # edge E_12, the one opposite vertex 0
+    d = b - a
+    g = np.maximum(np.gcd(d[:, 0], d[:, 1]), 1)
+    step = d // g[:, None]
+    k = rng.integers(-3, 4, size=n)
+    on = a + k[:, None] * step                              # exactly on the line through v1, v2
+    p[n // 3: 2 * n // 3] = on[n // 3: 2 * n // 3]
+    p[2 * n // 3:] = on[2 * n // 3:] + rng.integers(-1, 2, size=(n - 2 * n // 3, 2))
+    keep = (np.abs(p) < 2 ** 30).all(1)
+    return v[keep], p[keep]
+
+
+@pytest.mark.parametrize("scale", [2 ** 8, 2 ** 20, 2 ** 30 - 1])
+def test_float64_edge_functions_are_exact(scale):
+    """The z-buffer's Float64 edge functions (Kahan's determinant with an FMA) against exact Python
+    integers: the same sign and the same zeros on every sample, vertices and samples anywhere in the
+    guard band (|fixed point| < 2^30), with a third of the samples exactly on an edge and a third one
+    unit beside it; the values within 2 ulp of float64."""
+    from raster import backend
+    T = backend.get(canon_scene([], 4, 1).render.backend, "single")
+    v, p = _edge_cases(np.random.default_rng(scale), 3000, scale)
+    I = lambda a: T.Int32(a.astype(np.int32))
+    e, inside = coverage.edge_functions_f64(*[I(v[:, k // 2, k % 2]) for k in range(6)], I(p[:, 0]), I(p[:, 1]))
+    vi = [[[int(c) for c in q] for q in t] for t in v]
+    for i, (a, b) in enumerate(((1, 2), (2, 0), (0, 1))):
+        exact = np.array([(t[b][0] - t[a][0]) * (int(q[1]) - t[a][1]) - (t[b][1] - t[a][1]) * (int(q[0]) - t[a][0])
+                          for t, q in zip(vi, p)], dtype=object)
+        got = np.array(e[i])
+        np.testing.assert_array_equal(np.sign(got), np.sign(exact.astype(float)), err_msg=f"edge {i}")
+        assert (got == 0).sum() == (exact == 0).sum() and (got[exact == 0] == 0).all()
+        err = np.abs(got - exact.astype(float))
+        assert (err <= 4 * np.spacing(np.abs(exact.astype(float)))).all()
+    assert (np.array(e[0]) == 0).sum() > 300                # the on-edge cases are there
+    X, Y = T.Int64(p[:, 0]), T.Int64(p[:, 1])
+    st = type("S", (), {k: T.Int32(v[:, j // 2, j % 2].astype(np.int32))
+                        for j, k in enumerate(("x0", "y0", "x1", "y1", "x2", "y2"))})
+    _, inside64 = coverage.edge_functions(st, X, Y)          # the 64-bit integer definition
+    np.testing.assert_array_equal(np.array(inside), np.array(inside64))
+
+
+@pytest.mark.parametrize("spp", [1, 4])
+def test_packed_rows_change_no_bit(spp, monkeypatch):
+    """The z-buffer and the fragments read each triangle's values as packed rows (one packet gather):
+    the same visibility keys and the same image, bit for bit, as reading them field by field, on
+    overlapping, clipped and textured triangles of several objects."""
+    from raster import depth, interpolate, scene as scene_mod
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    sc = scene_mod.load(root / "scenes" / "spot.toml")
+    doc = {"camera": {"eye": [0.0, 0.3, 1.2], "target": [0.0, 0.0, 0.0], "fov": 70.0, "near": 0.05},
+           "film": {"width": 96, "height": 80}, "render": {"spp": spp},
+           "lights": [{"type": "point", "position": [1.0, 2.0, 2.0], "intensity": [5.0, 5.0, 5.0]}],
+           "objects": [{"shape": "plane", "size": 20.0, "material": {"kd": [0.5, 0.5, 0.5]}},   # clipped
+                       {"mesh": str(sc.objects[0].mesh), "material": dict(
+                           texture=str(sc.objects[0].material.texture), ks=[0.3] * 3, p=40.0)},
+                       {"shape": "sphere", "subdivisions": 2, "translate": [0.3, 0.1, 0.2], "scale": 0.3,
+                        "material": {"kd": [0.2, 0.4, 0.6], "ks": [0.5] * 3, "p": 10.0}}]}
+    s = scene_mod.parse(doc, "packed", root)
+    images = []
+    for on in (False, True):
+        monkeypatch.setattr(depth, "PACKED", on)
+        monkeypatch.setattr(interpolate, "PACKED", on)
+        images.append(pipeline.render(s, aovs=("normal", "uv", "triangle")))
+    a, b = images
+    from raster import backend
+    g, _ = pipeline.geometry_stages(backend.get(s.render.backend, "single"), s,
+                                    [pipeline.geometry.object_mesh(o) for o in s.objects])
+    assert g.clipped and a.alpha.mean() > 0.5 and np.ptp(a.aovs["triangle"]) > 100
+    for x, y in ((a.rgb, b.rgb), (a.alpha, b.alpha), (a.z, b.z), *((a.aovs[k], b.aovs[k]) for k in a.aovs)):
+        np.testing.assert_array_equal(x, y)

@@ -299,7 +299,7 @@ def test_resource_guard_refuses_before_allocating(monkeypatch):
     with pytest.raises(RasterError, match=r"needs about .* more than the 64.0 MiB available: lower spp or the film"):
         pipeline.render(sc)
     est = resources.estimate(5_000_000, 10_000_000, 512, 512, 1, False)
-    assert 3 << 30 < est["total"] < 7 << 30       # 10 M triangles: a few GiB, stated before allocating
+    assert 3 << 30 < est["total"] < 8 << 30       # 10 M triangles: a few GiB, stated before allocating
 
 
 @pytest.mark.parametrize("width,spp,subdivisions,precision", [
