@@ -89,6 +89,15 @@ class Batch:
         dr.eval(*self.fields())
         return type(self)(*[dr.gather(type(v), v, index, active) for v in self.fields()])
 
+    def compact(self, keep):
+        """The items where ``keep`` holds; when it holds for all (counted on the host), the batch as it
+        is: gathering every field, all kept, was 1-2 ms a frame for 82k triangles."""
+        n = len(self)
+        if n and int(dr.count(keep)[0]) == n:
+            dr.eval(*self.fields())      # one kernel (unevaluated, each reader would compute them again)
+            return self
+        return self.gather(dr.compress(keep))
+
     def __len__(self):
         return dr.width(self.fields()[0])
 

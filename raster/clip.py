@@ -50,8 +50,12 @@ def assemble(T: Types, clip, faces) -> Triangles:
     f0, f1, f2 = faces
     n = dr.width(f0)
     one, zero = dr.full(T.Float, 1.0, n), dr.zeros(T.Float, n)
-    return Triangles(dr.gather(T.Array4f, clip, f0), dr.gather(T.Array4f, clip, f1),
-                     dr.gather(T.Array4f, clip, f2),
+    # the vertices side by side (x y z w x y z w ...), so that each is one packet gather, not four
+    flat = dr.empty(T.Float, 4 * dr.width(clip.x))
+    dr.scatter(flat, clip, dr.arange(T.UInt32, dr.width(clip.x)))
+    dr.eval(flat)
+    return Triangles(dr.gather(T.Array4f, flat, f0), dr.gather(T.Array4f, flat, f1),
+                     dr.gather(T.Array4f, flat, f2),
                      T.Array3f(one, zero, zero), T.Array3f(zero, one, zero), T.Array3f(zero, zero, one),
                      dr.arange(T.UInt32, n))
 
@@ -77,7 +81,7 @@ def cull(T: Types, t: Triangles, cull_backfaces: bool) -> Triangles:
         keep &= ~(_outside(t.c0, plane) & _outside(t.c1, plane) & _outside(t.c2, plane))
     if cull_backfaces:
         keep &= orientation(t) > 0
-    return t.gather(dr.compress(keep))
+    return t.compact(keep)
 
 
 def _dist(plane, c):

@@ -126,10 +126,12 @@ def setup(T: Types, t: Triangles, width: int, height: int) -> ScreenTriangles:
         sx, sy = viewport(F64(c.x) * iw, F64(c.y) * iw, width, height)
         fxs.append(sx)
         fys.append(sy)
-        xs.append(T.Int64(dr.round(sx * ONE)))
-        ys.append(T.Int64(dr.round(sy * ONE)))
+        # Int32: the guard band keeps |fixed point| under 2^30 (Float64 to Int64 is lane by lane on AVX2)
+        xs.append(T.Int32(dr.round(sx * ONE)))
+        ys.append(T.Int32(dr.round(sy * ONE)))
         iws.append(T.Float(iw))
-    area = (xs[1] - xs[0]) * (ys[2] - ys[0]) - (ys[1] - ys[0]) * (xs[2] - xs[0])
+    X, Y = [T.Int64(v) for v in xs], [T.Int64(v) for v in ys]
+    area = (X[1] - X[0]) * (Y[2] - Y[0]) - (Y[1] - Y[0]) * (X[2] - X[0])
     flip = area < 0
     sel = dr.select
     fx1, fx2 = sel(flip, fxs[2], fxs[1]), sel(flip, fxs[1], fxs[2])
@@ -141,15 +143,14 @@ def setup(T: Types, t: Triangles, width: int, height: int) -> ScreenTriangles:
     area = dr.abs(area)
     x0, y0 = xs[0], ys[0]
     # Pixel i holds samples in [i, i + 1): the box of pixels that can hold a covered sample.
-    bx0 = dr.maximum(T.Int32(dr.minimum(dr.minimum(x0, x1), x2) >> SUBPIXEL_BITS), 0)
-    by0 = dr.maximum(T.Int32(dr.minimum(dr.minimum(y0, y1), y2) >> SUBPIXEL_BITS), 0)
-    bx1 = dr.minimum(T.Int32(dr.maximum(dr.maximum(x0, x1), x2) >> SUBPIXEL_BITS), width - 1)
-    by1 = dr.minimum(T.Int32(dr.maximum(dr.maximum(y0, y1), y2) >> SUBPIXEL_BITS), height - 1)
-    I32 = T.Int32
-    st = ScreenTriangles(I32(x0), I32(y0), I32(x1), I32(y1), I32(x2), I32(y2), fxs[0], fys[0], fx1, fy1, fx2, fy2, iws[0], iw1, iw2, t.q0, q1, q2, t.prim, area,
+    bx0 = dr.maximum(dr.minimum(dr.minimum(x0, x1), x2) >> SUBPIXEL_BITS, 0)
+    by0 = dr.maximum(dr.minimum(dr.minimum(y0, y1), y2) >> SUBPIXEL_BITS, 0)
+    bx1 = dr.minimum(dr.maximum(dr.maximum(x0, x1), x2) >> SUBPIXEL_BITS, width - 1)
+    by1 = dr.minimum(dr.maximum(dr.maximum(y0, y1), y2) >> SUBPIXEL_BITS, height - 1)
+    st = ScreenTriangles(x0, y0, x1, y1, x2, y2, fxs[0], fys[0], fx1, fy1, fx2, fy2, iws[0], iw1, iw2, t.q0, q1, q2, t.prim, area,
                          bx0, by0, bx1, by1, flip)
     keep = (area > 0) & (bx0 <= bx1) & (by0 <= by1)
-    return st.gather(dr.compress(keep))
+    return st.compact(keep)
 
 
 def expand(T: Types, count, total: int):
@@ -166,6 +167,24 @@ def expand(T: Types, count, total: int):
     return owner, dr.arange(T.UInt32, total) - dr.gather(T.UInt32, offset, owner)
 
 
+def rows(T: Types, st: ScreenTriangles, tri=None):
+    """(x0, y0, x1, y1, x2, y2, 1 / (2 area), iw0, iw1, iw2, bx0, bx1) of the screen triangles ``tri``,
+    from one packed row each (interpolate.packed_rows: one packet gather where there were ten);
+    ``tri`` None only builds the table (outside the symbolic loops that read it)."""
+    from .interpolate import packed_rows
+    ints = (st.x0, st.y0, st.x1, st.y1, st.x2, st.y2)
+
+    def columns():
+        bits = lambda v: dr.reinterpret_array(T.Float32, T.Int32(v))
+        return [bits(v) for v in ints] + [T.Float32(dr.rcp(T.Float(st.area))), T.Float32(st.iw0),
+                                          T.Float32(st.iw1), T.Float32(st.iw2), bits(st.bx0), bits(st.bx1)]
+    r = packed_rows(T, st, "coverage", columns, tri)
+    if tri is None:
+        return None
+    i32 = lambda k: dr.reinterpret_array(T.Int32, r[k])
+    return [i32(k) for k in range(6)] + [T.Float(r[k]) for k in range(6, 10)] + [i32(10), i32(11)]
+
+
 def row_spans(T: Types, st: ScreenTriangles, tri, py, band=(0, ONE - 1), reach=(0, ONE - 1)):
     """The pixels [x0, x1] of row py that triangle ``tri`` can cover: the x-extent of the triangle
     cut to the row's band of sample heights (its vertices in the band, its edges' crossings of the
@@ -177,11 +196,11 @@ def row_spans(T: Types, st: ScreenTriangles, tri, py, band=(0, ONE - 1), reach=(
     for the offsets in x.
     """
     F64 = dr.float64_array_t(T.Float)
-    t = st.gather(tri)
-    row = F64(T.Int64(py) << SUBPIXEL_BITS)
+    x0_, y0_, x1_, y1_, x2_, y2_, *_, bx0, bx1 = rows(T, st, tri)
+    row = F64(T.Int32(py) << SUBPIXEL_BITS)
     y0, y1 = row + band[0], row + band[1]
-    vx = [F64(t.x0), F64(t.x1), F64(t.x2)]
-    vy = [F64(t.y0), F64(t.y1), F64(t.y2)]
+    vx = [F64(x0_), F64(x1_), F64(x2_)]
+    vy = [F64(y0_), F64(y1_), F64(y2_)]
     lo, hi = F64(math.inf), F64(-math.inf)
     for k in range(3):
         inside = (vy[k] >= y0) & (vy[k] <= y1)
@@ -189,32 +208,39 @@ def row_spans(T: Types, st: ScreenTriangles, tri, py, band=(0, ONE - 1), reach=(
         hi = dr.select(inside, dr.maximum(hi, vx[k]), hi)
         a, b = k, (k + 1) % 3
         dy = vy[b] - vy[a]
+        # the edge's slope, one division for both crossings (the crossing's offset from vx[a] is within
+        # 2 ulp of it either way, some 1e-6 fixed-point units: far inside the slack below)
+        slope = (vx[b] - vx[a]) / dr.select(dy != 0, dy, 1.0)
         for yl in (y0, y1):
             crosses = (dy != 0) & (dr.minimum(vy[a], vy[b]) <= yl) & (dr.maximum(vy[a], vy[b]) >= yl)
-            x = vx[a] + (yl - vy[a]) * (vx[b] - vx[a]) / dr.select(dy != 0, dy, 1.0)
+            x = vx[a] + (yl - vy[a]) * slope
             lo = dr.select(crosses, dr.minimum(lo, x), lo)
             hi = dr.select(crosses, dr.maximum(hi, x), hi)
     # pixel px holds samples at px ONE + reach: the pixels with one in [lo, hi] (4 units of slack
     # for the rounding of the crossings)
-    x0 = dr.maximum(T.Int32(dr.ceil((lo - reach[1] - 4) * (1.0 / ONE))), t.bx0)
-    x1 = dr.minimum(T.Int32(dr.floor((hi - reach[0] + 4) * (1.0 / ONE))), t.bx1)
+    x0 = dr.maximum(T.Int32(dr.ceil((lo - reach[1] - 4) * (1.0 / ONE))), bx0)
+    x1 = dr.minimum(T.Int32(dr.floor((hi - reach[0] + 4) * (1.0 / ONE))), bx1)
     return x0, x1
 
 
 def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0, samples_per_pixel: int | None = None,
-               pattern: np.ndarray | None = None):
-    """Expand every triangle into (triangle, pixel, sample) lanes: per row of its bounding box, the
-    span of pixels it can reach (row_spans), so that a large triangle does not test its whole box.
+               pattern: np.ndarray | None = None, subset=None):
+    """Expand every triangle (of ``subset``, indices into st, if given) into (triangle, pixel, sample)
+    lanes: per row of its bounding box, the span of pixels it can reach (row_spans), so that a large
+    triangle does not test its whole box.
 
-    Returns (tri: UInt32, px: Int32, py: Int32, s: UInt32), one lane per sample of every pixel
-    of every span. With the sample ``pattern``, spans are cut to the band of its samples' heights.
+    Returns (tri: UInt32 index into st, px: Int32, py: Int32, s: UInt32), one lane per sample of every
+    pixel of every span. With the sample ``pattern``, spans are cut to the band of its samples' heights.
     """
-    if len(st) == 0:
+    n = len(st) if subset is None else dr.width(subset)
+    if n == 0:
         z = dr.zeros(T.UInt32, 0)
         return z, T.Int32(z), T.Int32(z), z
-    bh = T.UInt32(st.by1 - st.by0 + 1)
-    rows = int(dr.sum(T.UInt64(bh))[0])
-    tri_r, ly = expand(T, bh, rows)
+    by0, by1 = (st.by0, st.by1) if subset is None else (dr.gather(T.Int32, v, subset) for v in (st.by0, st.by1))
+    bh = T.UInt32(by1 - by0 + 1)
+    n_rows = int(dr.sum(T.UInt64(bh))[0])
+    owner, ly = expand(T, bh, n_rows)
+    tri_r = owner if subset is None else dr.gather(T.UInt32, subset, owner)
     py_r = dr.gather(T.Int32, st.by0, tri_r) + T.Int32(ly)
     if pattern is None:
         x0, x1 = row_spans(T, st, tri_r, py_r)

@@ -31,29 +31,15 @@ def view_depth(st: ScreenTriangles, lam):
     return dr.rcp(dr.fma(lam[0], st.iw0, dr.fma(lam[1], st.iw1, lam[2] * st.iw2)))
 
 
-# The z-buffer's per-triangle inputs read as one packed row (interpolate.py's tables): one packet
-# gather instead of ten.
+# The z-buffer's per-triangle inputs read as one packed row (coverage.rows): one packet gather
+# instead of ten.
 PACKED = True
-
-
-def coverage_rows(T: Types, st: ScreenTriangles, tri=None):
-    """(x0, y0, x1, y1, x2, y2 as Int32, 1 / (2 area), iw0, iw1, iw2) of the screen triangles ``tri``
-    (None: only build the table, outside the symbolic loops that read it)."""
-    from .interpolate import packed_rows
-    def columns():
-        bits = lambda v: dr.reinterpret_array(T.Float32, T.Int32(v))
-        return [bits(v) for v in (st.x0, st.y0, st.x1, st.y1, st.x2, st.y2)] + \
-            [T.Float32(dr.rcp(T.Float(st.area))), T.Float32(st.iw0), T.Float32(st.iw1), T.Float32(st.iw2)]
-    r = packed_rows(T, st, "coverage", columns, tri)
-    if tri is None:
-        return None
-    return [dr.reinterpret_array(T.Int32, r[k]) for k in range(6)] + [T.Float(r[k]) for k in range(6, 10)]
 
 
 def sample_key(T: Types, st: ScreenTriangles, tri, X, Y, near: float, far: float):
     """(key, covered) of fixed-point sample (X, Y) against screen triangles ``tri`` of st."""
     if PACKED:
-        x0, y0, x1, y1, x2, y2, inv_area, iw0, iw1, iw2 = coverage_rows(T, st, tri)
+        x0, y0, x1, y1, x2, y2, inv_area, iw0, iw1, iw2 = coverage.rows(T, st, tri)[:10]
         e, covered = coverage.edge_functions_f64(x0, y0, x1, y1, x2, y2, X, Y)
     else:
         sti = st.gather(tri)
@@ -88,7 +74,7 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
     big = (area >= BIG_TRIANGLE) if S <= TILED_SLOTS else dr.full(T.Bool, False, len(st))
     big_idx, small_idx = dr.compress(big), dr.compress(~big)
     if PACKED:
-        coverage_rows(T, st)
+        coverage.rows(T, st)
     # the tiled pass writes every sample (EMPTY where none of its triangles is): no clearing first
     # (1.2 ms of the full-screen quad's 4.9 at 1024^2)
     vis = _tiled(T, st, big_idx, width, height, pattern, near, far) if dr.width(big_idx) else \
@@ -97,12 +83,10 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
         return vis
     # One lane per (triangle, pixel) candidate; its samples in a symbolic Dr.Jit loop, so that the
     # triangle's data is gathered once per pixel, not once per sample.
-    small = st.gather(small_idx) if dr.width(big_idx) else st
-    tri, px, py, _ = coverage.candidates(T, small, 1, allocated, samples_per_pixel=S, pattern=pattern)
+    tri, px, py, _ = coverage.candidates(T, st, 1, allocated, samples_per_pixel=S, pattern=pattern,
+                                         subset=small_idx if dr.width(big_idx) else None)
     if dr.width(tri) == 0:
         return vis
-    if dr.width(big_idx):
-        tri = dr.gather(T.UInt32, small_idx, tri)          # back to indices into st
     base = (T.UInt32(py) * width + T.UInt32(px)) * S
     # fixed-point sample positions fit Int32 (the guard band keeps them under 2^30)
     I = T.Int32 if PACKED else T.Int64

@@ -20,7 +20,7 @@ from .errors import RasterError
 # (dr.detail.malloc_watermark, tests/test_hard_cases.py::test_memory_estimate_matches_the_measured_peak):
 # a sample holds its 64-bit visibility key, its colour and coverage and their compressed indices
 # (and past 16 spp the float64 resolve's temporaries); a triangle its assembled, clipped and set-up forms
-# and its packed rows (the z-buffer's and the fragments': depth.coverage_rows, interpolate.packed_rows).
+# and its packed rows (the z-buffer's and the fragments': coverage.rows, interpolate.packed_rows).
 VERTEX_BYTES = 64          # float32; double precision doubles the float parts
 TRIANGLE_BYTES = 720
 SAMPLE_BYTES = 62
