@@ -347,18 +347,32 @@ def edge_functions_f64(x0, y0, x1, y1, x2, y2, px, py):
     float, which LLVM emulates or does lane by lane; Float64 multiplies and FMAs are native, here and
     on a GPU. The values are E to within 2 ulp of Float64, for the depth.
     """
-    F64 = dr.float64_array_t(type(x0)) if not dr.is_float_v(x0) else type(x0)
-    X, Y = F64(px), F64(py)
+    return edges_at(edge_setup(x0, y0, x1, y1, x2, y2), px, py)
+
+
+def edge_setup(x0, y0, x1, y1, x2, y2):
+    """What edge_functions_f64 needs of a triangle, once per lane: per edge (a, dx, dy, top-left) in
+    Float64, opposite vertices 0, 1, 2. (Outside a loop over samples it is not recomputed per sample.)"""
+    F64 = dr.float64_array_t(type(x0))
     v = [(F64(x0), F64(y0)), (F64(x1), F64(y1)), (F64(x2), F64(y2))]
-    es, inside = [], True
+    out = []
     for a, b in ((1, 2), (2, 0), (0, 1)):
         (ax, ay), (bx, by) = v[a], v[b]
         dx, dy = bx - ax, by - ay
+        out.append((ax, ay, dx, dy, (dy < 0) | ((dy == 0) & (dx > 0))))
+    return out
+
+
+def edges_at(setup, px, py):
+    """(E_12, E_20, E_01) and the inside test at Int32 fixed-point samples (px, py), from edge_setup."""
+    F64 = type(setup[0][0])
+    X, Y = F64(px), F64(py)
+    es, inside = [], True
+    for ax, ay, dx, dy, top_left in setup:
         rx, ry = X - ax, Y - ay
         w = dy * rx
         err = dr.fma(dy, rx, -w)
         e = dr.fma(dx, ry, -w) - err
-        top_left = (dy < 0) | ((dy == 0) & (dx > 0))
         es.append(e)
         inside = inside & ((e > 0) | ((e == 0) & top_left))
     return es, inside

@@ -36,11 +36,19 @@ def view_depth(st: ScreenTriangles, lam):
 PACKED = True
 
 
-def sample_key(T: Types, st: ScreenTriangles, tri, X, Y, near: float, far: float):
-    """(key, covered) of fixed-point sample (X, Y) against screen triangles ``tri`` of st."""
+def triangle_inputs(T: Types, st: ScreenTriangles, tri):
+    """What sample_key reads of the screen triangles ``tri``: their edges (coverage.edge_setup),
+    1 / (2 area) and 1/w at the vertices; computed once per lane, outside a loop over its samples."""
+    x0, y0, x1, y1, x2, y2, inv_area, iw0, iw1, iw2 = coverage.rows(T, st, tri)[:10]
+    return coverage.edge_setup(x0, y0, x1, y1, x2, y2), inv_area, iw0, iw1, iw2
+
+
+def sample_key(T: Types, st: ScreenTriangles, tri, X, Y, near: float, far: float, inputs=None):
+    """(key, covered) of fixed-point sample (X, Y) against screen triangles ``tri`` of st
+    (``inputs``: their triangle_inputs, if already read)."""
     if PACKED:
-        x0, y0, x1, y1, x2, y2, inv_area, iw0, iw1, iw2 = coverage.rows(T, st, tri)[:10]
-        e, covered = coverage.edge_functions_f64(x0, y0, x1, y1, x2, y2, X, Y)
+        edges, inv_area, iw0, iw1, iw2 = inputs or triangle_inputs(T, st, tri)
+        e, covered = coverage.edges_at(edges, X, Y)
     else:
         sti = st.gather(tri)
         e, covered = coverage.edge_functions(sti, X, Y)
@@ -93,9 +101,11 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
     X0, Y0 = I(px) << coverage.SUBPIXEL_BITS, I(py) << coverage.SUBPIXEL_BITS
     OX, OY = (I(o) for o in coverage.pattern_offsets(T, pattern))
 
+    inputs = triangle_inputs(T, st, tri) if PACKED else None       # loop-invariant: read once
+
     def body(s):
         key, covered = sample_key(T, st, tri, X0 + dr.gather(I, OX, s), Y0 + dr.gather(I, OY, s),
-                                  near, far)
+                                  near, far, inputs)
         dr.scatter_reduce(dr.ReduceOp.Min, vis, key, base + s, covered, mode=dr.ReduceMode.Direct)
         return (s + 1,)
 
@@ -166,9 +176,11 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, patt
 
     def body(i, *keys):
         tri = dr.gather(T.UInt32, bins, i)
+        inputs = triangle_inputs(T, st, tri) if PACKED else None    # once for the S samples
         out = []
         for s in range(S):
-            key, covered = sample_key(T, st, tri, X0 + int(fixed[s, 0]), Y0 + int(fixed[s, 1]), near, far)
+            key, covered = sample_key(T, st, tri, X0 + int(fixed[s, 0]), Y0 + int(fixed[s, 1]), near, far,
+                                      inputs)
             out.append(dr.select(covered & (key < keys[s]), key, keys[s]))
         return (i + 1, *out)
 
