@@ -163,12 +163,14 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, patt
     bins = dr.empty(T.UInt32, total)
     dr.scatter(bins, dr.gather(T.UInt32, big_idx, owner), dr.gather(T.UInt32, start, tile) + slot)
     dr.eval(bins, start, size)
-    # one lane per pixel of every tile, tile-major
-    lane = dr.arange(T.UInt32, tx * ty * TILE * TILE)
-    t, inner = lane // (TILE * TILE), lane % (TILE * TILE)
-    px = T.Int32((t % tx) * TILE + inner % TILE)
-    py = T.Int32((t // tx) * TILE + inner // TILE)
-    on = (px < width) & (py < height)
+    # one lane per pixel in the image's order: 8 neighbours in a row share a tile (TILE = 8, the SIMD
+    # width of AVX2; a wider packet spans two tiles), and at 1 spp the lanes' keys are the buffer
+    # itself, with no scatter (a tile-major order needed one: 0.5-1 ms of the quad at 1024^2)
+    lane = dr.arange(T.UInt32, width * height)
+    py = lane // width
+    px = lane - py * width
+    t = (py // TILE) * tx + px // TILE
+    px, py = T.Int32(px), T.Int32(py)
     I = T.Int32 if PACKED else T.Int64
     X0, Y0 = I(px) << coverage.SUBPIXEL_BITS, I(py) << coverage.SUBPIXEL_BITS
     first = dr.gather(T.UInt32, start, t)
@@ -186,11 +188,13 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, patt
 
     n = dr.width(lane)
     state = (first, *[dr.full(T.UInt64, EMPTY, n) for _ in range(S)])
-    _, *keys = dr.while_loop(state=state, cond=lambda i, *_: on & (i < end), body=body)
-    base = (T.UInt32(py) * width + T.UInt32(px)) * S
-    vis = dr.empty(T.UInt64, width * height * S)
-    for s in range(S):
-        dr.scatter(vis, keys[s], base + s, on)
+    _, *keys = dr.while_loop(state=state, cond=lambda i, *_: i < end, body=body)
+    if S == 1:
+        vis = keys[0]
+    else:
+        vis = dr.empty(T.UInt64, width * height * S)
+        for s in range(S):
+            dr.scatter(vis, keys[s], lane * S + s)
     dr.eval(vis)
     return vis
 
