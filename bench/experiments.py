@@ -5,6 +5,7 @@
     python -m bench.experiments shading f64|f32
     python -m bench.experiments gathers
     python -m bench.experiments width 16|8
+    python -m bench.experiments toggle raster.interpolate.PACKED|raster.depth.PACKED "WORKLOAD|..." [--size 1024]
 
 Each prints medians; compare variants run one after the other, in one sitting (these machines are
 noisy). A variant that changes the pipeline (noedge, noatomic, f32, width 8) does so by patching it
@@ -145,6 +146,33 @@ def width(lanes: int) -> None:
     frame("full-screen quad|sphere 81,920|spot")
 
 
+def toggle(flag: str, names: str, size: str = "1024", repeats: int = 15) -> None:
+    """A module flag off and on, frame by frame in one process (the machine's drift hits both alike):
+    median frames, and the largest pixel difference between the two images (0: the same bits)."""
+    import importlib
+    import numpy as np
+    mod, attr = flag.rsplit(".", 1)
+    m = importlib.import_module(mod)
+    for n in names.split("|"):
+        doc, spp = b.workloads()[n]
+        sc = b.make(doc, b.SIZES[size], spp, b.RATES.get(n))
+        ts, imgs = {False: [], True: []}, {}
+        for v in (False, True):
+            setattr(m, attr, v)
+            imgs[v] = pipeline.render(sc)
+        for _ in range(repeats):
+            for v in (False, True):
+                setattr(m, attr, v)
+                t0 = time.perf_counter()
+                pipeline.render(sc, kernel_stats=False)
+                ts[v].append(time.perf_counter() - t0)
+        off, on = (1e3 * statistics.median(ts[v]) for v in (False, True))
+        diff = float(np.abs(imgs[True].rgb - imgs[False].rgb).max())
+        print(f"{n:<22} {size}: {flag} off {off:.1f} ms, on {on:.1f} ms, ratio {on / off:.3f}, "
+              f"max |difference| {diff:.1e}")
+    setattr(m, attr, True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="what", required=True)
@@ -155,6 +183,8 @@ def main() -> None:
     s = sub.add_parser("shading"); s.add_argument("variant", choices=["f64", "f32"])
     sub.add_parser("gathers")
     w = sub.add_parser("width"); w.add_argument("lanes", type=int, choices=[8, 16])
+    t = sub.add_parser("toggle"); t.add_argument("flag", choices=["raster.interpolate.PACKED", "raster.depth.PACKED"])
+    t.add_argument("names"); t.add_argument("--size", default="1024"); t.add_argument("--repeats", type=int, default=15)
     a = ap.parse_args()
     if a.what == "frame":
         frame(a.names, a.size, a.repeats)
@@ -162,6 +192,8 @@ def main() -> None:
         coverage_variant(a.variant, a.names)
     elif a.what == "shading":
         shading_variant(a.variant)
+    elif a.what == "toggle":
+        toggle(a.flag, a.names, a.size, a.repeats)
     elif a.what == "gathers":
         gathers()
     else:
