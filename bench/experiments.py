@@ -1,10 +1,11 @@
 """The one-off measurements behind docs/performance.md, as commands anyone can rerun.
 
-    python -m bench.experiments frame "full-screen quad|sphere 81,920" [--size 1024] [--repeats 25]
+    python -m bench.experiments frame "full-screen quad|sphere 81,920" [--size 512|1024|1080p|WxH] [--repeats 25]
     python -m bench.experiments coverage base|noedge|noatomic "full-screen quad|sphere 81,920"
     python -m bench.experiments shading f64|f32
     python -m bench.experiments gathers
     python -m bench.experiments width 16|8
+    python -m bench.experiments tiling "WORKLOAD|..." 1024,256,64,16
     python -m bench.experiments toggle raster.interpolate.PACKED|raster.depth.PACKED "WORKLOAD|..." [--size 1024]
 
 Each prints medians; compare variants run one after the other, in one sitting (these machines are
@@ -27,7 +28,8 @@ def frame(names: str, size: str = "1024", repeats: int = 25) -> None:
     """Median whole-frame time of pipeline.render (what `raster bench` reports as "ours ms")."""
     for n in names.split("|"):
         doc, spp = b.workloads()[n]
-        sc = b.make(doc, b.SIZES[size], spp, b.RATES.get(n))
+        dims = b.SIZES.get(size) or tuple(int(v) for v in size.split("x"))     # or WxH, e.g. 16x16
+        sc = b.make(doc, dims, spp, b.RATES.get(n))
         pipeline.render(sc)
         ts = []
         for _ in range(repeats):
@@ -146,6 +148,26 @@ def width(lanes: int) -> None:
     frame("full-screen quad|sphere 81,920|spot")
 
 
+def tiling(names: str, thresholds: str) -> None:
+    """The coverage + z-buffer stage with depth.BIG_TRIANGLE (the bounding-box area from which a
+    triangle takes the tiled pass) at each of ``thresholds``, alternating, 1024^2."""
+    from raster import depth
+    values = [int(v) for v in thresholds.split(",")]
+    for n in names.split("|"):
+        doc, spp = b.workloads()[n]
+        sc = b.make(doc, (1024, 1024), spp, b.RATES.get(n))
+        ts = {v: [] for v in values}
+        for v in values:
+            depth.BIG_TRIANGLE = v
+            pipeline.render(sc)
+        for _ in range(5):
+            for v in values:
+                depth.BIG_TRIANGLE = v
+                ts[v].append(_stage(sc, "coverage + z-buffer", repeats=1))
+        print(f"{n}: coverage + z-buffer " + ", ".join(f"{v}: {1e3 * statistics.median(t):.1f} ms"
+                                                       for v, t in ts.items()))
+
+
 def toggle(flag: str, names: str, size: str = "1024", repeats: int = 15) -> None:
     """A module flag off and on, frame by frame in one process (the machine's drift hits both alike):
     median frames, and the largest pixel difference between the two images (0: the same bits)."""
@@ -183,6 +205,7 @@ def main() -> None:
     s = sub.add_parser("shading"); s.add_argument("variant", choices=["f64", "f32"])
     sub.add_parser("gathers")
     w = sub.add_parser("width"); w.add_argument("lanes", type=int, choices=[8, 16])
+    g = sub.add_parser("tiling"); g.add_argument("names"); g.add_argument("thresholds")
     t = sub.add_parser("toggle"); t.add_argument("flag", choices=["raster.interpolate.PACKED", "raster.depth.PACKED"])
     t.add_argument("names"); t.add_argument("--size", default="1024"); t.add_argument("--repeats", type=int, default=15)
     a = ap.parse_args()
@@ -192,6 +215,8 @@ def main() -> None:
         coverage_variant(a.variant, a.names)
     elif a.what == "shading":
         shading_variant(a.variant)
+    elif a.what == "tiling":
+        tiling(a.names, a.thresholds)
     elif a.what == "toggle":
         toggle(a.flag, a.names, a.size, a.repeats)
     elif a.what == "gathers":

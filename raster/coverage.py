@@ -1,9 +1,12 @@
 """Coverage: which samples does each triangle cover? (triangle setup, sample pattern, edge functions)
 
 Screen positions are snapped to a fixed-point grid of 2^-SUBPIXEL_BITS pixel and
-the edge functions are evaluated in exact 64-bit integer arithmetic:
+the edge functions are evaluated exactly in sign and zero:
 
     E_ab(p) = (b.x - a.x)(p.y - a.y) - (b.y - a.y)(p.x - a.x)
+
+in 64-bit integers (edge_functions, the definition) or, as the z-buffer does, in Float64 with an
+FMA (edge_functions_f64: the same signs and zeros, tested against exact integers).
 
 Exact arithmetic makes E_ba = -E_ab for every sample, so two triangles sharing an
 edge never both claim a sample strictly beside it; a sample exactly on an edge

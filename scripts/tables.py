@@ -46,8 +46,8 @@ def steps() -> str:
     """What each pipeline step bought, from the record kept as each was measured."""
     with open(DOCS / "data" / "steps.csv", newline="") as f:
         rows = list(csv.DictReader(f))
-    lines = ["| step | before -> after | commit |", "|---|---|---|"]
-    lines += [f"| {r['step']} | {r['measured']} | {r['commit']} |" for r in rows]
+    lines = ["| step | before -> after (1024^2) | machine | commit |", "|---|---|---|---|"]
+    lines += [f"| {r['step']} | {r['measured']} | {r['machine']} | {r['commit']} |" for r in rows]
     return "\n".join(lines)
 
 
@@ -122,7 +122,9 @@ def suite_power() -> str:
 TABLES = {"bench-ratios": ("performance.md", bench_ratios), "steps": ("performance.md", steps),
           "highlight-p100": ("validation.md", highlight_variants), "hard-cases": ("hard-cases.md", hard_cases),
           "suite-renderers": ("suite.md", suite_renderers), "suite-power": ("suite.md", suite_power)}
-MARK = re.compile(r"(<!-- table:(?P<name>[\w-]+) -->\n)(?P<body>.*?)(\n<!-- /table -->)", re.S)
+# an empty body too (the closing mark right after the opening one), never reaching past it into the
+# next table: an empty table once swallowed the text up to the next table's end
+MARK = re.compile(r"(<!-- table:(?P<name>[\w-]+) -->\n)(?P<body>(?:(?!<!-- /?table).)*?)(\n?<!-- /table -->)", re.S)
 
 
 def render(text: str) -> tuple[str, list[str]]:
@@ -134,7 +136,7 @@ def render(text: str) -> tuple[str, list[str]]:
         if name not in TABLES:
             raise SystemExit(f"scripts/tables.py: unknown table {name!r}")
         seen.append(name)
-        return m.group(1) + TABLES[name][1]() + m.group(4)
+        return m.group(1) + TABLES[name][1]() + "\n<!-- /table -->"
     return MARK.sub(sub, text), seen
 
 
