@@ -36,6 +36,18 @@ def test_a_table_that_disagrees_with_its_data_is_named(tmp_path, monkeypatch):
     assert "9.9e-06" in (docs / "hard-cases.md").read_text() and t.run(check=True) == []
 
 
+def test_an_empty_table_is_filled_and_keeps_the_text_after_it():
+    """A table written empty (its closing mark on the next line) is filled in place; the prose up to
+    the next table stays (an earlier pattern matched on to the next table's closing mark)."""
+    t = tables()
+    text = ("<!-- table:steps -->\n<!-- /table -->\n\nProse between.\n\n"
+            "<!-- table:bench-ratios -->\nold\n<!-- /table -->\n")
+    out, seen = t.render(text)
+    assert seen == ["steps", "bench-ratios"] and "\n\nProse between.\n\n" in out
+    assert out.count("<!-- /table -->") == 2 and "| step |" in out and "| workload |" in out
+    assert t.render(out)[0] == out
+
+
 def test_the_readme_is_a_page_and_its_links_resolve():
     text = (ROOT / "README.md").read_text()
     assert len(text.splitlines()) <= 150
