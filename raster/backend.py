@@ -36,6 +36,7 @@ class Types:
     Array3i64: type     # three fixed-point coordinates per lane
     TensorXf: type
     Texture2f: type
+    ArrayXf: type       # Float32 rows of any length (packet gathers of packed tables)
 
     @property
     def backend(self) -> dr.JitBackend:
@@ -71,6 +72,7 @@ def get(name: str = "llvm", precision: str = "single") -> Types:
         Array3i64=m.Array3i64,
         TensorXf=m.TensorXf64 if double else m.TensorXf,
         Texture2f=m.Texture2f64 if double else m.Texture2f,
+        ArrayXf=m.ArrayXf,
     )
 
 

@@ -331,12 +331,16 @@ def fixed_vertices(st: ScreenTriangles):
     return [I(v) for v in (st.x0, st.y0, st.x1, st.y1, st.x2, st.y2)]
 
 
+def top_left(dx, dy):
+    """Whether the edge (dx, dy) is a top or a left edge, whose samples at E = 0 the triangle takes."""
+    return (dy < 0) | ((dy == 0) & (dx > 0))
+
+
 def _edge(ax, ay, bx, by, px, py):
     """E_ab(p) and whether a sample with E = 0 belongs to the triangle (top-left rule)."""
     dx, dy = bx - ax, by - ay
     e = dx * (py - ay) - dy * (px - ax)
-    top_left = (dy < 0) | ((dy == 0) & (dx > 0))
-    return e, (e > 0) | ((e == 0) & top_left)
+    return e, (e > 0) | ((e == 0) & top_left(dx, dy))
 
 
 def edge_functions_f64(x0, y0, x1, y1, x2, y2, px, py):
@@ -362,7 +366,7 @@ def edge_setup(x0, y0, x1, y1, x2, y2):
     for a, b in ((1, 2), (2, 0), (0, 1)):
         (ax, ay), (bx, by) = v[a], v[b]
         dx, dy = bx - ax, by - ay
-        out.append((ax, ay, dx, dy, (dy < 0) | ((dy == 0) & (dx > 0))))
+        out.append((ax, ay, dx, dy, top_left(dx, dy)))
     return out
 
 
@@ -371,13 +375,13 @@ def edges_at(setup, px, py):
     F64 = type(setup[0][0])
     X, Y = F64(px), F64(py)
     es, inside = [], True
-    for ax, ay, dx, dy, top_left in setup:
+    for ax, ay, dx, dy, tl in setup:
         rx, ry = X - ax, Y - ay
         w = dy * rx
         err = dr.fma(dy, rx, -w)
         e = dr.fma(dx, ry, -w) - err
         es.append(e)
-        inside = inside & ((e > 0) | ((e == 0) & top_left))
+        inside = inside & ((e > 0) | ((e == 0) & tl))
     return es, inside
 
 

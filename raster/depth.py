@@ -26,9 +26,11 @@ from .coverage import ScreenTriangles
 EMPTY = 0xFFFFFFFFFFFFFFFF
 
 
-def view_depth(st: ScreenTriangles, lam):
-    """w at a sample of the (gathered) triangles st from its screen barycentrics: 1 / sum(lambda_i / w_i)."""
-    return dr.rcp(dr.fma(lam[0], st.iw0, dr.fma(lam[1], st.iw1, lam[2] * st.iw2)))
+def view_depth(st: ScreenTriangles, lam, iw=None):
+    """w at a sample of the (gathered) triangles st from its screen barycentrics: 1 / sum(lambda_i / w_i)
+    (``iw``: the three 1/w_i, where they were read apart from st)."""
+    iw0, iw1, iw2 = iw or (st.iw0, st.iw1, st.iw2)
+    return dr.rcp(dr.fma(lam[0], iw0, dr.fma(lam[1], iw1, lam[2] * iw2)))
 
 
 # The z-buffer's per-triangle inputs read as one packed row (coverage.rows): one packet gather
@@ -56,8 +58,7 @@ def sample_key(T: Types, st: ScreenTriangles, tri, X, Y, near: float, far: float
     # The test's depth from the exact edge functions, lambda_i = E_i / (2 area), in the working
     # precision: ~1e-7 relative, enough to order surfaces (the shading pass recomputes w from the
     # unsnapped Float64 positions), and cheaper than those in this hottest kernel.
-    lam = [T.Float(ei) * inv_area for ei in e]
-    w = dr.rcp(dr.fma(lam[0], iw0, dr.fma(lam[1], iw1, lam[2] * iw2)))
+    w = view_depth(None, [T.Float(ei) * inv_area for ei in e], (iw0, iw1, iw2))
     # The depth test's range: nothing nearer than the near plane or beyond the far one.
     covered &= (w <= far) & (w >= near * (1 - 1e-6))
     return (T.UInt64(dr.reinterpret_array(T.UInt32, T.Float32(w))) << 32) | T.UInt64(tri), covered

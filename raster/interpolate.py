@@ -56,6 +56,11 @@ def over_original(st: ScreenTriangles, b, clipped: bool = True):
 PACKED = True
 
 
+def packed(T) -> bool:
+    """Whether the fragments read packed rows (single precision: the rows are Float32)."""
+    return PACKED and T.precision == "single"
+
+
 def _packed(T, st: ScreenTriangles, key, build):
     """The table ``key`` of st (built by ``build`` on first use, kept with st for the frame)."""
     tables = st.__dict__.setdefault("_tables", {})
@@ -69,12 +74,11 @@ def _rows(T, columns):
     k = len(columns)
     P = 4 if k <= 4 else 8 if k <= 8 else -(-k // 4) * 4
     n = dr.width(columns[0])
-    X = dr.llvm.ArrayXf if T.name == "llvm" else dr.cuda.ArrayXf
     zero = dr.zeros(T.Float32, n)
     table = dr.empty(T.Float32, P * n)
     # a vector scattered into a flat array writes table[P i + j]: one kernel (a scatter per column
     # was one kernel each)
-    dr.scatter(table, X(*columns, *[zero] * (P - k)), dr.arange(T.UInt32, n))
+    dr.scatter(table, T.ArrayXf(*columns, *[zero] * (P - k)), dr.arange(T.UInt32, n))
     dr.eval(table)
     return table, P
 
@@ -85,8 +89,7 @@ def packed_rows(T, st: ScreenTriangles, key, columns, tri):
     table, P = _packed(T, st, key, lambda: _rows(T, columns()))
     if tri is None:
         return None
-    X = dr.llvm.ArrayXf if T.name == "llvm" else dr.cuda.ArrayXf
-    return dr.gather(X, table, tri, shape=(P, dr.width(tri)))
+    return dr.gather(T.ArrayXf, table, tri, shape=(P, dr.width(tri)))
 
 
 def core_rows(T, st: ScreenTriangles, tri):
@@ -152,10 +155,9 @@ def sample_barycentrics(T, st, pattern, S: int, width: int, vis_tri, idx, clippe
     vertices, w its view depth and sti its (gathered) screen triangle."""
     tri = dr.gather(T.UInt32, vis_tri, idx)
     sti = st.gather(tri)
-    if PACKED and T.precision == "single":
+    if packed(T):
         iw0, iw1, iw2, flip, prim = core_rows(T, st, tri)
         sti = dataclasses.replace(sti, iw0=iw0, iw1=iw1, iw2=iw2, flip=flip, prim=prim)
-        sti._tri = tri
     if at is None:
         pixel = idx // S
         s = idx - pixel * S
@@ -209,8 +211,9 @@ def fragments(T, scene, g, st, pattern, S: int, vis_tri, idx, at=None):
     # The surface point is where the sample's camera ray meets depth w: exact for any triangle,
     # where sum(beta_k p_k) loses everything to cancellation on a huge one (vertices at 1e7).
     position = w * camera_ray(T, scene, sx, sy)
-    packed = getattr(sti, "_tri", None) is not None
-    attr = (lambda values: attribute_rows(T, st, sti._tri, values, g.faces, beta)) if packed else \
+    rows = packed(T)
+    tri = dr.gather(T.UInt32, vis_tri, idx) if rows else None      # (sample_barycentrics' own: traced once)
+    attr = (lambda values: attribute_rows(T, st, tri, values, g.faces, beta)) if rows else \
         (lambda values: attribute(T, values, g.faces, prim, beta))
     uv = shade.Deferred(lambda: attr(g.uv))             # read by textures and some shaders only
     view = shade.safe_normalize(-position, T.Array3f(0, 0, 1))   # camera-relative: the eye is at the origin
@@ -222,8 +225,8 @@ def fragments(T, scene, g, st, pattern, S: int, vis_tri, idx, at=None):
     def uv_local(period: float):
         """uv less a multiple of ``period`` taken per triangle (the floor of its first vertex's): the
         same lookup under a periodic wrap, without float32 losing the fraction of UVs far from 0."""
-        if packed:
-            v = vertex_rows(T, st, g.uv, g.faces, sti._tri)
+        if rows:
+            v = vertex_rows(T, st, g.uv, g.faces, tri)
         else:
             v = [dr.gather(T.Array2f, g.uv, dr.gather(T.UInt32, fk, prim)) for fk in g.faces]
         shift = period * dr.floor(v[0] * (1.0 / period))
