@@ -200,6 +200,14 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, patt
     return vis
 
 
+def triangle_at(T: Types, vis, idx):
+    """The screen triangle of samples ``idx`` of the visibility buffer, 0 (a safe index) where none:
+    read from the keys in the kernel that uses it (a decoded buffer of triangles would be a pass over
+    every sample of the image of its own)."""
+    key = dr.gather(T.UInt64, vis, idx)
+    return dr.select(key != EMPTY, T.UInt32(key & 0xFFFFFFFF), 0)
+
+
 def decode(T: Types, vis):
     """(covered: Bool, tri: UInt32) of every sample of a visibility buffer."""
     covered = vis != EMPTY

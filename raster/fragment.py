@@ -133,13 +133,13 @@ def shade_faces(T, scene: Scene, g, sh: Shading, objects: list[int]):
     return colours
 
 
-def shade_samples(T, scene: Scene, g, st, pattern, S: int, tri, idx, sh: Shading, at=None):
+def shade_samples(T, scene: Scene, g, st, pattern, S: int, vis, idx, sh: Shading, at=None):
     """The colour of every visible colour sample ``idx`` (one lane each), each by its object's
     shading frequency; ``at``: the screen points to shade at (see fragments)."""
     freq = [scene.shading_of(o) for o in scene.objects]
     mixed = len(set(freq)) > 1
     if mixed:
-        sample_obj = dr.gather(T.UInt32, g.obj, dr.gather(T.UInt32, st.prim, dr.gather(T.UInt32, tri, idx)))
+        sample_obj = dr.gather(T.UInt32, g.obj, dr.gather(T.UInt32, st.prim, depth.triangle_at(T, vis, idx)))
         out = dr.zeros(T.Array3f, dr.width(idx))
     for f in ("phong", "gouraud", "flat"):
         objects = [i for i, fi in enumerate(freq) if fi == f]
@@ -148,7 +148,7 @@ def shade_samples(T, scene: Scene, g, st, pattern, S: int, tri, idx, sh: Shading
         lanes = of_objects(T, sample_obj, objects) if mixed else None
         sub = idx if lanes is None else dr.gather(T.UInt32, idx, lanes)
         sub_at = at if lanes is None or at is None else tuple(dr.gather(type(a), a, lanes) for a in at)
-        frag, prim, beta = fragments(T, scene, g, st, pattern, S, tri, sub, sub_at)
+        frag, prim, beta = fragments(T, scene, g, st, pattern, S, vis, sub, sub_at)
         if f == "phong":
             colour = sh.run(frag)
         elif f == "gouraud":
@@ -212,14 +212,14 @@ DENSE = 0.75
 def stage(T, scene: Scene, g, st, pattern, vis, shader=None, prune: bool = True):
     """Interpolate, shade and resolve the visible samples of the visibility buffer ``vis``.
 
-    Returns (rgb, alpha, covered, tri, s): the pixels' colour (Array3f, or at 1 spp already the
-    interleaved Float32 image) and covered fraction, and per sample whether it is covered, its
-    triangle and its slot s within the pixel.
+    Returns (rgb, alpha, covered, s): the pixels' colour (Array3f, or at 1 spp already the
+    interleaved Float32 image) and covered fraction, and per sample whether it is covered and its
+    slot s within the pixel.
     """
     W, H, spp = scene.film.width, scene.film.height, scene.render.spp
     S = len(pattern)
     rgb, alpha = dr.zeros(T.Array3f, W * H), dr.zeros(T.Float, W * H)
-    covered, tri = depth.decode(T, vis)
+    covered, _ = depth.decode(T, vis)
     s = dr.arange(T.UInt32, W * H * S) % S if S > 1 else dr.zeros(T.UInt32, W * H)
     dense = S == 1 and int(dr.count(covered)[0]) >= DENSE * W * H
     if dense:
@@ -233,12 +233,12 @@ def stage(T, scene: Scene, g, st, pattern, vis, shader=None, prune: bool = True)
             # interleaved image (no sample buffer, no resolve: 3-4 ms of a 1024^2 frame)
             if dense:
                 # nearly every pixel covered: shade them all (an uncovered one as if it showed
-                # triangle 0, then black); every pixel of the image is written, so no clearing
-                safe = dr.select(covered, tri, 0)
-                rgb = backend.interleave(T, dr.select(covered, shade_samples(T, scene, g, st, pattern, S, safe, idx,
+                # triangle 0, depth.triangle_at's, then black); every pixel of the image is written,
+                # so no clearing
+                rgb = backend.interleave(T, dr.select(covered, shade_samples(T, scene, g, st, pattern, S, vis, idx,
                                                                      sh), 0.0))
             else:
-                colour = shade_samples(T, scene, g, st, pattern, S, tri, idx, sh)
+                colour = shade_samples(T, scene, g, st, pattern, S, vis, idx, sh)
                 rgb = dr.zeros(T.Float32, 3 * W * H)
                 dr.scatter(rgb, dr.float32_array_t(type(colour))(colour), idx)   # a vector into a flat
                                                                                  # array: rgb[3 idx + c]
@@ -248,7 +248,7 @@ def stage(T, scene: Scene, g, st, pattern, vis, shader=None, prune: bool = True)
             if scene.render.shading_rate == "pixel":
                 lanes, sx, sy, count = pixel_rate(T, scene, pattern, S, spp, vis, idx)
                 lead = dr.gather(T.UInt32, idx, lanes)
-                colour = shade_samples(T, scene, g, st, pattern, S, tri, lead, sh, at=(sx, sy))
+                colour = shade_samples(T, scene, g, st, pattern, S, vis, lead, sh, at=(sx, sy))
                 # each leader's colour, weighted by the samples it stands for, in its own slot; the
                 # resolve sums the leaders' slots in order (deterministic, no atomics)
                 samples_rgb = dr.empty(T.Array3f, W * H * S)
@@ -260,9 +260,9 @@ def stage(T, scene: Scene, g, st, pattern, vis, shader=None, prune: bool = True)
             else:
                 # no memset: the resolve reads only the covered samples' slots
                 samples_rgb = dr.empty(T.Array3f, W * H * S)
-                dr.scatter(samples_rgb, shade_samples(T, scene, g, st, pattern, S, tri, idx, sh), idx)
+                dr.scatter(samples_rgb, shade_samples(T, scene, g, st, pattern, S, vis, idx, sh), idx)
                 mark("shading", samples_rgb)
                 rgb = resolve.box(samples_rgb, spp, S, covered)
             alpha = T.Float(resolve.fraction(covered, spp, S))
         mark("resolve", rgb, alpha)
-    return rgb, alpha, covered, tri, s
+    return rgb, alpha, covered, s

@@ -148,12 +148,12 @@ def ray_length(T, scene, px, py):
     return dr.sqrt(dr.fma(x, x, dr.fma(y, y, 1.0)))
 
 
-def sample_barycentrics(T, st, pattern, S: int, width: int, vis_tri, idx, clipped: bool = True, at=None):
-    """The visible samples ``idx`` (indices into the sample buffer) at their own positions or, with
+def sample_barycentrics(T, st, pattern, S: int, width: int, vis, idx, clipped: bool = True, at=None):
+    """The visible samples ``idx`` (indices into the visibility buffer ``vis``) at their own positions or, with
     ``at`` = (sx, sy), at those Float64 screen points: (prim, beta, w, sx, sy, sti), with prim each
     sample's original triangle, beta its perspective-correct barycentrics over that triangle's
     vertices, w its view depth and sti its (gathered) screen triangle."""
-    tri = dr.gather(T.UInt32, vis_tri, idx)
+    tri = depth.triangle_at(T, vis, idx)
     sti = st.gather(tri)
     if packed(T):
         iw0, iw1, iw2, flip, prim = core_rows(T, st, tri)
@@ -200,19 +200,19 @@ def derivatives_at(T, sti, sx, sy, clipped: bool = True):
     return out[0], out[1]
 
 
-def fragments(T, scene, g, st, pattern, S: int, vis_tri, idx, at=None):
-    """Interpolate the fragments of the visible samples ``idx`` (indices into the sample buffer),
+def fragments(T, scene, g, st, pattern, S: int, vis, idx, at=None):
+    """Interpolate the fragments of the visible samples ``idx`` (indices into the visibility buffer ``vis``),
     at the samples' own positions or, with ``at`` = (sx, sy), at those Float64 screen points.
 
     Returns (Fragment, prim, beta): prim is each fragment's original triangle and beta
     its perspective-correct barycentrics over that triangle's vertices.
     """
-    prim, beta, w, sx, sy, sti = sample_barycentrics(T, st, pattern, S, scene.film.width, vis_tri, idx, g.clipped, at)
+    prim, beta, w, sx, sy, sti = sample_barycentrics(T, st, pattern, S, scene.film.width, vis, idx, g.clipped, at)
     # The surface point is where the sample's camera ray meets depth w: exact for any triangle,
     # where sum(beta_k p_k) loses everything to cancellation on a huge one (vertices at 1e7).
     position = w * camera_ray(T, scene, sx, sy)
     rows = packed(T)
-    tri = dr.gather(T.UInt32, vis_tri, idx) if rows else None      # (sample_barycentrics' own: traced once)
+    tri = depth.triangle_at(T, vis, idx) if rows else None      # (sample_barycentrics' own: traced once)
     attr = (lambda values: attribute_rows(T, st, tri, values, g.faces, beta)) if rows else \
         (lambda values: attribute(T, values, g.faces, prim, beta))
     uv = shade.Deferred(lambda: attr(g.uv))             # read by textures and some shaders only

@@ -106,8 +106,8 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True, kern
         rast = rasterize.run(T, g.clip, g.faces, W, H, pattern, scene.render.cull_backfaces, cam.near, cam.far,
                              budget["total"])                                       # clip -> coverage + z-buffer
         g.clipped = rast.clipped
-        rgb, alpha, covered, tri, s = fragment.stage(T, scene, g, rast.st, pattern, rast.vis, shader, prune)
-        z, aov_out = resolve.centre_samples(T, scene, g, rast.st, pattern, S, rast.vis, covered, tri, s, aovs)
+        rgb, alpha, covered, s = fragment.stage(T, scene, g, rast.st, pattern, rast.vis, shader, prune)
+        z, aov_out = resolve.centre_samples(T, scene, g, rast.st, pattern, S, rast.vis, covered, s, aovs)
     rgb = backend.interleave(T, rgb)
     alpha, z = backend.interleave(T, alpha), backend.interleave(T, z)
     aov_out = {name: backend.interleave(T, a, scattered=True) for name, a in aov_out.items()}

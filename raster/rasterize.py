@@ -57,11 +57,11 @@ class Raster:
 
     @functools.cached_property
     def _samples(self):
-        covered, tri = depth.decode(self.T, self.vis)
+        covered, _ = depth.decode(self.T, self.vis)
         idx = dr.compress(covered)
         if dr.width(idx) == 0:
             return idx, None
-        return idx, interpolate.sample_barycentrics(self.T, self.st, self.pattern, self.S, self.width, tri, idx,
+        return idx, interpolate.sample_barycentrics(self.T, self.st, self.pattern, self.S, self.width, self.vis, idx,
                                                     self.clipped)
 
     def samples(self):

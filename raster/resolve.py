@@ -73,7 +73,7 @@ def fraction(covered, samples_per_pixel: int, stride: int):
 AOV_TYPES = {"position": "Array3f", "normal": "Array3f", "uv": "Array2f", "triangle": "Float32"}
 
 
-def centre_samples(T, scene, g, st, pattern, S: int, vis, covered, tri, s, aovs):
+def centre_samples(T, scene, g, st, pattern, S: int, vis, covered, s, aovs):
     """Z and the AOVs, point-sampled at each pixel centre (the last of the S slots).
 
     In single precision Z comes straight from the depth the z-buffer kept (float32 w from the
@@ -94,7 +94,7 @@ def centre_samples(T, scene, g, st, pattern, S: int, vis, covered, tri, s, aovs)
         return z, out
     idx = dr.compress(covered & (s == centre))
     if dr.width(idx):
-        frag, prim, _ = fragments(T, scene, g, st, pattern, S, tri, idx)
+        frag, prim, _ = fragments(T, scene, g, st, pattern, S, vis, idx)
         pixel = idx // S
         if exact_z:
             dr.scatter(z, frag.depth * ray_length(T, scene, pixel % W, pixel // W), pixel)
