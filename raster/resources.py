@@ -23,9 +23,9 @@ from .errors import RasterError
 # and its packed rows (the z-buffer's and the fragments': coverage.rows, interpolate.packed_rows).
 VERTEX_BYTES = 64          # float32; double precision doubles the float parts
 TRIANGLE_BYTES = 720
-SAMPLE_BYTES = 62
+SAMPLE_BYTES = 54
 SAMPLE_BYTES_F64_RESOLVE = 84
-SAMPLE_BYTES_DOUBLE = 112
+SAMPLE_BYTES_DOUBLE = 104
 CANDIDATE_BYTES = 8
 
 
