@@ -22,6 +22,7 @@ import math
 import sys
 from pathlib import Path
 
+import drjit as dr
 import numpy as np
 
 from .errors import RasterError
@@ -281,7 +282,7 @@ def _cached_file(path: str, mtime_ns: int, size: int, normals: str, where: str) 
     from .scene import Object as _O  # a stand-in carrying what load_mesh reads
     stub = _O(shape=None, mesh=Path(path), radius=1, subdivisions=0, segments=None, size=1, translate=(0, 0, 0),
               rotate=(0, 0, 0), scale=1, shading=None, normals=normals, material=None, where=where)
-    return load_mesh(stub)
+    return _shared(load_mesh(stub))
 
 
 @functools.lru_cache(maxsize=64)
@@ -290,7 +291,34 @@ def _cached_builtin(shape, radius, subdivisions, segments, size, normals, where)
     stub = _O(shape=shape, mesh=None, radius=radius, subdivisions=subdivisions, segments=segments, size=size,
               translate=(0, 0, 0), rotate=(0, 0, 0), scale=1, shading=None, normals=normals, material=None,
               where=where)
-    return builtin(stub)
+    return _shared(builtin(stub))
+
+
+def _shared(m: Mesh) -> Mesh:
+    """A cached mesh, shared by every render that uses it: its arrays made read-only, and a place for
+    its vertex arrays on each backend (device_arrays)."""
+    for a in (m.positions, m.faces, m.normals, m.uv):
+        if a is not None:
+            a.flags.writeable = False
+    m.__dict__["_device"] = {}
+    return m
+
+
+def device_arrays(T, m: Mesh) -> tuple:
+    """(positions, normals, uv, faces) of mesh ``m`` as T's arrays (uv zeros where it has none, faces
+    3 x UInt32). A cached mesh keeps them, as a GL program keeps its vertex buffers from frame to
+    frame (uploading the 327,680-triangle sphere took 2.2 ms of each frame); a caller's own arrays
+    are read again every render, since they may change in between."""
+    cache = m.__dict__.get("_device")
+    if cache is not None and T in cache:
+        return cache[T]
+    uv = m.uv if m.uv is not None else np.zeros((len(m.positions), 2))
+    arrays = (T.Array3f(*m.positions.T), T.Array3f(*m.normals.T), T.Array2f(*uv.T),
+              tuple(T.UInt32(m.faces[:, k].astype(np.uint32)) for k in range(3)))
+    if cache is not None:
+        dr.eval(*arrays[:3], *arrays[3])
+        cache[T] = arrays
+    return arrays
 
 
 def object_mesh(obj: Object) -> Mesh:

@@ -186,14 +186,12 @@ def vertex_stage(T, scene, meshes: list[geometry.Mesh], view_proj: np.ndarray) -
         if len(meshes) > 1 else [0]
     for i in order:
         obj, mesh = scene.objects[i], meshes[i]
-        pos = T.Array3f(*mesh.positions.T)
-        nrm = T.Array3f(*mesh.normals.T)
+        pos, nrm, uv, fs = geometry.device_arrays(T, mesh)
         w, n, c = transform_vertices(T, pos, nrm, to_eye @ geometry.model_matrix(obj), view_proj)
         worlds.append(w); normals.append(n); clips.append(c)
-        uv = mesh.uv if mesh.uv is not None else np.zeros((len(mesh.positions), 2))
-        uvs.append(T.Array2f(*uv.T))
+        uvs.append(uv)
         for k in range(3):
-            faces[k].append(T.UInt32((mesh.faces[:, k] + base).astype(np.uint32)))
+            faces[k].append(fs[k] + base if base else fs[k])
         objs.append(dr.full(T.UInt32, i, len(mesh.faces)))
         vobjs.append(dr.full(T.UInt32, i, len(mesh.positions)))
         for name, k in names.items():             # an object without the attribute has zeros

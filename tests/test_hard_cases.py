@@ -316,13 +316,14 @@ def test_memory_estimate_matches_the_measured_peak(width, spp, subdivisions, pre
                     film={"width": width, "height": width}, render={"spp": spp, "precision": precision})
     T = backend.get("llvm", precision)
     pipeline.render(sc)
+    m = geometry.object_mesh(sc.objects[0])
+    m.__dict__["_device"].clear()       # the measured render uploads the mesh again, as its first render did
     dr.sync_thread()
     dr.flush_malloc_cache()
     dr.detail.malloc_clear_statistics()
     baseline = dr.detail.malloc_watermark(T.backend)     # what other tests keep alive in this process
     pipeline.render(sc)
     peak = dr.detail.malloc_watermark(T.backend) - baseline
-    m = geometry.object_mesh(sc.objects[0])
     est = resources.estimate(len(m.positions), len(m.faces), width, width, spp + (spp > 1), precision == "double")
     assert 1.0 <= est["total"] / peak <= 1.5, f"estimate {est['total'] / 2**20:.1f} MiB, peak {peak / 2**20:.1f} MiB"
 
