@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from raster import geometry, pipeline
-from conftest import canon_scene, make_scene
+from conftest import canon_scene, flat_mesh, make_scene
 
 pytestmark = pytest.mark.usefixtures("each_backend")   # on llvm, and on cuda where there is a GPU
 
@@ -184,3 +184,27 @@ def test_the_dense_and_the_compressed_1spp_paths_give_the_same_image(shading, mo
     for x, y in ((a.rgb, b.rgb), (a.alpha, b.alpha), (a.z, b.z), (a.aovs["normal"], b.aovs["normal"]),
                  (a.aovs["triangle"], b.aovs["triangle"])):
         np.testing.assert_array_equal(x, y)
+
+
+def test_a_callers_mesh_is_read_again_at_every_render():
+    """Meshes from files and built-ins keep their vertex arrays on the backend from render to render
+    (geometry.device_arrays); a mesh given as arrays does not: moved in place between two renders,
+    the second render covers exactly the pixels whose centres the moved rectangle holds."""
+    n = 32
+    mesh = flat_mesh([[(0, 0), (16, 0), (16, n)], [(0, 0), (16, n), (0, n)]], n)
+    sc = canon_scene([{"data": mesh}], n)
+    cols = np.arange(n) + 0.5
+    before = pipeline.render(sc).alpha
+    np.testing.assert_array_equal(before, np.tile((cols < 16).astype(np.float32), (n, 1)))
+    mesh.positions[:, 0] += 2.0 * 8 / n                 # 8 pixels to the right at view depth 1
+    after = pipeline.render(sc).alpha
+    np.testing.assert_array_equal(after, np.tile(((cols > 8) & (cols < 24)).astype(np.float32), (n, 1)))
+
+
+def test_a_shared_mesh_is_read_only():
+    """A cached mesh is shared by every render that uses it (and its backend arrays with it), so
+    changing its arrays in place is refused rather than ignored."""
+    m = geometry.object_mesh(canon_scene([{"shape": "sphere"}]).objects[0])
+    for a in (m.positions, m.faces, m.normals):
+        with pytest.raises(ValueError, match="read-only"):
+            a[0] = 0
