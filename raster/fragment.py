@@ -45,9 +45,10 @@ class Shading:
                                     T.Float([float(m.p) for m in mats]))
         # a value every object shares is compiled in as a constant: no gather per fragment (one object,
         # the common case, gathers nothing), and a shared exponent makes the power a few multiplications
-        self.uniform = {key: tuple(float(x) for x in np.atleast_1d(getattr(mats[0], key)))
-                        for key in ("ka", "kd", "ks", "p")
-                        if all(np.array_equal(getattr(m, key), getattr(mats[0], key)) for m in mats)} \
+        # (plain tuples of floats: numpy's array_equal took 0.1 ms of every frame here)
+        values = lambda m, key: tuple(float(x) for x in np.atleast_1d(getattr(m, key)))
+        first = {key: values(mats[0], key) for key in ("ka", "kd", "ks", "p")}
+        self.uniform = {key: v for key, v in first.items() if all(values(m, key) == v for m in mats[1:])} \
             if prune and self.constants else {}
         # a sample's footprint for the mip level: 1/sqrt(spp) of the pixel when each sample shades (the
         # samples' average then filters the rest, as supersampling does); the pixel's at MSAA's rate
