@@ -778,6 +778,13 @@ def main(argv=None) -> int:
         click.echo("raster: interrupted", err=True)
         return 130
     except Exception as e:     # the last line of defence: a bug, said in one line (RASTER_DEBUG=1: traceback)
+        if _SIGNALLED:
+            # a library caught the signal's exception and failed in its own way (trimesh keeps a
+            # KeyboardInterrupt raised during its import and then fails with a TypeError): the
+            # signal, not a bug, stopped the command
+            terminated = _SIGNALLED[-1] == _signal_number("SIGTERM")
+            click.echo("raster: terminated (SIGTERM)" if terminated else "raster: interrupted", err=True)
+            return 143 if terminated else 130
         if os.environ.get("RASTER_DEBUG") == "1":
             raise
         detail = " ".join(str(e).split()) or "no detail"
@@ -793,15 +800,31 @@ class Terminated(KeyboardInterrupt):
     lock) runs as it does for Ctrl-C."""
 
 
+_SIGNALLED: list = []       # the signals received, for main's last line of defence
+
+
+def _signal_number(name: str) -> int:
+    import signal
+    return getattr(signal, name)
+
+
 def _terminate(signum, frame):
+    _SIGNALLED.append(signum)
     raise Terminated()
 
 
+def _interrupt(signum, frame):
+    _SIGNALLED.append(signum)
+    raise KeyboardInterrupt()
+
+
 def run() -> None:
-    """Console-script entry point: SIGTERM unwinds like Ctrl-C. (A file-size limit is already a write
-    error with a message: Python ignores SIGXFSZ from start-up.)"""
+    """Console-script entry point: SIGTERM unwinds like Ctrl-C, and both are remembered, so that a
+    library that catches their exception cannot turn them into an internal error. (A file-size limit
+    is already a write error with a message: Python ignores SIGXFSZ from start-up.)"""
     import signal
     signal.signal(signal.SIGTERM, _terminate)
+    signal.signal(signal.SIGINT, _interrupt)
     sys.exit(main())
 
 

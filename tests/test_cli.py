@@ -340,3 +340,31 @@ def test_a_signal_during_sweep_keeps_complete_files_only(sig, tmp_path):
         assert files == ["sweep.csv", "sweep.json", "sweep.png"]
         json.loads((folder / "sweep.json").read_text())
         assert (folder / "sweep.csv").read_text().count("\n") >= 2
+
+
+@pytest.mark.parametrize("sig,code", [("SIGINT", 130), ("SIGTERM", 143)])
+def test_a_signal_a_library_swallows_is_still_reported_as_the_signal(sig, code, tmp_path):
+    """A library may catch the signal's exception and fail its own way (trimesh keeps a
+    KeyboardInterrupt raised during its import, then fails with a TypeError; a SIGINT during
+    validate once ended in "internal error" and 70): the signal, not a bug, stopped the command."""
+    scene = write(tmp_path, GOOD)
+    prog = f"""
+import os, signal, sys
+import raster.pipeline
+def render(*args, **kwargs):
+    try:
+        os.kill(os.getpid(), signal.{sig})
+    except BaseException as e:                 # as trimesh's optional imports do
+        kept = e
+    raise TypeError("unsupported operand type(s) for |: 'ExceptionWrapper' and 'NoneType'")
+raster.pipeline.render = render
+sys.argv = ["raster", "render", {str(scene)!r}, "-o", {str(tmp_path / "out.exr")!r}]
+from cli.main import run
+run()
+"""
+    p = subprocess.run([sys.executable, "-c", prog], cwd=tmp_path, capture_output=True, text=True,
+                       env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=120)
+    assert p.returncode == code, p.stderr
+    assert p.stderr.strip().splitlines()[-1] == ("raster: terminated (SIGTERM)" if sig == "SIGTERM"
+                                                 else "raster: interrupted"), p.stderr
+    assert not (tmp_path / "out.exr").exists()
