@@ -6,7 +6,7 @@
     python -m bench.experiments gathers
     python -m bench.experiments width 16|8
     python -m bench.experiments tiling "WORKLOAD|..." 1024,256,64,16
-    python -m bench.experiments toggle raster.interpolate.PACKED|raster.depth.PACKED "WORKLOAD|..." [--size 1024]
+    python -m bench.experiments toggle raster.interpolate.PACKED|raster.depth.PACKED|raster.depth.TRIVIAL_ACCEPT "WORKLOAD|..." [--size 1024]
 
 Each prints medians; compare variants run one after the other, in one sitting (these machines are
 noisy). A variant that changes the pipeline (noedge, noatomic, f32, width 8) does so by patching it
@@ -168,6 +168,9 @@ def tiling(names: str, thresholds: str) -> None:
                                                        for v, t in ts.items()))
 
 
+TOGGLES = ["raster.interpolate.PACKED", "raster.depth.PACKED", "raster.depth.TRIVIAL_ACCEPT"]
+
+
 def toggle(flag: str, names: str, size: str = "1024", repeats: int = 15) -> None:
     """A module flag off and on, frame by frame in one process (the machine's drift hits both alike):
     median frames, and the largest pixel difference between the two images (0: the same bits)."""
@@ -206,7 +209,7 @@ def main() -> None:
     sub.add_parser("gathers")
     w = sub.add_parser("width"); w.add_argument("lanes", type=int, choices=[8, 16])
     g = sub.add_parser("tiling"); g.add_argument("names"); g.add_argument("thresholds")
-    t = sub.add_parser("toggle"); t.add_argument("flag", choices=["raster.interpolate.PACKED", "raster.depth.PACKED"])
+    t = sub.add_parser("toggle"); t.add_argument("flag", choices=TOGGLES)
     t.add_argument("names"); t.add_argument("--size", default="1024"); t.add_argument("--repeats", type=int, default=15)
     a = ap.parse_args()
     if a.what == "frame":

@@ -171,21 +171,20 @@ def expand(T: Types, count, total: int):
 
 
 def rows(T: Types, st: ScreenTriangles, tri=None):
-    """(x0, y0, x1, y1, x2, y2, 1 / (2 area), iw0, iw1, iw2, bx0, bx1) of the screen triangles ``tri``,
-    from one packed row each (interpolate.packed_rows: one packet gather where there were ten);
-    ``tri`` None only builds the table (outside the symbolic loops that read it)."""
+    """(x0, y0, x1, y1, x2, y2, bx0, bx1) of the screen triangles ``tri`` (Int32), from one packed row
+    each (interpolate.packed_rows: one packet gather of 8); ``tri`` None only builds the table (outside
+    the symbolic loops that read it)."""
     from .interpolate import packed_rows
-    ints = (st.x0, st.y0, st.x1, st.y1, st.x2, st.y2)
-
-    def columns():
-        bits = lambda v: dr.reinterpret_array(T.Float32, T.Int32(v))
-        return [bits(v) for v in ints] + [T.Float32(dr.rcp(T.Float(st.area))), T.Float32(st.iw0),
-                                          T.Float32(st.iw1), T.Float32(st.iw2), bits(st.bx0), bits(st.bx1)]
-    r = packed_rows(T, st, "coverage", columns, tri)
+    r = packed_rows(T, st, "coverage", lambda: row_columns(T, st), tri)
     if tri is None:
         return None
-    i32 = lambda k: dr.reinterpret_array(T.Int32, r[k])
-    return [i32(k) for k in range(6)] + [T.Float(r[k]) for k in range(6, 10)] + [i32(10), i32(11)]
+    return [dr.reinterpret_array(T.Int32, r[k]) for k in range(8)]
+
+
+def row_columns(T: Types, st: ScreenTriangles) -> list:
+    """The columns of the coverage rows (rows)."""
+    bits = lambda v: dr.reinterpret_array(T.Float32, T.Int32(v))
+    return [bits(v) for v in (st.x0, st.y0, st.x1, st.y1, st.x2, st.y2, st.bx0, st.bx1)]
 
 
 def row_spans(T: Types, st: ScreenTriangles, tri, py, band=(0, ONE - 1), reach=(0, ONE - 1)):
@@ -199,7 +198,7 @@ def row_spans(T: Types, st: ScreenTriangles, tri, py, band=(0, ONE - 1), reach=(
     for the offsets in x.
     """
     F64 = dr.float64_array_t(T.Float)
-    x0_, y0_, x1_, y1_, x2_, y2_, *_, bx0, bx1 = rows(T, st, tri)
+    x0_, y0_, x1_, y1_, x2_, y2_, bx0, bx1 = rows(T, st, tri)
     row = F64(T.Int32(py) << SUBPIXEL_BITS)
     y0, y1 = row + band[0], row + band[1]
     vx = [F64(x0_), F64(x1_), F64(x2_)]

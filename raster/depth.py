@@ -5,9 +5,11 @@ buffer keeps the minimum: a visibility buffer holding the nearest triangle per
 sample. Small triangles go through (triangle, pixel) candidates and an atomic
 ``scatter_reduce(Min)``; big ones (BIG_TRIANGLE) through tiles, as hardware and
 llvmpipe bin them: each 8 x 8 tile lists the big triangles not trivially outside it,
-and one lane per pixel keeps its samples' minimum in registers, with no atomics.
-Both passes compute the same key for a sample, so the buffer is the same either way. Depth is the view-space depth w = -z_camera,
-interpolated perspective-correctly as 1 / sum(lambda_i / w_i); positive floats
+marking those it lies wholly inside (trivial accept: no edge test there), and one lane per
+pixel keeps its samples' minimum in registers, with no atomics. Both passes compute the same
+key for a sample, so the buffer is the same either way. Depth is the view-space depth
+w = -z_camera, interpolated perspective-correctly: 1/w is affine on the screen (a plane through
+the snapped vertices' 1/w_i, evaluated in Float64), and w = 1 / that; positive floats
 order like their bit patterns, so the 32-bit float's bits sort by depth. w keeps
 float32's relative precision at every distance (no 1/z compression of NDC depth),
 and equal depths fall to the lower triangle index, in an order fixed by the
@@ -33,35 +35,95 @@ def view_depth(st: ScreenTriangles, lam, iw=None):
     return dr.rcp(dr.fma(lam[0], iw0, dr.fma(lam[1], iw1, lam[2] * iw2)))
 
 
-# The z-buffer's per-triangle inputs read as one packed row (coverage.rows): one packet gather
-# instead of ten.
+# The z-buffer's per-triangle inputs read as packed rows (coverage.rows, plane_rows): one packet
+# gather each instead of ten gathers.
 PACKED = True
 
 
+def plane(T: Types, x0, y0, x1, y1, x2, y2, iw0, iw1, iw2, area):
+    """1/w over the screen, the plane through the snapped vertices (Int32 fixed point) and their 1/w:
+
+        1/w(X, Y) = iw0 + a (X - x0) + b (Y - y0),   a = -sum_i iw_i dy_i / (2 area),  b = sum_i iw_i dx_i / (2 area)
+
+    over the edges (dx_i, dy_i) opposite each vertex (dE_i/dX = -dy_i, dE_i/dY = dx_i, and
+    lambda_i = E_i / (2 area)). a and b are Float64, returned split as Float32 hi + lo (a table row
+    holds Float32; hi + lo keeps 48 bits): (iw0, a_hi, a_lo, b_hi, b_lo), iw0 Float32."""
+    F64 = dr.float64_array_t(T.Float)
+    x = [F64(x0), F64(x1), F64(x2)]
+    y = [F64(y0), F64(y1), F64(y2)]
+    iw = [F64(T.Float32(v)) for v in (iw0, iw1, iw2)]          # the Float32 1/w the row keeps
+    inv = 1.0 / F64(area)
+    a = -(iw[0] * (y[2] - y[1]) + iw[1] * (y[0] - y[2]) + iw[2] * (y[1] - y[0])) * inv
+    b = (iw[0] * (x[2] - x[1]) + iw[1] * (x[0] - x[2]) + iw[2] * (x[1] - x[0])) * inv
+    out = [T.Float32(iw0)]
+    for c in (a, b):
+        hi = T.Float32(c)
+        out += [hi, T.Float32(c - F64(hi))]
+    return out
+
+
+def _join(hi, lo):
+    F64 = dr.float64_array_t(type(hi))
+    return F64(hi) + F64(lo)
+
+
+def plane_columns(T: Types, st: ScreenTriangles) -> list:
+    """The columns of the depth rows (plane_rows): x0, y0 (Int32 bits) and the plane."""
+    bits = lambda v: dr.reinterpret_array(T.Float32, T.Int32(v))
+    return [bits(st.x0), bits(st.y0), *plane(T, st.x0, st.y0, st.x1, st.y1, st.x2, st.y2, st.iw0, st.iw1, st.iw2,
+                                             st.area)]
+
+
+def plane_rows(T: Types, st: ScreenTriangles, tri):
+    """(x0, y0, iw0, a, b) of the screen triangles ``tri``, the plane of 1/w (a, b Float64), from one
+    packed row each; ``tri`` None only builds the table (outside the symbolic loops that read it)."""
+    from .interpolate import packed_rows
+    r = packed_rows(T, st, "depth", lambda: plane_columns(T, st), tri)
+    if tri is None:
+        return None
+    i32 = lambda k: dr.reinterpret_array(T.Int32, r[k])
+    return i32(0), i32(1), r[2], _join(r[3], r[4]), _join(r[5], r[6])
+
+
+def edge_inputs(T: Types, st: ScreenTriangles, tri):
+    """The edges (coverage.edge_setup) of the screen triangles ``tri``, from their packed coverage row."""
+    return coverage.edge_setup(*coverage.rows(T, st, tri)[:6])
+
+
 def triangle_inputs(T: Types, st: ScreenTriangles, tri):
-    """What sample_key reads of the screen triangles ``tri``: their edges (coverage.edge_setup),
-    1 / (2 area) and 1/w at the vertices; computed once per lane, outside a loop over its samples."""
-    x0, y0, x1, y1, x2, y2, inv_area, iw0, iw1, iw2 = coverage.rows(T, st, tri)[:10]
-    return coverage.edge_setup(x0, y0, x1, y1, x2, y2), inv_area, iw0, iw1, iw2
+    """What sample_key reads of the screen triangles ``tri``: their edges and their plane of 1/w;
+    read once per lane, outside a loop over its samples."""
+    return edge_inputs(T, st, tri), plane_rows(T, st, tri)
+
+
+def plane_key(T: Types, p, tri, X, Y, near: float, far: float):
+    """(key, in range) at fixed-point samples (X, Y) of triangles ``tri`` with 1/w plane p.
+
+    1/w is evaluated in Float64 from the exact offsets X - x0, Y - y0 (~1e-15 relative even where a
+    plane reaching the horizon cancels most of iw0), then w in Float32, the key's precision."""
+    x0, y0, iw0, a, b = p
+    F64 = type(a)
+    iw = dr.fma(a, F64(X) - F64(x0), dr.fma(b, F64(Y) - F64(y0), F64(iw0)))
+    w = dr.rcp(T.Float32(iw))
+    # The depth test's range: nothing nearer than the near plane or beyond the far one.
+    in_range = (w <= far) & (w >= near * (1 - 1e-6))
+    return (T.UInt64(dr.reinterpret_array(T.UInt32, w)) << 32) | T.UInt64(tri), in_range
 
 
 def sample_key(T: Types, st: ScreenTriangles, tri, X, Y, near: float, far: float, inputs=None):
     """(key, covered) of fixed-point sample (X, Y) against screen triangles ``tri`` of st
     (``inputs``: their triangle_inputs, if already read)."""
     if PACKED:
-        edges, inv_area, iw0, iw1, iw2 = inputs or triangle_inputs(T, st, tri)
-        e, covered = coverage.edges_at(edges, X, Y)
+        edges, p = inputs or triangle_inputs(T, st, tri)
+        covered = coverage.edges_at(edges, X, Y)[1]
     else:
         sti = st.gather(tri)
-        e, covered = coverage.edge_functions(sti, X, Y)
-        inv_area, iw0, iw1, iw2 = dr.rcp(T.Float(sti.area)), sti.iw0, sti.iw1, sti.iw2
-    # The test's depth from the exact edge functions, lambda_i = E_i / (2 area), in the working
-    # precision: ~1e-7 relative, enough to order surfaces (the shading pass recomputes w from the
-    # unsnapped Float64 positions), and cheaper than those in this hottest kernel.
-    w = view_depth(None, [T.Float(ei) * inv_area for ei in e], (iw0, iw1, iw2))
-    # The depth test's range: nothing nearer than the near plane or beyond the far one.
-    covered &= (w <= far) & (w >= near * (1 - 1e-6))
-    return (T.UInt64(dr.reinterpret_array(T.UInt32, T.Float32(w))) << 32) | T.UInt64(tri), covered
+        covered = coverage.edge_functions(sti, X, Y)[1]
+        iw0, ah, al, bh, bl = plane(T, sti.x0, sti.y0, sti.x1, sti.y1, sti.x2, sti.y2, sti.iw0, sti.iw1, sti.iw2,
+                                    sti.area)
+        p = (sti.x0, sti.y0, iw0, _join(ah, al), _join(bh, bl))
+    key, in_range = plane_key(T, p, tri, X, Y, near, far)
+    return key, covered & in_range
 
 
 # Triangles whose bounding box holds at least this many pixels take the tiled pass (TILE x TILE
@@ -70,7 +132,9 @@ def sample_key(T: Types, st: ScreenTriangles, tri, X, Y, near: float, far: float
 # coverage kernel (4.1 of 8.4 ms for the full-screen quad at 1024^2).
 BIG_TRIANGLE = 32 * 32
 TILE = 8
-TILED_SLOTS = 17            # the tiled pass keeps a lane's S keys in registers: up to 16 spp + the centre
+TILED_SLOTS = 17
+WHOLE = 1 << 31             # the flag of a tile wholly inside its triangle, in its bin entry (triangle index < 2^31)
+TRIVIAL_ACCEPT = True       # flag such tiles (off: every tile tests edges; for bench.experiments toggle)            # the tiled pass keeps a lane's S keys in registers: up to 16 spp + the centre
 
 
 def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: np.ndarray,
@@ -83,7 +147,12 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
     big = (area >= BIG_TRIANGLE) if S <= TILED_SLOTS else dr.full(T.Bool, False, len(st))
     big_idx, small_idx = dr.compress(big), dr.compress(~big)
     if PACKED:
-        coverage.rows(T, st)
+        # the z-buffer's rows, and the fragments' core rows of the same triangles, in one kernel
+        from . import interpolate
+        specs = {"coverage": lambda: coverage.row_columns(T, st), "depth": lambda: plane_columns(T, st)}
+        if interpolate.packed(T):
+            specs["core"] = lambda: interpolate.core_columns(T, st)
+        interpolate.prepare_rows(T, st, specs)
     # the tiled pass writes every sample (EMPTY where none of its triangles is): no clearing first
     # (1.2 ms of the full-screen quad's 4.9 at 1024^2)
     vis = _tiled(T, st, big_idx, width, height, pattern, near, far) if dr.width(big_idx) else \
@@ -116,9 +185,10 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
 
 
 def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, pattern, near, far):
-    """The big triangles' z-buffer: each is binned to the TILE x TILE tiles its bounding box overlaps;
-    one lane per pixel (tile by tile, so that a SIMD packet shares its tile's triangles) runs through
-    its tile's bin keeping the nearest key of each sample in registers, and writes it once.
+    """The big triangles' z-buffer: each is binned to the TILE x TILE tiles its bounding box overlaps
+    and does not trivially miss, flagged where the tile lies wholly inside it; one lane per pixel (a
+    SIMD packet shares its tile's triangles) runs through its tile's bin keeping the nearest key of
+    each sample in registers, testing edges only in the tiles not wholly inside, and writes it once.
 
     Returns a new visibility buffer with every sample written (EMPTY where no triangle covers it).
     """
@@ -141,15 +211,19 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, patt
     ys = [(T.Int64(cy * TILE) << coverage.SUBPIXEL_BITS) + int(fixed[:, 1].min()),
           (T.Int64(cy * TILE + TILE - 1) << coverage.SUBPIXEL_BITS) + int(fixed[:, 1].max())]
     bt = b.gather(owner)
-    keep = T.Bool(True)
+    keep, whole = T.Bool(True), T.Bool(True)
     vx0, vy0, vx1, vy1, vx2, vy2 = coverage.fixed_vertices(bt)
     for ax, ay, bx, by in ((vx1, vy1, vx2, vy2), (vx2, vy2, vx0, vy0), (vx0, vy0, vx1, vy1)):
-        reach = None
+        reach, low = None, None
         for X in xs:
             for Y in ys:
                 e = (bx - ax) * (Y - ay) - (by - ay) * (X - ax)
                 reach = e if reach is None else dr.maximum(reach, e)
+                low = e if low is None else dr.minimum(low, e)
         keep &= reach >= 0
+        # trivial accept: every sample of the tile strictly inside all three edges (E is affine, so
+        # its least value over the samples' extent is at a corner): no edge test in the tile
+        whole &= (low > 0) & TRIVIAL_ACCEPT
     kept = dr.compress(keep)
     total = dr.width(kept)
     if total == 0:
@@ -162,7 +236,9 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, patt
     dr.eval(slot, size)                                    # (scatter_inc's result is evaluated once)
     start = dr.prefix_sum(size)
     bins = dr.empty(T.UInt32, total)
-    dr.scatter(bins, dr.gather(T.UInt32, big_idx, owner), dr.gather(T.UInt32, start, tile) + slot)
+    # a bin entry: the triangle, with bit 31 set where the tile lies wholly inside it
+    entry = dr.gather(T.UInt32, big_idx, owner) | dr.select(dr.gather(T.Bool, whole, kept), T.UInt32(WHOLE), 0)
+    dr.scatter(bins, entry, dr.gather(T.UInt32, start, tile) + slot)
     dr.eval(bins, start, size)
     # one lane per pixel in the image's order: 8 neighbours in a row share a tile (TILE = 8, the SIMD
     # width of AVX2; a wider packet spans two tiles), and at 1 spp the lanes' keys are the buffer
@@ -177,14 +253,26 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, patt
     first = dr.gather(T.UInt32, start, t)
     end = first + dr.gather(T.UInt32, size, t)
 
+    samples = [(X0 + int(fixed[s, 0]), Y0 + int(fixed[s, 1])) for s in range(S)]
+
+    def edge_test(tri):
+        edges = edge_inputs(T, st, tri)                             # once for the S samples
+        return tuple(coverage.edges_at(edges, X, Y)[1] for X, Y in samples)
+
     def body(i, *keys):
-        tri = dr.gather(T.UInt32, bins, i)
-        inputs = triangle_inputs(T, st, tri) if PACKED else None    # once for the S samples
-        out = []
-        for s in range(S):
-            key, covered = sample_key(T, st, tri, X0 + int(fixed[s, 0]), Y0 + int(fixed[s, 1]), near, far,
-                                      inputs)
-            out.append(dr.select(covered & (key < keys[s]), key, keys[s]))
+        entry = dr.gather(T.UInt32, bins, i)
+        tri = entry & (WHOLE - 1)
+        if not PACKED:
+            covered = [sample_key(T, st, tri, X, Y, near, far) for X, Y in samples]
+        else:
+            p = plane_rows(T, st, tri)                               # once for the S samples
+            covered = [plane_key(T, p, tri, X, Y, near, far) for X, Y in samples]
+            # the edge test only in tiles not wholly inside the triangle: the 8 lanes of a SIMD packet
+            # share a tile, and Dr.Jit's branch skips the block when none of them needs it
+            inside = dr.if_stmt(args=(tri,), cond=entry < WHOLE, true_fn=edge_test,
+                                false_fn=lambda tri: tuple(dr.full(T.Bool, True, dr.width(tri)) for _ in samples))
+            covered = [(key, c & ins) for (key, c), ins in zip(covered, inside)]
+        out = [dr.select(c & (key < keys[s]), key, keys[s]) for s, (key, c) in enumerate(covered)]
         return (i + 1, *out)
 
     n = dr.width(lane)

@@ -146,6 +146,10 @@ def shade_samples(T, scene: Scene, g, st, pattern, S: int, vis, idx, sh: Shading
         objects = [i for i, fi in enumerate(freq) if fi == f]
         if not objects:
             continue
+        if interpolate.packed(T) and sh.textures:
+            # the normals' and the UVs' rows in one kernel (the texture reads the UVs)
+            interpolate.prepare_rows(T, st, {**interpolate.vertex_spec(T, st, g.normal, g.faces),
+                                             **interpolate.vertex_spec(T, st, g.uv, g.faces)})
         lanes = of_objects(T, sample_obj, objects) if mixed else None
         sub = idx if lanes is None else dr.gather(T.UInt32, idx, lanes)
         sub_at = at if lanes is None or at is None else tuple(dr.gather(type(a), a, lanes) for a in at)

@@ -69,7 +69,24 @@ def _packed(T, st: ScreenTriangles, key, build):
     return tables[key]
 
 
-def _rows(T, columns):
+def prepare_rows(T, st: ScreenTriangles, specs: dict) -> None:
+    """Build those of the tables ``specs`` (key -> columns(), as packed_rows takes them) that st lacks,
+    all in one kernel: each built alone was a kernel of its own to launch and, on a cold start, to
+    compile (25-65 ms each here)."""
+    tables = st.__dict__.setdefault("_tables", {})
+    todo = [key for key in specs if key not in tables]
+    for key in todo:
+        tables[key] = _rows(T, specs[key](), evaluate=False)
+    dr.eval(*[tables[key][0] for key in todo])
+
+
+def core_columns(T, st: ScreenTriangles) -> list:
+    """The columns of the fragments' core rows (core_rows)."""
+    bits = lambda u: dr.reinterpret_array(T.Float32, T.UInt32(u))
+    return [st.iw0, st.iw1, st.iw2, dr.select(st.flip, T.Float32(1), T.Float32(0)), bits(st.prim)]
+
+
+def _rows(T, columns, evaluate: bool = True):
     """Flat Float32 table of the columns side by side, padded to a packet's size (a multiple of 4 or 8)."""
     k = len(columns)
     P = 4 if k <= 4 else 8 if k <= 8 else -(-k // 4) * 4
@@ -79,7 +96,8 @@ def _rows(T, columns):
     # a vector scattered into a flat array writes table[P i + j]: one kernel (a scatter per column
     # was one kernel each)
     dr.scatter(table, T.ArrayXf(*columns, *[zero] * (P - k)), dr.arange(T.UInt32, n))
-    dr.eval(table)
+    if evaluate:
+        dr.eval(table)
     return table, P
 
 
@@ -94,10 +112,21 @@ def packed_rows(T, st: ScreenTriangles, key, columns, tri):
 
 def core_rows(T, st: ScreenTriangles, tri):
     """(iw0, iw1, iw2, flip, prim) of screen triangles ``tri``."""
-    bits = lambda u: dr.reinterpret_array(T.Float32, T.UInt32(u))
-    r = packed_rows(T, st, "core", lambda: [st.iw0, st.iw1, st.iw2, dr.select(st.flip, T.Float32(1), T.Float32(0)),
-                                            bits(st.prim)], tri)
+    r = packed_rows(T, st, "core", lambda: core_columns(T, st), tri)
     return r[0], r[1], r[2], r[3] != 0, dr.reinterpret_array(T.UInt32, r[4])
+
+
+def vertex_columns(T, st: ScreenTriangles, values, faces) -> list:
+    """The columns of vertex_rows: the attribute at vertices 0, 1, 2 of each screen triangle's original one."""
+    scalar = dr.depth_v(values) == 1
+    f = [dr.gather(T.UInt32, fi, st.prim) for fi in faces]
+    a = [dr.gather(type(values), values, fi) for fi in f]
+    return [T.Float32(a[v] if scalar else a[v][c]) for v in range(3) for c in range(1 if scalar else len(values))]
+
+
+def vertex_spec(T, st: ScreenTriangles, values, faces) -> dict:
+    """{key: columns()} of the vertex_rows table of ``values`` (for prepare_rows)."""
+    return {("vertex", id(values)): lambda: vertex_columns(T, st, values, faces)}
 
 
 def vertex_rows(T, st: ScreenTriangles, values, faces, tri):
@@ -105,12 +134,8 @@ def vertex_rows(T, st: ScreenTriangles, values, faces, tri):
     each screen triangle ``tri``: three values of type(values)."""
     scalar = dr.depth_v(values) == 1
     k = 1 if scalar else len(values)
-
-    def columns():
-        f = [dr.gather(T.UInt32, fi, st.prim) for fi in faces]
-        a = [dr.gather(type(values), values, fi) for fi in f]
-        return [T.Float32(a[v] if scalar else a[v][c]) for v in range(3) for c in range(k)]
-    r = packed_rows(T, st, ("vertex", id(values)), columns, tri)
+    (key, columns), = vertex_spec(T, st, values, faces).items()
+    r = packed_rows(T, st, key, columns, tri)
     return [type(values)(r[v]) if scalar else type(values)(*[r[v * k + c] for c in range(k)]) for v in range(3)]
 
 
