@@ -226,13 +226,14 @@ def stage(T, scene: Scene, g, st, pattern, vis, shader=None, prune: bool = True)
     rgb, alpha = dr.zeros(T.Array3f, W * H), dr.zeros(T.Float, W * H)
     covered, _ = depth.decode(T, vis)
     s = dr.arange(T.UInt32, W * H * S) % S if S > 1 else dr.zeros(T.UInt32, W * H)
+    # (set up on the host while the z-buffer's kernels still run: the count below waits for them)
+    sh = Shading(T, scene, shader, prune)
     dense = S == 1 and int(dr.count(covered)[0]) >= DENSE * W * H
     if dense:
         idx = dr.arange(T.UInt32, W * H)
     else:
         idx = dr.compress(covered & (s < spp) if S > 1 else covered)     # the visible colour samples
     if dr.width(idx):
-        sh = Shading(T, scene, shader, prune)
         if S == 1:
             # one sample per pixel: the shaded colour is the pixel's, written straight into the
             # interleaved image (no sample buffer, no resolve: 3-4 ms of a 1024^2 frame)
