@@ -132,9 +132,9 @@ def sample_key(T: Types, st: ScreenTriangles, tri, X, Y, near: float, far: float
 # coverage kernel (4.1 of 8.4 ms for the full-screen quad at 1024^2).
 BIG_TRIANGLE = 32 * 32
 TILE = 8
-TILED_SLOTS = 17
+TILED_SLOTS = 17            # the tiled pass keeps a lane's S keys in registers: up to 16 spp + the centre
 WHOLE = 1 << 31             # the flag of a tile wholly inside its triangle, in its bin entry (triangle index < 2^31)
-TRIVIAL_ACCEPT = True       # flag such tiles (off: every tile tests edges; for bench.experiments toggle)            # the tiled pass keeps a lane's S keys in registers: up to 16 spp + the centre
+TRIVIAL_ACCEPT = True       # flag such tiles (off: every tile tests edges; for bench.experiments toggle)
 
 
 def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: np.ndarray,
@@ -263,16 +263,16 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, patt
         entry = dr.gather(T.UInt32, bins, i)
         tri = entry & (WHOLE - 1)
         if not PACKED:
-            covered = [sample_key(T, st, tri, X, Y, near, far) for X, Y in samples]
+            proposed = [sample_key(T, st, tri, X, Y, near, far) for X, Y in samples]     # (key, covered)
         else:
             p = plane_rows(T, st, tri)                               # once for the S samples
-            covered = [plane_key(T, p, tri, X, Y, near, far) for X, Y in samples]
+            proposed = [plane_key(T, p, tri, X, Y, near, far) for X, Y in samples]      # (key, in range)
             # the edge test only in tiles not wholly inside the triangle: the 8 lanes of a SIMD packet
             # share a tile, and Dr.Jit's branch skips the block when none of them needs it
             inside = dr.if_stmt(args=(tri,), cond=entry < WHOLE, true_fn=edge_test,
                                 false_fn=lambda tri: tuple(dr.full(T.Bool, True, dr.width(tri)) for _ in samples))
-            covered = [(key, c & ins) for (key, c), ins in zip(covered, inside)]
-        out = [dr.select(c & (key < keys[s]), key, keys[s]) for s, (key, c) in enumerate(covered)]
+            proposed = [(key, c & ins) for (key, c), ins in zip(proposed, inside)]
+        out = [dr.select(c & (key < keys[s]), key, keys[s]) for s, (key, c) in enumerate(proposed)]
         return (i + 1, *out)
 
     n = dr.width(lane)
