@@ -146,7 +146,7 @@ def shade_samples(T, scene: Scene, g, st, pattern, S: int, vis, idx, sh: Shading
         objects = [i for i, fi in enumerate(freq) if fi == f]
         if not objects:
             continue
-        if interpolate.packed(T) and sh.textures:
+        if f == "phong" and interpolate.packed(T) and sh.textures:
             # the normals' and the UVs' rows in one kernel (the texture reads the UVs)
             interpolate.prepare_rows(T, st, {**interpolate.vertex_spec(T, st, g.normal, g.faces),
                                              **interpolate.vertex_spec(T, st, g.uv, g.faces)})
