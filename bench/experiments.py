@@ -25,7 +25,8 @@ from bench import workloads as b
 
 
 def frame(names: str, size: str = "1024", repeats: int = 25) -> None:
-    """Median whole-frame time of pipeline.render (what `raster bench` reports as "ours ms")."""
+    """Median whole-frame time of pipeline.render with Z (what `raster bench` reports as "with Z"; its
+    "ours ms" is the RGBA frame, render(z=False))."""
     for n in names.split("|"):
         doc, spp = b.workloads()[n]
         dims = b.SIZES.get(size) or tuple(int(v) for v in size.split("x"))     # or WxH, e.g. 16x16

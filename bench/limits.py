@@ -16,8 +16,8 @@ The work a frame must do, at the least (counted from the lecture's pipeline, not
   pow = exp2(p log2 x)), FRAGMENT_FLOPS + LIGHT_FLOPS per light, counted from the GLSL of
   bench/llvmpipe.py;
 - bytes: the z-buffer (8-byte key read and written per sample), the samples' colour (12 bytes per
-  sample at spp > 1, resolved after), and the image written once: RGBA + Z in float32, 20 bytes per
-  pixel. Triangles' vertex data (~100 bytes each) are read once.
+  sample at spp > 1, resolved after), and the image written once: RGBA in float32, 16 bytes per
+  pixel (the bench's frame; GL's has the same). Triangles' vertex data (~100 bytes each) are read once.
 A frame can be no faster than this; what fraction of it a renderer reaches is limit / its time.
 """
 from __future__ import annotations
@@ -31,7 +31,7 @@ COVERAGE_FLOPS = 20        # 3 edge functions (2 mul, 2 sub each), w (3 fma, rcp
 FRAGMENT_FLOPS = 90        # barycentrics (6), 1/w (4), position/normal/uv interpolation (8 x 3 x 2),
                            # normalize n and v (2 x 9), the ambient term (6)
 LIGHT_FLOPS = 70           # d, r2, l, E (15), n.l and the diffuse term (12), h (12), n.h, clamp, pow (25), sum (6)
-PIXEL_BYTES = 20           # RGBA + Z, float32
+PIXEL_BYTES = 16           # RGBA, float32 (the bench's frame, the same output as GL's)
 SAMPLE_BYTES = 16          # the z-buffer's 8-byte key, read and written
 SAMPLE_COLOUR_BYTES = 12   # a colour sample (spp > 1), written and read by the resolve: counted once each way
 TRIANGLE_BYTES = 100       # three vertices' position, normal and uv, and the indices

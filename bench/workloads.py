@@ -64,10 +64,10 @@ def _time(fn, repeats):
 
 
 def stages(sc) -> dict:
-    """Seconds of kernel execution per pipeline stage (one extra, profiled render)."""
+    """Seconds of kernel execution per pipeline stage (one extra, profiled render of the timed frame)."""
     profile.PROFILE = []
     try:
-        pipeline.render(sc)
+        pipeline.render(sc, z=False)
         prof = profile.PROFILE
     finally:
         profile.PROFILE = None
@@ -92,30 +92,36 @@ def run_one(name, doc, spp, size_name, repeats, gl=None, rate: str | None = None
     GL's RGBA8 + back-face-culling frame is timed too, as information.
     """
     sc = make(doc, SIZES[size_name], spp, rate)
+    # Our frame is the output GL's is: RGBA (render(z=False)); the frame with Z as well, what `raster
+    # render` writes, is timed after it (ours_z_ms).
+    frame = lambda: pipeline.render(sc, kernel_stats=False, z=False)
     t0 = time.perf_counter()
-    first = pipeline.render(sc)
+    first = pipeline.render(sc, z=False)
     cold = time.perf_counter() - t0
     row = {"workload": name, "size": size_name, "width": sc.film.width, "height": sc.film.height, "spp": spp,
-           "shading_rate": sc.render.shading_rate,
+           "shading_rate": sc.render.shading_rate, "output": "RGBA",
            "triangles": first.stats["triangles"], "ours_cold_ms": 1e3 * cold,
            "ours_compile_ms": 1e3 * first.stats["compile_s"]}
     prep = gl.prepare(sc) if gl else None
-    img, ours_t = _time(lambda: pipeline.render(sc, kernel_stats=False), repeats)
+    img, ours_t = _time(frame, repeats)
     if prep:
         gl.render(prep)                                 # GL's cold frame (shader compile), not timed
         glimg, gl_alone = _time(lambda: gl.render(prep), repeats)
         ours_alt, gl_alt = [], []
         for _ in range(repeats):                        # alternate, so both see the same machine state
-            img, t = _time(lambda: pipeline.render(sc, kernel_stats=False), 1)
+            img, t = _time(frame, 1)
             ours_alt += t
             glimg, t = _time(lambda: gl.render(prep), 1)
             gl_alt += t
         fast = gl.prepare(sc, fast=True)
         gl.render(fast)
         _, gl_fast = _time(lambda: gl.render(fast), repeats)
+    pipeline.render(sc)                                 # with Z: its own kernels, compiled first
+    _, ours_z = _time(lambda: pipeline.render(sc, kernel_stats=False), repeats)
     covered = float((img.alpha * sc.render.spp).sum())
     med = statistics.median(ours_t)
-    row.update({**_stats("ours", ours_t), "mtris_per_s": row["triangles"] / med / 1e6,
+    row.update({**_stats("ours", ours_t), "ours_z_ms": 1e3 * statistics.median(ours_z),
+                "mtris_per_s": row["triangles"] / med / 1e6,
                 "mfrags_per_s": covered / med / 1e6, "fragments": covered,
                 "stages_ms": {k: 1e3 * v for k, v in stages(sc).items()}})
     if prep:

@@ -637,6 +637,8 @@ def bench(compare_llvmpipe, json_out, baseline, repeats, names, sizes, cold_star
     spp on the 81,920-triangle sphere, each at 512x512, 1024x1024 and 1920x1080, with per-pixel
     Blinn-Phong under a point light.
 
+    A frame is RGBA, the output GL's frame has (render(z=False)); 'with Z' is the frame with Z as
+    well, what `raster render` writes (at spp > 1 it adds the pixel-centre slot to the z-buffer).
     Reports warm frame times (median, min-max) with the cold first frame apart, Mtriangles/s,
     Mfragments/s, the time per pipeline stage (kernel execution, from Dr.Jit's kernel history), and
     the fraction of this machine's limit reached (a roofline bound from its measured peak FLOP/s and
@@ -671,7 +673,7 @@ def bench(compare_llvmpipe, json_out, baseline, repeats, names, sizes, cold_star
     click.echo(f"this machine's limit: {peaks['gflops']:.0f} GFLOP/s (float32 matrix product), "
                f"{peaks['gbytes']:.1f} GB/s (Dr.Jit y = 2x + 1)")
     rows = []
-    click.echo(f"{'workload':<22} {'size':>5} {'ours ms':>8} {'(min-max)':>15} {'cold ms':>8}"
+    click.echo(f"{'workload':<22} {'size':>5} {'ours ms':>8} {'(min-max)':>15} {'cold ms':>8} {'with Z':>7}"
                + (f" {'GL ms':>7} {'(min-max)':>13} {'ratio':>6} {'alternating':>15} {'GL rgba8':>8}"
                   f" {'img diff':>8}" if gl else "")
                + f" {'Mtri/s':>7} {'Mfrag/s':>8} {'limit':>6}" + (f" {'vs base':>8}" if base else ""))
@@ -685,7 +687,7 @@ def bench(compare_llvmpipe, json_out, baseline, repeats, names, sizes, cold_star
                 rows.append(r)
                 line = (f"{name:<22} {size:>5} {r['ours_ms']:>8.1f} "
                         f"{'(' + format(r['ours_ms_min'], '.1f') + '-' + format(r['ours_ms_max'], '.1f') + ')':>15} "
-                        f"{r['ours_cold_ms']:>8.0f}")
+                        f"{r['ours_cold_ms']:>8.0f} {r['ours_z_ms']:>7.1f}")
                 if gl:
                     if r.get("gl_ms") is not None:
                         alt = (f"{r['ours_alternating_ms']:.0f}/{r['gl_alternating_ms']:.0f}="
@@ -738,6 +740,9 @@ REGRESSION = 0.15      # a change smaller than this is within these machines' no
 def _change(row, old, key):
     if not old or old.get(key) in (None, 0) or row.get(key) is None:
         return None
+    if key == "ours_ms" and row.get("output") == "RGBA" and old.get("output") != "RGBA":
+        key_new = "ours_z_ms"        # a stored run from before RGBA-only frames timed RGBA + Z: like with like
+        return row[key_new] / old[key] - 1.0 if row.get(key_new) else None
     return row[key] / old[key] - 1.0
 
 

@@ -63,9 +63,9 @@ def image_buf(name: str):
 
 
 def exr_channels(image) -> tuple[np.ndarray, list[str]]:
-    """(H, W, C) float32 pixels and channel names: R, G, B, A, Z, then the AOVs."""
-    planes = [image.rgb, image.alpha[..., None], image.z[..., None]]
-    names = ["R", "G", "B", "A", "Z"]
+    """(H, W, C) float32 pixels and channel names: R, G, B, A, Z (where rendered), then the AOVs."""
+    planes = [image.rgb, image.alpha[..., None]] + ([image.z[..., None]] if image.z is not None else [])
+    names = ["R", "G", "B", "A"] + (["Z"] if image.z is not None else [])
     for name, arr in image.aovs.items():
         planes.append(arr)
         names += AOV_CHANNELS[name]

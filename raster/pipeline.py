@@ -30,13 +30,14 @@ class Image:
     """A rendered frame as numpy arrays (row 0 at the top).
 
     rgb: (H, W, 3) linear radiance; alpha: (H, W) covered fraction of the samples;
-    z: (H, W) distance from the eye to the surface at the pixel centre (inf where empty);
+    z: (H, W) distance from the eye to the surface at the pixel centre (inf where empty; None from
+    render(z=False));
     aovs: name -> (H, W, k) point samples at the pixel centre; stats: timings in seconds (and
     kernel counts, see render).
     """
     rgb: np.ndarray
     alpha: np.ndarray
-    z: np.ndarray
+    z: np.ndarray | None
     aovs: dict
     stats: dict
 
@@ -71,8 +72,13 @@ def geometry_stages(T, scene: Scene, meshes):
     return g, st
 
 
-def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True, kernel_stats: bool = True) -> Image:
+def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True, kernel_stats: bool = True,
+           z: bool = True) -> Image:
     """Render ``scene``; ``aovs`` is a subset of AOVS; ``shader`` replaces the scene's shader.
+
+    ``z=False``: no Z (Image.z is None), for a caller that needs only RGBA, as a GL program reading
+    back its colour buffer does; at spp > 1 the z-buffer then has no slot at the pixel centre
+    (which Z and the AOVs are point samples of), one slot in spp + 1 fewer.
 
     ``prune=False`` traces every shading term even where the scene does not call for it
     (for measuring what simulating only the scene's effects saves). ``kernel_stats``: count the
@@ -87,7 +93,7 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True, kern
     meshes = [geometry.object_mesh(o) for o in scene.objects]
     # One visibility slot per colour sample, plus one at the pixel centre for Z and the AOVs.
     pattern = coverage.sample_pattern(spp)
-    if spp > 1:
+    if spp > 1 and (z or aovs):
         pattern = np.concatenate([pattern, [[0.5, 0.5]]])
     S = len(pattern)
     n_tris = sum(len(m.faces) for m in meshes)
@@ -99,23 +105,28 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True, kern
     if kernel_stats:
         dr.kernel_history()                               # clear
     t0 = time.perf_counter()
+    want_z = z
     rgb, alpha = dr.zeros(T.Array3f, W * H), dr.zeros(T.Float, W * H)
-    z, aov_out = dr.full(T.Float, math.inf, W * H), {n: dr.zeros(getattr(T, AOV_TYPES[n]), W * H) for n in aovs}
+    z = dr.full(T.Float, math.inf, W * H) if want_z else None
+    aov_out = {n: dr.zeros(getattr(T, AOV_TYPES[n]), W * H) for n in aovs}
     if n_tris:
         g = vertex_stage(T, scene, meshes)                                          # vertex
         rast = rasterize.run(T, g.clip, g.faces, W, H, pattern, scene.render.cull_backfaces, cam.near, cam.far,
                              budget["total"])                                       # clip -> coverage + z-buffer
         g.clipped = rast.clipped
         rgb, alpha, covered, s = fragment.stage(T, scene, g, rast.st, pattern, rast.vis, shader, prune)
-        z, aov_out = resolve.centre_samples(T, scene, g, rast.st, pattern, S, rast.vis, covered, s, aovs)
+        if want_z or aovs:
+            z, aov_out = resolve.centre_samples(T, scene, g, rast.st, pattern, S, rast.vis, covered, s, aovs,
+                                                want_z)
     rgb = backend.interleave(T, rgb)
-    alpha, z = backend.interleave(T, alpha), backend.interleave(T, z)
+    alpha = backend.interleave(T, alpha)
+    z = backend.interleave(T, z) if want_z else None
     aov_out = {name: backend.interleave(T, a, scattered=True) for name, a in aov_out.items()}
-    dr.eval(rgb, alpha, z, *aov_out.values())
+    dr.eval(rgb, alpha, *([z] if want_z else []), *aov_out.values())
     dr.sync_thread()
     mark("Z and AOVs")
     elapsed = time.perf_counter() - t0
-    stats = {"total_s": elapsed, "triangles": n_tris, "spp": spp}
+    stats = {"total_s": elapsed, "triangles": n_tris, "spp": spp, "slots": S}
     if kernel_stats:
         history = dr.kernel_history()
         compile_s = sum(h.get("codegen_time", 0) + h.get("backend_time", 0) for h in history) / 1000.0
@@ -126,5 +137,5 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True, kern
     for name, arr in aov_out.items():
         k = {"position": 3, "normal": 3, "uv": 2}.get(name)
         out_aovs[name] = backend.to_numpy(arr, H, W, k) if k else backend.to_numpy(arr, H, W)[..., None]
-    return Image(backend.to_numpy(rgb, H, W, 3), backend.to_numpy(alpha, H, W), backend.to_numpy(z, H, W), out_aovs,
-                 stats)
+    return Image(backend.to_numpy(rgb, H, W, 3), backend.to_numpy(alpha, H, W),
+                 backend.to_numpy(z, H, W) if want_z else None, out_aovs, stats)

@@ -73,8 +73,9 @@ def fraction(covered, samples_per_pixel: int, stride: int):
 AOV_TYPES = {"position": "Array3f", "normal": "Array3f", "uv": "Array2f", "triangle": "Float32"}
 
 
-def centre_samples(T, scene, g, st, pattern, S: int, vis, covered, s, aovs):
-    """Z and the AOVs, point-sampled at each pixel centre (the last of the S slots).
+def centre_samples(T, scene, g, st, pattern, S: int, vis, covered, s, aovs, want_z: bool = True):
+    """Z (None without ``want_z``) and the AOVs, point-sampled at each pixel centre (the last of the S
+    slots).
 
     In single precision Z comes straight from the depth the z-buffer kept (float32 w from the
     exact edge functions, ~1e-7 relative: no second pass over the fragments); double precision
@@ -82,10 +83,10 @@ def centre_samples(T, scene, g, st, pattern, S: int, vis, covered, s, aovs):
     """
     W, H = scene.film.width, scene.film.height
     centre = S - 1
-    z = dr.full(T.Float, math.inf, W * H)
+    z = dr.full(T.Float, math.inf, W * H) if want_z else None
     out = {name: dr.zeros(getattr(T, AOV_TYPES[name]), W * H) for name in aovs}
-    exact_z = T.precision == "double"
-    if not exact_z:
+    exact_z = want_z and T.precision == "double"
+    if want_z and not exact_z:
         pix = dr.arange(T.UInt32, W * H)
         key = dr.gather(T.UInt64, vis, pix * S + centre)
         w_key = T.Float(dr.reinterpret_array(T.Float32, T.UInt32(key >> 32)))

@@ -21,20 +21,27 @@ DOCS = ROOT / "docs"
 
 
 def _ratio_cell(cur, prev) -> str:
-    if cur is None:
+    if cur is None or cur[0] is None:
         return "n/a"
-    return f"{cur:.2f}" + (f" ({prev:.2f})" if prev is not None else "")
+    ratio, with_z = cur
+    return f"{ratio:.2f}" + (f" / {with_z:.2f}" if with_z is not None else "") + \
+        (f" ({prev[0]:.2f})" if prev is not None and prev[0] is not None else "")
 
 
 def bench_ratios() -> str:
-    """Ours / GL per workload and size, the stored run with the run before it in brackets."""
+    """Ours / GL per workload and size: the stored run's frame, with Z after a slash where the run
+    timed it, and the run before it in brackets."""
     def load(name):
         path = DOCS / name
         if not path.exists():
             return {}
-        return {(r["workload"], r["size"]): r.get("ratio") for r in json.loads(path.read_text())["rows"]}
+        out = {}
+        for r in json.loads(path.read_text())["rows"]:
+            with_z = r["ours_z_ms"] / r["gl_ms"] if r.get("ours_z_ms") and r.get("gl_ms") else None
+            out[(r["workload"], r["size"])] = (r.get("ratio"), with_z)
+        return out
     cur, prev = load("bench.json"), load("bench-previous.json")
-    workloads = list(dict.fromkeys(w for (w, _), v in cur.items() if v is not None))
+    workloads = list(dict.fromkeys(w for (w, _), v in cur.items() if v[0] is not None))
     lines = ["| workload | 512 | 1024 | 1080p |", "|---|---|---|---|"]
     for w in workloads:
         lines.append(f"| {w} | " + " | ".join(_ratio_cell(cur.get((w, s)), prev.get((w, s)))

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 import raster
-from raster import geometry, vertex
+from raster import geometry, pipeline, vertex
 from raster.errors import RasterError
+from conftest import make_scene
 
 H, W = 24, 32
 
@@ -267,3 +268,21 @@ def test_a_shader_reads_perspective_correct_uv_derivatives(tmp_path):
     np.testing.assert_allclose(got[..., 1][same], ddy[..., 1][same], atol=5e-3 * scale)
     np.testing.assert_allclose(got[..., 2][same], ddy[..., 0][same], atol=5e-3 * scale)
     assert np.abs(ddy[..., 1][same]).max() > 3 * np.abs(ddy[..., 1][same]).min()   # it recedes: the LOD varies
+
+
+@pytest.mark.parametrize("spp", [1, 4])
+def test_a_frame_without_z_is_the_same_rgba_and_spares_the_centre_slot(spp):
+    """render(z=False) gives the same RGB and A bit for bit, no Z (an EXR without the Z channel),
+    and at spp > 1 a z-buffer of spp slots a pixel instead of spp + 1 (the centre slot is for Z and
+    the AOVs only)."""
+    from raster import image
+    sc = make_scene([{"shape": "sphere", "subdivisions": 2, "material": {"ks": 0.5}}],
+                    lights=[{"type": "point", "position": [2, 2, 2]}, {"type": "ambient"}],
+                    film={"width": 48, "height": 40}, render={"spp": spp})
+    full, rgba = pipeline.render(sc), pipeline.render(sc, z=False)
+    np.testing.assert_array_equal(full.rgb, rgba.rgb)
+    np.testing.assert_array_equal(full.alpha, rgba.alpha)
+    assert rgba.z is None and np.isfinite(full.z).any()
+    assert (full.stats["slots"], rgba.stats["slots"]) == ((1, 1) if spp == 1 else (spp + 1, spp))
+    assert image.exr_channels(rgba)[1] == ["R", "G", "B", "A"]
+    assert pipeline.render(sc, aovs=("normal",), z=False).stats["slots"] == (1 if spp == 1 else spp + 1)

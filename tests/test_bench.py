@@ -28,8 +28,9 @@ def test_a_row_reports_times_rates_and_stages():
     doc, spp = b.workloads()["full-screen quad"]
     b.SIZES["tiny"] = (64, 48)
     row = b.run_one("full-screen quad", doc, spp, "tiny", 2)
-    for key in ("ours_ms", "ours_ms_min", "ours_ms_max", "ours_cold_ms", "mtris_per_s", "mfrags_per_s"):
+    for key in ("ours_ms", "ours_ms_min", "ours_ms_max", "ours_cold_ms", "ours_z_ms", "mtris_per_s", "mfrags_per_s"):
         assert row[key] > 0
+    assert row["output"] == "RGBA"                  # the timed frame is GL's output: no Z
     assert row["ours_ms_min"] <= row["ours_ms"] <= row["ours_ms_max"]
     assert {"vertex", "clip", "setup", "coverage + z-buffer", "shading", "resolve"} <= set(row["stages_ms"])
     covered = pipeline.render(b.make(doc, (64, 48), spp)).alpha.sum() * spp
@@ -74,3 +75,16 @@ def test_the_gl_program_is_specialised_to_the_scene():
     assert "gl_SampleID" not in src and "pow(" in src
     diffuse_only = fragment_source(b.make(doc, (8, 8), spp), textured=True, specular=False, sample_rate=True)
     assert "pow(" not in diffuse_only and "texture(tex" in diffuse_only and "gl_SampleID" in diffuse_only
+
+
+def test_a_change_against_a_stored_run_compares_the_same_output():
+    """--baseline: a row's change is against the stored row's time for the same output. A run
+    stored before frames were RGBA only timed RGBA + Z: it is compared with this run's frame with Z
+    (ours_z_ms); an RGBA run with an RGBA run. 15% or more is flagged."""
+    from cli.main import _change, _versus
+    new = {"output": "RGBA", "ours_ms": 80.0, "ours_z_ms": 90.0}
+    assert _change(new, {"ours_ms": 100.0}, "ours_ms") == pytest.approx(-0.10)      # 90 (with Z) / 100
+    assert _change(new, {"output": "RGBA", "ours_ms": 100.0}, "ours_ms") == pytest.approx(-0.20)
+    assert _versus(new, {"output": "RGBA", "ours_ms": 100.0}).strip() == "-20%!"
+    assert _versus(new, {"ours_ms": 100.0}).strip() == "-10%"
+    assert _versus(new, None).strip() == "new"
