@@ -6,6 +6,7 @@
     python -m bench.experiments gathers
     python -m bench.experiments width 16|8
     python -m bench.experiments tiling "WORKLOAD|..." 1024,256,64,16
+    python -m bench.experiments without-z "WORKLOAD|..." [--size 1024]
     python -m bench.experiments toggle raster.interpolate.PACKED|raster.depth.PACKED|raster.depth.TRIVIAL_ACCEPT "WORKLOAD|..." [--size 1024]
 
 Each prints medians; compare variants run one after the other, in one sitting (these machines are
@@ -169,6 +170,26 @@ def tiling(names: str, thresholds: str) -> None:
                                                        for v, t in ts.items()))
 
 
+def without_z(names: str, size: str = "1024", repeats: int = 11) -> None:
+    """The frame with Z and the RGBA frame (render(z=False): at spp > 1 no pixel-centre slot),
+    alternating frame by frame in one process: what `raster bench` times as "with Z" and "ours ms"."""
+    import numpy as np
+    for n in names.split("|"):
+        doc, spp = b.workloads()[n]
+        sc = b.make(doc, b.SIZES[size], spp, b.RATES.get(n))
+        ts, imgs = {True: [], False: []}, {}
+        for v in ts:
+            imgs[v] = pipeline.render(sc, z=v)
+        for _ in range(repeats):
+            for v in ts:
+                t0 = time.perf_counter()
+                pipeline.render(sc, kernel_stats=False, z=v)
+                ts[v].append(time.perf_counter() - t0)
+        same = np.array_equal(imgs[True].rgb, imgs[False].rgb) and np.array_equal(imgs[True].alpha, imgs[False].alpha)
+        print(f"{n:<22} {size}: with Z {1e3 * statistics.median(ts[True]):.1f} ms, RGBA "
+              f"{1e3 * statistics.median(ts[False]):.1f} ms, the same RGBA: {same}")
+
+
 TOGGLES = ["raster.interpolate.PACKED", "raster.depth.PACKED", "raster.depth.TRIVIAL_ACCEPT"]
 
 
@@ -210,6 +231,8 @@ def main() -> None:
     sub.add_parser("gathers")
     w = sub.add_parser("width"); w.add_argument("lanes", type=int, choices=[8, 16])
     g = sub.add_parser("tiling"); g.add_argument("names"); g.add_argument("thresholds")
+    z = sub.add_parser("without-z"); z.add_argument("names"); z.add_argument("--size", default="1024")
+    z.add_argument("--repeats", type=int, default=11)
     t = sub.add_parser("toggle"); t.add_argument("flag", choices=TOGGLES)
     t.add_argument("names"); t.add_argument("--size", default="1024"); t.add_argument("--repeats", type=int, default=15)
     a = ap.parse_args()
@@ -221,6 +244,8 @@ def main() -> None:
         shading_variant(a.variant)
     elif a.what == "tiling":
         tiling(a.names, a.thresholds)
+    elif a.what == "without-z":
+        without_z(a.names, a.size, a.repeats)
     elif a.what == "toggle":
         toggle(a.flag, a.names, a.size, a.repeats)
     elif a.what == "gathers":
