@@ -61,23 +61,21 @@ def packed(T) -> bool:
     return PACKED and T.precision == "single"
 
 
-def _packed(T, st: ScreenTriangles, key, build):
-    """The table ``key`` of st (built by ``build`` on first use, kept with st for the frame)."""
-    tables = st.__dict__.setdefault("_tables", {})
-    if key not in tables:
-        tables[key] = build()
-    return tables[key]
+def _tables(st: ScreenTriangles) -> dict:
+    """st's packed tables, key -> (flat table, row length), kept with st for the frame."""
+    return st.__dict__.setdefault("_tables", {})
 
 
 def prepare_rows(T, st: ScreenTriangles, specs: dict) -> None:
     """Build those of the tables ``specs`` (key -> columns(), as packed_rows takes them) that st lacks,
     all in one kernel: each built alone was a kernel of its own to launch and, on a cold start, to
     compile (25-65 ms each here)."""
-    tables = st.__dict__.setdefault("_tables", {})
+    tables = _tables(st)
     todo = [key for key in specs if key not in tables]
     for key in todo:
-        tables[key] = _rows(T, specs[key](), evaluate=False)
-    dr.eval(*[tables[key][0] for key in todo])
+        tables[key] = _rows(T, specs[key]())
+    if todo:                            # (dr.eval() of nothing would evaluate everything pending)
+        dr.eval(*[tables[key][0] for key in todo])
 
 
 def core_columns(T, st: ScreenTriangles) -> list:
@@ -86,8 +84,9 @@ def core_columns(T, st: ScreenTriangles) -> list:
     return [st.iw0, st.iw1, st.iw2, dr.select(st.flip, T.Float32(1), T.Float32(0)), bits(st.prim)]
 
 
-def _rows(T, columns, evaluate: bool = True):
-    """Flat Float32 table of the columns side by side, padded to a packet's size (a multiple of 4 or 8)."""
+def _rows(T, columns):
+    """Flat Float32 table of the columns side by side, padded to a packet's size (a multiple of 4 or 8),
+    scattered but not evaluated (prepare_rows evaluates the tables it builds together)."""
     k = len(columns)
     P = 4 if k <= 4 else 8 if k <= 8 else -(-k // 4) * 4
     n = dr.width(columns[0])
@@ -96,17 +95,16 @@ def _rows(T, columns, evaluate: bool = True):
     # a vector scattered into a flat array writes table[P i + j]: one kernel (a scatter per column
     # was one kernel each)
     dr.scatter(table, T.ArrayXf(*columns, *[zero] * (P - k)), dr.arange(T.UInt32, n))
-    if evaluate:
-        dr.eval(table)
     return table, P
 
 
 def packed_rows(T, st: ScreenTriangles, key, columns, tri):
     """The rows ``tri`` of st's table ``key`` (made from ``columns()``, Float32 arrays, on first use;
     ``tri`` None only makes it, outside a symbolic loop that will read it), one value per column."""
-    table, P = _packed(T, st, key, lambda: _rows(T, columns()))
+    prepare_rows(T, st, {key: columns})
     if tri is None:
         return None
+    table, P = _tables(st)[key]
     return dr.gather(T.ArrayXf, table, tri, shape=(P, dr.width(tri)))
 
 
