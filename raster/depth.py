@@ -28,11 +28,9 @@ from .coverage import ScreenTriangles
 EMPTY = 0xFFFFFFFFFFFFFFFF
 
 
-def view_depth(st: ScreenTriangles, lam, iw=None):
-    """w at a sample of the (gathered) triangles st from its screen barycentrics: 1 / sum(lambda_i / w_i)
-    (``iw``: the three 1/w_i, where they were read apart from st)."""
-    iw0, iw1, iw2 = iw or (st.iw0, st.iw1, st.iw2)
-    return dr.rcp(dr.fma(lam[0], iw0, dr.fma(lam[1], iw1, lam[2] * iw2)))
+def view_depth(st: ScreenTriangles, lam):
+    """w at a sample of the (gathered) triangles st from its screen barycentrics: 1 / sum(lambda_i / w_i)."""
+    return dr.rcp(dr.fma(lam[0], st.iw0, dr.fma(lam[1], st.iw1, lam[2] * st.iw2)))
 
 
 # The z-buffer's per-triangle inputs read as packed rows (coverage.rows, plane_rows): one packet
@@ -206,24 +204,24 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, patt
     # trivial reject (as llvmpipe's and nvdiffrast's binners do): a tile whose samples all lie
     # strictly outside one edge, judged exactly at the corners of its samples' extent
     fixed = coverage.fixed_pattern(pattern)
-    xs = [(T.Int64(cx * TILE) << coverage.SUBPIXEL_BITS) + int(fixed[:, 0].min()),
-          (T.Int64(cx * TILE + TILE - 1) << coverage.SUBPIXEL_BITS) + int(fixed[:, 0].max())]
-    ys = [(T.Int64(cy * TILE) << coverage.SUBPIXEL_BITS) + int(fixed[:, 1].min()),
-          (T.Int64(cy * TILE + TILE - 1) << coverage.SUBPIXEL_BITS) + int(fixed[:, 1].max())]
+    xs = [(T.Int32(cx * TILE) << coverage.SUBPIXEL_BITS) + int(fixed[:, 0].min()),
+          (T.Int32(cx * TILE + TILE - 1) << coverage.SUBPIXEL_BITS) + int(fixed[:, 0].max())]
+    ys = [(T.Int32(cy * TILE) << coverage.SUBPIXEL_BITS) + int(fixed[:, 1].min()),
+          (T.Int32(cy * TILE + TILE - 1) << coverage.SUBPIXEL_BITS) + int(fixed[:, 1].max())]
     bt = b.gather(owner)
     keep, whole = T.Bool(True), T.Bool(True)
-    vx0, vy0, vx1, vy1, vx2, vy2 = coverage.fixed_vertices(bt)
-    for ax, ay, bx, by in ((vx1, vy1, vx2, vy2), (vx2, vy2, vx0, vy0), (vx0, vy0, vx1, vy1)):
-        reach, low = None, None
-        for X in xs:
-            for Y in ys:
-                e = (bx - ax) * (Y - ay) - (by - ay) * (X - ax)
-                reach = e if reach is None else dr.maximum(reach, e)
-                low = e if low is None else dr.minimum(low, e)
+    # the edge functions at the four corners (exact in sign, as everywhere: coverage.edges_at)
+    edges = coverage.edge_setup(bt.x0, bt.y0, bt.x1, bt.y1, bt.x2, bt.y2)
+    corners = [coverage.edges_at(edges, X, Y)[0] for X in xs for Y in ys]
+    for k in range(3):
+        reach, low = corners[0][k], corners[0][k]
+        for c in corners[1:]:
+            reach, low = dr.maximum(reach, c[k]), dr.minimum(low, c[k])
         keep &= reach >= 0
         # trivial accept: every sample of the tile strictly inside all three edges (E is affine, so
         # its least value over the samples' extent is at a corner): no edge test in the tile
         whole &= (low > 0) & TRIVIAL_ACCEPT
+    dr.eval(keep, whole)            # one kernel for both (the gather of whole below would compute it again)
     kept = dr.compress(keep)
     total = dr.width(kept)
     if total == 0:
