@@ -105,9 +105,8 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True, kern
     if kernel_stats:
         dr.kernel_history()                               # clear
     t0 = time.perf_counter()
-    want_z = z
     rgb, alpha = dr.zeros(T.Array3f, W * H), dr.zeros(T.Float, W * H)
-    z = dr.full(T.Float, math.inf, W * H) if want_z else None
+    zbuf = dr.full(T.Float, math.inf, W * H) if z else None
     aov_out = {n: dr.zeros(getattr(T, AOV_TYPES[n]), W * H) for n in aovs}
     if n_tris:
         g = vertex_stage(T, scene, meshes)                                          # vertex
@@ -115,14 +114,13 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True, kern
                              budget["total"])                                       # clip -> coverage + z-buffer
         g.clipped = rast.clipped
         rgb, alpha, covered, s = fragment.stage(T, scene, g, rast.st, pattern, rast.vis, shader, prune)
-        if want_z or aovs:
-            z, aov_out = resolve.centre_samples(T, scene, g, rast.st, pattern, S, rast.vis, covered, s, aovs,
-                                                want_z)
+        if z or aovs:
+            zbuf, aov_out = resolve.centre_samples(T, scene, g, rast.st, pattern, S, rast.vis, covered, s, aovs, z)
     rgb = backend.interleave(T, rgb)
     alpha = backend.interleave(T, alpha)
-    z = backend.interleave(T, z) if want_z else None
+    zbuf = backend.interleave(T, zbuf) if z else None
     aov_out = {name: backend.interleave(T, a, scattered=True) for name, a in aov_out.items()}
-    dr.eval(rgb, alpha, *([z] if want_z else []), *aov_out.values())
+    dr.eval(rgb, alpha, *([zbuf] if z else []), *aov_out.values())
     dr.sync_thread()
     mark("Z and AOVs")
     elapsed = time.perf_counter() - t0
@@ -138,4 +136,4 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True, kern
         k = {"position": 3, "normal": 3, "uv": 2}.get(name)
         out_aovs[name] = backend.to_numpy(arr, H, W, k) if k else backend.to_numpy(arr, H, W)[..., None]
     return Image(backend.to_numpy(rgb, H, W, 3), backend.to_numpy(alpha, H, W),
-                 backend.to_numpy(z, H, W) if want_z else None, out_aovs, stats)
+                 backend.to_numpy(zbuf, H, W) if z else None, out_aovs, stats)
