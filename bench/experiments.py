@@ -170,6 +170,19 @@ def tiling(names: str, thresholds: str) -> None:
                                                        for v, t in ts.items()))
 
 
+def _alternate(frames: dict, repeats: int):
+    """Median seconds of each frame (key -> a callable that renders it), frame by frame in turn in one
+    process (the machine's drift hits all alike), and each one's first image."""
+    imgs = {k: f() for k, f in frames.items()}
+    ts = {k: [] for k in frames}
+    for _ in range(repeats):
+        for k, f in frames.items():
+            t0 = time.perf_counter()
+            f()
+            ts[k].append(time.perf_counter() - t0)
+    return {k: statistics.median(t) for k, t in ts.items()}, imgs
+
+
 def without_z(names: str, size: str = "1024", repeats: int = 11) -> None:
     """The frame with Z and the RGBA frame (render(z=False): at spp > 1 no pixel-centre slot),
     alternating frame by frame in one process: what `raster bench` times as "with Z" and "ours ms"."""
@@ -177,17 +190,11 @@ def without_z(names: str, size: str = "1024", repeats: int = 11) -> None:
     for n in names.split("|"):
         doc, spp = b.workloads()[n]
         sc = b.make(doc, b.SIZES[size], spp, b.RATES.get(n))
-        ts, imgs = {True: [], False: []}, {}
-        for v in ts:
-            imgs[v] = pipeline.render(sc, z=v)
-        for _ in range(repeats):
-            for v in ts:
-                t0 = time.perf_counter()
-                pipeline.render(sc, kernel_stats=False, z=v)
-                ts[v].append(time.perf_counter() - t0)
+        med, imgs = _alternate({v: (lambda v=v: pipeline.render(sc, kernel_stats=False, z=v)) for v in (True, False)},
+                               repeats)
         same = np.array_equal(imgs[True].rgb, imgs[False].rgb) and np.array_equal(imgs[True].alpha, imgs[False].alpha)
-        print(f"{n:<22} {size}: with Z {1e3 * statistics.median(ts[True]):.1f} ms, RGBA "
-              f"{1e3 * statistics.median(ts[False]):.1f} ms, the same RGBA: {same}")
+        print(f"{n:<22} {size}: with Z {1e3 * med[True]:.1f} ms, RGBA {1e3 * med[False]:.1f} ms, "
+              f"the same RGBA: {same}")
 
 
 TOGGLES = ["raster.interpolate.PACKED", "raster.depth.PACKED", "raster.depth.TRIVIAL_ACCEPT"]
@@ -200,20 +207,15 @@ def toggle(flag: str, names: str, size: str = "1024", repeats: int = 15) -> None
     import numpy as np
     mod, attr = flag.rsplit(".", 1)
     m = importlib.import_module(mod)
+
+    def frame(v):
+        setattr(m, attr, v)
+        return pipeline.render(sc, kernel_stats=False)
     for n in names.split("|"):
         doc, spp = b.workloads()[n]
         sc = b.make(doc, b.SIZES[size], spp, b.RATES.get(n))
-        ts, imgs = {False: [], True: []}, {}
-        for v in (False, True):
-            setattr(m, attr, v)
-            imgs[v] = pipeline.render(sc)
-        for _ in range(repeats):
-            for v in (False, True):
-                setattr(m, attr, v)
-                t0 = time.perf_counter()
-                pipeline.render(sc, kernel_stats=False)
-                ts[v].append(time.perf_counter() - t0)
-        off, on = (1e3 * statistics.median(ts[v]) for v in (False, True))
+        med, imgs = _alternate({v: (lambda v=v: frame(v)) for v in (False, True)}, repeats)
+        off, on = 1e3 * med[False], 1e3 * med[True]
         diff = float(np.abs(imgs[True].rgb - imgs[False].rgb).max())
         print(f"{n:<22} {size}: {flag} off {off:.1f} ms, on {on:.1f} ms, ratio {on / off:.3f}, "
               f"max |difference| {diff:.1e}")
