@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import signal
 import sys
 from pathlib import Path
 
@@ -777,19 +778,13 @@ def main(argv=None) -> int:
         return 2
     except (click.Abort, KeyboardInterrupt) as e:
         # click turns KeyboardInterrupt (and so SIGTERM's Terminated) into Abort, keeping it as the cause
-        if isinstance(e, Terminated) or isinstance(e.__cause__, Terminated):
-            click.echo("raster: terminated (SIGTERM)", err=True)
-            return 143
-        click.echo("raster: interrupted", err=True)
-        return 130
+        return _stopped(isinstance(e, Terminated) or isinstance(e.__cause__, Terminated))
     except Exception as e:     # the last line of defence: a bug, said in one line (RASTER_DEBUG=1: traceback)
         if _SIGNALLED:
             # a library caught the signal's exception and failed in its own way (trimesh keeps a
             # KeyboardInterrupt raised during its import and then fails with a TypeError): the
             # signal, not a bug, stopped the command
-            terminated = _SIGNALLED[-1] == _signal_number("SIGTERM")
-            click.echo("raster: terminated (SIGTERM)" if terminated else "raster: interrupted", err=True)
-            return 143 if terminated else 130
+            return _stopped(_SIGNALLED[-1] == signal.SIGTERM)
         if os.environ.get("RASTER_DEBUG") == "1":
             raise
         detail = " ".join(str(e).split()) or "no detail"
@@ -808,9 +803,10 @@ class Terminated(KeyboardInterrupt):
 _SIGNALLED: list = []       # the signals received, for main's last line of defence
 
 
-def _signal_number(name: str) -> int:
-    import signal
-    return getattr(signal, name)
+def _stopped(terminated: bool) -> int:
+    """The one line and exit code of a command stopped by SIGTERM (143) or Ctrl-C (130)."""
+    click.echo("raster: terminated (SIGTERM)" if terminated else "raster: interrupted", err=True)
+    return 143 if terminated else 130
 
 
 def _terminate(signum, frame):
@@ -827,7 +823,6 @@ def run() -> None:
     """Console-script entry point: SIGTERM unwinds like Ctrl-C, and both are remembered, so that a
     library that catches their exception cannot turn them into an internal error. (A file-size limit
     is already a write error with a message: Python ignores SIGXFSZ from start-up.)"""
-    import signal
     signal.signal(signal.SIGTERM, _terminate)
     signal.signal(signal.SIGINT, _interrupt)
     sys.exit(main())
