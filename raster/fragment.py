@@ -88,12 +88,17 @@ class Shading:
         return self.shader(frag, self.material(frag), self.lights)
 
 
-def of_objects(T, obj_ids, objects: list[int]):
-    """Indices of the entries of ``obj_ids`` (object index per vertex, triangle or sample) in ``objects``."""
+def object_mask(T, obj_ids, objects: list[int]):
+    """Whether each entry of ``obj_ids`` (object index per vertex, triangle or sample) is in ``objects``."""
     mask = T.Bool(False)
     for i in objects:
         mask |= obj_ids == i
-    return dr.compress(mask)
+    return mask
+
+
+def of_objects(T, obj_ids, objects: list[int]):
+    """Indices of the entries of ``obj_ids`` in ``objects``."""
+    return dr.compress(object_mask(T, obj_ids, objects))
 
 
 def shade_vertices(T, scene: Scene, g, sh: Shading, objects: list[int]):
@@ -134,35 +139,59 @@ def shade_faces(T, scene: Scene, g, sh: Shading, objects: list[int]):
     return colours
 
 
-def shade_samples(T, scene: Scene, g, st, pattern, S: int, vis, idx, sh: Shading, at=None):
-    """The colour of every visible colour sample ``idx`` (one lane each), each by its object's
-    shading frequency; ``at``: the screen points to shade at (see fragments)."""
+def per_vertex_and_face(T, scene: Scene, g, sh: Shading) -> dict:
+    """The shader's runs that do not depend on the samples: per vertex for the gouraud objects and
+    per triangle for the flat ones (frequency -> colours), done before the per-sample pass."""
     freq = [scene.shading_of(o) for o in scene.objects]
-    mixed = len(set(freq)) > 1
-    if mixed:
-        sample_obj = dr.gather(T.UInt32, g.obj, dr.gather(T.UInt32, st.prim, depth.triangle_at(T, vis, idx)))
-        out = dr.zeros(T.Array3f, dr.width(idx))
+    out = {}
+    for f, run in (("gouraud", shade_vertices), ("flat", shade_faces)):
+        objects = [i for i, fi in enumerate(freq) if fi == f]
+        if objects:
+            out[f] = run(T, scene, g, sh, objects)
+    return out
+
+
+def shade_samples(T, scene: Scene, g, st, pattern, S: int, vis, idx, sh: Shading, at=None, pre=None):
+    """The colour of every visible colour sample ``idx`` (one lane each), each by its object's
+    shading frequency; ``at``: the screen points to shade at (see fragments); ``pre``:
+    per_vertex_and_face's colours, if already computed.
+
+    Inside a symbolic region (stage's branch at 1 spp) the objects of each frequency are a nested
+    branch, which a SIMD packet with none of them skips; outside, each frequency's samples are
+    compressed."""
+    freq = [scene.shading_of(o) for o in scene.objects]
+    symbolic = dr.flag(dr.JitFlag.SymbolicScope)
+    pre = pre if pre is not None else per_vertex_and_face(T, scene, g, sh)
+
+    def colour_of(f, sub, sub_at):
+        if f == "phong" and interpolate.packed(T) and sh.textures and not symbolic:
+            # the normals' and the UVs' rows in one kernel (the texture reads the UVs)
+            interpolate.prepare_rows(T, st, {**interpolate.vertex_spec(T, st, g.normal, g.faces),
+                                             **interpolate.vertex_spec(T, st, g.uv, g.faces)})
+        frag, prim, beta = fragments(T, scene, g, st, pattern, S, vis, sub, sub_at)
+        if f == "phong":
+            return sh.run(frag)
+        if f == "gouraud":
+            return interpolate.attribute(T, pre["gouraud"], g.faces, prim, beta)
+        return dr.gather(T.Array3f, pre["flat"], prim)
+
+    if len(set(freq)) == 1:
+        return colour_of(freq[0], idx, at)
+    sample_obj = dr.gather(T.UInt32, g.obj, dr.gather(T.UInt32, st.prim, depth.triangle_at(T, vis, idx)))
+    out = dr.zeros(T.Array3f, dr.width(idx))
     for f in ("phong", "gouraud", "flat"):
         objects = [i for i, fi in enumerate(freq) if fi == f]
         if not objects:
             continue
-        if f == "phong" and interpolate.packed(T) and sh.textures:
-            # the normals' and the UVs' rows in one kernel (the texture reads the UVs)
-            interpolate.prepare_rows(T, st, {**interpolate.vertex_spec(T, st, g.normal, g.faces),
-                                             **interpolate.vertex_spec(T, st, g.uv, g.faces)})
-        lanes = of_objects(T, sample_obj, objects) if mixed else None
-        sub = idx if lanes is None else dr.gather(T.UInt32, idx, lanes)
-        sub_at = at if lanes is None or at is None else tuple(dr.gather(type(a), a, lanes) for a in at)
-        frag, prim, beta = fragments(T, scene, g, st, pattern, S, vis, sub, sub_at)
-        if f == "phong":
-            colour = sh.run(frag)
-        elif f == "gouraud":
-            colour = interpolate.attribute(T, shade_vertices(T, scene, g, sh, objects), g.faces, prim, beta)
-        else:
-            colour = dr.gather(T.Array3f, shade_faces(T, scene, g, sh, objects), prim)
-        if not mixed:
-            return colour
-        dr.scatter(out, colour, lanes)
+        mask = object_mask(T, sample_obj, objects)
+        if symbolic:
+            colour = dr.if_stmt(args=(idx,), cond=mask, true_fn=lambda sub, f=f: colour_of(f, sub, at),
+                                false_fn=lambda sub: dr.zeros(T.Array3f, dr.width(sub)))
+            out = dr.select(mask, colour, out)
+            continue
+        lanes = dr.compress(mask)
+        sub_at = at if at is None else tuple(dr.gather(type(a), a, lanes) for a in at)
+        dr.scatter(out, colour_of(f, dr.gather(T.UInt32, idx, lanes), sub_at), lanes)
     return out
 
 
@@ -209,8 +238,11 @@ def pixel_rate(T, scene: Scene, pattern, S: int, spp: int, vis, idx):
     return lanes, F64(lpixel - py * W) + cx / c, F64(py) + cy / c, count
 
 
-# At 1 spp, when at least this fraction of the pixels is covered, every pixel is shaded and the
-# uncovered ones masked: cheaper than compressing the covered ones and clearing the image.
+# At 1 spp, shade every pixel in a branch on coverage (stage). Off (for bench.experiments toggle and
+# the bit-for-bit test of the paths): count the covered pixels, then with at least DENSE of them
+# covered shade every pixel and mask the uncovered ones, else compress the covered ones and clear
+# the image.
+MASKED = True
 DENSE = 0.75
 
 
@@ -226,8 +258,27 @@ def stage(T, scene: Scene, g, st, pattern, vis, shader=None, prune: bool = True)
     rgb, alpha = dr.zeros(T.Array3f, W * H), dr.zeros(T.Float, W * H)
     covered, _ = depth.decode(T, vis)
     s = dr.arange(T.UInt32, W * H * S) % S if S > 1 else dr.zeros(T.UInt32, W * H)
-    # (set up on the host while the z-buffer's kernels still run: the count below waits for them)
+    # (set up on the host while the z-buffer's kernels still run)
     sh = Shading(T, scene, shader, prune)
+    if S == 1 and MASKED:
+        # One lane per pixel, the shading in a branch on coverage: Dr.Jit's LLVM backend skips it for
+        # a SIMD packet of 8 row neighbours with none covered. No count of the covered pixels, no
+        # compress and no clearing of the image: nothing to read back to the host between the
+        # z-buffer and the shading, which is traced while the z-buffer's kernels run.
+        idx = dr.arange(T.UInt32, W * H)
+        pre = per_vertex_and_face(T, scene, g, sh)
+        if interpolate.packed(T) and any(scene.shading_of(o) == "phong" for o in scene.objects):
+            # the rows the fragments read, built before the symbolic region (interpolate.has_rows)
+            interpolate.prepare_rows(T, st, {**interpolate.vertex_spec(T, st, g.normal, g.faces),
+                                             **(interpolate.vertex_spec(T, st, g.uv, g.faces) if sh.textures else {})})
+        colour = dr.if_stmt(args=(idx,), cond=covered,
+                            true_fn=lambda idx: shade_samples(T, scene, g, st, pattern, S, vis, idx, sh, pre=pre),
+                            false_fn=lambda idx: dr.zeros(T.Array3f, dr.width(idx)))
+        rgb = backend.interleave(T, colour)
+        alpha = dr.select(covered, T.Float(1.0), T.Float(0.0))
+        mark("shading", rgb, alpha)
+        mark("resolve", rgb, alpha)
+        return rgb, alpha, covered, s
     dense = S == 1 and int(dr.count(covered)[0]) >= DENSE * W * H
     if dense:
         idx = dr.arange(T.UInt32, W * H)

@@ -66,6 +66,13 @@ def _tables(st: ScreenTriangles) -> dict:
     return st.__dict__.setdefault("_tables", {})
 
 
+def has_rows(T, st: ScreenTriangles, key) -> bool:
+    """Whether the fragments can read st's table ``key``: packed, and built already or buildable here.
+    Inside a symbolic region (fragment.stage's dr.if_stmt) building is a scatter, a side effect
+    Dr.Jit cannot evaluate there: the reader gathers field by field instead (the same values)."""
+    return packed(T) and (key in _tables(st) or not dr.flag(dr.JitFlag.SymbolicScope))
+
+
 def prepare_rows(T, st: ScreenTriangles, specs: dict) -> None:
     """Build those of the tables ``specs`` (key -> columns(), as packed_rows takes them) that st lacks,
     all in one kernel: each built alone was a kernel of its own to launch and, on a cold start, to
@@ -178,7 +185,7 @@ def sample_barycentrics(T, st, pattern, S: int, width: int, vis, idx, clipped: b
     vertices, w its view depth and sti its (gathered) screen triangle."""
     tri = depth.triangle_at(T, vis, idx)
     sti = st.gather(tri)
-    if packed(T):
+    if has_rows(T, st, "core"):
         iw0, iw1, iw2, flip, prim = core_rows(T, st, tri)
         sti = dataclasses.replace(sti, iw0=iw0, iw1=iw1, iw2=iw2, flip=flip, prim=prim)
     if at is None:
@@ -234,10 +241,10 @@ def fragments(T, scene, g, st, pattern, S: int, vis, idx, at=None):
     # The surface point is where the sample's camera ray meets depth w: exact for any triangle,
     # where sum(beta_k p_k) loses everything to cancellation on a huge one (vertices at 1e7).
     position = w * camera_ray(T, scene, sx, sy)
-    rows = packed(T)
-    tri = depth.triangle_at(T, vis, idx) if rows else None      # (sample_barycentrics' own: traced once)
-    attr = (lambda values: attribute_rows(T, st, tri, values, g.faces, beta)) if rows else \
-        (lambda values: attribute(T, values, g.faces, prim, beta))
+    tri = depth.triangle_at(T, vis, idx) if packed(T) else None     # (sample_barycentrics' own: traced once)
+    rows = lambda values: has_rows(T, st, ("vertex", id(values)))
+    attr = lambda values: attribute_rows(T, st, tri, values, g.faces, beta) if rows(values) else \
+        attribute(T, values, g.faces, prim, beta)
     uv = shade.Deferred(lambda: attr(g.uv))             # read by textures and some shaders only
     view = shade.safe_normalize(-position, T.Array3f(0, 0, 1))   # camera-relative: the eye is at the origin
     # interpolated normals can cancel (opposite vertex normals): then face the viewer, never NaN
@@ -248,7 +255,7 @@ def fragments(T, scene, g, st, pattern, S: int, vis, idx, at=None):
     def uv_local(period: float):
         """uv less a multiple of ``period`` taken per triangle (the floor of its first vertex's): the
         same lookup under a periodic wrap, without float32 losing the fraction of UVs far from 0."""
-        if rows:
+        if rows(g.uv):
             v = vertex_rows(T, st, g.uv, g.faces, tri)
         else:
             v = [dr.gather(T.Array2f, g.uv, dr.gather(T.UInt32, fk, prim)) for fk in g.faces]

@@ -168,22 +168,27 @@ def test_exr_round_trips_through_openimageio(tmp_path):
 
 
 @pytest.mark.parametrize("shading", ["phong", "gouraud", "flat"])
-def test_the_dense_and_the_compressed_1spp_paths_give_the_same_image(shading, monkeypatch):
-    """At 1 spp a mostly covered film shades every pixel and masks the empty ones; otherwise the
-    covered pixels are compressed first. Both must give the same image, bit for bit, AOVs too."""
+def test_the_three_1spp_paths_give_the_same_image(shading, monkeypatch):
+    """At 1 spp every pixel shades in a branch on coverage (fragment.MASKED), a mixed scene's
+    frequencies each in a nested branch. Without it, a mostly covered film shades every pixel and
+    masks the empty ones, and otherwise the covered pixels are compressed first. All three must
+    give the same image, bit for bit, AOVs too (the plane is flat: a mixed scene unless shading is)."""
     sc = make_scene([{"shape": "sphere", "subdivisions": 2, "material": {"ks": 0.5, "p": 30.0}},
                      {"shape": "plane", "size": 3.0, "translate": [0, -1, 0], "shading": "flat"}],
                     lights=[{"type": "point", "position": [1, 2, 3], "intensity": [5, 5, 5]}, {"type": "ambient"}],
                     film={"width": 40, "height": 30}, render={"spp": 1, "shading": shading})
     from raster import fragment, pipeline as pl
-    def render(dense):
+    def render(masked, dense):
+        monkeypatch.setattr(fragment, "MASKED", masked)
         monkeypatch.setattr(fragment, "DENSE", dense)
         return pl.render(sc, aovs=("normal", "triangle"))
-    a, b = render(0.0), render(2.0)
+    a, b, c = render(True, 2.0), render(False, 0.0), render(False, 2.0)
     assert 0 < (a.alpha > 0).mean() < 1
-    for x, y in ((a.rgb, b.rgb), (a.alpha, b.alpha), (a.z, b.z), (a.aovs["normal"], b.aovs["normal"]),
-                 (a.aovs["triangle"], b.aovs["triangle"])):
+    for x, y, z in ((a.rgb, b.rgb, c.rgb), (a.alpha, b.alpha, c.alpha), (a.z, b.z, c.z),
+                    (a.aovs["normal"], b.aovs["normal"], c.aovs["normal"]),
+                    (a.aovs["triangle"], b.aovs["triangle"], c.aovs["triangle"])):
         np.testing.assert_array_equal(x, y)
+        np.testing.assert_array_equal(x, z)
 
 
 def test_a_callers_mesh_is_read_again_at_every_render():
