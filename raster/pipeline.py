@@ -24,6 +24,7 @@ from .resolve import AOV_TYPES
 from .scene import Scene
 
 AOVS = ("position", "normal", "uv", "triangle")
+AOV_CHANNELS = {"position": 3, "normal": 3, "uv": 2, "triangle": 1}
 
 @dataclasses.dataclass
 class Image:
@@ -98,7 +99,7 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True, kern
     S = len(pattern)
     n_tris = sum(len(m.faces) for m in meshes)
     budget = resources.check(sum(len(m.positions) for m in meshes), n_tris, W, H, S, T.precision == "double",
-                             T.name)
+                             T.name, sum(AOV_CHANNELS[a] for a in aovs))
 
     kernel_stats = kernel_stats or profile.PROFILE is not None
     dr.set_flag(dr.JitFlag.KernelHistory, kernel_stats)
@@ -133,7 +134,7 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True, kern
 
     out_aovs = {}
     for name, arr in aov_out.items():
-        k = {"position": 3, "normal": 3, "uv": 2}.get(name)
-        out_aovs[name] = backend.to_numpy(arr, H, W, k) if k else backend.to_numpy(arr, H, W)[..., None]
+        k = AOV_CHANNELS[name]
+        out_aovs[name] = backend.to_numpy(arr, H, W, k) if k > 1 else backend.to_numpy(arr, H, W)[..., None]
     return Image(backend.to_numpy(rgb, H, W, 3), backend.to_numpy(alpha, H, W),
                  backend.to_numpy(zbuf, H, W) if z else None, out_aovs, stats)

@@ -24,8 +24,10 @@ from .errors import RasterError
 VERTEX_BYTES = 64          # float32; double precision doubles the float parts
 TRIANGLE_BYTES = 720
 SAMPLE_BYTES = 54
+SAMPLE_BYTES_1SPP = 36     # one slot a pixel: the shading writes straight into the image (fragment.stage)
 SAMPLE_BYTES_F64_RESOLVE = 84
 SAMPLE_BYTES_DOUBLE = 104
+AOV_BYTES = 9              # per pixel and AOV channel: the channel and its interleaved copy
 CANDIDATE_BYTES = 8
 
 
@@ -105,12 +107,15 @@ def gib(n: float) -> str:
     return f"{n / (1 << 30):.2f} GiB" if n >= 1 << 28 else f"{n / (1 << 20):.1f} MiB"
 
 
-def estimate(vertices: int, triangles: int, width: int, height: int, slots: int, double: bool) -> dict:
+def estimate(vertices: int, triangles: int, width: int, height: int, slots: int, double: bool,
+             aov_channels: int = 0) -> dict:
+    """Bytes at the render's peak, by part; ``aov_channels``: the channels of the AOVs asked for."""
     f = 2 if double else 1
     from .resolve import FLOAT64_PAST
-    per = SAMPLE_BYTES_DOUBLE if double else SAMPLE_BYTES_F64_RESOLVE if slots > FLOAT64_PAST + 1 else SAMPLE_BYTES
+    per = SAMPLE_BYTES_DOUBLE if double else SAMPLE_BYTES_F64_RESOLVE if slots > FLOAT64_PAST + 1 else \
+        SAMPLE_BYTES_1SPP if slots == 1 else SAMPLE_BYTES
     parts = {"vertices": vertices * VERTEX_BYTES * f, "triangles": triangles * TRIANGLE_BYTES,
-             "samples": width * height * slots * per}
+             "samples": width * height * (slots * per + aov_channels * AOV_BYTES * f)}
     parts["total"] = sum(parts.values())
     return parts
 
@@ -120,9 +125,9 @@ def _where(backend: str) -> str:
 
 
 def check(vertices: int, triangles: int, width: int, height: int, slots: int, double: bool,
-          backend: str = "llvm") -> dict:
+          backend: str = "llvm", aov_channels: int = 0) -> dict:
     """Raise a RasterError naming the estimate and what to lower when the render cannot fit."""
-    e = estimate(vertices, triangles, width, height, slots, double)
+    e = estimate(vertices, triangles, width, height, slots, double, aov_channels)
     limit = available(backend)
     if e["total"] > limit:
         biggest = max(("triangles", "samples", "vertices"), key=lambda k: e[k])
