@@ -7,7 +7,7 @@
     python -m bench.experiments width 16|8
     python -m bench.experiments tiling "WORKLOAD|..." 1024,256,64,16
     python -m bench.experiments without-z "WORKLOAD|..." [--size 1024]
-    python -m bench.experiments toggle raster.interpolate.PACKED|raster.depth.PACKED|raster.depth.TRIVIAL_ACCEPT "WORKLOAD|..." [--size 1024]
+    python -m bench.experiments toggle raster.interpolate.PACKED|raster.depth.PACKED|raster.depth.TRIVIAL_ACCEPT|raster.fragment.MASKED|raster.depth.MATRIX_BINS "WORKLOAD|..." [--size 1024]
 
 Each prints medians; compare variants run one after the other, in one sitting (these machines are
 noisy). A variant that changes the pipeline (noedge, noatomic, f32, width 8) does so by patching it
@@ -197,7 +197,7 @@ def without_z(names: str, size: str = "1024", repeats: int = 11) -> None:
               f"the same RGBA: {same}")
 
 
-TOGGLES = ["raster.interpolate.PACKED", "raster.depth.PACKED", "raster.depth.TRIVIAL_ACCEPT", "raster.fragment.MASKED"]
+TOGGLES = ["raster.interpolate.PACKED", "raster.depth.PACKED", "raster.depth.TRIVIAL_ACCEPT", "raster.fragment.MASKED", "raster.depth.MATRIX_BINS"]
 
 
 def toggle(flag: str, names: str, size: str = "1024", repeats: int = 15) -> None:
@@ -207,9 +207,10 @@ def toggle(flag: str, names: str, size: str = "1024", repeats: int = 15) -> None
     import numpy as np
     mod, attr = flag.rsplit(".", 1)
     m = importlib.import_module(mod)
+    value = getattr(m, attr)                  # on: the module's own value (a flag, or a threshold); off: 0
 
-    def frame(v):
-        setattr(m, attr, v)
+    def frame(on):
+        setattr(m, attr, value if on else type(value)(0))
         return pipeline.render(sc, kernel_stats=False)
     for n in names.split("|"):
         doc, spp = b.workloads()[n]
@@ -219,7 +220,7 @@ def toggle(flag: str, names: str, size: str = "1024", repeats: int = 15) -> None
         diff = float(np.abs(imgs[True].rgb - imgs[False].rgb).max())
         print(f"{n:<22} {size}: {flag} off {off:.1f} ms, on {on:.1f} ms, ratio {on / off:.3f}, "
               f"max |difference| {diff:.1e}")
-    setattr(m, attr, True)
+    setattr(m, attr, value)
 
 
 def main() -> None:

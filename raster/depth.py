@@ -133,6 +133,9 @@ TILE = 8
 TILED_SLOTS = 17            # the tiled pass keeps a lane's S keys in registers: up to 16 spp + the centre
 WHOLE = 1 << 31             # the flag of a tile wholly inside its triangle, in its bin entry (triangle index < 2^31)
 TRIVIAL_ACCEPT = True       # flag such tiles (off: every tile tests edges; for bench.experiments toggle)
+# The bins as a (tile, triangle) matrix where it has at most this many cells per (triangle, tile) pair
+# of the triangles' boxes (0: always the counting sort; for bench.experiments toggle)
+MATRIX_BINS = 16
 
 
 def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: np.ndarray,
@@ -221,22 +224,40 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, patt
         # trivial accept: every sample of the tile strictly inside all three edges (E is affine, so
         # its least value over the samples' extent is at a corner): no edge test in the tile
         whole &= (low > 0) & TRIVIAL_ACCEPT
-    dr.eval(keep, whole)            # one kernel for both (the gather of whole below would compute it again)
-    kept = dr.compress(keep)
-    total = dr.width(kept)
-    if total == 0:
-        return dr.full(T.UInt64, EMPTY, width * height * S)
-    owner = dr.gather(T.UInt32, owner, kept)
-    tile = dr.gather(T.UInt32, cy, kept) * tx + dr.gather(T.UInt32, cx, kept)
-    # counting sort of the pairs by tile: the bins' sizes, their starts, each pair's slot in its bin
-    size = dr.zeros(T.UInt32, tx * ty)
-    slot = dr.scatter_inc(size, tile)
-    dr.eval(slot, size)                                    # (scatter_inc's result is evaluated once)
-    start = dr.prefix_sum(size)
-    bins = dr.empty(T.UInt32, total)
-    # a bin entry: the triangle, with bit 31 set where the tile lies wholly inside it
-    entry = dr.gather(T.UInt32, big_idx, owner) | dr.select(dr.gather(T.Bool, whole, kept), T.UInt32(WHOLE), 0)
-    dr.scatter(bins, entry, dr.gather(T.UInt32, start, tile) + slot)
+    B = dr.width(big_idx)
+    if MATRIX_BINS and tx * ty * B <= MATRIX_BINS * total and tx * ty * B < 2**31:
+        # few big triangles over many tiles (a full-screen quad): the bins as a tiles x triangles
+        # matrix, compressed in tile-major order, and no counting sort (Dr.Jit's scatter_inc took
+        # 34 ns a pair here: 0.8-1.1 ms of the quad's 1024^2 frame, 1.3 ms at 1080p)
+        tile = cy * tx + cx
+        # a bin entry: the triangle, with bit 31 set where the tile lies wholly inside it
+        entry = dr.gather(T.UInt32, big_idx, owner) | dr.select(whole, T.UInt32(WHOLE), 0)
+        cells = dr.zeros(T.UInt32, tx * ty * B)
+        dr.scatter(cells, entry + 1, tile * B + owner, keep)           # 0: the triangle misses the tile
+        size = dr.zeros(T.UInt32, tx * ty)
+        dr.scatter_reduce(dr.ReduceOp.Add, size, 1, tile, keep, mode=dr.ReduceMode.Direct)
+        dr.eval(cells, size)                                             # one kernel
+        taken = dr.compress(cells != 0)
+        if dr.width(taken) == 0:
+            return dr.full(T.UInt64, EMPTY, width * height * S)
+        bins = dr.gather(T.UInt32, cells, taken) - 1
+        start = dr.prefix_sum(size)
+    else:
+        dr.eval(keep, whole)        # one kernel for both (the gather of whole below would compute it again)
+        kept = dr.compress(keep)
+        total = dr.width(kept)
+        if total == 0:
+            return dr.full(T.UInt64, EMPTY, width * height * S)
+        owner = dr.gather(T.UInt32, owner, kept)
+        tile = dr.gather(T.UInt32, cy, kept) * tx + dr.gather(T.UInt32, cx, kept)
+        # counting sort of the pairs by tile: the bins' sizes, their starts, each pair's slot in its bin
+        size = dr.zeros(T.UInt32, tx * ty)
+        slot = dr.scatter_inc(size, tile)
+        dr.eval(slot, size)                                    # (scatter_inc's result is evaluated once)
+        start = dr.prefix_sum(size)
+        bins = dr.empty(T.UInt32, total)
+        entry = dr.gather(T.UInt32, big_idx, owner) | dr.select(dr.gather(T.Bool, whole, kept), T.UInt32(WHOLE), 0)
+        dr.scatter(bins, entry, dr.gather(T.UInt32, start, tile) + slot)
     dr.eval(bins, start, size)
     # one lane per pixel in the image's order: 8 neighbours in a row share a tile (TILE = 8, the SIMD
     # width of AVX2; a wider packet spans two tiles), and at 1 spp the lanes' keys are the buffer

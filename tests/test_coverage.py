@@ -200,7 +200,8 @@ def test_edges_and_vertices_exactly_on_samples_follow_the_fill_rule(spp):
 def test_the_tiled_pass_and_the_candidate_pass_build_the_same_zbuffer(spp, seed, monkeypatch):
     """Big triangles take a tiled pass (bins of TILE x TILE pixels, trivial reject at the tiles'
     corners, a per-pixel minimum in registers), small ones candidates and an atomic minimum: both
-    must give every sample the same key, bit for bit, on overlapping triangles at random depths."""
+    must give every sample the same key, bit for bit, on overlapping triangles at random depths,
+    with either way of building the bins."""
     from raster import backend, depth
     rng = np.random.default_rng(seed)
     n = 70                                                  # not a multiple of the tile: partial tiles
@@ -214,13 +215,17 @@ def test_the_tiled_pass_and_the_candidate_pass_build_the_same_zbuffer(spp, seed,
         pattern = np.concatenate([pattern, [[0.5, 0.5]]])
     meshes = [pipeline.geometry.object_mesh(o) for o in sc.objects]
     _, st = pipeline.geometry_stages(T, sc, meshes)
-    def vis(big):
+    def vis(big, matrix=0):
         monkeypatch.setattr(depth, "BIG_TRIANGLE", big)
+        monkeypatch.setattr(depth, "MATRIX_BINS", matrix)
         return np.array(depth.visibility(T, st, n, n, pattern, 0.1, 100.0))
-    tiled, candidates, mixed = vis(0), vis(1 << 40), vis(40 * 40)
-    assert (tiled != depth.EMPTY).mean() > 0.3
-    np.testing.assert_array_equal(tiled, candidates)
-    np.testing.assert_array_equal(mixed, candidates)
+    candidates = vis(1 << 40)
+    # the tiled pass's bins by counting sort (MATRIX_BINS 0) and as a (tile, triangle) matrix
+    for matrix in (0, 1 << 30):
+        tiled, mixed = vis(0, matrix), vis(40 * 40, matrix)
+        assert (tiled != depth.EMPTY).mean() > 0.3
+        np.testing.assert_array_equal(tiled, candidates)
+        np.testing.assert_array_equal(mixed, candidates)
 
 
 def test_cached_patterns_and_matrices_cannot_be_changed_by_a_caller():
