@@ -151,6 +151,15 @@ def per_vertex_and_face(T, scene: Scene, g, sh: Shading) -> dict:
     return out
 
 
+def _black(T):
+    """Black for a branch not taken. Not Dr.Jit's literal zero: a shader returning a literal 0 too
+    (flat red's green) made both branches return one variable, defined inside the second branch and
+    used after it, and Dr.Jit 1.5's LLVM backend emitted a module that fails verification (a
+    dominance error, then abort). An opaque scalar is a kernel parameter, not a literal."""
+    zero = dr.opaque(T.Float, 0.0)
+    return T.Array3f(zero, zero, zero)
+
+
 def shade_samples(T, scene: Scene, g, st, pattern, S: int, vis, idx, sh: Shading, at=None, pre=None):
     """The colour of every visible colour sample ``idx`` (one lane each), each by its object's
     shading frequency; ``at``: the screen points to shade at (see fragments); ``pre``:
@@ -186,7 +195,7 @@ def shade_samples(T, scene: Scene, g, st, pattern, S: int, vis, idx, sh: Shading
         mask = object_mask(T, sample_obj, objects)
         if symbolic:
             colour = dr.if_stmt(args=(idx,), cond=mask, true_fn=lambda sub, f=f: colour_of(f, sub, at),
-                                false_fn=lambda sub: dr.zeros(T.Array3f, dr.width(sub)))
+                                false_fn=lambda sub: _black(T))
             out = dr.select(mask, colour, out)
             continue
         lanes = dr.compress(mask)
@@ -273,7 +282,7 @@ def stage(T, scene: Scene, g, st, pattern, vis, shader=None, prune: bool = True)
                                              **(interpolate.vertex_spec(T, st, g.uv, g.faces) if sh.textures else {})})
         colour = dr.if_stmt(args=(idx,), cond=covered,
                             true_fn=lambda idx: shade_samples(T, scene, g, st, pattern, S, vis, idx, sh, pre=pre),
-                            false_fn=lambda idx: dr.zeros(T.Array3f, dr.width(idx)))
+                            false_fn=lambda idx: _black(T))
         rgb = backend.interleave(T, colour)
         alpha = dr.select(covered, T.Float(1.0), T.Float(0.0))
         mark("shading", rgb, alpha)
