@@ -283,6 +283,8 @@ def stage(T, scene: Scene, g, st, pattern, vis, shader=None, prune: bool = True)
         colour = dr.if_stmt(args=(idx,), cond=covered,
                             true_fn=lambda idx: shade_samples(T, scene, g, st, pattern, S, vis, idx, sh, pre=pre),
                             false_fn=lambda idx: _black(T))
+        if dr.width(colour) != W * H:      # coverage a literal False (no triangle left): Dr.Jit took the branch
+            colour = dr.zeros(T.Array3f, W * H)                           # not taken alone, width 1
         rgb = backend.interleave(T, colour)
         alpha = dr.select(covered, T.Float(1.0), T.Float(0.0))
         mark("shading", rgb, alpha)
