@@ -7,7 +7,7 @@
     python -m bench.experiments width 16|8
     python -m bench.experiments tiling "WORKLOAD|..." 1024,256,64,16
     python -m bench.experiments without-z "WORKLOAD|..." [--size 1024]
-    python -m bench.experiments toggle raster.interpolate.PACKED|raster.depth.PACKED|raster.depth.TRIVIAL_ACCEPT|raster.fragment.MASKED|raster.depth.MATRIX_BINS "WORKLOAD|..." [--size 1024]
+    python -m bench.experiments toggle raster.interpolate.PACKED|raster.depth.PACKED|raster.depth.TRIVIAL_ACCEPT|raster.fragment.MASKED|raster.depth.MATRIX_BINS "WORKLOAD|..." [--size 1024] [--z]
 
 Each prints medians; compare variants run one after the other, in one sitting (these machines are
 noisy). A variant that changes the pipeline (noedge, noatomic, f32, width 8) does so by patching it
@@ -200,9 +200,10 @@ def without_z(names: str, size: str = "1024", repeats: int = 11) -> None:
 TOGGLES = ["raster.interpolate.PACKED", "raster.depth.PACKED", "raster.depth.TRIVIAL_ACCEPT", "raster.fragment.MASKED", "raster.depth.MATRIX_BINS"]
 
 
-def toggle(flag: str, names: str, size: str = "1024", repeats: int = 15) -> None:
+def toggle(flag: str, names: str, size: str = "1024", repeats: int = 15, z: bool = False) -> None:
     """A module flag off and on, frame by frame in one process (the machine's drift hits both alike):
-    median frames, and the largest pixel difference between the two images (0: the same bits)."""
+    median frames, and the largest pixel difference between the two images (0: the same bits).
+    The frame is the bench's, RGBA; ``z``: with Z, as rounds before 11 timed it."""
     import importlib
     import numpy as np
     mod, attr = flag.rsplit(".", 1)
@@ -211,7 +212,7 @@ def toggle(flag: str, names: str, size: str = "1024", repeats: int = 15) -> None
 
     def frame(on):
         setattr(m, attr, value if on else type(value)(0))
-        return pipeline.render(sc, kernel_stats=False)
+        return pipeline.render(sc, kernel_stats=False, z=z)
     for n in names.split("|"):
         doc, spp = b.workloads()[n]
         sc = b.make(doc, b.SIZES[size], spp, b.RATES.get(n))
@@ -236,7 +237,7 @@ def main() -> None:
     g = sub.add_parser("tiling"); g.add_argument("names"); g.add_argument("thresholds")
     z = sub.add_parser("without-z"); z.add_argument("names"); z.add_argument("--size", default="1024")
     z.add_argument("--repeats", type=int, default=11)
-    t = sub.add_parser("toggle"); t.add_argument("flag", choices=TOGGLES)
+    t = sub.add_parser("toggle"); t.add_argument("flag", choices=TOGGLES); t.add_argument("--z", action="store_true")
     t.add_argument("names"); t.add_argument("--size", default="1024"); t.add_argument("--repeats", type=int, default=15)
     a = ap.parse_args()
     if a.what == "frame":
@@ -250,7 +251,7 @@ def main() -> None:
     elif a.what == "without-z":
         without_z(a.names, a.size, a.repeats)
     elif a.what == "toggle":
-        toggle(a.flag, a.names, a.size, a.repeats)
+        toggle(a.flag, a.names, a.size, a.repeats, a.z)
     elif a.what == "gathers":
         gathers()
     else:
