@@ -153,6 +153,7 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
         specs = {"coverage": lambda: coverage.row_columns(T, st), "depth": lambda: plane_columns(T, st)}
         if interpolate.packed(T):
             specs["core"] = lambda: interpolate.core_columns(T, st)
+            specs["screen"] = lambda: interpolate.screen_columns(T, st)
         interpolate.prepare_rows(T, st, specs)
     # the tiled pass writes every sample (EMPTY where none of its triangles is): no clearing first
     # (1.2 ms of the full-screen quad's 4.9 at 1024^2)

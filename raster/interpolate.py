@@ -54,6 +54,8 @@ def over_original(st: ScreenTriangles, b, clipped: bool = True):
 # Per screen triangle, the values its fragments read, packed side by side (one row per triangle) and
 # read with Dr.Jit's packet gathers: one row load per lane instead of one gather per value.
 PACKED = True
+# The unsnapped screen vertices too, as Float64 rows (off: six Float64 gathers; for bench.experiments toggle)
+SCREEN_ROWS = True
 
 
 def packed(T) -> bool:
@@ -91,17 +93,24 @@ def core_columns(T, st: ScreenTriangles) -> list:
     return [st.iw0, st.iw1, st.iw2, dr.select(st.flip, T.Float32(1), T.Float32(0)), bits(st.prim)]
 
 
+def _row_type(T, flat):
+    """The row type of a table of ``flat``'s type: Float32 or Float64 rows."""
+    return T.ArrayXf64 if dr.type_v(flat) == dr.VarType.Float64 else T.ArrayXf
+
+
 def _rows(T, columns):
-    """Flat Float32 table of the columns side by side, padded to a packet's size (a multiple of 4 or 8),
-    scattered but not evaluated (prepare_rows evaluates the tables it builds together)."""
+    """Flat table of the columns (all Float32, or all Float64) side by side, padded to a packet's size
+    (a multiple of 4 or 8), scattered but not evaluated (prepare_rows evaluates the tables it builds
+    together)."""
     k = len(columns)
     P = 4 if k <= 4 else 8 if k <= 8 else -(-k // 4) * 4
     n = dr.width(columns[0])
-    zero = dr.zeros(T.Float32, n)
-    table = dr.empty(T.Float32, P * n)
+    Flat = type(columns[0])
+    zero = dr.zeros(Flat, n)
+    table = dr.empty(Flat, P * n)
     # a vector scattered into a flat array writes table[P i + j]: one kernel (a scatter per column
     # was one kernel each)
-    dr.scatter(table, T.ArrayXf(*columns, *[zero] * (P - k)), dr.arange(T.UInt32, n))
+    dr.scatter(table, _row_type(T, zero)(*columns, *[zero] * (P - k)), dr.arange(T.UInt32, n))
     return table, P
 
 
@@ -112,13 +121,18 @@ def packed_rows(T, st: ScreenTriangles, key, columns, tri):
     if tri is None:
         return None
     table, P = _tables(st)[key]
-    return dr.gather(T.ArrayXf, table, tri, shape=(P, dr.width(tri)))
+    return dr.gather(_row_type(T, table), table, tri, shape=(P, dr.width(tri)))
 
 
 def core_rows(T, st: ScreenTriangles, tri):
     """(iw0, iw1, iw2, flip, prim) of screen triangles ``tri``."""
     r = packed_rows(T, st, "core", lambda: core_columns(T, st), tri)
     return r[0], r[1], r[2], r[3] != 0, dr.reinterpret_array(T.UInt32, r[4])
+
+
+def screen_columns(T, st: ScreenTriangles) -> list:
+    """The columns of the fragments' screen rows: the unsnapped vertices, Float64 (screen_barycentrics)."""
+    return [st.fx0, st.fy0, st.fx1, st.fy1, st.fx2, st.fy2]
 
 
 def vertex_columns(T, st: ScreenTriangles, values, faces) -> list:
@@ -188,6 +202,11 @@ def sample_barycentrics(T, st, pattern, S: int, width: int, vis, idx, clipped: b
     if has_rows(T, st, "core"):
         iw0, iw1, iw2, flip, prim = core_rows(T, st, tri)
         sti = dataclasses.replace(sti, iw0=iw0, iw1=iw1, iw2=iw2, flip=flip, prim=prim)
+    if SCREEN_ROWS and has_rows(T, st, "screen"):
+        # one packet of 8 Float64 (a cache line) instead of six scalar Float64 gathers: 2.27 -> 1.78 ms
+        # for 2^20 lanes here
+        r = packed_rows(T, st, "screen", lambda: screen_columns(T, st), tri)
+        sti = dataclasses.replace(sti, fx0=r[0], fy0=r[1], fx1=r[2], fy1=r[3], fx2=r[4], fy2=r[5])
     if at is None:
         pixel = idx // S
         s = idx - pixel * S
