@@ -153,7 +153,8 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
         specs = {"coverage": lambda: coverage.row_columns(T, st), "depth": lambda: plane_columns(T, st)}
         if interpolate.packed(T):
             specs["core"] = lambda: interpolate.core_columns(T, st)
-            specs["screen"] = lambda: interpolate.screen_columns(T, st)
+            if interpolate.SCREEN_ROWS:
+                specs["screen"] = lambda: interpolate.screen_columns(T, st)
         interpolate.prepare_rows(T, st, specs)
     # the tiled pass writes every sample (EMPTY where none of its triangles is): no clearing first
     # (1.2 ms of the full-screen quad's 4.9 at 1024^2)
@@ -225,14 +226,14 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, patt
         # trivial accept: every sample of the tile strictly inside all three edges (E is affine, so
         # its least value over the samples' extent is at a corner): no edge test in the tile
         whole &= (low > 0) & TRIVIAL_ACCEPT
+    tile = cy * tx + cx
+    # a bin entry: the triangle, with bit 31 set where the tile lies wholly inside it
+    entry = dr.gather(T.UInt32, big_idx, owner) | dr.select(whole, T.UInt32(WHOLE), 0)
     B = dr.width(big_idx)
     if MATRIX_BINS and tx * ty * B <= MATRIX_BINS * total and tx * ty * B < 2**31:
         # few big triangles over many tiles (a full-screen quad): the bins as a tiles x triangles
         # matrix, compressed in tile-major order, and no counting sort (Dr.Jit's scatter_inc took
         # 34 ns a pair here: 0.8-1.1 ms of the quad's 1024^2 frame, 1.3 ms at 1080p)
-        tile = cy * tx + cx
-        # a bin entry: the triangle, with bit 31 set where the tile lies wholly inside it
-        entry = dr.gather(T.UInt32, big_idx, owner) | dr.select(whole, T.UInt32(WHOLE), 0)
         cells = dr.zeros(T.UInt32, tx * ty * B)
         dr.scatter(cells, entry + 1, tile * B + owner, keep)           # 0: the triangle misses the tile
         size = dr.zeros(T.UInt32, tx * ty)
@@ -244,20 +245,18 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, patt
         bins = dr.gather(T.UInt32, cells, taken) - 1
         start = dr.prefix_sum(size)
     else:
-        dr.eval(keep, whole)        # one kernel for both (the gather of whole below would compute it again)
+        dr.eval(keep, entry, tile)      # one kernel (the gathers below would compute each again)
         kept = dr.compress(keep)
         total = dr.width(kept)
         if total == 0:
             return dr.full(T.UInt64, EMPTY, width * height * S)
-        owner = dr.gather(T.UInt32, owner, kept)
-        tile = dr.gather(T.UInt32, cy, kept) * tx + dr.gather(T.UInt32, cx, kept)
+        entry, tile = dr.gather(T.UInt32, entry, kept), dr.gather(T.UInt32, tile, kept)
         # counting sort of the pairs by tile: the bins' sizes, their starts, each pair's slot in its bin
         size = dr.zeros(T.UInt32, tx * ty)
         slot = dr.scatter_inc(size, tile)
         dr.eval(slot, size)                                    # (scatter_inc's result is evaluated once)
         start = dr.prefix_sum(size)
         bins = dr.empty(T.UInt32, total)
-        entry = dr.gather(T.UInt32, big_idx, owner) | dr.select(dr.gather(T.Bool, whole, kept), T.UInt32(WHOLE), 0)
         dr.scatter(bins, entry, dr.gather(T.UInt32, start, tile) + slot)
     dr.eval(bins, start, size)
     # one lane per pixel in the image's order: 8 neighbours in a row share a tile (TILE = 8, the SIMD
