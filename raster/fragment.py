@@ -151,6 +151,14 @@ def per_vertex_and_face(T, scene: Scene, g, sh: Shading) -> dict:
     return out
 
 
+def phong_rows(T, st, g, sh: Shading) -> None:
+    """The rows a phong fragment reads, built in one kernel: the normals', and the UVs' where a texture
+    reads them (a shader without one that reads frag.uv builds its table on first use)."""
+    if interpolate.packed(T):
+        interpolate.prepare_rows(T, st, {**interpolate.vertex_spec(T, st, g.normal, g.faces),
+                                         **(interpolate.vertex_spec(T, st, g.uv, g.faces) if sh.textures else {})})
+
+
 def _black(T):
     """Black for a branch not taken. Not Dr.Jit's literal zero: a shader returning a literal 0 too
     (flat red's green) made both branches return one variable, defined inside the second branch and
@@ -173,10 +181,8 @@ def shade_samples(T, scene: Scene, g, st, pattern, S: int, vis, idx, sh: Shading
     pre = pre if pre is not None else per_vertex_and_face(T, scene, g, sh)
 
     def colour_of(f, sub, sub_at):
-        if f == "phong" and interpolate.packed(T) and sh.textures and not symbolic:
-            # the normals' and the UVs' rows in one kernel (the texture reads the UVs)
-            interpolate.prepare_rows(T, st, {**interpolate.vertex_spec(T, st, g.normal, g.faces),
-                                             **interpolate.vertex_spec(T, st, g.uv, g.faces)})
+        if f == "phong" and not symbolic:
+            phong_rows(T, st, g, sh)
         frag, prim, beta = fragments(T, scene, g, st, pattern, S, vis, sub, sub_at)
         if f == "phong":
             return sh.run(frag)
@@ -276,10 +282,8 @@ def stage(T, scene: Scene, g, st, pattern, vis, shader=None, prune: bool = True)
         # z-buffer and the shading, which is traced while the z-buffer's kernels run.
         idx = dr.arange(T.UInt32, W * H)
         pre = per_vertex_and_face(T, scene, g, sh)
-        if interpolate.packed(T) and any(scene.shading_of(o) == "phong" for o in scene.objects):
-            # the rows the fragments read, built before the symbolic region (interpolate.has_rows)
-            interpolate.prepare_rows(T, st, {**interpolate.vertex_spec(T, st, g.normal, g.faces),
-                                             **(interpolate.vertex_spec(T, st, g.uv, g.faces) if sh.textures else {})})
+        if any(scene.shading_of(o) == "phong" for o in scene.objects):
+            phong_rows(T, st, g, sh)         # before the symbolic region (interpolate.has_rows)
         colour = dr.if_stmt(args=(idx,), cond=covered,
                             true_fn=lambda idx: shade_samples(T, scene, g, st, pattern, S, vis, idx, sh, pre=pre),
                             false_fn=lambda idx: _black(T))
