@@ -14,6 +14,55 @@ import drjit as dr
 from .errors import RasterError
 from .scene import BACKENDS, PRECISIONS
 
+# LLVM lowers a masked gather to the AVX2 gather instruction only on CPUs it tunes as having fast
+# gathers (Intel from Skylake on, and any CPU with AVX-512). On the others, AMD's Zen among them, it
+# expands every gather into one branch and one load per lane, which costs some 3 ms of LLVM compile
+# per gather in a kernel, and the instruction runs as fast on this machine. FAST_GATHER adds LLVM's
+# "+fast-gather" tuning to Dr.Jit's LLVM target (llvm_target). It leaves every value the same bits.
+FAST_GATHER = True
+
+
+def _core():
+    """libdrjit-core's target entry points (C++ names), or None where this Dr.Jit lacks them."""
+    import ctypes
+    import os
+    try:
+        lib = ctypes.CDLL(os.path.join(os.path.dirname(dr.__file__), "libdrjit-core.so"))
+        cpu, features = lib._Z19jit_llvm_target_cpuv, lib._Z24jit_llvm_target_featuresv
+        width, set_target = lib._Z21jit_llvm_vector_widthv, lib._Z19jit_llvm_set_targetPKcS0_j
+    except (OSError, AttributeError):
+        return None
+    cpu.restype = features.restype = ctypes.c_char_p
+    width.restype = ctypes.c_uint32
+    set_target.argtypes = [ctypes.c_char_p, ctypes.c_char_p, ctypes.c_uint32]
+    return cpu, features, width, set_target
+
+
+_target = {}        # the target Dr.Jit chose ("base") and the one last set ("set")
+
+
+def llvm_target() -> str:
+    """Dr.Jit's LLVM target features with "+fast-gather" added when FAST_GATHER is set and LLVM would
+    otherwise expand gathers (AVX2 without AVX-512), or as Dr.Jit chose them when not. Called by each
+    render (a string comparison when nothing changes); kernels compiled for the other target stay
+    cached apart, since the target is part of a kernel's code. Returns the features in use."""
+    if "core" not in _target:
+        _target["core"] = _core()
+        if _target["core"] is not None:
+            cpu, features, width, _ = _target["core"]
+            _target["base"] = (cpu(), features() or b"", width())
+            _target["set"] = _target["base"][1]
+    if _target["core"] is None:
+        return ""
+    cpu, base, width = _target["base"]
+    expands = b"+avx2" in base.split(b",") and b"+avx512f" not in base.split(b",") \
+        and b"+fast-gather" not in base.split(b",")
+    want = base + b",+fast-gather" if FAST_GATHER and expands else base
+    if want != _target["set"]:
+        _target["core"][3](cpu, want, width)
+        _target["set"] = want
+    return want.decode()
+
 
 
 @dataclasses.dataclass(frozen=True)

@@ -90,6 +90,8 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True, kern
         if a not in AOVS:
             raise RasterError(f"unknown AOV {a!r} (choose from: {', '.join(AOVS)})")
     T = backend.get(scene.render.backend, scene.render.precision)
+    if T.name == "llvm":
+        backend.llvm_target()
     cam, W, H, spp = scene.camera, scene.film.width, scene.film.height, scene.render.spp
     meshes = [geometry.object_mesh(o) for o in scene.objects]
     # One visibility slot per colour sample, plus one at the pixel centre for Z and the AOVs.

@@ -288,12 +288,9 @@ def test_float64_edge_functions_are_exact(scale):
     np.testing.assert_array_equal(np.array(inside), np.array(inside64))
 
 
-@pytest.mark.parametrize("spp", [1, 4])
-def test_packed_rows_change_no_bit(spp, monkeypatch):
-    """The z-buffer and the fragments read each triangle's values as packed rows (one packet gather):
-    the same visibility keys and the same image, bit for bit, as reading them field by field, on
-    overlapping, clipped and textured triangles of several objects."""
-    from raster import depth, interpolate, scene as scene_mod
+def _mixed_scene(spp):
+    """Overlapping, clipped and textured triangles of several objects (a plane, Spot, a sphere)."""
+    from raster import scene as scene_mod
     from pathlib import Path
     root = Path(__file__).resolve().parents[1]
     sc = scene_mod.load(root / "scenes" / "spot.toml")
@@ -305,7 +302,16 @@ def test_packed_rows_change_no_bit(spp, monkeypatch):
                            texture=str(sc.objects[0].material.texture), ks=[0.3] * 3, p=40.0)},
                        {"shape": "sphere", "subdivisions": 2, "translate": [0.3, 0.1, 0.2], "scale": 0.3,
                         "material": {"kd": [0.2, 0.4, 0.6], "ks": [0.5] * 3, "p": 10.0}}]}
-    s = scene_mod.parse(doc, "packed", root)
+    return scene_mod.parse(doc, "packed", root)
+
+
+@pytest.mark.parametrize("spp", [1, 4])
+def test_packed_rows_change_no_bit(spp, monkeypatch):
+    """The z-buffer and the fragments read each triangle's values as packed rows (one packet gather):
+    the same visibility keys and the same image, bit for bit, as reading them field by field, on
+    overlapping, clipped and textured triangles of several objects."""
+    from raster import depth, interpolate
+    s = _mixed_scene(spp)
     images = []
     for on in (False, True):
         monkeypatch.setattr(depth, "PACKED", on)
@@ -316,5 +322,31 @@ def test_packed_rows_change_no_bit(spp, monkeypatch):
     g, _ = pipeline.geometry_stages(backend.get(s.render.backend, "single"), s,
                                     [pipeline.geometry.object_mesh(o) for o in s.objects])
     assert g.clipped and a.alpha.mean() > 0.5 and np.ptp(a.aovs["triangle"]) > 100
+    for x, y in ((a.rgb, b.rgb), (a.alpha, b.alpha), (a.z, b.z), *((a.aovs[k], b.aovs[k]) for k in a.aovs)):
+        np.testing.assert_array_equal(x, y)
+
+
+@pytest.mark.parametrize("spp", [1, 4])
+def test_llvm_gather_instructions_change_no_bit(spp, monkeypatch):
+    """With backend.FAST_GATHER, LLVM compiles a masked gather to the AVX2 gather instruction where
+    it would otherwise expand it lane by lane: Dr.Jit's target then has "+fast-gather" (read back
+    from Dr.Jit, not from our copy), and the image, alpha, Z and AOVs are the same bits."""
+    from raster import backend
+    s = _mixed_scene(spp)
+    backend.llvm_target()
+    core = backend._target["core"]
+    if core is None or s.render.backend != "llvm":
+        pytest.skip("this Dr.Jit has no jit_llvm_set_target")
+    base = backend._target["base"][1].split(b",")
+    if b"+avx2" not in base or b"+avx512f" in base:
+        pytest.skip("LLVM gathers with the instruction on this CPU already (or it has no AVX2)")
+    images, features = [], []
+    for on in (False, True):
+        monkeypatch.setattr(backend, "FAST_GATHER", on)
+        images.append(pipeline.render(s, aovs=("normal", "uv", "triangle")))
+        features.append(core[1]().split(b","))
+    assert b"+fast-gather" not in features[0] and b"+fast-gather" in features[1]
+    a, b = images
+    assert a.alpha.mean() > 0.5 and np.ptp(a.aovs["triangle"]) > 100
     for x, y in ((a.rgb, b.rgb), (a.alpha, b.alpha), (a.z, b.z), *((a.aovs[k], b.aovs[k]) for k in a.aovs)):
         np.testing.assert_array_equal(x, y)
