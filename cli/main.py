@@ -67,6 +67,7 @@ def render(scene, output, width, height, spp, shading, backend, precision, aovs)
     click.echo(f"wrote {out} ({sc.film.width}x{sc.film.height}, {sc.render.spp} spp, "
                f"{st['triangles']:,} triangles): render {st['total_s']:.3f} s = "
                f"compile {st['compile_s']:.3f} s + run {st['run_s']:.3f} s")
+    _QUICK_EXIT.append(True)       # its image written and closed, nothing left to clean up
 
 
 @app.command()
@@ -819,13 +820,29 @@ def _interrupt(signum, frame):
     raise KeyboardInterrupt()
 
 
+# Commands with nothing left to clean up once they have returned (render: its image written and
+# closed) note it here, and run() then ends the process without Python's teardown, which collected
+# every module's objects for 0.12-0.19 s after a render here, of a cold start of about 1.5 s
+# (perf: gc_collect_main; docs/performance.md, cold start). Dr.Jit has written its kernel cache when
+# it compiled.
+_QUICK_EXIT: list = []
+
+
 def run() -> None:
     """Console-script entry point: SIGTERM unwinds like Ctrl-C, and both are remembered, so that a
     library that catches their exception cannot turn them into an internal error. (A file-size limit
     is already a write error with a message: Python ignores SIGXFSZ from start-up.)"""
     signal.signal(signal.SIGTERM, _terminate)
     signal.signal(signal.SIGINT, _interrupt)
-    sys.exit(main())
+    code = main()
+    if _QUICK_EXIT:
+        try:
+            sys.stdout.flush()
+            sys.stderr.flush()
+        except (OSError, ValueError):       # a closed pipe: let Python's exit say so as it would
+            sys.exit(code)
+        os._exit(code)
+    sys.exit(code)
 
 
 if __name__ == "__main__":

@@ -187,6 +187,31 @@ def test_console_script_exits_2_without_traceback(tmp_path):
     assert r.returncode == 2 and "Traceback" not in r.stderr and "scene file not found" in r.stderr
 
 
+QUICK = ("import atexit, sys; atexit.register(lambda: print('teardown', flush=True)); "
+         "sys.argv[0] = 'raster'; import cli.main; cli.main.run()")
+
+
+def test_a_render_process_ends_without_the_teardown_its_output_whole(tmp_path):
+    """After a render the process ends at once (no Python teardown: an atexit handler does not run),
+    with its last line printed through a pipe, its image whole, and Dr.Jit's kernel cache written;
+    a failed command still exits the usual way (the handler runs)."""
+    import OpenImageIO as oiio
+    scene = write(tmp_path, GOOD)
+    env = dict(os.environ, PYTHONPATH=str(ROOT), HOME=str(tmp_path / "home"))
+    for k in ("DRJIT_CACHE_DIR", "PYTHONUNBUFFERED"):     # a piped stdout is then block-buffered
+        env.pop(k, None)
+    r = subprocess.run([sys.executable, "-c", QUICK, "render", str(scene), "-o", "o.exr"], cwd=tmp_path,
+                       capture_output=True, text=True, env=env)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith("wrote o.exr (32x24") and "teardown" not in r.stdout
+    buf = oiio.ImageBuf(str(tmp_path / "o.exr"))
+    assert buf.spec().channelnames == ("R", "G", "B", "A", "Z") and buf.get_pixels().shape == (24, 32, 5)
+    assert any(p.is_file() for p in (tmp_path / "home" / ".drjit").rglob("*"))
+    r = subprocess.run([sys.executable, "-c", QUICK, "render", str(tmp_path / "none.toml")], cwd=tmp_path,
+                       capture_output=True, text=True, env=env)
+    assert r.returncode == 2 and "teardown" in r.stdout and "scene file not found" in r.stderr
+
+
 def test_a_bug_is_one_line_and_exit_70(tmp_path, capsys, monkeypatch):
     """The last line of defence: an unexpected exception is a bug, reported in one line with exit code
     70 (EX_SOFTWARE), and its traceback only with RASTER_DEBUG=1; nothing is written."""
