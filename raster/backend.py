@@ -21,6 +21,10 @@ from .scene import BACKENDS, PRECISIONS
 # "+fast-gather" tuning to Dr.Jit's LLVM target (llvm_target). It leaves every value the same bits.
 FAST_GATHER = True
 
+# Batch.compact evaluates its flags with the fields and counts them as one reduction (off: a kernel
+# that counts them, then one for the fields; for bench.experiments toggle)
+COUNT_WITH_FIELDS = True
+
 
 def _core():
     """libdrjit-core's target entry points (C++ names), or None where this Dr.Jit lacks them."""
@@ -143,12 +147,24 @@ class Batch:
 
     def compact(self, keep):
         """The items where ``keep`` holds; when it holds for all (counted on the host), the batch as it
-        is: gathering every field, all kept, was 1-2 ms a frame for 82k triangles."""
+        is: gathering every field, all kept, was 1-2 ms a frame for 82k triangles.
+
+        The fields and ``keep`` as 0/1 are evaluated in one kernel, and the count is a reduction of
+        the evaluated flags: counting ``keep`` unevaluated was a kernel of its own, which computed
+        what the fields' kernel computed again (COUNT_WITH_FIELDS off)."""
         n = len(self)
-        if n and int(dr.count(keep)[0]) == n:
-            dr.eval(*self.fields())      # one kernel (unevaluated, each reader would compute them again)
+        if not COUNT_WITH_FIELDS:
+            if n and int(dr.count(keep)[0]) == n:
+                dr.eval(*self.fields())      # one kernel (unevaluated, each reader would compute them again)
+                return self
+            return self.gather(dr.compress(keep))
+        ones = dr.uint32_array_t(type(keep))(keep)
+        if dr.width(ones) != n:              # a literal flag: one per item
+            ones = ones + dr.zeros(type(ones), n)
+        dr.eval(ones, *self.fields())        # one kernel
+        if n and int(dr.sum(ones)[0]) == n:
             return self
-        return self.gather(dr.compress(keep))
+        return self.gather(dr.compress(ones != 0))
 
     def __len__(self):
         return dr.width(self.fields()[0])

@@ -156,18 +156,27 @@ def setup(T: Types, t: Triangles, width: int, height: int) -> ScreenTriangles:
     return st.compact(keep)
 
 
+def lane_count(T: Types, count):
+    """``count`` (lanes per item) evaluated as UInt64, and its sum read on the host: the sum and
+    expand's prefix sum are then reductions of the evaluated array alone, where each of them
+    converted ``count`` in a kernel of its own (64 bits: the total is checked before it overflows)."""
+    count = T.UInt64(count)
+    dr.eval(count)
+    return count, int(dr.sum(count)[0])
+
+
 def expand(T: Types, count, total: int):
     """Lanes 0 .. total-1 for items with count_i > 0 lanes each: (owner item, index within the item).
 
     An exclusive prefix sum gives each item's first lane; marking those and an inclusive scan
-    gives every lane its owner.
+    gives every lane its owner. ``count``: UInt64, evaluated (lane_count).
     """
     offset = dr.prefix_sum(count)
     start = dr.zeros(T.UInt32, total)
-    dr.scatter(start, T.UInt32(1), offset, offset > 0)
+    dr.scatter(start, T.UInt32(1), T.UInt32(offset), offset > 0)
     owner = dr.cumsum(start)
     dr.eval(owner)
-    return owner, dr.arange(T.UInt32, total) - dr.gather(T.UInt32, offset, owner)
+    return owner, dr.arange(T.UInt32, total) - T.UInt32(dr.gather(type(offset), offset, owner))
 
 
 def rows(T: Types, st: ScreenTriangles, tri=None):
@@ -239,8 +248,7 @@ def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0, 
         z = dr.zeros(T.UInt32, 0)
         return z, T.Int32(z), T.Int32(z), z
     by0, by1 = (st.by0, st.by1) if subset is None else (dr.gather(T.Int32, v, subset) for v in (st.by0, st.by1))
-    bh = T.UInt32(by1 - by0 + 1)
-    n_rows = int(dr.sum(T.UInt64(bh))[0])
+    bh, n_rows = lane_count(T, by1 - by0 + 1)
     owner, ly = expand(T, bh, n_rows)
     tri_r = owner if subset is None else dr.gather(T.UInt32, subset, owner)
     py_r = dr.gather(T.Int32, st.by0, tri_r) + T.Int32(ly)
@@ -253,9 +261,9 @@ def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0, 
     dr.eval(py_r, x0, x1)       # one kernel: the gathers below would evaluate each of them apart (3 x the spans)
     keep = dr.compress(x1 >= x0)
     tri_r, py_r, x0, x1 = (dr.gather(type(v), v, keep) for v in (tri_r, py_r, x0, x1))
-    width = T.UInt32(x1 - x0 + 1) if dr.width(keep) else dr.zeros(T.UInt32, 0)
+    width = T.UInt64(x1 - x0 + 1) if dr.width(keep) else dr.zeros(T.UInt64, 0)   # expand's count (lane_count)
     dr.eval(tri_r, py_r, x0, width)
-    total = int(dr.sum(T.UInt64(width))[0]) if dr.width(keep) else 0   # 64-bit: checked before any overflow
+    total = int(dr.sum(width)[0]) if dr.width(keep) else 0   # 64-bit: checked before any overflow
     lanes = total * samples
     from .resources import check_candidates
     check_candidates(total, allocated, T.name)

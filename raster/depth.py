@@ -146,7 +146,10 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
         return dr.full(T.UInt64, EMPTY, width * height * S)
     area = (T.Int64(st.bx1 - st.bx0) + 1) * (T.Int64(st.by1 - st.by0) + 1)
     big = (area >= BIG_TRIANGLE) if S <= TILED_SLOTS else dr.full(T.Bool, False, len(st))
-    big_idx, small_idx = dr.compress(big), dr.compress(~big)
+    big_idx = dr.compress(big)
+    # (no second compress where all are of one kind: a kernel less)
+    small_idx = dr.arange(T.UInt32, len(st)) if dr.width(big_idx) == 0 else \
+        dr.zeros(T.UInt32, 0) if dr.width(big_idx) == len(st) else dr.compress(~big)
     if PACKED:
         # the z-buffer's rows, and the fragments' core rows of the same triangles, in one kernel
         from . import interpolate
@@ -200,8 +203,7 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, patt
     b = st.gather(big_idx)
     t0x, t0y = b.bx0 // TILE, b.by0 // TILE
     ntx, nty = b.bx1 // TILE - t0x + 1, b.by1 // TILE - t0y + 1
-    count = T.UInt32(ntx * nty)
-    total = int(dr.sum(T.UInt64(count))[0])
+    count, total = coverage.lane_count(T, ntx * nty)
     owner, k = coverage.expand(T, count, total)             # one lane per (triangle, tile) pair
     w = dr.maximum(dr.gather(T.UInt32, T.UInt32(ntx), owner), 1)     # (masked tail lanes gather 0: no SIGFPE)
     cx = dr.gather(T.UInt32, T.UInt32(t0x), owner) + k % w
