@@ -145,15 +145,17 @@ class Batch:
         dr.eval(*self.fields())
         return type(self)(*[dr.gather(type(v), v, index, active) for v in self.fields()])
 
-    def compact(self, keep):
+    def compact(self, keep, *also):
         """The items where ``keep`` holds; when it holds for all (counted on the host), the batch as it
-        is: gathering every field, all kept, was 1-2 ms a frame for 82k triangles.
+        is: gathering every field, all kept, was 1-2 ms a frame for 82k triangles. ``also``: arrays
+        (one value per item, for every item) evaluated in the same kernel.
 
         The fields and ``keep`` as 0/1 are evaluated in one kernel, and the count is a reduction of
         the evaluated flags: counting ``keep`` unevaluated was a kernel of its own, which computed
         what the fields' kernel computed again (COUNT_WITH_FIELDS off)."""
         n = len(self)
         if not COUNT_WITH_FIELDS:
+            dr.eval(*also)
             if n and int(dr.count(keep)[0]) == n:
                 dr.eval(*self.fields())      # one kernel (unevaluated, each reader would compute them again)
                 return self
@@ -161,7 +163,7 @@ class Batch:
         ones = dr.uint32_array_t(type(keep))(keep)
         if dr.width(ones) != n:              # a literal flag: one per item
             ones = ones + dr.zeros(type(ones), n)
-        dr.eval(ones, *self.fields())        # one kernel
+        dr.eval(ones, *self.fields(), *also)  # one kernel
         if n and int(dr.sum(ones)[0]) == n:
             return self
         return self.gather(dr.compress(ones != 0))

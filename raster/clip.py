@@ -74,14 +74,22 @@ def orientation(t: Triangles):
             + c.x * (a.y * b.w - b.y * a.w))
 
 
-def cull(T: Types, t: Triangles, cull_backfaces: bool) -> Triangles:
-    """Drop triangles wholly outside one frustum plane and, if asked, those facing away."""
+def cull(T: Types, t: Triangles, cull_backfaces: bool, width: int | None = None, height: int | None = None):
+    """Drop triangles wholly outside one frustum plane and, if asked, those facing away.
+
+    With the film's ``width`` and ``height``, also returns which of clip's planes the kept triangles
+    cross (clip's ``crossed``), from their flags evaluated in the same kernel as the triangles (it was
+    a kernel of its own in clip)."""
     keep = T.Bool(True)
     for plane in range(6):
         keep &= ~(_outside(t.c0, plane) & _outside(t.c1, plane) & _outside(t.c2, plane))
     if cull_backfaces:
         keep &= orientation(t) > 0
-    return t.compact(keep)
+    if width is None:
+        return t.compact(keep)
+    mask = dr.select(keep, crossings(T, t, clip_planes(width, height)), 0)
+    t = t.compact(keep, mask)
+    return t, _or(mask)
 
 
 def _dist(plane, c):
@@ -156,27 +164,44 @@ def guard_band(width: int, height: int) -> tuple[float, float]:
     return 2.0 ** 14 / width, 2.0 ** 14 / height
 
 
-def clip(T: Types, t: Triangles, width: int, height: int) -> tuple[Triangles, bool]:
-    """Clip against the near plane and the guard band, skipping planes no triangle crosses.
+def clip_planes(width: int, height: int) -> list:
+    """The planes clip clips against: the near plane and the guard band."""
+    gx, gy = guard_band(width, height)
+    return [(0.0, 0.0, 1.0, 1.0),                     # near: z + w >= 0
+            (1.0, 0.0, 0.0, gx), (-1.0, 0.0, 0.0, gx),  # guard band, x
+            (0.0, 1.0, 0.0, gy), (0.0, -1.0, 0.0, gy)]  # guard band, y
+
+
+def crossings(T: Types, t: Triangles, planes: list):
+    """Per triangle, bit k set where it has a vertex outside plane k."""
+    mask = T.UInt32(0)
+    for k, plane in enumerate(planes):
+        crosses = (_dist(plane, t.c0) < 0) | (_dist(plane, t.c1) < 0) | (_dist(plane, t.c2) < 0)
+        mask |= dr.select(crosses, T.UInt32(1 << k), T.UInt32(0))
+    return mask
+
+
+def _or(mask) -> int:
+    """The OR of evaluated masks (numpy's: Dr.Jit 1.5's reduce(Or) is not a reduction)."""
+    return int(np.bitwise_or.reduce(mask.numpy())) if dr.width(mask) else 0
+
+
+def clip(T: Types, t: Triangles, width: int, height: int, crossed: int | None = None) -> tuple[Triangles, bool]:
+    """Clip against the near plane and the guard band, skipping planes no triangle crosses
+    (``crossed``, bit k for plane k of clip_planes, as cull gives it; computed here if None).
 
     Returns the triangles and whether any was clipped (if none, every q is a unit vector).
     """
-    gx, gy = guard_band(width, height)
-    planes = [(0.0, 0.0, 1.0, 1.0),                     # near: z + w >= 0
-              (1.0, 0.0, 0.0, gx), (-1.0, 0.0, 0.0, gx),  # guard band, x
-              (0.0, 1.0, 0.0, gy), (0.0, -1.0, 0.0, gy)]  # guard band, y
+    planes = clip_planes(width, height)
     if len(t) == 0:
         return t, False
     # which planes any triangle crosses, in one reduction (one read back, not one per plane); a
     # triangle clipped by one plane lies inside the others' half-spaces if it did before (its new
     # vertices are on its edges), so the set does not grow while clipping
-    mask = T.UInt32(0)
-    for k, plane in enumerate(planes):
-        crosses = (_dist(plane, t.c0) < 0) | (_dist(plane, t.c1) < 0) | (_dist(plane, t.c2) < 0)
-        mask |= dr.select(crosses, T.UInt32(1 << k), T.UInt32(0))
-    # (numpy's OR over the evaluated masks: Dr.Jit 1.5's reduce(Or) is not a reduction)
-    dr.eval(mask)
-    crossed = int(np.bitwise_or.reduce(mask.numpy())) if dr.width(mask) else 0
+    if crossed is None:
+        mask = crossings(T, t, planes)
+        dr.eval(mask)
+        crossed = _or(mask)
     for k, plane in enumerate(planes):
         if crossed >> k & 1 and len(t):
             t = clip_plane(T, t, plane)

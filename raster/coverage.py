@@ -319,10 +319,11 @@ def fixed_pattern(pattern: np.ndarray) -> np.ndarray:
     return np.round(np.asarray(pattern) * ONE).astype(np.int64)
 
 
-def pattern_offsets(T: Types, pattern: np.ndarray):
-    """The pattern's sample offsets inside the pixel, fixed point (Int64 x, Int64 y, one per sample)."""
+def pattern_offsets(T: Types, pattern: np.ndarray, I=None):
+    """The pattern's sample offsets inside the pixel, fixed point (x, y, one per sample), as Int64
+    or as the integer type ``I`` (made from the values: a conversion was a kernel of its own)."""
     fixed = fixed_pattern(pattern)
-    return tuple(T.Int64(fixed[:, k].tolist()) for k in (0, 1))
+    return tuple((I or T.Int64)(fixed[:, k].tolist()) for k in (0, 1))
 
 
 def sample_position(T: Types, pattern: np.ndarray, px, py, s):

@@ -175,7 +175,7 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
     # fixed-point sample positions fit Int32 (the guard band keeps them under 2^30)
     I = T.Int32 if PACKED else T.Int64
     X0, Y0 = I(px) << coverage.SUBPIXEL_BITS, I(py) << coverage.SUBPIXEL_BITS
-    OX, OY = (I(o) for o in coverage.pattern_offsets(T, pattern))
+    OX, OY = coverage.pattern_offsets(T, pattern, I)
 
     inputs = triangle_inputs(T, st, tri) if PACKED else None       # loop-invariant: read once
 

@@ -27,8 +27,8 @@ from .profile import mark
 def triangles(T: Types, clip_pos, faces, width: int, height: int, cull_backfaces: bool = False):
     """assemble -> cull -> clip -> setup: (the screen triangles ready for coverage, whether any was clipped)."""
     tris = clip.assemble(T, clip_pos, faces)
-    tris = clip.cull(T, tris, cull_backfaces)
-    tris, clipped = clip.clip(T, tris, width, height)
+    tris, crossed = clip.cull(T, tris, cull_backfaces, width, height)
+    tris, clipped = clip.clip(T, tris, width, height, crossed)
     mark("clip", *tris.fields())
     st = coverage.setup(T, tris, width, height)
     mark("setup", *st.fields())
