@@ -171,12 +171,13 @@ def expand(T: Types, count, total: int):
     An exclusive prefix sum gives each item's first lane; marking those and an inclusive scan
     gives every lane its owner. ``count``: UInt64, evaluated (lane_count).
     """
-    offset = dr.prefix_sum(count)
+    offset = T.UInt32(dr.prefix_sum(count))     # (UInt32 offsets: the lanes' gather below reads 32 bits)
     start = dr.zeros(T.UInt32, total)
-    dr.scatter(start, T.UInt32(1), T.UInt32(offset), offset > 0)
+    dr.scatter(start, T.UInt32(1), offset, offset > 0)
+    dr.eval(offset, start)                      # one kernel: the conversion and the scatter
     owner = dr.cumsum(start)
     dr.eval(owner)
-    return owner, dr.arange(T.UInt32, total) - T.UInt32(dr.gather(type(offset), offset, owner))
+    return owner, dr.arange(T.UInt32, total) - dr.gather(T.UInt32, offset, owner)
 
 
 def rows(T: Types, st: ScreenTriangles, tri=None):
