@@ -6,6 +6,7 @@ geometry and shading; integer types are the same for both.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 
@@ -17,8 +18,13 @@ from .scene import BACKENDS, PRECISIONS
 # LLVM lowers a masked gather to the AVX2 gather instruction only on CPUs it tunes as having fast
 # gathers (Intel from Skylake on, and any CPU with AVX-512). On the others, AMD's Zen among them, it
 # expands every gather into one branch and one load per lane, which costs some 3 ms of LLVM compile
-# per gather in a kernel, and the instruction runs as fast on this machine. FAST_GATHER adds LLVM's
-# "+fast-gather" tuning to Dr.Jit's LLVM target (llvm_target). It leaves every value the same bits.
+# per gather in a kernel. At run time the expanded gathers were the faster ones here for the passes
+# over samples (the shading, the resolve and the pixel rate's kernels took 7-65% longer with the
+# instruction, the quad's tiled pass 7%), and the per-triangle kernels' run time is negligible. So,
+# with FAST_GATHER, the kernels over triangles (geometry, setup, binning, the packed tables) are
+# compiled with LLVM's "+fast-gather" tuning added to Dr.Jit's LLVM target, and those over pixels
+# and samples (the z-buffer, the fragments, the resolve) without it (gathers(T, fast=False)). Either way
+# every value is the same bits.
 FAST_GATHER = True
 
 # Batch.compact evaluates its flags with the fields and counts them as one reduction (off: a kernel
@@ -45,11 +51,12 @@ def _core():
 _target = {}        # the target Dr.Jit chose ("base") and the one last set ("set")
 
 
-def llvm_target() -> str:
-    """Dr.Jit's LLVM target features with "+fast-gather" added when FAST_GATHER is set and LLVM would
-    otherwise expand gathers (AVX2 without AVX-512), or as Dr.Jit chose them when not. Called by each
-    render (a string comparison when nothing changes); kernels compiled for the other target stay
-    cached apart, since the target is part of a kernel's code. Returns the features in use."""
+def llvm_target(fast_gather: bool = True) -> str:
+    """Dr.Jit's LLVM target features with "+fast-gather" added when ``fast_gather`` and FAST_GATHER
+    are set and LLVM would otherwise expand gathers (AVX2 without AVX-512), or as Dr.Jit chose them.
+    Each render calls it (a string comparison when nothing changes); Dr.Jit reads the target when it
+    assembles a kernel, and kernels compiled for the other target stay cached apart (the target is
+    part of a kernel's code). Returns the features in use."""
     if "core" not in _target:
         _target["core"] = _core()
         if _target["core"] is not None:
@@ -61,12 +68,27 @@ def llvm_target() -> str:
     cpu, base, width = _target["base"]
     expands = b"+avx2" in base.split(b",") and b"+avx512f" not in base.split(b",") \
         and b"+fast-gather" not in base.split(b",")
-    want = base + b",+fast-gather" if FAST_GATHER and expands else base
+    want = base + b",+fast-gather" if fast_gather and FAST_GATHER and expands else base
     if want != _target["set"]:
         _target["core"][3](cpu, want, width)
         _target["set"] = want
     return want.decode()
 
+
+@contextlib.contextmanager
+def gathers(T, fast: bool):
+    """Kernels evaluated inside are compiled with fast gathers (``fast``, as the kernels over
+    triangles are) or with LLVM's own choice (the kernels over pixels and samples; see FAST_GATHER);
+    the target in use before is restored after. A no-op off the LLVM backend."""
+    if T.name != "llvm" or _target.get("core") is None:
+        yield
+        return
+    before = _target["set"] != _target["base"][1]
+    llvm_target(fast_gather=fast)
+    try:
+        yield
+    finally:
+        llvm_target(fast_gather=before)
 
 
 @dataclasses.dataclass(frozen=True)

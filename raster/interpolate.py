@@ -23,7 +23,7 @@ import math
 import drjit as dr
 import numpy as np
 
-from . import coverage, depth, shade, vertex
+from . import backend, coverage, depth, shade, vertex
 from .backend import Types
 from .coverage import ScreenTriangles
 from .errors import RasterError
@@ -84,7 +84,8 @@ def prepare_rows(T, st: ScreenTriangles, specs: dict) -> None:
     for key in todo:
         tables[key] = _rows(T, specs[key]())
     if todo:                            # (dr.eval() of nothing would evaluate everything pending)
-        dr.eval(*[tables[key][0] for key in todo])
+        with backend.gathers(T, fast=True):         # a kernel over triangles (backend.FAST_GATHER)
+            dr.eval(*[tables[key][0] for key in todo])
 
 
 def core_columns(T, st: ScreenTriangles) -> list:

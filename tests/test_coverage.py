@@ -350,3 +350,31 @@ def test_llvm_gather_instructions_change_no_bit(spp, monkeypatch):
     assert a.alpha.mean() > 0.5 and np.ptp(a.aovs["triangle"]) > 100
     for x, y in ((a.rgb, b.rgb), (a.alpha, b.alpha), (a.z, b.z), *((a.aovs[k], b.aovs[k]) for k in a.aovs)):
         np.testing.assert_array_equal(x, y)
+
+
+def test_gather_instructions_only_in_the_kernels_over_triangles(monkeypatch):
+    """backend.FAST_GATHER compiles the kernels over triangles with the gather instruction and those
+    over pixels with LLVM's own gathers (faster there at run time): in one frame, a kernel with
+    "+fast-gather" in its target, and none of the kernels over the film's pixels (the tiled z-buffer,
+    the shading) with it."""
+    import re
+    import drjit as dr
+    from raster import backend
+    s = _mixed_scene(1)
+    backend.llvm_target()
+    base = (backend._target.get("base") or (None, b""))[1].split(b",")
+    if backend._target.get("core") is None or b"+avx2" not in base or b"+avx512f" in base:
+        pytest.skip("no jit_llvm_set_target here, or LLVM gathers with the instruction on this CPU already")
+    monkeypatch.setattr(backend, "FAST_GATHER", True)
+    captured, history = [], dr.kernel_history
+    def keep():
+        h = history()
+        captured.extend(h)
+        return h
+    monkeypatch.setattr(dr, "kernel_history", keep)
+    pipeline.render(s, kernel_stats=True)
+    fast = {i: b"+fast-gather" in re.search(r'"target-features"="([^"]*)"', k["ir"].getvalue()).group(1).encode()
+            for i, k in enumerate(captured) if k.get("ir") is not None and k["ir"].getvalue()}
+    pixels = [i for i in fast if captured[i]["size"] == s.film.width * s.film.height]
+    assert any(fast.values()) and len(pixels) >= 2
+    assert not any(fast[i] for i in pixels)
