@@ -23,8 +23,8 @@ from .scene import BACKENDS, PRECISIONS
 # instruction, the quad's tiled pass 7%), and the per-triangle kernels' run time is negligible. So,
 # with FAST_GATHER, the kernels over triangles (geometry, setup, binning, the packed tables) are
 # compiled with LLVM's "+fast-gather" tuning added to Dr.Jit's LLVM target, and those over pixels
-# and samples (the z-buffer, the fragments, the resolve) without it (gathers(T, fast=False)). Either way
-# every value is the same bits.
+# and samples (the z-buffer, the fragments, the resolve) without it (gathers(T, fast=False)).
+# Either way every value is the same bits.
 FAST_GATHER = True
 
 # Batch.compact evaluates its flags with the fields and counts them as one reduction (off: a kernel
