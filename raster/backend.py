@@ -18,13 +18,12 @@ from .scene import BACKENDS, PRECISIONS
 # LLVM lowers a masked gather to the AVX2 gather instruction only on CPUs it tunes as having fast
 # gathers (Intel from Skylake on, and any CPU with AVX-512). On the others, AMD's Zen among them, it
 # expands every gather into one branch and one load per lane, which costs some 3 ms of LLVM compile
-# per gather in a kernel. At run time the expanded gathers were the faster ones here for the passes
+# per gather in a kernel. At run time the expanded gathers were the faster ones here in the passes
 # over samples (the shading, the resolve and the pixel rate's kernels took 7-65% longer with the
-# instruction, the quad's tiled pass 7%), and the per-triangle kernels' run time is negligible. So,
-# with FAST_GATHER, the kernels over triangles (geometry, setup, binning, the packed tables) are
-# compiled with LLVM's "+fast-gather" tuning added to Dr.Jit's LLVM target, and those over pixels
-# and samples (the z-buffer, the fragments, the resolve) without it (gathers(T, fast=False)).
-# Either way every value is the same bits.
+# instruction, the quad's tiled pass 7%). So, with FAST_GATHER, only the packed tables' kernels
+# (interpolate.prepare_rows: one row per triangle, 18 gathers in Spot's) are compiled with LLVM's
+# "+fast-gather" tuning added to Dr.Jit's LLVM target (gathers(T, fast=True)); every other kernel
+# with Dr.Jit's own target. Either way every value is the same bits.
 FAST_GATHER = True
 
 # Batch.compact evaluates its flags with the fields and counts them as one reduction (off: a kernel
@@ -48,47 +47,45 @@ def _core():
     return cpu, features, width, set_target
 
 
-_target = {}        # the target Dr.Jit chose ("base") and the one last set ("set")
+_target = {}        # Dr.Jit's own target ("cpu", "base", "width"), the fast one ("fast"), the one set ("set")
 
 
-def llvm_target(fast_gather: bool = True) -> str:
-    """Dr.Jit's LLVM target features with "+fast-gather" added when ``fast_gather`` and FAST_GATHER
-    are set and LLVM would otherwise expand gathers (AVX2 without AVX-512), or as Dr.Jit chose them.
-    Each render calls it (a string comparison when nothing changes); Dr.Jit reads the target when it
-    assembles a kernel, and kernels compiled for the other target stay cached apart (the target is
-    part of a kernel's code). Returns the features in use."""
+def llvm_target(fast_gather: bool = False) -> str:
+    """Set Dr.Jit's LLVM target: its own, or with "+fast-gather" added when ``fast_gather`` and
+    FAST_GATHER are set and LLVM would otherwise expand gathers (AVX2 without AVX-512). A comparison
+    when nothing changes (every call split the feature string at first: 0.5 ms of a 16 x 16 frame).
+    Dr.Jit reads the target when it assembles a kernel, and kernels compiled for the other target
+    stay cached apart (the target is part of a kernel's code). Returns the features in use."""
     if "core" not in _target:
-        _target["core"] = _core()
-        if _target["core"] is not None:
-            cpu, features, width, _ = _target["core"]
-            _target["base"] = (cpu(), features() or b"", width())
-            _target["set"] = _target["base"][1]
+        _target["core"] = core = _core()
+        if core is not None:
+            cpu, features, width, _ = core
+            base = features() or b""
+            flags = base.split(b",")
+            expands = b"+avx2" in flags and b"+avx512f" not in flags and b"+fast-gather" not in flags
+            _target.update(cpu=cpu(), width=width(), base=base, set=base,
+                           fast=base + b",+fast-gather" if expands else base)
     if _target["core"] is None:
         return ""
-    cpu, base, width = _target["base"]
-    expands = b"+avx2" in base.split(b",") and b"+avx512f" not in base.split(b",") \
-        and b"+fast-gather" not in base.split(b",")
-    want = base + b",+fast-gather" if fast_gather and FAST_GATHER and expands else base
-    if want != _target["set"]:
-        _target["core"][3](cpu, want, width)
+    want = _target["fast"] if fast_gather and FAST_GATHER else _target["base"]
+    if want is not _target["set"]:               # (the same objects: identity is enough)
+        _target["core"][3](_target["cpu"], want, _target["width"])
         _target["set"] = want
     return want.decode()
 
 
 @contextlib.contextmanager
-def gathers(T, fast: bool):
-    """Kernels evaluated inside are compiled with fast gathers (``fast``, as the kernels over
-    triangles are) or with LLVM's own choice (the kernels over pixels and samples; see FAST_GATHER);
-    the target in use before is restored after. A no-op off the LLVM backend."""
-    if T.name != "llvm" or _target.get("core") is None:
+def gathers(T, fast: bool = True):
+    """Kernels evaluated inside are compiled with fast gathers (``fast``; see FAST_GATHER), and
+    Dr.Jit's own target is set again after. A no-op off the LLVM backend."""
+    if T.name != "llvm":
         yield
         return
-    before = _target["set"] != _target["base"][1]
     llvm_target(fast_gather=fast)
     try:
         yield
     finally:
-        llvm_target(fast_gather=before)
+        llvm_target(fast_gather=False)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -21,7 +21,7 @@ from __future__ import annotations
 import drjit as dr
 import numpy as np
 
-from . import backend, coverage
+from . import coverage
 from .backend import Types
 from .coverage import ScreenTriangles
 
@@ -186,8 +186,7 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
         return (s + 1,)
 
     dr.while_loop(state=(dr.zeros(T.UInt32, dr.width(tri)),), cond=lambda s: s < S, body=body)
-    with backend.gathers(T, fast=False):            # a kernel over samples (backend.FAST_GATHER)
-        dr.eval(vis)
+    dr.eval(vis)
     return vis
 
 
@@ -306,8 +305,7 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, patt
         vis = dr.empty(T.UInt64, width * height * S)
         for s in range(S):
             dr.scatter(vis, keys[s], lane * S + s)
-    with backend.gathers(T, fast=False):            # a kernel over pixels (backend.FAST_GATHER)
-        dr.eval(vis)
+    dr.eval(vis)
     return vis
 
 

@@ -84,7 +84,7 @@ def prepare_rows(T, st: ScreenTriangles, specs: dict) -> None:
     for key in todo:
         tables[key] = _rows(T, specs[key]())
     if todo:                            # (dr.eval() of nothing would evaluate everything pending)
-        with backend.gathers(T, fast=True):         # a kernel over triangles (backend.FAST_GATHER)
+        with backend.gathers(T):                    # one row per triangle (backend.FAST_GATHER)
             dr.eval(*[tables[key][0] for key in todo])
 
 

@@ -90,8 +90,6 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True, kern
         if a not in AOVS:
             raise RasterError(f"unknown AOV {a!r} (choose from: {', '.join(AOVS)})")
     T = backend.get(scene.render.backend, scene.render.precision)
-    if T.name == "llvm":
-        backend.llvm_target()
     cam, W, H, spp = scene.camera, scene.film.width, scene.film.height, scene.render.spp
     meshes = [geometry.object_mesh(o) for o in scene.objects]
     # One visibility slot per colour sample, plus one at the pixel centre for Z and the AOVs.
@@ -116,17 +114,14 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True, kern
         rast = rasterize.run(T, g.clip, g.faces, W, H, pattern, scene.render.cull_backfaces, cam.near, cam.far,
                              budget["total"])                                       # clip -> coverage + z-buffer
         g.clipped = rast.clipped
-        with backend.gathers(T, fast=False):      # kernels over pixels and samples (backend.FAST_GATHER)
-            rgb, alpha, covered, s = fragment.stage(T, scene, g, rast.st, pattern, rast.vis, shader, prune)
-            if z or aovs:
-                zbuf, aov_out = resolve.centre_samples(T, scene, g, rast.st, pattern, S, rast.vis, covered, s,
-                                                       aovs, z)
-    with backend.gathers(T, fast=False):
-        rgb = backend.interleave(T, rgb)
-        alpha = backend.interleave(T, alpha)
-        zbuf = backend.interleave(T, zbuf) if z else None
-        aov_out = {name: backend.interleave(T, a, scattered=True) for name, a in aov_out.items()}
-        dr.eval(rgb, alpha, *([zbuf] if z else []), *aov_out.values())
+        rgb, alpha, covered, s = fragment.stage(T, scene, g, rast.st, pattern, rast.vis, shader, prune)
+        if z or aovs:
+            zbuf, aov_out = resolve.centre_samples(T, scene, g, rast.st, pattern, S, rast.vis, covered, s, aovs, z)
+    rgb = backend.interleave(T, rgb)
+    alpha = backend.interleave(T, alpha)
+    zbuf = backend.interleave(T, zbuf) if z else None
+    aov_out = {name: backend.interleave(T, a, scattered=True) for name, a in aov_out.items()}
+    dr.eval(rgb, alpha, *([zbuf] if z else []), *aov_out.values())
     dr.sync_thread()
     mark("Z and AOVs")
     elapsed = time.perf_counter() - t0

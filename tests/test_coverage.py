@@ -326,26 +326,48 @@ def test_packed_rows_change_no_bit(spp, monkeypatch):
         np.testing.assert_array_equal(x, y)
 
 
+def _kernels_with_fast_gathers(monkeypatch, s):
+    """Render s with the kernel history captured: (image, {kernel index: has "+fast-gather"}, kernels)."""
+    import re
+    import drjit as dr
+    captured, history = [], dr.kernel_history
+    def keep():
+        h = history()
+        captured.extend(h)
+        return h
+    monkeypatch.setattr(dr, "kernel_history", keep)
+    img = pipeline.render(s, aovs=("normal", "uv", "triangle"), kernel_stats=True)
+    monkeypatch.setattr(dr, "kernel_history", history)
+    fast = {i: b"+fast-gather" in re.search(r'"target-features"="([^"]*)"', k["ir"].getvalue()).group(1).encode()
+            for i, k in enumerate(captured) if k.get("ir") is not None and k["ir"].getvalue()}
+    return img, fast, captured
+
+
+def _gathers_expand_here():
+    from raster import backend
+    backend.llvm_target()
+    base = backend._target.get("base", b"").split(b",")
+    if backend._target.get("core") is None or b"+avx2" not in base or b"+avx512f" in base:
+        pytest.skip("no jit_llvm_set_target here, or LLVM gathers with the instruction on this CPU already")
+
+
 @pytest.mark.parametrize("spp", [1, 4])
 def test_llvm_gather_instructions_change_no_bit(spp, monkeypatch):
-    """With backend.FAST_GATHER, LLVM compiles a masked gather to the AVX2 gather instruction where
-    it would otherwise expand it lane by lane: Dr.Jit's target then has "+fast-gather" (read back
-    from Dr.Jit, not from our copy), and the image, alpha, Z and AOVs are the same bits."""
+    """With backend.FAST_GATHER, LLVM compiles the packed tables' masked gathers to the AVX2 gather
+    instruction where it would otherwise expand them lane by lane: "+fast-gather" is then in some
+    kernel's target (none without), and the image, alpha, Z and AOVs are the same bits."""
     from raster import backend
     s = _mixed_scene(spp)
-    backend.llvm_target()
-    core = backend._target["core"]
-    if core is None or s.render.backend != "llvm":
-        pytest.skip("this Dr.Jit has no jit_llvm_set_target")
-    base = backend._target["base"][1].split(b",")
-    if b"+avx2" not in base or b"+avx512f" in base:
-        pytest.skip("LLVM gathers with the instruction on this CPU already (or it has no AVX2)")
-    images, features = [], []
+    if s.render.backend != "llvm":
+        pytest.skip("an LLVM target")
+    _gathers_expand_here()
+    images, fast = [], []
     for on in (False, True):
         monkeypatch.setattr(backend, "FAST_GATHER", on)
-        images.append(pipeline.render(s, aovs=("normal", "uv", "triangle")))
-        features.append(core[1]().split(b","))
-    assert b"+fast-gather" not in features[0] and b"+fast-gather" in features[1]
+        img, f, _ = _kernels_with_fast_gathers(monkeypatch, s)
+        images.append(img)
+        fast.append(any(f.values()))
+    assert fast == [False, True]
     a, b = images
     assert a.alpha.mean() > 0.5 and np.ptp(a.aovs["triangle"]) > 100
     for x, y in ((a.rgb, b.rgb), (a.alpha, b.alpha), (a.z, b.z), *((a.aovs[k], b.aovs[k]) for k in a.aovs)):
@@ -353,28 +375,19 @@ def test_llvm_gather_instructions_change_no_bit(spp, monkeypatch):
 
 
 def test_gather_instructions_only_in_the_kernels_over_triangles(monkeypatch):
-    """backend.FAST_GATHER compiles the kernels over triangles with the gather instruction and those
-    over pixels with LLVM's own gathers (faster there at run time): in one frame, a kernel with
-    "+fast-gather" in its target, and none of the kernels over the film's pixels (the tiled z-buffer,
-    the shading) with it."""
-    import re
-    import drjit as dr
+    """backend.FAST_GATHER compiles the packed tables (one row per triangle) with the gather
+    instruction and every other kernel with LLVM's own gathers (faster at run time over pixels):
+    in one frame, a kernel over the triangles with "+fast-gather" in its target, and none of the
+    kernels over the film's pixels (the tiled z-buffer, the shading) with it."""
     from raster import backend
     s = _mixed_scene(1)
-    backend.llvm_target()
-    base = (backend._target.get("base") or (None, b""))[1].split(b",")
-    if backend._target.get("core") is None or b"+avx2" not in base or b"+avx512f" in base:
-        pytest.skip("no jit_llvm_set_target here, or LLVM gathers with the instruction on this CPU already")
+    _gathers_expand_here()
     monkeypatch.setattr(backend, "FAST_GATHER", True)
-    captured, history = [], dr.kernel_history
-    def keep():
-        h = history()
-        captured.extend(h)
-        return h
-    monkeypatch.setattr(dr, "kernel_history", keep)
-    pipeline.render(s, kernel_stats=True)
-    fast = {i: b"+fast-gather" in re.search(r'"target-features"="([^"]*)"', k["ir"].getvalue()).group(1).encode()
-            for i, k in enumerate(captured) if k.get("ir") is not None and k["ir"].getvalue()}
-    pixels = [i for i in fast if captured[i]["size"] == s.film.width * s.film.height]
-    assert any(fast.values()) and len(pixels) >= 2
+    _, fast, kernels = _kernels_with_fast_gathers(monkeypatch, s)
+    triangles = {i for i in fast if fast[i]}
+    pixels = [i for i in fast if kernels[i]["size"] == s.film.width * s.film.height]
+    assert triangles and len(pixels) >= 2
+    # the two tables' kernels (the z-buffer's and fragments' rows, the normals' and UVs'): one lane a
+    # screen triangle, fewer than the pixels
+    assert len(triangles) <= 2 and all(kernels[i]["size"] < s.film.width * s.film.height for i in triangles)
     assert not any(fast[i] for i in pixels)
