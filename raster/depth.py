@@ -139,8 +139,11 @@ MATRIX_BINS = 16
 
 
 def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: np.ndarray,
-               near: float, far: float, allocated: int = 0):
-    """The visibility buffer: UInt64 keys, one per sample (index (py W + px) S + s), EMPTY where none."""
+               near: float, far: float, allocated: int = 0, rows=None):
+    """The visibility buffer: UInt64 keys, one per sample (index (py W + px) S + s), EMPTY where none.
+
+    ``rows``: st -> more packed tables (prepare_rows specs), built in the kernel of the z-buffer's
+    own (the fragments' normals and UVs: a kernel, and two switches of LLVM's target, fewer)."""
     S = len(pattern)
     if len(st) == 0:
         return dr.full(T.UInt64, EMPTY, width * height * S)
@@ -158,7 +161,7 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
             specs["core"] = lambda: interpolate.core_columns(T, st)
             if interpolate.SCREEN_ROWS:
                 specs["screen"] = lambda: interpolate.screen_columns(T, st)
-        interpolate.prepare_rows(T, st, specs)
+        interpolate.prepare_rows(T, st, {**specs, **(rows(st) if rows else {})})
     # the tiled pass writes every sample (EMPTY where none of its triangles is): no clearing first
     # (1.2 ms of the full-screen quad's 4.9 at 1024^2)
     vis = _tiled(T, st, big_idx, width, height, pattern, near, far) if dr.width(big_idx) else \

@@ -151,12 +151,21 @@ def per_vertex_and_face(T, scene: Scene, g, sh: Shading) -> dict:
     return out
 
 
-def phong_rows(T, st, g, sh: Shading) -> None:
-    """The rows a phong fragment reads, built in one kernel: the normals', and the UVs' where a texture
-    reads them (a shader without one that reads frag.uv builds its table on first use)."""
-    if interpolate.packed(T):
-        interpolate.prepare_rows(T, st, {**interpolate.vertex_spec(T, st, g.normal, g.faces),
-                                         **(interpolate.vertex_spec(T, st, g.uv, g.faces) if sh.textures else {})})
+def row_specs(T, scene: Scene, st, g) -> dict:
+    """The packed tables a phong fragment reads (prepare_rows specs): the normals', and the UVs' where
+    a texture reads them (a shader without one that reads frag.uv builds its table on first use);
+    none without a phong object or packed rows."""
+    if not interpolate.packed(T) or not any(scene.shading_of(o) == "phong" for o in scene.objects):
+        return {}
+    textured = any(o.material.texture is not None for o in scene.objects)       # (Shading.textures)
+    return {**interpolate.vertex_spec(T, st, g.normal, g.faces),
+            **(interpolate.vertex_spec(T, st, g.uv, g.faces) if textured else {})}
+
+
+def phong_rows(T, scene: Scene, st, g) -> None:
+    """The rows a phong fragment reads (row_specs), built in one kernel if the z-buffer's kernel did
+    not build them (the pipeline asks it to: rasterize.run's rows)."""
+    interpolate.prepare_rows(T, st, row_specs(T, scene, st, g))
 
 
 def _black(T):
@@ -182,7 +191,7 @@ def shade_samples(T, scene: Scene, g, st, pattern, S: int, vis, idx, sh: Shading
 
     def colour_of(f, sub, sub_at):
         if f == "phong" and not symbolic:
-            phong_rows(T, st, g, sh)
+            phong_rows(T, scene, st, g)
         frag, prim, beta = fragments(T, scene, g, st, pattern, S, vis, sub, sub_at)
         if f == "phong":
             return sh.run(frag)
@@ -282,8 +291,7 @@ def stage(T, scene: Scene, g, st, pattern, vis, shader=None, prune: bool = True)
         # z-buffer and the shading, which is traced while the z-buffer's kernels run.
         idx = dr.arange(T.UInt32, W * H)
         pre = per_vertex_and_face(T, scene, g, sh)
-        if any(scene.shading_of(o) == "phong" for o in scene.objects):
-            phong_rows(T, st, g, sh)         # before the symbolic region (interpolate.has_rows)
+        phong_rows(T, scene, st, g)          # before the symbolic region (interpolate.has_rows)
         colour = dr.if_stmt(args=(idx,), cond=covered,
                             true_fn=lambda idx: shade_samples(T, scene, g, st, pattern, S, vis, idx, sh, pre=pre),
                             false_fn=lambda idx: _black(T))

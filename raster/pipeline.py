@@ -112,7 +112,7 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True, kern
     if n_tris:
         g = vertex_stage(T, scene, meshes)                                          # vertex
         rast = rasterize.run(T, g.clip, g.faces, W, H, pattern, scene.render.cull_backfaces, cam.near, cam.far,
-                             budget["total"])                                       # clip -> coverage + z-buffer
+                             budget["total"], lambda st: fragment.row_specs(T, scene, st, g))   # clip -> z-buffer
         g.clipped = rast.clipped
         rgb, alpha, covered, s = fragment.stage(T, scene, g, rast.st, pattern, rast.vis, shader, prune)
         if z or aovs:

@@ -102,10 +102,11 @@ class Raster:
 
 
 def run(T: Types, clip_pos, faces, width: int, height: int, pattern: np.ndarray, cull_backfaces: bool = False,
-        near: float = 0.0, far: float = math.inf, allocated: int = 0) -> Raster:
-    """The stages on Dr.Jit arrays: clip_pos Array4f per vertex, faces 3 x UInt32 per triangle."""
+        near: float = 0.0, far: float = math.inf, allocated: int = 0, rows=None) -> Raster:
+    """The stages on Dr.Jit arrays: clip_pos Array4f per vertex, faces 3 x UInt32 per triangle;
+    ``rows``: st -> packed tables for later stages, built with the z-buffer's (depth.visibility)."""
     st, clipped = triangles(T, clip_pos, faces, width, height, cull_backfaces)
-    vis = depth.visibility(T, st, width, height, pattern, near, far, allocated)
+    vis = depth.visibility(T, st, width, height, pattern, near, far, allocated, rows)
     mark("coverage + z-buffer", vis)
     return Raster(T, width, height, pattern, st, vis, clipped, faces)
 
