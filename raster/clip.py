@@ -74,10 +74,10 @@ def orientation(t: Triangles):
             + c.x * (a.y * b.w - b.y * a.w))
 
 
-def cull(T: Types, t: Triangles, cull_backfaces: bool, width: int | None = None, height: int | None = None):
+def cull(T: Types, t: Triangles, cull_backfaces: bool, width: int, height: int) -> tuple[Triangles, int]:
     """Drop triangles wholly outside one frustum plane and, if asked, those facing away.
 
-    With the film's ``width`` and ``height``, also returns which of clip's planes the kept triangles
+    Also returns which of clip's planes (for the film's ``width`` and ``height``) the kept triangles
     cross (clip's ``crossed``), from their flags evaluated in the same kernel as the triangles (it was
     a kernel of its own in clip)."""
     keep = T.Bool(True)
@@ -85,8 +85,6 @@ def cull(T: Types, t: Triangles, cull_backfaces: bool, width: int | None = None,
         keep &= ~(_outside(t.c0, plane) & _outside(t.c1, plane) & _outside(t.c2, plane))
     if cull_backfaces:
         keep &= orientation(t) > 0
-    if width is None:
-        return t.compact(keep)
     mask = dr.select(keep, crossings(T, t, clip_planes(width, height)), 0)
     t = t.compact(keep, mask)
     return t, _or(mask)
@@ -186,22 +184,18 @@ def _or(mask) -> int:
     return int(np.bitwise_or.reduce(mask.numpy())) if dr.width(mask) else 0
 
 
-def clip(T: Types, t: Triangles, width: int, height: int, crossed: int | None = None) -> tuple[Triangles, bool]:
+def clip(T: Types, t: Triangles, width: int, height: int, crossed: int) -> tuple[Triangles, bool]:
     """Clip against the near plane and the guard band, skipping planes no triangle crosses
-    (``crossed``, bit k for plane k of clip_planes, as cull gives it; computed here if None).
+    (``crossed``, bit k for plane k of clip_planes, as cull gives it).
 
     Returns the triangles and whether any was clipped (if none, every q is a unit vector).
     """
     planes = clip_planes(width, height)
     if len(t) == 0:
         return t, False
-    # which planes any triangle crosses, in one reduction (one read back, not one per plane); a
+    # which planes any triangle crosses is one reduction (one read back, not one per plane); a
     # triangle clipped by one plane lies inside the others' half-spaces if it did before (its new
     # vertices are on its edges), so the set does not grow while clipping
-    if crossed is None:
-        mask = crossings(T, t, planes)
-        dr.eval(mask)
-        crossed = _or(mask)
     for k, plane in enumerate(planes):
         if crossed >> k & 1 and len(t):
             t = clip_plane(T, t, plane)
