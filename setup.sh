@@ -69,3 +69,10 @@ if [ "$BROWSER" = 1 ]; then
         .venv/bin/pip install -q --disable-pip-version-check -e '.[test,distributed,bench,browser]'
     fi
 fi
+
+# The project's own bytecode. pip compiles an installed package's modules, but not those of an
+# editable install, so Python compiled raster's and cli's sources in every process where it may not
+# write __pycache__ (PYTHONDONTWRITEBYTECODE, a read-only checkout): 0.1 s of a cold
+# `raster render scenes/spot.toml` here (docs/performance.md, "Cold start"). A source edited later
+# is compiled again from its newer timestamp, so this never runs stale code.
+.venv/bin/python -m compileall -q raster cli bench references >/dev/null
