@@ -10,6 +10,7 @@ Z and the AOVs are not averaged: they are point samples at the pixel centre (cen
 from __future__ import annotations
 
 import math
+import sys
 
 import drjit as dr
 import numpy as np
@@ -20,6 +21,24 @@ from .primitive import callable_module
 from .interpolate import fragments, ray_length
 
 FLOAT64_PAST = 16      # samples per pixel past which the box filter sums in float64
+
+# Where a pixel's samples fill its stride (no pixel-centre slot: the RGBA frame) and the stride is a
+# packet's size (2, 4, 8 or 16), each pixel reads its samples of a channel, and their covered flags,
+# as one packet: a contiguous load, where S scalar gathers were S masked gathers that LLVM expands
+# into a branch and a load per lane on CPUs without fast gathers (backend.FAST_GATHER). Off: the
+# scalar gathers (for bench.experiments toggle). The same sums in the same order: the same bits.
+PACKETS = True
+
+
+def _packets(x, pixels, S: int):
+    """Each pixel's S consecutive values of ``x`` (index = pixel * S + s), as rows of one packet gather."""
+    mod = sys.modules[type(x).__module__]          # drjit.llvm or drjit.cuda: the backend's row types
+    row = {dr.VarType.Float32: mod.ArrayXf, dr.VarType.Float64: mod.ArrayXf64, dr.VarType.Bool: mod.ArrayXb}
+    return dr.gather(row[dr.type_v(x)], x, pixels, shape=(S, dr.width(pixels)))
+
+
+def _by_packets(samples_per_pixel: int, stride: int) -> bool:
+    return PACKETS and samples_per_pixel == stride and stride in (2, 4, 8, 16)
 
 
 def box(values, samples_per_pixel: int, stride: int, covered=None):
@@ -36,6 +55,17 @@ def box(values, samples_per_pixel: int, stride: int, covered=None):
         # dr.block_reduce ran one kernel per channel, 5 ms each for 1024^2 x 5 slots (measured)
         leaf = type(values) if dr.depth_v(values) == 1 else type(values[0])
         UInt32 = dr.uint32_array_t(leaf)
+        if _by_packets(samples_per_pixel, stride):
+            pixels = dr.arange(UInt32, dr.width(values) // stride)
+            on = _packets(covered, pixels, stride) if covered is not None else None
+            def mean(channel):
+                # uncovered slots were never written (dr.empty): select, never arithmetic, drops them
+                rows = _packets(channel, pixels, stride)
+                total = rows[0] if on is None else dr.select(on[0], rows[0], 0.0)
+                for k in range(1, stride):
+                    total += rows[k] if on is None else dr.select(on[k], rows[k], 0.0)
+                return total * (1.0 / samples_per_pixel)
+            return mean(values) if dr.depth_v(values) == 1 else type(values)(*[mean(c) for c in values])
         first = dr.arange(UInt32, dr.width(values) // stride) * stride
         def sample(k):
             if covered is None:
@@ -63,8 +93,13 @@ def fraction(covered, samples_per_pixel: int, stride: int):
         count = dr.block_reduce(dr.ReduceOp.Add, dr.select(covered & (slot < samples_per_pixel), UInt32(1),
                                                            UInt32(0)), stride)
         return dr.float32_array_t(UInt32)(count) * (1.0 / samples_per_pixel)
-    first = dr.arange(UInt32, dr.width(covered) // stride) * stride
     count = UInt32(0)
+    if _by_packets(samples_per_pixel, stride):
+        on = _packets(covered, dr.arange(UInt32, dr.width(covered) // stride), stride)
+        for k in range(samples_per_pixel):
+            count += dr.select(on[k], 1, 0)
+        return dr.float32_array_t(UInt32)(count) * (1.0 / samples_per_pixel)
+    first = dr.arange(UInt32, dr.width(covered) // stride) * stride
     for k in range(samples_per_pixel):
         count += dr.select(dr.gather(type(covered), covered, first + k), 1, 0)
     return dr.float32_array_t(UInt32)(count) * (1.0 / samples_per_pixel)

@@ -156,12 +156,15 @@ def test_texture_lookups_are_the_hand_computed_texels():
         raster.texture(img, uv, filter="cubic")
 
 
-def test_resolve_is_the_mean_of_the_covered_samples():
+@pytest.mark.parametrize("S", [2, 3, 4, 8, 16])     # 2, 4, 8, 16: a pixel's samples read as one packet
+def test_resolve_is_the_mean_of_the_covered_samples(S):
     rng = np.random.default_rng(3)
-    s = rng.random((5, 7, 4, 3)).astype(np.float32)
-    covered = rng.random((5, 7, 4)) > 0.3
-    np.testing.assert_allclose(raster.resolve(s, covered), (s * covered[..., None]).mean(2), rtol=1e-6)
-    np.testing.assert_allclose(raster.resolve(s), s.mean(2), rtol=1e-6)
+    s = rng.random((5, 7, S, 3)).astype(np.float32)
+    covered = rng.random((5, 7, S)) > 0.3
+    s[~covered] = np.nan                    # what an uncovered slot holds must not matter
+    want = np.where(covered[..., None], s, 0).mean(2)
+    np.testing.assert_allclose(raster.resolve(s, covered), want, rtol=1e-6)
+    np.testing.assert_allclose(raster.resolve(np.nan_to_num(s)), np.nan_to_num(s).mean(2), rtol=1e-6)
 
 
 def test_shade_is_the_lecture_s_blinn_phong():
@@ -270,15 +273,16 @@ def test_a_shader_reads_perspective_correct_uv_derivatives(tmp_path):
     assert np.abs(ddy[..., 1][same]).max() > 3 * np.abs(ddy[..., 1][same]).min()   # it recedes: the LOD varies
 
 
-@pytest.mark.parametrize("spp", [1, 4])
-def test_a_frame_without_z_is_the_same_rgba_and_spares_the_centre_slot(spp):
+@pytest.mark.parametrize("spp, rate", [(1, "sample"), (4, "sample"), (16, "sample"), (8, "pixel")])
+def test_a_frame_without_z_is_the_same_rgba_and_spares_the_centre_slot(spp, rate):
     """render(z=False) gives the same RGB and A bit for bit, no Z (an EXR without the Z channel),
     and at spp > 1 a z-buffer of spp slots a pixel instead of spp + 1 (the centre slot is for Z and
-    the AOVs only)."""
+    the AOVs only). Without it a pixel's spp slots are one packet for the resolve (resolve.PACKETS);
+    with it, spp + 1 slots, they are gathered one by one."""
     from raster import image
     sc = make_scene([{"shape": "sphere", "subdivisions": 2, "material": {"ks": 0.5}}],
                     lights=[{"type": "point", "position": [2, 2, 2]}, {"type": "ambient"}],
-                    film={"width": 48, "height": 40}, render={"spp": spp})
+                    film={"width": 48, "height": 40}, render={"spp": spp, "shading_rate": rate})
     full, rgba = pipeline.render(sc), pipeline.render(sc, z=False)
     np.testing.assert_array_equal(full.rgb, rgba.rgb)
     np.testing.assert_array_equal(full.alpha, rgba.alpha)
