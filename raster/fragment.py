@@ -269,6 +269,10 @@ def pixel_rate(T, scene: Scene, pattern, S: int, spp: int, vis, idx):
 MASKED = True
 DENSE = 0.75
 
+# At spp > 1 the colour samples are stored spp to a pixel even where the z-buffer has spp + 1 slots
+# (stage). Off: in the z-buffer's layout, S to a pixel (for bench.experiments toggle).
+COLOUR_STRIDE = True
+
 
 def stage(T, scene: Scene, g, st, pattern, vis, shader=None, prune: bool = True):
     """Interpolate, shade and resolve the visible samples of the visibility buffer ``vis``.
@@ -325,24 +329,36 @@ def stage(T, scene: Scene, g, st, pattern, vis, shader=None, prune: bool = True)
             alpha = dr.select(covered, T.Float(1.0), T.Float(0.0))
             mark("shading", rgb, alpha)
         else:
+            # The colour samples are stored spp to a pixel, without the z-buffer's centre slot (S =
+            # spp + 1 where Z or the AOVs are wanted), so that the resolve reads a pixel's samples as
+            # packets (resolve.PACKETS); a sample p S + s of the z-buffer is colour slot p spp + s.
+            C = spp if COLOUR_STRIDE else S
+            slot = (lambda i: i - i // S) if C != S else (lambda i: i)
             if scene.render.shading_rate == "pixel":
                 lanes, sx, sy, count = pixel_rate(T, scene, pattern, S, spp, vis, idx)
                 lead = dr.gather(T.UInt32, idx, lanes)
                 colour = shade_samples(T, scene, g, st, pattern, S, vis, lead, sh, at=(sx, sy))
                 # each leader's colour, weighted by the samples it stands for, in its own slot; the
                 # resolve sums the leaders' slots in order (deterministic, no atomics)
-                samples_rgb = dr.empty(T.Array3f, W * H * S)
-                dr.scatter(samples_rgb, colour * T.Float(count), lead)
-                leaders = dr.zeros(T.Bool, W * H * S)
-                dr.scatter(leaders, True, lead)
+                samples_rgb = dr.empty(T.Array3f, W * H * C)
+                dr.scatter(samples_rgb, colour * T.Float(count), slot(lead))
+                leaders = dr.zeros(T.Bool, W * H * C)
+                dr.scatter(leaders, True, slot(lead))
                 mark("shading", samples_rgb, leaders)
-                rgb = resolve.box(samples_rgb, spp, S, leaders)
+                rgb = resolve.box(samples_rgb, spp, C, leaders)
+                flags, stride = covered, S          # A counts every covered sample, not the leaders
             else:
-                # no memset: the resolve reads only the covered samples' slots
-                samples_rgb = dr.empty(T.Array3f, W * H * S)
-                dr.scatter(samples_rgb, shade_samples(T, scene, g, st, pattern, S, vis, idx, sh), idx)
+                # no memset of the colours: the resolve reads only the covered samples' slots
+                samples_rgb = dr.empty(T.Array3f, W * H * C)
+                dr.scatter(samples_rgb, shade_samples(T, scene, g, st, pattern, S, vis, idx, sh), slot(idx))
+                if C != S:                  # which colour slots are covered, in the colours' layout
+                    on = dr.zeros(T.Bool, W * H * C)
+                    dr.scatter(on, True, slot(idx))
+                else:
+                    on = covered
                 mark("shading", samples_rgb)
-                rgb = resolve.box(samples_rgb, spp, S, covered)
-            alpha = T.Float(resolve.fraction(covered, spp, S))
+                rgb = resolve.box(samples_rgb, spp, C, on)
+                flags, stride = on, C
+            alpha = T.Float(resolve.fraction(flags, spp, stride))
         mark("resolve", rgb, alpha)
     return rgb, alpha, covered, s

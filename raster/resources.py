@@ -21,12 +21,17 @@ from .errors import RasterError
 # a sample holds its 64-bit visibility key, its colour and coverage and their compressed indices
 # (and past 16 spp the float64 resolve's temporaries); a triangle its assembled, clipped and set-up forms
 # and its packed rows (the z-buffer's and the fragments': coverage.rows, interpolate.packed_rows).
+# Per z-buffer slot, the colour samples are spp to a pixel where the slots are spp + 1 (fragment.COLOUR_STRIDE);
+# MSAA's shading rate keeps more alive (the leaders' search, fragment.pixel_rate). Measured peaks per
+# slot: 29.6-38.7 B at sample rate up to 16 spp, 51.0 at 1024 spp, 52.3-53.6 at pixel rate, 43.5-63.0 in
+# double precision (1 to 1024 spp, both rates).
 VERTEX_BYTES = 64          # float32; double precision doubles the float parts
 TRIANGLE_BYTES = 720
-SAMPLE_BYTES = 54
+SAMPLE_BYTES = 42
 SAMPLE_BYTES_1SPP = 36     # one slot a pixel: the shading writes straight into the image (fragment.stage)
-SAMPLE_BYTES_F64_RESOLVE = 84
-SAMPLE_BYTES_DOUBLE = 104
+SAMPLE_BYTES_F64_RESOLVE = 56
+SAMPLE_BYTES_PIXEL_RATE = 58
+SAMPLE_BYTES_DOUBLE = 70
 AOV_BYTES = 9              # per pixel and AOV channel: the channel and its interleaved copy
 CANDIDATE_BYTES = 8
 
@@ -108,12 +113,14 @@ def gib(n: float) -> str:
 
 
 def estimate(vertices: int, triangles: int, width: int, height: int, slots: int, double: bool,
-             aov_channels: int = 0) -> dict:
-    """Bytes at the render's peak, by part; ``aov_channels``: the channels of the AOVs asked for."""
+             aov_channels: int = 0, pixel_rate: bool = False) -> dict:
+    """Bytes at the render's peak, by part; ``aov_channels``: the channels of the AOVs asked for;
+    ``pixel_rate``: MSAA's shading rate (shading_rate = "pixel")."""
     f = 2 if double else 1
     from .resolve import FLOAT64_PAST
-    per = SAMPLE_BYTES_DOUBLE if double else SAMPLE_BYTES_F64_RESOLVE if slots > FLOAT64_PAST + 1 else \
-        SAMPLE_BYTES_1SPP if slots == 1 else SAMPLE_BYTES
+    per = SAMPLE_BYTES_DOUBLE if double else SAMPLE_BYTES_1SPP if slots == 1 else \
+        SAMPLE_BYTES_PIXEL_RATE if pixel_rate else SAMPLE_BYTES_F64_RESOLVE if slots > FLOAT64_PAST + 1 else \
+        SAMPLE_BYTES
     parts = {"vertices": vertices * VERTEX_BYTES * f, "triangles": triangles * TRIANGLE_BYTES,
              "samples": width * height * (slots * per + aov_channels * AOV_BYTES * f)}
     parts["total"] = sum(parts.values())
@@ -125,9 +132,9 @@ def _where(backend: str) -> str:
 
 
 def check(vertices: int, triangles: int, width: int, height: int, slots: int, double: bool,
-          backend: str = "llvm", aov_channels: int = 0) -> dict:
+          backend: str = "llvm", aov_channels: int = 0, pixel_rate: bool = False) -> dict:
     """Raise a RasterError naming the estimate and what to lower when the render cannot fit."""
-    e = estimate(vertices, triangles, width, height, slots, double, aov_channels)
+    e = estimate(vertices, triangles, width, height, slots, double, aov_channels, pixel_rate)
     limit = available(backend)
     if e["total"] > limit:
         biggest = max(("triangles", "samples", "vertices"), key=lambda k: e[k])

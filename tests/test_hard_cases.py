@@ -305,11 +305,12 @@ def test_resource_guard_refuses_before_allocating(monkeypatch):
 ALL_AOVS = ("position", "normal", "uv", "triangle")
 
 
-@pytest.mark.parametrize("width,spp,subdivisions,precision,aovs", [
-    (512, 16, 3, "single", ()), (1024, 4, 3, "single", ()), (1024, 1, 3, "single", ()), (256, 1, 7, "single", ()),
-    (512, 16, 3, "double", ()), (128, 1024, 2, "single", ()), (1024, 1, 3, "single", ALL_AOVS),
-    (1024, 4, 3, "single", ALL_AOVS)])
-def test_memory_estimate_matches_the_measured_peak(width, spp, subdivisions, precision, aovs):
+@pytest.mark.parametrize("width,spp,subdivisions,precision,aovs,rate", [
+    (512, 16, 3, "single", (), "sample"), (1024, 4, 3, "single", (), "sample"), (1024, 1, 3, "single", (), "sample"),
+    (256, 1, 7, "single", (), "sample"), (512, 16, 3, "double", (), "sample"), (128, 1024, 2, "single", (), "sample"),
+    (1024, 1, 3, "single", ALL_AOVS, "sample"), (1024, 4, 3, "single", ALL_AOVS, "sample"),
+    (512, 8, 3, "single", (), "pixel"), (512, 4, 3, "double", (), "pixel")])
+def test_memory_estimate_matches_the_measured_peak(width, spp, subdivisions, precision, aovs, rate):
     """The guard's estimate against Dr.Jit's own watermark of a warm render (the malloc cache flushed
     first, or the watermark counts freed blocks): never under (it under-counted by 1.8x at 512^2, 16
     spp and 1024^2, 4 spp, and by 2.0x with every AOV at 1 spp), and not so far over that it refuses
@@ -318,7 +319,8 @@ def test_memory_estimate_matches_the_measured_peak(width, spp, subdivisions, pre
     from raster import backend
     sc = make_scene([{"shape": "sphere", "subdivisions": subdivisions, "material": {"ks": 0.5}}],
                     lights=[{"type": "point", "position": [2, 2, 2]}, {"type": "ambient"}],
-                    film={"width": width, "height": width}, render={"spp": spp, "precision": precision})
+                    film={"width": width, "height": width},
+                    render={"spp": spp, "precision": precision, "shading_rate": rate})
     T = backend.get("llvm", precision)
     pipeline.render(sc, aovs=aovs)
     m = geometry.object_mesh(sc.objects[0])
@@ -330,7 +332,7 @@ def test_memory_estimate_matches_the_measured_peak(width, spp, subdivisions, pre
     pipeline.render(sc, aovs=aovs)
     peak = dr.detail.malloc_watermark(T.backend) - baseline
     est = resources.estimate(len(m.positions), len(m.faces), width, width, spp + (spp > 1), precision == "double",
-                             sum(pipeline.AOV_CHANNELS[a] for a in aovs))
+                             sum(pipeline.AOV_CHANNELS[a] for a in aovs), rate == "pixel")
     assert 1.0 <= est["total"] / peak <= 1.5, f"estimate {est['total'] / 2**20:.1f} MiB, peak {peak / 2**20:.1f} MiB"
 
 
