@@ -42,17 +42,31 @@ class Triangles(Batch):
 
 
 
-def assemble(T: Types, clip, faces) -> Triangles:
+def vertex_rows(T: Types, *parts):
+    """The clip-space vertices side by side (x y z w x y z w ...), so that assembly reads each as one
+    packet gather, not four: scattered, not evaluated (the vertex stage evaluates it with the
+    vertices, in its kernels). ``parts``: Array4f, one after the other (the objects' vertices: the
+    vertex stage's concatenation of them is a pending scatter, which Dr.Jit cannot read in the kernel
+    that writes it)."""
+    flat = dr.empty(T.Float, 4 * sum(dr.width(c.x) for c in parts))
+    base = 0
+    for c in parts:
+        n = dr.width(c.x)
+        dr.scatter(flat, c, dr.arange(T.UInt32, n) + base if base else dr.arange(T.UInt32, n))
+        base += n
+    return flat
+
+
+def assemble(T: Types, clip, faces, rows=None) -> Triangles:
     """Primitive assembly: gather the three clip-space vertices of every triangle.
 
-    clip: Array4f per vertex; faces: (UInt32, UInt32, UInt32) vertex indices.
+    clip: Array4f per vertex; faces: (UInt32, UInt32, UInt32) vertex indices; rows: clip's
+    vertex_rows where the caller has them (else they are made here, a kernel of their own).
     """
     f0, f1, f2 = faces
     n = dr.width(f0)
     one, zero = dr.full(T.Float, 1.0, n), dr.zeros(T.Float, n)
-    # the vertices side by side (x y z w x y z w ...), so that each is one packet gather, not four
-    flat = dr.empty(T.Float, 4 * dr.width(clip.x))
-    dr.scatter(flat, clip, dr.arange(T.UInt32, dr.width(clip.x)))
+    flat = vertex_rows(T, clip) if rows is None else rows
     dr.eval(flat)
     return Triangles(dr.gather(T.Array4f, flat, f0), dr.gather(T.Array4f, flat, f1),
                      dr.gather(T.Array4f, flat, f2),

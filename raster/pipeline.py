@@ -69,7 +69,7 @@ def geometry_stages(T, scene: Scene, meshes):
     """vertex -> assemble -> cull -> clip -> setup: the screen triangles ready for coverage."""
     g = vertex_stage(T, scene, meshes)
     st, g.clipped = rasterize.triangles(T, g.clip, g.faces, scene.film.width, scene.film.height,
-                                        scene.render.cull_backfaces)
+                                        scene.render.cull_backfaces, g.clip_rows)
     return g, st
 
 
@@ -112,7 +112,8 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True, kern
     if n_tris:
         g = vertex_stage(T, scene, meshes)                                          # vertex
         rast = rasterize.run(T, g.clip, g.faces, W, H, pattern, scene.render.cull_backfaces, cam.near, cam.far,
-                             budget["total"], lambda st: fragment.row_specs(T, scene, st, g))   # clip -> z-buffer
+                             budget["total"], lambda st: fragment.row_specs(T, scene, st, g), g.clip_rows)
+                                                                                    # clip -> z-buffer
         g.clipped = rast.clipped
         rgb, alpha, covered, s = fragment.stage(T, scene, g, rast.st, pattern, rast.vis, shader, prune)
         if z or aovs:

@@ -24,9 +24,10 @@ from .primitive import callable_module
 from .profile import mark
 
 
-def triangles(T: Types, clip_pos, faces, width: int, height: int, cull_backfaces: bool = False):
-    """assemble -> cull -> clip -> setup: (the screen triangles ready for coverage, whether any was clipped)."""
-    tris = clip.assemble(T, clip_pos, faces)
+def triangles(T: Types, clip_pos, faces, width: int, height: int, cull_backfaces: bool = False, clip_rows=None):
+    """assemble -> cull -> clip -> setup: (the screen triangles ready for coverage, whether any was clipped).
+    ``clip_rows``: clip.vertex_rows of clip_pos, where the vertex stage made them."""
+    tris = clip.assemble(T, clip_pos, faces, clip_rows)
     tris, crossed = clip.cull(T, tris, cull_backfaces, width, height)
     tris, clipped = clip.clip(T, tris, width, height, crossed)
     mark("clip", *tris.fields())
@@ -102,10 +103,11 @@ class Raster:
 
 
 def run(T: Types, clip_pos, faces, width: int, height: int, pattern: np.ndarray, cull_backfaces: bool = False,
-        near: float = 0.0, far: float = math.inf, allocated: int = 0, rows=None) -> Raster:
+        near: float = 0.0, far: float = math.inf, allocated: int = 0, rows=None, clip_rows=None) -> Raster:
     """The stages on Dr.Jit arrays: clip_pos Array4f per vertex, faces 3 x UInt32 per triangle;
-    ``rows``: st -> packed tables for later stages, built with the z-buffer's (depth.visibility)."""
-    st, clipped = triangles(T, clip_pos, faces, width, height, cull_backfaces)
+    ``rows``: st -> packed tables for later stages, built with the z-buffer's (depth.visibility);
+    ``clip_rows``: clip.vertex_rows of clip_pos, where the vertex stage made them."""
+    st, clipped = triangles(T, clip_pos, faces, width, height, cull_backfaces, clip_rows)
     vis = depth.visibility(T, st, width, height, pattern, near, far, allocated, rows)
     mark("coverage + z-buffer", vis)
     return Raster(T, width, height, pattern, st, vis, clipped, faces)

@@ -21,7 +21,7 @@ import functools
 import drjit as dr
 import numpy as np
 
-from . import backend, geometry
+from . import backend, clip as clipping, geometry
 from .backend import Types
 from .errors import RasterError
 
@@ -134,6 +134,7 @@ class Geometry:
     vobj: object        # UInt32 per vertex: its object's index
     clipped: bool = True    # whether clipping cut any triangle (set by geometry_stages)
     attributes: dict = dataclasses.field(default_factory=dict)   # name -> Float / Array2f..4f per vertex
+    clip_rows: object = None    # clip as assembly reads it (clip.vertex_rows), made in the vertices' kernel
 
 
 @dataclasses.dataclass
@@ -205,8 +206,13 @@ def vertex_stage(T, scene, meshes: list[geometry.Mesh], view_proj: np.ndarray) -
                  cat(vobjs), attributes=attributes)
     if scene.render.vertex_shader:
         run_vertex_shader(T, scene, g, view_proj)
-    dr.eval(g.world, g.normal, g.uv, g.clip, *g.faces, g.obj, g.vobj, *g.attributes.values())   # one kernel:
-    return g                                                             # every later stage gathers from these
+        dr.eval(g.clip)                 # (computed from the concatenated vertices, pending scatters)
+        g.clip_rows = clipping.vertex_rows(T, g.clip)
+    else:
+        g.clip_rows = clipping.vertex_rows(T, *clips)
+    dr.eval(g.world, g.normal, g.uv, g.clip, g.clip_rows, *g.faces, g.obj, g.vobj,   # one kernel: every later
+            *g.attributes.values())                                              # stage gathers from these
+    return g
 
 
 def run_vertex_shader(T, scene, g: Geometry, view_proj: np.ndarray) -> None:
