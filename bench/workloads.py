@@ -82,13 +82,19 @@ def _stats(prefix: str, times: list) -> dict:
     return {f"{prefix}_ms": 1e3 * med, f"{prefix}_ms_min": 1e3 * min(times), f"{prefix}_ms_max": 1e3 * max(times)}
 
 
+BLOCKS = 3     # turns of each side alone (run_one)
+
+
 def run_one(name, doc, spp, size_name, repeats, gl=None, rate: str | None = None) -> dict:
     """One row: our warm frames, and with ``gl`` llvmpipe's, timed three ways.
 
-    Each side alone (``repeats`` frames of ours, then of GL's), then alternating frame by frame.
+    Each side alone, in BLOCKS turns (a block of ours, then one of GL's, BLOCKS times; each block's
+    first frame wakes that side's threads and is not timed), then alternating frame by frame.
     Alternating slowed GL by up to 1.6x here (the full-screen quad: 11 ms alone, 18 alternating),
     and ours by little: Dr.Jit's worker threads and llvmpipe's share the same cores. The ratio is
     therefore taken from each side alone, each at its best; the alternating one is kept beside it.
+    The turns give both sides the same drift of this shared machine: one block each, seconds apart,
+    put GL's Spot at 1080p at 28.7-45.3 ms from run to run with our frame unchanged.
     GL's RGBA8 + back-face-culling frame is timed too, as information.
     """
     sc = make(doc, SIZES[size_name], spp, rate)
@@ -103,10 +109,19 @@ def run_one(name, doc, spp, size_name, repeats, gl=None, rate: str | None = None
            "triangles": first.stats["triangles"], "ours_cold_ms": 1e3 * cold,
            "ours_compile_ms": 1e3 * first.stats["compile_s"]}
     prep = gl.prepare(sc) if gl else None
-    img, ours_t = _time(frame, repeats)
     if prep:
-        gl.render(prep)                                 # GL's cold frame (shader compile), not timed
-        glimg, gl_alone = _time(lambda: gl.render(prep), repeats)
+        per = -(-repeats // BLOCKS)
+        ours_t, gl_alone = [], []
+        for _ in range(BLOCKS):
+            frame()                                     # wakes our threads after GL's turn: not timed
+            img, t = _time(frame, per)
+            ours_t += t
+            gl.render(prep)                             # GL's first frame of its turn (the first time,
+            glimg, t = _time(lambda: gl.render(prep), per)  # its shader compile): not timed
+            gl_alone += t
+    else:
+        img, ours_t = _time(frame, repeats)
+    if prep:
         ours_alt, gl_alt = [], []
         for _ in range(repeats):                        # alternate, so both see the same machine state
             img, t = _time(frame, 1)
