@@ -233,6 +233,8 @@ def pixel_rate(T, scene: Scene, pattern, S: int, spp: int, vis, idx):
     s = idx - pixel * S
     tri = dr.gather(T.UInt64, vis, idx) & 0xFFFFFFFF
     n = dr.width(idx)
+    if PIXEL_RATE_PACKETS and S == spp and S in (2, 4, 8, 16):
+        return _pixel_rate_packets(T, scene, pattern, S, vis, idx, pixel, s, tri)
 
     # a sample leads when no earlier sample of its pixel shows its triangle (s / 2 gathers on average)
     def earlier(k, lead):
@@ -257,6 +259,35 @@ def pixel_rate(T, scene: Scene, pattern, S: int, spp: int, vis, idx):
     _, count, cx, cy = dr.while_loop(state=(dr.zeros(T.UInt32, m), dr.zeros(T.UInt32, m), dr.zeros(F64, m),
                                             dr.zeros(F64, m)),
                                      cond=lambda k, *_: k < spp, body=gather_same)
+    c = F64(count)
+    py = lpixel // W
+    return lanes, F64(lpixel - py * W) + cx / c, F64(py) + cy / c, count
+
+
+# pixel_rate where a pixel's slots are its samples and a packet's size (the RGBA frame): each lane
+# reads its pixel's keys as one packet, and the loops over the samples are unrolled (for
+# bench.experiments toggle; off: the loops' scalar gathers, the same bits)
+PIXEL_RATE_PACKETS = True
+
+
+def _pixel_rate_packets(T, scene: Scene, pattern, S: int, vis, idx, pixel, s, tri):
+    """pixel_rate with each pixel's S keys read as one packet (resolve.packets)."""
+    W = scene.film.width
+    F64 = dr.float64_array_t(T.Float)
+    keys = resolve.packets(vis, pixel, S)
+    lead = dr.full(T.Bool, True, dr.width(idx))
+    for k in range(S - 1):                  # an earlier sample (k < s) showing the same triangle
+        lead &= (s <= k) | ((keys[k] & 0xFFFFFFFF) != tri)
+    lanes = dr.compress(lead)
+    lpixel, ltri = dr.gather(T.UInt32, pixel, lanes), dr.gather(T.UInt64, tri, lanes)
+    m = dr.width(lanes)
+    lkeys = resolve.packets(vis, lpixel, S)
+    count, cx, cy = dr.zeros(T.UInt32, m), dr.zeros(F64, m), dr.zeros(F64, m)
+    for k in range(S):
+        same = (lkeys[k] & 0xFFFFFFFF) == ltri                # covered: EMPTY never matches
+        count += dr.select(same, 1, 0)
+        cx += dr.select(same, F64(float(pattern[k, 0])), 0.0)
+        cy += dr.select(same, F64(float(pattern[k, 1])), 0.0)
     c = F64(count)
     py = lpixel // W
     return lanes, F64(lpixel - py * W) + cx / c, F64(py) + cy / c, count

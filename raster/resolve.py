@@ -33,8 +33,15 @@ PACKETS = True
 def _packets(x, pixels, S: int):
     """Each pixel's S consecutive values of ``x`` (index = pixel * S + s), as rows of one packet gather."""
     mod = sys.modules[type(x).__module__]          # drjit.llvm or drjit.cuda: the backend's row types
-    row = {dr.VarType.Float32: mod.ArrayXf, dr.VarType.Float64: mod.ArrayXf64, dr.VarType.Bool: mod.ArrayXb}
+    row = {dr.VarType.Float32: mod.ArrayXf, dr.VarType.Float64: mod.ArrayXf64, dr.VarType.Bool: mod.ArrayXb,
+           dr.VarType.UInt64: mod.ArrayXu64}
     return dr.gather(row[dr.type_v(x)], x, pixels, shape=(S, dr.width(pixels)))
+
+
+def packets(x, pixels, S: int):
+    """Each of ``pixels``' S consecutive values of ``x`` (index = pixel * S + s), as the rows of one
+    packet gather: Float32, Float64, Bool or UInt64 ``x``; S a packet's size (2, 4, 8 or 16)."""
+    return _packets(x, pixels, S)
 
 
 def _by_packets(samples_per_pixel: int, stride: int) -> bool:

@@ -273,11 +273,12 @@ def test_a_shader_reads_perspective_correct_uv_derivatives(tmp_path):
     assert np.abs(ddy[..., 1][same]).max() > 3 * np.abs(ddy[..., 1][same]).min()   # it recedes: the LOD varies
 
 
-@pytest.mark.parametrize("spp, rate", [(1, "sample"), (4, "sample"), (16, "sample"), (8, "pixel")])
+@pytest.mark.parametrize("spp, rate", [(1, "sample"), (4, "sample"), (16, "sample"), (4, "pixel"), (8, "pixel")])
 def test_a_frame_without_z_is_the_same_rgba_and_spares_the_centre_slot(spp, rate):
     """render(z=False) gives the same RGB and A bit for bit, no Z (an EXR without the Z channel),
     and at spp > 1 a z-buffer of spp slots a pixel instead of spp + 1 (the centre slot is for Z and
-    the AOVs only). Without it a pixel's spp slots are one packet for the resolve (resolve.PACKETS);
+    the AOVs only). Without it a pixel's spp slots are one packet for the resolve and the pixel rate's
+    leader search (resolve.PACKETS, fragment.PIXEL_RATE_PACKETS);
     with it, spp + 1 slots, they are gathered one by one."""
     from raster import image
     sc = make_scene([{"shape": "sphere", "subdivisions": 2, "material": {"ks": 0.5}}],
