@@ -233,64 +233,57 @@ def pixel_rate(T, scene: Scene, pattern, S: int, spp: int, vis, idx):
     s = idx - pixel * S
     tri = dr.gather(T.UInt64, vis, idx) & 0xFFFFFFFF
     n = dr.width(idx)
-    if PIXEL_RATE_PACKETS and S == spp and S in (2, 4, 8, 16):
-        return _pixel_rate_packets(T, scene, pattern, S, vis, idx, pixel, s, tri)
+    # where a pixel's slots are its samples and a packet's size (the RGBA frame), each lane reads its
+    # pixel's keys as one packet and the loops over the samples are unrolled (PIXEL_RATE_PACKETS)
+    by_packets = PIXEL_RATE_PACKETS and resolve.fills_packets(spp, S)
 
     # a sample leads when no earlier sample of its pixel shows its triangle (s / 2 gathers on average)
-    def earlier(k, lead):
-        lead &= (dr.gather(T.UInt64, vis, pixel * S + k) & 0xFFFFFFFF) != tri
-        return k + 1, lead
+    if by_packets:
+        keys = resolve.packets(vis, pixel, S)
+        lead = dr.full(T.Bool, True, n)
+        for k in range(S - 1):
+            lead &= (s <= k) | ((keys[k] & 0xFFFFFFFF) != tri)
+    else:
+        def earlier(k, lead):
+            lead &= (dr.gather(T.UInt64, vis, pixel * S + k) & 0xFFFFFFFF) != tri
+            return k + 1, lead
 
-    _, lead = dr.while_loop(state=(dr.zeros(T.UInt32, n), dr.full(T.Bool, True, n)),
-                            cond=lambda k, lead: k < s, body=earlier)
+        _, lead = dr.while_loop(state=(dr.zeros(T.UInt32, n), dr.full(T.Bool, True, n)),
+                                cond=lambda k, lead: k < s, body=earlier)
     lanes = dr.compress(lead)
     lpixel, ltri = dr.gather(T.UInt32, pixel, lanes), dr.gather(T.UInt64, tri, lanes)
-    OX, OY = F64(pattern[:, 0].tolist()), F64(pattern[:, 1].tolist())
+    m = dr.width(lanes)
 
     # the leaders only: how many of the pixel's samples show the triangle, and their centroid
-    def gather_same(k, count, cx, cy):
-        same = (dr.gather(T.UInt64, vis, lpixel * S + k) & 0xFFFFFFFF) == ltri   # covered: EMPTY never matches
-        count += dr.select(same, 1, 0)
-        cx += dr.select(same, dr.gather(F64, OX, k), 0.0)
-        cy += dr.select(same, dr.gather(F64, OY, k), 0.0)
-        return k + 1, count, cx, cy
+    if by_packets:
+        lkeys = resolve.packets(vis, lpixel, S)
+        count, cx, cy = dr.zeros(T.UInt32, m), dr.zeros(F64, m), dr.zeros(F64, m)
+        for k in range(spp):
+            same = (lkeys[k] & 0xFFFFFFFF) == ltri                  # covered: EMPTY never matches
+            count += dr.select(same, 1, 0)
+            cx += dr.select(same, F64(float(pattern[k, 0])), 0.0)
+            cy += dr.select(same, F64(float(pattern[k, 1])), 0.0)
+    else:
+        OX, OY = F64(pattern[:, 0].tolist()), F64(pattern[:, 1].tolist())
 
-    m = dr.width(lanes)
-    _, count, cx, cy = dr.while_loop(state=(dr.zeros(T.UInt32, m), dr.zeros(T.UInt32, m), dr.zeros(F64, m),
-                                            dr.zeros(F64, m)),
-                                     cond=lambda k, *_: k < spp, body=gather_same)
+        def gather_same(k, count, cx, cy):
+            same = (dr.gather(T.UInt64, vis, lpixel * S + k) & 0xFFFFFFFF) == ltri   # covered: EMPTY never matches
+            count += dr.select(same, 1, 0)
+            cx += dr.select(same, dr.gather(F64, OX, k), 0.0)
+            cy += dr.select(same, dr.gather(F64, OY, k), 0.0)
+            return k + 1, count, cx, cy
+
+        _, count, cx, cy = dr.while_loop(state=(dr.zeros(T.UInt32, m), dr.zeros(T.UInt32, m), dr.zeros(F64, m),
+                                                dr.zeros(F64, m)),
+                                         cond=lambda k, *_: k < spp, body=gather_same)
     c = F64(count)
     py = lpixel // W
     return lanes, F64(lpixel - py * W) + cx / c, F64(py) + cy / c, count
 
 
-# pixel_rate where a pixel's slots are its samples and a packet's size (the RGBA frame): each lane
-# reads its pixel's keys as one packet, and the loops over the samples are unrolled (for
-# bench.experiments toggle; off: the loops' scalar gathers, the same bits)
+# pixel_rate reads a pixel's keys as packets where they fill a packet (off: the loops' scalar
+# gathers, the same bits; for bench.experiments toggle)
 PIXEL_RATE_PACKETS = True
-
-
-def _pixel_rate_packets(T, scene: Scene, pattern, S: int, vis, idx, pixel, s, tri):
-    """pixel_rate with each pixel's S keys read as one packet (resolve.packets)."""
-    W = scene.film.width
-    F64 = dr.float64_array_t(T.Float)
-    keys = resolve.packets(vis, pixel, S)
-    lead = dr.full(T.Bool, True, dr.width(idx))
-    for k in range(S - 1):                  # an earlier sample (k < s) showing the same triangle
-        lead &= (s <= k) | ((keys[k] & 0xFFFFFFFF) != tri)
-    lanes = dr.compress(lead)
-    lpixel, ltri = dr.gather(T.UInt32, pixel, lanes), dr.gather(T.UInt64, tri, lanes)
-    m = dr.width(lanes)
-    lkeys = resolve.packets(vis, lpixel, S)
-    count, cx, cy = dr.zeros(T.UInt32, m), dr.zeros(F64, m), dr.zeros(F64, m)
-    for k in range(S):
-        same = (lkeys[k] & 0xFFFFFFFF) == ltri                # covered: EMPTY never matches
-        count += dr.select(same, 1, 0)
-        cx += dr.select(same, F64(float(pattern[k, 0])), 0.0)
-        cy += dr.select(same, F64(float(pattern[k, 1])), 0.0)
-    c = F64(count)
-    py = lpixel // W
-    return lanes, F64(lpixel - py * W) + cx / c, F64(py) + cy / c, count
 
 
 # At 1 spp, shade every pixel in a branch on coverage (stage). Off (for bench.experiments toggle and

@@ -99,7 +99,8 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True, kern
     S = len(pattern)
     n_tris = sum(len(m.faces) for m in meshes)
     budget = resources.check(sum(len(m.positions) for m in meshes), n_tris, W, H, S, T.precision == "double",
-                             T.name, sum(AOV_CHANNELS[a] for a in aovs), spp > 1 and scene.render.shading_rate == "pixel")
+                             T.name, sum(AOV_CHANNELS[a] for a in aovs),
+                             pixel_rate=spp > 1 and scene.render.shading_rate == "pixel")
 
     kernel_stats = kernel_stats or profile.PROFILE is not None
     dr.set_flag(dr.JitFlag.KernelHistory, kernel_stats)

@@ -30,22 +30,22 @@ FLOAT64_PAST = 16      # samples per pixel past which the box filter sums in flo
 PACKETS = True
 
 
-def _packets(x, pixels, S: int):
-    """Each pixel's S consecutive values of ``x`` (index = pixel * S + s), as rows of one packet gather."""
+def packets(x, pixels, S: int):
+    """Each of ``pixels``' S consecutive values of ``x`` (index = pixel * S + s), as the rows of one
+    packet gather: Float32, Float64, Bool or UInt64 ``x``; S a packet's size (fills_packets)."""
     mod = sys.modules[type(x).__module__]          # drjit.llvm or drjit.cuda: the backend's row types
     row = {dr.VarType.Float32: mod.ArrayXf, dr.VarType.Float64: mod.ArrayXf64, dr.VarType.Bool: mod.ArrayXb,
            dr.VarType.UInt64: mod.ArrayXu64}
     return dr.gather(row[dr.type_v(x)], x, pixels, shape=(S, dr.width(pixels)))
 
 
-def packets(x, pixels, S: int):
-    """Each of ``pixels``' S consecutive values of ``x`` (index = pixel * S + s), as the rows of one
-    packet gather: Float32, Float64, Bool or UInt64 ``x``; S a packet's size (2, 4, 8 or 16)."""
-    return _packets(x, pixels, S)
+def fills_packets(samples_per_pixel: int, stride: int) -> bool:
+    """Whether a pixel's samples fill its stride and the stride is a packet's size (2, 4, 8 or 16)."""
+    return samples_per_pixel == stride and stride in (2, 4, 8, 16)
 
 
 def _by_packets(samples_per_pixel: int, stride: int) -> bool:
-    return PACKETS and samples_per_pixel == stride and stride in (2, 4, 8, 16)
+    return PACKETS and fills_packets(samples_per_pixel, stride)
 
 
 def box(values, samples_per_pixel: int, stride: int, covered=None):
@@ -64,10 +64,10 @@ def box(values, samples_per_pixel: int, stride: int, covered=None):
         UInt32 = dr.uint32_array_t(leaf)
         if _by_packets(samples_per_pixel, stride):
             pixels = dr.arange(UInt32, dr.width(values) // stride)
-            on = _packets(covered, pixels, stride) if covered is not None else None
+            on = packets(covered, pixels, stride) if covered is not None else None
             def mean(channel):
                 # uncovered slots were never written (dr.empty): select, never arithmetic, drops them
-                rows = _packets(channel, pixels, stride)
+                rows = packets(channel, pixels, stride)
                 total = rows[0] if on is None else dr.select(on[0], rows[0], 0.0)
                 for k in range(1, stride):
                     total += rows[k] if on is None else dr.select(on[k], rows[k], 0.0)
@@ -102,7 +102,7 @@ def fraction(covered, samples_per_pixel: int, stride: int):
         return dr.float32_array_t(UInt32)(count) * (1.0 / samples_per_pixel)
     count = UInt32(0)
     if _by_packets(samples_per_pixel, stride):
-        on = _packets(covered, dr.arange(UInt32, dr.width(covered) // stride), stride)
+        on = packets(covered, dr.arange(UInt32, dr.width(covered) // stride), stride)
         for k in range(samples_per_pixel):
             count += dr.select(on[k], 1, 0)
         return dr.float32_array_t(UInt32)(count) * (1.0 / samples_per_pixel)
