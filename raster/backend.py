@@ -223,6 +223,18 @@ def interleave(T, a, scattered: bool = False):
     return flat
 
 
+# The frame's colour and alpha as one RGBA image (rgba): a packet scatter of 4 channels, where three
+# channels and a plane of alpha were three lane-by-lane scatters and a store (AVX2 has no scatter
+# instruction). Off: RGB and alpha apart (for bench.experiments toggle).
+RGBA = True
+
+
+def rgba(T, rgb, alpha):
+    """Colour (Array3f) and alpha (Float) as one flat Float32 array, r g b a r g b a ...: what GL's
+    RGBA read-back gives; the Image's rgb and alpha are views of it (to_numpy)."""
+    return interleave(T, T.Array4f(rgb[0], rgb[1], rgb[2], alpha))
+
+
 def to_numpy(flat, H, W, k=None):
     # a view of Dr.Jit's buffer, which the array keeps alive: no copy (3 ms of a 1024^2 frame)
     return flat.numpy().reshape((H, W) if k is None else (H, W, k))
