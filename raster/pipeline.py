@@ -34,7 +34,8 @@ class Image:
     z: (H, W) distance from the eye to the surface at the pixel centre (inf where empty; None from
     render(z=False));
     aovs: name -> (H, W, k) point samples at the pixel centre; stats: timings in seconds (and
-    kernel counts, see render).
+    kernel counts, see render). rgb and alpha are views of one (H, W, 4) RGBA buffer (strided:
+    np.ascontiguousarray where a consumer needs contiguous channels).
     """
     rgb: np.ndarray
     alpha: np.ndarray
