@@ -274,6 +274,8 @@ def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0, 
     if total == 0:
         z = dr.zeros(T.UInt32, 0)
         return z, T.Int32(z), T.Int32(z), z
+    if samples == 1 and ROW_PACKETS:
+        return _span_lanes(T, tri_r, x0, py_r, width, total)
     row, lx = expand(T, width, total)
     if samples > 1:
         lane = dr.arange(T.UInt32, lanes)
@@ -286,6 +288,34 @@ def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0, 
     px = dr.gather(T.Int32, x0, row) + T.Int32(lx)
     py = dr.gather(T.Int32, py_r, row)
     return tri, px, py, s
+
+
+def _span_lanes(T: Types, tri_r, x0, py_r, width, total: int):
+    """candidates' lanes, one per pixel of every span (expand's), each reading its span's triangle,
+    first pixel, row and first lane as one packet of four (bits in a Float32 table, as the packed
+    rows are): four scalar gathers a lane before, which LLVM expands into a branch and a load per
+    lane here."""
+    m = dr.width(tri_r)
+    offset = T.UInt32(dr.prefix_sum(width))
+    start = dr.zeros(T.UInt32, total)
+    dr.scatter(start, T.UInt32(1), offset, offset > 0)
+    bits = lambda v: dr.reinterpret_array(T.Float32, v)
+    table = dr.empty(T.Float32, 4 * m)
+    dr.scatter(table, dr.float32_array_t(T.Array4f)(bits(T.UInt32(tri_r)), bits(T.Int32(x0)), bits(T.Int32(py_r)),
+                                                  bits(offset)), dr.arange(T.UInt32, m))
+    dr.eval(offset, start, table)                   # one kernel: the conversion and both scatters
+    row = dr.cumsum(start)
+    dr.eval(row)
+    r = dr.gather(T.ArrayXf, table, row, shape=(4, total))
+    lane = dr.arange(T.UInt32, total)
+    u32, i32 = (lambda v: dr.reinterpret_array(T.UInt32, v)), (lambda v: dr.reinterpret_array(T.Int32, v))
+    px = i32(r[1]) + T.Int32(lane - u32(r[3]))
+    return u32(r[0]), px, i32(r[2]), dr.zeros(T.UInt32, total)
+
+
+# candidates' lanes read their span's values as one packet (off: expand's lanes and four gathers;
+# for bench.experiments toggle)
+ROW_PACKETS = True
 
 
 def sample_position_float(T: Types, pattern: np.ndarray, px, py, s):
