@@ -165,19 +165,36 @@ def lane_count(T: Types, count):
     return count, int(dr.sum(count)[0])
 
 
-def expand(T: Types, count, total: int):
+def expand(T: Types, count, total: int, carry: tuple = ()):
     """Lanes 0 .. total-1 for items with count_i > 0 lanes each: (owner item, index within the item).
 
     An exclusive prefix sum gives each item's first lane; marking those and an inclusive scan
     gives every lane its owner. ``count``: UInt64, evaluated (lane_count).
+
+    ``carry``: up to three 32-bit arrays of the items, evaluated; each lane then reads its item's
+    values and first lane as one packet of four (bits in a Float32 table, as the packed rows are),
+    where a gather per value was a branch and a load per lane here, and gets (those values, index
+    within the item) instead of the owner.
     """
     offset = T.UInt32(dr.prefix_sum(count))     # (UInt32 offsets: the lanes' gather below reads 32 bits)
     start = dr.zeros(T.UInt32, total)
     dr.scatter(start, T.UInt32(1), offset, offset > 0)
-    dr.eval(offset, start)                      # one kernel: the conversion and the scatter
+    table = None
+    if carry:
+        bits = lambda v: dr.reinterpret_array(T.Float32, v)
+        zero = dr.zeros(T.UInt32, dr.width(offset))
+        columns = [bits(c) for c in carry] + [bits(zero)] * (3 - len(carry)) + [bits(offset)]
+        table = dr.empty(T.Float32, 4 * dr.width(offset))
+        dr.scatter(table, dr.float32_array_t(T.Array4f)(*columns), dr.arange(T.UInt32, dr.width(offset)))
+    dr.eval(offset, start, *([table] if carry else []))     # one kernel: the conversion and the scatters
     owner = dr.cumsum(start)
     dr.eval(owner)
-    return owner, dr.arange(T.UInt32, total) - dr.gather(T.UInt32, offset, owner)
+    lane = dr.arange(T.UInt32, total)
+    if not carry:
+        return owner, lane - dr.gather(T.UInt32, offset, owner)
+    r = dr.gather(T.ArrayXf, table, owner, shape=(4, total))
+    return [dr.reinterpret_array(type(c), r[k]) for k, c in enumerate(carry)], \
+        lane - dr.reinterpret_array(T.UInt32, r[3])
 
 
 def rows(T: Types, st: ScreenTriangles, tri=None):
@@ -275,7 +292,8 @@ def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0, 
         z = dr.zeros(T.UInt32, 0)
         return z, T.Int32(z), T.Int32(z), z
     if samples == 1 and ROW_PACKETS:
-        return _span_lanes(T, tri_r, x0, py_r, width, total)
+        (tri, first, py), lx = expand(T, width, total, carry=(tri_r, x0, py_r))
+        return tri, first + T.Int32(lx), py, dr.zeros(T.UInt32, total)
     row, lx = expand(T, width, total)
     if samples > 1:
         lane = dr.arange(T.UInt32, lanes)
@@ -290,31 +308,8 @@ def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0, 
     return tri, px, py, s
 
 
-def _span_lanes(T: Types, tri_r, x0, py_r, width, total: int):
-    """candidates' lanes, one per pixel of every span (expand's), each reading its span's triangle,
-    first pixel, row and first lane as one packet of four (bits in a Float32 table, as the packed
-    rows are): four scalar gathers a lane before, which LLVM expands into a branch and a load per
-    lane here."""
-    m = dr.width(tri_r)
-    offset = T.UInt32(dr.prefix_sum(width))
-    start = dr.zeros(T.UInt32, total)
-    dr.scatter(start, T.UInt32(1), offset, offset > 0)
-    bits = lambda v: dr.reinterpret_array(T.Float32, v)
-    table = dr.empty(T.Float32, 4 * m)
-    dr.scatter(table, dr.float32_array_t(T.Array4f)(bits(T.UInt32(tri_r)), bits(T.Int32(x0)), bits(T.Int32(py_r)),
-                                                  bits(offset)), dr.arange(T.UInt32, m))
-    dr.eval(offset, start, table)                   # one kernel: the conversion and both scatters
-    row = dr.cumsum(start)
-    dr.eval(row)
-    r = dr.gather(T.ArrayXf, table, row, shape=(4, total))
-    lane = dr.arange(T.UInt32, total)
-    u32, i32 = (lambda v: dr.reinterpret_array(T.UInt32, v)), (lambda v: dr.reinterpret_array(T.Int32, v))
-    px = i32(r[1]) + T.Int32(lane - u32(r[3]))
-    return u32(r[0]), px, i32(r[2]), dr.zeros(T.UInt32, total)
-
-
-# candidates' lanes read their span's values as one packet (off: expand's lanes and four gathers;
-# for bench.experiments toggle)
+# candidates' lanes read their span's values as one packet (expand's carry; off: four gathers a
+# lane, for bench.experiments toggle)
 ROW_PACKETS = True
 
 
