@@ -301,10 +301,9 @@ COLOUR_STRIDE = True
 def stage(T, scene: Scene, g, st, pattern, vis, shader=None, prune: bool = True):
     """Interpolate, shade and resolve the visible samples of the visibility buffer ``vis``.
 
-    Returns (rgb, alpha, covered, s): the pixels' colour (Array3f, or at 1 spp already the
-    interleaved Float32 image) and covered fraction, and per sample whether it is covered and its
-    slot s within the pixel. With backend.RGBA at 1 spp, rgb is the interleaved RGBA image and alpha
-    None (alpha is its fourth channel).
+    Returns (rgb, alpha, covered, s): the pixels' colour (Array3f, or, off the masked path at 1 spp,
+    already the interleaved Float32 image) and covered fraction, and per sample whether it is covered and its
+    slot s within the pixel.
     """
     W, H, spp = scene.film.width, scene.film.height, scene.render.spp
     S = len(pattern)
@@ -326,11 +325,8 @@ def stage(T, scene: Scene, g, st, pattern, vis, shader=None, prune: bool = True)
                             false_fn=lambda idx: _black(T))
         if dr.width(colour) != W * H:      # coverage a literal False (no triangle left): Dr.Jit took the branch
             colour = dr.zeros(T.Array3f, W * H)                           # not taken alone, width 1
+        rgb = colour                  # (interleaved with alpha by the pipeline: backend.rgba)
         alpha = dr.select(covered, T.Float(1.0), T.Float(0.0))
-        if backend.RGBA:
-            rgb, alpha = backend.rgba(T, colour, alpha), None
-        else:
-            rgb = backend.interleave(T, colour)
         mark("shading", rgb, alpha)
         mark("resolve", rgb, alpha)
         return rgb, alpha, covered, s

@@ -120,13 +120,15 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True, kern
         rgb, alpha, covered, s = fragment.stage(T, scene, g, rast.st, pattern, rast.vis, shader, prune)
         if z or aovs:
             zbuf, aov_out = resolve.centre_samples(T, scene, g, rast.st, pattern, S, rast.vis, covered, s, aovs, z)
-    if alpha is not None and backend.RGBA and dr.depth_v(rgb) > 1:
+    packed = backend.RGBA and dr.depth_v(rgb) > 1
+    if packed:
         rgb, alpha = backend.rgba(T, rgb, alpha), None              # one packet scatter (backend.RGBA)
+        mark("resolve", rgb)                                        # (the pixels' write: the resolve's)
     rgb = backend.interleave(T, rgb)
-    alpha = backend.interleave(T, alpha) if alpha is not None else None
+    alpha = None if packed else backend.interleave(T, alpha)
     zbuf = backend.interleave(T, zbuf) if z else None
     aov_out = {name: backend.interleave(T, a, scattered=True) for name, a in aov_out.items()}
-    dr.eval(rgb, *([alpha] if alpha is not None else []), *([zbuf] if z else []), *aov_out.values())
+    dr.eval(rgb, *([] if packed else [alpha]), *([zbuf] if z else []), *aov_out.values())
     dr.sync_thread()
     mark("Z and AOVs")
     elapsed = time.perf_counter() - t0
@@ -141,7 +143,7 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True, kern
     for name, arr in aov_out.items():
         k = AOV_CHANNELS[name]
         out_aovs[name] = backend.to_numpy(arr, H, W, k) if k > 1 else backend.to_numpy(arr, H, W)[..., None]
-    if alpha is None:                                   # RGBA in one buffer: rgb and alpha are views of it
+    if packed:                                          # RGBA in one buffer: rgb and alpha are views of it
         rgba = backend.to_numpy(rgb, H, W, 4)
         colour, cover = rgba[..., :3], rgba[..., 3]
     else:

@@ -13,6 +13,6 @@ PROFILE: list | None = None
 def mark(stage: str, *arrays) -> None:
     if PROFILE is None:
         return
-    dr.eval(*[a for a in arrays if a is not None])
+    dr.eval(*arrays)
     dr.sync_thread()
     PROFILE.append((stage, sum(h.get("execution_time", 0.0) for h in dr.kernel_history()) / 1000.0))
