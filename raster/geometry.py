@@ -38,15 +38,19 @@ def _trimesh():
     `raster render`. What we use (loaders, the icosphere, triangle angles) needs no SciPy, and the
     meshes load bit for bit the same (tests/test_texture_normals.py). SciPy stays importable for
     everything after; only trimesh's own optional hooks into it are left unset.
+
+    Nor importlib.metadata, which trimesh imports for its own version string alone (with the email
+    and zipfile modules it needs: 25-60 ms of a cold start); trimesh falls back to a version of None,
+    which only its URDF exporter prints. Either module already imported is left to trimesh as it is.
     """
-    if "scipy" in sys.modules:          # already paid for: let trimesh have it
-        import trimesh
-        return trimesh
-    sys.modules["scipy"] = None         # makes "import scipy..." raise ImportError, which trimesh expects
+    blocked = [name for name in ("scipy", "importlib.metadata") if name not in sys.modules]
+    for name in blocked:
+        sys.modules[name] = None        # makes "import name" raise ImportError, which trimesh expects
     try:
         import trimesh
     finally:
-        del sys.modules["scipy"]
+        for name in blocked:
+            del sys.modules[name]
     return trimesh
 
 

@@ -168,8 +168,9 @@ def test_analytic_sphere_normals_and_file_normals(tmp_path):
 
 
 def test_meshes_load_the_same_with_trimesh_imported_without_scipy():
-    """geometry imports trimesh without SciPy (0.37 s of a cold start): the loaders and the icosphere
-    give the same arrays as a trimesh that has SciPy, and trimesh warns of no fallback."""
+    """geometry imports trimesh without SciPy (0.37 s of a cold start) or importlib.metadata: the
+    loaders and the icosphere give the same arrays as a trimesh that has both, and trimesh warns of
+    no fallback."""
     import subprocess
     import sys
     from pathlib import Path
@@ -181,7 +182,7 @@ if sys.argv[1] == "scipy":
 else:
     from raster import geometry
     trimesh = geometry._trimesh()
-    assert "scipy" not in sys.modules or sys.argv[1] != "ours"
+    assert "scipy" not in sys.modules and "importlib.metadata" not in sys.modules
 records = []
 logging.getLogger("trimesh").addHandler(type("H", (logging.Handler,), {"emit": lambda s, r: records.append(r)})())
 h = hashlib.sha1()
