@@ -49,6 +49,7 @@ import dataclasses
 import math
 
 import numpy as np
+import OpenImageIO as oiio
 
 from .errors import RasterError, quiet_stderr
 
@@ -133,7 +134,6 @@ class Mismatch(RasterError):
 
 def read(path) -> tuple[np.ndarray, list[str], dict]:
     """(H, W, C) float32 pixels, channel names and the metadata of an image file."""
-    import OpenImageIO as oiio          # here, not at the top: see texture.read_ahead
     from .image import image_buf, oiio_path
     with quiet_stderr(), oiio_path(path) as name:
         buf = image_buf(name)
@@ -222,7 +222,6 @@ def _local_range(r: np.ndarray) -> np.ndarray:
 
 
 def _oiio_metrics(t, r, fail, warn) -> dict:
-    import OpenImageIO as oiio          # here, not at the top: see texture.read_ahead
     def buf(a):
         b = oiio.ImageBuf(oiio.ImageSpec(a.shape[1], a.shape[0], a.shape[2], oiio.FLOAT))
         b.set_pixels(oiio.ROI(), np.ascontiguousarray(a, np.float32))

@@ -8,28 +8,24 @@ message and exits with code 2. Anything else is a bug in raster.
 
 import contextlib
 import os
-import threading
-
-_QUIET = threading.RLock()     # fd 2 is the process's: one thread swaps it at a time
 
 
 @contextlib.contextmanager
 def quiet_stderr():
     """Silence what C libraries print straight to file descriptor 2 (libpng's "libpng error: ...")
     while reading a user's file: the reader's own error is reported, in one line, instead."""
-    with _QUIET:
-        try:
-            saved = os.dup(2)
-        except OSError:
+    try:
+        saved = os.dup(2)
+    except OSError:
+        yield
+        return
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 2)
             yield
-            return
-        try:
-            with open(os.devnull, "w") as null:
-                os.dup2(null.fileno(), 2)
-                yield
-        finally:
-            os.dup2(saved, 2)
-            os.close(saved)
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
 
 
 class RasterError(Exception):

@@ -11,6 +11,7 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+import OpenImageIO as oiio
 
 from .errors import RasterError
 
@@ -73,7 +74,6 @@ def exr_channels(image) -> tuple[np.ndarray, list[str]]:
 
 def srgb8(rgb: np.ndarray) -> np.ndarray:
     """Linear RGB -> 8-bit sRGB (clipped to [0, 1]; NaN shows as black) through OpenImageIO's colour management."""
-    import OpenImageIO as oiio          # here, not at the top: see texture.read_ahead
     buf = oiio.ImageBuf(oiio.ImageSpec(rgb.shape[1], rgb.shape[0], 3, oiio.FLOAT))
     # contiguous: a channel slice (ref[..., :3]) keeps its strides through clip and astype, and
     # set_pixels refuses it with an error it only prints when the buffer is destroyed
@@ -116,7 +116,6 @@ def write_channels(path: str | Path, pixels: np.ndarray, names: list[str], attri
 
     float32 arrays become zip-compressed float EXR channels; uint8 arrays 8-bit images.
     """
-    import OpenImageIO as oiio          # here, not at the top: see texture.read_ahead
     path = Path(path)
     ext = path.suffix.lower()
     fmt = oiio.UINT8 if pixels.dtype == np.uint8 else oiio.FLOAT
@@ -149,7 +148,6 @@ def write_channels(path: str | Path, pixels: np.ndarray, names: list[str], attri
 
 def read(path: str | Path) -> tuple[np.ndarray, list[str]]:
     """(H, W, C) float32 pixels and channel names of any image OpenImageIO reads."""
-    import OpenImageIO as oiio          # here, not at the top: see texture.read_ahead
     with oiio_path(path) as name:
         buf = oiio.ImageBuf(name)
         buf.read(force=True)                # now: the name may not outlive this block

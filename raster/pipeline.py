@@ -17,7 +17,7 @@ import time
 import drjit as dr
 import numpy as np
 
-from . import backend, coverage, fragment, geometry, profile, rasterize, resolve, resources, texture, vertex
+from . import backend, coverage, fragment, geometry, profile, rasterize, resolve, resources, vertex
 from .errors import RasterError
 from .profile import mark
 from .resolve import AOV_TYPES
@@ -103,45 +103,41 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True, kern
                              T.name, sum(AOV_CHANNELS[a] for a in aovs),
                              pixel_rate=spp > 1 and scene.render.shading_rate == "pixel")
 
-    # OpenImageIO's import and the textures' reads run beside LLVM's compile (texture.read_ahead)
-    reads = [(o.material.texture, f"{o.where}.material.texture") for o in scene.objects
-             if o.material.texture is not None]
-    with texture.read_ahead(reads):
-        kernel_stats = kernel_stats or profile.PROFILE is not None
-        dr.set_flag(dr.JitFlag.KernelHistory, kernel_stats)
-        if kernel_stats:
-            dr.kernel_history()                               # clear
-        t0 = time.perf_counter()
-        rgb, alpha = dr.zeros(T.Array3f, W * H), dr.zeros(T.Float, W * H)
-        zbuf = dr.full(T.Float, math.inf, W * H) if z else None
-        aov_out = {n: dr.zeros(getattr(T, AOV_TYPES[n]), W * H) for n in aovs}
-        if n_tris:
-            g = vertex_stage(T, scene, meshes)                                          # vertex
-            rast = rasterize.run(T, g.clip, g.faces, W, H, pattern, scene.render.cull_backfaces, cam.near, cam.far,
-                                 budget["total"], lambda st: fragment.row_specs(T, scene, st, g), g.clip_rows)
-                                                                                        # clip -> z-buffer
-            g.clipped = rast.clipped
-            rgb, alpha, covered, s = fragment.stage(T, scene, g, rast.st, pattern, rast.vis, shader, prune)
-            if z or aovs:
-                zbuf, aov_out = resolve.centre_samples(T, scene, g, rast.st, pattern, S, rast.vis, covered, s, aovs, z)
-        packed = backend.RGBA and dr.depth_v(rgb) > 1
-        if packed:
-            rgb, alpha = backend.rgba(T, rgb, alpha), None              # one packet scatter (backend.RGBA)
-            mark("resolve", rgb)                                        # (the pixels' write: the resolve's)
-        rgb = backend.interleave(T, rgb)
-        alpha = None if packed else backend.interleave(T, alpha)
-        zbuf = backend.interleave(T, zbuf) if z else None
-        aov_out = {name: backend.interleave(T, a, scattered=True) for name, a in aov_out.items()}
-        dr.eval(rgb, *([] if packed else [alpha]), *([zbuf] if z else []), *aov_out.values())
-        dr.sync_thread()
-        mark("Z and AOVs")
-        elapsed = time.perf_counter() - t0
-        stats = {"total_s": elapsed, "triangles": n_tris, "spp": spp, "slots": S}
-        if kernel_stats:
-            history = dr.kernel_history()
-            compile_s = sum(h.get("codegen_time", 0) + h.get("backend_time", 0) for h in history) / 1000.0
-            stats.update({"compile_s": min(compile_s, elapsed), "run_s": max(elapsed - compile_s, 0.0),
-                          "kernels": len(history), "operations": sum(h.get("operation_count", 0) for h in history)})
+    kernel_stats = kernel_stats or profile.PROFILE is not None
+    dr.set_flag(dr.JitFlag.KernelHistory, kernel_stats)
+    if kernel_stats:
+        dr.kernel_history()                               # clear
+    t0 = time.perf_counter()
+    rgb, alpha = dr.zeros(T.Array3f, W * H), dr.zeros(T.Float, W * H)
+    zbuf = dr.full(T.Float, math.inf, W * H) if z else None
+    aov_out = {n: dr.zeros(getattr(T, AOV_TYPES[n]), W * H) for n in aovs}
+    if n_tris:
+        g = vertex_stage(T, scene, meshes)                                          # vertex
+        rast = rasterize.run(T, g.clip, g.faces, W, H, pattern, scene.render.cull_backfaces, cam.near, cam.far,
+                             budget["total"], lambda st: fragment.row_specs(T, scene, st, g), g.clip_rows)
+                                                                                    # clip -> z-buffer
+        g.clipped = rast.clipped
+        rgb, alpha, covered, s = fragment.stage(T, scene, g, rast.st, pattern, rast.vis, shader, prune)
+        if z or aovs:
+            zbuf, aov_out = resolve.centre_samples(T, scene, g, rast.st, pattern, S, rast.vis, covered, s, aovs, z)
+    packed = backend.RGBA and dr.depth_v(rgb) > 1
+    if packed:
+        rgb, alpha = backend.rgba(T, rgb, alpha), None              # one packet scatter (backend.RGBA)
+        mark("resolve", rgb)                                        # (the pixels' write: the resolve's)
+    rgb = backend.interleave(T, rgb)
+    alpha = None if packed else backend.interleave(T, alpha)
+    zbuf = backend.interleave(T, zbuf) if z else None
+    aov_out = {name: backend.interleave(T, a, scattered=True) for name, a in aov_out.items()}
+    dr.eval(rgb, *([] if packed else [alpha]), *([zbuf] if z else []), *aov_out.values())
+    dr.sync_thread()
+    mark("Z and AOVs")
+    elapsed = time.perf_counter() - t0
+    stats = {"total_s": elapsed, "triangles": n_tris, "spp": spp, "slots": S}
+    if kernel_stats:
+        history = dr.kernel_history()
+        compile_s = sum(h.get("codegen_time", 0) + h.get("backend_time", 0) for h in history) / 1000.0
+        stats.update({"compile_s": min(compile_s, elapsed), "run_s": max(elapsed - compile_s, 0.0),
+                      "kernels": len(history), "operations": sum(h.get("operation_count", 0) for h in history)})
 
     out_aovs = {}
     for name, arr in aov_out.items():

@@ -23,16 +23,13 @@ and as Mitsuba's OBJ loader flips them to), so a lookup at (u, v) reads the imag
 """
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import functools
-import sys
-import threading
-from concurrent.futures import Future
 from pathlib import Path
 
 import drjit as dr
 import numpy as np
+import OpenImageIO as oiio
 
 from .backend import Types
 from .errors import RasterError, quiet_stderr
@@ -44,7 +41,6 @@ _WRAP = {"repeat": dr.WrapMode.Repeat, "clamp": dr.WrapMode.Clamp, "mirror": dr.
 
 def read_linear(path: Path, where: str) -> np.ndarray:
     """(H, W, 3) float32 linear RGB of an image file (grey replicated, alpha dropped)."""
-    import OpenImageIO as oiio          # here, not at the top: see texture.read_ahead
     if not Path(path).is_file():
         raise RasterError("texture file not found", f"{where} ({path})")
     from .image import oiio_path
@@ -242,62 +238,12 @@ def load(T: Types, path: Path, filter: str, wrap: str, where: str) -> Texture:
 
 @functools.lru_cache(maxsize=32)
 def _load(T: Types, path: str, mtime_ns: int, size: int, filter: str, wrap: str, where: str) -> Texture:
-    ahead = _AHEAD.pop((path, mtime_ns, size), None)
-    rgb = ahead.result() if ahead is not None else read_linear(Path(path), where)
+    rgb = read_linear(Path(path), where)
     if filter in MIP_FILTERS:
         return Texture(None, Path(path), filter, wrap, (rgb.shape[1], rgb.shape[0]), MipMap(T, rgb, wrap))
     tensor = T.TensorXf(rgb)
     tex = T.Texture2f(tensor, use_accel=False, migrate=False, filter_mode=_FILTER[filter], wrap_mode=_WRAP[wrap])
     return Texture(tex, Path(path), filter, wrap, (rgb.shape[1], rgb.shape[0]))
-
-
-_AHEAD: dict[tuple, Future] = {}       # (path, mtime_ns, size) -> its pixels, being read by read_ahead
-
-
-@contextlib.contextmanager
-def read_ahead(reads: list[tuple[Path, str]]):
-    """Import OpenImageIO and read these (path, where) textures in a thread of their own, for the
-    block's duration, where this process has done neither yet (its first render); load takes them.
-
-    A cold `raster render` spent 30-50 ms importing OpenImageIO (loading its libraries holds the
-    GIL) and 35-50 ms reading Spot's 1024^2 PNG before it could write its image, and LLVM's compile
-    of the first frame's kernels releases the GIL for 0.4-0.6 s, on a machine with a core to spare:
-    the thread does both beside the compile. A read's error is load's, raised where load is called.
-    The block's end waits for the thread: it silences fd 2 while it reads (quiet_stderr), and an
-    error the caller prints after the block must not be lost to that.
-    """
-    jobs = []
-    if not _load.cache_info().currsize:
-        for path, where in reads:
-            p = Path(path)
-            st = p.stat() if p.is_file() else None          # a missing file is load's to report
-            key = (str(p), st.st_mtime_ns, st.st_size) if st else None
-            if key and key not in _AHEAD:
-                _AHEAD[key] = Future()
-                jobs.append((key, where, _AHEAD[key]))      # (load may pop it before it is done)
-    if not jobs and "OpenImageIO" in sys.modules:
-        yield
-        return
-
-    def work():
-        try:
-            import OpenImageIO  # noqa: F401   (a missing one is reported where it is used)
-        except ImportError:
-            pass
-        for key, where, pixels in jobs:
-            try:
-                pixels.set_result(read_linear(Path(key[0]), where))
-            except BaseException as e:      # handed to load, which raises it
-                pixels.set_exception(e)
-
-    thread = threading.Thread(target=work, name="raster read-ahead", daemon=True)
-    thread.start()
-    try:
-        yield
-    finally:
-        thread.join()
-        for key, _, _ in jobs:              # what load did not take (a render that stopped early)
-            _AHEAD.pop(key, None)
 
 
 def texture(tex, uv, filter: str = "bilinear", wrap: str = "repeat", uv_dx=None, uv_dy=None,

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import math
-import os
 
 import numpy as np
 import OpenImageIO as oiio
@@ -104,63 +103,6 @@ def test_missing_and_broken_textures_are_user_errors(tmp_path):
     (tmp_path / "broken.png").write_bytes(b"\x89PNG\r\n\x1a\n garbage")
     with pytest.raises(RasterError, match="cannot read the texture"):
         texture.read_linear(tmp_path / "broken.png", "objects[0].material.texture")
-
-
-def square_scene(path, filt="nearest", wrap="repeat", n=24):
-    pos = [[-1, -1, -1], [1, -1, -1], [1, 1, -1], [-1, 1, -1]]
-    uv = [[-1, -1], [2, -1], [2, 2], [-1, 2]]
-    mesh = geometry.from_arrays(pos, [[0, 1, 2], [0, 2, 3]], normals=[[0, 0, 1]] * 4, uv=uv)
-    return make_scene([{"data": mesh, "material": {"texture": str(path), "filter": filt, "wrap": wrap, "ka": 0.0}}],
-                      lights=[{"type": "directional", "direction": [0, 0, -1], "irradiance": [1, 1, 1]}],
-                      camera={"eye": [0, 0, 0], "target": [0, 0, -1], "fov": 90.0}, film={"width": n, "height": n},
-                      render={"spp": 1})
-
-
-def test_a_first_render_reads_its_texture_beside_the_compile_and_reports_it_the_same(tmp_path, monkeypatch, capfd):
-    """A process's first render reads its textures in texture.read_ahead's thread, once, and load
-    takes that read: the same image as a read in the render's own thread. A broken texture read
-    there is the same user error, and fd 2 (silenced while the thread reads) is the caller's again."""
-    import contextlib
-    import threading
-    import time
-    rng = np.random.default_rng(5)
-    path = write_image(tmp_path / "t.exr", rng.uniform(0.05, 1.0, size=(3, 5, 3)).astype(np.float32), oiio.FLOAT)
-    reads, real = [], texture.read_linear
-    monkeypatch.setattr(texture, "read_linear", lambda p, w: (reads.append(threading.current_thread().name),
-                                                              real(p, w))[1])
-    texture._load.cache_clear()                                 # as in a fresh process
-    ahead = pipeline.render(square_scene(path))
-    assert reads == ["raster read-ahead"] and not texture._AHEAD
-    texture._load.cache_clear()
-    with monkeypatch.context() as m:
-        m.setattr(texture, "read_ahead", lambda _: contextlib.nullcontext())
-        here = pipeline.render(square_scene(path))
-    assert reads[1:] == [threading.main_thread().name]
-    assert here.rgb.max() > 0.1
-    np.testing.assert_array_equal(ahead.rgb, here.rgb)
-
-    # the broken texture first, then a slow read: the error leaves render while the thread still
-    # has fd 2 silenced, and render waits for it
-    (tmp_path / "broken.png").write_bytes(b"\x89PNG\r\n\x1a\n garbage")
-    broken = square_scene(tmp_path / "broken.png")
-    broken.objects.append(square_scene(path).objects[0])
-    quiet, calls = texture.quiet_stderr, []
-
-    @contextlib.contextmanager
-    def slow_quiet():
-        with quiet():
-            calls.append(1)
-            yield
-            if len(calls) == 2:
-                time.sleep(0.3)
-    monkeypatch.setattr(texture, "quiet_stderr", slow_quiet)
-    texture._load.cache_clear()
-    with pytest.raises(RasterError, match=r"objects\[0\]\.material\.texture .*broken.png.*: cannot read the texture"):
-        pipeline.render(broken)
-    assert reads[-2:] == ["raster read-ahead"] * 2 and not texture._AHEAD
-    capfd.readouterr()
-    os.write(2, b"still heard\n")
-    assert "still heard" in capfd.readouterr().err
 
 
 # --------------------------------------------------------------------------- normals
