@@ -253,7 +253,7 @@ def row_spans(T: Types, st: ScreenTriangles, tri, py, band=(0, ONE - 1), reach=(
 
 
 def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0, samples_per_pixel: int | None = None,
-               pattern: np.ndarray | None = None, subset=None):
+               pattern: np.ndarray | None = None, subset=None, row_counts=None):
     """Expand every triangle (of ``subset``, indices into st, if given) into (triangle, pixel, sample)
     lanes: per row of its bounding box, the span of pixels it can reach (row_spans), so that a large
     triangle does not test its whole box.
@@ -266,7 +266,8 @@ def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0, 
         z = dr.zeros(T.UInt32, 0)
         return z, T.Int32(z), T.Int32(z), z
     by0, by1 = (st.by0, st.by1) if subset is None else (dr.gather(T.Int32, v, subset) for v in (st.by0, st.by1))
-    bh, n_rows = lane_count(T, by1 - by0 + 1)
+    # (row_counts: each triangle's by1 - by0 + 1, evaluated as UInt64 by the caller, for subset None)
+    bh, n_rows = lane_count(T, by1 - by0 + 1) if row_counts is None else (row_counts, int(dr.sum(row_counts)[0]))
     owner, ly = expand(T, bh, n_rows)
     tri_r = owner if subset is None else dr.gather(T.UInt32, subset, owner)
     py_r = dr.gather(T.Int32, st.by0, tri_r) + T.Int32(ly)
@@ -276,8 +277,9 @@ def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0, 
         fixed = fixed_pattern(pattern)
         x0, x1 = row_spans(T, st, tri_r, py_r, band=(int(fixed[:, 1].min()), int(fixed[:, 1].max())),
                            reach=(int(fixed[:, 0].min()), int(fixed[:, 0].max())))
-    dr.eval(py_r, x0, x1)       # one kernel: the gathers below would evaluate each of them apart (3 x the spans)
-    keep = dr.compress(x1 >= x0)
+    spans = x1 >= x0            # (evaluated with them: compress would evaluate it in a kernel of its own)
+    dr.eval(py_r, x0, x1, spans)    # one kernel: the gathers below would evaluate each of them apart (3 x the spans)
+    keep = dr.compress(spans)
     tri_r, py_r, x0, x1 = (dr.gather(type(v), v, keep) for v in (tri_r, py_r, x0, x1))
     width = T.UInt64(x1 - x0 + 1) if dr.width(keep) else dr.zeros(T.UInt64, 0)   # expand's count (lane_count)
     dr.eval(tri_r, py_r, x0, width)

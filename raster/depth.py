@@ -136,6 +136,9 @@ TRIVIAL_ACCEPT = True       # flag such tiles (off: every tile tests edges; for 
 # The bins as a (tile, triangle) matrix where it has at most this many cells per (triangle, tile) pair
 # of the triangles' boxes (0: always the counting sort; for bench.experiments toggle)
 MATRIX_BINS = 16
+# The big triangles' mask and the candidate pass's row counts evaluated in the packed tables' kernel
+# (off: two kernels of their own; for bench.experiments toggle)
+COUNTS_WITH_TABLES = True
 
 
 def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: np.ndarray,
@@ -149,10 +152,11 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
         return dr.full(T.UInt64, EMPTY, width * height * S)
     area = (T.Int64(st.bx1 - st.bx0) + 1) * (T.Int64(st.by1 - st.by0) + 1)
     big = (area >= BIG_TRIANGLE) if S <= TILED_SLOTS else dr.full(T.Bool, False, len(st))
-    big_idx = dr.compress(big)
-    # (no second compress where all are of one kind: a kernel less)
-    small_idx = dr.arange(T.UInt32, len(st)) if dr.width(big_idx) == 0 else \
-        dr.zeros(T.UInt32, 0) if dr.width(big_idx) == len(st) else dr.compress(~big)
+    # the big triangles' mask (compress's input) and each triangle's rows (the candidate pass's lane
+    # count), evaluated with the packed tables below: each was a kernel of its own, to launch every
+    # frame and to compile on a cold start
+    rows_n = T.UInt64(st.by1 - st.by0 + 1) if COUNTS_WITH_TABLES else None
+    also = (big, rows_n) if COUNTS_WITH_TABLES else ()
     if PACKED:
         # the z-buffer's rows, and the fragments' core rows of the same triangles, in one kernel
         from . import interpolate
@@ -161,7 +165,14 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
             specs["core"] = lambda: interpolate.core_columns(T, st)
             if interpolate.SCREEN_ROWS:
                 specs["screen"] = lambda: interpolate.screen_columns(T, st)
-        interpolate.prepare_rows(T, st, {**specs, **(rows(st) if rows else {})})
+        interpolate.prepare_rows(T, st, {**specs, **(rows(st) if rows else {})}, also)
+    elif also:
+        dr.eval(*also)
+    big_idx = dr.compress(big)
+    n_big = dr.width(big_idx)
+    # (no second compress where all are of one kind: a kernel less)
+    small_idx = dr.arange(T.UInt32, len(st)) if n_big == 0 else \
+        dr.zeros(T.UInt32, 0) if n_big == len(st) else dr.compress(~big)
     # the tiled pass writes every sample (EMPTY where none of its triangles is): no clearing first
     # (1.2 ms of the full-screen quad's 4.9 at 1024^2)
     vis = _tiled(T, st, big_idx, width, height, pattern, near, far) if dr.width(big_idx) else \
@@ -171,7 +182,8 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
     # One lane per (triangle, pixel) candidate; its samples in a symbolic Dr.Jit loop, so that the
     # triangle's data is gathered once per pixel, not once per sample.
     tri, px, py, _ = coverage.candidates(T, st, 1, allocated, samples_per_pixel=S, pattern=pattern,
-                                         subset=small_idx if dr.width(big_idx) else None)
+                                         subset=small_idx if n_big else None,
+                                         row_counts=None if n_big else rows_n)     # (None: COUNTS_WITH_TABLES off)
     if dr.width(tri) == 0:
         return vis
     base = (T.UInt32(py) * width + T.UInt32(px)) * S

@@ -75,17 +75,17 @@ def has_rows(T, st: ScreenTriangles, key) -> bool:
     return packed(T) and (key in _tables(st) or not dr.flag(dr.JitFlag.SymbolicScope))
 
 
-def prepare_rows(T, st: ScreenTriangles, specs: dict) -> None:
+def prepare_rows(T, st: ScreenTriangles, specs: dict, also: tuple = ()) -> None:
     """Build those of the tables ``specs`` (key -> columns(), as packed_rows takes them) that st lacks,
     all in one kernel: each built alone was a kernel of its own to launch and, on a cold start, to
-    compile (25-65 ms each here)."""
+    compile (25-65 ms each here). ``also``: more arrays of st's triangles evaluated in that kernel."""
     tables = _tables(st)
     todo = [key for key in specs if key not in tables]
     for key in todo:
         tables[key] = _rows(T, specs[key]())
-    if todo:                            # (dr.eval() of nothing would evaluate everything pending)
+    if todo or also:                    # (dr.eval() of nothing would evaluate everything pending)
         with backend.gathers(T):                    # one row per triangle (backend.FAST_GATHER)
-            dr.eval(*[tables[key][0] for key in todo])
+            dr.eval(*[tables[key][0] for key in todo], *also)
 
 
 def core_columns(T, st: ScreenTriangles) -> list:
