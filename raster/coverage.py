@@ -165,7 +165,7 @@ def lane_count(T: Types, count):
     return count, int(dr.sum(count)[0])
 
 
-def expand(T: Types, count, total: int, carry: tuple = ()):
+def expand(T: Types, count, total: int, carry: tuple = (), keep=None):
     """Lanes 0 .. total-1 for items with count_i > 0 lanes each: (owner item, index within the item).
 
     An exclusive prefix sum gives each item's first lane; marking those and an inclusive scan
@@ -175,8 +175,17 @@ def expand(T: Types, count, total: int, carry: tuple = ()):
     values and first lane as one packet of four (bits in a Float32 table, as the packed rows are),
     where a gather per value was a branch and a load per lane here, and gets (those values, index
     within the item) instead of the owner.
+
+    ``keep`` (with ``carry``): the items with lanes, indices from a compress; ``count`` and
+    ``carry`` are then of every item (0 lanes for the others), and the items are ``keep``'s: their
+    offsets and values are gathered in the kernel that scatters them, where gathering them before
+    was a kernel of its own.
     """
-    offset = T.UInt32(dr.prefix_sum(count))     # (UInt32 offsets: the lanes' gather below reads 32 bits)
+    offset = dr.prefix_sum(count)
+    if keep is not None:                        # (from the evaluated sum: a conversion first is a kernel)
+        offset = dr.gather(T.UInt64, offset, keep)
+        carry = tuple(dr.gather(type(c), c, keep) for c in carry)
+    offset = T.UInt32(offset)                   # (UInt32 offsets: the lanes' gather below reads 32 bits)
     start = dr.zeros(T.UInt32, total)
     dr.scatter(start, T.UInt32(1), offset, offset > 0)
     table = None
@@ -278,12 +287,21 @@ def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0, 
         x0, x1 = row_spans(T, st, tri_r, py_r, band=(int(fixed[:, 1].min()), int(fixed[:, 1].max())),
                            reach=(int(fixed[:, 0].min()), int(fixed[:, 0].max())))
     spans = x1 >= x0            # (evaluated with them: compress would evaluate it in a kernel of its own)
-    dr.eval(py_r, x0, x1, spans)    # one kernel: the gathers below would evaluate each of them apart (3 x the spans)
-    keep = dr.compress(spans)
-    tri_r, py_r, x0, x1 = (dr.gather(type(v), v, keep) for v in (tri_r, py_r, x0, x1))
-    width = T.UInt64(x1 - x0 + 1) if dr.width(keep) else dr.zeros(T.UInt64, 0)   # expand's count (lane_count)
-    dr.eval(tri_r, py_r, x0, width)
-    total = int(dr.sum(width)[0]) if dr.width(keep) else 0   # 64-bit: checked before any overflow
+    items = None                # (expand's keep)
+    if samples == 1 and ROW_PACKETS and EXPAND_GATHERS:
+        # every span's count (0 for an empty one; in 64 bits, as an empty span's x1 may be Int32's
+        # least), so that expand gathers the kept spans' values itself: no kernel gathering them first
+        width = T.UInt64(dr.maximum(T.Int64(x1) - T.Int64(x0) + 1, 0))      # expand's count (lane_count)
+        dr.eval(tri_r, py_r, x0, width, spans)              # one kernel: the spans
+        keep = items = dr.compress(spans)
+        total = int(dr.sum(width)[0]) if dr.width(keep) else 0   # 64-bit: checked before any overflow
+    else:
+        dr.eval(py_r, x0, x1, spans)    # one kernel: the gathers below would evaluate each of them apart (3 x the spans)
+        keep = dr.compress(spans)
+        tri_r, py_r, x0, x1 = (dr.gather(type(v), v, keep) for v in (tri_r, py_r, x0, x1))
+        width = T.UInt64(x1 - x0 + 1) if dr.width(keep) else dr.zeros(T.UInt64, 0)   # expand's count (lane_count)
+        dr.eval(tri_r, py_r, x0, width)
+        total = int(dr.sum(width)[0]) if dr.width(keep) else 0   # 64-bit: checked before any overflow
     lanes = total * samples
     from .resources import check_candidates
     check_candidates(total, allocated, T.name)
@@ -294,7 +312,7 @@ def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0, 
         z = dr.zeros(T.UInt32, 0)
         return z, T.Int32(z), T.Int32(z), z
     if samples == 1 and ROW_PACKETS:
-        (tri, first, py), lx = expand(T, width, total, carry=(tri_r, x0, py_r))
+        (tri, first, py), lx = expand(T, width, total, carry=(tri_r, x0, py_r), keep=items)
         return tri, first + T.Int32(lx), py, dr.zeros(T.UInt32, total)
     row, lx = expand(T, width, total)
     if samples > 1:
@@ -313,6 +331,9 @@ def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0, 
 # candidates' lanes read their span's values as one packet (expand's carry; off: four gathers a
 # lane, for bench.experiments toggle)
 ROW_PACKETS = True
+# and expand gathers the kept spans' values itself (off: a kernel gathers them first; for
+# bench.experiments toggle)
+EXPAND_GATHERS = True
 
 
 def sample_position_float(T: Types, pattern: np.ndarray, px, py, s):
