@@ -260,16 +260,25 @@ def check_arrays(pos: np.ndarray, faces: np.ndarray, where: str) -> None:
 
 
 def model_matrix(obj: Object) -> np.ndarray:
-    """M = T * Rz * Ry * Rx * S: uniform scale, then rotations about x, y, z (degrees), then translation."""
+    """M = T * Rz * Ry * Rx * S: uniform scale, then rotations about x, y, z (degrees), then translation.
+    Read-only: one array per transform, kept (the frame's host time made it twice a frame, 0.1-0.2 ms)."""
+    return _model_matrix(tuple(float(v) for v in obj.translate), tuple(float(v) for v in obj.rotate),
+                         float(obj.scale))
+
+
+@functools.lru_cache(maxsize=256)
+def _model_matrix(translate: tuple, rotate: tuple, scale: float) -> np.ndarray:
     def rot(axis: int, deg: float) -> np.ndarray:
         c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
         i, j = [(1, 2), (2, 0), (0, 1)][axis]
         r = np.eye(4)
         r[i, i], r[i, j], r[j, i], r[j, j] = c, -s, s, c
         return r
-    s = np.diag([obj.scale, obj.scale, obj.scale, 1.0])
-    t = np.eye(4); t[:3, 3] = obj.translate
-    return t @ rot(2, obj.rotate[2]) @ rot(1, obj.rotate[1]) @ rot(0, obj.rotate[0]) @ s
+    s = np.diag([scale, scale, scale, 1.0])
+    t = np.eye(4); t[:3, 3] = translate
+    m = t @ rot(2, rotate[2]) @ rot(1, rotate[1]) @ rot(0, rotate[0]) @ s
+    m.setflags(write=False)
+    return m
 
 
 def content_key(obj: Object, m: Mesh) -> bytes:

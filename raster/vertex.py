@@ -162,9 +162,9 @@ def vertex_stage(T, scene, meshes: list[geometry.Mesh], view_proj: np.ndarray) -
     large world coordinate: a scene a million units from the origin renders as it does at
     the origin (docs/hard-cases.md).
     """
-    to_eye = np.eye(4)
+    to_eye, from_eye = np.eye(4), np.eye(4)
     to_eye[:3, 3] = -np.asarray(scene.camera.eye, dtype=np.float64)
-    from_eye = np.linalg.inv(to_eye)
+    from_eye[:3, 3] = -to_eye[:3, 3]             # (a translation's inverse: no general inverse needed)
     view_proj = view_proj @ from_eye
     worlds, normals, uvs, clips, faces, objs, vobjs = [], [], [], [], [[], [], []], [], []
     names = {}                                    # attribute name -> channels, over every object
