@@ -8,6 +8,7 @@
     python -m bench.experiments tiling "WORKLOAD|..." 1024,256,64,16
     python -m bench.experiments without-z "WORKLOAD|..." [--size 1024]
     python -m bench.experiments toggle raster.interpolate.PACKED|raster.depth.PACKED|raster.depth.TRIVIAL_ACCEPT|raster.fragment.MASKED|raster.depth.MATRIX_BINS|raster.interpolate.SCREEN_ROWS|raster.resolve.PACKETS|... "WORKLOAD|..." [--size 1024] [--z]
+    python -m bench.experiments cold-stages [--runs 8] [--scene scenes/spot.toml]
 
 Each prints medians; compare variants run one after the other, in one sitting (these machines are
 noisy). A variant that changes the pipeline (noedge, noatomic, f32, width 8) does so by patching it
@@ -224,6 +225,81 @@ def toggle(flag: str, names: str, size: str = "1024", repeats: int = 15, z: bool
     setattr(m, attr, value)
 
 
+# The driver of cold_stages, run in each fresh process: `raster render` as the console script runs
+# it, with a time stamp where each stage ends (time.time, so that the interpreter's own start-up,
+# from the parent's launch, counts too). Stamps go to the file named by RASTER_STAMPS.
+_STAMP_DRIVER = """
+import os, sys, time, json
+stamps = [("launch", float(os.environ["RASTER_LAUNCH"])), ("interpreter", time.time())]
+def stamp(name): stamps.append((name, time.time()))
+import cli.main
+stamp("click, cli, numpy, OIIO")
+from raster import geometry, pipeline, texture
+stamp("Dr.Jit, raster")
+real_mesh, real_render, real_read = geometry.object_mesh, pipeline.render, texture.read_linear
+def mesh(o):
+    stamp("render"); r = real_mesh(o); stamp("trimesh, mesh"); return r
+def render(*a, **k):
+    stamp("scene file"); r = real_render(*a, **k); stamp("render"); stats.update(r.stats); return r
+def read(*a, **k):
+    stamp("render"); r = real_read(*a, **k); stamp("texture read"); return r
+geometry.object_mesh, pipeline.render, texture.read_linear, stats = mesh, render, read, {}
+def end(code):
+    stamp("image, exit")
+    out = [(n, b - a) for (_, a), (n, b) in zip(stamps, stamps[1:])]
+    with open(os.environ["RASTER_STAMPS"], "w") as f:
+        json.dump({"stages": out, "compile": stats.get("compile_s", 0.0)}, f)
+    real_exit(code)
+real_exit, os._exit = os._exit, end
+sys.argv = ["raster", "render", sys.argv[1], "-o", os.path.join(os.environ["HOME"], "x.exr")]
+cli.main.run()
+end(0)
+"""
+
+
+def cold_stages(runs: int = 8, scene: str = "scenes/spot.toml") -> None:
+    """Where a cold start's time goes: ``runs`` fresh processes of `raster render SCENE` (an empty
+    HOME each, so an empty kernel cache), each stage's median seconds, and the whole process's.
+
+    The stages follow each other (a stage is the time since the one before): the interpreter's
+    start-up; the command line's imports (click, cli, and raster.compare's numpy and OpenImageIO);
+    Dr.Jit and raster's pipeline modules; the scene file; trimesh and the mesh; the render (LLVM's
+    compile is most of it, reported apart), less the mesh and the texture's read (listed on its own,
+    where the scene has a texture); the image's write and the process's end. The stamps' wrappers
+    cost microseconds."""
+    import json
+    import os
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    stages, compiles, walls = {}, [], []
+    for _ in range(runs):
+        with tempfile.TemporaryDirectory() as home:
+            env = dict(os.environ, HOME=home, RASTER_STAMPS=os.path.join(home, "stamps.json"))
+            env["RASTER_LAUNCH"] = repr(time.time())
+            t0 = time.perf_counter()
+            subprocess.run([sys.executable, "-c", _STAMP_DRIVER, scene], cwd=root, env=env, check=True,
+                           stdout=subprocess.DEVNULL)
+            walls.append(time.perf_counter() - t0)
+            got = json.loads(Path(env["RASTER_STAMPS"]).read_text())
+        merged = {}
+        for name, secs in got["stages"]:
+            merged[name] = merged.get(name, 0.0) + secs
+        for name, secs in merged.items():
+            stages.setdefault(name, []).append(secs)
+        compiles.append(got["compile"])
+    med = lambda v: 1e3 * statistics.median(v)
+    print(f"cold raster render {scene}, {runs} fresh processes, medians: whole process {med(walls):.0f} ms "
+          f"({1e3 * min(walls):.0f}-{1e3 * max(walls):.0f})")
+    order = ["interpreter", "click, cli, numpy, OIIO", "Dr.Jit, raster", "scene file", "trimesh, mesh",
+             "texture read", "render", "image, exit"]
+    for name, v in sorted(stages.items(), key=lambda kv: order.index(kv[0]) if kv[0] in order else len(order)):
+        extra = f" (LLVM's compile {med(compiles):.0f})" if name == "render" else ""
+        print(f"  {name:<24} {med(v):6.0f} ms{extra}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="what", required=True)
@@ -239,8 +315,12 @@ def main() -> None:
     z.add_argument("--repeats", type=int, default=11)
     t = sub.add_parser("toggle"); t.add_argument("flag", choices=TOGGLES); t.add_argument("--z", action="store_true")
     t.add_argument("names"); t.add_argument("--size", default="1024"); t.add_argument("--repeats", type=int, default=15)
+    k = sub.add_parser("cold-stages"); k.add_argument("--runs", type=int, default=8)
+    k.add_argument("--scene", default="scenes/spot.toml")
     a = ap.parse_args()
-    if a.what == "frame":
+    if a.what == "cold-stages":
+        cold_stages(a.runs, a.scene)
+    elif a.what == "frame":
         frame(a.names, a.size, a.repeats)
     elif a.what == "coverage":
         coverage_variant(a.variant, a.names)
