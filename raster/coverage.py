@@ -294,14 +294,13 @@ def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0, 
         width = T.UInt64(dr.maximum(T.Int64(x1) - T.Int64(x0) + 1, 0))      # expand's count (lane_count)
         dr.eval(tri_r, py_r, x0, width, spans)              # one kernel: the spans
         keep = items = dr.compress(spans)
-        total = int(dr.sum(width)[0]) if dr.width(keep) else 0   # 64-bit: checked before any overflow
     else:
         dr.eval(py_r, x0, x1, spans)    # one kernel: the gathers below would evaluate each of them apart (3 x the spans)
         keep = dr.compress(spans)
         tri_r, py_r, x0, x1 = (dr.gather(type(v), v, keep) for v in (tri_r, py_r, x0, x1))
         width = T.UInt64(x1 - x0 + 1) if dr.width(keep) else dr.zeros(T.UInt64, 0)   # expand's count (lane_count)
         dr.eval(tri_r, py_r, x0, width)
-        total = int(dr.sum(width)[0]) if dr.width(keep) else 0   # 64-bit: checked before any overflow
+    total = int(dr.sum(width)[0]) if dr.width(keep) else 0   # 64-bit: checked before any overflow
     lanes = total * samples
     from .resources import check_candidates
     check_candidates(total, allocated, T.name)
