@@ -1,6 +1,10 @@
 """raster: render scene files with the lecture's rasterization pipeline."""
 from __future__ import annotations
 
+if __name__ == "__main__":         # python -m cli.main: a signal during the imports below is noted
+    import cli
+    cli.note_signals()
+
 import contextlib
 import os
 import signal
@@ -765,6 +769,7 @@ def main(argv=None) -> int:
             stream.reconfigure(errors="backslashreplace")
         except (AttributeError, ValueError, OSError):
             pass
+    _QUICK_EXIT.clear()            # each command decides for itself (tests call main in one process)
     try:
         code = app.main(args=argv, prog_name="raster", standalone_mode=False)
     except RasterError as e:
@@ -805,8 +810,14 @@ _SIGNALLED: list = []       # the signals received, for main's last line of defe
 
 
 def _stopped(terminated: bool) -> int:
-    """The one line and exit code of a command stopped by SIGTERM (143) or Ctrl-C (130)."""
+    """The one line and exit code of a command stopped by SIGTERM (143) or Ctrl-C (130).
+
+    The process then ends without Python's teardown (run): the command's clean-up has run as the
+    signal's exception unwound it. A stopped validate once printed its line and still died by
+    SIGINT (exit status -2), in CI, not reproduced here in 40 tries; ended at once, no teardown
+    (which gives SIGINT back its default action) is left to turn 130 into a death by signal."""
     click.echo("raster: terminated (SIGTERM)" if terminated else "raster: interrupted", err=True)
+    _QUICK_EXIT.append(True)
     return 143 if terminated else 130
 
 
@@ -829,12 +840,19 @@ _QUICK_EXIT: list = []
 
 
 def run() -> None:
-    """Console-script entry point: SIGTERM unwinds like Ctrl-C, and both are remembered, so that a
-    library that catches their exception cannot turn them into an internal error. (A file-size limit
-    is already a write error with a message: Python ignores SIGXFSZ from start-up.)"""
+    """Run the command line (from the console script's cli.run, or python -m cli.main). A signal
+    noted during the imports stops it before it starts; from here SIGTERM unwinds like Ctrl-C, and
+    both are remembered, so that a library that catches their exception cannot turn them into an
+    internal error. (A file-size limit is already a write error with a message: Python ignores
+    SIGXFSZ from start-up.)"""
+    import cli
     signal.signal(signal.SIGTERM, _terminate)
     signal.signal(signal.SIGINT, _interrupt)
-    code = main()
+    if cli.EARLY_SIGNALS:          # received during the imports: the command never started
+        _SIGNALLED.extend(cli.EARLY_SIGNALS)
+        code = _stopped(cli.EARLY_SIGNALS[-1] == signal.SIGTERM)
+    else:
+        code = main()
     if _QUICK_EXIT:
         try:
             sys.stdout.flush()

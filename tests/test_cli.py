@@ -246,6 +246,42 @@ def _raster(args, cwd, **kw):
                             stderr=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONPATH=str(ROOT)), **kw)
 
 
+def _mapped(pid: int, name: str) -> bool:
+    try:
+        return name in Path(f"/proc/{pid}/maps").read_text()
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not Path("/proc/self/maps").exists(), reason="needs /proc to see the imports under way")
+@pytest.mark.parametrize("launch", ["console script", "python -m"])
+@pytest.mark.parametrize("sig,code", [("SIGINT", 130), ("SIGTERM", 143)])
+def test_a_signal_during_the_imports_is_one_line(launch, sig, code, tmp_path):
+    """Ctrl-C (or SIGTERM) while the command line is still importing (numpy's extension is loaded
+    then, before Dr.Jit's): one line and 130 (143), not a traceback from inside an import or a death
+    by the signal, and no output. Sent once numpy's extension appears in the process's memory map."""
+    import signal
+    import time
+    exe = Path(sys.executable).parent / "raster"
+    if launch == "console script" and not exe.exists():
+        pytest.skip("the console script is not installed")
+    cmd = [str(exe)] if launch == "console script" else [sys.executable, "-m", "cli.main"]
+    scene = write(tmp_path, GOOD)
+    p = subprocess.Popen(cmd + ["render", str(scene), "-o", str(tmp_path / "o.exr")], cwd=tmp_path,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    t0 = time.monotonic()
+    while not _mapped(p.pid, "_multiarray_umath") and p.poll() is None and time.monotonic() - t0 < 60:
+        time.sleep(0.0005)
+    assert not _mapped(p.pid, "drjit"), "too late: the imports were over"
+    p.send_signal(getattr(signal, sig))
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == code, err
+    assert "Traceback" not in err and err.strip().splitlines() == [
+        "raster: terminated (SIGTERM)" if sig == "SIGTERM" else "raster: interrupted"], err
+    assert not (tmp_path / "o.exr").exists()
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("sig,code", [("SIGINT", 130), ("SIGTERM", 143)])
 def test_a_signal_during_render_leaves_nothing_behind(sig, code, tmp_path):
@@ -392,4 +428,32 @@ run()
     assert p.returncode == code, p.stderr
     assert p.stderr.strip().splitlines()[-1] == ("raster: terminated (SIGTERM)" if sig == "SIGTERM"
                                                  else "raster: interrupted"), p.stderr
+    assert not (tmp_path / "out.exr").exists()
+
+
+@pytest.mark.parametrize("sig,code", [("SIGINT", 130), ("SIGTERM", 143)])
+def test_a_stopped_command_ends_without_the_teardown(sig, code, tmp_path):
+    """Once a signal has stopped a command and its line is printed, the process ends with 130 (143)
+    at once: nothing in Python's teardown (here an atexit hook that dies by SIGINT, as a stopped
+    validate once did in CI after its line) can turn the exit status into a death by a signal."""
+    scene = write(tmp_path, GOOD)
+    prog = f"""
+import atexit, os, signal, sys
+def die():
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    os.kill(os.getpid(), signal.SIGINT)
+atexit.register(die)
+import raster.pipeline
+def render(*args, **kwargs):
+    os.kill(os.getpid(), signal.{sig})
+raster.pipeline.render = render
+sys.argv = ["raster", "render", {str(scene)!r}, "-o", {str(tmp_path / "out.exr")!r}]
+from cli.main import run
+run()
+"""
+    p = subprocess.run([sys.executable, "-c", prog], cwd=tmp_path, capture_output=True, text=True,
+                       env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=120)
+    assert p.returncode == code, p.stderr
+    assert p.stderr.strip().splitlines() == ["raster: terminated (SIGTERM)" if sig == "SIGTERM"
+                                             else "raster: interrupted"], p.stderr
     assert not (tmp_path / "out.exr").exists()
