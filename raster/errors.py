@@ -8,6 +8,8 @@ message and exits with code 2. Anything else is a bug in raster.
 
 import contextlib
 import os
+import signal
+import threading
 
 
 @contextlib.contextmanager
@@ -26,6 +28,36 @@ def quiet_stderr():
     finally:
         os.dup2(saved, 2)
         os.close(saved)
+
+
+_HOLDING: list = []
+
+
+@contextlib.contextmanager
+def signals_held():
+    """SIGINT and SIGTERM noted, not raised, inside (trimesh's import and its work), then delivered
+    on leaving, to the handlers as they were: trimesh catches BaseException in 142 places, so the
+    KeyboardInterrupt of a Ctrl-C raised inside it can be swallowed (a validate then ran on and
+    exited 0, in CI) or turn into another error. A mesh loads in 0.1-0.5 s: that is the delay.
+    Holds nothing outside the main thread (only it may set handlers) or under a handler set in C."""
+    kinds = (signal.SIGINT, signal.SIGTERM)
+    before = {k: signal.getsignal(k) for k in kinds} \
+        if threading.current_thread() is threading.main_thread() and not _HOLDING else {}
+    if not before or None in before.values():
+        yield
+        return
+    noted = []
+    for k in kinds:
+        signal.signal(k, lambda signum, frame: noted.append(signum))
+    _HOLDING.append(True)
+    try:
+        yield
+    finally:
+        _HOLDING.pop()
+        for k, handler in before.items():
+            signal.signal(k, handler)
+        for k in dict.fromkeys(noted):
+            signal.raise_signal(k)          # its handler runs here, outside trimesh
 
 
 class RasterError(Exception):

@@ -25,7 +25,7 @@ from pathlib import Path
 import drjit as dr
 import numpy as np
 
-from .errors import RasterError
+from .errors import RasterError, signals_held
 from .scene import Object
 
 
@@ -43,14 +43,15 @@ def _trimesh():
     and zipfile modules it needs: 25-60 ms of a cold start); trimesh falls back to a version of None,
     which only its URDF exporter prints. Either module already imported is left to trimesh as it is.
     """
-    blocked = [name for name in ("scipy", "importlib.metadata") if name not in sys.modules]
-    for name in blocked:
-        sys.modules[name] = None        # makes "import name" raise ImportError, which trimesh expects
-    try:
-        import trimesh
-    finally:
+    with signals_held():            # (and none between blocking the modules and unblocking them)
+        blocked = [name for name in ("scipy", "importlib.metadata") if name not in sys.modules]
         for name in blocked:
-            del sys.modules[name]
+            sys.modules[name] = None        # makes "import name" raise ImportError, which trimesh expects
+        try:
+            import trimesh
+        finally:
+            for name in blocked:
+                del sys.modules[name]
     return trimesh
 
 
@@ -186,6 +187,7 @@ def _uv_sphere(radius: float, segments: int) -> tuple[np.ndarray, np.ndarray, np
     return pos, faces, uv
 
 
+@signals_held()
 def builtin(obj: Object) -> Mesh:
     """Tessellate a built-in shape, centred at the origin."""
     uv = None
@@ -208,6 +210,7 @@ def builtin(obj: Object) -> Mesh:
     return Mesh(pos, faces, normals, uv)
 
 
+@signals_held()
 def load_mesh(obj: Object) -> Mesh:
     """Load a mesh file with trimesh, checking what the pipeline relies on."""
     path = obj.mesh

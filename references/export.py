@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from raster import geometry, vertex
-from raster.errors import RasterError
+from raster.errors import RasterError, signals_held
 from raster.lights import ambient_sum
 
 FORMAT_VERSION = 1
@@ -153,6 +153,7 @@ def write_json(sc, desc: dict, obs, folder: Path, textures: dict) -> Path:
     return path
 
 
+@signals_held()
 def _trimesh_scene(obs):
     trimesh = geometry._trimesh()
     from PIL import Image
@@ -181,6 +182,7 @@ def _quaternion_to(d) -> list[float]:
     return q.tolist()
 
 
+@signals_held()
 def write_gltf(sc, desc: dict, obs, folder: Path) -> Path:
     trimesh = geometry._trimesh()
 

@@ -457,3 +457,40 @@ run()
     assert p.stderr.strip().splitlines() == ["raster: terminated (SIGTERM)" if sig == "SIGTERM"
                                              else "raster: interrupted"], p.stderr
     assert not (tmp_path / "out.exr").exists()
+
+
+@pytest.mark.parametrize("where", ["load", "creation.icosphere"])
+@pytest.mark.parametrize("sig,code", [("SIGINT", 130), ("SIGTERM", 143)])
+def test_a_signal_inside_trimesh_is_not_swallowed(where, sig, code, tmp_path):
+    """trimesh catches BaseException in many places (its import, its loaders): a signal that arrives
+    while it runs is held until it returns, then stops the command (130, 143), one line and no
+    image. Here trimesh's function gets the signal inside a try/except BaseException, as trimesh's
+    own code would, and carries on; a validate in CI once ran on after such a Ctrl-C and exited 0."""
+    text = GOOD
+    if where == "load":
+        (tmp_path / "t.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+        text = GOOD.replace('shape = "sphere"\nsubdivisions = 2\n', 'mesh = "t.obj"\n')
+    scene = write(tmp_path, text)
+    module, name = ("trimesh", where) if "." not in where else ("trimesh." + where.split(".")[0], where.split(".")[1])
+    prog = f"""
+import importlib, os, signal, sys
+from raster import geometry
+m = importlib.import_module({module!r})
+original = getattr(m, {name!r})
+def patched(*args, **kwargs):
+    try:
+        os.kill(os.getpid(), signal.{sig})
+    except BaseException:                      # as trimesh's code does
+        pass
+    return original(*args, **kwargs)
+setattr(m, {name!r}, patched)
+sys.argv = ["raster", "render", {str(scene)!r}, "-o", {str(tmp_path / "out.exr")!r}]
+from cli.main import run
+run()
+"""
+    p = subprocess.run([sys.executable, "-c", prog], cwd=tmp_path, capture_output=True, text=True,
+                       env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=120)
+    assert p.returncode == code, p.stderr
+    assert p.stderr.strip().splitlines() == ["raster: terminated (SIGTERM)" if sig == "SIGTERM"
+                                             else "raster: interrupted"], p.stderr
+    assert not (tmp_path / "out.exr").exists()
