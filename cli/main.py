@@ -66,6 +66,7 @@ def render(scene, output, width, height, spp, shading, backend, precision, aovs)
     aov_list = tuple(a.strip() for a in aovs.split(",") if a.strip())
     out = image.check_output(output or Path(sc.name + ".exr"))     # before the render, not after it
     img = pipeline.render(sc, aovs=aov_list)
+    _signal_check()
     image.write(out, img)
     st = img.stats
     click.echo(f"wrote {out} ({sc.film.width}x{sc.film.height}, {sc.render.spp} spp, "
@@ -324,6 +325,7 @@ def validate(checks, report_dir, store_dir, reference, thorough, json_out):
     with click.progressbar(length=len(paths), label="checks", show_pos=True, file=sys.stderr) as bar:
         outcomes = val.run(paths, progress=lambda k, n: bar.update(1), ref_store=st, reference=reference,
                            thorough=thorough)
+    _signal_check()
     _table(outcomes)         # the threshold names the critical value of each statistic, and its p-value
     page = val.report(outcomes, report_dir)
     if json_out:
@@ -807,6 +809,14 @@ class Terminated(KeyboardInterrupt):
 
 
 _SIGNALLED: list = []       # the signals received, for main's last line of defence
+
+
+def _signal_check() -> None:
+    """Before a command writes what it made: a signal that reached the process but whose exception
+    a library caught on the way (trimesh catches BaseException; raster.errors.signals_held holds
+    signals around it, this is for any other) stops the command here, before its output exists."""
+    if _SIGNALLED:
+        raise Terminated() if _SIGNALLED[-1] == signal.SIGTERM else KeyboardInterrupt()
 
 
 def _stopped(terminated: bool) -> int:

@@ -494,3 +494,37 @@ run()
     assert p.stderr.strip().splitlines() == ["raster: terminated (SIGTERM)" if sig == "SIGTERM"
                                              else "raster: interrupted"], p.stderr
     assert not (tmp_path / "out.exr").exists()
+
+
+@pytest.mark.parametrize("command", ["render", "validate"])
+@pytest.mark.parametrize("sig,code", [("SIGINT", 130), ("SIGTERM", 143)])
+def test_a_signal_a_library_swallowed_stops_the_command_before_its_output(command, sig, code, tmp_path):
+    """A signal whose exception some library caught and dropped, the command running on to its end,
+    still stops it before it writes its image (render) or its report (validate): 130 or 143, one
+    line, nothing written."""
+    scene = write(tmp_path, GOOD)
+    target = ("raster.pipeline", "render") if command == "render" else ("references.validate", "run")
+    argv = ["render", str(scene), "-o", str(tmp_path / "out.exr")] if command == "render" else \
+        ["validate", str(ROOT / "scenes" / "checks" / "checkerboard.toml"), "--report", str(tmp_path / "report")]
+    prog = f"""
+import importlib, os, signal, sys
+m = importlib.import_module({target[0]!r})
+original = getattr(m, {target[1]!r})
+def patched(*args, **kwargs):
+    out = original(*args, **kwargs)
+    try:
+        os.kill(os.getpid(), signal.{sig})
+    except BaseException:                      # a library that drops it
+        pass
+    return out
+setattr(m, {target[1]!r}, patched)
+sys.argv = ["raster", *{argv!r}]
+from cli.main import run
+run()
+"""
+    p = subprocess.run([sys.executable, "-c", prog], cwd=tmp_path, capture_output=True, text=True,
+                       env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=300)
+    assert p.returncode == code, p.stderr
+    assert "Traceback" not in p.stderr and p.stderr.strip().splitlines()[-1] == (
+        "raster: terminated (SIGTERM)" if sig == "SIGTERM" else "raster: interrupted"), p.stderr
+    assert not (tmp_path / "out.exr").exists() and not (tmp_path / "report").exists()
