@@ -57,7 +57,7 @@ def render(scene, output, width, height, spp, shading, backend, precision, aovs)
       raster render scenes/default.toml
       raster render scenes/default.toml -o preview.png --spp 16 --width 1024 --height 1024
     """
-    from raster import image, pipeline
+    from raster import backend as backend_mod, image, pipeline
     from raster import scene as scene_mod
 
     sc = scene_mod.load(scene)
@@ -65,7 +65,9 @@ def render(scene, output, width, height, spp, shading, backend, precision, aovs)
                        precision=precision)
     aov_list = tuple(a.strip() for a in aovs.split(",") if a.strip())
     out = image.check_output(output or Path(sc.name + ".exr"))     # before the render, not after it
-    img = pipeline.render(sc, aovs=aov_list)
+    # this process's only render: its compile may be the larger cost (backend.ONE_RENDER_SAMPLES)
+    with backend_mod.fast_gathers_everywhere(sc.render.backend, sc.film.width * sc.film.height * sc.render.spp):
+        img = pipeline.render(sc, aovs=aov_list)
     _signal_check()
     image.write(out, img)
     st = img.stats

@@ -23,7 +23,8 @@ from .scene import BACKENDS, PRECISIONS
 # instruction, the quad's tiled pass 7%). So, with FAST_GATHER, only the packed tables' kernels
 # (interpolate.prepare_rows: one row per triangle, 18 gathers in Spot's) are compiled with LLVM's
 # "+fast-gather" tuning added to Dr.Jit's LLVM target (gathers(T, fast=True)); every other kernel
-# with Dr.Jit's own target. Either way every value is the same bits.
+# with Dr.Jit's own target, but in raster render's one small render (ONE_RENDER_SAMPLES). Either
+# way every value is the same bits.
 FAST_GATHER = True
 
 # Batch.compact evaluates its flags with the fields and counts them as one reduction (off: a kernel
@@ -67,11 +68,37 @@ def llvm_target(fast_gather: bool = False) -> str:
                            fast=base + b",+fast-gather" if expands else base)
     if _target["core"] is None:
         return ""
-    want = _target["fast"] if fast_gather and FAST_GATHER else _target["base"]
+    want = _target["fast"] if (fast_gather or _EVERYWHERE) and FAST_GATHER else _target["base"]
     if want is not _target["set"]:               # (the same objects: identity is enough)
         _target["core"][3](_target["cpu"], want, _target["width"])
         _target["set"] = want
     return want.decode()
+
+
+# A render of at most this many samples (width x height x spp) as a process's only one (raster
+# render) compiles every kernel with fast gathers: LLVM's compile, 0.4-0.5 s of a cold start here,
+# is then shorter, and its one frame no slower (scenes/spot.toml, 512^2 at 4 spp, in fresh processes
+# alternating with the usual targets: the compile -45 ms, 11 of 14 less, the run -3 ms). The pixels'
+# kernels stay with LLVM's own gathers in every other render, where the frame's run time counts.
+# 0: never.
+ONE_RENDER_SAMPLES = 1 << 21
+_EVERYWHERE: list = []
+
+
+@contextlib.contextmanager
+def fast_gathers_everywhere(backend_name: str, samples: int):
+    """Every kernel evaluated inside compiled with fast gathers (FAST_GATHER), for the one render
+    of a process when it has at most ONE_RENDER_SAMPLES samples; a no-op otherwise, and off LLVM."""
+    if backend_name != "llvm" or not 0 < samples <= ONE_RENDER_SAMPLES:
+        yield
+        return
+    _EVERYWHERE.append(True)
+    llvm_target(fast_gather=True)
+    try:
+        yield
+    finally:
+        _EVERYWHERE.pop()
+        llvm_target(fast_gather=False)
 
 
 @contextlib.contextmanager

@@ -391,3 +391,27 @@ def test_gather_instructions_only_in_the_kernels_over_triangles(monkeypatch):
     # screen triangle, fewer than the pixels
     assert len(triangles) <= 2 and all(kernels[i]["size"] < s.film.width * s.film.height for i in triangles)
     assert not any(fast[i] for i in pixels)
+
+
+def test_one_small_render_compiles_every_kernel_with_fast_gathers(monkeypatch):
+    """raster render's one render of at most backend.ONE_RENDER_SAMPLES samples compiles every
+    kernel with the gather instruction (its compile is the larger cost), the same bits as the frame
+    compiled as usual; a render above the limit keeps the instruction to the triangles' kernels."""
+    from raster import backend
+    s = _mixed_scene(1)
+    _gathers_expand_here()
+    monkeypatch.setattr(backend, "FAST_GATHER", True)
+    plain, usual, _ = _kernels_with_fast_gathers(monkeypatch, s)
+    samples = s.film.width * s.film.height * s.render.spp
+    with backend.fast_gathers_everywhere("llvm", samples):
+        img, fast, kernels = _kernels_with_fast_gathers(monkeypatch, s)
+    assert len(fast) >= 5 and all(fast.values()), fast
+    assert not all(usual.values())
+    monkeypatch.setattr(backend, "ONE_RENDER_SAMPLES", samples - 1)
+    with backend.fast_gathers_everywhere("llvm", samples):
+        _, above, _ = _kernels_with_fast_gathers(monkeypatch, s)
+    assert any(above.values()) and not all(above.values())     # the tables' kernels only, as usual
+    for x, y in ((img.rgb, plain.rgb), (img.alpha, plain.alpha), (img.z, plain.z),
+                 *((img.aovs[k], plain.aovs[k]) for k in img.aovs)):
+        np.testing.assert_array_equal(x, y)
+    assert backend.llvm_target() == backend._target["base"].decode()      # Dr.Jit's own target again
