@@ -77,9 +77,10 @@ def llvm_target(fast_gather: bool = False) -> str:
 
 # A render of at most this many samples (width x height x spp) as a process's only one (raster
 # render) compiles every kernel with fast gathers: LLVM's compile, 0.4-0.5 s of a cold start here,
-# is then shorter, and its one frame no slower (scenes/spot.toml, 512^2 at 4 spp, in fresh processes
-# alternating with the usual targets: the compile -45 ms, 11 of 14 less, the run -3 ms). The pixels'
-# kernels stay with LLVM's own gathers in every other render, where the frame's run time counts.
+# is then shorter by more than its one frame loses (scenes/spot.toml, 512^2 at 4 spp, fresh processes
+# alternating with the usual targets, two sittings: the compile -45 and -93 ms, the run -3 and +17 ms,
+# the whole process -24 and -79 ms). The pixels' kernels stay with LLVM's own gathers in every other
+# render, where the frame's run time counts.
 # 0: never.
 ONE_RENDER_SAMPLES = 1 << 21
 _EVERYWHERE: list = []
