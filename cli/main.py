@@ -65,8 +65,10 @@ def render(scene, output, width, height, spp, shading, backend, precision, aovs)
                        precision=precision)
     aov_list = tuple(a.strip() for a in aovs.split(",") if a.strip())
     out = image.check_output(output or Path(sc.name + ".exr"))     # before the render, not after it
-    # this process's only render: its compile may be the larger cost (backend.ONE_RENDER_SAMPLES)
-    with backend_mod.fast_gathers_everywhere(sc.render.backend, sc.film.width * sc.film.height * sc.render.spp):
+    # the process's only render (run, not main called in a process that renders on): its compile
+    # may be the larger cost (backend.ONE_RENDER_SAMPLES)
+    samples = sc.film.width * sc.film.height * sc.render.spp if _ONE_COMMAND else 0
+    with backend_mod.fast_gathers_everywhere(sc.render.backend, samples):
         img = pipeline.render(sc, aovs=aov_list)
     _signal_check()
     image.write(out, img)
@@ -849,6 +851,7 @@ def _interrupt(signum, frame):
 # (perf: gc_collect_main; docs/performance.md, cold start). Dr.Jit has written its kernel cache when
 # it compiled.
 _QUICK_EXIT: list = []
+_ONE_COMMAND: list = []         # run() drives this process: one command, then the process ends
 
 
 def run() -> None:
@@ -858,6 +861,7 @@ def run() -> None:
     internal error. (A file-size limit is already a write error with a message: Python ignores
     SIGXFSZ from start-up.)"""
     import cli
+    _ONE_COMMAND.append(True)
     signal.signal(signal.SIGTERM, _terminate)
     signal.signal(signal.SIGINT, _interrupt)
     if cli.EARLY_SIGNALS:          # received during the imports: the command never started

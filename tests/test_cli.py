@@ -528,3 +528,34 @@ run()
     assert "Traceback" not in p.stderr and p.stderr.strip().splitlines()[-1] == (
         "raster: terminated (SIGTERM)" if sig == "SIGTERM" else "raster: interrupted"), p.stderr
     assert not (tmp_path / "out.exr").exists() and not (tmp_path / "report").exists()
+
+
+def test_only_a_one_command_process_renders_with_fast_gathers_everywhere(tmp_path, capsys):
+    """raster render as its process's one command (run) compiles every kernel of a small render with
+    fast gathers (backend.ONE_RENDER_SAMPLES); main called in a process that goes on rendering (a
+    test, a script) keeps the usual targets, which the kernels it leaves in memory would carry on."""
+    from raster import backend, pipeline
+    scene = write(tmp_path, GOOD)
+    prog = f"""
+import sys
+from raster import backend, pipeline
+original = pipeline.render
+def render(*args, **kwargs):
+    print("everywhere:", bool(backend._EVERYWHERE), flush=True)
+    return original(*args, **kwargs)
+pipeline.render = render
+sys.argv = ["raster", "render", {str(scene)!r}, "-o", {str(tmp_path / "out.exr")!r}]
+from cli.main import run
+run()
+"""
+    p = subprocess.run([sys.executable, "-c", prog], cwd=tmp_path, capture_output=True, text=True,
+                       env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=120)
+    assert p.returncode == 0 and "everywhere: True" in p.stdout, p.stdout + p.stderr
+    seen = []
+    original = pipeline.render
+    pipeline.render = lambda *a, **k: (seen.append(bool(backend._EVERYWHERE)), original(*a, **k))[1]
+    try:
+        assert run(["render", scene, "-o", tmp_path / "again.exr"], tmp_path, capsys)[0] == 0
+    finally:
+        pipeline.render = original
+    assert seen == [False] and not backend._EVERYWHERE
