@@ -246,6 +246,19 @@ def _raster(args, cwd, **kw):
                             stderr=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONPATH=str(ROOT)), **kw)
 
 
+def _run_patched(setup: str, args, cwd, timeout: float = 120):
+    """`raster ARGS` through cli.main.run in a fresh interpreter, after the Python lines ``setup``
+    (which patch what the test needs)."""
+    prog = f"{setup}\nimport sys\nsys.argv = ['raster', *{[str(a) for a in args]!r}]\nfrom cli.main import run\nrun()\n"
+    return subprocess.run([sys.executable, "-c", prog], cwd=cwd, capture_output=True, text=True,
+                          env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=timeout)
+
+
+def _stop_line(sig: str) -> str:
+    """The one line a command stopped by ``sig`` prints (cli.main._stopped)."""
+    return "raster: terminated (SIGTERM)" if sig == "SIGTERM" else "raster: interrupted"
+
+
 def _mapped(pid: int, name: str) -> bool:
     try:
         return name in Path(f"/proc/{pid}/maps").read_text()
@@ -277,8 +290,7 @@ def test_a_signal_during_the_imports_is_one_line(launch, sig, code, tmp_path):
     p.send_signal(getattr(signal, sig))
     out, err = p.communicate(timeout=120)
     assert p.returncode == code, err
-    assert "Traceback" not in err and err.strip().splitlines() == [
-        "raster: terminated (SIGTERM)" if sig == "SIGTERM" else "raster: interrupted"], err
+    assert "Traceback" not in err and err.strip().splitlines() == [_stop_line(sig)], err
     assert not (tmp_path / "o.exr").exists()
 
 
@@ -409,7 +421,7 @@ def test_a_signal_a_library_swallows_is_still_reported_as_the_signal(sig, code, 
     KeyboardInterrupt raised during its import, then fails with a TypeError; a SIGINT during
     validate once ended in "internal error" and 70): the signal, not a bug, stopped the command."""
     scene = write(tmp_path, GOOD)
-    prog = f"""
+    setup = f"""
 import os, signal, sys
 import raster.pipeline
 def render(*args, **kwargs):
@@ -419,15 +431,10 @@ def render(*args, **kwargs):
         kept = e
     raise TypeError("unsupported operand type(s) for |: 'ExceptionWrapper' and 'NoneType'")
 raster.pipeline.render = render
-sys.argv = ["raster", "render", {str(scene)!r}, "-o", {str(tmp_path / "out.exr")!r}]
-from cli.main import run
-run()
 """
-    p = subprocess.run([sys.executable, "-c", prog], cwd=tmp_path, capture_output=True, text=True,
-                       env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=120)
+    p = _run_patched(setup, ["render", scene, "-o", tmp_path / "out.exr"], tmp_path)
     assert p.returncode == code, p.stderr
-    assert p.stderr.strip().splitlines()[-1] == ("raster: terminated (SIGTERM)" if sig == "SIGTERM"
-                                                 else "raster: interrupted"), p.stderr
+    assert p.stderr.strip().splitlines()[-1] == _stop_line(sig), p.stderr
     assert not (tmp_path / "out.exr").exists()
 
 
@@ -437,7 +444,7 @@ def test_a_stopped_command_ends_without_the_teardown(sig, code, tmp_path):
     at once: nothing in Python's teardown (here an atexit hook that dies by SIGINT, as a stopped
     validate once did in CI after its line) can turn the exit status into a death by a signal."""
     scene = write(tmp_path, GOOD)
-    prog = f"""
+    setup = f"""
 import atexit, os, signal, sys
 def die():
     signal.signal(signal.SIGINT, signal.SIG_DFL)
@@ -447,15 +454,10 @@ import raster.pipeline
 def render(*args, **kwargs):
     os.kill(os.getpid(), signal.{sig})
 raster.pipeline.render = render
-sys.argv = ["raster", "render", {str(scene)!r}, "-o", {str(tmp_path / "out.exr")!r}]
-from cli.main import run
-run()
 """
-    p = subprocess.run([sys.executable, "-c", prog], cwd=tmp_path, capture_output=True, text=True,
-                       env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=120)
+    p = _run_patched(setup, ["render", scene, "-o", tmp_path / "out.exr"], tmp_path)
     assert p.returncode == code, p.stderr
-    assert p.stderr.strip().splitlines() == ["raster: terminated (SIGTERM)" if sig == "SIGTERM"
-                                             else "raster: interrupted"], p.stderr
+    assert p.stderr.strip().splitlines() == [_stop_line(sig)], p.stderr
     assert not (tmp_path / "out.exr").exists()
 
 
@@ -472,7 +474,7 @@ def test_a_signal_inside_trimesh_is_not_swallowed(where, sig, code, tmp_path):
         text = GOOD.replace('shape = "sphere"\nsubdivisions = 2\n', 'mesh = "t.obj"\n')
     scene = write(tmp_path, text)
     module, name = ("trimesh", where) if "." not in where else ("trimesh." + where.split(".")[0], where.split(".")[1])
-    prog = f"""
+    setup = f"""
 import importlib, os, signal, sys
 from raster import geometry
 m = importlib.import_module({module!r})
@@ -484,15 +486,10 @@ def patched(*args, **kwargs):
         pass
     return original(*args, **kwargs)
 setattr(m, {name!r}, patched)
-sys.argv = ["raster", "render", {str(scene)!r}, "-o", {str(tmp_path / "out.exr")!r}]
-from cli.main import run
-run()
 """
-    p = subprocess.run([sys.executable, "-c", prog], cwd=tmp_path, capture_output=True, text=True,
-                       env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=120)
+    p = _run_patched(setup, ["render", scene, "-o", tmp_path / "out.exr"], tmp_path)
     assert p.returncode == code, p.stderr
-    assert p.stderr.strip().splitlines() == ["raster: terminated (SIGTERM)" if sig == "SIGTERM"
-                                             else "raster: interrupted"], p.stderr
+    assert p.stderr.strip().splitlines() == [_stop_line(sig)], p.stderr
     assert not (tmp_path / "out.exr").exists()
 
 
@@ -506,7 +503,7 @@ def test_a_signal_a_library_swallowed_stops_the_command_before_its_output(comman
     target = ("raster.pipeline", "render") if command == "render" else ("references.validate", "run")
     argv = ["render", str(scene), "-o", str(tmp_path / "out.exr")] if command == "render" else \
         ["validate", str(ROOT / "scenes" / "checks" / "checkerboard.toml"), "--report", str(tmp_path / "report")]
-    prog = f"""
+    setup = f"""
 import importlib, os, signal, sys
 m = importlib.import_module({target[0]!r})
 original = getattr(m, {target[1]!r})
@@ -518,15 +515,10 @@ def patched(*args, **kwargs):
         pass
     return out
 setattr(m, {target[1]!r}, patched)
-sys.argv = ["raster", *{argv!r}]
-from cli.main import run
-run()
 """
-    p = subprocess.run([sys.executable, "-c", prog], cwd=tmp_path, capture_output=True, text=True,
-                       env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=300)
+    p = _run_patched(setup, argv, tmp_path, timeout=300)
     assert p.returncode == code, p.stderr
-    assert "Traceback" not in p.stderr and p.stderr.strip().splitlines()[-1] == (
-        "raster: terminated (SIGTERM)" if sig == "SIGTERM" else "raster: interrupted"), p.stderr
+    assert "Traceback" not in p.stderr and p.stderr.strip().splitlines()[-1] == _stop_line(sig), p.stderr
     assert not (tmp_path / "out.exr").exists() and not (tmp_path / "report").exists()
 
 
@@ -536,20 +528,15 @@ def test_only_a_one_command_process_renders_with_fast_gathers_everywhere(tmp_pat
     test, a script) keeps the usual targets, which the kernels it leaves in memory would carry on."""
     from raster import backend, pipeline
     scene = write(tmp_path, GOOD)
-    prog = f"""
-import sys
+    setup = """
 from raster import backend, pipeline
 original = pipeline.render
 def render(*args, **kwargs):
     print("everywhere:", bool(backend._EVERYWHERE), flush=True)
     return original(*args, **kwargs)
 pipeline.render = render
-sys.argv = ["raster", "render", {str(scene)!r}, "-o", {str(tmp_path / "out.exr")!r}]
-from cli.main import run
-run()
 """
-    p = subprocess.run([sys.executable, "-c", prog], cwd=tmp_path, capture_output=True, text=True,
-                       env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=120)
+    p = _run_patched(setup, ["render", scene, "-o", tmp_path / "out.exr"], tmp_path)
     assert p.returncode == 0 and "everywhere: True" in p.stdout, p.stdout + p.stderr
     seen = []
     original = pipeline.render
