@@ -466,8 +466,9 @@ raster.pipeline.render = render
 def test_a_signal_inside_trimesh_is_not_swallowed(where, sig, code, tmp_path):
     """trimesh catches BaseException in many places (its import, its loaders): a signal that arrives
     while it runs is held until it returns, then stops the command (130, 143), one line and no
-    image. Here trimesh's function gets the signal inside a try/except BaseException, as trimesh's
-    own code would, and carries on; a validate in CI once ran on after such a Ctrl-C and exited 0."""
+    image, and before the render goes on to rasterize. Here trimesh's function gets the signal inside
+    a try/except BaseException, as trimesh's own code would, and carries on; a validate in CI once
+    ran on after such a Ctrl-C and exited 0."""
     text = GOOD
     if where == "load":
         (tmp_path / "t.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
@@ -476,7 +477,12 @@ def test_a_signal_inside_trimesh_is_not_swallowed(where, sig, code, tmp_path):
     module, name = ("trimesh", where) if "." not in where else ("trimesh." + where.split(".")[0], where.split(".")[1])
     setup = f"""
 import importlib, os, signal, sys
-from raster import geometry
+from raster import geometry, rasterize
+rasterize_run = rasterize.run
+def rasterized(*args, **kwargs):
+    print("rasterized", flush=True)
+    return rasterize_run(*args, **kwargs)
+rasterize.run = rasterized
 m = importlib.import_module({module!r})
 original = getattr(m, {name!r})
 def patched(*args, **kwargs):
@@ -491,6 +497,8 @@ setattr(m, {name!r}, patched)
     assert p.returncode == code, p.stderr
     assert p.stderr.strip().splitlines() == [_stop_line(sig)], p.stderr
     assert not (tmp_path / "out.exr").exists()
+    # stopped as trimesh returned, not only by the check before the image is written
+    assert "rasterized" not in p.stdout, p.stdout
 
 
 @pytest.mark.parametrize("command", ["render", "validate"])
