@@ -1,4 +1,5 @@
 """The `raster` command line (click); thin: it parses options and calls raster."""
+import gc
 import signal
 
 # Signals received while the command line is still importing (click, numpy, OpenImageIO, Dr.Jit:
@@ -17,8 +18,18 @@ def note_signals() -> None:
     signal.signal(signal.SIGTERM, _note)
 
 
+def pause_gc() -> None:
+    """Pause the cyclic garbage collector while the command line imports: imports make objects that
+    live as long as the process, not garbage cycles, and each collection meanwhile traverses all of
+    them (46 collections, 11-12 ms of a cold `raster render`). cli.main.run freezes what the imports
+    made, so that no later collection traverses it either, and resumes the collector."""
+    gc.disable()
+
+
 def run() -> None:
-    """The `raster` console script: signals are noted from here on, then the command line is imported."""
+    """The `raster` console script: signals are noted from here on, the collector paused, then the
+    command line is imported."""
     note_signals()
+    pause_gc()
     from .main import run as main_run
     main_run()

@@ -4,8 +4,10 @@ from __future__ import annotations
 if __name__ == "__main__":         # python -m cli.main: a signal during the imports below is noted
     import cli
     cli.note_signals()
+    cli.pause_gc()
 
 import contextlib
+import gc
 import os
 import signal
 import sys
@@ -57,6 +59,10 @@ def render(scene, output, width, height, spp, shading, backend, precision, aovs)
       raster render scenes/default.toml
       raster render scenes/default.toml -o preview.png --spp 16 --width 1024 --height 1024
     """
+    if _ONE_COMMAND:
+        # one frame, then the process ends: no cyclic collection, where the imports of Dr.Jit, the
+        # pipeline and trimesh made 36, each traversing what had been imported so far
+        gc.disable()
     from raster import backend as backend_mod, image, pipeline
     from raster import scene as scene_mod
 
@@ -861,6 +867,9 @@ def run() -> None:
     internal error. (A file-size limit is already a write error with a message: Python ignores
     SIGXFSZ from start-up.)"""
     import cli
+    if not gc.isenabled():         # paused for the imports (cli.pause_gc)
+        gc.freeze()
+        gc.enable()
     _ONE_COMMAND.append(True)
     signal.signal(signal.SIGTERM, _terminate)
     signal.signal(signal.SIGINT, _interrupt)
@@ -874,8 +883,17 @@ def run() -> None:
             sys.stdout.flush()
             sys.stderr.flush()
         except (OSError, ValueError):       # a closed pipe: let Python's exit say so as it would
-            sys.exit(code)
+            _teardown(code)
         os._exit(code)
+    _teardown(code)
+
+
+def _teardown(code: int) -> None:
+    """Exit through Python's teardown, the collector on and nothing frozen: what cli.pause_gc froze
+    or render left uncollected would stay alive past it, and nanobind reports such objects as
+    leaked (an OpenImageIO write error's exit listed 269)."""
+    gc.unfreeze()
+    gc.enable()
     sys.exit(code)
 
 

@@ -530,6 +530,46 @@ setattr(m, {target[1]!r}, patched)
     assert not (tmp_path / "out.exr").exists() and not (tmp_path / "report").exists()
 
 
+@pytest.mark.parametrize("command", ["render", "info"])
+def test_the_console_script_collects_no_cycles_while_it_imports(command, tmp_path):
+    """The console script (cli.run) pauses the cyclic collector for its imports, then freezes what
+    they made and resumes it; `raster render`, one frame and then the end of the process, keeps it
+    paused: no collection at all (there were 114, 25-45 ms of a cold start). Any other command (a
+    sweep, the fuzzer: long runs that make garbage) runs with the collector on. (An exit through
+    Python's teardown unfreezes and resumes it first: test_a_full_disk_is_one_line_... fails
+    with nanobind's leak report otherwise.)"""
+    scene = write(tmp_path, GOOD)
+    args = ["render", str(scene), "-o", str(tmp_path / "out.exr")] if command == "render" else ["info", str(scene)]
+    prog = f"""
+import gc, os, sys
+n = [0]
+gc.callbacks.append(lambda phase, info: n.__setitem__(0, n[0] + (phase == "start")))
+state = lambda: f"collections={{n[0]}} enabled={{gc.isenabled()}} frozen={{gc.get_freeze_count() > 0}}"
+import raster.scene
+load = raster.scene.load
+def loading(*args):
+    print("loading:", state(), flush=True)
+    return load(*args)
+raster.scene.load = loading
+quick = os._exit
+os._exit = lambda code: (print("exit:", state(), flush=True), quick(code))
+sys.argv = ["raster", *{args!r}]
+import cli
+n[0] = 0                    # (the patch's own imports ran before)
+cli.run()
+"""
+    p = subprocess.run([sys.executable, "-c", prog], cwd=tmp_path, capture_output=True, text=True,
+                       env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=120)
+    assert p.returncode == 0, p.stderr
+    lines = [line for line in p.stdout.splitlines() if line.startswith(("loading:", "exit:"))]
+    if command == "render":
+        assert (tmp_path / "out.exr").exists()
+        assert lines == ["loading: collections=0 enabled=False frozen=True",
+                         "exit: collections=0 enabled=False frozen=True"], p.stdout
+    else:
+        assert len(lines) == 1 and lines[0].startswith("loading:") and lines[0].endswith("enabled=True frozen=True"), p.stdout
+
+
 def test_only_a_one_command_process_renders_with_fast_gathers_everywhere(tmp_path, capsys):
     """raster render as its process's one command (run) compiles every kernel of a small render with
     fast gathers (backend.ONE_RENDER_SAMPLES); main called in a process that goes on rendering (a
