@@ -362,6 +362,49 @@ def screen_barycentrics(T: Types, st: ScreenTriangles, sx, sy):
     return [T.Float(e0 * inv + third), T.Float(e1 * inv + third), T.Float(e2 * inv + third)]
 
 
+# The fragments' screen barycentrics from each triangle's planes of lambda_1 and lambda_2 through
+# vertex 0 (barycentric_plane, one row of 8 Float64 a triangle; four FMAs a sample), where three edge
+# functions and a Float64 division a sample were (off: screen_barycentrics; for bench.experiments
+# toggle)
+PLANE_BARYCENTRICS = True
+
+
+def barycentric_plane(st: ScreenTriangles) -> list:
+    """lambda_1 and lambda_2 of the unsnapped screen triangles as planes through vertex 0, Float64:
+
+        lambda_i(x, y) = a + b_i (x - x0) + c_i (y - y0),   i = 1, 2,   lambda_0 = 1 - lambda_1 - lambda_2
+
+    with (b_i, c_i) = (dE_i/dx, dE_i/dy) / E (E twice the area, E_i as in screen_barycentrics), and
+    a = 0, or 1/3 for a triangle of zero area (every sample its centroid). Returns (x0, y0, b1, c1,
+    b2, c2, a). From vertex 0, |b_i (x - x0)| stays about 1 over the triangle: its Float64 rounding
+    is far below Float32's, where a plane from the screen's origin would lose the digits that |x|
+    has beyond the triangle's size (tests/test_coverage.py: against exact rational barycentrics)."""
+    x0, y0, x1, y1, x2, y2 = st.fx0, st.fy0, st.fx1, st.fy1, st.fx2, st.fy2
+    E = (x1 - x0) * (y2 - y0) - (y1 - y0) * (x2 - x0)
+    inv = dr.select(E != 0, dr.rcp(E), 0.0)
+    a = dr.select(E != 0, 0.0, 1.0 / 3.0)
+    # E_1 = (v0 - v2) x (p - v2), E_2 = (v1 - v0) x (p - v0)
+    return [x0, y0, (y2 - y0) * inv, (x0 - x2) * inv, (y0 - y1) * inv, (x1 - x0) * inv, a]
+
+
+def plane_barycentrics(T: Types, plane, sx, sy):
+    """lambda_i at Float64 screen points (sx, sy) from barycentric_plane's (x0, y0, b1, c1, b2, c2, a).
+
+    As in screen_barycentrics, a covered sample within rounding of an edge can see a tiny negative
+    lambda_i: it is clamped to 0 and the three divided by their sum (the planes sum to 1, so the
+    clamped ones to at least 1), so lambda lies in [0, 1] and sums to 1 (to rounding) on every
+    covered sample. That division is in T.Float: lambda_i is rounded to it anyway.
+    """
+    x0, y0, b1, c1, b2, c2, a = plane[:7]
+    dx, dy = sx - x0, sy - y0
+    l1 = dr.fma(b1, dx, dr.fma(c1, dy, a))
+    l2 = dr.fma(b2, dx, dr.fma(c2, dy, a))
+    l0 = 1.0 - l1 - l2
+    lam = [T.Float(dr.maximum(v, 0.0)) for v in (l0, l1, l2)]
+    inv = dr.rcp(lam[0] + lam[1] + lam[2])
+    return [v * inv for v in lam]
+
+
 def fixed_pattern(pattern: np.ndarray) -> np.ndarray:
     """(S, 2) int64: the pattern's sample offsets inside the pixel in fixed point (x, y)."""
     return np.round(np.asarray(pattern) * ONE).astype(np.int64)

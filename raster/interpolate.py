@@ -54,7 +54,8 @@ def over_original(st: ScreenTriangles, b, clipped: bool = True):
 # Per screen triangle, the values its fragments read, packed side by side (one row per triangle) and
 # read with Dr.Jit's packet gathers: one row load per lane instead of one gather per value.
 PACKED = True
-# The unsnapped screen vertices too, as Float64 rows (off: six Float64 gathers; for bench.experiments toggle)
+# The screen barycentrics' planes too (coverage.barycentric_plane), as Float64 rows (off: six Float64
+# gathers of the vertices; for bench.experiments toggle)
 SCREEN_ROWS = True
 
 
@@ -132,7 +133,10 @@ def core_rows(T, st: ScreenTriangles, tri):
 
 
 def screen_columns(T, st: ScreenTriangles) -> list:
-    """The columns of the fragments' screen rows: the unsnapped vertices, Float64 (screen_barycentrics)."""
+    """The columns of the fragments' screen rows, Float64: the planes of barycentric_plane, or without
+    PLANE_BARYCENTRICS the unsnapped vertices (screen_barycentrics)."""
+    if coverage.PLANE_BARYCENTRICS:
+        return coverage.barycentric_plane(st)
     return [st.fx0, st.fy0, st.fx1, st.fy1, st.fx2, st.fy2]
 
 
@@ -203,11 +207,15 @@ def sample_barycentrics(T, st, pattern, S: int, width: int, vis, idx, clipped: b
     if has_rows(T, st, "core"):
         iw0, iw1, iw2, flip, prim = core_rows(T, st, tri)
         sti = dataclasses.replace(sti, iw0=iw0, iw1=iw1, iw2=iw2, flip=flip, prim=prim)
+    plane = None
     if SCREEN_ROWS and has_rows(T, st, "screen"):
         # one packet of 8 Float64 (a cache line) instead of six scalar Float64 gathers: 2.27 -> 1.78 ms
         # for 2^20 lanes here
         r = packed_rows(T, st, "screen", lambda: screen_columns(T, st), tri)
-        sti = dataclasses.replace(sti, fx0=r[0], fy0=r[1], fx1=r[2], fy1=r[3], fx2=r[4], fy2=r[5])
+        if coverage.PLANE_BARYCENTRICS:
+            plane = r                    # (sti's vertices stay gathers, read by derivatives_at only)
+        else:
+            sti = dataclasses.replace(sti, fx0=r[0], fy0=r[1], fx1=r[2], fy1=r[3], fx2=r[4], fy2=r[5])
     if at is None:
         pixel = idx // S
         s = idx - pixel * S
@@ -216,7 +224,10 @@ def sample_barycentrics(T, st, pattern, S: int, width: int, vis, idx, clipped: b
         sx, sy = coverage.sample_position_float(T, pattern, px, py, s)
     else:
         sx, sy = at
-    lam = coverage.screen_barycentrics(T, sti, sx, sy)
+    if coverage.PLANE_BARYCENTRICS:
+        lam = coverage.plane_barycentrics(T, plane if plane is not None else coverage.barycentric_plane(sti), sx, sy)
+    else:
+        lam = coverage.screen_barycentrics(T, sti, sx, sy)
     return sti.prim, barycentrics(sti, lam, clipped), depth.view_depth(sti, lam), sx, sy, sti
 
 

@@ -288,6 +288,46 @@ def test_float64_edge_functions_are_exact(scale):
     np.testing.assert_array_equal(np.array(inside), np.array(inside64))
 
 
+@pytest.mark.parametrize("scale", [1.0, 300.0, 2.0 ** 21])
+def test_plane_barycentrics_are_the_exact_barycentrics(scale):
+    """The fragments' screen barycentrics from each triangle's Float64 planes (barycentric_plane)
+    against exact rational ones of the same Float64 vertices, at screen points in and around random
+    triangles of 1e-3 to 1e3 pixels up to 2^21 pixels from the origin: within 2 ulp of Float32
+    where no lambda_i < 0 (inside: at most 1 + 1e-6, and 1e-7 absolute, from the exact value);
+    outside an edge, that lambda is 0 and the others the exact ones divided by their sum (the clamp
+    that keeps lambda in [0, 1], summing to 1); a triangle of zero area gives its centroid."""
+    from fractions import Fraction as Fr
+    from types import SimpleNamespace
+    import drjit as dr
+    from raster import backend
+    T = backend.get(canon_scene([], 4, 1).render.backend, "single")
+    F64 = dr.float64_array_t(T.Float)
+    rng = np.random.default_rng(int(scale))
+    n = 400
+    size = 10.0 ** rng.uniform(-3, 3, (n, 1, 1))
+    v = scale * rng.uniform(-1, 1, (n, 1, 2)) + size * rng.uniform(-1, 1, (n, 3, 2))
+    v[:4] = np.round(v[:4, :1]) + np.array([[0, 0], [1, 1], [3, 3]]) * np.round(size[:4] + 1)   # zero area
+    w = rng.dirichlet([1, 1, 1], n) + np.array([-0.6, 0.3, 0.3]) * (rng.random((n, 1)) < 0.5)
+    p = np.einsum("nk,nkd->nd", w, v)                       # inside, or beyond one or two edges
+    st = SimpleNamespace(**{k: F64(v[:, j // 2, j % 2]) for j, k in enumerate(("fx0", "fy0", "fx1", "fy1", "fx2", "fy2"))})
+    lam = np.array(coverage.plane_barycentrics(T, coverage.barycentric_plane(st), F64(p[:, 0]), F64(p[:, 1])))
+    for i in range(n):
+        (x0, y0), (x1, y1), (x2, y2) = [(Fr(float(a)), Fr(float(b))) for a, b in v[i]]
+        px, py = Fr(float(p[i, 0])), Fr(float(p[i, 1]))
+        E = (x1 - x0) * (y2 - y0) - (y1 - y0) * (x2 - x0)
+        if E == 0:
+            np.testing.assert_allclose(lam[:, i], 1 / 3, rtol=1e-6)
+            continue
+        exact = [((x2 - x1) * (py - y1) - (y2 - y1) * (px - x1)) / E,
+                 ((x0 - x2) * (py - y2) - (y0 - y2) * (px - x2)) / E,
+                 ((x1 - x0) * (py - y0) - (y1 - y0) * (px - x0)) / E]
+        kept = [max(e, Fr(0)) for e in exact]
+        want = np.array([float(k / sum(kept)) for k in kept])
+        np.testing.assert_allclose(lam[:, i], want, rtol=1e-6, atol=1e-7, err_msg=f"triangle {i}")
+        assert (lam[:, i] >= 0).all() and (lam[:, i] <= 1).all() and abs(lam[:, i].sum() - 1) < 1e-6
+    assert (w < 0).any(1).sum() > n // 8 and (w > 0).all(1).sum() > n // 4     # both cases are there
+
+
 def _mixed_scene(spp):
     """Overlapping, clipped and textured triangles of several objects (a plane, Spot, a sphere)."""
     from raster import scene as scene_mod
