@@ -573,7 +573,7 @@ cli.run()
 def test_only_a_one_command_process_renders_with_fast_gathers_everywhere(tmp_path, capsys):
     """raster render as its process's one command (run) compiles every kernel of a small render with
     fast gathers (backend.ONE_RENDER_SAMPLES); main called in a process that goes on rendering (a
-    test, a script) keeps the usual targets, which the kernels it leaves in memory would carry on."""
+    test, a script) keeps the usual targets, whose pixels' kernels run faster frame after frame."""
     from raster import backend, pipeline
     scene = write(tmp_path, GOOD)
     setup = """

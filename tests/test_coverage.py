@@ -375,6 +375,9 @@ def _kernels_with_fast_gathers(monkeypatch, s):
         h = history()
         captured.extend(h)
         return h
+    # the kernels launched before, not this render's: render's own first call (which clears the
+    # history) would hand them to keep (the README snippet's rasterize, run before this in test_docs.py)
+    history()
     monkeypatch.setattr(dr, "kernel_history", keep)
     img = pipeline.render(s, aovs=("normal", "uv", "triangle"), kernel_stats=True)
     monkeypatch.setattr(dr, "kernel_history", history)
