@@ -12,24 +12,22 @@ def _note(signum, frame):
     EARLY_SIGNALS.append(signum)
 
 
-def note_signals() -> None:
-    """Note SIGINT and SIGTERM until cli.main.run installs the handlers that stop the command."""
+def starting() -> None:
+    """What both entry points (the console script, python -m cli.main) do before their imports.
+
+    SIGINT and SIGTERM are noted, until cli.main.run installs the handlers that stop the command.
+    The cyclic garbage collector is paused: imports make objects that live as long as the process,
+    not garbage cycles, and each collection meanwhile traverses all of them (46 collections, 11-12
+    ms of a cold `raster render`). cli.main.run freezes what the imports made, so that no later
+    collection traverses it either, and resumes the collector."""
     signal.signal(signal.SIGINT, _note)
     signal.signal(signal.SIGTERM, _note)
-
-
-def pause_gc() -> None:
-    """Pause the cyclic garbage collector while the command line imports: imports make objects that
-    live as long as the process, not garbage cycles, and each collection meanwhile traverses all of
-    them (46 collections, 11-12 ms of a cold `raster render`). cli.main.run freezes what the imports
-    made, so that no later collection traverses it either, and resumes the collector."""
     gc.disable()
 
 
 def run() -> None:
     """The `raster` console script: signals are noted from here on, the collector paused, then the
     command line is imported."""
-    note_signals()
-    pause_gc()
+    starting()
     from .main import run as main_run
     main_run()

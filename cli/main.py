@@ -3,8 +3,7 @@ from __future__ import annotations
 
 if __name__ == "__main__":         # python -m cli.main: a signal during the imports below is noted
     import cli
-    cli.note_signals()
-    cli.pause_gc()
+    cli.starting()
 
 import contextlib
 import gc
@@ -867,7 +866,7 @@ def run() -> None:
     internal error. (A file-size limit is already a write error with a message: Python ignores
     SIGXFSZ from start-up.)"""
     import cli
-    if not gc.isenabled():         # paused for the imports (cli.pause_gc)
+    if not gc.isenabled():         # paused for the imports (cli.starting)
         gc.freeze()
         gc.enable()
     _ONE_COMMAND.append(True)
@@ -889,7 +888,7 @@ def run() -> None:
 
 
 def _teardown(code: int) -> None:
-    """Exit through Python's teardown, the collector on and nothing frozen: what cli.pause_gc froze
+    """Exit through Python's teardown, the collector on and nothing frozen: what cli.starting froze
     or render left uncollected would stay alive past it, and nanobind reports such objects as
     leaked (an OpenImageIO write error's exit listed 269)."""
     gc.unfreeze()

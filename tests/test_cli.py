@@ -246,10 +246,11 @@ def _raster(args, cwd, **kw):
                             stderr=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONPATH=str(ROOT)), **kw)
 
 
-def _run_patched(setup: str, args, cwd, timeout: float = 120):
-    """`raster ARGS` through cli.main.run in a fresh interpreter, after the Python lines ``setup``
-    (which patch what the test needs)."""
-    prog = f"{setup}\nimport sys\nsys.argv = ['raster', *{[str(a) for a in args]!r}]\nfrom cli.main import run\nrun()\n"
+def _run_patched(setup: str, args, cwd, timeout: float = 120, console_script: bool = False):
+    """`raster ARGS` through cli.main.run (or, with ``console_script``, the console script's cli.run)
+    in a fresh interpreter, after the Python lines ``setup`` (which patch what the test needs)."""
+    entry = "import cli\ncli.run()" if console_script else "from cli.main import run\nrun()"
+    prog = f"{setup}\nimport sys\nsys.argv = ['raster', *{[str(a) for a in args]!r}]\n{entry}\n"
     return subprocess.run([sys.executable, "-c", prog], cwd=cwd, capture_output=True, text=True,
                           env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=timeout)
 
@@ -539,12 +540,12 @@ def test_the_console_script_collects_no_cycles_while_it_imports(command, tmp_pat
     Python's teardown unfreezes and resumes it first: test_a_full_disk_is_one_line_... fails
     with nanobind's leak report otherwise.)"""
     scene = write(tmp_path, GOOD)
-    args = ["render", str(scene), "-o", str(tmp_path / "out.exr")] if command == "render" else ["info", str(scene)]
-    prog = f"""
+    args = ["render", scene, "-o", tmp_path / "out.exr"] if command == "render" else ["info", scene]
+    setup = """
 import gc, os, sys
 n = [0]
 gc.callbacks.append(lambda phase, info: n.__setitem__(0, n[0] + (phase == "start")))
-state = lambda: f"collections={{n[0]}} enabled={{gc.isenabled()}} frozen={{gc.get_freeze_count() > 0}}"
+state = lambda: f"collections={n[0]} enabled={gc.isenabled()} frozen={gc.get_freeze_count() > 0}"
 import raster.scene
 load = raster.scene.load
 def loading(*args):
@@ -553,13 +554,9 @@ def loading(*args):
 raster.scene.load = loading
 quick = os._exit
 os._exit = lambda code: (print("exit:", state(), flush=True), quick(code))
-sys.argv = ["raster", *{args!r}]
-import cli
 n[0] = 0                    # (the patch's own imports ran before)
-cli.run()
 """
-    p = subprocess.run([sys.executable, "-c", prog], cwd=tmp_path, capture_output=True, text=True,
-                       env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=120)
+    p = _run_patched(setup, args, tmp_path, console_script=True)
     assert p.returncode == 0, p.stderr
     lines = [line for line in p.stdout.splitlines() if line.startswith(("loading:", "exit:"))]
     if command == "render":
