@@ -292,10 +292,10 @@ def test_float64_edge_functions_are_exact(scale):
 def test_plane_barycentrics_are_the_exact_barycentrics(scale):
     """The fragments' screen barycentrics from each triangle's Float64 planes (barycentric_plane)
     against exact rational ones of the same Float64 vertices, at screen points in and around random
-    triangles of 1e-3 to 1e3 pixels up to 2^21 pixels from the origin: within 2 ulp of Float32
-    where no lambda_i < 0 (inside: at most 1 + 1e-6, and 1e-7 absolute, from the exact value);
-    outside an edge, that lambda is 0 and the others the exact ones divided by their sum (the clamp
-    that keeps lambda in [0, 1], summing to 1); a triangle of zero area gives its centroid."""
+    triangles of 1e-3 to 1e3 pixels up to 2^21 pixels from the origin: inside, within 1e-6
+    relative (or 1e-7 absolute) of the exact value; outside an edge, that lambda is 0 and the
+    others the exact ones divided by their sum (the clamp that keeps lambda in [0, 1], summing to
+    1), as closely; a triangle of zero area gives its centroid."""
     from fractions import Fraction as Fr
     from types import SimpleNamespace
     import drjit as dr
