@@ -405,6 +405,83 @@ def plane_barycentrics(T: Types, plane, sx, sy):
     return [v * inv for v in lam]
 
 
+# In single precision the fragments' screen barycentrics are Float32, from planes anchored at an
+# integer point next to vertex 0 (barycentric_plane32: one row of 8 Float32 a triangle), where the
+# Float64 planes of barycentric_plane and Float64 sample positions were, for every triangle whose
+# bound (float32_error) allows it: on AVX2 a Float64 operation is half as wide, and on a consumer GPU
+# 1/64 as fast (off: Float64, as in double precision; for bench.experiments toggle)
+FLOAT32_PLANES = True
+
+
+def barycentric_plane32(st: ScreenTriangles) -> list:
+    """barycentric_plane's lambda_1 and lambda_2 as planes through an integer point (X0, Y0), the
+    unsnapped vertex 0 rounded, for Float32 (computed in Float64, to be rounded to Float32 once):
+
+        lambda_i(X0 + dx, Y0 + dy) = a_i + b_i dx + c_i dy,   a_i = a + b_i (X0 - x0) + c_i (Y0 - y0)
+
+    Returns (X0, Y0, a1, a2, b1, c1, b2, c2). A sample of pixel (px, py) at offset (ox, oy) inside it
+    is at dx = (px - X0) + ox: the difference of two integers, exact in Float32 (|X0| < 2^23: the
+    snapped vertices are Int32 fixed point), plus an offset of a few bits, so dx is exact and no
+    Float32 screen position (whose rounding grows with |x|) is ever formed. What is left is the
+    rounding of the planes' values and of two FMAs, a few 2^-24 of |a_i| + |b_i dx| + |c_i dy|,
+    which is about 1 over a triangle of any size anywhere on the screen (plane_barycentrics32). The
+    error is absolute, not relative to lambda_i: float32_error bounds what it does to w."""
+    x0, y0, b1, c1, b2, c2, a = barycentric_plane(st)
+    X0, Y0 = dr.round(x0), dr.round(y0)
+    ex, ey = X0 - x0, Y0 - y0
+    return [X0, Y0, dr.fma(b1, ex, dr.fma(c1, ey, a)), dr.fma(b2, ex, dr.fma(c2, ey, a)), b1, c1, b2, c2]
+
+
+# The most relative error in a fragment's w (and so in its barycentrics' weights) that a triangle's
+# Float32 planes may add (float32_error); a triangle whose bound exceeds it, as one reaching towards
+# the horizon does (its near vertex's lambda small where its 1/w is large), reads Float64 planes
+FLOAT32_LIMIT = 2.0 ** -17
+
+
+def float32_error(st: ScreenTriangles, plane32) -> list:
+    """A bound on the relative error of w = 1 / sum_i lambda_i iw_i that Float32 planes (plane32, from
+    barycentric_plane32, Float64) give at any covered sample of the triangles st:
+
+        d_i = 2^-22 (|a_i| + |b_i| Dx + |c_i| Dy + 1),  d_0 = d_1 + d_2,   error <= sum_i d_i iw_i / min_i iw_i
+
+    with Dx, Dy the vertices' farthest offsets from (X0, Y0) plus 2^-8 pixel (a covered sample is inside
+    the snapped triangle, whose vertices are within 2^-9 of these): d_i bounds lambda_i's error
+    (plane_barycentrics32), and sum_i lambda_i iw_i >= min_i iw_i (the lambdas are convex weights)."""
+    X0, Y0, a1, a2, b1, c1, b2, c2 = plane32
+    F64 = type(X0)
+    xs, ys = (st.fx0, st.fx1, st.fx2), (st.fy0, st.fy1, st.fy2)
+    Dx = dr.maximum(dr.maximum(dr.abs(xs[0] - X0), dr.abs(xs[1] - X0)), dr.abs(xs[2] - X0)) + 2.0 ** -8
+    Dy = dr.maximum(dr.maximum(dr.abs(ys[0] - Y0), dr.abs(ys[1] - Y0)), dr.abs(ys[2] - Y0)) + 2.0 ** -8
+    d1 = 2.0 ** -22 * (dr.abs(a1) + dr.abs(b1) * Dx + dr.abs(c1) * Dy + 1.0)
+    d2 = 2.0 ** -22 * (dr.abs(a2) + dr.abs(b2) * Dx + dr.abs(c2) * Dy + 1.0)
+    iw = [F64(v) for v in (st.iw0, st.iw1, st.iw2)]
+    return ((d1 + d2) * iw[0] + d1 * iw[1] + d2 * iw[2]) / dr.minimum(dr.minimum(iw[0], iw[1]), iw[2])
+
+
+def needs_float64(st: ScreenTriangles):
+    """Whether the triangles st's fragments read Float64 planes: float32_error over FLOAT32_LIMIT, or
+    not a number (planes too steep for Float32)."""
+    return ~(float32_error(st, barycentric_plane32(st)) <= FLOAT32_LIMIT)
+
+
+def plane_barycentrics32(T: Types, plane, px, py, ox, oy):
+    """lambda_i, Float32, at the points (px + ox, py + oy) of integer pixel coordinates px, py (Float32)
+    and offsets ox, oy inside the pixel, from barycentric_plane32's (X0, Y0, a1, a2, b1, c1, b2, c2)
+    rounded to Float32; clamped and divided by their sum as in plane_barycentrics.
+
+    The error before the clamp stays within 2^-22 (|a_i| + |b_i dx| + |c_i dy| + 1)
+    (tests/test_coverage.py, against exact rational barycentrics): absolute, where the Float64
+    planes' is relative to lambda_i after its rounding to Float32, so a triangle whose small lambda
+    can carry a large 1/w takes those instead (needs_float64)."""
+    X0, Y0, a1, a2, b1, c1, b2, c2 = plane[:8]
+    dx, dy = (px - X0) + ox, (py - Y0) + oy
+    l1 = dr.fma(b1, dx, dr.fma(c1, dy, a1))
+    l2 = dr.fma(b2, dx, dr.fma(c2, dy, a2))
+    lam = [dr.maximum(v, 0.0) for v in (1.0 - l1 - l2, l1, l2)]
+    inv = dr.rcp(lam[0] + lam[1] + lam[2])
+    return [v * inv for v in lam]
+
+
 def fixed_pattern(pattern: np.ndarray) -> np.ndarray:
     """(S, 2) int64: the pattern's sample offsets inside the pixel in fixed point (x, y)."""
     return np.round(np.asarray(pattern) * ONE).astype(np.int64)

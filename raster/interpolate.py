@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from types import SimpleNamespace
 
 import drjit as dr
 import numpy as np
@@ -54,8 +55,8 @@ def over_original(st: ScreenTriangles, b, clipped: bool = True):
 # Per screen triangle, the values its fragments read, packed side by side (one row per triangle) and
 # read with Dr.Jit's packet gathers: one row load per lane instead of one gather per value.
 PACKED = True
-# The screen barycentrics' planes too (coverage.barycentric_plane), as Float64 rows (off: six Float64
-# gathers of the vertices; for bench.experiments toggle)
+# The screen barycentrics' planes too (coverage.barycentric_plane32 or barycentric_plane), as rows (off:
+# six Float64 gathers of the vertices; for bench.experiments toggle)
 SCREEN_ROWS = True
 
 
@@ -92,7 +93,9 @@ def prepare_rows(T, st: ScreenTriangles, specs: dict, also: tuple = ()) -> None:
 def core_columns(T, st: ScreenTriangles) -> list:
     """The columns of the fragments' core rows (core_rows)."""
     bits = lambda u: dr.reinterpret_array(T.Float32, T.UInt32(u))
-    return [st.iw0, st.iw1, st.iw2, dr.select(st.flip, T.Float32(1), T.Float32(0)), bits(st.prim)]
+    flag = lambda m: dr.select(m, T.Float32(1), T.Float32(0))
+    return [st.iw0, st.iw1, st.iw2, flag(st.flip), bits(st.prim),
+            *([flag(coverage.needs_float64(st))] if float32_planes(T) else [])]
 
 
 def _row_type(T, flat):
@@ -127,16 +130,31 @@ def packed_rows(T, st: ScreenTriangles, key, columns, tri):
 
 
 def core_rows(T, st: ScreenTriangles, tri):
-    """(iw0, iw1, iw2, flip, prim) of screen triangles ``tri``."""
+    """(iw0, iw1, iw2, flip, prim, needs Float64 planes or None) of screen triangles ``tri``."""
     r = packed_rows(T, st, "core", lambda: core_columns(T, st), tri)
-    return r[0], r[1], r[2], r[3] != 0, dr.reinterpret_array(T.UInt32, r[4])
+    return r[0], r[1], r[2], r[3] != 0, dr.reinterpret_array(T.UInt32, r[4]), \
+        (r[5] != 0 if float32_planes(T) else None)
+
+
+def float32_planes(T) -> bool:
+    """Whether the fragments' screen barycentrics are Float32 (coverage.barycentric_plane32): in single
+    precision, with coverage.PLANE_BARYCENTRICS and coverage.FLOAT32_PLANES."""
+    return coverage.PLANE_BARYCENTRICS and coverage.FLOAT32_PLANES and T.precision == "single"
+
+
+def screen_planes(T, st: ScreenTriangles) -> list:
+    """The screen barycentrics' planes of the (gathered) triangles st: barycentric_plane32's, rounded
+    to Float32, or barycentric_plane's (Float64)."""
+    if float32_planes(T):
+        return [T.Float32(v) for v in coverage.barycentric_plane32(st)]
+    return coverage.barycentric_plane(st)
 
 
 def screen_columns(T, st: ScreenTriangles) -> list:
-    """The columns of the fragments' screen rows, Float64: the planes of barycentric_plane, or without
-    PLANE_BARYCENTRICS the unsnapped vertices (screen_barycentrics)."""
+    """The columns of the fragments' screen rows: the planes of screen_planes (8 Float32, or 7 Float64),
+    or without PLANE_BARYCENTRICS the unsnapped vertices, Float64 (screen_barycentrics)."""
     if coverage.PLANE_BARYCENTRICS:
-        return coverage.barycentric_plane(st)
+        return screen_planes(T, st)
     return [st.fx0, st.fy0, st.fx1, st.fy1, st.fx2, st.fy2]
 
 
@@ -201,12 +219,18 @@ def sample_barycentrics(T, st, pattern, S: int, width: int, vis, idx, clipped: b
     """The visible samples ``idx`` (indices into the visibility buffer ``vis``) at their own positions or, with
     ``at`` = (sx, sy), at those Float64 screen points: (prim, beta, w, sx, sy, sti), with prim each
     sample's original triangle, beta its perspective-correct barycentrics over that triangle's
-    vertices, w its view depth and sti its (gathered) screen triangle."""
+    vertices, w its view depth, (sx, sy) the screen point (Float32 for a sample's own position with
+    float32_planes, where it is exact below 2^15 pixels, else Float64) and sti its (gathered)
+    screen triangle."""
     tri = depth.triangle_at(T, vis, idx)
     sti = st.gather(tri)
+    f32 = float32_planes(T)
+    need64 = None
     if has_rows(T, st, "core"):
-        iw0, iw1, iw2, flip, prim = core_rows(T, st, tri)
+        iw0, iw1, iw2, flip, prim, need64 = core_rows(T, st, tri)
         sti = dataclasses.replace(sti, iw0=iw0, iw1=iw1, iw2=iw2, flip=flip, prim=prim)
+    if f32 and need64 is None:
+        need64 = coverage.needs_float64(sti)
     plane = None
     if SCREEN_ROWS and has_rows(T, st, "screen"):
         # one packet of 8 Float64 (a cache line) instead of six scalar Float64 gathers: 2.27 -> 1.78 ms
@@ -221,10 +245,34 @@ def sample_barycentrics(T, st, pattern, S: int, width: int, vis, idx, clipped: b
         s = idx - pixel * S
         py = pixel // width
         px = pixel - py * width
-        sx, sy = coverage.sample_position_float(T, pattern, px, py, s)
+        if f32:
+            # integer pixel and offset apart (plane_barycentrics32): no Float64 on this path
+            F = T.Float32
+            fx, fy = F(px), F(py)
+            ox, oy = (dr.gather(F, F(pattern[:, k].tolist()), s) for k in (0, 1))
+            sx, sy = fx + ox, fy + oy
+        else:
+            sx, sy = coverage.sample_position_float(T, pattern, px, py, s)
     else:
         sx, sy = at
-    if coverage.PLANE_BARYCENTRICS:
+        if f32:
+            fx, fy = dr.floor(sx), dr.floor(sy)
+            ox, oy = T.Float32(sx - fx), T.Float32(sy - fy)
+            fx, fy = T.Float32(fx), T.Float32(fy)
+    if f32:
+        def float64(*_):
+            """Float64 planes and points, for a packet with a triangle that needs them: traced in the
+            branch, vertices gathered there, so that no other packet runs a Float64 operation. (A
+            table of the Float64 planes beside the Float32 ones cost more memory and as much time.)"""
+            F64 = dr.float64_array_t(T.Float)
+            v = {k: dr.gather(F64, getattr(st, k), tri) for k in ("fx0", "fy0", "fx1", "fy1", "fx2", "fy2")}
+            x64 = (F64(fx) + F64(ox), F64(fy) + F64(oy)) if at is None else at      # (exact)
+            return tuple(coverage.plane_barycentrics(T, coverage.barycentric_plane(SimpleNamespace(**v)), *x64))
+
+        lam = coverage.plane_barycentrics32(T, plane if plane is not None else screen_planes(T, sti), fx, fy, ox, oy)
+        lam = list(dr.if_stmt(args=tuple(lam), cond=need64, mode="symbolic", true_fn=float64,
+                              false_fn=lambda *lam: lam))
+    elif coverage.PLANE_BARYCENTRICS:
         lam = coverage.plane_barycentrics(T, plane if plane is not None else coverage.barycentric_plane(sti), sx, sy)
     else:
         lam = coverage.screen_barycentrics(T, sti, sx, sy)
@@ -238,7 +286,8 @@ def derivatives_at(T, sti, sx, sy, clipped: bool = True):
     lambda_i = E_i / E is affine on the screen (E twice the area), so with u_i = lambda_i / w_i,
     D = sum u_j and b_i = u_i / D: d b_i = (d u_i - b_i d D) / D; beta = sum_i b_i q_i.
     """
-    F64 = type(sx)
+    F64 = dr.float64_array_t(type(sx))
+    sx, sy = F64(sx), F64(sy)
     x = [F64(sti.fx0), F64(sti.fx1), F64(sti.fx2)]
     y = [F64(sti.fy0), F64(sti.fy1), F64(sti.fy2)]
     iw = [F64(sti.iw0), F64(sti.iw1), F64(sti.iw2)]

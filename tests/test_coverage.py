@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import oracles
-from raster import coverage, pipeline
+from raster import backend, coverage, pipeline
 from conftest import canon_scene, flat_mesh
 
 pytestmark = pytest.mark.usefixtures("each_backend")   # on llvm, and on cuda where there is a GPU
@@ -288,6 +288,39 @@ def test_float64_edge_functions_are_exact(scale):
     np.testing.assert_array_equal(np.array(inside), np.array(inside64))
 
 
+def _triangles_and_points(scale, n=400):
+    """Random triangles of 1e-3 to 1e3 pixels near (scale, scale) (the first four of zero area) and a
+    point in or around each (inside, or beyond one or two edges): (v (n, 3, 2), p (n, 2), w (n, 3))."""
+    rng = np.random.default_rng(int(scale))
+    size = 10.0 ** rng.uniform(-3, 3, (n, 1, 1))
+    v = scale * rng.uniform(-1, 1, (n, 1, 2)) + size * rng.uniform(-1, 1, (n, 3, 2))
+    v[:4] = np.round(v[:4, :1]) + np.array([[0, 0], [1, 1], [3, 3]]) * np.round(size[:4] + 1)   # zero area
+    w = rng.dirichlet([1, 1, 1], n) + np.array([-0.6, 0.3, 0.3]) * (rng.random((n, 1)) < 0.5)
+    return v, np.einsum("nk,nkd->nd", w, v), w
+
+
+def _exact_barycentrics(v, px, py):
+    """The exact lambda (Fractions) of Float64 vertices v (3, 2) at the exact point (px, py), None at
+    zero area."""
+    from fractions import Fraction as Fr
+    (x0, y0), (x1, y1), (x2, y2) = [(Fr(float(a)), Fr(float(b))) for a, b in v]
+    E = (x1 - x0) * (y2 - y0) - (y1 - y0) * (x2 - x0)
+    if E == 0:
+        return None
+    return [((x2 - x1) * (py - y1) - (y2 - y1) * (px - x1)) / E,
+            ((x0 - x2) * (py - y2) - (y0 - y2) * (px - x2)) / E,
+            ((x1 - x0) * (py - y0) - (y1 - y0) * (px - x0)) / E]
+
+
+def _screen(v):
+    from types import SimpleNamespace
+    import drjit as dr
+    T = backend.get(canon_scene([], 4, 1).render.backend, "single")
+    F64 = dr.float64_array_t(T.Float)
+    return T, F64, SimpleNamespace(**{k: F64(v[:, j // 2, j % 2])
+                                      for j, k in enumerate(("fx0", "fy0", "fx1", "fy1", "fx2", "fy2"))})
+
+
 @pytest.mark.parametrize("scale", [1.0, 300.0, 2.0 ** 21])
 def test_plane_barycentrics_are_the_exact_barycentrics(scale):
     """The fragments' screen barycentrics from each triangle's Float64 planes (barycentric_plane)
@@ -297,35 +330,100 @@ def test_plane_barycentrics_are_the_exact_barycentrics(scale):
     others the exact ones divided by their sum (the clamp that keeps lambda in [0, 1], summing to
     1), as closely; a triangle of zero area gives its centroid."""
     from fractions import Fraction as Fr
-    from types import SimpleNamespace
-    import drjit as dr
-    from raster import backend
-    T = backend.get(canon_scene([], 4, 1).render.backend, "single")
-    F64 = dr.float64_array_t(T.Float)
-    rng = np.random.default_rng(int(scale))
-    n = 400
-    size = 10.0 ** rng.uniform(-3, 3, (n, 1, 1))
-    v = scale * rng.uniform(-1, 1, (n, 1, 2)) + size * rng.uniform(-1, 1, (n, 3, 2))
-    v[:4] = np.round(v[:4, :1]) + np.array([[0, 0], [1, 1], [3, 3]]) * np.round(size[:4] + 1)   # zero area
-    w = rng.dirichlet([1, 1, 1], n) + np.array([-0.6, 0.3, 0.3]) * (rng.random((n, 1)) < 0.5)
-    p = np.einsum("nk,nkd->nd", w, v)                       # inside, or beyond one or two edges
-    st = SimpleNamespace(**{k: F64(v[:, j // 2, j % 2]) for j, k in enumerate(("fx0", "fy0", "fx1", "fy1", "fx2", "fy2"))})
+    v, p, w = _triangles_and_points(scale)
+    T, F64, st = _screen(v)
     lam = np.array(coverage.plane_barycentrics(T, coverage.barycentric_plane(st), F64(p[:, 0]), F64(p[:, 1])))
-    for i in range(n):
-        (x0, y0), (x1, y1), (x2, y2) = [(Fr(float(a)), Fr(float(b))) for a, b in v[i]]
-        px, py = Fr(float(p[i, 0])), Fr(float(p[i, 1]))
-        E = (x1 - x0) * (y2 - y0) - (y1 - y0) * (x2 - x0)
-        if E == 0:
+    for i in range(len(v)):
+        exact = _exact_barycentrics(v[i], Fr(float(p[i, 0])), Fr(float(p[i, 1])))
+        if exact is None:
             np.testing.assert_allclose(lam[:, i], 1 / 3, rtol=1e-6)
             continue
-        exact = [((x2 - x1) * (py - y1) - (y2 - y1) * (px - x1)) / E,
-                 ((x0 - x2) * (py - y2) - (y0 - y2) * (px - x2)) / E,
-                 ((x1 - x0) * (py - y0) - (y1 - y0) * (px - x0)) / E]
         kept = [max(e, Fr(0)) for e in exact]
         want = np.array([float(k / sum(kept)) for k in kept])
         np.testing.assert_allclose(lam[:, i], want, rtol=1e-6, atol=1e-7, err_msg=f"triangle {i}")
         assert (lam[:, i] >= 0).all() and (lam[:, i] <= 1).all() and abs(lam[:, i].sum() - 1) < 1e-6
-    assert (w < 0).any(1).sum() > n // 8 and (w > 0).all(1).sum() > n // 4     # both cases are there
+    assert (w < 0).any(1).sum() > len(v) // 8 and (w > 0).all(1).sum() > len(v) // 4     # both cases are there
+
+
+@pytest.mark.parametrize("scale", [1.0, 300.0, 2.0 ** 21])
+def test_float32_plane_barycentrics_stay_within_their_bound(scale):
+    """Single precision's Float32 screen barycentrics (barycentric_plane32, plane_barycentrics32: an
+    integer pixel and an offset inside it, planes through an integer point by vertex 0) against
+    exact rational ones of the same Float64 vertices at the same point, for the triangles and points
+    of the Float64 test: each lambda before the clamp within its stated bound, 2^-22 (|a_i| + |b_i dx|
+    + |c_i dy| + 1), which is a few 2^-24 wherever the triangle's planes stay about 1 over it, at 2^21
+    pixels from the origin as at 1. The clamped lambda sums to 1 within 2^-21, and zero area
+    gives the centroid."""
+    from fractions import Fraction as Fr
+    import drjit as dr
+    v, p, w = _triangles_and_points(scale)
+    T, F64, st = _screen(v)
+    F = T.Float32
+    px, py = np.floor(p[:, 0]), np.floor(p[:, 1])
+    ox, oy = (p[:, 0] - px).astype(np.float32), (p[:, 1] - py).astype(np.float32)     # what a sample's offset is
+    plane64 = coverage.barycentric_plane32(st)
+    plane = [F(c) for c in plane64]
+    lam = np.array(coverage.plane_barycentrics32(T, plane, F(px), F(py), F(ox), F(oy)))
+    X0, Y0, a1, a2, b1, c1, b2, c2 = [np.array(c, dtype=np.float64) for c in plane]
+    for i in range(len(v)):
+        qx, qy = Fr(float(px[i])) + Fr(float(ox[i])), Fr(float(py[i])) + Fr(float(oy[i]))
+        exact = _exact_barycentrics(v[i], qx, qy)
+        if exact is None:
+            np.testing.assert_allclose(lam[:, i], 1 / 3, rtol=2 ** -21)
+            continue
+        dx, dy = float(qx - Fr(X0[i])), float(qy - Fr(Y0[i]))
+        bound = [2.0 ** -22 * (abs(a) + abs(b * dx) + abs(c * dy) + 1) for a, b, c in
+                 ((a1[i], b1[i], c1[i]), (a2[i], b2[i], c2[i]))]
+        bound = [bound[0] + bound[1]] + bound              # lambda_0 = 1 - lambda_1 - lambda_2
+        kept = [max(e, Fr(0)) for e in exact]
+        total = float(sum(kept))
+        want = np.array([float(k) for k in kept]) / total
+        # the clamp moves a value by at most its own error; the division by the sum by the sum's
+        tol = (np.array(bound) + want * sum(bound)) / total
+        assert (np.abs(lam[:, i] - want) <= tol).all(), (i, lam[:, i], want, tol)
+        assert (lam[:, i] >= 0).all() and (lam[:, i] <= 1).all() and abs(lam[:, i].sum() - 1) < 2 ** -21
+    tight = [2.0 ** -21 * (abs(a) + 3) for a in a1]
+    assert np.median(tight) < 1e-5                                    # the bound is tight, not vacuous
+
+
+@pytest.mark.parametrize("scale", [1.0, 300.0, 2.0 ** 21])
+def test_float32_error_bounds_the_depth_and_routes_the_rest_to_float64(scale):
+    """float32_error bounds the relative error of w = 1 / sum_i lambda_i iw_i from the Float32 planes
+    (against exact rational lambdas and the same Float32 1/w of the vertices), with 2^-21 more for
+    that sum's own Float32 rounding, at the points of the tests above, with 1/w at the vertices from
+    equal (no perspective) to 10^4 apart (a plane towards the horizon). Triangles over FLOAT32_LIMIT
+    are the ones needs_float64 names; both kinds are among them."""
+    from fractions import Fraction as Fr
+    import drjit as dr
+    v, p, w = _triangles_and_points(scale)
+    T, F64, st = _screen(v)
+    rng = np.random.default_rng(7)
+    iw = np.where(rng.random((len(v), 1)) < 0.7, 10.0 ** -rng.uniform(0, 4, (len(v), 3)),
+                  1.0).astype(np.float32)                               # 30% of the triangles fronto-parallel
+    for k in range(3):
+        setattr(st, f"iw{k}", T.Float32(iw[:, k]))
+    F = T.Float32
+    px, py = np.floor(p[:, 0]), np.floor(p[:, 1])
+    ox, oy = (p[:, 0] - px).astype(np.float32), (p[:, 1] - py).astype(np.float32)
+    plane64 = coverage.barycentric_plane32(st)
+    bound = np.array(coverage.float32_error(st, plane64))
+    need = np.array(coverage.needs_float64(st))
+    np.testing.assert_array_equal(need, ~(bound <= coverage.FLOAT32_LIMIT))
+    lam = coverage.plane_barycentrics32(T, [F(c) for c in plane64], F(px), F(py), F(ox), F(oy))
+    w32 = np.array(dr.rcp(dr.fma(lam[0], st.iw0, dr.fma(lam[1], st.iw1, lam[2] * st.iw2))), dtype=np.float64)
+    checked = 0
+    for i in range(len(v)):
+        qx, qy = Fr(float(px[i])) + Fr(float(ox[i])), Fr(float(py[i])) + Fr(float(oy[i]))
+        exact = _exact_barycentrics(v[i], qx, qy)
+        if exact is None or not np.isfinite(bound[i]):
+            continue
+        kept = [max(e, Fr(0)) for e in exact]
+        D = sum(k * Fr(float(iw[i, j])) for j, k in enumerate(kept)) / sum(kept)
+        w_exact = float(1 / D)
+        assert abs(w32[i] - w_exact) <= (bound[i] + 2.0 ** -21) * w_exact, (i, w32[i], w_exact, bound[i])
+        checked += 1
+    assert checked > len(v) * 0.9
+    assert 0.1 * len(v) < need.sum() < 0.9 * len(v)                   # both routes are taken
 
 
 def _mixed_scene(spp):
