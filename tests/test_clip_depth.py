@@ -213,3 +213,57 @@ def test_a_shared_mesh_is_read_only():
     for a in (m.positions, m.faces, m.normals):
         with pytest.raises(ValueError, match="read-only"):
             a[0] = 0
+
+
+@pytest.mark.parametrize("route", ["float32", "float64"])
+def test_float32_depth_error_bounds_the_z_buffers_depth(route):
+    """The z-buffer's w from the Float32 plane of 1/w (depth.plane_keys' Float32 route) stays within
+    its bound (float32_depth_error) of the exact w, and the Float64 route within 2^-23 everywhere: at
+    random fixed-point samples inside random snapped triangles of 1 to 4096 pixels, anywhere within
+    2^20 pixels of the origin, with 1/w at the vertices from equal to 10^4 apart. The exact value is the
+    rational plane through the snapped vertices and the Float32 1/w that the row keeps; 2^-23 more
+    is w's own rounding to Float32. Both routes are taken by needs-Float64 flag the row holds."""
+    from fractions import Fraction as Fr
+    import drjit as dr
+    from raster import backend, depth
+    T = backend.get("llvm", "single")
+    rng = np.random.default_rng(11)
+    n, one = 300, 256                                               # fixed point: 8 sub-pixel bits
+    size = 10.0 ** rng.uniform(0, np.log10(4096), (n, 1, 1))
+    v = np.round((2.0 ** 20 * rng.uniform(-1, 1, (n, 1, 2)) * (rng.random((n, 1, 1)) < 0.5) +
+                  size * rng.uniform(-1, 1, (n, 3, 2))) * one).astype(np.int64)
+    E = (v[:, 1, 0] - v[:, 0, 0]) * (v[:, 2, 1] - v[:, 0, 1]) - (v[:, 1, 1] - v[:, 0, 1]) * (v[:, 2, 0] - v[:, 0, 0])
+    v[E < 0] = v[E < 0][:, [0, 2, 1]]                               # setup's winding: positive area
+    keep = E != 0
+    v, n = v[keep], int(keep.sum())
+    E = np.abs(E[keep])
+    iw = np.where(rng.random((n, 1)) < 0.6, 10.0 ** -rng.uniform(0, 4, (n, 3)), 0.25).astype(np.float32)
+    wts = rng.dirichlet([1, 1, 1], n)
+    X, Y = [np.floor(np.einsum("nk,nk->n", wts, v[:, :, d])).astype(np.int64) for d in (0, 1)]
+    I = lambda a: T.Int32(a.astype(np.int32))
+    cols = depth.plane(T, I(v[:, 0, 0]), I(v[:, 0, 1]), I(v[:, 1, 0]), I(v[:, 1, 1]), I(v[:, 2, 0]), I(v[:, 2, 1]),
+                       T.Float32(iw[:, 0]), T.Float32(iw[:, 1]), T.Float32(iw[:, 2]), T.Int64(E))
+    x, y, iw64, a, b = depth._plane64(T, I(v[:, 0, 0]), I(v[:, 0, 1]), I(v[:, 1, 0]), I(v[:, 1, 1]), I(v[:, 2, 0]),
+                                      I(v[:, 2, 1]), T.Float32(iw[:, 0]), T.Float32(iw[:, 1]), T.Float32(iw[:, 2]),
+                                      T.Int64(E))
+    bound = np.array(depth.float32_depth_error(x, y, iw64, a, b))
+    flag = np.array(cols[5]) != 0
+    np.testing.assert_array_equal(flag, ~(bound <= depth.FLOAT32_DEPTH_LIMIT))
+    assert 0.1 * n < flag.sum() < 0.9 * n                           # both routes are among them
+    p = (I(v[:, 0, 0]), I(v[:, 0, 1]), cols[0], (cols[1], cols[2]), (cols[3], cols[4]),
+         dr.full(T.Bool, route == "float64", n))
+    (key, _), = depth.plane_keys(T, p, dr.arange(T.UInt32, n), [(I(X), I(Y))], 0.0, 1e30, float32=True)
+    w = np.array(key, dtype=np.uint64) >> np.uint64(32)
+    w = w.astype(np.uint32).view(np.float32).astype(np.float64)
+    checked = 0
+    for i in range(n):
+        xs, ys = [Fr(int(c)) for c in v[i, :, 0]], [Fr(int(c)) for c in v[i, :, 1]]
+        e = [(xs[(k + 2) % 3] - xs[(k + 1) % 3]) * (Fr(int(Y[i])) - ys[(k + 1) % 3]) -
+             (ys[(k + 2) % 3] - ys[(k + 1) % 3]) * (Fr(int(X[i])) - xs[(k + 1) % 3]) for k in range(3)]
+        if min(e) < 0:
+            continue                                # the floor put the sample just outside: not covered
+        w_exact = float(sum(e) / sum(ek * Fr(float(iw[i, k])) for k, ek in enumerate(e)))
+        tol = 2.0 ** -23 + (bound[i] if route == "float32" else 0.0)
+        assert abs(w[i] - w_exact) <= tol * w_exact, (i, w[i], w_exact, bound[i])
+        checked += 1
+    assert checked > 0.8 * n
