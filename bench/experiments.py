@@ -77,26 +77,11 @@ def coverage_variant(variant: str, names: str) -> None:
 
 def shading_variant(variant: str) -> None:
     """The quad's shading kernel with Blinn-Phong, with the normal shader (interpolation, almost no
-    shading) and with a constant (no interpolation), and with Float32 screen barycentrics (f32)."""
-    if variant == "f32":
-        def sample_position_float(T, pattern, px, py, s):
-            ox = dr.gather(T.Float32, T.Float32(pattern[:, 0].tolist()), s)
-            oy = dr.gather(T.Float32, T.Float32(pattern[:, 1].tolist()), s)
-            return T.Float32(px) + ox, T.Float32(py) + oy
-
-        def screen_barycentrics(T, st, sx, sy):
-            F = T.Float32
-            def e(ax, ay, bx, by):
-                ax, ay, bx, by = F(ax), F(ay), F(bx), F(by)
-                return dr.maximum((bx - ax) * (sy - ay) - (by - ay) * (sx - ax), 0.0)
-            e0, e1, e2 = e(st.fx1, st.fy1, st.fx2, st.fy2), e(st.fx2, st.fy2, st.fx0, st.fy0), \
-                e(st.fx0, st.fy0, st.fx1, st.fy1)
-            total = e0 + e1 + e2
-            inv = dr.select(total > 0, dr.rcp(total), 0.0)
-            third = dr.select(total > 0, 0.0, 1.0 / 3.0)
-            return [e0 * inv + third, e1 * inv + third, e2 * inv + third]
-        coverage.sample_position_float = sample_position_float
-        coverage.screen_barycentrics = screen_barycentrics
+    shading) and with a constant (no interpolation): with single precision's Float32 screen
+    barycentrics (f32, coverage.FLOAT32_PLANES, the pipeline's own since round 18) or with the Float64
+    planes (f64). (Until round 18, f32 patched in Float32 edge functions, which failed the
+    falloff_angle check.)"""
+    coverage.FLOAT32_PLANES = variant == "f32"
     doc, _ = b.workloads()["full-screen quad"]
     sc = b.make(doc, (1024, 1024), 1)
     for name, fn in {"blinn_phong": None, "normal": shade.normal,
@@ -198,7 +183,7 @@ def without_z(names: str, size: str = "1024", repeats: int = 11) -> None:
               f"the same RGBA: {same}")
 
 
-TOGGLES = ["raster.interpolate.PACKED", "raster.depth.PACKED", "raster.depth.TRIVIAL_ACCEPT", "raster.fragment.MASKED", "raster.depth.MATRIX_BINS", "raster.interpolate.SCREEN_ROWS", "raster.backend.FAST_GATHER", "raster.backend.COUNT_WITH_FIELDS", "raster.resolve.PACKETS", "raster.fragment.COLOUR_STRIDE", "raster.fragment.PIXEL_RATE_PACKETS", "raster.backend.RGBA", "raster.coverage.ROW_PACKETS", "raster.depth.COUNTS_WITH_TABLES", "raster.coverage.EXPAND_GATHERS", "raster.coverage.PLANE_BARYCENTRICS", "raster.coverage.FLOAT32_PLANES", "raster.depth.FLOAT32_DEPTH"]
+TOGGLES = ["raster.interpolate.PACKED", "raster.depth.PACKED", "raster.depth.TRIVIAL_ACCEPT", "raster.fragment.MASKED", "raster.depth.MATRIX_BINS", "raster.interpolate.SCREEN_ROWS", "raster.backend.FAST_GATHER", "raster.backend.COUNT_WITH_FIELDS", "raster.resolve.PACKETS", "raster.fragment.COLOUR_STRIDE", "raster.fragment.PIXEL_RATE_PACKETS", "raster.backend.RGBA", "raster.coverage.ROW_PACKETS", "raster.depth.COUNTS_WITH_TABLES", "raster.coverage.EXPAND_GATHERS", "raster.coverage.PLANE_BARYCENTRICS", "raster.coverage.FLOAT32_PLANES", "raster.depth.FLOAT32_DEPTH", "raster.interpolate.ONE_DIVISION"]
 
 
 def toggle(flag: str, names: str, size: str = "1024", repeats: int = 15, z: bool = False) -> None:

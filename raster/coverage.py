@@ -387,7 +387,7 @@ def barycentric_plane(st: ScreenTriangles) -> list:
     return [x0, y0, (y2 - y0) * inv, (x0 - x2) * inv, (y0 - y1) * inv, (x1 - x0) * inv, a]
 
 
-def plane_barycentrics(T: Types, plane, sx, sy):
+def plane_barycentrics(T: Types, plane, sx, sy, normalise: bool = True):
     """lambda_i at Float64 screen points (sx, sy) from barycentric_plane's (x0, y0, b1, c1, b2, c2, a).
 
     As in screen_barycentrics, a covered sample within rounding of an edge can see a tiny negative
@@ -401,6 +401,8 @@ def plane_barycentrics(T: Types, plane, sx, sy):
     l2 = dr.fma(b2, dx, dr.fma(c2, dy, a))
     l0 = 1.0 - l1 - l2
     lam = [T.Float(dr.maximum(v, 0.0)) for v in (l0, l1, l2)]
+    if not normalise:
+        return lam
     inv = dr.rcp(lam[0] + lam[1] + lam[2])
     return [v * inv for v in lam]
 
@@ -464,7 +466,7 @@ def needs_float64(st: ScreenTriangles):
     return ~(float32_error(st, barycentric_plane32(st)) <= FLOAT32_LIMIT)
 
 
-def plane_barycentrics32(T: Types, plane, px, py, ox, oy):
+def plane_barycentrics32(T: Types, plane, px, py, ox, oy, normalise: bool = True):
     """lambda_i, Float32, at the points (px + ox, py + oy) of integer pixel coordinates px, py (Float32)
     and offsets ox, oy inside the pixel, from barycentric_plane32's (X0, Y0, a1, a2, b1, c1, b2, c2)
     rounded to Float32; clamped and divided by their sum as in plane_barycentrics.
@@ -478,6 +480,8 @@ def plane_barycentrics32(T: Types, plane, px, py, ox, oy):
     l1 = dr.fma(b1, dx, dr.fma(c1, dy, a1))
     l2 = dr.fma(b2, dx, dr.fma(c2, dy, a2))
     lam = [dr.maximum(v, 0.0) for v in (1.0 - l1 - l2, l1, l2)]
+    if not normalise:
+        return lam
     inv = dr.rcp(lam[0] + lam[1] + lam[2])
     return [v * inv for v in lam]
 

@@ -55,6 +55,8 @@ def over_original(st: ScreenTriangles, b, clipped: bool = True):
 # Per screen triangle, the values its fragments read, packed side by side (one row per triangle) and
 # read with Dr.Jit's packet gathers: one row load per lane instead of one gather per value.
 PACKED = True
+ONE_DIVISION = True
+
 # The screen barycentrics' planes too (coverage.barycentric_plane32 or barycentric_plane), as rows (off:
 # six Float64 gathers of the vertices; for bench.experiments toggle)
 SCREEN_ROWS = True
@@ -267,15 +269,23 @@ def sample_barycentrics(T, st, pattern, S: int, width: int, vis, idx, clipped: b
             F64 = dr.float64_array_t(T.Float)
             v = {k: dr.gather(F64, getattr(st, k), tri) for k in ("fx0", "fy0", "fx1", "fy1", "fx2", "fy2")}
             x64 = (F64(fx) + F64(ox), F64(fy) + F64(oy)) if at is None else at      # (exact)
-            return tuple(coverage.plane_barycentrics(T, coverage.barycentric_plane(SimpleNamespace(**v)), *x64))
+            return tuple(coverage.plane_barycentrics(T, coverage.barycentric_plane(SimpleNamespace(**v)), *x64,
+                                                     normalise=not ONE_DIVISION))
 
-        lam = coverage.plane_barycentrics32(T, plane if plane is not None else screen_planes(T, sti), fx, fy, ox, oy)
+        lam = coverage.plane_barycentrics32(T, plane if plane is not None else screen_planes(T, sti), fx, fy, ox, oy,
+                                            normalise=not ONE_DIVISION)
         lam = list(dr.if_stmt(args=tuple(lam), cond=need64, mode="symbolic", true_fn=float64,
                               false_fn=lambda *lam: lam))
     elif coverage.PLANE_BARYCENTRICS:
         lam = coverage.plane_barycentrics(T, plane if plane is not None else coverage.barycentric_plane(sti), sx, sy)
     else:
         lam = coverage.screen_barycentrics(T, sti, sx, sy)
+    if f32 and ONE_DIVISION:
+        # lam clamped, not yet divided by its sum s: b_i = lam_i iw_i / D and w = s / D with D = sum_j lam_j iw_j
+        u = [lam[0] * sti.iw0, lam[1] * sti.iw1, lam[2] * sti.iw2]
+        inv = dr.rcp(u[0] + u[1] + u[2])
+        beta = over_original(sti, [uk * inv for uk in u], clipped)
+        return sti.prim, beta, (lam[0] + lam[1] + lam[2]) * inv, sx, sy, sti
     return sti.prim, barycentrics(sti, lam, clipped), depth.view_depth(sti, lam), sx, sy, sti
 
 
