@@ -38,18 +38,6 @@ def view_depth(st: ScreenTriangles, lam):
 PACKED = True
 
 
-def _plane64(T: Types, x0, y0, x1, y1, x2, y2, iw0, iw1, iw2, area):
-    """plane's Float64 values: (x, y, iw, a, b), the vertices and their Float32 1/w widened."""
-    F64 = dr.float64_array_t(T.Float)
-    x = [F64(x0), F64(x1), F64(x2)]
-    y = [F64(y0), F64(y1), F64(y2)]
-    iw = [F64(T.Float32(v)) for v in (iw0, iw1, iw2)]          # the Float32 1/w the row keeps
-    inv = 1.0 / F64(area)
-    a = -(iw[0] * (y[2] - y[1]) + iw[1] * (y[0] - y[2]) + iw[2] * (y[1] - y[0])) * inv
-    b = (iw[0] * (x[2] - x[1]) + iw[1] * (x[0] - x[2]) + iw[2] * (x[1] - x[0])) * inv
-    return x, y, iw, a, b
-
-
 def plane(T: Types, x0, y0, x1, y1, x2, y2, iw0, iw1, iw2, area):
     """1/w over the screen, the plane through the snapped vertices (Int32 fixed point) and their 1/w:
 
@@ -57,36 +45,19 @@ def plane(T: Types, x0, y0, x1, y1, x2, y2, iw0, iw1, iw2, area):
 
     over the edges (dx_i, dy_i) opposite each vertex (dE_i/dX = -dy_i, dE_i/dY = dx_i, and
     lambda_i = E_i / (2 area)). a and b are Float64, returned split as Float32 hi + lo (a table row
-    holds Float32; hi + lo keeps 48 bits): (iw0, a_hi, a_lo, b_hi, b_lo, needs Float64), iw0 Float32;
-    the last is 1 where the Float32 plane (hi alone) is not close enough (float32_depth_error), else 0."""
-    x, y, iw, a, b = _plane64(T, x0, y0, x1, y1, x2, y2, iw0, iw1, iw2, area)
+    holds Float32; hi + lo keeps 48 bits): (iw0, a_hi, a_lo, b_hi, b_lo), iw0 Float32."""
+    F64 = dr.float64_array_t(T.Float)
+    x = [F64(x0), F64(x1), F64(x2)]
+    y = [F64(y0), F64(y1), F64(y2)]
+    iw = [F64(T.Float32(v)) for v in (iw0, iw1, iw2)]          # the Float32 1/w the row keeps
+    inv = 1.0 / F64(area)
+    a = -(iw[0] * (y[2] - y[1]) + iw[1] * (y[0] - y[2]) + iw[2] * (y[1] - y[0])) * inv
+    b = (iw[0] * (x[2] - x[1]) + iw[1] * (x[0] - x[2]) + iw[2] * (x[1] - x[0])) * inv
     out = [T.Float32(iw0)]
     for c in (a, b):
         hi = T.Float32(c)
-        out += [hi, T.Float32(c - dr.float64_array_t(T.Float)(hi))]
-    need = ~(float32_depth_error(x, y, iw, a, b) <= FLOAT32_DEPTH_LIMIT)
-    return out + [dr.select(need, T.Float32(1), T.Float32(0))]
-
-
-# The tiled pass's 1/w in Float32 (iw0 + a_hi dX + b_hi dY, two FMAs) for every triangle whose bound
-# (float32_depth_error) is within FLOAT32_DEPTH_LIMIT, where every sample's was Float64; the rest (a
-# triangle reaching towards the horizon, whose 1/w cancels most of iw0 there) keep Float64. The
-# candidate pass keeps Float64: there the branch cost more than it saved (Spot's kernel 3.61 -> 3.87
-# ms). Off: all Float64 (for bench.experiments toggle)
-FLOAT32_DEPTH = True
-FLOAT32_DEPTH_LIMIT = 2.0 ** -21
-
-
-def float32_depth_error(x, y, iw, a, b):
-    """A bound on the relative error of the Float32 plane's 1/w at any sample of the snapped triangle
-    (plane's Float64 values): 2^-22 (|iw0| + |a| Dx + |b| Dy) / min_i iw_i, with Dx, Dy the vertices'
-    farthest fixed-point offsets from vertex 0. The plane's value inside the triangle is a convex
-    combination of the iw_i, so at least their least; the roundings of dX, of a and b to Float32 and
-    of the two FMAs are each within 2^-24 of a term or of a partial sum."""
-    Dx = dr.maximum(dr.abs(x[1] - x[0]), dr.abs(x[2] - x[0]))
-    Dy = dr.maximum(dr.abs(y[1] - y[0]), dr.abs(y[2] - y[0]))
-    return 2.0 ** -22 * (dr.abs(iw[0]) + dr.abs(a) * Dx + dr.abs(b) * Dy) / \
-        dr.minimum(dr.minimum(iw[0], iw[1]), iw[2])
+        out += [hi, T.Float32(c - F64(hi))]
+    return out
 
 
 def _join(hi, lo):
@@ -102,15 +73,14 @@ def plane_columns(T: Types, st: ScreenTriangles) -> list:
 
 
 def plane_rows(T: Types, st: ScreenTriangles, tri):
-    """(x0, y0, iw0, a, b) of the screen triangles ``tri``, the plane of 1/w (a, b Float32 hi and lo
-    pairs), and whether it needs Float64, from one packed row each; ``tri`` None only builds the table
-    (outside the symbolic loops that read it)."""
+    """(x0, y0, iw0, a, b) of the screen triangles ``tri``, the plane of 1/w (a, b Float64), from one
+    packed row each; ``tri`` None only builds the table (outside the symbolic loops that read it)."""
     from .interpolate import packed_rows
     r = packed_rows(T, st, "depth", lambda: plane_columns(T, st), tri)
     if tri is None:
         return None
     i32 = lambda k: dr.reinterpret_array(T.Int32, r[k])
-    return i32(0), i32(1), r[2], (r[3], r[4]), (r[5], r[6]), r[7] != 0
+    return i32(0), i32(1), r[2], _join(r[3], r[4]), _join(r[5], r[6])
 
 
 def edge_inputs(T: Types, st: ScreenTriangles, tri):
@@ -124,48 +94,33 @@ def triangle_inputs(T: Types, st: ScreenTriangles, tri):
     return edge_inputs(T, st, tri), plane_rows(T, st, tri)
 
 
-def plane_keys(T: Types, p, tri, samples, near: float, far: float, float32: bool = False):
-    """[(key, in range)] at the fixed-point samples [(X, Y)] of triangles ``tri`` with 1/w plane p.
+def plane_key(T: Types, p, tri, X, Y, near: float, far: float):
+    """(key, in range) at fixed-point samples (X, Y) of triangles ``tri`` with 1/w plane p.
 
-    1/w is evaluated from the exact offsets X - x0, Y - y0 in Float64 (a and b hi + lo, ~1e-15
-    relative even where a plane reaching the horizon cancels most of iw0), or with ``float32`` in
-    Float32 (a_hi, b_hi) where the row's bound allows (float32_depth_error), and in Float64 in a
-    branch that a SIMD packet with no other triangle skips; then w in Float32, the key's precision."""
-    x0, y0, iw0, a, b, need64 = p
-    F = T.Float32
-
-    def float64(*_):
-        A, B = _join(*a), _join(*b)
-        F64 = type(A)
-        return tuple(F(dr.fma(A, F64(X) - F64(x0), dr.fma(B, F64(Y) - F64(y0), F64(iw0)))) for X, Y in samples)
-    if float32:
-        iw = tuple(dr.fma(a[0], F(X - x0), dr.fma(b[0], F(Y - y0), iw0)) for X, Y in samples)
-        iw = dr.if_stmt(args=iw, cond=need64, mode="symbolic", true_fn=float64, false_fn=lambda *iw: iw)
-    else:
-        iw = float64()
-    out = []
-    for v in iw:
-        w = dr.rcp(v)
-        # The depth test's range: nothing nearer than the near plane or beyond the far one.
-        in_range = (w <= far) & (w >= near * (1 - 1e-6))
-        out.append(((T.UInt64(dr.reinterpret_array(T.UInt32, w)) << 32) | T.UInt64(tri), in_range))
-    return out
+    1/w is evaluated in Float64 from the exact offsets X - x0, Y - y0 (~1e-15 relative even where a
+    plane reaching the horizon cancels most of iw0), then w in Float32, the key's precision."""
+    x0, y0, iw0, a, b = p
+    F64 = type(a)
+    iw = dr.fma(a, F64(X) - F64(x0), dr.fma(b, F64(Y) - F64(y0), F64(iw0)))
+    w = dr.rcp(T.Float32(iw))
+    # The depth test's range: nothing nearer than the near plane or beyond the far one.
+    in_range = (w <= far) & (w >= near * (1 - 1e-6))
+    return (T.UInt64(dr.reinterpret_array(T.UInt32, w)) << 32) | T.UInt64(tri), in_range
 
 
-def sample_key(T: Types, st: ScreenTriangles, tri, X, Y, near: float, far: float, inputs=None,
-               float32: bool = False):
+def sample_key(T: Types, st: ScreenTriangles, tri, X, Y, near: float, far: float, inputs=None):
     """(key, covered) of fixed-point sample (X, Y) against screen triangles ``tri`` of st
-    (``inputs``: their triangle_inputs, if already read; ``float32``: as plane_keys)."""
+    (``inputs``: their triangle_inputs, if already read)."""
     if PACKED:
         edges, p = inputs or triangle_inputs(T, st, tri)
         covered = coverage.edges_at(edges, X, Y)[1]
     else:
         sti = st.gather(tri)
         covered = coverage.edge_functions(sti, X, Y)[1]
-        iw0, ah, al, bh, bl, need = plane(T, sti.x0, sti.y0, sti.x1, sti.y1, sti.x2, sti.y2, sti.iw0, sti.iw1,
-                                          sti.iw2, sti.area)
-        p = (sti.x0, sti.y0, iw0, (ah, al), (bh, bl), need != 0)
-    (key, in_range), = plane_keys(T, p, tri, [(X, Y)], near, far, float32)
+        iw0, ah, al, bh, bl = plane(T, sti.x0, sti.y0, sti.x1, sti.y1, sti.x2, sti.y2, sti.iw0, sti.iw1, sti.iw2,
+                                    sti.area)
+        p = (sti.x0, sti.y0, iw0, _join(ah, al), _join(bh, bl))
+    key, in_range = plane_key(T, p, tri, X, Y, near, far)
     return key, covered & in_range
 
 
@@ -344,11 +299,10 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, patt
         entry = dr.gather(T.UInt32, bins, i)
         tri = entry & (WHOLE - 1)
         if not PACKED:
-            proposed = [sample_key(T, st, tri, X, Y, near, far, float32=FLOAT32_DEPTH)       # (key, covered)
-                        for X, Y in samples]
+            proposed = [sample_key(T, st, tri, X, Y, near, far) for X, Y in samples]     # (key, covered)
         else:
             p = plane_rows(T, st, tri)                               # once for the S samples
-            proposed = plane_keys(T, p, tri, samples, near, far, FLOAT32_DEPTH)            # (key, in range)
+            proposed = [plane_key(T, p, tri, X, Y, near, far) for X, Y in samples]      # (key, in range)
             # the edge test only in tiles not wholly inside the triangle: the 8 lanes of a SIMD packet
             # share a tile, and Dr.Jit's branch skips the block when none of them needs it
             inside = dr.if_stmt(args=(tri,), cond=entry < WHOLE, true_fn=edge_test,

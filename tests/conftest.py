@@ -62,10 +62,11 @@ def screen_to_world(sx, sy, n: int, depth: float = 1.0):
     return np.stack([x, y, np.full_like(x, -depth)], -1)
 
 
-def flat_mesh(screen_tris, n: int, depth: float = 1.0) -> geometry.Mesh:
-    """Triangles given in screen coordinates (T, 3, 2), placed at view depth ``depth``."""
+def flat_mesh(screen_tris, n: int, depth=1.0) -> geometry.Mesh:
+    """Triangles given in screen coordinates (T, 3, 2), placed at view depth ``depth`` (one, or one
+    per vertex: (T, 3), tilting them)."""
     t = np.asarray(screen_tris, float).reshape(-1, 3, 2)
-    pos = screen_to_world(t[..., 0], t[..., 1], n, depth).reshape(-1, 3)
+    pos = screen_to_world(t[..., 0], t[..., 1], n, np.broadcast_to(np.asarray(depth, float), t.shape[:2])).reshape(-1, 3)
     faces = np.arange(len(pos)).reshape(-1, 3)
     return geometry.from_arrays(pos, faces, normals=np.tile([0.0, 0.0, 1.0], (len(pos), 1)))
 

@@ -201,13 +201,17 @@ def test_the_tiled_pass_and_the_candidate_pass_build_the_same_zbuffer(spp, seed,
     """Big triangles take a tiled pass (bins of TILE x TILE pixels, trivial reject at the tiles'
     corners, a per-pixel minimum in registers), small ones candidates and an atomic minimum: both
     must give every sample the same key, bit for bit, on overlapping triangles at random depths,
-    with either way of building the bins."""
+    facing the camera and tilted (1/w then varies over them, up to 50x), with either way of
+    building the bins."""
     from raster import backend, depth
     rng = np.random.default_rng(seed)
     n = 70                                                  # not a multiple of the tile: partial tiles
     tris = rng.uniform(-20, n + 20, size=(12, 3, 2))
     tris[6:] = tris[6:, :1] + rng.uniform(-4, 4, size=(6, 3, 2))        # and some small ones
-    objs = [{"data": flat_mesh([t], n, depth=float(d))} for t, d in zip(tris, rng.uniform(1.0, 5.0, len(tris)))]
+    depths = np.repeat(rng.uniform(1.0, 5.0, (len(tris), 1)), 3, 1)
+    depths[::2] = rng.uniform(1.0, 5.0, (len(tris[::2]), 3))               # tilted
+    depths[1] = [1.0, 50.0, 3.0]                                          # steeply
+    objs = [{"data": flat_mesh([t], n, depth=d[None])} for t, d in zip(tris, depths)]
     sc = canon_scene(objs, n, spp)
     T = backend.get(sc.render.backend, "single")
     pattern = coverage.sample_pattern(spp)
