@@ -387,13 +387,20 @@ def barycentric_plane(st: ScreenTriangles) -> list:
     return [x0, y0, (y2 - y0) * inv, (x0 - x2) * inv, (y0 - y1) * inv, (x1 - x0) * inv, a]
 
 
+def _divided_by_sum(lam):
+    """The clamped lambdas divided by their sum (at least 1 where the planes are exact: they sum to 1)."""
+    inv = dr.rcp(lam[0] + lam[1] + lam[2])
+    return [v * inv for v in lam]
+
+
 def plane_barycentrics(T: Types, plane, sx, sy, normalise: bool = True):
     """lambda_i at Float64 screen points (sx, sy) from barycentric_plane's (x0, y0, b1, c1, b2, c2, a).
 
     As in screen_barycentrics, a covered sample within rounding of an edge can see a tiny negative
     lambda_i: it is clamped to 0 and the three divided by their sum (the planes sum to 1, so the
     clamped ones to at least 1), so lambda lies in [0, 1] and sums to 1 (to rounding) on every
-    covered sample. That division is in T.Float: lambda_i is rounded to it anyway.
+    covered sample. That division is in T.Float: lambda_i is rounded to it anyway. ``normalise=False``
+    returns the clamped lambdas undivided (interpolate.ONE_DIVISION divides once, later).
     """
     x0, y0, b1, c1, b2, c2, a = plane[:7]
     dx, dy = sx - x0, sy - y0
@@ -401,10 +408,7 @@ def plane_barycentrics(T: Types, plane, sx, sy, normalise: bool = True):
     l2 = dr.fma(b2, dx, dr.fma(c2, dy, a))
     l0 = 1.0 - l1 - l2
     lam = [T.Float(dr.maximum(v, 0.0)) for v in (l0, l1, l2)]
-    if not normalise:
-        return lam
-    inv = dr.rcp(lam[0] + lam[1] + lam[2])
-    return [v * inv for v in lam]
+    return _divided_by_sum(lam) if normalise else lam
 
 
 # In single precision the fragments' screen barycentrics are Float32, from planes anchored at an
@@ -440,7 +444,7 @@ def barycentric_plane32(st: ScreenTriangles) -> list:
 FLOAT32_LIMIT = 2.0 ** -17
 
 
-def float32_error(st: ScreenTriangles, plane32) -> list:
+def float32_error(st: ScreenTriangles, plane32):
     """A bound on the relative error of w = 1 / sum_i lambda_i iw_i that Float32 planes (plane32, from
     barycentric_plane32, Float64) give at any covered sample of the triangles st:
 
@@ -469,7 +473,7 @@ def needs_float64(st: ScreenTriangles):
 def plane_barycentrics32(T: Types, plane, px, py, ox, oy, normalise: bool = True):
     """lambda_i, Float32, at the points (px + ox, py + oy) of integer pixel coordinates px, py (Float32)
     and offsets ox, oy inside the pixel, from barycentric_plane32's (X0, Y0, a1, a2, b1, c1, b2, c2)
-    rounded to Float32; clamped and divided by their sum as in plane_barycentrics.
+    rounded to Float32; clamped and divided by their sum as in plane_barycentrics (``normalise``).
 
     The error before the clamp stays within 2^-22 (|a_i| + |b_i dx| + |c_i dy| + 1)
     (tests/test_coverage.py, against exact rational barycentrics): absolute, where the Float64
@@ -480,10 +484,7 @@ def plane_barycentrics32(T: Types, plane, px, py, ox, oy, normalise: bool = True
     l1 = dr.fma(b1, dx, dr.fma(c1, dy, a1))
     l2 = dr.fma(b2, dx, dr.fma(c2, dy, a2))
     lam = [dr.maximum(v, 0.0) for v in (1.0 - l1 - l2, l1, l2)]
-    if not normalise:
-        return lam
-    inv = dr.rcp(lam[0] + lam[1] + lam[2])
-    return [v * inv for v in lam]
+    return _divided_by_sum(lam) if normalise else lam
 
 
 def fixed_pattern(pattern: np.ndarray) -> np.ndarray:

@@ -55,8 +55,11 @@ def over_original(st: ScreenTriangles, b, clipped: bool = True):
 # Per screen triangle, the values its fragments read, packed side by side (one row per triangle) and
 # read with Dr.Jit's packet gathers: one row load per lane instead of one gather per value.
 PACKED = True
+# With Float32 planes, one division a fragment: the clamped lambdas are left undivided by their sum
+# s, and b_i = lambda_i iw_i / D, w = s / D with D = sum_j lambda_j iw_j (b is the same for any
+# scale of lambda); it was three divisions, by s, by the perspective sum and for w (off: those three;
+# for bench.experiments toggle)
 ONE_DIVISION = True
-
 # The screen barycentrics' planes too (coverage.barycentric_plane32 or barycentric_plane), as rows (off:
 # six Float64 gathers of the vertices; for bench.experiments toggle)
 SCREEN_ROWS = True
@@ -235,8 +238,8 @@ def sample_barycentrics(T, st, pattern, S: int, width: int, vis, idx, clipped: b
         need64 = coverage.needs_float64(sti)
     plane = None
     if SCREEN_ROWS and has_rows(T, st, "screen"):
-        # one packet of 8 Float64 (a cache line) instead of six scalar Float64 gathers: 2.27 -> 1.78 ms
-        # for 2^20 lanes here
+        # one packet (8 Float32, or 8 Float64: a cache line) instead of six scalar Float64 gathers: 2.27
+        # -> 1.78 ms for 2^20 lanes here, as Float64
         r = packed_rows(T, st, "screen", lambda: screen_columns(T, st), tri)
         if coverage.PLANE_BARYCENTRICS:
             plane = r                    # (sti's vertices stay gathers, read by derivatives_at only)
