@@ -335,11 +335,16 @@ ROW_PACKETS = True
 EXPAND_GATHERS = True
 
 
+def sample_offset(F, pattern: np.ndarray, s):
+    """(ox, oy), of type F: the offset of sample s inside its pixel (exact in Float32 and Float64)."""
+    # from lists: Dr.Jit's own (aligned) memory, so the kernel stays the same frame to frame
+    return tuple(dr.gather(F, F(pattern[:, k].tolist()), s) for k in (0, 1))
+
+
 def sample_position_float(T: Types, pattern: np.ndarray, px, py, s):
     """Float64 screen position of sample s of pixel (px, py) (the same point as sample_position)."""
     F64 = dr.float64_array_t(T.Float)
-    ox = dr.gather(F64, F64(pattern[:, 0].tolist()), s)      # lists: Dr.Jit's own (aligned) memory,
-    oy = dr.gather(F64, F64(pattern[:, 1].tolist()), s)      # so the kernel stays the same frame to frame
+    ox, oy = sample_offset(F64, pattern, s)
     return F64(px) + ox, F64(py) + oy
 
 

@@ -38,9 +38,16 @@ def barycentrics(st: ScreenTriangles, lam, clipped: bool = True):
     and 2 swapped where setup flipped the winding, so beta is b itself in the original order (9 fewer
     gathers per fragment, 13-19% of Spot's shading).
     """
-    b = [lam[0] * st.iw0, lam[1] * st.iw1, lam[2] * st.iw2]
-    inv = dr.rcp(b[0] + b[1] + b[2])
-    return over_original(st, [bk * inv for bk in b], clipped)
+    b, _ = perspective_weights(st, lam)
+    return over_original(st, b, clipped)
+
+
+def perspective_weights(st: ScreenTriangles, lam):
+    """(b, 1 / D): b_i = lambda_i iw_i / D over the (gathered) st's screen vertices, D = sum_j lambda_j
+    iw_j (b is the same for any scale of lambda)."""
+    u = [lam[0] * st.iw0, lam[1] * st.iw1, lam[2] * st.iw2]
+    inv = dr.rcp(u[0] + u[1] + u[2])
+    return [uk * inv for uk in u], inv
 
 
 def over_original(st: ScreenTriangles, b, clipped: bool = True):
@@ -252,9 +259,8 @@ def sample_barycentrics(T, st, pattern, S: int, width: int, vis, idx, clipped: b
         px = pixel - py * width
         if f32:
             # integer pixel and offset apart (plane_barycentrics32): no Float64 on this path
-            F = T.Float32
-            fx, fy = F(px), F(py)
-            ox, oy = (dr.gather(F, F(pattern[:, k].tolist()), s) for k in (0, 1))
+            fx, fy = T.Float32(px), T.Float32(py)
+            ox, oy = coverage.sample_offset(T.Float32, pattern, s)
             sx, sy = fx + ox, fy + oy
         else:
             sx, sy = coverage.sample_position_float(T, pattern, px, py, s)
@@ -284,11 +290,9 @@ def sample_barycentrics(T, st, pattern, S: int, width: int, vis, idx, clipped: b
     else:
         lam = coverage.screen_barycentrics(T, sti, sx, sy)
     if f32 and ONE_DIVISION:
-        # lam clamped, not yet divided by its sum s: b_i = lam_i iw_i / D and w = s / D with D = sum_j lam_j iw_j
-        u = [lam[0] * sti.iw0, lam[1] * sti.iw1, lam[2] * sti.iw2]
-        inv = dr.rcp(u[0] + u[1] + u[2])
-        beta = over_original(sti, [uk * inv for uk in u], clipped)
-        return sti.prim, beta, (lam[0] + lam[1] + lam[2]) * inv, sx, sy, sti
+        # lam clamped, not yet divided by its sum s: w = s / D
+        b, inv = perspective_weights(sti, lam)
+        return sti.prim, over_original(sti, b, clipped), (lam[0] + lam[1] + lam[2]) * inv, sx, sy, sti
     return sti.prim, barycentrics(sti, lam, clipped), depth.view_depth(sti, lam), sx, sy, sti
 
 
