@@ -177,11 +177,18 @@ def get(name: str = "llvm", precision: str = "single") -> Types:
     )
 
 
+@functools.cache
+def _field_names(cls) -> tuple:
+    """A dataclass's field names, once per class (dataclasses.fields filters its fields on every call,
+    and a frame asks a few dozen times)."""
+    return tuple(f.name for f in dataclasses.fields(cls))
+
+
 class Batch:
     """Mixin for dataclasses of Dr.Jit arrays with one lane per item (a batch of triangles)."""
 
     def fields(self) -> list:
-        return [getattr(self, f.name) for f in dataclasses.fields(self)]
+        return [getattr(self, name) for name in _field_names(type(self))]
 
     def gather(self, index, active=True):
         """The items at ``index``, every field gathered alike.
@@ -216,7 +223,7 @@ class Batch:
         return self.gather(dr.compress(ones != 0))
 
     def __len__(self):
-        return dr.width(self.fields()[0])
+        return dr.width(getattr(self, _field_names(type(self))[0]))
 
 
 def cat(arrays: list):

@@ -140,6 +140,10 @@ MATRIX_BINS = 16
 # (off: two kernels of their own; for bench.experiments toggle)
 COUNTS_WITH_TABLES = True
 
+# _tiled with every triangle big reads the screen triangles' boxes as they are, where it gathered them
+# by big_idx (off: for bench.experiments toggle)
+ALL_BIG_AS_IS = True
+
 
 def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: np.ndarray,
                near: float, far: float, allocated: int = 0, rows=None):
@@ -215,9 +219,14 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, patt
     """
     S = len(pattern)
     tx, ty = -(-width // TILE), -(-height // TILE)
-    b = st.gather(big_idx)
-    t0x, t0y = b.bx0 // TILE, b.by0 // TILE
-    ntx, nty = b.bx1 // TILE - t0x + 1, b.by1 // TILE - t0y + 1
+    # only the fields the binning reads (a Batch's gather traces every one), and none where every
+    # triangle is big (a full-screen quad: big_idx is then 0 .. n-1)
+    box = [st.bx0, st.by0, st.bx1, st.by1]
+    if not (ALL_BIG_AS_IS and dr.width(big_idx) == len(st)):
+        box = [dr.gather(type(v), v, big_idx) for v in box]
+    bx0, by0, bx1, by1 = box
+    t0x, t0y = bx0 // TILE, by0 // TILE
+    ntx, nty = bx1 // TILE - t0x + 1, by1 // TILE - t0y + 1
     count, total = coverage.lane_count(T, ntx * nty)
     owner, k = coverage.expand(T, count, total)             # one lane per (triangle, tile) pair
     w = dr.maximum(dr.gather(T.UInt32, T.UInt32(ntx), owner), 1)     # (masked tail lanes gather 0: no SIGFPE)
@@ -230,10 +239,10 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, patt
           (T.Int32(cx * TILE + TILE - 1) << coverage.SUBPIXEL_BITS) + int(fixed[:, 0].max())]
     ys = [(T.Int32(cy * TILE) << coverage.SUBPIXEL_BITS) + int(fixed[:, 1].min()),
           (T.Int32(cy * TILE + TILE - 1) << coverage.SUBPIXEL_BITS) + int(fixed[:, 1].max())]
-    bt = b.gather(owner)
+    tri = dr.gather(T.UInt32, big_idx, owner)             # each pair's screen triangle
     keep, whole = T.Bool(True), T.Bool(True)
     # the edge functions at the four corners (exact in sign, as everywhere: coverage.edges_at)
-    edges = coverage.edge_setup(bt.x0, bt.y0, bt.x1, bt.y1, bt.x2, bt.y2)
+    edges = coverage.edge_setup(*[dr.gather(type(v), v, tri) for v in (st.x0, st.y0, st.x1, st.y1, st.x2, st.y2)])
     corners = [coverage.edges_at(edges, X, Y)[0] for X in xs for Y in ys]
     for k in range(3):
         reach, low = corners[0][k], corners[0][k]
@@ -245,7 +254,7 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, patt
         whole &= (low > 0) & TRIVIAL_ACCEPT
     tile = cy * tx + cx
     # a bin entry: the triangle, with bit 31 set where the tile lies wholly inside it
-    entry = dr.gather(T.UInt32, big_idx, owner) | dr.select(whole, T.UInt32(WHOLE), 0)
+    entry = tri | dr.select(whole, T.UInt32(WHOLE), 0)
     B = dr.width(big_idx)
     if MATRIX_BINS and tx * ty * B <= MATRIX_BINS * total and tx * ty * B < 2**31:
         # few big triangles over many tiles (a full-screen quad): the bins as a tiles x triangles
