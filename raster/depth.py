@@ -136,6 +136,11 @@ TRIVIAL_ACCEPT = True       # flag such tiles (off: every tile tests edges; for 
 # The bins as a (tile, triangle) matrix where it has at most this many cells per (triangle, tile) pair
 # of the triangles' boxes (0: always the counting sort; for bench.experiments toggle)
 MATRIX_BINS = 16
+# At most this many big triangles (a full-screen quad's two): the matrix's rows are the bins as they
+# are, with no compress (0: never; for bench.experiments toggle). Each pixel then visits all of its
+# tile's row: with four big triangles that cost more than it saved (two overlapping quads: 1.025 at
+# 1024^2, 1.065 at 1080p)
+DIRECT_BINS = 2
 # The big triangles' mask and the candidate pass's row counts evaluated in the packed tables' kernel
 # (off: two kernels of their own; for bench.experiments toggle)
 COUNTS_WITH_TABLES = True
@@ -256,7 +261,15 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, patt
     # a bin entry: the triangle, with bit 31 set where the tile lies wholly inside it
     entry = tri | dr.select(whole, T.UInt32(WHOLE), 0)
     B = dr.width(big_idx)
-    if MATRIX_BINS and tx * ty * B <= MATRIX_BINS * total and tx * ty * B < 2**31:
+    direct = B <= DIRECT_BINS and tx * ty * B < 2**31
+    if direct:
+        # at most DIRECT_BINS big triangles (a full-screen quad): each tile's row of the tiles x
+        # triangles matrix is its bin, read in place (0: the triangle misses the tile). No compress,
+        # no prefix sum and nothing read back: the pass is traced while the binning's kernel runs
+        bins = dr.zeros(T.UInt32, tx * ty * B)
+        dr.scatter(bins, entry + 1, tile * B + owner, keep)
+        dr.eval(bins)
+    elif MATRIX_BINS and tx * ty * B <= MATRIX_BINS * total and tx * ty * B < 2**31:
         # few big triangles over many tiles (a full-screen quad): the bins as a tiles x triangles
         # matrix, compressed in tile-major order, and no counting sort (Dr.Jit's scatter_inc took
         # 34 ns a pair here: 0.8-1.1 ms of the quad's 1024^2 frame, 1.3 ms at 1080p)
@@ -284,7 +297,8 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, patt
         start = dr.prefix_sum(size)
         bins = dr.empty(T.UInt32, total)
         dr.scatter(bins, entry, dr.gather(T.UInt32, start, tile) + slot)
-    dr.eval(bins, start, size)
+    if not direct:
+        dr.eval(bins, start, size)
     # one lane per pixel in the image's order: 8 neighbours in a row share a tile (TILE = 8, the SIMD
     # width of AVX2; a wider packet spans two tiles), and at 1 spp the lanes' keys are the buffer
     # itself, with no scatter (a tile-major order needed one: 0.5-1 ms of the quad at 1024^2)
@@ -295,8 +309,11 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, patt
     px, py = T.Int32(px), T.Int32(py)
     I = T.Int32 if PACKED else T.Int64
     X0, Y0 = I(px) << coverage.SUBPIXEL_BITS, I(py) << coverage.SUBPIXEL_BITS
-    first = dr.gather(T.UInt32, start, t)
-    end = first + dr.gather(T.UInt32, size, t)
+    if direct:
+        first = t * B                           # (the row's B cells: unrolled below, no loop bound)
+    else:
+        first = dr.gather(T.UInt32, start, t)
+        end = first + dr.gather(T.UInt32, size, t)
 
     samples = [(X0 + int(fixed[s, 0]), Y0 + int(fixed[s, 1])) for s in range(S)]
 
@@ -304,8 +321,7 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, patt
         edges = edge_inputs(T, st, tri)                             # once for the S samples
         return tuple(coverage.edges_at(edges, X, Y)[1] for X, Y in samples)
 
-    def body(i, *keys):
-        entry = dr.gather(T.UInt32, bins, i)
+    def nearer(entry, *keys):
         tri = entry & (WHOLE - 1)
         if not PACKED:
             proposed = [sample_key(T, st, tri, X, Y, near, far) for X, Y in samples]     # (key, covered)
@@ -317,12 +333,26 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, patt
             inside = dr.if_stmt(args=(tri,), cond=entry < WHOLE, true_fn=edge_test,
                                 false_fn=lambda tri: tuple(dr.full(T.Bool, True, dr.width(tri)) for _ in samples))
             proposed = [(key, c & ins) for (key, c), ins in zip(proposed, inside)]
-        out = [dr.select(c & (key < keys[s]), key, keys[s]) for s, (key, c) in enumerate(proposed)]
-        return (i + 1, *out)
+        return tuple(dr.select(c & (key < keys[s]), key, keys[s]) for s, (key, c) in enumerate(proposed))
+
+    def body(i, *keys):
+        entry = dr.gather(T.UInt32, bins, i)
+        if direct:
+            # a miss leaves the keys as they are; the packet's lanes share a tile, so Dr.Jit's branch
+            # skips the block for a whole packet
+            return (i + 1, *dr.if_stmt(args=(entry - 1, *keys), cond=entry != 0, true_fn=nearer,
+                                       false_fn=lambda entry, *keys: keys))
+        return (i + 1, *nearer(entry, *keys))
 
     n = dr.width(lane)
-    state = (first, *[dr.full(T.UInt64, EMPTY, n) for _ in range(S)])
-    _, *keys = dr.while_loop(state=state, cond=lambda i, *_: i < end, body=body)
+    if direct:
+        # the B cells of the pixel's tile in turn, unrolled (B is known here): no loop
+        keys = [dr.full(T.UInt64, EMPTY, n) for _ in range(S)]
+        for j in range(B):
+            keys = list(body(first + j, *keys)[1:])
+    else:
+        state = (first, *[dr.full(T.UInt64, EMPTY, n) for _ in range(S)])
+        _, *keys = dr.while_loop(state=state, cond=lambda i, *_: i < end, body=body)
     if S == 1:
         vis = keys[0]
     else:

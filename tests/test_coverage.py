@@ -201,8 +201,9 @@ def test_the_tiled_pass_and_the_candidate_pass_build_the_same_zbuffer(spp, seed,
     """Big triangles take a tiled pass (bins of TILE x TILE pixels, trivial reject at the tiles'
     corners, a per-pixel minimum in registers), small ones candidates and an atomic minimum: both
     must give every sample the same key, bit for bit, on overlapping triangles at random depths,
-    facing the camera and tilted (1/w then varies over them, up to 50x), with either way of
-    building the bins."""
+    facing the camera and tilted (1/w then varies over them, up to 50x), with each way of building
+    the bins: a counting sort, the (tile, triangle) matrix compressed, and the matrix's rows read in
+    place (depth.DIRECT_BINS, there for a handful of big triangles; forced here for all twelve)."""
     from raster import backend, depth
     rng = np.random.default_rng(seed)
     n = 70                                                  # not a multiple of the tile: partial tiles
@@ -219,14 +220,16 @@ def test_the_tiled_pass_and_the_candidate_pass_build_the_same_zbuffer(spp, seed,
         pattern = np.concatenate([pattern, [[0.5, 0.5]]])
     meshes = [pipeline.geometry.object_mesh(o) for o in sc.objects]
     _, st = pipeline.geometry_stages(T, sc, meshes)
-    def vis(big, matrix=0):
+    def vis(big, matrix=0, direct=0):
         monkeypatch.setattr(depth, "BIG_TRIANGLE", big)
         monkeypatch.setattr(depth, "MATRIX_BINS", matrix)
+        monkeypatch.setattr(depth, "DIRECT_BINS", direct)
         return np.array(depth.visibility(T, st, n, n, pattern, 0.1, 100.0))
     candidates = vis(1 << 40)
-    # the tiled pass's bins by counting sort (MATRIX_BINS 0) and as a (tile, triangle) matrix
-    for matrix in (0, 1 << 30):
-        tiled, mixed = vis(0, matrix), vis(40 * 40, matrix)
+    # the tiled pass's bins by counting sort (MATRIX_BINS 0), as a (tile, triangle) matrix
+    # compressed, and as the matrix's rows in place
+    for matrix, direct in ((0, 0), (1 << 30, 0), (0, 1 << 30)):
+        tiled, mixed = vis(0, matrix, direct), vis(40 * 40, matrix, direct)
         assert (tiled != depth.EMPTY).mean() > 0.3
         np.testing.assert_array_equal(tiled, candidates)
         np.testing.assert_array_equal(mixed, candidates)
