@@ -141,6 +141,9 @@ MATRIX_BINS = 16
 # tile's row: with four big triangles that cost more than it saved (two overlapping quads: 1.025 at
 # 1024^2, 1.065 at 1080p)
 DIRECT_BINS = 2
+# and a pixel reads its tile's two cells as one packet of two, where it made a gather per cell (off:
+# for bench.experiments toggle)
+PAIR_CELLS = True
 # The big triangles' mask and the candidate pass's row counts evaluated in the packed tables' kernel
 # (off: two kernels of their own; for bench.experiments toggle)
 COUNTS_WITH_TABLES = True
@@ -335,21 +338,24 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, patt
             proposed = [(key, c & ins) for (key, c), ins in zip(proposed, inside)]
         return tuple(dr.select(c & (key < keys[s]), key, keys[s]) for s, (key, c) in enumerate(proposed))
 
+    def cell(entry, *keys):
+        # a miss (0) leaves the keys as they are; the packet's lanes share a tile, so Dr.Jit's branch
+        # skips the block for a whole packet
+        return dr.if_stmt(args=(entry - 1, *keys), cond=entry != 0, true_fn=nearer,
+                          false_fn=lambda entry, *keys: keys)
+
     def body(i, *keys):
-        entry = dr.gather(T.UInt32, bins, i)
-        if direct:
-            # a miss leaves the keys as they are; the packet's lanes share a tile, so Dr.Jit's branch
-            # skips the block for a whole packet
-            return (i + 1, *dr.if_stmt(args=(entry - 1, *keys), cond=entry != 0, true_fn=nearer,
-                                       false_fn=lambda entry, *keys: keys))
-        return (i + 1, *nearer(entry, *keys))
+        return (i + 1, *nearer(dr.gather(T.UInt32, bins, i), *keys))
 
     n = dr.width(lane)
     if direct:
-        # the B cells of the pixel's tile in turn, unrolled (B is known here): no loop
+        # the B cells of the pixel's tile in turn, unrolled (B is known here): no loop; two cells read
+        # as one packet
         keys = [dr.full(T.UInt64, EMPTY, n) for _ in range(S)]
+        cells = dr.gather(T.ArrayXu, bins, t, shape=(2, n)) if B == 2 and PAIR_CELLS else \
+            [dr.gather(T.UInt32, bins, first + j) for j in range(B)]
         for j in range(B):
-            keys = list(body(first + j, *keys)[1:])
+            keys = list(cell(cells[j], *keys))
     else:
         state = (first, *[dr.full(T.UInt64, EMPTY, n) for _ in range(S)])
         _, *keys = dr.while_loop(state=state, cond=lambda i, *_: i < end, body=body)

@@ -203,7 +203,8 @@ def test_the_tiled_pass_and_the_candidate_pass_build_the_same_zbuffer(spp, seed,
     must give every sample the same key, bit for bit, on overlapping triangles at random depths,
     facing the camera and tilted (1/w then varies over them, up to 50x), with each way of building
     the bins: a counting sort, the (tile, triangle) matrix compressed, and the matrix's rows read in
-    place (depth.DIRECT_BINS, there for a handful of big triangles; forced here for all twelve)."""
+    place (depth.DIRECT_BINS, there for up to two big triangles, whose two cells a pixel reads as one
+    packet; forced here for all twelve, and run as it is on the first two alone)."""
     from raster import backend, depth
     rng = np.random.default_rng(seed)
     n = 70                                                  # not a multiple of the tile: partial tiles
@@ -213,26 +214,29 @@ def test_the_tiled_pass_and_the_candidate_pass_build_the_same_zbuffer(spp, seed,
     depths[::2] = rng.uniform(1.0, 5.0, (len(tris[::2]), 3))               # tilted
     depths[1] = [1.0, 50.0, 3.0]                                          # steeply
     objs = [{"data": flat_mesh([t], n, depth=d[None])} for t, d in zip(tris, depths)]
-    sc = canon_scene(objs, n, spp)
-    T = backend.get(sc.render.backend, "single")
+    T = backend.get(canon_scene(objs[:1], n, spp).render.backend, "single")
     pattern = coverage.sample_pattern(spp)
     if spp > 1:
         pattern = np.concatenate([pattern, [[0.5, 0.5]]])
-    meshes = [pipeline.geometry.object_mesh(o) for o in sc.objects]
-    _, st = pipeline.geometry_stages(T, sc, meshes)
-    def vis(big, matrix=0, direct=0):
+
+    two = depth.DIRECT_BINS                                 # (the module's own: two big triangles)
+
+    def vis(st, big, matrix=0, direct=0):
         monkeypatch.setattr(depth, "BIG_TRIANGLE", big)
         monkeypatch.setattr(depth, "MATRIX_BINS", matrix)
         monkeypatch.setattr(depth, "DIRECT_BINS", direct)
         return np.array(depth.visibility(T, st, n, n, pattern, 0.1, 100.0))
-    candidates = vis(1 << 40)
-    # the tiled pass's bins by counting sort (MATRIX_BINS 0), as a (tile, triangle) matrix
-    # compressed, and as the matrix's rows in place
-    for matrix, direct in ((0, 0), (1 << 30, 0), (0, 1 << 30)):
-        tiled, mixed = vis(0, matrix, direct), vis(40 * 40, matrix, direct)
-        assert (tiled != depth.EMPTY).mean() > 0.3
-        np.testing.assert_array_equal(tiled, candidates)
-        np.testing.assert_array_equal(mixed, candidates)
+    for some in (objs, objs[:2]):
+        sc = canon_scene(some, n, spp)
+        _, st = pipeline.geometry_stages(T, sc, [pipeline.geometry.object_mesh(o) for o in sc.objects])
+        candidates = vis(st, 1 << 40)
+        # the tiled pass's bins by counting sort (MATRIX_BINS 0), as a (tile, triangle) matrix
+        # compressed, and as the matrix's rows in place (as it is for two triangles)
+        for matrix, direct in ((0, 0), (1 << 30, 0), (0, 1 << 30 if len(some) > 2 else two)):
+            tiled, mixed = vis(st, 0, matrix, direct), vis(st, 40 * 40, matrix, direct)
+            assert (tiled != depth.EMPTY).mean() > 0.2
+            np.testing.assert_array_equal(tiled, candidates)
+            np.testing.assert_array_equal(mixed, candidates)
 
 
 def test_cached_patterns_and_matrices_cannot_be_changed_by_a_caller():
