@@ -139,6 +139,7 @@ class Types:
     ArrayXf: type       # Float32 rows of any length (packet gathers of packed tables)
     ArrayXf64: type     # Float64 rows
     ArrayXu: type       # UInt32 rows (packet gathers of adjacent bin cells)
+    ArrayXu64: type     # UInt64 rows (the tiled pass's packet scatter of a lane's keys)
 
     @property
     def backend(self) -> dr.JitBackend:
@@ -174,7 +175,7 @@ def get(name: str = "llvm", precision: str = "single") -> Types:
         Array3i64=m.Array3i64,
         TensorXf=m.TensorXf64 if double else m.TensorXf,
         Texture2f=m.Texture2f64 if double else m.Texture2f,
-        ArrayXf=m.ArrayXf, ArrayXf64=m.ArrayXf64, ArrayXu=m.ArrayXu,
+        ArrayXf=m.ArrayXf, ArrayXf64=m.ArrayXf64, ArrayXu=m.ArrayXu, ArrayXu64=m.ArrayXu64,
     )
 
 

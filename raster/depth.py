@@ -144,6 +144,9 @@ DIRECT_BINS = 2
 # and a pixel reads its tile's two cells as one packet of two, where it made a gather per cell (off:
 # for bench.experiments toggle)
 PAIR_CELLS = True
+# At 1 spp, on a film whose width is a multiple of it, a lane of the tiled pass covers this many
+# pixels of a tile's row (0: one pixel a lane; for bench.experiments toggle). 2 and 4 were slower
+ROW_PIXELS = 8
 # The big triangles' mask and the candidate pass's row counts evaluated in the packed tables' kernel
 # (off: two kernels of their own; for bench.experiments toggle)
 COUNTS_WITH_TABLES = True
@@ -219,9 +222,10 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
 
 def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, pattern, near, far):
     """The big triangles' z-buffer: each is binned to the TILE x TILE tiles its bounding box overlaps
-    and does not trivially miss, flagged where the tile lies wholly inside it; one lane per pixel (a
-    SIMD packet shares its tile's triangles) runs through its tile's bin keeping the nearest key of
-    each sample in registers, testing edges only in the tiles not wholly inside, and writes it once.
+    and does not trivially miss, flagged where the tile lies wholly inside it; one lane per pixel, or
+    at 1 spp per ROW_PIXELS of a tile's row (a SIMD packet shares its tile's triangles), runs through
+    its tile's bin keeping the nearest key of each sample in registers, testing edges only in the
+    tiles not wholly inside, and writes it once.
 
     Returns a new visibility buffer with every sample written (EMPTY where no triangle covers it).
     """
@@ -302,23 +306,40 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, patt
         dr.scatter(bins, entry, dr.gather(T.UInt32, start, tile) + slot)
     if not direct:
         dr.eval(bins, start, size)
-    # one lane per pixel in the image's order: 8 neighbours in a row share a tile (TILE = 8, the SIMD
-    # width of AVX2; a wider packet spans two tiles), and at 1 spp the lanes' keys are the buffer
-    # itself, with no scatter (a tile-major order needed one: 0.5-1 ms of the quad at 1024^2)
-    lane = dr.arange(T.UInt32, width * height)
-    py = lane // width
-    px = lane - py * width
-    t = (py // TILE) * tx + px // TILE
-    px, py = T.Int32(px), T.Int32(py)
     I = T.Int32 if PACKED else T.Int64
-    X0, Y0 = I(px) << coverage.SUBPIXEL_BITS, I(py) << coverage.SUBPIXEL_BITS
+    P = ROW_PIXELS if ROW_PIXELS and S == 1 and PACKED and width % ROW_PIXELS == 0 and TILE % ROW_PIXELS == 0 else 1
+    if P > 1:
+        # at 1 spp, one lane per P pixels of a tile's row, a tile's lanes together (a SIMD packet of 8:
+        # the 8 rows of one tile at P = 8): a lane reads its tile's bin and each triangle's plane once
+        # for its P pixels, where a lane per pixel read them for each, and writes their keys as one
+        # packet. The quad's pass 3.09 -> 1.40 ms, Spot's 1.41 -> 0.54 at 1024^2
+        per = TILE // P                         # lanes per row of a tile
+        lane = dr.arange(T.UInt32, tx * ty * TILE * per)
+        t = lane // (TILE * per)
+        k = lane - t * (TILE * per)
+        cy = t // tx
+        py = cy * TILE + k // per
+        px = (t - cy * tx) * TILE + (k % per) * P
+        alive = py < height
+        px, py = T.Int32(px), T.Int32(py)
+        X0, Y0 = I(px) << coverage.SUBPIXEL_BITS, I(py) << coverage.SUBPIXEL_BITS
+        samples = [(X0 + (j << coverage.SUBPIXEL_BITS) + int(fixed[0, 0]), Y0 + int(fixed[0, 1])) for j in range(P)]
+    else:
+        # one lane per pixel in the image's order: 8 neighbours in a row share a tile (TILE = 8, the
+        # SIMD width of AVX2; a wider packet spans two tiles), and at 1 spp the lanes' keys are the
+        # buffer itself, with no scatter (a tile-major order needed one: 0.5-1 ms of the quad at 1024^2)
+        lane = dr.arange(T.UInt32, width * height)
+        py = lane // width
+        px = lane - py * width
+        t = (py // TILE) * tx + px // TILE
+        px, py = T.Int32(px), T.Int32(py)
+        X0, Y0 = I(px) << coverage.SUBPIXEL_BITS, I(py) << coverage.SUBPIXEL_BITS
+        samples = [(X0 + int(fixed[s, 0]), Y0 + int(fixed[s, 1])) for s in range(S)]
     if direct:
         first = t * B                           # (the row's B cells: unrolled below, no loop bound)
     else:
         first = dr.gather(T.UInt32, start, t)
         end = first + dr.gather(T.UInt32, size, t)
-
-    samples = [(X0 + int(fixed[s, 0]), Y0 + int(fixed[s, 1])) for s in range(S)]
 
     def edge_test(tri):
         edges = edge_inputs(T, st, tri)                             # once for the S samples
@@ -351,15 +372,18 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, patt
     if direct:
         # the B cells of the pixel's tile in turn, unrolled (B is known here): no loop; two cells read
         # as one packet
-        keys = [dr.full(T.UInt64, EMPTY, n) for _ in range(S)]
+        keys = [dr.full(T.UInt64, EMPTY, n) for _ in samples]
         cells = dr.gather(T.ArrayXu, bins, t, shape=(2, n)) if B == 2 and PAIR_CELLS else \
             [dr.gather(T.UInt32, bins, first + j) for j in range(B)]
         for j in range(B):
             keys = list(cell(cells[j], *keys))
     else:
-        state = (first, *[dr.full(T.UInt64, EMPTY, n) for _ in range(S)])
+        state = (first, *[dr.full(T.UInt64, EMPTY, n) for _ in samples])
         _, *keys = dr.while_loop(state=state, cond=lambda i, *_: i < end, body=body)
-    if S == 1:
+    if P > 1:
+        vis = dr.empty(T.UInt64, width * height)
+        dr.scatter(vis, T.ArrayXu64(*keys), T.UInt32(py) * (width // P) + T.UInt32(px) // P, alive)
+    elif S == 1:
         vis = keys[0]
     else:
         vis = dr.empty(T.UInt64, width * height * S)

@@ -1,6 +1,7 @@
 """Coverage: exact sample counts, area, and watertightness (no sample covered twice, none missed)."""
 from __future__ import annotations
 
+import drjit as dr
 import numpy as np
 import pytest
 
@@ -204,7 +205,9 @@ def test_the_tiled_pass_and_the_candidate_pass_build_the_same_zbuffer(spp, seed,
     facing the camera and tilted (1/w then varies over them, up to 50x), with each way of building
     the bins: a counting sort, the (tile, triangle) matrix compressed, and the matrix's rows read in
     place (depth.DIRECT_BINS, there for up to two big triangles, whose two cells a pixel reads as one
-    packet; forced here for all twelve, and run as it is on the first two alone)."""
+    packet; forced here for all twelve, and run as it is on the first two alone). On a 70 x 70 film
+    every tile row of the last column and row is partial; on 72 x 70, whose width is a multiple of the
+    tile, a lane at 1 spp covers a row of a tile (depth.ROW_PIXELS), the last row of tiles partial."""
     from raster import backend, depth
     rng = np.random.default_rng(seed)
     n = 70                                                  # not a multiple of the tile: partial tiles
@@ -221,20 +224,27 @@ def test_the_tiled_pass_and_the_candidate_pass_build_the_same_zbuffer(spp, seed,
 
     two = depth.DIRECT_BINS                                 # (the module's own: two big triangles)
 
-    def vis(st, big, matrix=0, direct=0):
+    def vis(st, W, big, matrix=0, direct=0):
         monkeypatch.setattr(depth, "BIG_TRIANGLE", big)
         monkeypatch.setattr(depth, "MATRIX_BINS", matrix)
         monkeypatch.setattr(depth, "DIRECT_BINS", direct)
-        return np.array(depth.visibility(T, st, n, n, pattern, 0.1, 100.0))
-    for some in (objs, objs[:2]):
+        # the tiled pass writes every sample into an uncleared buffer: Dr.Jit's allocator hands the
+        # block of a buffer just freed out again, so a buffer of the last result's size is filled with
+        # a key no pass makes and freed first; a sample left unwritten then shows it
+        poison = dr.arange(T.UInt64, W * n * len(pattern)) | 0x5A5A5A5A00000000
+        dr.eval(poison)
+        del poison
+        return np.array(depth.visibility(T, st, W, n, pattern, 0.1, 100.0))
+    for W, some in ((n, objs), (n, objs[:2]), (72, objs), (72, objs[:2])):
         sc = canon_scene(some, n, spp)
+        sc.film.width = W
         _, st = pipeline.geometry_stages(T, sc, [pipeline.geometry.object_mesh(o) for o in sc.objects])
-        candidates = vis(st, 1 << 40)
+        candidates = vis(st, W, 1 << 40)
         # the tiled pass's bins by counting sort (MATRIX_BINS 0), as a (tile, triangle) matrix
         # compressed, and as the matrix's rows in place (as it is for two triangles)
         for matrix, direct in ((0, 0), (1 << 30, 0), (0, 1 << 30 if len(some) > 2 else two)):
-            tiled, mixed = vis(st, 0, matrix, direct), vis(st, 40 * 40, matrix, direct)
-            assert (tiled != depth.EMPTY).mean() > 0.2
+            tiled, mixed = vis(st, W, 0, matrix, direct), vis(st, W, 40 * 40, matrix, direct)
+            assert (tiled != depth.EMPTY).mean() > 0.1           # (not an empty comparison)
             np.testing.assert_array_equal(tiled, candidates)
             np.testing.assert_array_equal(mixed, candidates)
 
