@@ -222,119 +222,21 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
 
 def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, pattern, near, far):
     """The big triangles' z-buffer: each is binned to the TILE x TILE tiles its bounding box overlaps
-    and does not trivially miss, flagged where the tile lies wholly inside it; one lane per pixel, or
-    at 1 spp per ROW_PIXELS of a tile's row (a SIMD packet shares its tile's triangles), runs through
-    its tile's bin keeping the nearest key of each sample in registers, testing edges only in the
-    tiles not wholly inside, and writes it once.
+    and does not trivially miss, flagged where the tile lies wholly inside it (_bins); one lane per
+    pixel, or at 1 spp per ROW_PIXELS of a tile's row (_lanes; a SIMD packet shares its tile's
+    triangles), runs through its tile's bin keeping the nearest key of each sample in registers,
+    testing edges only in the tiles not wholly inside, and writes it once.
 
     Returns a new visibility buffer with every sample written (EMPTY where no triangle covers it).
     """
     S = len(pattern)
-    tx, ty = -(-width // TILE), -(-height // TILE)
-    # only the fields the binning reads (a Batch's gather traces every one), and none where every
-    # triangle is big (a full-screen quad: big_idx is then 0 .. n-1)
-    box = [st.bx0, st.by0, st.bx1, st.by1]
-    if not (ALL_BIG_AS_IS and dr.width(big_idx) == len(st)):
-        box = [dr.gather(type(v), v, big_idx) for v in box]
-    bx0, by0, bx1, by1 = box
-    t0x, t0y = bx0 // TILE, by0 // TILE
-    ntx, nty = bx1 // TILE - t0x + 1, by1 // TILE - t0y + 1
-    count, total = coverage.lane_count(T, ntx * nty)
-    owner, k = coverage.expand(T, count, total)             # one lane per (triangle, tile) pair
-    w = dr.maximum(dr.gather(T.UInt32, T.UInt32(ntx), owner), 1)     # (masked tail lanes gather 0: no SIGFPE)
-    cx = dr.gather(T.UInt32, T.UInt32(t0x), owner) + k % w
-    cy = dr.gather(T.UInt32, T.UInt32(t0y), owner) + k // w
-    # trivial reject (as llvmpipe's and nvdiffrast's binners do): a tile whose samples all lie
-    # strictly outside one edge, judged exactly at the corners of its samples' extent
     fixed = coverage.fixed_pattern(pattern)
-    xs = [(T.Int32(cx * TILE) << coverage.SUBPIXEL_BITS) + int(fixed[:, 0].min()),
-          (T.Int32(cx * TILE + TILE - 1) << coverage.SUBPIXEL_BITS) + int(fixed[:, 0].max())]
-    ys = [(T.Int32(cy * TILE) << coverage.SUBPIXEL_BITS) + int(fixed[:, 1].min()),
-          (T.Int32(cy * TILE + TILE - 1) << coverage.SUBPIXEL_BITS) + int(fixed[:, 1].max())]
-    tri = dr.gather(T.UInt32, big_idx, owner)             # each pair's screen triangle
-    keep, whole = T.Bool(True), T.Bool(True)
-    # the edge functions at the four corners (exact in sign, as everywhere: coverage.edges_at)
-    edges = coverage.edge_setup(*[dr.gather(type(v), v, tri) for v in (st.x0, st.y0, st.x1, st.y1, st.x2, st.y2)])
-    corners = [coverage.edges_at(edges, X, Y)[0] for X in xs for Y in ys]
-    for k in range(3):
-        reach, low = corners[0][k], corners[0][k]
-        for c in corners[1:]:
-            reach, low = dr.maximum(reach, c[k]), dr.minimum(low, c[k])
-        keep &= reach >= 0
-        # trivial accept: every sample of the tile strictly inside all three edges (E is affine, so
-        # its least value over the samples' extent is at a corner): no edge test in the tile
-        whole &= (low > 0) & TRIVIAL_ACCEPT
-    tile = cy * tx + cx
-    # a bin entry: the triangle, with bit 31 set where the tile lies wholly inside it
-    entry = tri | dr.select(whole, T.UInt32(WHOLE), 0)
-    B = dr.width(big_idx)
-    direct = B <= DIRECT_BINS and tx * ty * B < 2**31
-    if direct:
-        # at most DIRECT_BINS big triangles (a full-screen quad): each tile's row of the tiles x
-        # triangles matrix is its bin, read in place (0: the triangle misses the tile). No compress,
-        # no prefix sum and nothing read back: the pass is traced while the binning's kernel runs
-        bins = dr.zeros(T.UInt32, tx * ty * B)
-        dr.scatter(bins, entry + 1, tile * B + owner, keep)
-        dr.eval(bins)
-    elif MATRIX_BINS and tx * ty * B <= MATRIX_BINS * total and tx * ty * B < 2**31:
-        # few big triangles over many tiles (a full-screen quad): the bins as a tiles x triangles
-        # matrix, compressed in tile-major order, and no counting sort (Dr.Jit's scatter_inc took
-        # 34 ns a pair here: 0.8-1.1 ms of the quad's 1024^2 frame, 1.3 ms at 1080p)
-        cells = dr.zeros(T.UInt32, tx * ty * B)
-        dr.scatter(cells, entry + 1, tile * B + owner, keep)           # 0: the triangle misses the tile
-        size = dr.zeros(T.UInt32, tx * ty)
-        dr.scatter_reduce(dr.ReduceOp.Add, size, 1, tile, keep, mode=dr.ReduceMode.Direct)
-        dr.eval(cells, size)                                             # one kernel
-        taken = dr.compress(cells != 0)
-        if dr.width(taken) == 0:
-            return dr.full(T.UInt64, EMPTY, width * height * S)
-        bins = dr.gather(T.UInt32, cells, taken) - 1
-        start = dr.prefix_sum(size)
-    else:
-        dr.eval(keep, entry, tile)      # one kernel (the gathers below would compute each again)
-        kept = dr.compress(keep)
-        total = dr.width(kept)
-        if total == 0:
-            return dr.full(T.UInt64, EMPTY, width * height * S)
-        entry, tile = dr.gather(T.UInt32, entry, kept), dr.gather(T.UInt32, tile, kept)
-        # counting sort of the pairs by tile: the bins' sizes, their starts, each pair's slot in its bin
-        size = dr.zeros(T.UInt32, tx * ty)
-        slot = dr.scatter_inc(size, tile)
-        dr.eval(slot, size)                                    # (scatter_inc's result is evaluated once)
-        start = dr.prefix_sum(size)
-        bins = dr.empty(T.UInt32, total)
-        dr.scatter(bins, entry, dr.gather(T.UInt32, start, tile) + slot)
-    if not direct:
-        dr.eval(bins, start, size)
-    I = T.Int32 if PACKED else T.Int64
-    P = ROW_PIXELS if ROW_PIXELS and S == 1 and PACKED and width % ROW_PIXELS == 0 and TILE % ROW_PIXELS == 0 else 1
-    if P > 1:
-        # at 1 spp, one lane per P pixels of a tile's row, a tile's lanes together (a SIMD packet of 8:
-        # the 8 rows of one tile at P = 8): a lane reads its tile's bin and each triangle's plane once
-        # for its P pixels, where a lane per pixel read them for each, and writes their keys as one
-        # packet. The quad's pass 3.09 -> 1.40 ms, Spot's 1.41 -> 0.54 at 1024^2
-        per = TILE // P                         # lanes per row of a tile
-        lane = dr.arange(T.UInt32, tx * ty * TILE * per)
-        t = lane // (TILE * per)
-        k = lane - t * (TILE * per)
-        cy = t // tx
-        py = cy * TILE + k // per
-        px = (t - cy * tx) * TILE + (k % per) * P
-        alive = py < height
-        px, py = T.Int32(px), T.Int32(py)
-        X0, Y0 = I(px) << coverage.SUBPIXEL_BITS, I(py) << coverage.SUBPIXEL_BITS
-        samples = [(X0 + (j << coverage.SUBPIXEL_BITS) + int(fixed[0, 0]), Y0 + int(fixed[0, 1])) for j in range(P)]
-    else:
-        # one lane per pixel in the image's order: 8 neighbours in a row share a tile (TILE = 8, the
-        # SIMD width of AVX2; a wider packet spans two tiles), and at 1 spp the lanes' keys are the
-        # buffer itself, with no scatter (a tile-major order needed one: 0.5-1 ms of the quad at 1024^2)
-        lane = dr.arange(T.UInt32, width * height)
-        py = lane // width
-        px = lane - py * width
-        t = (py // TILE) * tx + px // TILE
-        px, py = T.Int32(px), T.Int32(py)
-        X0, Y0 = I(px) << coverage.SUBPIXEL_BITS, I(py) << coverage.SUBPIXEL_BITS
-        samples = [(X0 + int(fixed[s, 0]), Y0 + int(fixed[s, 1])) for s in range(S)]
+    binned = _bins(T, st, big_idx, width, height, fixed)
+    if binned is None:
+        return dr.full(T.UInt64, EMPTY, width * height * S)
+    bins, start, size, B = binned
+    direct = start is None
+    lane, t, px, py, alive, samples, P = _lanes(T, width, height, fixed)
     if direct:
         first = t * B                           # (the row's B cells: unrolled below, no loop bound)
     else:
@@ -342,7 +244,7 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, patt
         end = first + dr.gather(T.UInt32, size, t)
 
     def edge_test(tri):
-        edges = edge_inputs(T, st, tri)                             # once for the S samples
+        edges = edge_inputs(T, st, tri)                             # once for the lane's samples
         return tuple(coverage.edges_at(edges, X, Y)[1] for X, Y in samples)
 
     def nearer(entry, *keys):
@@ -350,7 +252,7 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, patt
         if not PACKED:
             proposed = [sample_key(T, st, tri, X, Y, near, far) for X, Y in samples]     # (key, covered)
         else:
-            p = plane_rows(T, st, tri)                               # once for the S samples
+            p = plane_rows(T, st, tri)                               # once for the lane's samples
             proposed = [plane_key(T, p, tri, X, Y, near, far) for X, Y in samples]      # (key, in range)
             # the edge test only in tiles not wholly inside the triangle: the 8 lanes of a SIMD packet
             # share a tile, and Dr.Jit's branch skips the block when none of them needs it
@@ -391,6 +293,127 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, patt
             dr.scatter(vis, keys[s], lane * S + s)
     dr.eval(vis)
     return vis
+
+
+def _bins(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, fixed: np.ndarray):
+    """The tiled pass's bins: (bins, start, size, B) with B the number of big triangles, each tile's
+    bin bins[start[t]:start[t] + size[t]], an entry the triangle with bit 31 (WHOLE) set where the tile
+    lies wholly inside it; or, for at most DIRECT_BINS big triangles, (matrix, None, None, B): tile t's
+    cells matrix[B t:B t + B], 0 where the triangle misses the tile, else its entry + 1. None where
+    no tile has a triangle."""
+    tx, ty = -(-width // TILE), -(-height // TILE)
+    # only the fields the binning reads (a Batch's gather traces every one), and none where every
+    # triangle is big (a full-screen quad: big_idx is then 0 .. n-1)
+    box = [st.bx0, st.by0, st.bx1, st.by1]
+    if not (ALL_BIG_AS_IS and dr.width(big_idx) == len(st)):
+        box = [dr.gather(type(v), v, big_idx) for v in box]
+    bx0, by0, bx1, by1 = box
+    t0x, t0y = bx0 // TILE, by0 // TILE
+    ntx, nty = bx1 // TILE - t0x + 1, by1 // TILE - t0y + 1
+    count, total = coverage.lane_count(T, ntx * nty)
+    owner, k = coverage.expand(T, count, total)             # one lane per (triangle, tile) pair
+    w = dr.maximum(dr.gather(T.UInt32, T.UInt32(ntx), owner), 1)     # (masked tail lanes gather 0: no SIGFPE)
+    cx = dr.gather(T.UInt32, T.UInt32(t0x), owner) + k % w
+    cy = dr.gather(T.UInt32, T.UInt32(t0y), owner) + k // w
+    # trivial reject (as llvmpipe's and nvdiffrast's binners do): a tile whose samples all lie
+    # strictly outside one edge, judged exactly at the corners of its samples' extent
+    xs = [(T.Int32(cx * TILE) << coverage.SUBPIXEL_BITS) + int(fixed[:, 0].min()),
+          (T.Int32(cx * TILE + TILE - 1) << coverage.SUBPIXEL_BITS) + int(fixed[:, 0].max())]
+    ys = [(T.Int32(cy * TILE) << coverage.SUBPIXEL_BITS) + int(fixed[:, 1].min()),
+          (T.Int32(cy * TILE + TILE - 1) << coverage.SUBPIXEL_BITS) + int(fixed[:, 1].max())]
+    tri = dr.gather(T.UInt32, big_idx, owner)             # each pair's screen triangle
+    keep, whole = T.Bool(True), T.Bool(True)
+    # the edge functions at the four corners (exact in sign, as everywhere: coverage.edges_at)
+    edges = coverage.edge_setup(*[dr.gather(type(v), v, tri) for v in (st.x0, st.y0, st.x1, st.y1, st.x2, st.y2)])
+    corners = [coverage.edges_at(edges, X, Y)[0] for X in xs for Y in ys]
+    for k in range(3):
+        reach, low = corners[0][k], corners[0][k]
+        for c in corners[1:]:
+            reach, low = dr.maximum(reach, c[k]), dr.minimum(low, c[k])
+        keep &= reach >= 0
+        # trivial accept: every sample of the tile strictly inside all three edges (E is affine, so
+        # its least value over the samples' extent is at a corner): no edge test in the tile
+        whole &= (low > 0) & TRIVIAL_ACCEPT
+    tile = cy * tx + cx
+    # a bin entry: the triangle, with bit 31 set where the tile lies wholly inside it
+    entry = tri | dr.select(whole, T.UInt32(WHOLE), 0)
+    B = dr.width(big_idx)
+    if B <= DIRECT_BINS and tx * ty * B < 2**31:
+        # at most DIRECT_BINS big triangles (a full-screen quad): each tile's row of the tiles x
+        # triangles matrix is its bin, read in place (0: the triangle misses the tile). No compress,
+        # no prefix sum and nothing read back: the pass is traced while the binning's kernel runs
+        cells = dr.zeros(T.UInt32, tx * ty * B)
+        dr.scatter(cells, entry + 1, tile * B + owner, keep)
+        dr.eval(cells)
+        return cells, None, None, B
+    if MATRIX_BINS and tx * ty * B <= MATRIX_BINS * total and tx * ty * B < 2**31:
+        # few big triangles over many tiles: the bins as a tiles x triangles matrix, compressed in
+        # tile-major order, and no counting sort (Dr.Jit's scatter_inc took 34 ns a pair here: 0.8-1.1
+        # ms of the quad's 1024^2 frame, 1.3 ms at 1080p, before the direct bins)
+        cells = dr.zeros(T.UInt32, tx * ty * B)
+        dr.scatter(cells, entry + 1, tile * B + owner, keep)           # 0: the triangle misses the tile
+        size = dr.zeros(T.UInt32, tx * ty)
+        dr.scatter_reduce(dr.ReduceOp.Add, size, 1, tile, keep, mode=dr.ReduceMode.Direct)
+        dr.eval(cells, size)                                             # one kernel
+        taken = dr.compress(cells != 0)
+        if dr.width(taken) == 0:
+            return None
+        bins = dr.gather(T.UInt32, cells, taken) - 1
+        start = dr.prefix_sum(size)
+    else:
+        dr.eval(keep, entry, tile)      # one kernel (the gathers below would compute each again)
+        kept = dr.compress(keep)
+        total = dr.width(kept)
+        if total == 0:
+            return None
+        entry, tile = dr.gather(T.UInt32, entry, kept), dr.gather(T.UInt32, tile, kept)
+        # counting sort of the pairs by tile: the bins' sizes, their starts, each pair's slot in its bin
+        size = dr.zeros(T.UInt32, tx * ty)
+        slot = dr.scatter_inc(size, tile)
+        dr.eval(slot, size)                                    # (scatter_inc's result is evaluated once)
+        start = dr.prefix_sum(size)
+        bins = dr.empty(T.UInt32, total)
+        dr.scatter(bins, entry, dr.gather(T.UInt32, start, tile) + slot)
+    dr.eval(bins, start, size)
+    return bins, start, size, B
+
+
+def _lanes(T: Types, width: int, height: int, fixed: np.ndarray):
+    """The tiled pass's lanes: (lane, tile, px, py, alive, samples, P), a lane's first pixel (px, py)
+    in its tile ``tile``, ``alive`` where that pixel's row is on the film, and the fixed-point positions
+    (X, Y) of the lane's samples: those of its one pixel (P = 1), or at 1 spp the centres of P pixels
+    of a row, px .. px + P - 1 (ROW_PIXELS, on a film whose width is a multiple of it)."""
+    S = len(fixed)
+    tx, ty = -(-width // TILE), -(-height // TILE)
+    I = T.Int32 if PACKED else T.Int64
+    P = ROW_PIXELS if ROW_PIXELS and S == 1 and PACKED and width % ROW_PIXELS == 0 and TILE % ROW_PIXELS == 0 else 1
+    if P > 1:
+        # one lane per P pixels of a tile's row, a tile's lanes together (a SIMD packet of 8: the 8
+        # rows of one tile at P = 8): a lane reads its tile's bin and each triangle's plane once for
+        # its P pixels, where a lane per pixel read them for each, and writes their keys as one
+        # packet. The quad's pass 3.09 -> 1.40 ms, Spot's 1.41 -> 0.54 at 1024^2
+        per = TILE // P                         # lanes per row of a tile
+        lane = dr.arange(T.UInt32, tx * ty * TILE * per)
+        t = lane // (TILE * per)
+        k = lane - t * (TILE * per)
+        cy = t // tx
+        py = cy * TILE + k // per
+        px = (t - cy * tx) * TILE + (k % per) * P
+        alive = py < height
+        px, py = T.Int32(px), T.Int32(py)
+        X0, Y0 = I(px) << coverage.SUBPIXEL_BITS, I(py) << coverage.SUBPIXEL_BITS
+        samples = [(X0 + (j << coverage.SUBPIXEL_BITS) + int(fixed[0, 0]), Y0 + int(fixed[0, 1])) for j in range(P)]
+        return lane, t, px, py, alive, samples, P
+    # one lane per pixel in the image's order: 8 neighbours in a row share a tile (TILE = 8, the SIMD
+    # width of AVX2; a wider packet spans two tiles), and at 1 spp the lanes' keys are the buffer
+    # itself, with no scatter (a tile-major order needed one: 0.5-1 ms of the quad at 1024^2)
+    lane = dr.arange(T.UInt32, width * height)
+    py = lane // width
+    px = lane - py * width
+    t = (py // TILE) * tx + px // TILE
+    px, py = T.Int32(px), T.Int32(py)
+    X0, Y0 = I(px) << coverage.SUBPIXEL_BITS, I(py) << coverage.SUBPIXEL_BITS
+    return lane, t, px, py, True, [(X0 + int(fixed[s, 0]), Y0 + int(fixed[s, 1])) for s in range(S)], 1
 
 
 def triangle_at(T: Types, vis, idx):
