@@ -262,13 +262,17 @@ def row_spans(T: Types, st: ScreenTriangles, tri, py, band=(0, ONE - 1), reach=(
 
 
 def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0, samples_per_pixel: int | None = None,
-               pattern: np.ndarray | None = None, subset=None, row_counts=None):
+               pattern: np.ndarray | None = None, subset=None, row_counts=None, per_lane: int = 1):
     """Expand every triangle (of ``subset``, indices into st, if given) into (triangle, pixel, sample)
     lanes: per row of its bounding box, the span of pixels it can reach (row_spans), so that a large
     triangle does not test its whole box.
 
     Returns (tri: UInt32 index into st, px: Int32, py: Int32, s: UInt32), one lane per sample of every
     pixel of every span. With the sample ``pattern``, spans are cut to the band of its samples' heights.
+    ``per_lane`` P > 1 (at one sample a lane): where the spans average at least SPAN_MIN_AVERAGE
+    pixels, one lane per P pixels of a span instead, and the fourth value is how many of px .. px + P
+    - 1 the lane holds (1 .. P; a span's last lane may hold fewer); elsewhere one lane a pixel, and
+    the fourth value None.
     """
     n = len(st) if subset is None else dr.width(subset)
     if n == 0:
@@ -310,9 +314,18 @@ def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0, 
     if total == 0:
         z = dr.zeros(T.UInt32, 0)
         return z, T.Int32(z), T.Int32(z), z
+    if per_lane > 1 and items is not None and total >= SPAN_MIN_AVERAGE * dr.width(items):
+        # long spans: a lane per P pixels of a span, with its triangle, first pixel, and row and the
+        # span's last pixel in one 32-bit value (both under 2^16), read as expand's packet
+        count = (width + (per_lane - 1)) // per_lane
+        ends = T.UInt32(py_r) | (T.UInt32(x0 + T.Int32(width) - 1) << 16)
+        dr.eval(count, ends)                                 # one kernel
+        (tri, first, ends), lx = expand(T, count, int(dr.sum(count)[0]), carry=(tri_r, x0, ends), keep=items)
+        px = first + T.Int32(lx * per_lane)
+        return tri, px, T.Int32(ends & 0xFFFF), T.UInt32(dr.minimum(T.Int32(ends >> 16) - px + 1, per_lane))
     if samples == 1 and ROW_PACKETS:
         (tri, first, py), lx = expand(T, width, total, carry=(tri_r, x0, py_r), keep=items)
-        return tri, first + T.Int32(lx), py, dr.zeros(T.UInt32, total)
+        return tri, first + T.Int32(lx), py, None if per_lane > 1 else dr.zeros(T.UInt32, total)
     row, lx = expand(T, width, total)
     if samples > 1:
         lane = dr.arange(T.UInt32, lanes)
@@ -327,6 +340,10 @@ def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0, 
     return tri, px, py, s
 
 
+# candidates with per_lane: the spans' average width (pixels) from which a lane takes several
+# pixels of a span. Spot's spans average 6.6 pixels at 1024^2 (0.90 of its frame with 4 a lane),
+# the 81,920 sphere's 2.9 (1.00), the Bunny's 2.2 (1.02), the 327,680 sphere's 1.7 (1.08)
+SPAN_MIN_AVERAGE = 4.0
 # candidates' lanes read their span's values as one packet (expand's carry; off: four gathers a
 # lane, for bench.experiments toggle)
 ROW_PACKETS = True

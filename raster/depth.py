@@ -147,6 +147,10 @@ PAIR_CELLS = True
 # At 1 spp, on a film whose width is a multiple of it, a lane of the tiled pass covers this many
 # pixels of a tile's row (0: one pixel a lane; for bench.experiments toggle). 2 and 4 were slower
 ROW_PIXELS = 8
+# At 1 spp a lane of the candidate pass covers up to this many pixels of a triangle's span, where
+# the spans are long enough (coverage.SPAN_MIN_AVERAGE; 0: one pixel a lane, for bench.experiments
+# toggle). Spot's frame at 1024^2: 14.09 ms with one, 13.26 with 2, 12.73 with 4, 12.84 with 8
+SPAN_PIXELS = 4
 # The big triangles' mask and the candidate pass's row counts evaluated in the packed tables' kernel
 # (off: two kernels of their own; for bench.experiments toggle)
 COUNTS_WITH_TABLES = True
@@ -194,12 +198,26 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
         dr.full(T.UInt64, EMPTY, width * height * S)
     if dr.width(small_idx) == 0:
         return vis
-    # One lane per (triangle, pixel) candidate; its samples in a symbolic Dr.Jit loop, so that the
-    # triangle's data is gathered once per pixel, not once per sample.
-    tri, px, py, _ = coverage.candidates(T, st, 1, allocated, samples_per_pixel=S, pattern=pattern,
-                                         subset=small_idx if n_big else None,
-                                         row_counts=None if n_big else rows_n)     # (None: COUNTS_WITH_TABLES off)
+    P = SPAN_PIXELS if SPAN_PIXELS and S == 1 and PACKED else 1
+    # One lane per (triangle, pixel) candidate, or at 1 spp per P pixels of a span; a pixel's samples
+    # in a symbolic Dr.Jit loop, so that the triangle's data is gathered once per pixel (once per
+    # lane's P pixels), not once per sample.
+    tri, px, py, held = coverage.candidates(T, st, 1, allocated, samples_per_pixel=S, pattern=pattern,
+                                            subset=small_idx if n_big else None,
+                                            row_counts=None if n_big else rows_n,    # (None: COUNTS_WITH_TABLES off)
+                                            per_lane=P)
     if dr.width(tri) == 0:
+        return vis
+    if P > 1 and held is not None:
+        fixed = coverage.fixed_pattern(pattern)
+        base = T.UInt32(py) * width + T.UInt32(px)
+        X0, Y0 = T.Int32(px) << coverage.SUBPIXEL_BITS, T.Int32(py) << coverage.SUBPIXEL_BITS
+        inputs = triangle_inputs(T, st, tri)
+        for j in range(P):
+            key, covered = sample_key(T, st, tri, X0 + ((j << coverage.SUBPIXEL_BITS) + int(fixed[0, 0])),
+                                      Y0 + int(fixed[0, 1]), near, far, inputs)
+            dr.scatter_reduce(dr.ReduceOp.Min, vis, key, base + j, covered & (held > j), mode=dr.ReduceMode.Direct)
+        dr.eval(vis)
         return vis
     base = (T.UInt32(py) * width + T.UInt32(px)) * S
     # fixed-point sample positions fit Int32 (the guard band keeps them under 2^30)
