@@ -341,8 +341,9 @@ def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0, 
 
 
 # candidates with per_lane: the spans' average width (pixels) from which a lane takes several
-# pixels of a span. Spot's spans average 6.6 pixels at 1024^2 (0.90 of its frame with 4 a lane),
-# the 81,920 sphere's 2.9 (1.00), the Bunny's 2.2 (1.02), the 327,680 sphere's 1.7 (1.08)
+# pixels of a span. Spot's spans average 6.6 pixels at 1024^2 (0.91-0.97 of its frame with 4 a
+# lane); with 4 a lane the 81,920 sphere's, of 2.9, gave 1.00, the Bunny's (2.2) 1.02, the 327,680
+# sphere's (1.7) 1.08
 SPAN_MIN_AVERAGE = 4.0
 # candidates' lanes read their span's values as one packet (expand's carry; off: four gathers a
 # lane, for bench.experiments toggle)
