@@ -207,7 +207,9 @@ def test_the_tiled_pass_and_the_candidate_pass_build_the_same_zbuffer(spp, seed,
     place (depth.DIRECT_BINS, there for up to two big triangles, whose two cells a pixel reads as one
     packet; forced here for all twelve, and run as it is on the first two alone). On a 70 x 70 film
     every tile row of the last column and row is partial; on 72 x 70, whose width is a multiple of the
-    tile, a lane at 1 spp covers a row of a tile (depth.ROW_PIXELS), the last row of tiles partial."""
+    tile, a lane at 1 spp covers a row of a tile (depth.ROW_PIXELS), the last row of tiles partial.
+    With every triangle a candidate their spans are long enough at 1 spp for lanes of up to four
+    pixels of a span (depth.SPAN_PIXELS): that pass is checked against the lanes of one pixel too."""
     from raster import backend, depth
     rng = np.random.default_rng(seed)
     n = 70                                                  # not a multiple of the tile: partial tiles
@@ -222,12 +224,13 @@ def test_the_tiled_pass_and_the_candidate_pass_build_the_same_zbuffer(spp, seed,
     if spp > 1:
         pattern = np.concatenate([pattern, [[0.5, 0.5]]])
 
-    two = depth.DIRECT_BINS                                 # (the module's own: two big triangles)
+    two, four = depth.DIRECT_BINS, depth.SPAN_PIXELS         # (the module's own)
 
-    def vis(st, W, big, matrix=0, direct=0):
+    def vis(st, W, big, matrix=0, direct=0, span=four):
         monkeypatch.setattr(depth, "BIG_TRIANGLE", big)
         monkeypatch.setattr(depth, "MATRIX_BINS", matrix)
         monkeypatch.setattr(depth, "DIRECT_BINS", direct)
+        monkeypatch.setattr(depth, "SPAN_PIXELS", span)
         # the tiled pass writes every sample into an uncleared buffer: Dr.Jit's allocator hands the
         # block of a buffer just freed out again, so a buffer of the last result's size is filled with
         # a key no pass makes and freed first; a sample left unwritten then shows it
@@ -240,6 +243,7 @@ def test_the_tiled_pass_and_the_candidate_pass_build_the_same_zbuffer(spp, seed,
         sc.film.width = W
         _, st = pipeline.geometry_stages(T, sc, [pipeline.geometry.object_mesh(o) for o in sc.objects])
         candidates = vis(st, W, 1 << 40)
+        np.testing.assert_array_equal(vis(st, W, 1 << 40, span=0), candidates)
         # the tiled pass's bins by counting sort (MATRIX_BINS 0), as a (tile, triangle) matrix
         # compressed, and as the matrix's rows in place (as it is for two triangles)
         for matrix, direct in ((0, 0), (1 << 30, 0), (0, 1 << 30 if len(some) > 2 else two)):
