@@ -211,11 +211,9 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
     if P > 1 and held is not None:
         fixed = coverage.fixed_pattern(pattern)
         base = T.UInt32(py) * width + T.UInt32(px)
-        X0, Y0 = T.Int32(px) << coverage.SUBPIXEL_BITS, T.Int32(py) << coverage.SUBPIXEL_BITS
         inputs = triangle_inputs(T, st, tri)
-        for j in range(P):
-            key, covered = sample_key(T, st, tri, X0 + ((j << coverage.SUBPIXEL_BITS) + int(fixed[0, 0])),
-                                      Y0 + int(fixed[0, 1]), near, far, inputs)
+        for j, (X, Y) in enumerate(_row_samples(T.Int32(px), T.Int32(py), fixed, P)):
+            key, covered = sample_key(T, st, tri, X, Y, near, far, inputs)
             dr.scatter_reduce(dr.ReduceOp.Min, vis, key, base + j, covered & (held > j), mode=dr.ReduceMode.Direct)
         dr.eval(vis)
         return vis
@@ -356,20 +354,20 @@ def _bins(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, fixed
     # a bin entry: the triangle, with bit 31 set where the tile lies wholly inside it
     entry = tri | dr.select(whole, T.UInt32(WHOLE), 0)
     B = dr.width(big_idx)
-    if B <= DIRECT_BINS and tx * ty * B < 2**31:
-        # at most DIRECT_BINS big triangles (a full-screen quad): each tile's row of the tiles x
-        # triangles matrix is its bin, read in place (0: the triangle misses the tile). No compress,
-        # no prefix sum and nothing read back: the pass is traced while the binning's kernel runs
-        cells = dr.zeros(T.UInt32, tx * ty * B)
-        dr.scatter(cells, entry + 1, tile * B + owner, keep)
-        dr.eval(cells)
-        return cells, None, None, B
-    if MATRIX_BINS and tx * ty * B <= MATRIX_BINS * total and tx * ty * B < 2**31:
-        # few big triangles over many tiles: the bins as a tiles x triangles matrix, compressed in
-        # tile-major order, and no counting sort (Dr.Jit's scatter_inc took 34 ns a pair here: 0.8-1.1
-        # ms of the quad's 1024^2 frame, 1.3 ms at 1080p, before the direct bins)
+    direct = B <= DIRECT_BINS
+    if tx * ty * B < 2**31 and (direct or MATRIX_BINS and tx * ty * B <= MATRIX_BINS * total):
+        # few big triangles over many tiles: the bins as a tiles x triangles matrix, and no counting
+        # sort (Dr.Jit's scatter_inc took 34 ns a pair here: 0.8-1.1 ms of the quad's 1024^2 frame,
+        # 1.3 ms at 1080p, before the direct bins)
         cells = dr.zeros(T.UInt32, tx * ty * B)
         dr.scatter(cells, entry + 1, tile * B + owner, keep)           # 0: the triangle misses the tile
+        if direct:
+            # at most DIRECT_BINS big triangles (a full-screen quad): each tile's row of the matrix is
+            # its bin, read in place. No compress, no prefix sum and nothing read back: the pass is
+            # traced while the binning's kernel runs
+            dr.eval(cells)
+            return cells, None, None, B
+        # else compressed in tile-major order
         size = dr.zeros(T.UInt32, tx * ty)
         dr.scatter_reduce(dr.ReduceOp.Add, size, 1, tile, keep, mode=dr.ReduceMode.Direct)
         dr.eval(cells, size)                                             # one kernel
@@ -419,9 +417,7 @@ def _lanes(T: Types, width: int, height: int, fixed: np.ndarray):
         px = (t - cy * tx) * TILE + (k % per) * P
         alive = py < height
         px, py = T.Int32(px), T.Int32(py)
-        X0, Y0 = I(px) << coverage.SUBPIXEL_BITS, I(py) << coverage.SUBPIXEL_BITS
-        samples = [(X0 + (j << coverage.SUBPIXEL_BITS) + int(fixed[0, 0]), Y0 + int(fixed[0, 1])) for j in range(P)]
-        return lane, t, px, py, alive, samples, P
+        return lane, t, px, py, alive, _row_samples(I(px), I(py), fixed, P), P
     # one lane per pixel in the image's order: 8 neighbours in a row share a tile (TILE = 8, the SIMD
     # width of AVX2; a wider packet spans two tiles), and at 1 spp the lanes' keys are the buffer
     # itself, with no scatter (a tile-major order needed one: 0.5-1 ms of the quad at 1024^2)
@@ -432,6 +428,14 @@ def _lanes(T: Types, width: int, height: int, fixed: np.ndarray):
     px, py = T.Int32(px), T.Int32(py)
     X0, Y0 = I(px) << coverage.SUBPIXEL_BITS, I(py) << coverage.SUBPIXEL_BITS
     return lane, t, px, py, True, [(X0 + int(fixed[s, 0]), Y0 + int(fixed[s, 1])) for s in range(S)], 1
+
+
+def _row_samples(px, py, fixed: np.ndarray, P: int) -> list:
+    """The fixed-point positions (X, Y) of the one sample (the pattern ``fixed``'s, at 1 spp) of
+    pixels px .. px + P - 1 of row py: a lane's pixels in the tiled pass's row lanes and the candidate
+    pass's span lanes."""
+    X0, Y0 = px << coverage.SUBPIXEL_BITS, py << coverage.SUBPIXEL_BITS
+    return [(X0 + ((j << coverage.SUBPIXEL_BITS) + int(fixed[0, 0])), Y0 + int(fixed[0, 1])) for j in range(P)]
 
 
 def triangle_at(T: Types, vis, idx):
