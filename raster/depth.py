@@ -251,6 +251,48 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, patt
     if binned is None:
         return dr.full(T.UInt64, EMPTY, width * height * S)
     bins, start, size, B = binned
+    if FROZEN_PASS and PACKED:
+        # replayed: the pass's trace (two nested branches a cell, each sample's key) took 0.6-0.8 ms
+        # of the host's time before its kernel's launch, every frame
+        tables = st.__dict__["_tables"]                  # (interpolate.prepare_rows built them)
+        return _frozen_pass(T.name, T.precision, bins, start, size, tables["depth"], tables["coverage"],
+                            width, height, tuple(map(tuple, fixed.tolist())), B, float(near), float(far))
+    return _pass(T, st, bins, start, size, B, width, height, fixed, near, far)
+
+
+class _Tables:
+    """Stands for the screen triangles in the frozen pass: their packed tables, where plane_rows and
+    edge_inputs find them (interpolate._tables)."""
+
+    def __init__(self, **tables):
+        self._tables = tables
+
+
+def _replayed(backend_name, precision, bins, start, size, depth_rows, coverage_rows, width, height, fixed, B,
+              near, far):
+    """_pass as dr.freeze records it: Dr.Jit arrays and the plain values that key a recording."""
+    from .backend import get
+    return _pass(get(backend_name, precision), _Tables(depth=depth_rows, coverage=coverage_rows), bins, start,
+                 size, B, width, height, np.array(fixed, dtype=np.int64), near, far)
+
+
+def _recording_key(*_, **__):
+    """What else decides the frozen pass's kernels: the flags it reads, and the LLVM target its
+    kernels compile for (backend.llvm_target: a replay launches the kernels it recorded)."""
+    from . import backend
+    return ROW_PIXELS, PAIR_CELLS, TILE, coverage.SUBPIXEL_BITS, backend._target.get("set")
+
+
+# The tiled pass is recorded once per (backend, film, pattern, big-triangle count, depth range) and
+# _recording_key, and replayed (dr.freeze), so that a test (or a toggle) that changes a flag records
+# anew (off: traced every frame; for bench.experiments toggle)
+FROZEN_PASS = True
+_frozen_pass = dr.freeze(_replayed, limit=32, warn_after=1000, state_fn=_recording_key)
+
+
+def _pass(T: Types, st, bins, start, size, B: int, width: int, height: int, fixed: np.ndarray, near, far):
+    """The tiled pass over _bins' (bins, start, size, B): a new visibility buffer."""
+    S = len(fixed)
     direct = start is None
     lane, t, px, py, alive, samples, P = _lanes(T, width, height, fixed)
     if direct:

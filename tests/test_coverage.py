@@ -253,6 +253,46 @@ def test_the_tiled_pass_and_the_candidate_pass_build_the_same_zbuffer(spp, seed,
             np.testing.assert_array_equal(mixed, candidates)
 
 
+def test_the_frozen_tiled_pass_replays_what_the_traced_one_computes(monkeypatch):
+    """The tiled pass is recorded once (dr.freeze) and replayed on new bins and triangles: each replay
+    gives the keys the pass traced anew gives, bit for bit (four big triangles at random depths, five
+    scenes on one film: one recording, then replays). A flag the pass reads (depth.ROW_PIXELS), or the
+    LLVM target its kernels compile for, records it anew: a replay of the other layout would compare
+    that layout with itself."""
+    from raster import backend, depth
+    n, W = 70, 72
+    T = backend.get(canon_scene([], n, 1).render.backend, "single")
+    pattern = coverage.sample_pattern(1)
+
+    def scene_st(seed):
+        rng = np.random.default_rng(100 + seed)
+        tris = rng.uniform(-20, n + 20, size=(4, 3, 2))
+        depths = rng.uniform(1.0, 5.0, (4, 3))
+        sc = canon_scene([{"data": flat_mesh([t], n, depth=d[None])} for t, d in zip(tris, depths)], n, 1)
+        sc.film.width = W
+        return pipeline.geometry_stages(T, sc, [pipeline.geometry.object_mesh(o) for o in sc.objects])[1]
+
+    def vis(st, frozen):
+        monkeypatch.setattr(depth, "FROZEN_PASS", frozen)
+        monkeypatch.setattr(depth, "BIG_TRIANGLE", 0)
+        return np.array(depth.visibility(T, st, W, n, pattern, 0.1, 100.0))
+
+    before = depth._frozen_pass.n_recordings
+    for seed in range(5):
+        st = scene_st(seed)
+        frozen, traced = vis(st, True), vis(st, False)
+        assert (traced != depth.EMPTY).mean() > 0.1
+        np.testing.assert_array_equal(frozen, traced)
+    assert depth._frozen_pass.n_recordings <= before + 1           # replayed, not recorded five times
+    recorded = depth._frozen_pass.n_recordings
+    monkeypatch.setattr(depth, "ROW_PIXELS", 0)
+    np.testing.assert_array_equal(vis(st, True), vis(st, False))
+    assert depth._frozen_pass.n_recordings == recorded + 1
+    with backend.fast_gathers_everywhere(T.name, 1):
+        vis(st, True)
+    assert depth._frozen_pass.n_recordings == recorded + 2 or T.name != "llvm" or not backend._target.get("core")
+
+
 def test_cached_patterns_and_matrices_cannot_be_changed_by_a_caller():
     """sample_pattern, look_at and perspective are computed once and handed out as copies: a caller
     that edits what it got does not change the next render's pattern or camera."""
