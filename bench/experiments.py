@@ -183,7 +183,7 @@ def without_z(names: str, size: str = "1024", repeats: int = 11) -> None:
               f"the same RGBA: {same}")
 
 
-TOGGLES = ["raster.interpolate.PACKED", "raster.depth.PACKED", "raster.depth.TRIVIAL_ACCEPT", "raster.fragment.MASKED", "raster.depth.MATRIX_BINS", "raster.interpolate.SCREEN_ROWS", "raster.backend.FAST_GATHER", "raster.backend.COUNT_WITH_FIELDS", "raster.resolve.PACKETS", "raster.fragment.COLOUR_STRIDE", "raster.fragment.PIXEL_RATE_PACKETS", "raster.backend.RGBA", "raster.coverage.ROW_PACKETS", "raster.depth.COUNTS_WITH_TABLES", "raster.coverage.EXPAND_GATHERS", "raster.coverage.PLANE_BARYCENTRICS", "raster.coverage.FLOAT32_PLANES", "raster.interpolate.ONE_DIVISION", "raster.depth.ALL_BIG_AS_IS", "raster.depth.DIRECT_BINS", "raster.depth.PAIR_CELLS", "raster.depth.ROW_PIXELS", "raster.depth.SPAN_PIXELS", "raster.depth.FROZEN_PASS"]
+TOGGLES = ["raster.interpolate.PACKED", "raster.depth.PACKED", "raster.depth.TRIVIAL_ACCEPT", "raster.fragment.MASKED", "raster.depth.MATRIX_BINS", "raster.interpolate.SCREEN_ROWS", "raster.backend.FAST_GATHER", "raster.backend.COUNT_WITH_FIELDS", "raster.resolve.PACKETS", "raster.fragment.COLOUR_STRIDE", "raster.fragment.PIXEL_RATE_PACKETS", "raster.backend.RGBA", "raster.coverage.ROW_PACKETS", "raster.depth.COUNTS_WITH_TABLES", "raster.coverage.EXPAND_GATHERS", "raster.coverage.PLANE_BARYCENTRICS", "raster.coverage.FLOAT32_PLANES", "raster.interpolate.ONE_DIVISION", "raster.depth.ALL_BIG_AS_IS", "raster.depth.DIRECT_BINS", "raster.depth.PAIR_CELLS", "raster.depth.ROW_PIXELS", "raster.depth.SPAN_PIXELS", "raster.depth.FROZEN_PASS", "raster.backend.WIDE"]
 
 
 def toggle(flag: str, names: str, size: str = "1024", repeats: int = 15, z: bool = False) -> None:

@@ -48,12 +48,14 @@ def _core():
     return cpu, features, width, set_target
 
 
-_target = {}        # Dr.Jit's own target ("cpu", "base", "width"), the fast one ("fast"), the one set ("set")
+_target = {}        # Dr.Jit's own target ("cpu", "base", "width"), the fast one ("fast"), the one set ("set",
+                    # at "set_width")
 
 
-def llvm_target(fast_gather: bool = False) -> str:
+def llvm_target(fast_gather: bool = False, wide: bool = False) -> str:
     """Set Dr.Jit's LLVM target: its own, or with "+fast-gather" added when ``fast_gather`` and
-    FAST_GATHER are set and LLVM would otherwise expand gathers (AVX2 without AVX-512). A comparison
+    FAST_GATHER are set and LLVM would otherwise expand gathers (AVX2 without AVX-512), at Dr.Jit's
+    packet width or, ``wide`` with WIDE, twice it. A comparison
     when nothing changes (every call split the feature string at first: 0.5 ms of a 16 x 16 frame).
     Dr.Jit reads the target when it assembles a kernel, and kernels compiled for the other target
     stay cached apart (the target is part of a kernel's code). Returns the features in use."""
@@ -64,15 +66,41 @@ def llvm_target(fast_gather: bool = False) -> str:
             base = features() or b""
             flags = base.split(b",")
             expands = b"+avx2" in flags and b"+avx512f" not in flags and b"+fast-gather" not in flags
-            _target.update(cpu=cpu(), width=width(), base=base, set=base,
+            _target.update(cpu=cpu(), width=width(), base=base, set=base, set_width=width(),
                            fast=base + b",+fast-gather" if expands else base)
     if _target["core"] is None:
         return ""
     want = _target["fast"] if (fast_gather or _EVERYWHERE) and FAST_GATHER else _target["base"]
-    if want is not _target["set"]:               # (the same objects: identity is enough)
-        _target["core"][3](_target["cpu"], want, _target["width"])
-        _target["set"] = want
+    width = _target["width"] * (2 if wide and WIDE else 1)
+    if want is not _target["set"] or width != _target["set_width"]:       # (the same objects: identity is enough)
+        _target["core"][3](_target["cpu"], want, width)
+        _target["set"], _target["set_width"] = want, width
     return want.decode()
+
+
+# The kernels that write many arrays and compute little (the vertex stage's, Batch.compact's, the
+# candidate spans') are compiled for packets of twice Dr.Jit's width (16 lanes with AVX2: each
+# array's store a whole 64-byte line, where Dr.Jit's non-temporal stores of 32 bytes to a dozen arrays
+# at once ran 2-3x slower here); off: every kernel at Dr.Jit's width (for bench.experiments toggle)
+WIDE = True
+
+
+@contextlib.contextmanager
+def wide(T):
+    """Kernels evaluated inside are compiled for packets of twice Dr.Jit's width (WIDE); Dr.Jit's own
+    target is set again after. ``T``: the Types, or an array, of the kernels' backend (a no-op off
+    LLVM)."""
+    if (T.name != "llvm") if isinstance(T, Types) else dr.backend_v(T) != dr.JitBackend.LLVM:
+        yield
+        return
+    if "core" not in _target:
+        llvm_target()
+    fast = _target.get("set") is not _target.get("base")     # (inside gathers(): kept)
+    llvm_target(fast_gather=fast, wide=True)
+    try:
+        yield
+    finally:
+        llvm_target(fast_gather=fast)
 
 
 # A render of at most this many samples (width x height x spp) as a process's only one (raster
@@ -219,7 +247,8 @@ class Batch:
         ones = dr.uint32_array_t(type(keep))(keep)
         if dr.width(ones) != n:              # a literal flag: one per item
             ones = ones + dr.zeros(type(ones), n)
-        dr.eval(ones, *self.fields(), *also)  # one kernel
+        with wide(ones):
+            dr.eval(ones, *self.fields(), *also)  # one kernel
         if n and int(dr.sum(ones)[0]) == n:
             return self
         return self.gather(dr.compress(ones != 0))

@@ -29,6 +29,7 @@ import math
 import drjit as dr
 import numpy as np
 
+from . import backend
 from .backend import Batch, Types
 from .clip import Triangles
 from .errors import RasterError
@@ -296,7 +297,8 @@ def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0, 
         # every span's count (0 for an empty one; in 64 bits, as an empty span's x1 may be Int32's
         # least), so that expand gathers the kept spans' values itself: no kernel gathering them first
         width = T.UInt64(dr.maximum(T.Int64(x1) - T.Int64(x0) + 1, 0))      # expand's count (lane_count)
-        dr.eval(tri_r, py_r, x0, width, spans)              # one kernel: the spans
+        with backend.wide(T):
+            dr.eval(tri_r, py_r, x0, width, spans)              # one kernel: the spans
         keep = items = dr.compress(spans)
     else:
         dr.eval(py_r, x0, x1, spans)    # one kernel: the gathers below would evaluate each of them apart (3 x the spans)

@@ -21,7 +21,7 @@ from __future__ import annotations
 import drjit as dr
 import numpy as np
 
-from . import coverage
+from . import backend, coverage
 from .backend import Types
 from .coverage import ScreenTriangles
 
@@ -271,16 +271,15 @@ class _Tables:
 def _replayed(backend_name, precision, bins, start, size, depth_rows, coverage_rows, width, height, fixed, B,
               near, far):
     """_pass as dr.freeze records it: Dr.Jit arrays and the plain values that key a recording."""
-    from .backend import get
-    return _pass(get(backend_name, precision), _Tables(depth=depth_rows, coverage=coverage_rows), bins, start,
+    return _pass(backend.get(backend_name, precision), _Tables(depth=depth_rows, coverage=coverage_rows), bins, start,
                  size, B, width, height, np.array(fixed, dtype=np.int64), near, far)
 
 
 def _recording_key(*_, **__):
     """What else decides the frozen pass's kernels: the flags it reads, and the LLVM target its
     kernels compile for (backend.llvm_target: a replay launches the kernels it recorded)."""
-    from . import backend
-    return ROW_PIXELS, PAIR_CELLS, TILE, coverage.SUBPIXEL_BITS, backend._target.get("set")
+    return ROW_PIXELS, PAIR_CELLS, TILE, coverage.SUBPIXEL_BITS, backend._target.get("set"), \
+        backend._target.get("set_width")
 
 
 # The tiled pass is recorded once per (backend, film, pattern, big-triangle count, depth range) and
@@ -428,7 +427,8 @@ def _bins(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, fixed
         # counting sort of the pairs by tile: the bins' sizes, their starts, each pair's slot in its bin
         size = dr.zeros(T.UInt32, tx * ty)
         slot = dr.scatter_inc(size, tile)
-        dr.eval(slot, size)                                    # (scatter_inc's result is evaluated once)
+        with backend.wide(T):                                  # (2160 pairs of Spot's: 0.13 -> 0.04 ms)
+            dr.eval(slot, size)                                # (scatter_inc's result is evaluated once)
         start = dr.prefix_sum(size)
         bins = dr.empty(T.UInt32, total)
         dr.scatter(bins, entry, dr.gather(T.UInt32, start, tile) + slot)

@@ -210,8 +210,9 @@ def vertex_stage(T, scene, meshes: list[geometry.Mesh], view_proj: np.ndarray) -
         g.clip_rows = clipping.vertex_rows(T, g.clip)
     else:
         g.clip_rows = clipping.vertex_rows(T, *clips)
-    dr.eval(g.world, g.normal, g.uv, g.clip, g.clip_rows, *g.faces, g.obj, g.vobj,   # one kernel: every later
-            *g.attributes.values())                                              # stage gathers from these
+    with backend.wide(T):                   # (a dozen arrays written: backend.WIDE)
+        dr.eval(g.world, g.normal, g.uv, g.clip, g.clip_rows, *g.faces, g.obj, g.vobj,   # one kernel: every later
+                *g.attributes.values())                                              # stage gathers from these
     return g
 
 

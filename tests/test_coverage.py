@@ -557,6 +557,38 @@ def _gathers_expand_here():
         pytest.skip("no jit_llvm_set_target here, or LLVM gathers with the instruction on this CPU already")
 
 
+def test_wide_kernels_compile_for_twice_the_packet_and_change_the_image_by_rounding_only(monkeypatch):
+    """backend.WIDE: the kernels that write many arrays (the vertex stage's, Batch.compact's, the
+    spans') compile for packets of twice Dr.Jit's width, the rest (the z-buffer's, the shading's) at
+    its own, which is set again after each. The image is the one with every kernel at Dr.Jit's width
+    but for rounding: a wide kernel's 1/sqrt is a division and a square root, where Dr.Jit's packet
+    of 8 uses rsqrt and a Newton step (a few 1e-7 relative). So coverage and the triangle ids are the
+    same bits, RGB within 1e-5 and Z within 1e-6 relative."""
+    import re
+    from raster import backend
+    backend.llvm_target()
+    if backend._target.get("core") is None:
+        pytest.skip("no jit_llvm_set_target here")
+    w = backend._target["width"]
+    s = _mixed_scene(1)
+    _, _, kernels = _kernels_with_fast_gathers(monkeypatch, s)
+    widths = [{int(m) for m in re.findall(r"<(\d+) x (?:float|i32|i64|double)>", k["ir"].getvalue())}
+              for k in kernels if k.get("ir") is not None and k["ir"].getvalue()]
+    wide = [ws for ws in widths if 2 * w in ws]
+    assert len(wide) >= 3 and max(widths[-1]) == w, widths          # (the last: the shading's)
+    assert backend.llvm_target() == backend._target["base"].decode() and backend._target["set_width"] == w
+    images = []
+    for on in (False, True):
+        monkeypatch.setattr(backend, "WIDE", on)
+        images.append(pipeline.render(s, aovs=("triangle",)))
+    a, b = images
+    assert a.alpha.mean() > 0.5 and np.ptp(a.aovs["triangle"]) > 100
+    np.testing.assert_array_equal(a.alpha, b.alpha)
+    np.testing.assert_array_equal(a.aovs["triangle"], b.aovs["triangle"])
+    np.testing.assert_allclose(a.rgb, b.rgb, rtol=0, atol=1e-5)
+    np.testing.assert_allclose(a.z, b.z, rtol=1e-6)
+
+
 @pytest.mark.parametrize("spp", [1, 4])
 def test_llvm_gather_instructions_change_no_bit(spp, monkeypatch):
     """With backend.FAST_GATHER, LLVM compiles the packed tables' masked gathers to the AVX2 gather
