@@ -136,6 +136,36 @@ def width(lanes: int) -> None:
     frame("full-screen quad|sphere 81,920|spot")
 
 
+def stores(counts: str = "1,4,8,10,12,16,24") -> None:
+    """One kernel writing k arrays of 2^18 floats (x * i + 0.5), compiled at Dr.Jit's packet width and
+    at twice it (backend.wide), alternating, medians of 25 evaluations: Dr.Jit's stores are
+    non-temporal, and at 8 lanes each is half a 64-byte line."""
+    from raster import backend
+    T = backend.get("llvm", "single")
+    x = dr.arange(T.Float, 1 << 18)
+    dr.eval(x)
+
+    def run(k, wide):
+        ts = []
+        for _ in range(30):
+            outs = [x * float(i + 1) + 0.5 for i in range(k)]
+            t = time.perf_counter()
+            if wide:
+                with backend.wide(T):
+                    dr.eval(*outs)
+            else:
+                dr.eval(*outs)
+            dr.sync_thread()
+            ts.append(time.perf_counter() - t)
+        return statistics.median(ts[5:]) * 1e3
+
+    backend.llvm_target()
+    w = backend._target.get("width", 0)
+    for k in (int(v) for v in counts.split(",")):
+        a, b_, c, d = run(k, False), run(k, True), run(k, False), run(k, True)
+        print(f"{k:3d} arrays: {w} lanes {min(a, c):6.3f} ms, {2 * w} lanes {min(b_, d):6.3f} ms")
+
+
 def tiling(names: str, thresholds: str) -> None:
     """The coverage + z-buffer stage with depth.BIG_TRIANGLE (the bounding-box area from which a
     triangle takes the tiled pass) at each of ``thresholds``, alternating, 1024^2."""
@@ -294,6 +324,7 @@ def main() -> None:
     c.add_argument("names")
     s = sub.add_parser("shading"); s.add_argument("variant", choices=["f64", "f32"])
     sub.add_parser("gathers")
+    o = sub.add_parser("stores"); o.add_argument("--counts", default="1,4,8,10,12,16,24")
     w = sub.add_parser("width"); w.add_argument("lanes", type=int, choices=[8, 16])
     g = sub.add_parser("tiling"); g.add_argument("names"); g.add_argument("thresholds")
     z = sub.add_parser("without-z"); z.add_argument("names"); z.add_argument("--size", default="1024")
@@ -319,6 +350,8 @@ def main() -> None:
         toggle(a.flag, a.names, a.size, a.repeats, a.z)
     elif a.what == "gathers":
         gathers()
+    elif a.what == "stores":
+        stores(a.counts)
     else:
         width(a.lanes)
 
