@@ -79,7 +79,7 @@ def llvm_target(fast_gather: bool = False, wide: bool = False) -> str:
 
 
 # The kernels that write many arrays and compute little (the vertex stage's, Batch.compact's, the
-# candidate spans') are compiled for packets of twice Dr.Jit's width: 16 lanes with AVX2, each
+# candidate spans', the tiled binning's counting sort) are compiled for packets of twice Dr.Jit's width: 16 lanes with AVX2, each
 # array's store a whole 64-byte line. Dr.Jit's stores are non-temporal; here a kernel writing up to 8
 # arrays ran as fast at 8 lanes, but 10 or more ran 6-7x slower than at 16 (python -m
 # bench.experiments stores: 12 arrays of 2^18 floats 2.43 against 0.32 ms), as if the CPU's
