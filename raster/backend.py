@@ -116,6 +116,13 @@ ONE_RENDER_SAMPLES = 1 << 21
 _EVERYWHERE: list = []
 
 
+def one_render() -> bool:
+    """Whether this is raster render's one small render (fast_gathers_everywhere), whose compile,
+    more than its frame, is the cost: a stage may then choose the code that compiles faster, where
+    both give the same bits."""
+    return bool(_EVERYWHERE)
+
+
 @contextlib.contextmanager
 def fast_gathers_everywhere(backend_name: str, samples: int):
     """Every kernel evaluated inside compiled with fast gathers (FAST_GATHER), for the one render

@@ -155,6 +155,12 @@ SPAN_PIXELS = 4
 # (off: two kernels of their own; for bench.experiments toggle)
 COUNTS_WITH_TABLES = True
 
+# The candidate pass's samples of a pixel unrolled, each at its pattern offset as a constant, up to
+# this many samples (0: always Dr.Jit's loop, each iteration gathering the offsets; for
+# bench.experiments toggle). The same bits either way; raster render's one small render keeps the
+# loop, which compiles faster (LLVM's compile of scenes/spot.toml, 4 spp and Z: +30 ms unrolled)
+UNROLLED_SAMPLES = 17
+
 # _tiled with every triangle big reads the screen triangles' boxes as they are, where it gathered them
 # by big_idx (off: for bench.experiments toggle)
 ALL_BIG_AS_IS = True
@@ -231,7 +237,13 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
         dr.scatter_reduce(dr.ReduceOp.Min, vis, key, base + s, covered, mode=dr.ReduceMode.Direct)
         return (s + 1,)
 
-    dr.while_loop(state=(dr.zeros(T.UInt32, dr.width(tri)),), cond=lambda s: s < S, body=body)
+    if S <= UNROLLED_SAMPLES and not backend.one_render():
+        fixed = coverage.fixed_pattern(pattern)
+        for s in range(S):
+            key, covered = sample_key(T, st, tri, X0 + int(fixed[s, 0]), Y0 + int(fixed[s, 1]), near, far, inputs)
+            dr.scatter_reduce(dr.ReduceOp.Min, vis, key, base + s, covered, mode=dr.ReduceMode.Direct)
+    else:
+        dr.while_loop(state=(dr.zeros(T.UInt32, dr.width(tri)),), cond=lambda s: s < S, body=body)
     dr.eval(vis)
     return vis
 

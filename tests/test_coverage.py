@@ -209,7 +209,8 @@ def test_the_tiled_pass_and_the_candidate_pass_build_the_same_zbuffer(spp, seed,
     every tile row of the last column and row is partial; on 72 x 70, whose width is a multiple of the
     tile, a lane at 1 spp covers a row of a tile (depth.ROW_PIXELS), the last row of tiles partial.
     With every triangle a candidate their spans are long enough at 1 spp for lanes of up to four
-    pixels of a span (depth.SPAN_PIXELS): that pass is checked against the lanes of one pixel too."""
+    pixels of a span (depth.SPAN_PIXELS): that pass is checked against the lanes of one pixel too,
+    whose samples are unrolled (depth.UNROLLED_SAMPLES) and, checked as well, in Dr.Jit's loop."""
     from raster import backend, depth
     rng = np.random.default_rng(seed)
     n = 70                                                  # not a multiple of the tile: partial tiles
@@ -224,7 +225,7 @@ def test_the_tiled_pass_and_the_candidate_pass_build_the_same_zbuffer(spp, seed,
     if spp > 1:
         pattern = np.concatenate([pattern, [[0.5, 0.5]]])
 
-    two, four = depth.DIRECT_BINS, depth.SPAN_PIXELS         # (the module's own)
+    two, four, unrolled = depth.DIRECT_BINS, depth.SPAN_PIXELS, depth.UNROLLED_SAMPLES    # (the module's own)
 
     def vis(st, W, big, matrix=0, direct=0, span=four):
         monkeypatch.setattr(depth, "BIG_TRIANGLE", big)
@@ -244,6 +245,10 @@ def test_the_tiled_pass_and_the_candidate_pass_build_the_same_zbuffer(spp, seed,
         _, st = pipeline.geometry_stages(T, sc, [pipeline.geometry.object_mesh(o) for o in sc.objects])
         candidates = vis(st, W, 1 << 40)
         np.testing.assert_array_equal(vis(st, W, 1 << 40, span=0), candidates)
+        # a pixel's samples unrolled (depth.UNROLLED_SAMPLES), as above, and in Dr.Jit's loop
+        monkeypatch.setattr(depth, "UNROLLED_SAMPLES", 0)
+        np.testing.assert_array_equal(vis(st, W, 1 << 40, span=0), candidates)
+        monkeypatch.setattr(depth, "UNROLLED_SAMPLES", unrolled)
         # the tiled pass's bins by counting sort (MATRIX_BINS 0), as a (tile, triangle) matrix
         # compressed, and as the matrix's rows in place (as it is for two triangles)
         for matrix, direct in ((0, 0), (1 << 30, 0), (0, 1 << 30 if len(some) > 2 else two)):
