@@ -206,8 +206,8 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
         return vis
     P = SPAN_PIXELS if SPAN_PIXELS and S == 1 and PACKED else 1
     # One lane per (triangle, pixel) candidate, or at 1 spp per P pixels of a span; a pixel's samples
-    # in a symbolic Dr.Jit loop, so that the triangle's data is gathered once per pixel (once per
-    # lane's P pixels), not once per sample.
+    # unrolled (UNROLLED_SAMPLES) or in a symbolic Dr.Jit loop, so that the triangle's data is
+    # gathered once per pixel (once per lane's P pixels), not once per sample.
     tri, px, py, held = coverage.candidates(T, st, 1, allocated, samples_per_pixel=S, pattern=pattern,
                                             subset=small_idx if n_big else None,
                                             row_counts=None if n_big else rows_n,    # (None: COUNTS_WITH_TABLES off)
@@ -227,22 +227,24 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
     # fixed-point sample positions fit Int32 (the guard band keeps them under 2^30)
     I = T.Int32 if PACKED else T.Int64
     X0, Y0 = I(px) << coverage.SUBPIXEL_BITS, I(py) << coverage.SUBPIXEL_BITS
-    OX, OY = coverage.pattern_offsets(T, pattern, I)
-
     inputs = triangle_inputs(T, st, tri) if PACKED else None       # loop-invariant: read once
 
-    def body(s):
-        key, covered = sample_key(T, st, tri, X0 + dr.gather(I, OX, s), Y0 + dr.gather(I, OY, s),
-                                  near, far, inputs)
+    def propose(s, ox, oy):
+        """Sample s, at fixed-point offset (ox, oy) in the pixel, into the buffer."""
+        key, covered = sample_key(T, st, tri, X0 + ox, Y0 + oy, near, far, inputs)
         dr.scatter_reduce(dr.ReduceOp.Min, vis, key, base + s, covered, mode=dr.ReduceMode.Direct)
-        return (s + 1,)
 
     if S <= UNROLLED_SAMPLES and not backend.one_render():
         fixed = coverage.fixed_pattern(pattern)
         for s in range(S):
-            key, covered = sample_key(T, st, tri, X0 + int(fixed[s, 0]), Y0 + int(fixed[s, 1]), near, far, inputs)
-            dr.scatter_reduce(dr.ReduceOp.Min, vis, key, base + s, covered, mode=dr.ReduceMode.Direct)
+            propose(s, int(fixed[s, 0]), int(fixed[s, 1]))
     else:
+        OX, OY = coverage.pattern_offsets(T, pattern, I)
+
+        def body(s):
+            propose(s, dr.gather(I, OX, s), dr.gather(I, OY, s))
+            return (s + 1,)
+
         dr.while_loop(state=(dr.zeros(T.UInt32, dr.width(tri)),), cond=lambda s: s < S, body=body)
     dr.eval(vis)
     return vis
@@ -266,7 +268,8 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, patt
     if FROZEN_PASS and PACKED:
         # replayed: the pass's trace (two nested branches a cell, each sample's key) took 0.6-0.8 ms
         # of the host's time before its kernel's launch, every frame
-        tables = st.__dict__["_tables"]                  # (interpolate.prepare_rows built them)
+        from .interpolate import _tables
+        tables = _tables(st)                             # (interpolate.prepare_rows built them)
         return _frozen_pass(T.name, T.precision, bins, start, size, tables["depth"], tables["coverage"],
                             width, height, tuple(map(tuple, fixed.tolist())), B, float(near), float(far))
     return _pass(T, st, bins, start, size, B, width, height, fixed, near, far)
