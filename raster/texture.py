@@ -202,16 +202,114 @@ class MipMap:
         return total / n
 
 
+# The nearest and bilinear lookups written out here with the texture's size as constants (Texels),
+# where Dr.Jit's Texture2f reads the size as opaque values: a repeat or mirror wrap was then a
+# division by magic numbers with 64-bit products, four a bilinear lookup. The same arithmetic, in
+# Dr.Jit's order, so the same bits (tests/test_texture_normals.py). Off: Dr.Jit's Texture2f.eval (for
+# bench.experiments toggle).
+LITERAL_SIZE = True
+
+
+class Texels:
+    """An image's texels and Dr.Jit 1.5's nearest / bilinear lookup (drjit/texture_impl.h, tex_eval and
+    tex_wrap) with its size, filter and wrap compiled in.
+
+    With (x, y) = (u w - 1/2, (1 - v) h - 1/2) and (i, j) = floor(x, y), bilinear is
+    sum over the corners (a, b) of t[wrap(j + b), wrap(i + a)] w_x[a] w_y[b], with w_x = (1 - f, f),
+    f = x - i, accumulated by fma in the corner order (0, 0), (1, 0), (0, 1), (1, 1); nearest reads
+    t[wrap(floor((1 - v) h)), wrap(floor(u w))]. The channels are padded to a power of two, as Dr.Jit
+    stores them, so that a texel is one packet gather."""
+
+    def __init__(self, F, rgb: np.ndarray, filter: str, wrap: str):
+        h, w, c = rgb.shape
+        self.size, self.channels, self.filter, self.wrap = (w, h), c, filter, wrap
+        self.stride = 1 << (c - 1).bit_length()
+        dtype = np.dtype(np.float64 if dr.type_v(F) == dr.VarType.Float64 else np.float32)
+        # Dr.Jit takes a numpy array's memory as it is, and makes a packet gather from memory not
+        # aligned to its packet (32 bytes here) separate gathers, one per channel (Dr.Jit-core's
+        # jitc_var_gather_packet, "unaligned"): Spot's shading kernel took 4.1-4.3 ms so, against
+        # 3.5-3.6 aligned (1024^2, four rounds of 11 frames each way, alternating, a throwaway script)
+        n = h * w * self.stride
+        buf = np.empty(n + 64 // dtype.itemsize, dtype)
+        skip = (-buf.ctypes.data % 64) // dtype.itemsize
+        padded = buf[skip:skip + n].reshape(h, w, self.stride)
+        padded[..., :c] = rgb
+        padded[..., c:] = 0.0
+        self.data, self._host = F(padded.reshape(-1)), buf       # (the memory Dr.Jit reads)
+
+    def _wrap(self, i, n: int):
+        """Integer texel coordinate i into [0, n): Dr.Jit's clamp, repeat (Euclidean modulo) and mirror
+        (period 2n, its second half reversed)."""
+        if self.wrap == "clamp":
+            return dr.clip(i, 0, n - 1)
+        period = n if self.wrap == "repeat" else 2 * n
+        if period & (period - 1) == 0:
+            m = i & (period - 1)                  # two's complement: the Euclidean modulo of a power of 2
+        else:
+            m = i % period                        # Dr.Jit's % truncates: negative remainders moved up
+            m = dr.select(m < 0, m + period, m)
+        return m if self.wrap == "repeat" else dr.select(m < n, m, 2 * n - 1 - m)
+
+    def _texel(self, I, ix, iy):
+        U = dr.uint32_array_t(I)
+        idx = U(self._wrap(iy, self.size[1])) * self.size[0] + U(self._wrap(ix, self.size[0]))
+        F = type(self.data)
+        if self.stride == 1:
+            return [dr.gather(F, self.data, idx)]
+        m, double = _module(F)
+        t = dr.gather(m.ArrayXf64 if double else m.ArrayXf, self.data, idx, shape=(self.stride, dr.width(idx)))
+        return [t[k] for k in range(self.channels)]
+
+    def eval(self, x, y):
+        """The channels (list) at texture position (x, y) = (u, 1 - v)."""
+        F = type(x)
+        I = dr.int32_array_t(F)
+        (w, h) = self.size
+        if self.filter == "nearest":
+            return self._texel(I, I(dr.floor(x * w)), I(dr.floor(y * h)))
+        px, py = dr.fma(x, w, -0.5), dr.fma(y, h, -0.5)
+        ix, iy = I(dr.floor(px)), I(dr.floor(py))
+        fx, fy = px - F(ix), py - F(iy)
+        wx, wy = (1.0 - fx, fx), (1.0 - fy, fy)
+        out = None
+        for a, b in ((0, 0), (1, 0), (0, 1), (1, 1)):
+            weight = wx[a] * wy[b]
+            t = self._texel(I, ix + a, iy + b)
+            out = [dr.fma(t[k], weight, 0.0) for k in range(self.channels)] if out is None else \
+                [dr.fma(t[k], weight, out[k]) for k in range(self.channels)]
+        return out
+
+
+def _module(F):
+    """(Dr.Jit's module of F's backend, whether F is Float64)."""
+    return (dr.llvm if dr.backend_v(F) == dr.JitBackend.LLVM else dr.cuda), dr.type_v(F) == dr.VarType.Float64
+
+
+def _packet(F, n: int):
+    """Dr.Jit's array type of n values of F (what a packet gather returns, what Texture2f.eval does)."""
+    m, double = _module(F)
+    return getattr(m, f"Array{n}f64" if double else f"Array{n}f")
+
+
 @dataclasses.dataclass
 class Texture:
-    """A loaded texture: the Dr.Jit texture object (and, for the mip filters, its mip-map) and what
-    it was made from."""
-    tex: object
+    """A loaded texture: its texels (Texels; for the mip filters, its mip-map) and what it was made
+    from; ``tex`` makes Dr.Jit's texture object of the same texels (LITERAL_SIZE off)."""
+    texels: Texels | None
     path: Path
     filter: str
     wrap: str
     size: tuple
     mip: MipMap | None = None
+
+    @functools.cached_property
+    def tex(self):
+        t = self.texels
+        rgb = np.ascontiguousarray(t.data.numpy().reshape(self.size[1], self.size[0], t.stride)[..., :t.channels])
+        m, double = _module(type(t.data))
+        tensor = (m.TensorXf64 if double else m.TensorXf)(rgb)
+        return (m.Texture2f64 if double else m.Texture2f)(tensor, use_accel=False, migrate=False,
+                                                          filter_mode=_FILTER[self.filter], wrap_mode=_WRAP[self.wrap])
 
     def fetch(self, uv, derivatives=None, bias: float = 0.0):
         """k_d at texture coordinates uv (Array2f): the texture at (u, 1 - v). The mip filters need
@@ -224,6 +322,8 @@ class Texture:
             else:
                 out = self.mip.lookup(uv, derivatives[0], derivatives[1], self.filter, bias)
             return T.Array3f(out)
+        if LITERAL_SIZE:
+            return _packet(type(uv.x), self.texels.channels)(*self.texels.eval(uv.x, 1.0 - uv.y))
         return self.tex.eval(type(uv)(uv.x, 1.0 - uv.y))
 
 
@@ -241,9 +341,7 @@ def _load(T: Types, path: str, mtime_ns: int, size: int, filter: str, wrap: str,
     rgb = read_linear(Path(path), where)
     if filter in MIP_FILTERS:
         return Texture(None, Path(path), filter, wrap, (rgb.shape[1], rgb.shape[0]), MipMap(T, rgb, wrap))
-    tensor = T.TensorXf(rgb)
-    tex = T.Texture2f(tensor, use_accel=False, migrate=False, filter_mode=_FILTER[filter], wrap_mode=_WRAP[wrap])
-    return Texture(tex, Path(path), filter, wrap, (rgb.shape[1], rgb.shape[0]))
+    return Texture(Texels(T.Float, rgb, filter, wrap), Path(path), filter, wrap, (rgb.shape[1], rgb.shape[0]))
 
 
 def texture(tex, uv, filter: str = "bilinear", wrap: str = "repeat", uv_dx=None, uv_dy=None,

@@ -84,6 +84,52 @@ def test_filter_and_wrap_equal_the_hand_computed_texels(tmp_path, filt, wrap):
         np.testing.assert_allclose(img.rgb, expect, rtol=2e-5, atol=2e-6)
 
 
+@pytest.mark.parametrize("backend", ["llvm", "cuda"])
+def test_the_texels_lookup_is_dr_jits_texture_bit_for_bit(backend):
+    """texture.Texels (the size compiled in) against Dr.Jit's own Texture2f, Mitsuba's bitmap lookup:
+    every filter, wrap, 1-4 channels, sizes of powers of two and not, UVs far outside [0, 1]."""
+    import drjit as dr
+    from conftest import _has
+    if not _has(backend):
+        pytest.skip(f"no {backend} backend on this machine")
+    m = dr.llvm if backend == "llvm" else dr.cuda
+    rng = np.random.default_rng(7)
+    for (h, w, c), double in [((4, 5, 3), False), ((8, 8, 3), False), ((3, 7, 1), False), ((16, 4, 4), False),
+                              ((6, 6, 2), False), ((1, 1, 3), False), ((5, 8, 3), True)]:
+        img = rng.random((h, w, c)).astype(np.float32)
+        F = m.Float64 if double else m.Float
+        u = np.concatenate([rng.uniform(-3, 4, 20000), np.arange(-40, 41) / (2 * w), rng.uniform(-1e4, 1e4, 500)])
+        v = np.concatenate([rng.uniform(-3, 4, 20000), np.arange(-40, 41) / (2 * h), rng.uniform(-1e4, 1e4, 500)])
+        x, y = F(u), F(1 - v)
+        for filt in ("nearest", "bilinear"):
+            for wrap in ("repeat", "clamp", "mirror"):
+                ours = texture.Texels(F, img, filt, wrap).eval(x, y)
+                theirs = (m.Texture2f64 if double else m.Texture2f)(
+                    (m.TensorXf64 if double else m.TensorXf)(img.astype(F().numpy().dtype)), use_accel=False,
+                    migrate=False, filter_mode=texture._FILTER[filt], wrap_mode=texture._WRAP[wrap]).eval(
+                    (m.Array2f64 if double else m.Array2f)(x, y))
+                bits = np.uint64 if double else np.uint32
+                for k in range(c):
+                    assert np.array_equal(np.asarray(ours[k].numpy()).view(bits), np.asarray(theirs[k].numpy()).view(bits)), \
+                        ((h, w, c), double, filt, wrap, k)
+
+
+def test_a_texel_is_one_packet_gather():
+    """Dr.Jit takes a numpy array's memory as it is and turns a packet gather from memory not aligned
+    to its packet into one gather per channel; Texels aligns its texels (LLVM, several sizes: numpy's
+    alignment varies with the size)."""
+    import re
+    import drjit as dr
+    for h, w in [(3, 5), (64, 64), (300, 257)]:
+        t = texture.Texels(dr.llvm.Float, np.ones((h, w, 3), np.float32), "bilinear", "repeat")
+        with dr.scoped_set_flag(dr.JitFlag.KernelHistory, True):
+            dr.kernel_history()
+            dr.eval(t.eval(dr.llvm.Float(np.linspace(0, 1, 40)), dr.llvm.Float(np.linspace(0, 1, 40))))
+            ir = "".join(k["ir"].getvalue() for k in dr.kernel_history() if k.get("ir") is not None)
+        assert len(re.findall(r"call fastcc \[4 x <\d+ x float>\] @gather_4xf32", ir)) == 4, (h, w)
+        assert "llvm.masked.gather" not in ir, (h, w)
+
+
 def test_8bit_textures_are_srgb_decoded_and_float_ones_are_not(tmp_path):
     vals = np.array([[[0, 64, 128], [200, 255, 10]]], dtype=np.uint8)
     lin = texture.read_linear(write_image(tmp_path / "a.png", vals, oiio.UINT8), "t")
