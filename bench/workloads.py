@@ -46,11 +46,11 @@ def workloads() -> dict:
 RATES = {"sphere 81,920 4x MSAA": "pixel", "sphere 81,920 8x MSAA": "pixel"}
 
 
-def make(doc: dict, size: tuple, spp: int, rate: str | None = None):
+def make(doc: dict, size: tuple, spp: int, rate: str | None = None, backend: str = "llvm"):
     d = copy.deepcopy(doc)
     d["lights"] = copy.deepcopy(LIGHTS)
     d["film"] = {"width": size[0], "height": size[1]}
-    d["render"] = {"spp": spp, **({"shading_rate": rate} if rate else {})}
+    d["render"] = {"spp": spp, "backend": backend, **({"shading_rate": rate} if rate else {})}
     return scene_mod.parse(d, "bench", ROOT)
 
 
@@ -85,7 +85,7 @@ def _stats(prefix: str, times: list) -> dict:
 BLOCKS = 3     # turns of each side alone (run_one)
 
 
-def run_one(name, doc, spp, size_name, repeats, gl=None, rate: str | None = None) -> dict:
+def run_one(name, doc, spp, size_name, repeats, gl=None, rate: str | None = None, backend: str = "llvm") -> dict:
     """One row: our warm frames, and with ``gl`` llvmpipe's, timed three ways.
 
     Each side alone, in BLOCKS turns (a block of ours, then one of GL's, BLOCKS times; each block's
@@ -97,14 +97,15 @@ def run_one(name, doc, spp, size_name, repeats, gl=None, rate: str | None = None
     put GL's Spot at 1080p at 28.7-45.3 ms from run to run with our frame unchanged.
     GL's RGBA8 + back-face-culling frame is timed too, as information.
     """
-    sc = make(doc, SIZES[size_name], spp, rate)
+    sc = make(doc, SIZES[size_name], spp, rate, backend)
     # Our frame is the output GL's is: RGBA (render(z=False)); the frame with Z as well, what `raster
     # render` writes, is timed after it (ours_z_ms).
     frame = lambda: pipeline.render(sc, kernel_stats=False, z=False)
     t0 = time.perf_counter()
     first = pipeline.render(sc, z=False)
     cold = time.perf_counter() - t0
-    row = {"workload": name, "size": size_name, "width": sc.film.width, "height": sc.film.height, "spp": spp,
+    row = {"workload": name, "size": size_name, "backend": backend, "width": sc.film.width, "height": sc.film.height,
+           "spp": spp,
            "shading_rate": sc.render.shading_rate, "output": "RGBA",
            "triangles": first.stats["triangles"], "ours_cold_ms": 1e3 * cold,
            "ours_compile_ms": 1e3 * first.stats["compile_s"]}

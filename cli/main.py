@@ -648,7 +648,11 @@ def sweep(scene, axes, out_dir, repeats, mitsuba_spp, mitsuba_samplers, schedule
 @click.option("--cold-start", is_flag=True,
               help="Also measure the first render in a fresh process with an empty kernel cache (scenes/spot.toml), "
                    "and what its imports take.")
-def bench(compare_llvmpipe, json_out, baseline, repeats, names, sizes, cold_start):
+@click.option("--backend", "backend_name", type=click.Choice(BACKENDS), default="llvm", show_default=True,
+              help="Dr.Jit backend our frames run on: llvm (this CPU) or cuda (an NVIDIA GPU). On cuda the limit "
+                   "column is left out (its peaks are this CPU's), and a --baseline row of the other backend is "
+                   "not compared.")
+def bench(compare_llvmpipe, json_out, baseline, repeats, names, sizes, cold_start, backend_name):
     """Time the lecture's workloads: icospheres of 81,920 and 327,680 triangles, the textured Spot,
     the Stanford Bunny, a full-screen quad, and 4 spp, 4x and 8x MSAA (pixel shading rate) and 16
     spp on the 81,920-triangle sphere, each at 512x512, 1024x1024 and 1920x1080, with per-pixel
@@ -669,6 +673,8 @@ def bench(compare_llvmpipe, json_out, baseline, repeats, names, sizes, cold_star
     """
     import json as json_mod
     from bench import workloads as b, limits
+    from raster import backend as backend_mod
+    backend_mod.get(backend_name)              # no such backend here: one line, before any work
     gl = None
     if compare_llvmpipe:
         from bench.llvmpipe import LLVMpipe
@@ -686,9 +692,12 @@ def bench(compare_llvmpipe, json_out, baseline, repeats, names, sizes, cold_star
     unknown = [n for n in names if n not in wl]
     if unknown:
         raise RasterError(f"unknown workload {unknown[0]!r} (workloads: {', '.join(wl)})")
-    peaks = limits.measure()
-    click.echo(f"this machine's limit: {peaks['gflops']:.0f} GFLOP/s (float32 matrix product), "
-               f"{peaks['gbytes']:.1f} GB/s (Dr.Jit y = 2x + 1)")
+    peaks = limits.measure() if backend_name == "llvm" else None
+    if peaks:
+        click.echo(f"this machine's limit: {peaks['gflops']:.0f} GFLOP/s (float32 matrix product), "
+                   f"{peaks['gbytes']:.1f} GB/s (Dr.Jit y = 2x + 1)")
+    else:
+        click.echo(f"backend {backend_name}: no limit column (the limit is measured for this CPU)")
     rows = []
     click.echo(f"{'workload':<22} {'size':>5} {'ours ms':>8} {'(min-max)':>15} {'cold ms':>8} {'with Z':>7}"
                + (f" {'GL ms':>7} {'(min-max)':>13} {'ratio':>6} {'alternating':>15} {'GL rgba8':>8}"
@@ -698,9 +707,10 @@ def bench(compare_llvmpipe, json_out, baseline, repeats, names, sizes, cold_star
         for name in chosen:
             doc, spp = wl[name]
             for size in sizes or ("512", "1024", "1080p"):
-                r = b.run_one(name, doc, spp, size, repeats, gl, b.RATES.get(name))
-                r.update(limits.frame_limit_ms(r, peaks=peaks))
-                r["fraction_of_limit"] = r["limit_ms"] / r["ours_ms"]
+                r = b.run_one(name, doc, spp, size, repeats, gl, b.RATES.get(name), backend_name)
+                if peaks:
+                    r.update(limits.frame_limit_ms(r, peaks=peaks))
+                    r["fraction_of_limit"] = r["limit_ms"] / r["ours_ms"]
                 rows.append(r)
                 line = (f"{name:<22} {size:>5} {r['ours_ms']:>8.1f} "
                         f"{'(' + format(r['ours_ms_min'], '.1f') + '-' + format(r['ours_ms_max'], '.1f') + ')':>15} "
@@ -715,7 +725,8 @@ def bench(compare_llvmpipe, json_out, baseline, repeats, names, sizes, cold_star
                                  f" {100 * r['image_mean_rel_diff']:>7.2f}%")
                     else:
                         line += f" {'n/a':>7} {'':>13} {'':>6} {'':>15} {'':>8} {'':>8}"
-                line += f" {r['mtris_per_s']:>7.1f} {r['mfrags_per_s']:>8.1f} {100 * r['fraction_of_limit']:>5.1f}%"
+                limit = f"{100 * r['fraction_of_limit']:>5.1f}%" if peaks else f"{'n/a':>6}"
+                line += f" {r['mtris_per_s']:>7.1f} {r['mfrags_per_s']:>8.1f} {limit}"
                 if base:
                     line += " " + _versus(r, base.get((name, size)))
                 click.echo(line)
@@ -757,6 +768,8 @@ REGRESSION = 0.15      # a change smaller than this is within these machines' no
 def _change(row, old, key):
     if not old or old.get(key) in (None, 0) or row.get(key) is None:
         return None
+    if old.get("backend", "llvm") != row.get("backend", "llvm"):
+        return None                  # another backend's row (stored runs before --backend were llvm's)
     if key == "ours_ms" and row.get("output") == "RGBA" and old.get("output") != "RGBA":
         key_new = "ours_z_ms"        # a stored run from before RGBA-only frames timed RGBA + Z: like with like
         return row[key_new] / old[key] - 1.0 if row.get(key_new) else None
@@ -764,10 +777,12 @@ def _change(row, old, key):
 
 
 def _versus(row, old) -> str:
-    """'+23% !' for our time against the stored row (! at 15% or more), 'new' where it has none."""
+    """'+23% !' for our time against the stored row (! at 15% or more), 'new' where it has none,
+    'other' where it is another backend's."""
     c = _change(row, old, "ours_ms")
     if c is None:
-        return f"{'new':>8}"
+        other = old and old.get("backend", "llvm") != row.get("backend", "llvm")
+        return f"{'other' if other else 'new':>8}"
     return f"{100 * c:>+6.0f}%" + ("!" if abs(c) >= REGRESSION else " ")
 
 

@@ -31,6 +31,7 @@ def test_a_row_reports_times_rates_and_stages():
     for key in ("ours_ms", "ours_ms_min", "ours_ms_max", "ours_cold_ms", "ours_z_ms", "mtris_per_s", "mfrags_per_s"):
         assert row[key] > 0
     assert row["output"] == "RGBA"                  # the timed frame is GL's output: no Z
+    assert row["backend"] == "llvm"
     assert row["ours_ms_min"] <= row["ours_ms"] <= row["ours_ms_max"]
     assert {"vertex", "clip", "setup", "coverage + z-buffer", "shading", "resolve"} <= set(row["stages_ms"])
     covered = pipeline.render(b.make(doc, (64, 48), spp)).alpha.sum() * spp
@@ -88,3 +89,22 @@ def test_a_change_against_a_stored_run_compares_the_same_output():
     assert _versus(new, {"output": "RGBA", "ours_ms": 100.0}).strip() == "-20%!"
     assert _versus(new, {"ours_ms": 100.0}).strip() == "-10%"
     assert _versus(new, None).strip() == "new"
+
+
+def test_the_bench_runs_on_a_chosen_backend_and_compares_like_with_like(capsys):
+    """--backend: the rows say which backend ran them; a stored row of another backend (a stored run
+    before --backend was llvm's) is not a change; a backend this machine lacks is one line, exit 2,
+    before any work."""
+    from cli.main import _change, _versus, main
+    from conftest import _has
+    assert b.make(b.workloads()["spot"][0], (8, 8), 1, None, "cuda").render.backend == "cuda"
+    new = {"output": "RGBA", "backend": "cuda", "ours_ms": 5.0}
+    assert _change(new, {"output": "RGBA", "ours_ms": 10.0}, "ours_ms") is None
+    assert _versus(new, {"output": "RGBA", "ours_ms": 10.0}).strip() == "other"
+    assert _change(new, {"output": "RGBA", "backend": "cuda", "ours_ms": 10.0}, "ours_ms") == pytest.approx(-0.5)
+    if _has("cuda"):
+        pytest.skip("this machine has cuda: the missing-backend error is not reachable")
+    assert main(["bench", "--backend", "cuda", "--workload", "spot", "--size", "512"]) == 2
+    out, err = capsys.readouterr()
+    assert err.count("\n") == 1 and "backend 'cuda' needs an NVIDIA GPU" in err and "Traceback" not in err
+    assert "spot" not in out
