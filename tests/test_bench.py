@@ -107,4 +107,4 @@ def test_the_bench_runs_on_a_chosen_backend_and_compares_like_with_like(capsys):
     assert main(["bench", "--backend", "cuda", "--workload", "spot", "--size", "512"]) == 2
     out, err = capsys.readouterr()
     assert err.count("\n") == 1 and "backend 'cuda' needs an NVIDIA GPU" in err and "Traceback" not in err
-    assert "spot" not in out
+    assert out == ""                             # no limit measured, no header: nothing done
