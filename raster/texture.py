@@ -374,9 +374,7 @@ def texture(tex, uv, filter: str = "bilinear", wrap: str = "repeat", uv_dx=None,
     if filter in MIP_FILTERS:
         chans = _mip_lookup(T, tex, flat, uv.shape, filter, wrap, uv_dx, uv_dy, lod_bias)
     else:
-        t = T.Texture2f(T.TensorXf(np.ascontiguousarray(tex)), use_accel=False, migrate=False,
-                        filter_mode=_FILTER[filter], wrap_mode=_WRAP[wrap])
-        chans = t.eval(T.Array2f(flat[:, 0].tolist(), (1.0 - flat[:, 1]).tolist()))
+        chans = Texels(T.Float, tex, filter, wrap).eval(T.Float(flat[:, 0].tolist()), T.Float((1.0 - flat[:, 1]).tolist()))
     return np.stack([np.array(c) for c in chans], -1).reshape(uv.shape[:-1] + (tex.shape[2],)).astype(np.float32)
 
 
