@@ -224,18 +224,19 @@ class Texels:
         h, w, c = rgb.shape
         self.size, self.channels, self.filter, self.wrap = (w, h), c, filter, wrap
         self.stride = 1 << (c - 1).bit_length()
-        dtype = np.dtype(np.float64 if dr.type_v(F) == dr.VarType.Float64 else np.float32)
-        # Dr.Jit takes a numpy array's memory as it is, and makes a packet gather from memory not
-        # aligned to its packet (32 bytes here) separate gathers, one per channel (Dr.Jit-core's
-        # jitc_var_gather_packet, "unaligned"): Spot's shading kernel took 4.1-4.3 ms so, against
-        # 3.5-3.6 aligned (1024^2, four rounds of 11 frames each way, alternating, a throwaway script)
-        n = h * w * self.stride
-        buf = np.empty(n + 64 // dtype.itemsize, dtype)
-        skip = (-buf.ctypes.data % 64) // dtype.itemsize
-        padded = buf[skip:skip + n].reshape(h, w, self.stride)
-        padded[..., :c] = rgb
-        padded[..., c:] = 0.0
-        self.data, self._host = F(padded.reshape(-1)), buf       # (the memory Dr.Jit reads)
+        # The padding in a kernel (1.3 ms for Spot's 1024 x 1024 texels, 15 ms with its compile), where
+        # numpy's strided copy took 28 ms; and into memory Dr.Jit allocates: Dr.Jit takes a numpy
+        # array's memory as it is, and makes a packet gather from memory not aligned to its packet
+        # (32 bytes here) separate gathers, one per channel (Dr.Jit-core's jitc_var_gather_packet,
+        # "unaligned"): Spot's shading kernel took 4.1-4.3 ms so, against 3.5-3.6 aligned (1024^2,
+        # four rounds of 11 frames each way, alternating, a throwaway script)
+        dtype = np.float64 if dr.type_v(F) == dr.VarType.Float64 else np.float32
+        src = F(np.ascontiguousarray(rgb, dtype).reshape(-1))
+        i = dr.arange(dr.uint32_array_t(F), h * w * self.stride)
+        k = i & (self.stride - 1)
+        self.data = dr.select(k < c, dr.gather(F, src, (i >> (self.stride - 1).bit_length()) * c + k, k < c), 0.0)
+        dr.eval(self.data)
+        dr.sync_thread()                # (src reads rgb's own memory: done before rgb may go)
 
     def _wrap(self, i, n: int):
         """Integer texel coordinate i into [0, n): Dr.Jit's clamp, repeat (Euclidean modulo) and mirror
