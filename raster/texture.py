@@ -1,8 +1,9 @@
 """Texture mapping: every surface point maps through its (u, v) to a point of a 2D image.
 
 Images are read with OpenImageIO; 8-bit (and 16-bit integer) images are taken as
-sRGB and decoded to linear, float images are used as they are. Lookups use Dr.Jit's
-hardware-style ``Texture2f`` (the one Mitsuba's ``bitmap`` texture uses), so the
+sRGB and decoded to linear, float images are used as they are. Lookups are Dr.Jit's
+hardware-style ``Texture2f`` (the one Mitsuba's ``bitmap`` texture uses), bit for bit, written out
+with the texture's size compiled in (Texels), so the
 conventions are Mitsuba's: texel (i, j) has its centre at ((i + 0.5)/W, (j + 0.5)/H),
 ``nearest`` takes the texel containing the point, ``bilinear`` blends the four nearest
 texel centres, and ``repeat`` / ``clamp`` / ``mirror`` extend the image past [0, 1].
