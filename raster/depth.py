@@ -144,6 +144,10 @@ DIRECT_BINS = 2
 # and a pixel reads its tile's two cells as one packet of two, where it made a gather per cell (off:
 # for bench.experiments toggle)
 PAIR_CELLS = True
+# and the matrix is made with one lane per cell, in its layout: no (triangle, tile) pairs expanded
+# from the triangles' boxes, so no read-back of their count, no prefix sums and no scatter (off: the
+# pairs, as for more triangles; for bench.experiments toggle)
+DIRECT_LANES = True
 # At 1 spp, on a film whose width is a multiple of it, a lane of the tiled pass covers this many
 # pixels of a tile's row (0: one pixel a lane; for bench.experiments toggle). 2 and 4 were slower
 ROW_PIXELS = 8
@@ -261,6 +265,14 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, patt
     """
     S = len(pattern)
     fixed = coverage.fixed_pattern(pattern)
+    B = dr.width(big_idx)
+    if FROZEN_PASS and PACKED and FROZEN_DIRECT and _direct_lanes(B, width, height):
+        # the bins made in place and the pass, both replayed: nothing between them is read back
+        from .interpolate import _tables
+        tables = _tables(st)
+        return _frozen_direct(T.name, T.precision, big_idx, *[getattr(st, k) for k in _DIRECT_FIELDS], tables["depth"],
+                              tables["coverage"], width, height, tuple(map(tuple, fixed.tolist())), B, float(near),
+                              float(far))
     binned = _bins(T, st, big_idx, width, height, fixed)
     if binned is None:
         return dr.full(T.UInt64, EMPTY, width * height * S)
@@ -290,6 +302,27 @@ def _replayed(backend_name, precision, bins, start, size, depth_rows, coverage_r
                  size, B, width, height, np.array(fixed, dtype=np.int64), near, far)
 
 
+_DIRECT_FIELDS = ("bx0", "by0", "bx1", "by1", "x0", "y0", "x1", "y1", "x2", "y2")    # what _bins reads of st there
+
+
+def _replayed_direct(backend_name, precision, big_idx, *args):
+    """_bins (its cells made in place, DIRECT_LANES) and _pass as one recording: the screen triangles'
+    fields _DIRECT_FIELDS, their two tables, and the plain values that key a recording."""
+    n = len(_DIRECT_FIELDS)
+    (depth_rows, coverage_rows, width, height, fixed, B, near, far), fields = args[n:], args[:n]
+    T = backend.get(backend_name, precision)
+    st = _Tables(depth=depth_rows, coverage=coverage_rows)
+    st.__dict__.update(zip(_DIRECT_FIELDS, fields))
+    fixed = np.array(fixed, dtype=np.int64)
+    cells, _, _, _ = _bins(T, st, big_idx, width, height, fixed)
+    return _pass(T, st, cells, None, None, B, width, height, fixed, near, far)
+
+
+def _direct_lanes(B: int, width: int, height: int) -> bool:
+    """Whether _bins makes B big triangles' matrix with a lane per cell (DIRECT_LANES)."""
+    return 0 < B <= DIRECT_BINS and DIRECT_LANES and -(-width // TILE) * -(-height // TILE) * B < 2**31
+
+
 def _recording_key(*_, **__):
     """What else decides the frozen pass's kernels: the flags it reads, and the LLVM target its
     kernels compile for (backend.llvm_target: a replay launches the kernels it recorded)."""
@@ -302,6 +335,11 @@ def _recording_key(*_, **__):
 # anew (off: traced every frame; for bench.experiments toggle)
 FROZEN_PASS = True
 _frozen_pass = dr.freeze(_replayed, limit=32, warn_after=1000, state_fn=_recording_key)
+# and for at most DIRECT_BINS big triangles the binning too, whose trace was 0.2-0.3 ms of the host's
+# time a frame (off: the binning traced, the pass replayed; for bench.experiments toggle)
+FROZEN_DIRECT = True
+_frozen_direct = dr.freeze(_replayed_direct, limit=32, warn_after=1000,
+                           state_fn=lambda *a, **k: (_recording_key(), TRIVIAL_ACCEPT, DIRECT_LANES))
 
 
 def _pass(T: Types, st, bins, start, size, B: int, width: int, height: int, fixed: np.ndarray, near, far):
@@ -374,26 +412,41 @@ def _bins(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, fixed
     cells matrix[B t:B t + B], 0 where the triangle misses the tile, else its entry + 1. None where
     no tile has a triangle."""
     tx, ty = -(-width // TILE), -(-height // TILE)
-    # only the fields the binning reads (a Batch's gather traces every one), and none where every
-    # triangle is big (a full-screen quad: big_idx is then 0 .. n-1)
-    box = [st.bx0, st.by0, st.bx1, st.by1]
-    if not (ALL_BIG_AS_IS and dr.width(big_idx) == len(st)):
-        box = [dr.gather(type(v), v, big_idx) for v in box]
-    bx0, by0, bx1, by1 = box
-    t0x, t0y = bx0 // TILE, by0 // TILE
-    ntx, nty = bx1 // TILE - t0x + 1, by1 // TILE - t0y + 1
-    count, total = coverage.lane_count(T, ntx * nty)
-    owner, k = coverage.expand(T, count, total)             # one lane per (triangle, tile) pair
-    w = dr.maximum(dr.gather(T.UInt32, T.UInt32(ntx), owner), 1)     # (masked tail lanes gather 0: no SIGFPE)
-    cx = dr.gather(T.UInt32, T.UInt32(t0x), owner) + k % w
-    cy = dr.gather(T.UInt32, T.UInt32(t0y), owner) + k // w
+    B = dr.width(big_idx)
+    direct = B <= DIRECT_BINS
+    if _direct_lanes(B, width, height):
+        # lane = tile B + triangle, the matrix's own layout: a cell, kept where its tile lies in the
+        # triangle's box (read from st's evaluated fields: a gather from an expression of them would
+        # evaluate it in a kernel of its own)
+        lane = dr.arange(T.UInt32, tx * ty * B)
+        owner, tile = lane % B, lane // B
+        cx, cy = tile % tx, tile // tx
+        tri = dr.gather(T.UInt32, big_idx, owner)
+        b = [dr.gather(T.Int32, v, tri) // TILE for v in (st.bx0, st.by0, st.bx1, st.by1)]
+        inside = (T.Int32(cx) >= b[0]) & (T.Int32(cx) <= b[2]) & (T.Int32(cy) >= b[1]) & (T.Int32(cy) <= b[3])
+        total = None
+    else:
+        # only the fields the binning reads (a Batch's gather traces every one), and none where every
+        # triangle is big (a full-screen quad: big_idx is then 0 .. n-1)
+        box = [st.bx0, st.by0, st.bx1, st.by1]
+        if not (ALL_BIG_AS_IS and B == len(st)):
+            box = [dr.gather(type(v), v, big_idx) for v in box]
+        bx0, by0, bx1, by1 = box
+        t0x, t0y = bx0 // TILE, by0 // TILE
+        ntx, nty = bx1 // TILE - t0x + 1, by1 // TILE - t0y + 1
+        count, total = coverage.lane_count(T, ntx * nty)
+        owner, k = coverage.expand(T, count, total)             # one lane per (triangle, tile) pair
+        w = dr.maximum(dr.gather(T.UInt32, T.UInt32(ntx), owner), 1)     # (masked tail lanes gather 0: no SIGFPE)
+        cx = dr.gather(T.UInt32, T.UInt32(t0x), owner) + k % w
+        cy = dr.gather(T.UInt32, T.UInt32(t0y), owner) + k // w
+        tri = dr.gather(T.UInt32, big_idx, owner)             # each pair's screen triangle
+        inside = None
     # trivial reject (as llvmpipe's and nvdiffrast's binners do): a tile whose samples all lie
     # strictly outside one edge, judged exactly at the corners of its samples' extent
     xs = [(T.Int32(cx * TILE) << coverage.SUBPIXEL_BITS) + int(fixed[:, 0].min()),
           (T.Int32(cx * TILE + TILE - 1) << coverage.SUBPIXEL_BITS) + int(fixed[:, 0].max())]
     ys = [(T.Int32(cy * TILE) << coverage.SUBPIXEL_BITS) + int(fixed[:, 1].min()),
           (T.Int32(cy * TILE + TILE - 1) << coverage.SUBPIXEL_BITS) + int(fixed[:, 1].max())]
-    tri = dr.gather(T.UInt32, big_idx, owner)             # each pair's screen triangle
     keep, whole = T.Bool(True), T.Bool(True)
     # the edge functions at the four corners (exact in sign, as everywhere: coverage.edges_at)
     edges = coverage.edge_setup(*[dr.gather(type(v), v, tri) for v in (st.x0, st.y0, st.x1, st.y1, st.x2, st.y2)])
@@ -409,8 +462,11 @@ def _bins(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, fixed
     tile = cy * tx + cx
     # a bin entry: the triangle, with bit 31 set where the tile lies wholly inside it
     entry = tri | dr.select(whole, T.UInt32(WHOLE), 0)
-    B = dr.width(big_idx)
-    direct = B <= DIRECT_BINS
+    if inside is not None:
+        # each tile's row of the matrix is its bin, read in place: nothing read back (see below)
+        cells = dr.select(keep & inside, entry + 1, 0)                 # 0: the triangle misses the tile
+        dr.eval(cells)
+        return cells, None, None, B
     if tx * ty * B < 2**31 and (direct or MATRIX_BINS and tx * ty * B <= MATRIX_BINS * total):
         # few big triangles over many tiles: the bins as a tiles x triangles matrix, and no counting
         # sort (Dr.Jit's scatter_inc took 34 ns a pair here: 0.8-1.1 ms of the quad's 1024^2 frame,

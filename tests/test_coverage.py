@@ -205,7 +205,8 @@ def test_the_tiled_pass_and_the_candidate_pass_build_the_same_zbuffer(spp, seed,
     facing the camera and tilted (1/w then varies over them, up to 50x), with each way of building
     the bins: a counting sort, the (tile, triangle) matrix compressed, and the matrix's rows read in
     place (depth.DIRECT_BINS, there for up to two big triangles, whose two cells a pixel reads as one
-    packet; forced here for all twelve, and run as it is on the first two alone). On a 70 x 70 film
+    packet; forced here for all twelve, and run as it is on the first two alone), that matrix made
+    with a lane per cell (depth.DIRECT_LANES) and from the (triangle, tile) pairs. On a 70 x 70 film
     every tile row of the last column and row is partial; on 72 x 70, whose width is a multiple of the
     tile, a lane at 1 spp covers a row of a tile (depth.ROW_PIXELS), the last row of tiles partial.
     With every triangle a candidate their spans are long enough at 1 spp for lanes of up to four
@@ -251,11 +252,53 @@ def test_the_tiled_pass_and_the_candidate_pass_build_the_same_zbuffer(spp, seed,
         monkeypatch.setattr(depth, "UNROLLED_SAMPLES", unrolled)
         # the tiled pass's bins by counting sort (MATRIX_BINS 0), as a (tile, triangle) matrix
         # compressed, and as the matrix's rows in place (as it is for two triangles)
-        for matrix, direct in ((0, 0), (1 << 30, 0), (0, 1 << 30 if len(some) > 2 else two)):
+        # (the rows in place made with a lane per cell, depth.DIRECT_LANES, and from the pairs)
+        for matrix, direct, lanes in ((0, 0, True), (1 << 30, 0, True), (0, 1 << 30 if len(some) > 2 else two, True),
+                                      (0, 1 << 30 if len(some) > 2 else two, False)):
+            monkeypatch.setattr(depth, "DIRECT_LANES", lanes)
             tiled, mixed = vis(st, W, 0, matrix, direct), vis(st, W, 40 * 40, matrix, direct)
             assert (tiled != depth.EMPTY).mean() > 0.1           # (not an empty comparison)
             np.testing.assert_array_equal(tiled, candidates)
             np.testing.assert_array_equal(mixed, candidates)
+
+
+def test_the_frozen_direct_bins_and_pass_replay_what_the_traced_ones_compute(monkeypatch):
+    """With at most DIRECT_BINS big triangles the binning is recorded with the pass (depth.FROZEN_DIRECT):
+    five scenes of two big triangles at random depths (one over about half the film), on one film,
+    one recording, each replay the
+    keys of the binning and pass traced anew, bit for bit; a flag the binning reads (TRIVIAL_ACCEPT)
+    records it anew."""
+    from raster import backend, depth
+    n, W = 70, 72
+    T = backend.get(canon_scene([], n, 1).render.backend, "single")
+    pattern = coverage.sample_pattern(1)
+
+    def scene_st(seed):
+        rng = np.random.default_rng(200 + seed)
+        tris = rng.uniform(-20, n + 20, size=(2, 3, 2))
+        tris[0] = [[-10, -10], [n + 10, -10], [-10, n + 10]] + rng.uniform(-15, 15, size=(3, 2))   # half the film
+        depths = rng.uniform(1.0, 5.0, (2, 3))
+        sc = canon_scene([{"data": flat_mesh([t], n, depth=d[None])} for t, d in zip(tris, depths)], n, 1)
+        sc.film.width = W
+        return pipeline.geometry_stages(T, sc, [pipeline.geometry.object_mesh(o) for o in sc.objects])[1]
+
+    def vis(st, frozen):
+        monkeypatch.setattr(depth, "FROZEN_DIRECT", frozen)
+        monkeypatch.setattr(depth, "FROZEN_PASS", frozen)
+        monkeypatch.setattr(depth, "BIG_TRIANGLE", 0)
+        return np.array(depth.visibility(T, st, W, n, pattern, 0.1, 100.0))
+
+    before = depth._frozen_direct.n_recordings
+    for seed in range(5):
+        st = scene_st(seed)
+        frozen, traced = vis(st, True), vis(st, False)
+        assert (traced != depth.EMPTY).mean() > 0.1
+        np.testing.assert_array_equal(frozen, traced)
+    assert depth._frozen_direct.n_recordings <= before + 1          # replayed, not recorded five times
+    recorded = depth._frozen_direct.n_recordings
+    monkeypatch.setattr(depth, "TRIVIAL_ACCEPT", False)
+    np.testing.assert_array_equal(vis(st, True), vis(st, False))
+    assert depth._frozen_direct.n_recordings == recorded + 1
 
 
 def test_the_frozen_tiled_pass_replays_what_the_traced_one_computes(monkeypatch):
