@@ -237,7 +237,9 @@ class Texels:
         k = i & (self.stride - 1)
         self.data = dr.select(k < c, dr.gather(F, src, (i >> (self.stride - 1).bit_length()) * c + k, k < c), 0.0)
         dr.eval(self.data)
-        dr.sync_thread()                # (src reads rgb's own memory: done before rgb may go)
+        # src reads rgb's own memory, and the kernel may still run after this returns: kept with the
+        # texels, where a sync here would wait, in a render, for the z-buffer's kernels queued before
+        self._src = src
 
     def _wrap(self, i, n: int):
         """Integer texel coordinate i into [0, n): Dr.Jit's clamp, repeat (Euclidean modulo) and mirror
