@@ -264,10 +264,10 @@ def test_the_tiled_pass_and_the_candidate_pass_build_the_same_zbuffer(spp, seed,
 
 def test_the_frozen_direct_bins_and_pass_replay_what_the_traced_ones_compute(monkeypatch):
     """With at most DIRECT_BINS big triangles the binning is recorded with the pass (depth.FROZEN_DIRECT):
-    five scenes of two big triangles at random depths (one over about half the film), on one film,
-    one recording, each replay the
-    keys of the binning and pass traced anew, bit for bit; a flag the binning reads (TRIVIAL_ACCEPT)
-    records it anew."""
+    five scenes of one or two big triangles at random depths (one over about half the film) and up to
+    four small ones (so st's size varies), on one film: each scene's frozen pass, recorded or replaying
+    another's, and its replay give the keys of the binning and pass traced anew, bit for bit; a flag
+    the binning reads (TRIVIAL_ACCEPT) records it anew."""
     from raster import backend, depth
     n, W = 70, 72
     T = backend.get(canon_scene([], n, 1).render.backend, "single")
@@ -275,9 +275,10 @@ def test_the_frozen_direct_bins_and_pass_replay_what_the_traced_ones_compute(mon
 
     def scene_st(seed):
         rng = np.random.default_rng(200 + seed)
-        tris = rng.uniform(-20, n + 20, size=(2, 3, 2))
+        tris = rng.uniform(-20, n + 20, size=(2 + seed, 3, 2))
         tris[0] = [[-10, -10], [n + 10, -10], [-10, n + 10]] + rng.uniform(-15, 15, size=(3, 2))   # half the film
-        depths = rng.uniform(1.0, 5.0, (2, 3))
+        tris[2:] = tris[2:, :1] + rng.uniform(-4, 4, size=(seed, 3, 2))    # and small ones: st's size varies
+        depths = rng.uniform(1.0, 5.0, (2 + seed, 3))
         sc = canon_scene([{"data": flat_mesh([t], n, depth=d[None])} for t, d in zip(tris, depths)], n, 1)
         sc.film.width = W
         return pipeline.geometry_stages(T, sc, [pipeline.geometry.object_mesh(o) for o in sc.objects])[1]
@@ -285,16 +286,20 @@ def test_the_frozen_direct_bins_and_pass_replay_what_the_traced_ones_compute(mon
     def vis(st, frozen):
         monkeypatch.setattr(depth, "FROZEN_DIRECT", frozen)
         monkeypatch.setattr(depth, "FROZEN_PASS", frozen)
-        monkeypatch.setattr(depth, "BIG_TRIANGLE", 0)
+        monkeypatch.setattr(depth, "BIG_TRIANGLE", 30 * 30)
         return np.array(depth.visibility(T, st, W, n, pattern, 0.1, 100.0))
 
     before = depth._frozen_direct.n_recordings
     for seed in range(5):
         st = scene_st(seed)
-        frozen, traced = vis(st, True), vis(st, False)
+        traced, frozen = vis(st, False), vis(st, True)
+        recorded = depth._frozen_direct.n_recordings
+        again = vis(st, True)
+        assert depth._frozen_direct.n_recordings == recorded          # a replay
         assert (traced != depth.EMPTY).mean() > 0.1
         np.testing.assert_array_equal(frozen, traced)
-    assert depth._frozen_direct.n_recordings <= before + 1          # replayed, not recorded five times
+        np.testing.assert_array_equal(again, traced)
+    assert depth._frozen_direct.n_recordings < before + 5          # scenes replayed each other's recordings
     recorded = depth._frozen_direct.n_recordings
     monkeypatch.setattr(depth, "TRIVIAL_ACCEPT", False)
     np.testing.assert_array_equal(vis(st, True), vis(st, False))
