@@ -109,9 +109,34 @@ def pyramid(rgb: np.ndarray) -> list:
     return [lv.astype(np.float32) for lv in levels]
 
 
+def _padded(F, texels: np.ndarray):
+    """(data, stride, src): the (n, c) ``texels`` as one flat F array, each texel padded with zeros to
+    ``stride`` channels, the power of two at or above c, so that a texel is one packet gather (as
+    Dr.Jit's Texture2f stores them); ``src``, the array the padding kernel reads, is rgb's own
+    memory, for the caller to keep while that kernel may run.
+
+    The padding is a kernel (1.3 ms for Spot's 1024 x 1024 texels, 15 ms with its compile), where
+    numpy's strided copy took 28 ms, into memory Dr.Jit allocates. Dr.Jit takes a numpy array's
+    memory as it is, and makes a packet gather from memory not aligned to its packet (32 bytes here)
+    separate gathers, one per channel (Dr.Jit-core's jitc_var_gather_packet, "unaligned"): Spot's
+    shading kernel took 4.1-4.3 ms so, against 3.5-3.6 aligned (1024^2, four rounds of 11 frames each
+    way, alternating, a throwaway script). A sync after the kernel, in place of keeping ``src``,
+    would wait, in a render, for the z-buffer's kernels queued before."""
+    n, c = texels.shape
+    stride = 1 << (c - 1).bit_length()
+    dtype = np.float64 if dr.type_v(F) == dr.VarType.Float64 else np.float32
+    src = F(np.ascontiguousarray(texels, dtype).reshape(-1))
+    i = dr.arange(dr.uint32_array_t(F), n * stride)
+    k = i & (stride - 1)
+    data = dr.select(k < c, dr.gather(F, src, (i >> (stride - 1).bit_length()) * c + k, k < c), 0.0)
+    dr.eval(data)
+    return data, stride, src
+
+
 class MipMap:
-    """The pyramid packed into one flat array (level after level, row-major, c floats a texel), and the
-    lookups the mip filters make: bilinear at a per-lane level, trilinear, anisotropic."""
+    """The pyramid packed into one flat array (level after level, row-major, a texel's c floats padded
+    to a power of two: _padded), and the lookups the mip filters make: bilinear at a per-lane level,
+    trilinear, anisotropic."""
 
     def __init__(self, T: Types, rgb: np.ndarray, wrap: str):
         self.T, self.wrap = T, wrap
@@ -119,7 +144,8 @@ class MipMap:
         self.levels, self.channels = len(levels), rgb.shape[2]
         sizes = [lv.shape[:2] for lv in levels]
         offsets = np.cumsum([0] + [h * w for h, w in sizes[:-1]])
-        self.data = T.Float32(np.concatenate([lv.reshape(-1) for lv in levels]).tolist())
+        self.data, self.stride, self._src = _padded(T.Float32, np.concatenate([lv.reshape(-1, self.channels)
+                                                                               for lv in levels]))
         self.offset = T.UInt32([int(o) for o in offsets])
         self.width = T.Float32([float(w) for _, w in sizes])
         self.height = T.Float32([float(h) for h, _ in sizes])
@@ -151,15 +177,14 @@ class MipMap:
         base = dr.gather(T.UInt32, self.offset, level)
         F3 = dr.float32_array_t(T.Array3f)
         V = {1: F, 3: F3}.get(self.channels)
-        c = self.channels
+        c, stride = self.channels, self.stride
 
         def texel(ix, iy):
             i = base + T.UInt32(iy) * T.UInt32(w) + T.UInt32(ix)
-            if c == 3:
-                return dr.gather(F3, self.data, i)          # three floats in a row: one packet
             if c == 1:
                 return dr.gather(F, self.data, i)
-            return [dr.gather(F, self.data, i * c + k) for k in range(c)]
+            t = dr.gather(T.ArrayXf, self.data, i, shape=(stride, dr.width(i)))     # one packet
+            return F3(t[0], t[1], t[2]) if c == 3 else [t[k] for k in range(c)]
 
         t = [[texel(xs[a], ys[b]) for a in (0, 1)] for b in (0, 1)]
         if V is None:
@@ -224,22 +249,7 @@ class Texels:
     def __init__(self, F, rgb: np.ndarray, filter: str, wrap: str):
         h, w, c = rgb.shape
         self.size, self.channels, self.filter, self.wrap = (w, h), c, filter, wrap
-        self.stride = 1 << (c - 1).bit_length()
-        # The padding in a kernel (1.3 ms for Spot's 1024 x 1024 texels, 15 ms with its compile), where
-        # numpy's strided copy took 28 ms; and into memory Dr.Jit allocates: Dr.Jit takes a numpy
-        # array's memory as it is, and makes a packet gather from memory not aligned to its packet
-        # (32 bytes here) separate gathers, one per channel (Dr.Jit-core's jitc_var_gather_packet,
-        # "unaligned"): Spot's shading kernel took 4.1-4.3 ms so, against 3.5-3.6 aligned (1024^2,
-        # four rounds of 11 frames each way, alternating, a throwaway script)
-        dtype = np.float64 if dr.type_v(F) == dr.VarType.Float64 else np.float32
-        src = F(np.ascontiguousarray(rgb, dtype).reshape(-1))
-        i = dr.arange(dr.uint32_array_t(F), h * w * self.stride)
-        k = i & (self.stride - 1)
-        self.data = dr.select(k < c, dr.gather(F, src, (i >> (self.stride - 1).bit_length()) * c + k, k < c), 0.0)
-        dr.eval(self.data)
-        # src reads rgb's own memory, and the kernel may still run after this returns: kept with the
-        # texels, where a sync here would wait, in a render, for the z-buffer's kernels queued before
-        self._src = src
+        self.data, self.stride, self._src = _padded(F, rgb.reshape(-1, c))
 
     def _wrap(self, i, n: int):
         """Integer texel coordinate i into [0, n): Dr.Jit's clamp, repeat (Euclidean modulo) and mirror

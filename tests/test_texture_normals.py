@@ -7,7 +7,7 @@ import numpy as np
 import OpenImageIO as oiio
 import pytest
 
-from raster import geometry, pipeline, texture
+from raster import backend, geometry, pipeline, texture
 from raster.errors import RasterError
 from conftest import make_scene, plane_hits
 
@@ -116,8 +116,8 @@ def test_the_texels_lookup_is_dr_jits_texture_bit_for_bit(backend):
 
 def test_a_texel_is_one_packet_gather():
     """Dr.Jit takes a numpy array's memory as it is and turns a packet gather from memory not aligned
-    to its packet into one gather per channel; Texels aligns its texels (LLVM, several sizes: numpy's
-    alignment varies with the size)."""
+    to its packet into one gather per channel; Texels and the mip-map pad and align their texels
+    (LLVM, several sizes: numpy's alignment varies with the size)."""
     import re
     import drjit as dr
     for h, w in [(3, 5), (64, 64), (300, 257)]:
@@ -128,6 +128,14 @@ def test_a_texel_is_one_packet_gather():
             ir = "".join(k["ir"].getvalue() for k in dr.kernel_history() if k.get("ir") is not None)
         assert len(re.findall(r"call fastcc \[4 x <\d+ x float>\] @gather_4xf32", ir)) == 4, (h, w)
         assert "llvm.masked.gather" not in ir, (h, w)
+        # and the mip-map's texels, where a bilinear lookup at a level gathers each of its four so
+        mip = texture.MipMap(backend.get("llvm", "single"), np.ones((h, w, 3), np.float32), "repeat")
+        with dr.scoped_set_flag(dr.JitFlag.KernelHistory, True):
+            dr.kernel_history()
+            uv = dr.llvm.Float(np.linspace(0, 1, 40))
+            dr.eval(mip.bilinear(dr.zeros(dr.llvm.UInt32, 40), uv, uv))
+            ir = "".join(k["ir"].getvalue() for k in dr.kernel_history() if k.get("ir") is not None)
+        assert len(re.findall(r"call fastcc \[4 x <\d+ x float>\] @gather_4xf32", ir)) == 4, (h, w)
 
 
 def test_8bit_textures_are_srgb_decoded_and_float_ones_are_not(tmp_path):
