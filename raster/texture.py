@@ -35,6 +35,7 @@ import OpenImageIO as oiio
 from .backend import Types
 from .errors import RasterError, quiet_stderr
 from .primitive import callable_module
+from .resolve import packets
 
 _FILTER = {"nearest": dr.FilterMode.Nearest, "bilinear": dr.FilterMode.Linear}
 _WRAP = {"repeat": dr.WrapMode.Repeat, "clamp": dr.WrapMode.Clamp, "mirror": dr.WrapMode.Mirror}
@@ -112,7 +113,7 @@ def pyramid(rgb: np.ndarray) -> list:
 def _padded(F, texels: np.ndarray):
     """(data, stride, src): the (n, c) ``texels`` as one flat F array, each texel padded with zeros to
     ``stride`` channels, the power of two at or above c, so that a texel is one packet gather (as
-    Dr.Jit's Texture2f stores them); ``src``, the array the padding kernel reads, is rgb's own
+    Dr.Jit's Texture2f stores them); ``src``, the array the padding kernel reads, is ``texels``' own
     memory, for the caller to keep while that kernel may run.
 
     The padding is a kernel (1.3 ms for Spot's 1024 x 1024 texels, 15 ms with its compile), where
@@ -183,7 +184,7 @@ class MipMap:
             i = base + T.UInt32(iy) * T.UInt32(w) + T.UInt32(ix)
             if c == 1:
                 return dr.gather(F, self.data, i)
-            t = dr.gather(T.ArrayXf, self.data, i, shape=(stride, dr.width(i)))     # one packet
+            t = packets(self.data, i, stride)                                        # one packet
             return F3(t[0], t[1], t[2]) if c == 3 else [t[k] for k in range(c)]
 
         t = [[texel(xs[a], ys[b]) for a in (0, 1)] for b in (0, 1)]
@@ -267,11 +268,9 @@ class Texels:
     def _texel(self, I, ix, iy):
         U = dr.uint32_array_t(I)
         idx = U(self._wrap(iy, self.size[1])) * self.size[0] + U(self._wrap(ix, self.size[0]))
-        F = type(self.data)
         if self.stride == 1:
-            return [dr.gather(F, self.data, idx)]
-        m, double = _module(F)
-        t = dr.gather(m.ArrayXf64 if double else m.ArrayXf, self.data, idx, shape=(self.stride, dr.width(idx)))
+            return [dr.gather(type(self.data), self.data, idx)]
+        t = packets(self.data, idx, self.stride)
         return [t[k] for k in range(self.channels)]
 
     def eval(self, x, y):
