@@ -233,33 +233,70 @@ def row_spans(T: Types, st: ScreenTriangles, tri, py, band=(0, ONE - 1), reach=(
     pattern's: at 1 spp the single line y = py + 1/2, where the whole row [py, py + 1) would let a
     small triangle's candidates span pixels no sample of which it can reach); ``reach``: the same
     for the offsets in x.
+
+    In single precision (FLOAT32_SPANS) in Float32, from the vertices' offsets to the box's left edge
+    and the row's top, with the band and the slack widened in proportion to the offsets (_extent);
+    else in Float64, from the vertices themselves.
     """
-    F64 = dr.float64_array_t(T.Float)
     x0_, y0_, x1_, y1_, x2_, y2_, bx0, bx1 = rows(T, st, tri)
-    row = F64(T.Int32(py) << SUBPIXEL_BITS)
-    y0, y1 = row + band[0], row + band[1]
-    vx = [F64(x0_), F64(x1_), F64(x2_)]
-    vy = [F64(y0_), F64(y1_), F64(y2_)]
-    lo, hi = F64(math.inf), F64(-math.inf)
+    xs, ys = (x0_, x1_, x2_), (y0_, y1_, y2_)
+    row = T.Int32(py) << SUBPIXEL_BITS
+    if FLOAT32_SPANS and T.precision == "single":
+        left = bx0 << SUBPIXEL_BITS
+        # exact in Int32: the guard band keeps |x|, |y| < 2^30, and the box and row are on the film
+        dx, dy = [T.Float32(v - left) for v in xs], [T.Float32(v - row) for v in ys]
+        x0, x1 = _extent(dx, dy, T.Float32(0), band, reach, float32=True)
+        x0, x1 = x0 + bx0, x1 + bx0
+    else:
+        F64 = dr.float64_array_t(T.Float)
+        x0, x1 = _extent([F64(v) for v in xs], [F64(v) for v in ys], F64(row), band, reach)
+    return dr.maximum(x0, bx0), dr.minimum(x1, bx1)
+
+
+def _extent(vx, vy, row, band, reach, float32: bool = False):
+    """row_spans' pixels [x0, x1] before the clamp to the box, in the type of vx (the fixed-point x
+    and y of the three vertices; ``row`` the row's top): the exact extent, 4 units of slack either
+    side for the rounding of the crossings (Float64: some 1e-6 units).
+
+    ``float32``: vx, vy are Float32 offsets of magnitude at most M (the largest of them). Below 2^23
+    units they are the exact integers, and the extent is found to within 14 M 2^-24 units: the edge's
+    differences are exact, its slope one rounding, the crossing's product two (at most |vx[b] -
+    vx[a]| < 2M where the edge crosses the line), the sum one. Above 2^23 the offsets are rounded, by
+    at most d = M 2^-24 each: they are the vertices of a triangle within d of the true one, whose
+    points on a line of the band lie within d (in x and y) of this one's points in the band widened
+    by d; the band is so widened, by M 2^-22 + 1, and the slack is 4 + M 2^-19 units (under 20 units,
+    1/3,000 pixel, below 128 pixels' offsets: a wider span only where the extent ends that close to
+    a pixel's samples, and the same coverage, which the edge functions decide)."""
+    F = type(vx[0])
+    lo_band, hi_band, slack = row + band[0], row + band[1], 4
+    if float32:
+        m = dr.maximum(dr.maximum(dr.maximum(dr.abs(vx[0]), dr.abs(vx[1])), dr.abs(vx[2])),
+                       dr.maximum(dr.maximum(dr.abs(vy[0]), dr.abs(vy[1])), dr.abs(vy[2])))
+        widen = dr.fma(m, 2.0 ** -22, 1.0)
+        lo_band, hi_band, slack = lo_band - widen, hi_band + widen, dr.fma(m, 2.0 ** -19, 4.0)
+    lo, hi = F(math.inf), F(-math.inf)
     for k in range(3):
-        inside = (vy[k] >= y0) & (vy[k] <= y1)
+        inside = (vy[k] >= lo_band) & (vy[k] <= hi_band)
         lo = dr.select(inside, dr.minimum(lo, vx[k]), lo)
         hi = dr.select(inside, dr.maximum(hi, vx[k]), hi)
         a, b = k, (k + 1) % 3
         dy = vy[b] - vy[a]
-        # the edge's slope, one division for both crossings (the crossing's offset from vx[a] is within
-        # 2 ulp of it either way, some 1e-6 fixed-point units: far inside the slack below)
+        # the edge's slope, one division for both crossings
         slope = (vx[b] - vx[a]) / dr.select(dy != 0, dy, 1.0)
-        for yl in (y0, y1):
+        for yl in (lo_band, hi_band):
             crosses = (dy != 0) & (dr.minimum(vy[a], vy[b]) <= yl) & (dr.maximum(vy[a], vy[b]) >= yl)
             x = vx[a] + (yl - vy[a]) * slope
             lo = dr.select(crosses, dr.minimum(lo, x), lo)
             hi = dr.select(crosses, dr.maximum(hi, x), hi)
-    # pixel px holds samples at px ONE + reach: the pixels with one in [lo, hi] (4 units of slack
-    # for the rounding of the crossings)
-    x0 = dr.maximum(T.Int32(dr.ceil((lo - reach[1] - 4) * (1.0 / ONE))), bx0)
-    x1 = dr.minimum(T.Int32(dr.floor((hi - reach[0] + 4) * (1.0 / ONE))), bx1)
-    return x0, x1
+    # pixel px holds samples at px ONE + reach: the pixels with one in [lo, hi] widened by the slack
+    I = dr.int32_array_t(F)
+    return I(dr.ceil((lo - reach[1] - slack) * (1.0 / ONE))), I(dr.floor((hi - reach[0] + slack) * (1.0 / ONE)))
+
+
+# The row spans in Float32 in single precision, from offsets within the triangle's box (row_spans:
+# a Float64 operation is half as wide on AVX2, and 1/64 as fast on a consumer GPU); off: Float64,
+# as in double precision, for bench.experiments toggle
+FLOAT32_SPANS = True
 
 
 def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0, samples_per_pixel: int | None = None,

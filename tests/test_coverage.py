@@ -1,6 +1,8 @@
 """Coverage: exact sample counts, area, and watertightness (no sample covered twice, none missed)."""
 from __future__ import annotations
 
+import math
+
 import drjit as dr
 import numpy as np
 import pytest
@@ -437,6 +439,108 @@ def _screen(v):
     F64 = dr.float64_array_t(T.Float)
     return T, F64, SimpleNamespace(**{k: F64(v[:, j // 2, j % 2])
                                       for j, k in enumerate(("fx0", "fy0", "fx1", "fy1", "fx2", "fy2"))})
+
+
+def _span_triangles(rng, n: int, far: bool, film: int):
+    """n triangles in fixed point (Python ints, (n, 3, 2)) for the row-span test: small ones (0.05 to
+    60 pixels) anywhere on the film, a third of them with a vertex exactly on a sample's height or one
+    unit beside it; or ``far`` ones with a vertex up to 8,000 pixels off the film (offsets past 2^23,
+    where Float32 rounds them): a third with an edge through a sample exactly, a third slivers under
+    3 pixels high along their far edge, a third across the film with both ends off it."""
+    one = coverage.ONE
+    tris = []
+    for i in range(n):
+        if far:
+            near = rng.uniform(0, film, 2)
+            away = near + rng.uniform(-1, 1, 2) * rng.uniform(1000, 8000)
+            away = np.clip(away, -8000 + film / 2, 8000 + film / 2)
+            h = 10.0 ** rng.uniform(-2, 0.5)
+            v = np.array([away, near + [rng.uniform(-50, 50), h * rng.uniform(-1, 1)],
+                          near + [rng.uniform(-50, 50), h * rng.uniform(-1, 1)]])
+            if i % 3 == 1:
+                v[0, 1] = near[1] + h * rng.uniform(-1, 1)          # a sliver along its far edge
+            elif i % 3 == 2:                                        # one across the film, both ends off it
+                x = rng.uniform(1000, 6000, 2)
+                v = np.array([[-x[0], near[1]], [film + x[1], near[1] + h * rng.uniform(-1, 1)],
+                              [rng.uniform(0, film), near[1] + h * rng.uniform(-1, 1)]])
+        else:
+            size = 10.0 ** rng.uniform(-1.3, 1.8)
+            v = rng.uniform(0, film, (1, 2)) + size * rng.uniform(-1, 1, (3, 2))
+        t = [[int(round(c * one)) for c in q] for q in v]
+        if far and i % 3 == 0:
+            # an edge from a vertex 2^29 units away through a pixel's sample exactly (its left end on
+            # the row there): Float32's rounding of the far vertex moves the crossing by some 32 units
+            px, py = (int(c) for c in rng.integers(64, film - 64, 2))
+            P = (px * one + one // 2, py * one + one // 2)
+            u, v = int(rng.integers(3 * one, 9 * one)) | 1, int(rng.integers(1, 4 * one)) | 1
+            k = 2 ** 29 // u
+            t = [[P[0] - k * u, P[1] - k * v], [P[0] + u, P[1] + v], [P[0] + u + 5 * one, P[1] + v]]
+        if not far and i % 3 == 0:
+            t[1][1] = (t[1][1] // one) * one + one // 2 + int(rng.integers(-1, 2))   # on the centre line, or 1 unit off
+        tris.append(t)
+    return tris
+
+
+def _strip_extent(t, Y0, Y1):
+    """The exact x-extent (Fractions) of the closed triangle t cut to the strip Y0 <= y <= Y1, or None."""
+    from fractions import Fraction as Fr
+    xs = []
+    for k in range(3):
+        (ax, ay), (bx, by) = t[k], t[(k + 1) % 3]
+        if Y0 <= ay <= Y1:
+            xs.append(Fr(ax))
+        for yl in (Y0, Y1):
+            if ay != by and min(ay, by) <= yl <= max(ay, by):
+                xs.append(ax + Fr(yl - ay) * (bx - ax) / (by - ay))
+    return (min(xs), max(xs)) if xs else None
+
+
+@pytest.mark.parametrize("spp", [1, 4])
+@pytest.mark.parametrize("far", [False, True])
+@pytest.mark.parametrize("float32", [True, False])
+def test_row_spans_hold_every_pixel_the_triangle_can_cover(spp, far, float32, monkeypatch):
+    """The row spans (coverage.row_spans: single precision's Float32 offsets from the box's left edge
+    and the row's top, FLOAT32_SPANS, or Float64) against the exact extent of each triangle on each
+    row of its box: every pixel with a sample position inside the exact extent of the row's band of
+    sample heights is in the span, so no covered sample is lost; and for triangles within 128 pixels
+    of their box (offsets exact in Float32) the span is at most one pixel wider on either side, and
+    rarely wider at all. The far triangles, with a vertex thousands of pixels off the film, hold it
+    where Float32 rounds the offsets (Float32 with 4 units of slack alone, as Float64 has, fails
+    them)."""
+    from types import SimpleNamespace
+    monkeypatch.setattr(coverage, "FLOAT32_SPANS", float32)
+    film, one = 2048, coverage.ONE
+    T = backend.get(canon_scene([], 4, 1).render.backend, "single")
+    tris = _span_triangles(np.random.default_rng(7 + spp + 10 * far), 300, far, film)
+    fixed = coverage.fixed_pattern(coverage.sample_pattern(spp))
+    band = (int(fixed[:, 1].min()), int(fixed[:, 1].max()))
+    reach = (int(fixed[:, 0].min()), int(fixed[:, 0].max()))
+    box = [[max(min(q[0] for q in t) >> 16, 0), max(min(q[1] for q in t) >> 16, 0),
+            min(max(q[0] for q in t) >> 16, film - 1), min(max(q[1] for q in t) >> 16, film - 1)] for t in tris]
+    lanes = [(i, py) for i, b in enumerate(box) if b[0] <= b[2] for py in range(b[1], b[3] + 1)][:6000]
+    I = lambda a: T.Int32(np.asarray(a, dtype=np.int32))
+    st = SimpleNamespace(**{k: I([t[j // 2][j % 2] for t in tris]) for j, k in enumerate(("x0", "y0", "x1", "y1",
+                                                                                            "x2", "y2"))},
+                         bx0=I([b[0] for b in box]), bx1=I([b[2] for b in box]))
+    x0, x1 = coverage.row_spans(T, st, T.UInt32([i for i, _ in lanes]), I([py for _, py in lanes]), band, reach)
+    x0, x1 = np.array(x0), np.array(x1)
+    checked = wider = rounded = 0
+    for (i, py), a, b in zip(lanes, x0, x1):
+        t, (bx0, _, bx1, _) = tris[i], box[i]
+        ext = _strip_extent(t, py * one + band[0], py * one + band[1])
+        lo = max(math.ceil((ext[0] - reach[1]) / one), bx0) if ext else None
+        hi = min(math.floor((ext[1] - reach[0]) / one), bx1) if ext else None
+        if ext is None or lo > hi:
+            continue                                        # nothing to hold
+        checked += 1
+        assert a <= lo and b >= hi, (t, py, (a, b), (lo, hi))
+        if max(max(abs(q[0] - (bx0 << 16)), abs(q[1] - py * one)) for q in t) < 2 ** 23:
+            assert a >= lo - 1 and b <= hi + 1, (t, py, (a, b), (lo, hi))
+            wider += (a < lo) + (b > hi)
+        elif float32:
+            rounded += 1
+    assert checked > 400 and (rounded > 1000) == (far and float32)     # (the far offsets are rounded)
+    assert wider <= checked // 50                           # and rarely wider at all
 
 
 @pytest.mark.parametrize("scale", [1.0, 300.0, 2.0 ** 21])
