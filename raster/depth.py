@@ -266,24 +266,25 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, patt
     S = len(pattern)
     fixed = coverage.fixed_pattern(pattern)
     B = dr.width(big_idx)
-    if FROZEN_PASS and PACKED and FROZEN_DIRECT and _direct_lanes(B, width, height):
-        # the bins made in place and the pass, both replayed: nothing between them is read back
+    frozen = FROZEN_PASS and PACKED
+    if frozen:
         from .interpolate import _tables
-        tables = _tables(st)
-        return _frozen_direct(T.name, T.precision, big_idx, *[getattr(st, k) for k in _DIRECT_FIELDS], tables["depth"],
-                              tables["coverage"], width, height, tuple(map(tuple, fixed.tolist())), B, float(near),
-                              float(far))
+        tables = _tables(st)                             # (interpolate.prepare_rows built them)
+        # what both recordings read after their own inputs: the two tables and the plain values
+        # that key a recording
+        keyed = (tables["depth"], tables["coverage"], width, height, tuple(map(tuple, fixed.tolist())), B,
+                 float(near), float(far))
+    if frozen and FROZEN_DIRECT and _direct_lanes(B, width, height):
+        # the bins made in place and the pass, both replayed: nothing between them is read back
+        return _frozen_direct(T.name, T.precision, big_idx, *[getattr(st, k) for k in _DIRECT_FIELDS], *keyed)
     binned = _bins(T, st, big_idx, width, height, fixed)
     if binned is None:
         return dr.full(T.UInt64, EMPTY, width * height * S)
     bins, start, size, B = binned
-    if FROZEN_PASS and PACKED:
+    if frozen:
         # replayed: the pass's trace (two nested branches a cell, each sample's key) took 0.6-0.8 ms
         # of the host's time before its kernel's launch, every frame
-        from .interpolate import _tables
-        tables = _tables(st)                             # (interpolate.prepare_rows built them)
-        return _frozen_pass(T.name, T.precision, bins, start, size, tables["depth"], tables["coverage"],
-                            width, height, tuple(map(tuple, fixed.tolist())), B, float(near), float(far))
+        return _frozen_pass(T.name, T.precision, bins, start, size, *keyed)
     return _pass(T, st, bins, start, size, B, width, height, fixed, near, far)
 
 

@@ -120,22 +120,24 @@ def test_a_texel_is_one_packet_gather():
     (LLVM, several sizes: numpy's alignment varies with the size)."""
     import re
     import drjit as dr
-    for h, w in [(3, 5), (64, 64), (300, 257)]:
-        t = texture.Texels(dr.llvm.Float, np.ones((h, w, 3), np.float32), "bilinear", "repeat")
+
+    def ir_of(values):
+        """The LLVM IR of the kernels that evaluate ``values``."""
         with dr.scoped_set_flag(dr.JitFlag.KernelHistory, True):
             dr.kernel_history()
-            dr.eval(t.eval(dr.llvm.Float(np.linspace(0, 1, 40)), dr.llvm.Float(np.linspace(0, 1, 40))))
-            ir = "".join(k["ir"].getvalue() for k in dr.kernel_history() if k.get("ir") is not None)
-        assert len(re.findall(r"call fastcc \[4 x <\d+ x float>\] @gather_4xf32", ir)) == 4, (h, w)
+            dr.eval(values)
+            return "".join(k["ir"].getvalue() for k in dr.kernel_history() if k.get("ir") is not None)
+
+    packet = r"call fastcc \[4 x <\d+ x float>\] @gather_4xf32"
+    uv = dr.llvm.Float(np.linspace(0, 1, 40))
+    for h, w in [(3, 5), (64, 64), (300, 257)]:
+        t = texture.Texels(dr.llvm.Float, np.ones((h, w, 3), np.float32), "bilinear", "repeat")
+        ir = ir_of(t.eval(uv, uv))
+        assert len(re.findall(packet, ir)) == 4, (h, w)
         assert "llvm.masked.gather" not in ir, (h, w)
         # and the mip-map's texels, where a bilinear lookup at a level gathers each of its four so
         mip = texture.MipMap(backend.get("llvm", "single"), np.ones((h, w, 3), np.float32), "repeat")
-        with dr.scoped_set_flag(dr.JitFlag.KernelHistory, True):
-            dr.kernel_history()
-            uv = dr.llvm.Float(np.linspace(0, 1, 40))
-            dr.eval(mip.bilinear(dr.zeros(dr.llvm.UInt32, 40), uv, uv))
-            ir = "".join(k["ir"].getvalue() for k in dr.kernel_history() if k.get("ir") is not None)
-        assert len(re.findall(r"call fastcc \[4 x <\d+ x float>\] @gather_4xf32", ir)) == 4, (h, w)
+        assert len(re.findall(packet, ir_of(mip.bilinear(dr.zeros(dr.llvm.UInt32, 40), uv, uv)))) == 4, (h, w)
 
 
 def test_8bit_textures_are_srgb_decoded_and_float_ones_are_not(tmp_path):
