@@ -6,7 +6,8 @@ the edge functions are evaluated exactly in sign and zero:
     E_ab(p) = (b.x - a.x)(p.y - a.y) - (b.y - a.y)(p.x - a.x)
 
 in 64-bit integers (edge_functions, the definition) or, as the z-buffer does, in Float64 with an
-FMA (edge_functions_f64: the same signs and zeros, tested against exact integers).
+FMA (edge_functions_f64: the same signs and zeros, tested against exact integers), and in Float32 so
+for the triangles narrow enough that every difference is exact in Float32 (edge_setup, narrow).
 
 Exact arithmetic makes E_ba = -E_ab for every sample, so two triangles sharing an
 edge never both claim a sample strictly beside it; a sample exactly on an edge
@@ -600,9 +601,23 @@ def edge_functions_f64(x0, y0, x1, y1, x2, y2, px, py):
     return edges_at(edge_setup(x0, y0, x1, y1, x2, y2), px, py)
 
 
-def edge_setup(x0, y0, x1, y1, x2, y2):
+def edge_setup(x0, y0, x1, y1, x2, y2, float32: bool = False):
     """What edge_functions_f64 needs of a triangle, once per lane: per edge (a, dx, dy, top-left) in
-    Float64, opposite vertices 0, 1, 2. (Outside a loop over samples it is not recomputed per sample.)"""
+    Float64, opposite vertices 0, 1, 2. (Outside a loop over samples it is not recomputed per sample.)
+
+    ``float32``: the same edges in Float32 (a kept Int32, dx and dy Float32), for triangles narrow
+    enough (narrow) that every difference edges_at forms is an integer of at most 2^24 units, exact in
+    Float32: Kahan's determinant keeps its 2 ulp bound in any binary precision, so the signs and zeros
+    are exact as in Float64, with twice the lanes of a Float64 vector on AVX2 (and no Float64 on a GPU)."""
+    if float32:
+        F32 = dr.float32_array_t(type(x0))
+        v = [(x0, y0), (x1, y1), (x2, y2)]
+        out = []
+        for a, b in ((1, 2), (2, 0), (0, 1)):
+            (ax, ay), (bx, by) = v[a], v[b]
+            dx, dy = bx - ax, by - ay
+            out.append((ax, ay, F32(dx), F32(dy), top_left(dx, dy)))
+        return out
     F64 = dr.float64_array_t(type(x0))
     v = [(F64(x0), F64(y0)), (F64(x1), F64(y1)), (F64(x2), F64(y2))]
     out = []
@@ -613,13 +628,33 @@ def edge_setup(x0, y0, x1, y1, x2, y2):
     return out
 
 
+# The widest triangle, in fixed-point units in x and in y, whose edge functions edge_setup(float32=True)
+# may evaluate: a sample of its pixel box lies less than one pixel beyond its vertices, so each
+# difference edges_at forms is at most NARROW + ONE - 1 < 2^24 units, an integer exact in Float32
+NARROW = (1 << 24) - ONE
+
+
+def narrow(T: Types, st: ScreenTriangles):
+    """Whether the triangles st are at most NARROW units wide and high (their vertices' extents, in
+    UInt32: the guard band keeps a difference of two vertices under 2^31)."""
+    lo = lambda a, b, c: dr.minimum(dr.minimum(a, b), c)
+    hi = lambda a, b, c: dr.maximum(dr.maximum(a, b), c)
+    ex = T.UInt32(hi(st.x0, st.x1, st.x2)) - T.UInt32(lo(st.x0, st.x1, st.x2))
+    ey = T.UInt32(hi(st.y0, st.y1, st.y2)) - T.UInt32(lo(st.y0, st.y1, st.y2))
+    return (ex <= NARROW) & (ey <= NARROW)
+
+
 def edges_at(setup, px, py):
-    """(E_12, E_20, E_01) and the inside test at Int32 fixed-point samples (px, py), from edge_setup."""
-    F64 = type(setup[0][0])
-    X, Y = F64(px), F64(py)
+    """(E_12, E_20, E_01) and the inside test at Int32 fixed-point samples (px, py), from edge_setup
+    (Float64 or Float32: in Float32 the offsets to the edge's first vertex are taken in Int32, then
+    converted, where a Float32 sample position would be rounded)."""
+    F = type(setup[0][2])
+    float32 = dr.type_v(F) == dr.VarType.Float32
+    if not float32:
+        X, Y = F(px), F(py)
     es, inside = [], True
     for ax, ay, dx, dy, tl in setup:
-        rx, ry = X - ax, Y - ay
+        rx, ry = (F(px - ax), F(py - ay)) if float32 else (X - ax, Y - ay)
         w = dy * rx
         err = dr.fma(dy, rx, -w)
         e = dr.fma(dx, ry, -w) - err

@@ -83,15 +83,16 @@ def plane_rows(T: Types, st: ScreenTriangles, tri):
     return i32(0), i32(1), r[2], _join(r[3], r[4]), _join(r[5], r[6])
 
 
-def edge_inputs(T: Types, st: ScreenTriangles, tri):
-    """The edges (coverage.edge_setup) of the screen triangles ``tri``, from their packed coverage row."""
-    return coverage.edge_setup(*coverage.rows(T, st, tri)[:6])
+def edge_inputs(T: Types, st: ScreenTriangles, tri, float32: bool = False):
+    """The edges (coverage.edge_setup) of the screen triangles ``tri``, from their packed coverage row
+    (``float32``: in Float32, for triangles that coverage.narrow holds)."""
+    return coverage.edge_setup(*coverage.rows(T, st, tri)[:6], float32=float32)
 
 
-def triangle_inputs(T: Types, st: ScreenTriangles, tri):
+def triangle_inputs(T: Types, st: ScreenTriangles, tri, float32: bool = False):
     """What sample_key reads of the screen triangles ``tri``: their edges and their plane of 1/w;
     read once per lane, outside a loop over its samples."""
-    return edge_inputs(T, st, tri), plane_rows(T, st, tri)
+    return edge_inputs(T, st, tri, float32), plane_rows(T, st, tri)
 
 
 def plane_key(T: Types, p, tri, X, Y, near: float, far: float):
@@ -122,6 +123,11 @@ def sample_key(T: Types, st: ScreenTriangles, tri, X, Y, near: float, far: float
         p = (sti.x0, sti.y0, iw0, _join(ah, al), _join(bh, bl))
     key, in_range = plane_key(T, p, tri, X, Y, near, far)
     return key, covered & in_range
+
+
+# The candidate pass's edge functions in Float32, every triangle too wide for them (coverage.narrow)
+# sent to the tiled pass (off: Float64, as the tiled pass's; for bench.experiments toggle)
+FLOAT32_EDGES = True
 
 
 # Triangles whose bounding box holds at least this many pixels take the tiled pass (TILE x TILE
@@ -181,6 +187,11 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
         return dr.full(T.UInt64, EMPTY, width * height * S)
     area = (T.Int64(st.bx1 - st.bx0) + 1) * (T.Int64(st.by1 - st.by0) + 1)
     big = (area >= BIG_TRIANGLE) if S <= TILED_SLOTS else dr.full(T.Bool, False, len(st))
+    # the candidate pass's edge functions in Float32 (coverage.edge_setup): a triangle too wide for
+    # them, rare in a small box (a sliver, or one with a vertex far off the film), takes the tiled pass
+    f32_edges = FLOAT32_EDGES and PACKED and S <= TILED_SLOTS
+    if f32_edges:
+        big = big | ~coverage.narrow(T, st)
     # the big triangles' mask (compress's input) and each triangle's rows (the candidate pass's lane
     # count), evaluated with the packed tables below: each was a kernel of its own, to launch every
     # frame and to compile on a cold start
@@ -221,7 +232,7 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
     if P > 1 and held is not None:
         fixed = coverage.fixed_pattern(pattern)
         base = T.UInt32(py) * width + T.UInt32(px)
-        inputs = triangle_inputs(T, st, tri)
+        inputs = triangle_inputs(T, st, tri, f32_edges)
         for j, (X, Y) in enumerate(_row_samples(T.Int32(px), T.Int32(py), fixed, P)):
             key, covered = sample_key(T, st, tri, X, Y, near, far, inputs)
             dr.scatter_reduce(dr.ReduceOp.Min, vis, key, base + j, covered & (held > j), mode=dr.ReduceMode.Direct)
@@ -231,7 +242,7 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
     # fixed-point sample positions fit Int32 (the guard band keeps them under 2^30)
     I = T.Int32 if PACKED else T.Int64
     X0, Y0 = I(px) << coverage.SUBPIXEL_BITS, I(py) << coverage.SUBPIXEL_BITS
-    inputs = triangle_inputs(T, st, tri) if PACKED else None       # loop-invariant: read once
+    inputs = triangle_inputs(T, st, tri, f32_edges) if PACKED else None       # loop-invariant: read once
 
     def propose(s, ox, oy):
         """Sample s, at fixed-point offset (ox, oy) in the pixel, into the buffer."""

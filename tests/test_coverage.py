@@ -408,6 +408,98 @@ def test_float64_edge_functions_are_exact(scale):
     np.testing.assert_array_equal(np.array(inside), np.array(inside64))
 
 
+@pytest.mark.parametrize("seed", range(3))
+def test_float32_edge_functions_are_exact_on_narrow_triangles(seed):
+    """The candidate pass's Float32 edge functions (coverage.edge_setup(float32=True)) against exact
+    Python integers, on triangles up to coverage.NARROW units wide and high anywhere in the guard
+    band, and samples up to a unit less than a pixel beyond their vertices (as far as a sample of the
+    pixel box can lie): the same sign and the same zeros, with a third of the samples exactly on an
+    edge's line and a third one unit beside it, and the same inside test as the 64-bit integers.
+    Triangles exactly NARROW wide are narrow; one unit wider, not."""
+    from raster import backend
+    T = backend.get(canon_scene([], 4, 1).render.backend, "single")
+    rng = np.random.default_rng(seed)
+    n, N, ONE = 6000, coverage.NARROW, coverage.ONE
+    corner = rng.integers(-2 ** 29, 2 ** 29 - N, size=(n, 1, 2))
+    v = corner + rng.integers(0, N + 1, size=(n, 3, 2))
+    lo, hi = v.min(1), v.max(1)
+    p = rng.integers(lo - ONE + 1, hi + ONE)
+    # a sixth at the bound: edge v0 -> v1 of j steps (a, b), a < ONE, as long as N allows, and the
+    # sample one step beyond v1 on its line, E_01 = 0 at almost N + ONE units from v0
+    m = n // 6
+    a = rng.integers(ONE // 2, ONE, m)
+    b = rng.integers(1 - a, a)
+    j = N // a
+    c = corner[:m, 0]
+    v[:m, 0], v[:m, 1] = c, c + j[:, None] * np.stack([a, b], 1)
+    v[:m, 2] = c + np.stack([rng.integers(0, j * a + 1), np.zeros(m, int)], 1)
+    p[:m] = c + (j + 1)[:, None] * np.stack([a, b], 1)
+    lo, hi = v.min(1), v.max(1)
+    a, b = v[:, 1], v[:, 2]                                     # edge E_12: samples on its line
+    d = b - a
+    step = d // np.maximum(np.gcd(d[:, 0], d[:, 1]), 1)[:, None]
+    on = a + rng.integers(-3, 4, size=n)[:, None] * step
+    p[n // 3: 2 * n // 3] = on[n // 3: 2 * n // 3]
+    p[2 * n // 3:] = on[2 * n // 3:] + rng.integers(-1, 2, size=(n - 2 * n // 3, 2))
+    keep = ((p > lo - ONE) & (p < hi + ONE)).all(1)
+    v, p = v[keep], p[keep]
+    I = lambda x: T.Int32(x.astype(np.int32))
+    st = type("S", (), {k: I(v[:, j // 2, j % 2]) for j, k in enumerate(("x0", "y0", "x1", "y1", "x2", "y2"))})
+    assert np.array(coverage.narrow(T, st)).all()
+    e, inside = coverage.edges_at(coverage.edge_setup(st.x0, st.y0, st.x1, st.y1, st.x2, st.y2, float32=True),
+                                  I(p[:, 0]), I(p[:, 1]))
+    assert dr.type_v(e[0]) == dr.VarType.Float32
+    vi = v.astype(object)
+    for i, (ka, kb) in enumerate(((1, 2), (2, 0), (0, 1))):
+        A, B, P = vi[:, ka], vi[:, kb], p.astype(object)
+        exact = (B[:, 0] - A[:, 0]) * (P[:, 1] - A[:, 1]) - (B[:, 1] - A[:, 1]) * (P[:, 0] - A[:, 0])
+        got = np.array(e[i])
+        np.testing.assert_array_equal(np.sign(got), np.sign(exact.astype(float)), err_msg=f"edge {i}")
+        assert ((got == 0) == (exact == 0)).all()
+    assert (np.array(e[0]) == 0).sum() > 300 and (np.array(e[2])[:m] == 0).sum() > 0.9 * m   # the on-edge cases
+    _, inside64 = coverage.edge_functions(st, T.Int64(p[:, 0]), T.Int64(p[:, 1]))
+    np.testing.assert_array_equal(np.array(inside), np.array(inside64))
+    for extent, expected in ((N, True), (N + 1, False)):
+        w = np.array([[[0, 0], [extent, 1], [3, 2]], [[5, 0], [6, extent], [7, 1]]]) + corner[:2]
+        st = type("S", (), {k: I(w[:, j // 2, j % 2]) for j, k in enumerate(("x0", "y0", "x1", "y1", "x2", "y2"))})
+        assert (np.array(coverage.narrow(T, st)) == expected).all(), extent
+
+
+@pytest.mark.parametrize("spp", [1, 4])
+def test_triangles_too_wide_for_float32_edges_take_the_tiled_pass(spp, monkeypatch):
+    """A triangle whose box on the film is small but whose vertices reach far beyond it (a vertex
+    thousands of pixels off the film, a sliver of 3 rows and 300 pixels) is too wide for the candidate
+    pass's Float32 edge functions: it takes the tiled pass, and the z-buffer is the same, bit for bit,
+    as with Float64 edge functions in the candidate pass (depth.FLOAT32_EDGES off)."""
+    from raster import depth
+    rng = np.random.default_rng(spp)
+    n = 320
+    far = [[(-3000.0 - 7 * k, 40.3 + k), (6.7 + k, 41.9 + k), (3.1 + k, 44.6 + k)] for k in range(6)]
+    slivers = [[(10.2, 100.1 + 4 * k), (310.6 - k, 101.3 + 4 * k), (150.4, 102.2 + 4 * k)] for k in range(4)]
+    small = list(rng.uniform(20, 300, (1, 1, 2)) + rng.uniform(-6, 6, (40, 3, 2)))
+    objs = [{"data": flat_mesh([t], n, depth=rng.uniform(1.0, 5.0))} for t in far + slivers + small]
+    sc = canon_scene(objs, n, spp)
+    T = backend.get(sc.render.backend, "single")
+    _, st = pipeline.geometry_stages(T, sc, [pipeline.geometry.object_mesh(o) for o in sc.objects])
+    box = (np.array(st.bx1) - np.array(st.bx0) + 1) * (np.array(st.by1) - np.array(st.by0) + 1)
+    wide = ~np.array(coverage.narrow(T, st))
+    assert wide.sum() == len(far) + len(slivers) and (box[wide] < depth.BIG_TRIANGLE).all()
+    pattern = coverage.sample_pattern(spp)
+    seen = []
+    candidates = coverage.candidates
+
+    def spy(T, st, *a, subset=None, **k):
+        seen.append(np.arange(len(st)) if subset is None else np.array(subset))
+        return candidates(T, st, *a, subset=subset, **k)
+    monkeypatch.setattr(coverage, "candidates", spy)
+    vis = np.array(depth.visibility(T, st, n, n, pattern, 0.1, 100.0))
+    assert len(seen) == 1 and len(seen[0]) == len(small) and not wide[seen[0]].any()
+    monkeypatch.setattr(depth, "FLOAT32_EDGES", False)
+    np.testing.assert_array_equal(np.array(depth.visibility(T, st, n, n, pattern, 0.1, 100.0)), vis)
+    assert len(seen) == 2 and len(seen[1]) == len(st) - (box >= depth.BIG_TRIANGLE).sum()
+    assert (vis != depth.EMPTY).sum() > 500
+
+
 def _triangles_and_points(scale, n=400):
     """Random triangles of 1e-3 to 1e3 pixels near (scale, scale) (the first four of zero area) and a
     point in or around each (inside, or beyond one or two edges): (v (n, 3, 2), p (n, 2), w (n, 3))."""
