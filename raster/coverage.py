@@ -300,14 +300,41 @@ def _extent(vx, vy, row, band, reach, float32: bool = False):
 FLOAT32_SPANS = True
 
 
+def band_rows(T: Types, st: ScreenTriangles, pattern: np.ndarray | None = None):
+    """(first, count): each triangle's first row (Int32) and how many rows (UInt64, at least 1) of its
+    bounding box can hold a covered sample: with the sample ``pattern`` (BAND_ROWS), the rows py whose
+    band of sample heights [py ONE + lo, py ONE + hi] meets the triangle's extent [y_min, y_max] in y,
+
+        ceil((y_min - hi) / ONE) <= py <= floor((y_max - lo) / ONE),
+
+    in Int32 (an arithmetic shift floors); at 1 spp the band is the pixel centres' line, which 14-25%
+    of a small triangle's box rows miss (the spheres', the Bunny's at 1024^2). A triangle whose box
+    holds no such row keeps one row of it, whose span is empty, since expand takes no item of 0."""
+    if pattern is None or not BAND_ROWS:
+        return st.by0, T.UInt64(st.by1 - st.by0 + 1)
+    fixed = fixed_pattern(pattern)
+    lo, hi = int(fixed[:, 1].min()), int(fixed[:, 1].max())
+    y_min = dr.minimum(dr.minimum(st.y0, st.y1), st.y2)
+    y_max = dr.maximum(dr.maximum(st.y0, st.y1), st.y2)
+    first = dr.minimum(dr.maximum(-((hi - y_min) >> SUBPIXEL_BITS), st.by0), st.by1)
+    last = dr.minimum((y_max - lo) >> SUBPIXEL_BITS, st.by1)
+    return first, T.UInt64(dr.maximum(last - first + 1, 1))
+
+
+# candidates' rows cut to the band of the pattern's sample heights (band_rows; off: every row of the
+# box, for bench.experiments toggle)
+BAND_ROWS = True
+
+
 def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0, samples_per_pixel: int | None = None,
-               pattern: np.ndarray | None = None, subset=None, row_counts=None, per_lane: int = 1):
+               pattern: np.ndarray | None = None, subset=None, rows=None, per_lane: int = 1):
     """Expand every triangle (of ``subset``, indices into st, if given) into (triangle, pixel, sample)
-    lanes: per row of its bounding box, the span of pixels it can reach (row_spans), so that a large
-    triangle does not test its whole box.
+    lanes: per row of its bounding box that its samples can reach (band_rows), the span of pixels it
+    can reach (row_spans), so that a large triangle does not test its whole box.
 
     Returns (tri: UInt32 index into st, px: Int32, py: Int32, s: UInt32), one lane per sample of every
-    pixel of every span. With the sample ``pattern``, spans are cut to the band of its samples' heights.
+    pixel of every span. With the sample ``pattern``, rows and spans are cut to the band of its
+    samples' heights. ``rows``: band_rows(T, st, pattern), evaluated by the caller (else made here).
     ``per_lane`` P > 1 (at one sample a lane): where the spans average at least SPAN_MIN_AVERAGE
     pixels, one lane per P pixels of a span instead, and the fourth value is how many of px .. px + P
     - 1 the lane holds (1 .. P; a span's last lane may hold fewer); elsewhere one lane a pixel, and
@@ -317,12 +344,17 @@ def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0, 
     if n == 0:
         z = dr.zeros(T.UInt32, 0)
         return z, T.Int32(z), T.Int32(z), z
-    by0, by1 = (st.by0, st.by1) if subset is None else (dr.gather(T.Int32, v, subset) for v in (st.by0, st.by1))
-    # (row_counts: each triangle's by1 - by0 + 1, evaluated as UInt64 by the caller, for subset None)
-    bh, n_rows = lane_count(T, by1 - by0 + 1) if row_counts is None else (row_counts, int(dr.sum(row_counts)[0]))
+    if rows is None:
+        rows = band_rows(T, st, pattern)
+        dr.eval(*rows)                  # one kernel (the rows' first row is gathered below)
+    first, count = rows
+    if subset is None:
+        bh, n_rows = count, int(dr.sum(count)[0])
+    else:
+        bh, n_rows = lane_count(T, dr.gather(T.UInt64, count, subset))
     owner, ly = expand(T, bh, n_rows)
     tri_r = owner if subset is None else dr.gather(T.UInt32, subset, owner)
-    py_r = dr.gather(T.Int32, st.by0, tri_r) + T.Int32(ly)
+    py_r = dr.gather(T.Int32, first, tri_r) + T.Int32(ly)
     if pattern is None:
         x0, x1 = row_spans(T, st, tri_r, py_r)
     else:

@@ -192,11 +192,11 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
     f32_edges = FLOAT32_EDGES and PACKED and S <= TILED_SLOTS
     if f32_edges:
         big = big | ~coverage.narrow(T, st)
-    # the big triangles' mask (compress's input) and each triangle's rows (the candidate pass's lane
-    # count), evaluated with the packed tables below: each was a kernel of its own, to launch every
-    # frame and to compile on a cold start
-    rows_n = T.UInt64(st.by1 - st.by0 + 1) if COUNTS_WITH_TABLES else None
-    also = (big, rows_n) if COUNTS_WITH_TABLES else ()
+    # the big triangles' mask (compress's input) and each triangle's first row and row count (the
+    # candidate pass's, coverage.band_rows), evaluated with the packed tables below: each was a
+    # kernel of its own, to launch every frame and to compile on a cold start
+    band = coverage.band_rows(T, st, pattern) if COUNTS_WITH_TABLES else None
+    also = (big, *band) if COUNTS_WITH_TABLES else ()
     if PACKED:
         # the z-buffer's rows, and the fragments' core rows of the same triangles, in one kernel
         from . import interpolate
@@ -225,7 +225,7 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
     # gathered once per pixel (once per lane's P pixels), not once per sample.
     tri, px, py, held = coverage.candidates(T, st, 1, allocated, samples_per_pixel=S, pattern=pattern,
                                             subset=small_idx if n_big else None,
-                                            row_counts=None if n_big else rows_n,    # (None: COUNTS_WITH_TABLES off)
+                                            rows=band,      # (None: COUNTS_WITH_TABLES off)
                                             per_lane=P)
     if dr.width(tri) == 0:
         return vis

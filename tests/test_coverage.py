@@ -635,6 +635,42 @@ def test_row_spans_hold_every_pixel_the_triangle_can_cover(spp, far, float32, mo
     assert wider <= checked // 50                           # and rarely wider at all
 
 
+@pytest.mark.parametrize("spp", [1, 4])
+@pytest.mark.parametrize("far", [False, True])
+def test_band_rows_are_exactly_the_rows_whose_samples_can_meet_the_triangle(spp, far):
+    """The candidate pass's rows (coverage.band_rows) against each triangle's exact extent in y: the
+    rows of its box whose band of sample heights meets the closed triangle, no row fewer (a covered
+    sample would be lost) and none more; where no row's band meets it, one row of its box. Small
+    triangles with a vertex exactly on a sample's height or a unit beside it, and far ones, with a
+    vertex thousands of pixels off the film."""
+    from types import SimpleNamespace
+    film, one = 2048, coverage.ONE
+    T = backend.get(canon_scene([], 4, 1).render.backend, "single")
+    tris = _span_triangles(np.random.default_rng(3 + spp + 10 * far), 400, far, film)
+    pattern = coverage.sample_pattern(spp)
+    fixed = coverage.fixed_pattern(pattern)
+    lo, hi = int(fixed[:, 1].min()), int(fixed[:, 1].max())
+    box = [(max(min(q[1] for q in t) >> 16, 0), min(max(q[1] for q in t) >> 16, film - 1)) for t in tris]
+    keep = [i for i, t in enumerate(tris) if box[i][0] <= box[i][1] and
+            max(min(q[0] for q in t) >> 16, 0) <= min(max(q[0] for q in t) >> 16, film - 1)]
+    tris, box = [tris[i] for i in keep], [box[i] for i in keep]
+    I = lambda a: T.Int32(np.asarray(a, dtype=np.int32))
+    st = SimpleNamespace(**{k: I([t[j // 2][j % 2] for t in tris]) for j, k in enumerate(("x0", "y0", "x1", "y1",
+                                                                                            "x2", "y2"))},
+                         by0=I([b[0] for b in box]), by1=I([b[1] for b in box]))
+    first, count = (np.array(v) for v in coverage.band_rows(T, st, pattern))
+    cut = empty = 0
+    for t, (by0, by1), f, c in zip(tris, box, first, count):
+        rows = [py for py in range(by0, by1 + 1) if _strip_extent(t, py * one + lo, py * one + hi) is not None]
+        if rows:
+            assert (f, c) == (rows[0], len(rows)) and rows == list(range(rows[0], rows[-1] + 1)), (t, rows, f, c)
+        else:
+            assert c == 1 and by0 <= f <= by1, (t, f, c)
+            empty += 1
+        cut += by1 - by0 + 1 - max(len(rows), 1)
+    assert len(tris) > 250 and cut > len(tris) // 10 and empty > 0    # (rows were cut, some to none)
+
+
 @pytest.mark.parametrize("scale", [1.0, 300.0, 2.0 ** 21])
 def test_plane_barycentrics_are_the_exact_barycentrics(scale):
     """The fragments' screen barycentrics from each triangle's Float64 planes (barycentric_plane)
