@@ -6,8 +6,9 @@ the edge functions are evaluated exactly in sign and zero:
     E_ab(p) = (b.x - a.x)(p.y - a.y) - (b.y - a.y)(p.x - a.x)
 
 in 64-bit integers (edge_functions, the definition) or, as the z-buffer does, in Float64 with an
-FMA (edge_functions_f64: the same signs and zeros, tested against exact integers), and in Float32 so
-for the triangles narrow enough that every difference is exact in Float32 (edge_setup, narrow).
+FMA (edge_functions_f64: the same signs and zeros, tested against exact integers); the candidate
+pass does so in Float32 for the triangles narrow enough that every difference is exact in Float32
+(edge_setup, narrow).
 
 Exact arithmetic makes E_ba = -E_ab for every sample, so two triangles sharing an
 edge never both claim a sample strictly beside it; a sample exactly on an edge
@@ -641,22 +642,14 @@ def edge_setup(x0, y0, x1, y1, x2, y2, float32: bool = False):
     enough (narrow) that every difference edges_at forms is an integer of at most 2^24 units, exact in
     Float32: Kahan's determinant keeps its 2 ulp bound in any binary precision, so the signs and zeros
     are exact as in Float64, with twice the lanes of a Float64 vector on AVX2 (and no Float64 on a GPU)."""
-    if float32:
-        F32 = dr.float32_array_t(type(x0))
-        v = [(x0, y0), (x1, y1), (x2, y2)]
-        out = []
-        for a, b in ((1, 2), (2, 0), (0, 1)):
-            (ax, ay), (bx, by) = v[a], v[b]
-            dx, dy = bx - ax, by - ay
-            out.append((ax, ay, F32(dx), F32(dy), top_left(dx, dy)))
-        return out
-    F64 = dr.float64_array_t(type(x0))
-    v = [(F64(x0), F64(y0)), (F64(x1), F64(y1)), (F64(x2), F64(y2))]
+    F = (dr.float32_array_t if float32 else dr.float64_array_t)(type(x0))
+    # (in Float32 the vertices stay Int32: edges_at takes the samples' offsets to them in Int32)
+    v = [(x0, y0), (x1, y1), (x2, y2)] if float32 else [(F(x0), F(y0)), (F(x1), F(y1)), (F(x2), F(y2))]
     out = []
     for a, b in ((1, 2), (2, 0), (0, 1)):
         (ax, ay), (bx, by) = v[a], v[b]
         dx, dy = bx - ax, by - ay
-        out.append((ax, ay, dx, dy, top_left(dx, dy)))
+        out.append((ax, ay, F(dx), F(dy), top_left(dx, dy)))
     return out
 
 

@@ -705,7 +705,6 @@ def test_float32_plane_barycentrics_stay_within_their_bound(scale):
     pixels from the origin as at 1. The clamped lambda sums to 1 within 2^-21, and zero area
     gives the centroid."""
     from fractions import Fraction as Fr
-    import drjit as dr
     v, p, w = _triangles_and_points(scale)
     T, F64, st = _screen(v)
     F = T.Float32
