@@ -3,6 +3,7 @@
     python -m bench.experiments frame "full-screen quad|sphere 81,920" [--size 512|1024|1080p|WxH] [--repeats 25]
     python -m bench.experiments coverage base|noedge|noatomic "full-screen quad|sphere 81,920"
     python -m bench.experiments shading f64|f32
+    python -m bench.experiments ladder "full-screen quad|spot" [--size 1024] [--repeats 11]
     python -m bench.experiments gathers
     python -m bench.experiments width 16|8
     python -m bench.experiments tiling "WORKLOAD|..." 1024,256,64,16
@@ -88,6 +89,47 @@ def shading_variant(variant: str) -> None:
                      "zero": lambda f, m, l: type(f.position)(0, 0, 0)}.items():
         pipeline.render(sc, shader=fn)
         print(f"{variant} {name}: shading kernel {1e3 * _stage(sc, 'shading', fn, 5):.2f} ms")
+
+
+# The ladder's shaders, each reading one more of the fragment's inputs than the one before it:
+# nothing (the key's read and the RGBA's write), the view depth w (the core row and the screen
+# planes: barycentrics and their one division), the surface point (w times the camera ray), the view
+# vector (normalised), the normal (the normal rows, interpolated and normalised), and Blinn-Phong.
+LADDER = {"nothing": lambda f, m, l: type(f.position)(0, 0, 0), "depth": shade.depth,
+          "position": lambda f, m, l: f.position, "view": lambda f, m, l: f.view,
+          "normal": shade.normal, "blinn-phong": None}
+
+
+def ladder(names: str, size: str = "1024", repeats: int = 11) -> None:
+    """The 1-spp shading kernel (the frame's last kernel of one lane per pixel, which writes the RGBA)
+    under LADDER's shaders, in turns within one process (kernel history): what each input of the
+    fragment adds to it."""
+    for n in names.split("|"):
+        doc, spp = b.workloads()[n]
+        dims = b.SIZES.get(size) or tuple(int(v) for v in size.split("x"))
+        sc = b.make(doc, dims, spp, b.RATES.get(n))
+        if spp != 1:
+            raise SystemExit(f"ladder: {n!r} has {spp} spp; the ladder times the 1-spp shading kernel")
+        times = {k: [] for k in LADDER}
+        for k, fn in LADDER.items():                                 # compile each first
+            pipeline.render(sc, shader=fn, z=False)
+        for _ in range(repeats):
+            for k, fn in LADDER.items():
+                history = []
+                real = dr.kernel_history
+                dr.kernel_history = lambda: history.append(real()) or history[-1]   # the render's own read
+                try:
+                    pipeline.render(sc, shader=fn, z=False, kernel_stats=True)
+                finally:
+                    dr.kernel_history = real
+                pixels = [h for h in history[-1] if h.get("type") == dr.KernelType.JIT
+                          and h.get("size") == dims[0] * dims[1]]
+                times[k].append(pixels[-1]["execution_time"])
+        prev = 0.0
+        for k, ts in times.items():
+            m = statistics.median(ts)
+            print(f"{n:<18} {size} {k:<12} shading kernel {m:6.2f} ms  (+{m - prev:5.2f})")
+            prev = m
 
 
 def gathers() -> None:
@@ -324,6 +366,8 @@ def main() -> None:
     c.add_argument("names")
     s = sub.add_parser("shading"); s.add_argument("variant", choices=["f64", "f32"])
     sub.add_parser("gathers")
+    d = sub.add_parser("ladder"); d.add_argument("names"); d.add_argument("--size", default="1024")
+    d.add_argument("--repeats", type=int, default=11)
     o = sub.add_parser("stores"); o.add_argument("--counts", default="1,4,8,10,12,16,24")
     w = sub.add_parser("width"); w.add_argument("lanes", type=int, choices=[8, 16])
     g = sub.add_parser("tiling"); g.add_argument("names"); g.add_argument("thresholds")
@@ -348,6 +392,8 @@ def main() -> None:
         without_z(a.names, a.size, a.repeats)
     elif a.what == "toggle":
         toggle(a.flag, a.names, a.size, a.repeats, a.z)
+    elif a.what == "ladder":
+        ladder(a.names, a.size, a.repeats)
     elif a.what == "gathers":
         gathers()
     elif a.what == "stores":
