@@ -104,12 +104,18 @@ def ladder(names: str, size: str = "1024", repeats: int = 11) -> None:
     """The 1-spp shading kernel (the frame's last kernel of one lane per pixel, which writes the RGBA)
     under LADDER's shaders, in turns within one process (kernel history): what each input of the
     fragment adds to it."""
+    import sys
+    known = b.workloads()
     for n in names.split("|"):
-        doc, spp = b.workloads()[n]
+        if n not in known or known[n][1] != 1:
+            why = "is not a workload" if n not in known else f"has {known[n][1]} spp"
+            print(f"ladder: {n!r} {why}; the ladder times the 1-spp shading kernel of one of: "
+                  + ", ".join(k for k, (_, spp) in known.items() if spp == 1), file=sys.stderr)
+            sys.exit(2)
+    for n in names.split("|"):
+        doc, spp = known[n]
         dims = b.SIZES.get(size) or tuple(int(v) for v in size.split("x"))
         sc = b.make(doc, dims, spp, b.RATES.get(n))
-        if spp != 1:
-            raise SystemExit(f"ladder: {n!r} has {spp} spp; the ladder times the 1-spp shading kernel")
         times = {k: [] for k in LADDER}
         for k, fn in LADDER.items():                                 # compile each first
             pipeline.render(sc, shader=fn, z=False)
