@@ -149,10 +149,10 @@ def setup(T: Types, t: Triangles, width: int, height: int) -> ScreenTriangles:
     area = dr.abs(area)
     x0, y0 = xs[0], ys[0]
     # Pixel i holds samples in [i, i + 1): the box of pixels that can hold a covered sample.
-    bx0 = dr.maximum(dr.minimum(dr.minimum(x0, x1), x2) >> SUBPIXEL_BITS, 0)
-    by0 = dr.maximum(dr.minimum(dr.minimum(y0, y1), y2) >> SUBPIXEL_BITS, 0)
-    bx1 = dr.minimum(dr.maximum(dr.maximum(x0, x1), x2) >> SUBPIXEL_BITS, width - 1)
-    by1 = dr.minimum(dr.maximum(dr.maximum(y0, y1), y2) >> SUBPIXEL_BITS, height - 1)
+    bx0 = dr.maximum(_lo(x0, x1, x2) >> SUBPIXEL_BITS, 0)
+    by0 = dr.maximum(_lo(y0, y1, y2) >> SUBPIXEL_BITS, 0)
+    bx1 = dr.minimum(_hi(x0, x1, x2) >> SUBPIXEL_BITS, width - 1)
+    by1 = dr.minimum(_hi(y0, y1, y2) >> SUBPIXEL_BITS, height - 1)
     st = ScreenTriangles(x0, y0, x1, y1, x2, y2, fxs[0], fys[0], fx1, fy1, fx2, fy2, iws[0], iw1, iw2, t.q0, q1, q2, t.prim, area,
                          bx0, by0, bx1, by1, flip)
     keep = (area > 0) & (bx0 <= bx1) & (by0 <= by1)
@@ -315,8 +315,7 @@ def band_rows(T: Types, st: ScreenTriangles, pattern: np.ndarray | None = None):
         return st.by0, T.UInt64(st.by1 - st.by0 + 1)
     fixed = fixed_pattern(pattern)
     lo, hi = int(fixed[:, 1].min()), int(fixed[:, 1].max())
-    y_min = dr.minimum(dr.minimum(st.y0, st.y1), st.y2)
-    y_max = dr.maximum(dr.maximum(st.y0, st.y1), st.y2)
+    y_min, y_max = _lo(st.y0, st.y1, st.y2), _hi(st.y0, st.y1, st.y2)
     first = dr.minimum(dr.maximum(-((hi - y_min) >> SUBPIXEL_BITS), st.by0), st.by1)
     last = dr.minimum((y_max - lo) >> SUBPIXEL_BITS, st.by1)
     return first, T.UInt64(dr.maximum(last - first + 1, 1))
@@ -557,7 +556,7 @@ def float32_error(st: ScreenTriangles, plane32):
     d1 = 2.0 ** -22 * (dr.abs(a1) + dr.abs(b1) * Dx + dr.abs(c1) * Dy + 1.0)
     d2 = 2.0 ** -22 * (dr.abs(a2) + dr.abs(b2) * Dx + dr.abs(c2) * Dy + 1.0)
     iw = [F64(v) for v in (st.iw0, st.iw1, st.iw2)]
-    return ((d1 + d2) * iw[0] + d1 * iw[1] + d2 * iw[2]) / dr.minimum(dr.minimum(iw[0], iw[1]), iw[2])
+    return ((d1 + d2) * iw[0] + d1 * iw[1] + d2 * iw[2]) / _lo(*iw)
 
 
 def needs_float64(st: ScreenTriangles):
@@ -659,13 +658,21 @@ def edge_setup(x0, y0, x1, y1, x2, y2, float32: bool = False):
 NARROW = (1 << 24) - ONE
 
 
+def _lo(a, b, c):
+    """The least of three per-vertex values (a box's corner, an extent's end)."""
+    return dr.minimum(dr.minimum(a, b), c)
+
+
+def _hi(a, b, c):
+    """The greatest of three per-vertex values."""
+    return dr.maximum(dr.maximum(a, b), c)
+
+
 def narrow(T: Types, st: ScreenTriangles):
     """Whether the triangles st are at most NARROW units wide and high (their vertices' extents, in
     UInt32: the guard band keeps a difference of two vertices under 2^31)."""
-    lo = lambda a, b, c: dr.minimum(dr.minimum(a, b), c)
-    hi = lambda a, b, c: dr.maximum(dr.maximum(a, b), c)
-    ex = T.UInt32(hi(st.x0, st.x1, st.x2)) - T.UInt32(lo(st.x0, st.x1, st.x2))
-    ey = T.UInt32(hi(st.y0, st.y1, st.y2)) - T.UInt32(lo(st.y0, st.y1, st.y2))
+    ex = T.UInt32(_hi(st.x0, st.x1, st.x2)) - T.UInt32(_lo(st.x0, st.x1, st.x2))
+    ey = T.UInt32(_hi(st.y0, st.y1, st.y2)) - T.UInt32(_lo(st.y0, st.y1, st.y2))
     return (ex <= NARROW) & (ey <= NARROW)
 
 
