@@ -8,7 +8,7 @@
     python -m bench.experiments width 16|8
     python -m bench.experiments tiling "WORKLOAD|..." 1024,256,64,16
     python -m bench.experiments without-z "WORKLOAD|..." [--size 1024]
-    python -m bench.experiments toggle raster.interpolate.PACKED|raster.depth.PACKED|raster.depth.TRIVIAL_ACCEPT|raster.fragment.MASKED|raster.depth.MATRIX_BINS|raster.interpolate.SCREEN_ROWS|raster.resolve.PACKETS|... "WORKLOAD|..." [--size 1024] [--z]
+    python -m bench.experiments toggle raster.setup.PACKED|raster.depth.PACKED|raster.depth.TRIVIAL_ACCEPT|raster.fragment.MASKED|raster.depth.MATRIX_BINS|raster.setup.SCREEN_ROWS|raster.resolve.PACKETS|... "WORKLOAD|..." [--size 1024] [--z]
     python -m bench.experiments cold-stages [--runs 8] [--scene scenes/spot.toml]
 
 Each prints medians; compare variants run one after the other, in one sitting (these machines are
@@ -23,7 +23,7 @@ import time
 
 import drjit as dr
 
-from raster import coverage, pipeline, profile, shade
+from raster import coverage, pipeline, profile, setup, shade
 from bench import workloads as b
 
 
@@ -79,10 +79,10 @@ def coverage_variant(variant: str, names: str) -> None:
 def shading_variant(variant: str) -> None:
     """The quad's shading kernel with Blinn-Phong, with the normal shader (interpolation, almost no
     shading) and with a constant (no interpolation): with single precision's Float32 screen
-    barycentrics (f32, coverage.FLOAT32_PLANES, the pipeline's own since round 18) or with the Float64
+    barycentrics (f32, setup.FLOAT32_PLANES, the pipeline's own since round 18) or with the Float64
     planes (f64). (Until round 18, f32 patched in Float32 edge functions, which failed the
     falloff_angle check.)"""
-    coverage.FLOAT32_PLANES = variant == "f32"
+    setup.FLOAT32_PLANES = variant == "f32"
     doc, _ = b.workloads()["full-screen quad"]
     sc = b.make(doc, (1024, 1024), 1)
     for name, fn in {"blinn_phong": None, "normal": shade.normal,
@@ -261,7 +261,7 @@ def without_z(names: str, size: str = "1024", repeats: int = 11) -> None:
               f"the same RGBA: {same}")
 
 
-TOGGLES = ["raster.interpolate.PACKED", "raster.depth.PACKED", "raster.depth.TRIVIAL_ACCEPT", "raster.fragment.MASKED", "raster.depth.MATRIX_BINS", "raster.interpolate.SCREEN_ROWS", "raster.backend.FAST_GATHER", "raster.backend.COUNT_WITH_FIELDS", "raster.resolve.PACKETS", "raster.fragment.COLOUR_STRIDE", "raster.fragment.PIXEL_RATE_PACKETS", "raster.backend.RGBA", "raster.coverage.ROW_PACKETS", "raster.depth.COUNTS_WITH_TABLES", "raster.coverage.EXPAND_GATHERS", "raster.coverage.PLANE_BARYCENTRICS", "raster.coverage.FLOAT32_PLANES", "raster.interpolate.ONE_DIVISION", "raster.depth.ALL_BIG_AS_IS", "raster.depth.DIRECT_BINS", "raster.depth.PAIR_CELLS", "raster.depth.ROW_PIXELS", "raster.depth.SPAN_PIXELS", "raster.depth.FROZEN_PASS", "raster.backend.WIDE", "raster.depth.UNROLLED_SAMPLES", "raster.texture.LITERAL_SIZE", "raster.depth.DIRECT_LANES", "raster.depth.FROZEN_DIRECT", "raster.coverage.FLOAT32_SPANS", "raster.depth.FLOAT32_EDGES", "raster.coverage.BAND_ROWS"]
+TOGGLES = ["raster.setup.PACKED", "raster.depth.PACKED", "raster.depth.TRIVIAL_ACCEPT", "raster.fragment.MASKED", "raster.depth.MATRIX_BINS", "raster.setup.SCREEN_ROWS", "raster.backend.FAST_GATHER", "raster.backend.COUNT_WITH_FIELDS", "raster.resolve.PACKETS", "raster.fragment.COLOUR_STRIDE", "raster.fragment.PIXEL_RATE_PACKETS", "raster.backend.RGBA", "raster.coverage.ROW_PACKETS", "raster.depth.COUNTS_WITH_TABLES", "raster.coverage.EXPAND_GATHERS", "raster.setup.PLANE_BARYCENTRICS", "raster.setup.FLOAT32_PLANES", "raster.interpolate.ONE_DIVISION", "raster.depth.ALL_BIG_AS_IS", "raster.depth.DIRECT_BINS", "raster.depth.PAIR_CELLS", "raster.depth.ROW_PIXELS", "raster.depth.SPAN_PIXELS", "raster.depth.FROZEN_PASS", "raster.backend.WIDE", "raster.depth.UNROLLED_SAMPLES", "raster.texture.LITERAL_SIZE", "raster.depth.DIRECT_LANES", "raster.depth.FROZEN_DIRECT", "raster.coverage.FLOAT32_SPANS", "raster.depth.FLOAT32_EDGES", "raster.coverage.BAND_ROWS"]
 
 
 def toggle(flag: str, names: str, size: str = "1024", repeats: int = 15, z: bool = False) -> None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import functools
+import sys
 
 import drjit as dr
 
@@ -21,7 +22,7 @@ from .scene import BACKENDS, PRECISIONS
 # per gather in a kernel. At run time the expanded gathers were the faster ones here in the passes
 # over samples (the shading, the resolve and the pixel rate's kernels took 7-65% longer with the
 # instruction, the quad's tiled pass 7%). So, with FAST_GATHER, only the packed tables' kernels
-# (interpolate.prepare_rows: one row per triangle, 18 gathers in Spot's) are compiled with LLVM's
+# (setup.prepare_rows: one row per triangle, 18 gathers in Spot's) are compiled with LLVM's
 # "+fast-gather" tuning added to Dr.Jit's LLVM target (gathers(T, fast=True)); every other kernel
 # with Dr.Jit's own target, but in raster render's one small render (ONE_RENDER_SAMPLES). Either
 # way every value is the same bits.
@@ -151,6 +152,20 @@ def gathers(T, fast: bool = True):
         yield
     finally:
         llvm_target(fast_gather=False)
+
+
+def packets(x, pixels, S: int):
+    """Each of ``pixels``' S consecutive values of ``x`` (index = pixel * S + s), as the rows of one
+    packet gather: Float32, Float64, Bool or UInt64 ``x``; S a packet's size (fills_packets)."""
+    mod = sys.modules[type(x).__module__]          # drjit.llvm or drjit.cuda: the backend's row types
+    row = {dr.VarType.Float32: mod.ArrayXf, dr.VarType.Float64: mod.ArrayXf64, dr.VarType.Bool: mod.ArrayXb,
+           dr.VarType.UInt64: mod.ArrayXu64}
+    return dr.gather(row[dr.type_v(x)], x, pixels, shape=(S, dr.width(pixels)))
+
+
+def fills_packets(samples_per_pixel: int, stride: int) -> bool:
+    """Whether a pixel's samples fill its stride and the stride is a packet's size (2, 4, 8 or 16)."""
+    return samples_per_pixel == stride and stride in (2, 4, 8, 16)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,7 +1,7 @@
-"""Coverage: which samples does each triangle cover? (triangle setup, sample pattern, edge functions)
+"""Coverage: which samples does each triangle cover? (sample pattern, candidates, edge functions)
 
-Screen positions are snapped to a fixed-point grid of 2^-SUBPIXEL_BITS pixel and
-the edge functions are evaluated exactly in sign and zero:
+Triangle setup (setup.py) snapped the screen positions to a fixed-point grid of 2^-SUBPIXEL_BITS
+pixel; the edge functions are evaluated exactly in sign and zero:
 
     E_ab(p) = (b.x - a.x)(p.y - a.y) - (b.y - a.y)(p.x - a.x)
 
@@ -12,7 +12,7 @@ pass does so in Float32 for the triangles narrow enough that every difference is
 
 Exact arithmetic makes E_ba = -E_ab for every sample, so two triangles sharing an
 edge never both claim a sample strictly beside it; a sample exactly on an edge
-(E = 0) goes to one side only by the top-left fill rule. Triangles are reordered
+(E = 0) goes to one side only by the top-left fill rule. Setup reordered triangles
 to one winding (twice their signed area, E_01(v2), positive: clockwise on the
 y-down screen), for which "top" edges run in +x with dy = 0 and "left" edges run
 upwards (dy < 0). The guard band (clip.py) keeps |coordinates| < 2^14 pixels, so
@@ -24,7 +24,6 @@ times the samples of each pixel: no Python loop over triangles, pixels or sample
 """
 from __future__ import annotations
 
-import dataclasses
 import functools
 import math
 
@@ -32,13 +31,11 @@ import drjit as dr
 import numpy as np
 
 from . import backend
-from .backend import Batch, Types
-from .clip import Triangles
+from .backend import Types
 from .errors import RasterError
-from .vertex import viewport
+from .resources import check_candidates
+from .setup import ONE, SUBPIXEL_BITS, ScreenTriangles, _hi, _lo, packed_rows
 
-SUBPIXEL_BITS = 16
-ONE = 1 << SUBPIXEL_BITS
 
 # Sample offsets from the pixel centre in 1/16 pixel, y down: Direct3D's standard patterns.
 _D3D = {
@@ -77,86 +74,6 @@ def _sample_pattern(spp: int) -> np.ndarray:
     else:
         raise RasterError(f"spp = {spp} has no sample pattern (use 1, 2, 4, 8, 16 or a square such as 64)")
     return np.round(pts * ONE) / ONE
-
-
-@dataclasses.dataclass
-class ScreenTriangles(Batch):
-    """Triangles after setup, one lane each, wound with positive area.
-
-    x0..y2: fixed-point screen vertices (coverage), Int32 (the guard band keeps them under 2^23;
-    gathered at half the cost of Int64, and widened to Int64 for the edge functions); fx0..fy2: Float64 unsnapped
-    screen vertices (interpolation); iw0..iw2: 1/w_clip per vertex;
-    q0..q2, prim: as in clip.Triangles; area: Int64 twice the signed area;
-    bx0, by0, bx1, by1: Int32 inclusive pixel bounding box, clamped to the film;
-    flip: Bool, vertices 1 and 2 swapped to make the area positive.
-    """
-    x0: object
-    y0: object
-    x1: object
-    y1: object
-    x2: object
-    y2: object
-    fx0: object
-    fy0: object
-    fx1: object
-    fy1: object
-    fx2: object
-    fy2: object
-    iw0: object
-    iw1: object
-    iw2: object
-    q0: object
-    q1: object
-    q2: object
-    prim: object
-    area: object
-    bx0: object
-    by0: object
-    bx1: object
-    by1: object
-    flip: object
-
-
-def setup(T: Types, t: Triangles, width: int, height: int) -> ScreenTriangles:
-    """Perspective divide, viewport, fixed-point snap, winding, bounding box; drops empty triangles."""
-    if len(t) == 0:
-        I, F, V = T.Int64, T.Float, T.Array3f
-        F64 = dr.float64_array_t(T.Float)
-        types = [T.Int32] * 6 + [F64] * 6 + [F] * 3 + [V] * 3 + [T.UInt32, I] + [T.Int32] * 4 + [T.Bool]
-        return ScreenTriangles(*[dr.zeros(k, 0) for k in types])
-    F64 = dr.float64_array_t(T.Float)
-    xs, ys, fxs, fys, iws = [], [], [], [], []
-    for c in (t.c0, t.c1, t.c2):
-        w = F64(c.w)
-        iw = dr.rcp(w)
-        sx, sy = viewport(F64(c.x) * iw, F64(c.y) * iw, width, height)
-        fxs.append(sx)
-        fys.append(sy)
-        # Int32: the guard band keeps |fixed point| under 2^30 (Float64 to Int64 is lane by lane on AVX2)
-        xs.append(T.Int32(dr.round(sx * ONE)))
-        ys.append(T.Int32(dr.round(sy * ONE)))
-        iws.append(T.Float(iw))
-    X, Y = [T.Int64(v) for v in xs], [T.Int64(v) for v in ys]
-    area = (X[1] - X[0]) * (Y[2] - Y[0]) - (Y[1] - Y[0]) * (X[2] - X[0])
-    flip = area < 0
-    sel = dr.select
-    fx1, fx2 = sel(flip, fxs[2], fxs[1]), sel(flip, fxs[1], fxs[2])
-    fy1, fy2 = sel(flip, fys[2], fys[1]), sel(flip, fys[1], fys[2])
-    x1, x2 = sel(flip, xs[2], xs[1]), sel(flip, xs[1], xs[2])
-    y1, y2 = sel(flip, ys[2], ys[1]), sel(flip, ys[1], ys[2])
-    iw1, iw2 = sel(flip, iws[2], iws[1]), sel(flip, iws[1], iws[2])
-    q1, q2 = sel(flip, t.q2, t.q1), sel(flip, t.q1, t.q2)
-    area = dr.abs(area)
-    x0, y0 = xs[0], ys[0]
-    # Pixel i holds samples in [i, i + 1): the box of pixels that can hold a covered sample.
-    bx0 = dr.maximum(_lo(x0, x1, x2) >> SUBPIXEL_BITS, 0)
-    by0 = dr.maximum(_lo(y0, y1, y2) >> SUBPIXEL_BITS, 0)
-    bx1 = dr.minimum(_hi(x0, x1, x2) >> SUBPIXEL_BITS, width - 1)
-    by1 = dr.minimum(_hi(y0, y1, y2) >> SUBPIXEL_BITS, height - 1)
-    st = ScreenTriangles(x0, y0, x1, y1, x2, y2, fxs[0], fys[0], fx1, fy1, fx2, fy2, iws[0], iw1, iw2, t.q0, q1, q2, t.prim, area,
-                         bx0, by0, bx1, by1, flip)
-    keep = (area > 0) & (bx0 <= bx1) & (by0 <= by1)
-    return st.compact(keep)
 
 
 def lane_count(T: Types, count):
@@ -211,9 +128,8 @@ def expand(T: Types, count, total: int, carry: tuple = (), keep=None):
 
 def rows(T: Types, st: ScreenTriangles, tri=None):
     """(x0, y0, x1, y1, x2, y2, bx0, bx1) of the screen triangles ``tri`` (Int32), from one packed row
-    each (interpolate.packed_rows: one packet gather of 8); ``tri`` None only builds the table (outside
+    each (setup.packed_rows: one packet gather of 8); ``tri`` None only builds the table (outside
     the symbolic loops that read it)."""
-    from .interpolate import packed_rows
     r = packed_rows(T, st, "coverage", lambda: row_columns(T, st), tri)
     if tri is None:
         return None
@@ -378,7 +294,6 @@ def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0, 
         dr.eval(tri_r, py_r, x0, width)
     total = int(dr.sum(width)[0]) if dr.width(keep) else 0   # 64-bit: checked before any overflow
     lanes = total * samples
-    from .resources import check_candidates
     check_candidates(total, allocated, T.name)
     if total * (samples_per_pixel or samples) >= 2 ** 32:
         raise RasterError(f"this render needs {total * (samples_per_pixel or samples):,} coverage tests, past the "
@@ -457,31 +372,6 @@ def screen_barycentrics(T: Types, st: ScreenTriangles, sx, sy):
     return [T.Float(e0 * inv + third), T.Float(e1 * inv + third), T.Float(e2 * inv + third)]
 
 
-# The fragments' screen barycentrics from each triangle's planes of lambda_1 and lambda_2 through
-# vertex 0 (barycentric_plane, one row of 8 Float64 a triangle; four FMAs a sample), where three edge
-# functions and a Float64 division a sample were (off: screen_barycentrics; for bench.experiments
-# toggle)
-PLANE_BARYCENTRICS = True
-
-
-def barycentric_plane(st: ScreenTriangles) -> list:
-    """lambda_1 and lambda_2 of the unsnapped screen triangles as planes through vertex 0, Float64:
-
-        lambda_i(x, y) = a + b_i (x - x0) + c_i (y - y0),   i = 1, 2,   lambda_0 = 1 - lambda_1 - lambda_2
-
-    with (b_i, c_i) = (dE_i/dx, dE_i/dy) / E (E twice the area, E_i as in screen_barycentrics), and
-    a = 0, or 1/3 for a triangle of zero area (every sample its centroid). Returns (x0, y0, b1, c1,
-    b2, c2, a). From vertex 0, |b_i (x - x0)| stays about 1 over the triangle: its Float64 rounding
-    is far below Float32's, where a plane from the screen's origin would lose the digits that |x|
-    has beyond the triangle's size (tests/test_coverage.py: against exact rational barycentrics)."""
-    x0, y0, x1, y1, x2, y2 = st.fx0, st.fy0, st.fx1, st.fy1, st.fx2, st.fy2
-    E = (x1 - x0) * (y2 - y0) - (y1 - y0) * (x2 - x0)
-    inv = dr.select(E != 0, dr.rcp(E), 0.0)
-    a = dr.select(E != 0, 0.0, 1.0 / 3.0)
-    # E_1 = (v0 - v2) x (p - v2), E_2 = (v1 - v0) x (p - v0)
-    return [x0, y0, (y2 - y0) * inv, (x0 - x2) * inv, (y0 - y1) * inv, (x1 - x0) * inv, a]
-
-
 def _divided_by_sum(lam):
     """The clamped lambdas divided by their sum (at least 1 where the planes are exact: they sum to 1)."""
     inv = dr.rcp(lam[0] + lam[1] + lam[2])
@@ -504,65 +394,6 @@ def plane_barycentrics(T: Types, plane, sx, sy, normalise: bool = True):
     l0 = 1.0 - l1 - l2
     lam = [T.Float(dr.maximum(v, 0.0)) for v in (l0, l1, l2)]
     return _divided_by_sum(lam) if normalise else lam
-
-
-# In single precision the fragments' screen barycentrics are Float32, from planes anchored at an
-# integer point next to vertex 0 (barycentric_plane32: one row of 8 Float32 a triangle), where the
-# Float64 planes of barycentric_plane and Float64 sample positions were, for every triangle whose
-# bound (float32_error) allows it: on AVX2 a Float64 operation is half as wide, and on a consumer GPU
-# 1/64 as fast (off: Float64, as in double precision; for bench.experiments toggle)
-FLOAT32_PLANES = True
-
-
-def barycentric_plane32(st: ScreenTriangles) -> list:
-    """barycentric_plane's lambda_1 and lambda_2 as planes through an integer point (X0, Y0), the
-    unsnapped vertex 0 rounded, for Float32 (computed in Float64, to be rounded to Float32 once):
-
-        lambda_i(X0 + dx, Y0 + dy) = a_i + b_i dx + c_i dy,   a_i = a + b_i (X0 - x0) + c_i (Y0 - y0)
-
-    Returns (X0, Y0, a1, a2, b1, c1, b2, c2). A sample of pixel (px, py) at offset (ox, oy) inside it
-    is at dx = (px - X0) + ox: the difference of two integers, exact in Float32 (|X0| < 2^23: the
-    snapped vertices are Int32 fixed point), plus an offset of a few bits, so dx is exact and no
-    Float32 screen position (whose rounding grows with |x|) is ever formed. What is left is the
-    rounding of the planes' values and of two FMAs, a few 2^-24 of |a_i| + |b_i dx| + |c_i dy|,
-    which is about 1 over a triangle of any size anywhere on the screen (plane_barycentrics32). The
-    error is absolute, not relative to lambda_i: float32_error bounds what it does to w."""
-    x0, y0, b1, c1, b2, c2, a = barycentric_plane(st)
-    X0, Y0 = dr.round(x0), dr.round(y0)
-    ex, ey = X0 - x0, Y0 - y0
-    return [X0, Y0, dr.fma(b1, ex, dr.fma(c1, ey, a)), dr.fma(b2, ex, dr.fma(c2, ey, a)), b1, c1, b2, c2]
-
-
-# The most relative error in a fragment's w (and so in its barycentrics' weights) that a triangle's
-# Float32 planes may add (float32_error); a triangle whose bound exceeds it, as one reaching towards
-# the horizon does (its near vertex's lambda small where its 1/w is large), reads Float64 planes
-FLOAT32_LIMIT = 2.0 ** -17
-
-
-def float32_error(st: ScreenTriangles, plane32):
-    """A bound on the relative error of w = 1 / sum_i lambda_i iw_i that Float32 planes (plane32, from
-    barycentric_plane32, Float64) give at any covered sample of the triangles st:
-
-        d_i = 2^-22 (|a_i| + |b_i| Dx + |c_i| Dy + 1),  d_0 = d_1 + d_2,   error <= sum_i d_i iw_i / min_i iw_i
-
-    with Dx, Dy the vertices' farthest offsets from (X0, Y0) plus 2^-8 pixel (a covered sample is inside
-    the snapped triangle, whose vertices are within 2^-9 of these): d_i bounds lambda_i's error
-    (plane_barycentrics32), and sum_i lambda_i iw_i >= min_i iw_i (the lambdas are convex weights)."""
-    X0, Y0, a1, a2, b1, c1, b2, c2 = plane32
-    F64 = type(X0)
-    xs, ys = (st.fx0, st.fx1, st.fx2), (st.fy0, st.fy1, st.fy2)
-    Dx = dr.maximum(dr.maximum(dr.abs(xs[0] - X0), dr.abs(xs[1] - X0)), dr.abs(xs[2] - X0)) + 2.0 ** -8
-    Dy = dr.maximum(dr.maximum(dr.abs(ys[0] - Y0), dr.abs(ys[1] - Y0)), dr.abs(ys[2] - Y0)) + 2.0 ** -8
-    d1 = 2.0 ** -22 * (dr.abs(a1) + dr.abs(b1) * Dx + dr.abs(c1) * Dy + 1.0)
-    d2 = 2.0 ** -22 * (dr.abs(a2) + dr.abs(b2) * Dx + dr.abs(c2) * Dy + 1.0)
-    iw = [F64(v) for v in (st.iw0, st.iw1, st.iw2)]
-    return ((d1 + d2) * iw[0] + d1 * iw[1] + d2 * iw[2]) / _lo(*iw)
-
-
-def needs_float64(st: ScreenTriangles):
-    """Whether the triangles st's fragments read Float64 planes: float32_error over FLOAT32_LIMIT, or
-    not a number (planes too steep for Float32)."""
-    return ~(float32_error(st, barycentric_plane32(st)) <= FLOAT32_LIMIT)
 
 
 def plane_barycentrics32(T: Types, plane, px, py, ox, oy, normalise: bool = True):
@@ -656,16 +487,6 @@ def edge_setup(x0, y0, x1, y1, x2, y2, float32: bool = False):
 # may evaluate: a sample of its pixel box lies less than one pixel beyond its vertices, so each
 # difference edges_at forms is at most NARROW + ONE - 1 < 2^24 units, an integer exact in Float32
 NARROW = (1 << 24) - ONE
-
-
-def _lo(a, b, c):
-    """The least of three per-vertex values (a box's corner, an extent's end)."""
-    return dr.minimum(dr.minimum(a, b), c)
-
-
-def _hi(a, b, c):
-    """The greatest of three per-vertex values."""
-    return dr.maximum(dr.maximum(a, b), c)
 
 
 def narrow(T: Types, st: ScreenTriangles):

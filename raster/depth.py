@@ -21,9 +21,9 @@ from __future__ import annotations
 import drjit as dr
 import numpy as np
 
-from . import backend, coverage
+from . import backend, coverage, setup
 from .backend import Types
-from .coverage import ScreenTriangles
+from .setup import ScreenTriangles
 
 EMPTY = 0xFFFFFFFFFFFFFFFF
 
@@ -75,8 +75,7 @@ def plane_columns(T: Types, st: ScreenTriangles) -> list:
 def plane_rows(T: Types, st: ScreenTriangles, tri):
     """(x0, y0, iw0, a, b) of the screen triangles ``tri``, the plane of 1/w (a, b Float64), from one
     packed row each; ``tri`` None only builds the table (outside the symbolic loops that read it)."""
-    from .interpolate import packed_rows
-    r = packed_rows(T, st, "depth", lambda: plane_columns(T, st), tri)
+    r = setup.packed_rows(T, st, "depth", lambda: plane_columns(T, st), tri)
     if tri is None:
         return None
     i32 = lambda k: dr.reinterpret_array(T.Int32, r[k])
@@ -199,13 +198,12 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
     also = (big, *band) if COUNTS_WITH_TABLES else ()
     if PACKED:
         # the z-buffer's rows, and the fragments' core rows of the same triangles, in one kernel
-        from . import interpolate
         specs = {"coverage": lambda: coverage.row_columns(T, st), "depth": lambda: plane_columns(T, st)}
-        if interpolate.packed(T):
-            specs["core"] = lambda: interpolate.core_columns(T, st)
-            if interpolate.SCREEN_ROWS:
-                specs["screen"] = lambda: interpolate.screen_columns(T, st)
-        interpolate.prepare_rows(T, st, {**specs, **(rows(st) if rows else {})}, also)
+        if setup.packed(T):
+            specs["core"] = lambda: setup.core_columns(T, st)
+            if setup.SCREEN_ROWS:
+                specs["screen"] = lambda: setup.screen_columns(T, st)
+        setup.prepare_rows(T, st, {**specs, **(rows(st) if rows else {})}, also)
     elif also:
         dr.eval(*also)
     big_idx = dr.compress(big)
@@ -241,7 +239,7 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
     base = (T.UInt32(py) * width + T.UInt32(px)) * S
     # fixed-point sample positions fit Int32 (the guard band keeps them under 2^30)
     I = T.Int32 if PACKED else T.Int64
-    X0, Y0 = I(px) << coverage.SUBPIXEL_BITS, I(py) << coverage.SUBPIXEL_BITS
+    X0, Y0 = I(px) << setup.SUBPIXEL_BITS, I(py) << setup.SUBPIXEL_BITS
     inputs = triangle_inputs(T, st, tri, f32_edges) if PACKED else None       # loop-invariant: read once
 
     def propose(s, ox, oy):
@@ -279,8 +277,7 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, patt
     B = dr.width(big_idx)
     frozen = FROZEN_PASS and PACKED
     if frozen:
-        from .interpolate import _tables
-        tables = _tables(st)                             # (interpolate.prepare_rows built them)
+        tables = setup._tables(st)                       # (setup.prepare_rows built them)
         # what both recordings read after their own inputs: the two tables and the plain values
         # that key a recording
         keyed = (tables["depth"], tables["coverage"], width, height, tuple(map(tuple, fixed.tolist())), B,
@@ -301,7 +298,7 @@ def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, patt
 
 class _Tables:
     """Stands for the screen triangles in the frozen pass: their packed tables, where plane_rows and
-    edge_inputs find them (interpolate._tables)."""
+    edge_inputs find them (setup._tables)."""
 
     def __init__(self, **tables):
         self._tables = tables
@@ -338,7 +335,7 @@ def _direct_lanes(B: int, width: int, height: int) -> bool:
 def _recording_key(*_, **__):
     """What else decides the frozen pass's kernels: the flags it reads, and the LLVM target its
     kernels compile for (backend.llvm_target: a replay launches the kernels it recorded)."""
-    return ROW_PIXELS, PAIR_CELLS, TILE, coverage.SUBPIXEL_BITS, backend._target.get("set"), \
+    return ROW_PIXELS, PAIR_CELLS, TILE, setup.SUBPIXEL_BITS, backend._target.get("set"), \
         backend._target.get("set_width")
 
 
@@ -455,10 +452,10 @@ def _bins(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, fixed
         inside = None
     # trivial reject (as llvmpipe's and nvdiffrast's binners do): a tile whose samples all lie
     # strictly outside one edge, judged exactly at the corners of its samples' extent
-    xs = [(T.Int32(cx * TILE) << coverage.SUBPIXEL_BITS) + int(fixed[:, 0].min()),
-          (T.Int32(cx * TILE + TILE - 1) << coverage.SUBPIXEL_BITS) + int(fixed[:, 0].max())]
-    ys = [(T.Int32(cy * TILE) << coverage.SUBPIXEL_BITS) + int(fixed[:, 1].min()),
-          (T.Int32(cy * TILE + TILE - 1) << coverage.SUBPIXEL_BITS) + int(fixed[:, 1].max())]
+    xs = [(T.Int32(cx * TILE) << setup.SUBPIXEL_BITS) + int(fixed[:, 0].min()),
+          (T.Int32(cx * TILE + TILE - 1) << setup.SUBPIXEL_BITS) + int(fixed[:, 0].max())]
+    ys = [(T.Int32(cy * TILE) << setup.SUBPIXEL_BITS) + int(fixed[:, 1].min()),
+          (T.Int32(cy * TILE + TILE - 1) << setup.SUBPIXEL_BITS) + int(fixed[:, 1].max())]
     keep, whole = T.Bool(True), T.Bool(True)
     # the edge functions at the four corners (exact in sign, as everywhere: coverage.edges_at)
     edges = coverage.edge_setup(*[dr.gather(type(v), v, tri) for v in (st.x0, st.y0, st.x1, st.y1, st.x2, st.y2)])
@@ -551,7 +548,7 @@ def _lanes(T: Types, width: int, height: int, fixed: np.ndarray):
     px = lane - py * width
     t = (py // TILE) * tx + px // TILE
     px, py = T.Int32(px), T.Int32(py)
-    X0, Y0 = I(px) << coverage.SUBPIXEL_BITS, I(py) << coverage.SUBPIXEL_BITS
+    X0, Y0 = I(px) << setup.SUBPIXEL_BITS, I(py) << setup.SUBPIXEL_BITS
     return lane, t, px, py, True, [(X0 + int(fixed[s, 0]), Y0 + int(fixed[s, 1])) for s in range(S)], 1
 
 
@@ -559,8 +556,8 @@ def _row_samples(px, py, fixed: np.ndarray, P: int) -> list:
     """The fixed-point positions (X, Y) of the one sample (the pattern ``fixed``'s, at 1 spp) of
     pixels px .. px + P - 1 of row py: a lane's pixels in the tiled pass's row lanes and the candidate
     pass's span lanes."""
-    X0, Y0 = px << coverage.SUBPIXEL_BITS, py << coverage.SUBPIXEL_BITS
-    return [(X0 + ((j << coverage.SUBPIXEL_BITS) + int(fixed[0, 0])), Y0 + int(fixed[0, 1])) for j in range(P)]
+    X0, Y0 = px << setup.SUBPIXEL_BITS, py << setup.SUBPIXEL_BITS
+    return [(X0 + ((j << setup.SUBPIXEL_BITS) + int(fixed[0, 0])), Y0 + int(fixed[0, 1])) for j in range(P)]
 
 
 def triangle_at(T: Types, vis, idx):

@@ -13,7 +13,7 @@ from __future__ import annotations
 import drjit as dr
 import numpy as np
 
-from . import backend, depth, effects, interpolate, resolve, shade, texture
+from . import backend, depth, effects, interpolate, resolve, setup, shade, texture
 from .interpolate import fragments
 from .profile import mark
 from .scene import Scene
@@ -155,7 +155,7 @@ def row_specs(T, scene: Scene, st, g) -> dict:
     """The packed tables a phong fragment reads (prepare_rows specs): the normals', and the UVs' where
     a texture reads them (a shader without one that reads frag.uv builds its table on first use);
     none without a phong object or packed rows."""
-    if not interpolate.packed(T) or not any(scene.shading_of(o) == "phong" for o in scene.objects):
+    if not setup.packed(T) or not any(scene.shading_of(o) == "phong" for o in scene.objects):
         return {}
     textured = any(o.material.texture is not None for o in scene.objects)       # (Shading.textures)
     return {**interpolate.vertex_spec(T, st, g.normal, g.faces),
@@ -165,7 +165,7 @@ def row_specs(T, scene: Scene, st, g) -> dict:
 def phong_rows(T, scene: Scene, st, g) -> None:
     """The rows a phong fragment reads (row_specs), built in one kernel if the z-buffer's kernel did
     not build them (the pipeline asks it to: rasterize.run's rows)."""
-    interpolate.prepare_rows(T, st, row_specs(T, scene, st, g))
+    setup.prepare_rows(T, st, row_specs(T, scene, st, g))
 
 
 def _black(T):
@@ -235,11 +235,11 @@ def pixel_rate(T, scene: Scene, pattern, S: int, spp: int, vis, idx):
     n = dr.width(idx)
     # where a pixel's slots are its samples and a packet's size (the RGBA frame), each lane reads its
     # pixel's keys as one packet and the loops over the samples are unrolled (PIXEL_RATE_PACKETS)
-    by_packets = PIXEL_RATE_PACKETS and resolve.fills_packets(spp, S)
+    by_packets = PIXEL_RATE_PACKETS and backend.fills_packets(spp, S)
 
     # a sample leads when no earlier sample of its pixel shows its triangle (s / 2 gathers on average)
     if by_packets:
-        keys = resolve.packets(vis, pixel, S)
+        keys = backend.packets(vis, pixel, S)
         lead = dr.full(T.Bool, True, n)
         for k in range(S - 1):
             lead &= (s <= k) | ((keys[k] & 0xFFFFFFFF) != tri)
@@ -256,7 +256,7 @@ def pixel_rate(T, scene: Scene, pattern, S: int, spp: int, vis, idx):
 
     # the leaders only: how many of the pixel's samples show the triangle, and their centroid
     if by_packets:
-        lkeys = resolve.packets(vis, lpixel, S)
+        lkeys = backend.packets(vis, lpixel, S)
         count, cx, cy = dr.zeros(T.UInt32, m), dr.zeros(F64, m), dr.zeros(F64, m)
         for k in range(spp):
             same = (lkeys[k] & 0xFFFFFFFF) == ltri                  # covered: EMPTY never matches
@@ -319,7 +319,7 @@ def stage(T, scene: Scene, g, st, pattern, vis, shader=None, prune: bool = True)
         # z-buffer and the shading, which is traced while the z-buffer's kernels run.
         idx = dr.arange(T.UInt32, W * H)
         pre = per_vertex_and_face(T, scene, g, sh)
-        phong_rows(T, scene, st, g)          # before the symbolic region (interpolate.has_rows)
+        phong_rows(T, scene, st, g)          # before the symbolic region (setup.has_rows)
         colour = dr.if_stmt(args=(idx,), cond=covered,
                             true_fn=lambda idx: shade_samples(T, scene, g, st, pattern, S, vis, idx, sh, pre=pre),
                             false_fn=lambda idx: _black(T))

@@ -24,11 +24,56 @@ from types import SimpleNamespace
 import drjit as dr
 import numpy as np
 
-from . import backend, coverage, depth, shade, vertex
+from . import coverage, depth, setup, vertex
 from .backend import Types
-from .coverage import ScreenTriangles
 from .errors import RasterError
 from .primitive import callable_module
+from .setup import ScreenTriangles
+
+
+class Deferred:
+    """A Fragment value computed on first read (Fragment.__getattribute__): what no shader reads costs
+    nothing, not even the per-triangle table it would be read from (interpolate.vertex_rows)."""
+    __slots__ = ("make",)
+
+    def __init__(self, make):
+        self.make = make
+
+
+@dataclasses.dataclass
+class Fragment:
+    """The inputs of one shader invocation per lane (world space)."""
+    position: object    # Array3f, surface point x, camera-relative (world minus the eye: the eye is at 0)
+    normal: object      # Array3f, unit shading normal n
+    uv: object          # Array2f texture coordinates (zeros where the mesh has none)
+    view: object        # Array3f, unit vector from x towards the eye, v
+    depth: object       # Float, view-space depth w
+    obj: object         # UInt32, object index
+    attributes: dict = dataclasses.field(default_factory=dict)   # the scene's custom attributes, interpolated
+    derivative: object = None   # name -> (d/dx, d/dy) of "uv", "normal" or an attribute (interpolate.fragments)
+    uv_local: object = None     # period -> uv shifted by whole periods per triangle (for periodic lookups)
+
+    def __getattribute__(self, name):
+        value = object.__getattribute__(self, name)
+        if type(value) is Deferred:
+            value = value.make()
+            object.__setattr__(self, name, value)
+        return value
+
+    def uv_derivatives(self):
+        """(d uv / dx, d uv / dy) per screen pixel (x right, y down) at the fragment: analytic and
+        perspective-correct, from the triangle's barycentric derivatives; only the shaders that call
+        it trace it. Per-sample (Phong) shading only."""
+        if self.derivative is None:
+            raise RasterError("screen-space derivatives exist at per-sample (phong) fragments only")
+        return self.derivative("uv")
+
+
+def safe_normalize(v, fallback):
+    """v / |v|, or ``fallback`` where v is (nearly) the zero vector: never NaN."""
+    n2 = dr.squared_norm(v)
+    return dr.select(n2 > 1e-24, v * dr.rsqrt(dr.maximum(n2, 1e-30)), fallback)
+
 
 
 def barycentrics(st: ScreenTriangles, lam, clipped: bool = True):
@@ -59,115 +104,11 @@ def over_original(st: ScreenTriangles, b, clipped: bool = True):
     return b[0] * st.q0 + b[1] * st.q1 + b[2] * st.q2
 
 
-# Per screen triangle, the values its fragments read, packed side by side (one row per triangle) and
-# read with Dr.Jit's packet gathers: one row load per lane instead of one gather per value.
-PACKED = True
 # With Float32 planes, one division a fragment: the clamped lambdas are left undivided by their sum
 # s, and b_i = lambda_i iw_i / D, w = s / D with D = sum_j lambda_j iw_j (b is the same for any
 # scale of lambda); it was three divisions, by s, by the perspective sum and for w (off: those three;
 # for bench.experiments toggle)
 ONE_DIVISION = True
-# The screen barycentrics' planes too (coverage.barycentric_plane32 or barycentric_plane), as rows (off:
-# six Float64 gathers of the vertices; for bench.experiments toggle)
-SCREEN_ROWS = True
-
-
-def packed(T) -> bool:
-    """Whether the fragments read packed rows (single precision: the rows are Float32)."""
-    return PACKED and T.precision == "single"
-
-
-def _tables(st: ScreenTriangles) -> dict:
-    """st's packed tables, key -> (flat table, row length), kept with st for the frame."""
-    return st.__dict__.setdefault("_tables", {})
-
-
-def has_rows(T, st: ScreenTriangles, key) -> bool:
-    """Whether the fragments can read st's table ``key``: packed, and built already or buildable here.
-    Inside a symbolic region (fragment.stage's dr.if_stmt) building is a scatter, a side effect
-    Dr.Jit cannot evaluate there: the reader gathers field by field instead (the same values)."""
-    return packed(T) and (key in _tables(st) or not dr.flag(dr.JitFlag.SymbolicScope))
-
-
-def prepare_rows(T, st: ScreenTriangles, specs: dict, also: tuple = ()) -> None:
-    """Build those of the tables ``specs`` (key -> columns(), as packed_rows takes them) that st lacks,
-    all in one kernel: each built alone was a kernel of its own to launch and, on a cold start, to
-    compile (25-65 ms each here). ``also``: more arrays of st's triangles evaluated in that kernel."""
-    tables = _tables(st)
-    todo = [key for key in specs if key not in tables]
-    for key in todo:
-        tables[key] = _rows(T, specs[key]())
-    if todo or also:                    # (dr.eval() of nothing would evaluate everything pending)
-        with backend.gathers(T):                    # one row per triangle (backend.FAST_GATHER)
-            dr.eval(*[tables[key][0] for key in todo], *also)
-
-
-def core_columns(T, st: ScreenTriangles) -> list:
-    """The columns of the fragments' core rows (core_rows)."""
-    bits = lambda u: dr.reinterpret_array(T.Float32, T.UInt32(u))
-    flag = lambda m: dr.select(m, T.Float32(1), T.Float32(0))
-    return [st.iw0, st.iw1, st.iw2, flag(st.flip), bits(st.prim),
-            *([flag(coverage.needs_float64(st))] if float32_planes(T) else [])]
-
-
-def _row_type(T, flat):
-    """The row type of a table of ``flat``'s type: Float32 or Float64 rows."""
-    return T.ArrayXf64 if dr.type_v(flat) == dr.VarType.Float64 else T.ArrayXf
-
-
-def _rows(T, columns):
-    """Flat table of the columns (all Float32, or all Float64) side by side, padded to a packet's size
-    (a multiple of 4 or 8), scattered but not evaluated (prepare_rows evaluates the tables it builds
-    together)."""
-    k = len(columns)
-    P = 4 if k <= 4 else 8 if k <= 8 else -(-k // 4) * 4
-    n = dr.width(columns[0])
-    Flat = type(columns[0])
-    zero = dr.zeros(Flat, n)
-    table = dr.empty(Flat, P * n)
-    # a vector scattered into a flat array writes table[P i + j]: one kernel (a scatter per column
-    # was one kernel each)
-    dr.scatter(table, _row_type(T, zero)(*columns, *[zero] * (P - k)), dr.arange(T.UInt32, n))
-    return table, P
-
-
-def packed_rows(T, st: ScreenTriangles, key, columns, tri):
-    """The rows ``tri`` of st's table ``key`` (made from ``columns()``, Float32 arrays, on first use;
-    ``tri`` None only makes it, outside a symbolic loop that will read it), one value per column."""
-    prepare_rows(T, st, {key: columns})
-    if tri is None:
-        return None
-    table, P = _tables(st)[key]
-    return dr.gather(_row_type(T, table), table, tri, shape=(P, dr.width(tri)))
-
-
-def core_rows(T, st: ScreenTriangles, tri):
-    """(iw0, iw1, iw2, flip, prim, needs Float64 planes or None) of screen triangles ``tri``."""
-    r = packed_rows(T, st, "core", lambda: core_columns(T, st), tri)
-    return r[0], r[1], r[2], r[3] != 0, dr.reinterpret_array(T.UInt32, r[4]), \
-        (r[5] != 0 if float32_planes(T) else None)
-
-
-def float32_planes(T) -> bool:
-    """Whether the fragments' screen barycentrics are Float32 (coverage.barycentric_plane32): in single
-    precision, with coverage.PLANE_BARYCENTRICS and coverage.FLOAT32_PLANES."""
-    return coverage.PLANE_BARYCENTRICS and coverage.FLOAT32_PLANES and T.precision == "single"
-
-
-def screen_planes(T, st: ScreenTriangles) -> list:
-    """The screen barycentrics' planes of the (gathered) triangles st: barycentric_plane32's, rounded
-    to Float32, or barycentric_plane's (Float64)."""
-    if float32_planes(T):
-        return [T.Float32(v) for v in coverage.barycentric_plane32(st)]
-    return coverage.barycentric_plane(st)
-
-
-def screen_columns(T, st: ScreenTriangles) -> list:
-    """The columns of the fragments' screen rows: the planes of screen_planes (8 Float32, or 7 Float64),
-    or without PLANE_BARYCENTRICS the unsnapped vertices, Float64 (screen_barycentrics)."""
-    if coverage.PLANE_BARYCENTRICS:
-        return screen_planes(T, st)
-    return [st.fx0, st.fy0, st.fx1, st.fy1, st.fx2, st.fy2]
 
 
 def vertex_columns(T, st: ScreenTriangles, values, faces) -> list:
@@ -189,7 +130,7 @@ def vertex_rows(T, st: ScreenTriangles, values, faces, tri):
     scalar = dr.depth_v(values) == 1
     k = 1 if scalar else len(values)
     (key, columns), = vertex_spec(T, st, values, faces).items()
-    r = packed_rows(T, st, key, columns, tri)
+    r = setup.packed_rows(T, st, key, columns, tri)
     return [type(values)(r[v]) if scalar else type(values)(*[r[v * k + c] for c in range(k)]) for v in range(3)]
 
 
@@ -232,23 +173,23 @@ def sample_barycentrics(T, st, pattern, S: int, width: int, vis, idx, clipped: b
     ``at`` = (sx, sy), at those Float64 screen points: (prim, beta, w, sx, sy, sti), with prim each
     sample's original triangle, beta its perspective-correct barycentrics over that triangle's
     vertices, w its view depth, (sx, sy) the screen point (Float32 for a sample's own position with
-    float32_planes, where it is exact below 2^15 pixels, else Float64) and sti its (gathered)
+    setup.float32_planes, where it is exact below 2^15 pixels, else Float64) and sti its (gathered)
     screen triangle."""
     tri = depth.triangle_at(T, vis, idx)
     sti = st.gather(tri)
-    f32 = float32_planes(T)
+    f32 = setup.float32_planes(T)
     need64 = None
-    if has_rows(T, st, "core"):
-        iw0, iw1, iw2, flip, prim, need64 = core_rows(T, st, tri)
+    if setup.has_rows(T, st, "core"):
+        iw0, iw1, iw2, flip, prim, need64 = setup.core_rows(T, st, tri)
         sti = dataclasses.replace(sti, iw0=iw0, iw1=iw1, iw2=iw2, flip=flip, prim=prim)
     if f32 and need64 is None:
-        need64 = coverage.needs_float64(sti)
+        need64 = setup.needs_float64(sti)
     plane = None
-    if SCREEN_ROWS and has_rows(T, st, "screen"):
+    if setup.SCREEN_ROWS and setup.has_rows(T, st, "screen"):
         # one packet (8 Float32, or 8 Float64: a cache line) instead of six scalar Float64 gathers: 2.27
         # -> 1.78 ms for 2^20 lanes here, as Float64
-        r = packed_rows(T, st, "screen", lambda: screen_columns(T, st), tri)
-        if coverage.PLANE_BARYCENTRICS:
+        r = setup.packed_rows(T, st, "screen", lambda: setup.screen_columns(T, st), tri)
+        if setup.PLANE_BARYCENTRICS:
             plane = r                    # (sti's vertices stay gathers, read by derivatives_at only)
         else:
             sti = dataclasses.replace(sti, fx0=r[0], fy0=r[1], fx1=r[2], fy1=r[3], fx2=r[4], fy2=r[5])
@@ -278,15 +219,15 @@ def sample_barycentrics(T, st, pattern, S: int, width: int, vis, idx, clipped: b
             F64 = dr.float64_array_t(T.Float)
             v = {k: dr.gather(F64, getattr(st, k), tri) for k in ("fx0", "fy0", "fx1", "fy1", "fx2", "fy2")}
             x64 = (F64(fx) + F64(ox), F64(fy) + F64(oy)) if at is None else at      # (exact)
-            return tuple(coverage.plane_barycentrics(T, coverage.barycentric_plane(SimpleNamespace(**v)), *x64,
+            return tuple(coverage.plane_barycentrics(T, setup.barycentric_plane(SimpleNamespace(**v)), *x64,
                                                      normalise=not ONE_DIVISION))
 
-        lam = coverage.plane_barycentrics32(T, plane if plane is not None else screen_planes(T, sti), fx, fy, ox, oy,
+        lam = coverage.plane_barycentrics32(T, plane if plane is not None else setup.screen_planes(T, sti), fx, fy, ox, oy,
                                             normalise=not ONE_DIVISION)
         lam = list(dr.if_stmt(args=tuple(lam), cond=need64, mode="symbolic", true_fn=float64,
                               false_fn=lambda *lam: lam))
-    elif coverage.PLANE_BARYCENTRICS:
-        lam = coverage.plane_barycentrics(T, plane if plane is not None else coverage.barycentric_plane(sti), sx, sy)
+    elif setup.PLANE_BARYCENTRICS:
+        lam = coverage.plane_barycentrics(T, plane if plane is not None else setup.barycentric_plane(sti), sx, sy)
     else:
         lam = coverage.screen_barycentrics(T, sti, sx, sy)
     if f32 and ONE_DIVISION:
@@ -338,14 +279,14 @@ def fragments(T, scene, g, st, pattern, S: int, vis, idx, at=None):
     # The surface point is where the sample's camera ray meets depth w: exact for any triangle,
     # where sum(beta_k p_k) loses everything to cancellation on a huge one (vertices at 1e7).
     position = w * camera_ray(T, scene, sx, sy)
-    tri = depth.triangle_at(T, vis, idx) if packed(T) else None     # (sample_barycentrics' own: traced once)
-    rows = lambda values: has_rows(T, st, ("vertex", id(values)))
+    tri = depth.triangle_at(T, vis, idx) if setup.packed(T) else None     # (sample_barycentrics' own: traced once)
+    rows = lambda values: setup.has_rows(T, st, ("vertex", id(values)))
     attr = lambda values: attribute_rows(T, st, tri, values, g.faces, beta) if rows(values) else \
         attribute(T, values, g.faces, prim, beta)
-    uv = shade.Deferred(lambda: attr(g.uv))             # read by textures and some shaders only
-    view = shade.safe_normalize(-position, T.Array3f(0, 0, 1))   # camera-relative: the eye is at the origin
+    uv = Deferred(lambda: attr(g.uv))             # read by textures and some shaders only
+    view = safe_normalize(-position, T.Array3f(0, 0, 1))   # camera-relative: the eye is at the origin
     # interpolated normals can cancel (opposite vertex normals): then face the viewer, never NaN
-    normal = shade.safe_normalize(attr(g.normal), view)
+    normal = safe_normalize(attr(g.normal), view)
     obj = dr.gather(T.UInt32, g.obj, prim)
     attributes = {name: attr(a) for name, a in g.attributes.items()}
 
@@ -364,7 +305,7 @@ def fragments(T, scene, g, st, pattern, S: int, vis, idx, at=None):
         values = {"uv": g.uv, "normal": g.normal, **g.attributes}[name]
         dx, dy = derivatives_at(T, sti, sx, sy, g.clipped)
         return attribute(T, values, g.faces, prim, dx), attribute(T, values, g.faces, prim, dy)
-    return shade.Fragment(position, normal, uv, view, w, obj, attributes, derivative, uv_local), prim, beta
+    return Fragment(position, normal, uv, view, w, obj, attributes, derivative, uv_local), prim, beta
 
 
 def interpolate(attr, rast, derivatives: bool = False):

@@ -1,6 +1,6 @@
 """Rasterization: triangles in clip space in, per-sample visibility out (nvdiffrast's rasterize).
 
-    assemble -> cull -> clip -> setup (coverage.py) -> z-buffer (depth.py)
+    assemble -> cull -> clip -> setup (setup.py) -> z-buffer (depth.py)
 
 ``raster.rasterize(pos, tri, resolution, spp)`` runs it on any clip-space triangles and returns a
 Raster: per sample the visible triangle (index + 1, 0 where none), its perspective-correct
@@ -17,7 +17,7 @@ import math
 import drjit as dr
 import numpy as np
 
-from . import clip, coverage, depth, interpolate, resources
+from . import clip, coverage, depth, interpolate, resources, setup
 from .backend import Types, get as backend_types
 from .errors import RasterError
 from .primitive import callable_module
@@ -31,7 +31,7 @@ def triangles(T: Types, clip_pos, faces, width: int, height: int, cull_backfaces
     tris, crossed = clip.cull(T, tris, cull_backfaces, width, height)
     tris, clipped = clip.clip(T, tris, width, height, crossed)
     mark("clip", *tris.fields())
-    st = coverage.setup(T, tris, width, height)
+    st = setup.setup(T, tris, width, height)
     mark("setup", *st.fields())
     return st, clipped
 
@@ -47,7 +47,7 @@ class Raster:
     width: int
     height: int
     pattern: np.ndarray     # (S, 2) the sample offsets inside the pixel
-    st: coverage.ScreenTriangles
+    st: setup.ScreenTriangles
     vis: object             # UInt64 per sample: depth.EMPTY, or (w bits << 32) | screen triangle
     clipped: bool           # whether clipping cut any triangle
     faces: tuple            # 3 x UInt32: the vertex indices of the triangles the ids refer to
@@ -141,7 +141,7 @@ def rasterize(pos, tri, resolution, spp: int = 1, cull_backfaces: bool = False, 
     budget = resources.check(len(pos), len(tri), W, H, len(pattern), T.precision == "double", T.name)
     if len(tri) == 0:
         none = clip.Triangles(*[dr.zeros(T.Array4f, 0)] * 3, *[dr.zeros(T.Array3f, 0)] * 3, dr.zeros(T.UInt32, 0))
-        return Raster(T, W, H, pattern, coverage.setup(T, none, W, H),
+        return Raster(T, W, H, pattern, setup.setup(T, none, W, H),
                       dr.full(T.UInt64, depth.EMPTY, W * H * len(pattern)), False, (T.UInt32(),) * 3)
     c = T.Array4f(*[pos[:, k].tolist() for k in range(4)])
     faces = tuple(T.UInt32(tri[:, k].astype(np.uint32).tolist()) for k in range(3))

@@ -10,17 +10,16 @@ Z and the AOVs are not averaged: they are point samples at the pixel centre (cen
 from __future__ import annotations
 
 import math
-import sys
 
 import drjit as dr
 import numpy as np
 
 from . import depth
+from .backend import fills_packets, packets
 from .errors import RasterError
-from .primitive import callable_module
 from .interpolate import fragments, ray_length
-
-FLOAT64_PAST = 16      # samples per pixel past which the box filter sums in float64
+from .primitive import callable_module
+from .resources import FLOAT64_PAST     # samples per pixel past which the box filter sums in float64
 
 # Where a pixel's samples fill its stride (no pixel-centre slot: the RGBA frame) and the stride is a
 # packet's size (2, 4, 8 or 16), each pixel reads its samples of a channel, and their covered flags,
@@ -28,20 +27,6 @@ FLOAT64_PAST = 16      # samples per pixel past which the box filter sums in flo
 # into a branch and a load per lane on CPUs without fast gathers (backend.FAST_GATHER). Off: the
 # scalar gathers (for bench.experiments toggle). The same sums in the same order: the same bits.
 PACKETS = True
-
-
-def packets(x, pixels, S: int):
-    """Each of ``pixels``' S consecutive values of ``x`` (index = pixel * S + s), as the rows of one
-    packet gather: Float32, Float64, Bool or UInt64 ``x``; S a packet's size (fills_packets)."""
-    mod = sys.modules[type(x).__module__]          # drjit.llvm or drjit.cuda: the backend's row types
-    row = {dr.VarType.Float32: mod.ArrayXf, dr.VarType.Float64: mod.ArrayXf64, dr.VarType.Bool: mod.ArrayXb,
-           dr.VarType.UInt64: mod.ArrayXu64}
-    return dr.gather(row[dr.type_v(x)], x, pixels, shape=(S, dr.width(pixels)))
-
-
-def fills_packets(samples_per_pixel: int, stride: int) -> bool:
-    """Whether a pixel's samples fill its stride and the stride is a packet's size (2, 4, 8 or 16)."""
-    return samples_per_pixel == stride and stride in (2, 4, 8, 16)
 
 
 def _by_packets(samples_per_pixel: int, stride: int) -> bool:

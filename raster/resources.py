@@ -20,7 +20,7 @@ from .errors import RasterError
 # (dr.detail.malloc_watermark, tests/test_hard_cases.py::test_memory_estimate_matches_the_measured_peak):
 # a sample holds its 64-bit visibility key, its colour and coverage and their compressed indices
 # (and past 16 spp the float64 resolve's temporaries); a triangle its assembled, clipped and set-up forms
-# and its packed rows (the z-buffer's and the fragments': coverage.rows, interpolate.packed_rows).
+# and its packed rows (the z-buffer's and the fragments': coverage.rows, setup.packed_rows).
 # Per z-buffer slot, the colour samples are spp to a pixel where the slots are spp + 1 (fragment.COLOUR_STRIDE);
 # MSAA's shading rate keeps more alive (the leaders' search, fragment.pixel_rate). Measured peaks per
 # slot: 29.6-38.7 B at sample rate up to 16 spp, 51.0 at 1024 spp, 52.3-53.6 at pixel rate, 43.5-63.0 in
@@ -32,6 +32,9 @@ SAMPLE_BYTES_1SPP = 36     # one slot a pixel: the shading writes straight into 
 SAMPLE_BYTES_F64_RESOLVE = 56
 SAMPLE_BYTES_PIXEL_RATE = 58
 SAMPLE_BYTES_DOUBLE = 70
+# Samples per pixel past which the box filter (resolve.box) sums in float64: its temporaries are
+# SAMPLE_BYTES_F64_RESOLVE's. Defined here, below every stage, as the guard and the filter both read it
+FLOAT64_PAST = 16
 AOV_BYTES = 9              # per pixel and AOV channel: the channel and its interleaved copy
 CANDIDATE_BYTES = 8
 
@@ -117,7 +120,6 @@ def estimate(vertices: int, triangles: int, width: int, height: int, slots: int,
     """Bytes at the render's peak, by part; ``aov_channels``: the channels of the AOVs asked for;
     ``pixel_rate``: MSAA's shading rate (shading_rate = "pixel")."""
     f = 2 if double else 1
-    from .resolve import FLOAT64_PAST
     per = SAMPLE_BYTES_DOUBLE if double else SAMPLE_BYTES_1SPP if slots == 1 else \
         SAMPLE_BYTES_PIXEL_RATE if pixel_rate else SAMPLE_BYTES_F64_RESOLVE if slots > FLOAT64_PAST + 1 else \
         SAMPLE_BYTES

@@ -3,14 +3,18 @@
 Every key a user may write is declared once, in the ``*_KEYS`` tables below, with
 its default and its check. Anything else is an error that names the file, the
 table and the key (with the closest valid name). The result is a plain
-:class:`Scene` of Python values; nothing here touches Dr.Jit.
+:class:`Scene` of Python values; nothing here touches Dr.Jit. user_function imports the
+functions a scene names from a .py file beside it (its shader and vertex shader).
 """
 from __future__ import annotations
 
 import dataclasses
 import difflib
+import functools
+import importlib.util
 import math
 import os
+import sys
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -392,3 +396,34 @@ def override(scene: Scene, **options) -> Scene:
         else:
             raise KeyError(key)
     return scene
+
+
+def user_function(scene: Scene, name: str, key: str, alternatives: str = ""):
+    """The function "module:function" of ``module.py`` beside the scene, named by [render] ``key``."""
+    where = f"{scene.path or 'scene'}: [render] {key}"
+    if ":" not in name:
+        raise RasterError(f"unknown {key.replace('_', ' ')} {name!r} ({alternatives}"
+                          f"\"module:function\" from a .py file beside the scene)", where)
+    module, _, func = name.partition(":")
+    path = scene.folder / f"{module}.py"
+    if not path.is_file():
+        raise RasterError(f"shader module {module!r} not found (looked for {path})", where)
+    st = path.stat()
+    mod = _user_module(str(path.resolve()), module, st.st_mtime_ns, st.st_size, str(path), where)
+    fn = getattr(mod, func, None)
+    if not callable(fn):
+        raise RasterError(f"{path} has no function {func!r}", where)
+    return fn
+
+
+@functools.lru_cache(maxsize=32)
+def _user_module(path: str, module: str, mtime_ns: int, size: int, shown: str, where: str):
+    """The user's module at ``path``, imported once per version of the file (not once per frame)."""
+    try:
+        spec = importlib.util.spec_from_file_location(f"raster_user_shader_{module}", path)
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = mod
+        spec.loader.exec_module(mod)
+    except Exception as e:  # the user's module failed to import: say where and why, in one line
+        raise RasterError(f"shader module {shown} failed to import ({e.__class__.__name__}: {e})", where) from None
+    return mod

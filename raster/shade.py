@@ -23,55 +23,15 @@ over it (see effects.py, and ``raster info``).
 from __future__ import annotations
 
 import dataclasses
-import functools
-import importlib.util
-import sys
 
 import drjit as dr
 import numpy as np
 
 from .errors import RasterError
+from .interpolate import Deferred, Fragment, safe_normalize  # noqa: F401 (the shaders' inputs, interpolate's)
 from .lights import ambient_sum
 from .primitive import callable_module
-from .scene import Scene
-
-
-class Deferred:
-    """A Fragment value computed on first read (Fragment.__getattribute__): what no shader reads costs
-    nothing, not even the per-triangle table it would be read from (interpolate.vertex_rows)."""
-    __slots__ = ("make",)
-
-    def __init__(self, make):
-        self.make = make
-
-
-@dataclasses.dataclass
-class Fragment:
-    """The inputs of one shader invocation per lane (world space)."""
-    position: object    # Array3f, surface point x, camera-relative (world minus the eye: the eye is at 0)
-    normal: object      # Array3f, unit shading normal n
-    uv: object          # Array2f texture coordinates (zeros where the mesh has none)
-    view: object        # Array3f, unit vector from x towards the eye, v
-    depth: object       # Float, view-space depth w
-    obj: object         # UInt32, object index
-    attributes: dict = dataclasses.field(default_factory=dict)   # the scene's custom attributes, interpolated
-    derivative: object = None   # name -> (d/dx, d/dy) of "uv", "normal" or an attribute (interpolate.fragments)
-    uv_local: object = None     # period -> uv shifted by whole periods per triangle (for periodic lookups)
-
-    def __getattribute__(self, name):
-        value = object.__getattribute__(self, name)
-        if type(value) is Deferred:
-            value = value.make()
-            object.__setattr__(self, name, value)
-        return value
-
-    def uv_derivatives(self):
-        """(d uv / dx, d uv / dy) per screen pixel (x right, y down) at the fragment: analytic and
-        perspective-correct, from the triangle's barycentric derivatives; only the shaders that call
-        it trace it. Per-sample (Phong) shading only."""
-        if self.derivative is None:
-            raise RasterError("screen-space derivatives exist at per-sample (phong) fragments only")
-        return self.derivative("uv")
+from .scene import Scene, user_function
 
 
 @dataclasses.dataclass
@@ -99,12 +59,6 @@ class Lights:
         """The scene's lights, seen from ``origin``."""
         return Lights([l for l in scene.lights if l.direct], tuple(float(o) for o in origin),
                       ambient_sum(scene.lights))
-
-
-def safe_normalize(v, fallback):
-    """v / |v|, or ``fallback`` where v is (nearly) the zero vector: never NaN."""
-    n2 = dr.squared_norm(v)
-    return dr.select(n2 > 1e-24, v * dr.rsqrt(dr.maximum(n2, 1e-30)), fallback)
 
 
 ROUNDING = 8        # n.l within this many units of rounding of 0 counts as 0 (see cosine)
@@ -204,37 +158,6 @@ def resolve_shader(scene: Scene):
     if name in SHADERS:
         return SHADERS[name]
     return user_function(scene, name, "shader", f"built-ins: {', '.join(SHADERS)}; or ")
-
-
-def user_function(scene: Scene, name: str, key: str, alternatives: str = ""):
-    """The function "module:function" of ``module.py`` beside the scene, named by [render] ``key``."""
-    where = f"{scene.path or 'scene'}: [render] {key}"
-    if ":" not in name:
-        raise RasterError(f"unknown {key.replace('_', ' ')} {name!r} ({alternatives}"
-                          f"\"module:function\" from a .py file beside the scene)", where)
-    module, _, func = name.partition(":")
-    path = scene.folder / f"{module}.py"
-    if not path.is_file():
-        raise RasterError(f"shader module {module!r} not found (looked for {path})", where)
-    st = path.stat()
-    mod = _user_module(str(path.resolve()), module, st.st_mtime_ns, st.st_size, str(path), where)
-    fn = getattr(mod, func, None)
-    if not callable(fn):
-        raise RasterError(f"{path} has no function {func!r}", where)
-    return fn
-
-
-@functools.lru_cache(maxsize=32)
-def _user_module(path: str, module: str, mtime_ns: int, size: int, shown: str, where: str):
-    """The user's module at ``path``, imported once per version of the file (not once per frame)."""
-    try:
-        spec = importlib.util.spec_from_file_location(f"raster_user_shader_{module}", path)
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[spec.name] = mod
-        spec.loader.exec_module(mod)
-    except Exception as e:  # the user's module failed to import: say where and why, in one line
-        raise RasterError(f"shader module {shown} failed to import ({e.__class__.__name__}: {e})", where) from None
-    return mod
 
 
 def shade(position, normal, uv=None, *, material: dict | None = None, lights=(), shader="blinn_phong",

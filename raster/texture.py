@@ -32,10 +32,9 @@ import drjit as dr
 import numpy as np
 import OpenImageIO as oiio
 
-from .backend import Types
+from .backend import Types, packets
 from .errors import RasterError, quiet_stderr
 from .primitive import callable_module
-from .resolve import packets
 
 _FILTER = {"nearest": dr.FilterMode.Nearest, "bilinear": dr.FilterMode.Linear}
 _WRAP = {"repeat": dr.WrapMode.Repeat, "clamp": dr.WrapMode.Clamp, "mirror": dr.WrapMode.Mirror}

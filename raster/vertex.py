@@ -24,6 +24,7 @@ import numpy as np
 from . import backend, clip as clipping, geometry
 from .backend import Types
 from .errors import RasterError
+from .scene import user_function
 
 
 def look_at(eye, target, up) -> np.ndarray:
@@ -222,7 +223,6 @@ def run_vertex_shader(T, scene, g: Geometry, view_proj: np.ndarray) -> None:
     The shader sees world positions (the eye added back to the camera-relative ones): a scene far
     from the origin (1e6) loses float32 digits there that the camera-relative path keeps.
     """
-    from .shade import user_function
     fn = user_function(scene, scene.render.vertex_shader, "vertex_shader")
     eye = T.Array3f(*[float(x) for x in scene.camera.eye])
     v = fn(Vertex(g.world + eye, g.normal, g.uv, dict(g.attributes), g.vobj, float(scene.render.time)))

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import oracles
-from raster import backend, coverage, pipeline
+from raster import backend, coverage, pipeline, setup
 from conftest import canon_scene, flat_mesh
 
 pytestmark = pytest.mark.usefixtures("each_backend")   # on llvm, and on cuda where there is a GPU
@@ -682,7 +682,7 @@ def test_plane_barycentrics_are_the_exact_barycentrics(scale):
     from fractions import Fraction as Fr
     v, p, w = _triangles_and_points(scale)
     T, F64, st = _screen(v)
-    lam = np.array(coverage.plane_barycentrics(T, coverage.barycentric_plane(st), F64(p[:, 0]), F64(p[:, 1])))
+    lam = np.array(coverage.plane_barycentrics(T, setup.barycentric_plane(st), F64(p[:, 0]), F64(p[:, 1])))
     for i in range(len(v)):
         exact = _exact_barycentrics(v[i], Fr(float(p[i, 0])), Fr(float(p[i, 1])))
         if exact is None:
@@ -710,7 +710,7 @@ def test_float32_plane_barycentrics_stay_within_their_bound(scale):
     F = T.Float32
     px, py = np.floor(p[:, 0]), np.floor(p[:, 1])
     ox, oy = (p[:, 0] - px).astype(np.float32), (p[:, 1] - py).astype(np.float32)     # what a sample's offset is
-    plane64 = coverage.barycentric_plane32(st)
+    plane64 = setup.barycentric_plane32(st)
     plane = [F(c) for c in plane64]
     lam = np.array(coverage.plane_barycentrics32(T, plane, F(px), F(py), F(ox), F(oy)))
     X0, Y0, a1, a2, b1, c1, b2, c2 = [np.array(c, dtype=np.float64) for c in plane]
@@ -754,10 +754,10 @@ def test_float32_error_bounds_the_depth_and_routes_the_rest_to_float64(scale):
     F = T.Float32
     px, py = np.floor(p[:, 0]), np.floor(p[:, 1])
     ox, oy = (p[:, 0] - px).astype(np.float32), (p[:, 1] - py).astype(np.float32)
-    plane64 = coverage.barycentric_plane32(st)
-    bound = np.array(coverage.float32_error(st, plane64))
-    need = np.array(coverage.needs_float64(st))
-    np.testing.assert_array_equal(need, ~(bound <= coverage.FLOAT32_LIMIT))
+    plane64 = setup.barycentric_plane32(st)
+    bound = np.array(setup.float32_error(st, plane64))
+    need = np.array(setup.needs_float64(st))
+    np.testing.assert_array_equal(need, ~(bound <= setup.FLOAT32_LIMIT))
     lam = coverage.plane_barycentrics32(T, [F(c) for c in plane64], F(px), F(py), F(ox), F(oy))
     w32 = np.array(dr.rcp(dr.fma(lam[0], st.iw0, dr.fma(lam[1], st.iw1, lam[2] * st.iw2))), dtype=np.float64)
     checked = 0
@@ -797,12 +797,12 @@ def test_packed_rows_change_no_bit(spp, monkeypatch):
     """The z-buffer and the fragments read each triangle's values as packed rows (one packet gather):
     the same visibility keys and the same image, bit for bit, as reading them field by field, on
     overlapping, clipped and textured triangles of several objects."""
-    from raster import depth, interpolate
+    from raster import depth
     s = _mixed_scene(spp)
     images = []
     for on in (False, True):
         monkeypatch.setattr(depth, "PACKED", on)
-        monkeypatch.setattr(interpolate, "PACKED", on)
+        monkeypatch.setattr(setup, "PACKED", on)
         images.append(pipeline.render(s, aovs=("normal", "uv", "triangle")))
     a, b = images
     from raster import backend
