@@ -20,7 +20,7 @@ bit-identical to a serial one.
   (up to ``retries`` + Dask's allowed failures); a unit that keeps failing stops the build with a
   one-line error naming it. The store writes a reference only when every unit is back: the EXR,
   then the manifest, each atomically.
-- **Timings** (sweeps): measured after every untimed unit is done, one at a time per machine (a
+- **Timings** (sweeps; their units are references/sweep.py's, on_cluster): measured after every untimed unit is done, one at a time per machine (a
   cluster-wide lock per host name), each row saying where it ran.
 """
 from __future__ import annotations
@@ -180,76 +180,3 @@ def gather(futures, specs, name: str, progress=None) -> list:
             f.cancel()
         raise
     return out
-
-
-# --------------------------------------------------------------------------- sweeps
-def raster_image(path: str, identity: str, combo: dict):
-    """The error side of one sweep setting: its image (untimed)."""
-    from raster import pipeline
-    from . import sweep
-    return pipeline.render(sweep.apply(_load(path, None, identity), combo)).rgb
-
-
-def _where() -> dict:
-    from . import sweep
-    return {"host": socket.gethostname(), "machine": sweep.machine()}
-
-
-def raster_timing(path: str, identity: str, combo: dict, repeats: int) -> dict:
-    """One setting's timing, the machine's only timed render while it runs (a lock per host)."""
-    import distributed
-    from . import sweep
-    v = sweep.apply(_load(path, None, identity), combo)
-    with distributed.Lock(f"raster-timing-{socket.gethostname()}"):
-        _, cost = sweep.measure_raster(v, repeats)
-    return dict(cost, **_where())
-
-
-def mitsuba_timing(path: str, identity: str, sampler: str, spp: int, repeats: int):
-    """A Mitsuba row: its image and timing, the machine's only timed render while it runs."""
-    import distributed
-    from . import sweep
-    sc = _load(path, None, identity)
-    with distributed.Lock(f"raster-timing-{socket.gethostname()}"):
-        rgb, cost = sweep.measure_mitsuba(sc, spp, repeats, sampler)
-    return rgb, dict(cost, **_where())
-
-
-def sweep(client, sc, combos, folder: Path, repeats: int, mitsuba_spp, samplers, batch, progress, on_row):
-    """references/sweep.run on a cluster: first everything untimed (the converged reference's batches,
-    each setting's image), then the timings, one at a time per machine. Rows in the serial order."""
-    from . import store, sweep as sw
-    if sc.path is None:
-        raise RasterError("a scene built in Python cannot be sent to workers: sweep it from a file")
-    ident = store.identity_hash(store.identity(sc))
-    path = str(Path(sc.path).resolve())
-    rows, interrupted = [], False
-    mitsuba = sw.mitsuba_rows(samplers, mitsuba_spp)
-    futures = []
-    try:
-        images = [client.submit(raster_image, path, ident, c, pure=False, retries=RETRIES) for c in combos]
-        futures += images
-        ref = sw.converged_reference(sc, folder, batch, runner(client))
-        rgbs = gather(images, [("image", 0)] * len(images), sc.name)
-        # the timings only now: no untimed unit runs beside them
-        timed = [client.submit(raster_timing, path, ident, c, repeats, pure=False, retries=RETRIES) for c in combos]
-        timed += [client.submit(mitsuba_timing, path, ident, s, n, repeats, pure=False, retries=RETRIES)
-                  for s, n in mitsuba]
-        futures += timed
-        results = gather(timed, [("timing", 0)] * len(timed), sc.name)
-        for c, rgb, cost in zip(combos, rgbs, results):
-            rows.append(sw.raster_row(sw.apply(sc, c), c, cost, sw.errors(rgb, ref), {}))
-        for (s, n), (rgb, cost) in zip(mitsuba, results[len(combos):]):
-            rows.append(sw.mitsuba_row(s, n, cost, sw.errors(rgb, ref), {}))
-        for r in rows:
-            if on_row:
-                on_row(r)
-            if progress:
-                progress(1)
-        if progress:           # the Mitsuba levels a sampler rounded up to one it took: no row, one step each
-            progress(len(samplers) * len(mitsuba_spp) - len(mitsuba))
-    except KeyboardInterrupt:
-        for f in futures:
-            f.cancel()
-        interrupted = True
-    return rows, interrupted

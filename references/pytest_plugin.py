@@ -59,15 +59,7 @@ def raster_renderer(request, tmp_path):
     if not template:
         pytest.skip("no --raster-renderer given")
     report = c.getoption("--raster-report")
-    return Renderer(template, c.getoption("--raster-format"), c.getoption("--raster-output-format"),
-                    c.getoption("--raster-spp"), c.getoption("--raster-timeout"),
-                    c.getoption("--raster-judge-edges"), Path(report) if report else tmp_path)
-
-
-class Renderer:
-    """A renderer's command line and the suite options it is judged under."""
-
-    def __init__(self, template, fmt="json", output_format="exr", spp=None, timeout=300.0, judge_edges=False,
-                 folder=Path("suite-report")):
-        self.template, self.fmt, self.output_format = template, fmt, output_format
-        self.spp, self.timeout, self.judge_edges, self.folder = spp, timeout, judge_edges, Path(folder)
+    from references import suite
+    return suite.Renderer(template, c.getoption("--raster-format"), c.getoption("--raster-output-format"),
+                          c.getoption("--raster-spp"), c.getoption("--raster-timeout"),
+                          c.getoption("--raster-judge-edges"), Path(report) if report else tmp_path)

@@ -267,16 +267,24 @@ def one(sc, ref_path: Path, template: str, folder: Path, fmt: str = "json", outp
     return o
 
 
+class Renderer:
+    """A renderer's command line and the suite options it is judged under."""
+
+    def __init__(self, template, fmt="json", output_format="exr", spp=None, timeout=300.0, judge_edges=False,
+                 folder=Path("suite-report")):
+        self.template, self.fmt, self.output_format = template, fmt, output_format
+        self.spp, self.timeout, self.judge_edges, self.folder = spp, timeout, judge_edges, Path(folder)
+
+
 def checks() -> list[Path]:
     """The shipped check scenes (for parametrizing a user's own tests)."""
     return store.check_scenes()
 
 
 def assert_passes(check: Path, renderer, ref_store: store.Store | None = None) -> validate.Outcome:
-    """Run ``renderer`` (a pytest_plugin.Renderer, or a command line) on one check; AssertionError
+    """Run ``renderer`` (a Renderer, or a command line) on one check; AssertionError
     naming every failing test unless it passes. Writes the check's HTML report into the renderer's
     folder."""
-    from .pytest_plugin import Renderer
     if isinstance(renderer, str):
         renderer = Renderer(renderer)
     command(renderer.template, Path("scene"), Path("out"))

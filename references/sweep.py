@@ -13,6 +13,7 @@ import itertools
 import json
 import math
 import platform
+import socket
 import statistics
 import time
 from pathlib import Path
@@ -22,7 +23,7 @@ import numpy as np
 from raster import compare, image, pipeline, scene as scene_mod
 from raster.errors import RasterError
 
-from . import tables
+from . import distributed, tables
 
 AXES = {
     "spp": ("int", [1, 4, 16, 64]),
@@ -371,9 +372,8 @@ def run(path: Path, axes: dict | None, folder: Path, repeats: int = 5, mitsuba_s
             progress(k - done[0])
         done[0] = k
     if client is not None:
-        from . import distributed
-        rows, interrupted = distributed.sweep(client, sc, combos, folder, repeats, mitsuba_spp, samplers, batch,
-                                              progress, on_row)
+        rows, interrupted = on_cluster(client, sc, combos, folder, repeats, mitsuba_spp, samplers, batch, progress,
+                                       on_row)
         meta["machines"] = sorted({r["machine"] for r in rows})
         return rows, meta, interrupted
     rows, interrupted = [], False
@@ -438,3 +438,70 @@ def machine() -> str:
         model = platform.processor() or "unknown CPU"
     import os
     return f"{model}, {os.cpu_count()} cores, {platform.system()} {platform.release()}"
+
+
+# --------------------------------------------------------------------------- on a Dask cluster
+def raster_image(path: str, identity: str, combo: dict):
+    """The error side of one sweep setting: its image (untimed)."""
+    return pipeline.render(apply(distributed._load(path, None, identity), combo)).rgb
+
+
+def _where() -> dict:
+    return {"host": socket.gethostname(), "machine": machine()}
+
+
+def raster_timing(path: str, identity: str, combo: dict, repeats: int) -> dict:
+    """One setting's timing, the machine's only timed render while it runs (a lock per host)."""
+    v = apply(distributed._load(path, None, identity), combo)
+    with distributed._import().Lock(f"raster-timing-{socket.gethostname()}"):
+        _, cost = measure_raster(v, repeats)
+    return dict(cost, **_where())
+
+
+def mitsuba_timing(path: str, identity: str, sampler: str, spp: int, repeats: int):
+    """A Mitsuba row: its image and timing, the machine's only timed render while it runs."""
+    sc = distributed._load(path, None, identity)
+    with distributed._import().Lock(f"raster-timing-{socket.gethostname()}"):
+        rgb, cost = measure_mitsuba(sc, spp, repeats, sampler)
+    return rgb, dict(cost, **_where())
+
+
+def on_cluster(client, sc, combos, folder: Path, repeats: int, mitsuba_spp, samplers, batch, progress, on_row):
+    """run() on a Dask cluster (references.distributed): first everything untimed (the converged reference's batches,
+    each setting's image), then the timings, one at a time per machine. Rows in the serial order."""
+    from . import store
+    if sc.path is None:
+        raise RasterError("a scene built in Python cannot be sent to workers: sweep it from a file")
+    ident = store.identity_hash(store.identity(sc))
+    path = str(Path(sc.path).resolve())
+    rows, interrupted = [], False
+    mitsuba = mitsuba_rows(samplers, mitsuba_spp)
+    futures = []
+    try:
+        retries = distributed.RETRIES
+        images = [client.submit(raster_image, path, ident, c, pure=False, retries=retries) for c in combos]
+        futures += images
+        ref = converged_reference(sc, folder, batch, distributed.runner(client))
+        rgbs = distributed.gather(images, [("image", 0)] * len(images), sc.name)
+        # the timings only now: no untimed unit runs beside them
+        timed = [client.submit(raster_timing, path, ident, c, repeats, pure=False, retries=retries) for c in combos]
+        timed += [client.submit(mitsuba_timing, path, ident, s, n, repeats, pure=False, retries=retries)
+                  for s, n in mitsuba]
+        futures += timed
+        results = distributed.gather(timed, [("timing", 0)] * len(timed), sc.name)
+        for c, rgb, cost in zip(combos, rgbs, results):
+            rows.append(raster_row(apply(sc, c), c, cost, errors(rgb, ref), {}))
+        for (s, n), (rgb, cost) in zip(mitsuba, results[len(combos):]):
+            rows.append(mitsuba_row(s, n, cost, errors(rgb, ref), {}))
+        for r in rows:
+            if on_row:
+                on_row(r)
+            if progress:
+                progress(1)
+        if progress:           # the Mitsuba levels a sampler rounded up to one it took: no row, one step each
+            progress(len(samplers) * len(mitsuba_spp) - len(mitsuba))
+    except KeyboardInterrupt:
+        for f in futures:
+            f.cancel()
+        interrupted = True
+    return rows, interrupted
