@@ -10,7 +10,6 @@ tests/test_docs.py runs --check.
 """
 from __future__ import annotations
 
-import csv
 import json
 import re
 import sys
@@ -46,15 +45,6 @@ def bench_ratios() -> str:
     for w in workloads:
         lines.append(f"| {w} | " + " | ".join(_ratio_cell(cur.get((w, s)), prev.get((w, s)))
                                              for s in ("512", "1024", "1080p")) + " |")
-    return "\n".join(lines)
-
-
-def steps() -> str:
-    """What each pipeline step bought, from the record kept as each was measured."""
-    with open(DOCS / "data" / "steps.csv", newline="") as f:
-        rows = list(csv.DictReader(f))
-    lines = ["| step | before -> after (1024^2) | machine | commit |", "|---|---|---|---|"]
-    lines += [f"| {r['step']} | {r['measured']} | {r['machine']} | {r['commit']} |" for r in rows]
     return "\n".join(lines)
 
 
@@ -126,7 +116,7 @@ def suite_power() -> str:
     return "\n".join(lines)
 
 
-TABLES = {"bench-ratios": ("performance.md", bench_ratios), "steps": ("performance.md", steps),
+TABLES = {"bench-ratios": ("performance.md", bench_ratios),
           "highlight-p100": ("validation.md", highlight_variants), "hard-cases": ("hard-cases.md", hard_cases),
           "suite-renderers": ("suite.md", suite_renderers), "suite-power": ("suite.md", suite_power)}
 # an empty body too (the closing mark right after the opening one), never reaching past it into the

@@ -40,11 +40,11 @@ def test_an_empty_table_is_filled_and_keeps_the_text_after_it():
     """A table written empty (its closing mark on the next line) is filled in place; the prose up to
     the next table stays (an earlier pattern matched on to the next table's closing mark)."""
     t = tables()
-    text = ("<!-- table:steps -->\n<!-- /table -->\n\nProse between.\n\n"
+    text = ("<!-- table:hard-cases -->\n<!-- /table -->\n\nProse between.\n\n"
             "<!-- table:bench-ratios -->\nold\n<!-- /table -->\n")
     out, seen = t.render(text)
-    assert seen == ["steps", "bench-ratios"] and "\n\nProse between.\n\n" in out
-    assert out.count("<!-- /table -->") == 2 and "| step |" in out and "| workload |" in out
+    assert seen == ["hard-cases", "bench-ratios"] and "\n\nProse between.\n\n" in out
+    assert out.count("<!-- /table -->") == 2 and "| change |" in out and "| workload |" in out
     assert t.render(out)[0] == out
 
 
@@ -76,3 +76,9 @@ def test_the_readme_python_snippet_runs(monkeypatch):
     exec(compile(code, "README.md", "exec"), env)
     assert env["img"].rgb.shape == (512, 512, 3) and env["uv"].shape == (480, 640, 4, 2)
     assert (env["rast"].triangle > 0).sum() > 1000
+
+
+def test_no_docs_page_is_over_400_lines():
+    """A page a user reads: what holds now and how to reproduce it (the history is git's)."""
+    long = {md.name: n for md in sorted((ROOT / "docs").glob("*.md")) if (n := len(md.read_text().splitlines())) > 400}
+    assert long == {}
