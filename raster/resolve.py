@@ -15,7 +15,7 @@ import drjit as dr
 import numpy as np
 
 from . import depth
-from .backend import fills_packets, packets
+from .backend import fills_packets, get, packets
 from .errors import RasterError
 from .interpolate import fragments, ray_length
 from .primitive import callable_module
@@ -136,7 +136,6 @@ def centre_samples(T, scene, g, st, pattern, S: int, vis, covered, s, aovs, want
 def resolve(samples, covered=None, backend: str = "llvm"):
     """The box filter: (H, W, S, C) samples (numpy) to (H, W, C) pixels, each the mean of its S
     samples; with ``covered`` (H, W, S) booleans the uncovered samples count as 0 (black)."""
-    from .backend import get
     a = np.asarray(samples, dtype=np.float32)
     if a.ndim != 4:
         raise RasterError(f"samples must be (H, W, S, C), got shape {a.shape}")

@@ -27,6 +27,8 @@ import dataclasses
 import drjit as dr
 import numpy as np
 
+from . import scene as scene_mod
+from .backend import get
 from .errors import RasterError
 from .interpolate import Deferred, Fragment, safe_normalize  # noqa: F401 (the shaders' inputs, interpolate's)
 from .lights import ambient_sum
@@ -172,8 +174,6 @@ def shade(position, normal, uv=None, *, material: dict | None = None, lights=(),
     lights); eye: the viewer, v = (eye - x) / |eye - x|; attributes: name -> (...,) or (..., k)
     values (k <= 4), the shader's frag.attributes. Returns (..., 3) float32.
     """
-    from . import scene as scene_mod
-    from .backend import get
     pos = np.asarray(position, dtype=np.float64)
     if pos.shape[-1:] != (3,) or np.shape(normal) != pos.shape:
         raise RasterError(f"position and normal must both be (..., 3), got {pos.shape} and {np.shape(normal)}")

@@ -32,7 +32,7 @@ import drjit as dr
 import numpy as np
 import OpenImageIO as oiio
 
-from .backend import Types, packets
+from .backend import Types, get, packets
 from .errors import RasterError, quiet_stderr
 from .primitive import callable_module
 
@@ -366,7 +366,6 @@ def texture(tex, uv, filter: str = "bilinear", wrap: str = "repeat", uv_dx=None,
     (trilinear, anisotropic) take their level of detail from (without them: level 0). Returns
     (..., c) float32 numpy.
     """
-    from .backend import get
     if (filter not in _FILTER and filter not in MIP_FILTERS) or wrap not in _WRAP:
         raise RasterError(f"unknown filter {filter!r} or wrap {wrap!r} (filters: {', '.join([*_FILTER, *MIP_FILTERS])}; "
                           f"wraps: {', '.join(_WRAP)})")
