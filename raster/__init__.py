@@ -1,8 +1,8 @@
 """raster: the shading lecture's real-time pipeline as a Dr.Jit rasterizer.
 
-Stages, one module each: vertex, clip, coverage, depth, interpolate, fragment (with shade
-and texture), resolve; pipeline chains them. scene reads scene files, geometry builds meshes,
-image writes EXR/PNG.
+Stages, one module each, in a stack (docs/conventions.md): vertex, clip, setup, coverage, depth,
+interpolate, fragment (with shade and texture), resolve; pipeline chains them. scene reads scene
+files, geometry builds meshes, image writes EXR/PNG.
 
 The library, in nvdiffrast's spirit (each a pure function, numpy in and out):
 
