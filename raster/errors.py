@@ -74,3 +74,80 @@ class RasterError(Exception):
         self.message = message
         self.where = where
         super().__init__(f"{where}: {message}" if where else message)
+
+
+# Signals that arrived while an output was being committed (its rename, the store's manifest):
+# the commit completed, and the signal is the caller's to act on (the command line stops at its
+# next step, cli.main._signal_check). Outside the command line (DEFER is False) such a signal is
+# raised again on leaving, as signals_held does.
+DEFERRED: list = []
+DEFER = [False]
+_SIGNALS = tuple(s for s in (getattr(signal, n, None) for n in ("SIGINT", "SIGTERM", "SIGHUP")) if s is not None)
+
+
+@contextlib.contextmanager
+def committing():
+    """A commit that a signal must not cut in half (a rename and the manifest that describes it):
+    SIGINT, SIGTERM and SIGHUP are noted inside, and after it either left to the command line
+    (DEFERRED) or raised again. Nothing is held outside the main thread."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    before = {k: signal.getsignal(k) for k in _SIGNALS}
+    if None in before.values():
+        yield
+        return
+    noted = []
+    for k in _SIGNALS:
+        signal.signal(k, lambda signum, frame: noted.append(signum))
+    try:
+        yield
+    finally:
+        for k, handler in before.items():
+            signal.signal(k, handler)
+        if DEFER[0]:
+            DEFERRED.extend(noted)
+        else:
+            for k in dict.fromkeys(noted):
+                signal.raise_signal(k)
+
+
+def classify(e: BaseException) -> "RasterError | None":
+    """The user's (or the machine's) problem that ``e`` is, as a RasterError, or None for a bug in
+    raster: the one place that decides exit 2 against exit 70. Kinds: a file system that refuses a
+    write (full, read-only, a file-size limit, a name too long, no permission), memory that ran
+    out, a recursion too deep for the input (TOML nested hundreds deep), and an exception raised in
+    the user's own code (a shader or vertex program: UserCodeError, raised where it is called)."""
+    import errno
+    if isinstance(e, RasterError):
+        return e
+    if isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS,
+                                              errno.ENAMETOOLONG, errno.EACCES, errno.EPERM):
+        what = {errno.ENOSPC: "no space left on the device", errno.EDQUOT: "disk quota exceeded",
+                errno.EFBIG: "the file is larger than this process may write (a file-size limit)",
+                errno.EROFS: "the file system is read-only", errno.ENAMETOOLONG: "the file name is too long",
+                }.get(e.errno, "permission denied")
+        return RasterError(f"cannot write: {what}", e.filename and str(e.filename))
+    if isinstance(e, MemoryError):
+        return RasterError("out of memory (a limit on this process's memory, ulimit -v or a cgroup, "
+                           "or the machine's): lower the film size, spp, the mesh or the texture sizes")
+    if isinstance(e, RecursionError):
+        return RasterError("the input is nested too deeply to read")
+    return None
+
+
+class UserCodeError(RasterError):
+    """An exception raised inside the user's own code (a shader program), named by its file and line."""
+
+    @classmethod
+    def of(cls, e: BaseException, path: str, what: str) -> "UserCodeError":
+        """The error ``e`` raised in ``what`` (e.g. "shader toon:shade"), at the innermost frame of the
+        traceback that is in the user's file ``path`` (else the innermost of all)."""
+        import os as os_
+        import traceback
+        frames = traceback.extract_tb(e.__traceback__)
+        mine = [f for f in frames if os_.path.abspath(f.filename) == os_.path.abspath(path)]
+        f = (mine or frames or [None])[-1]
+        place = f"{f.filename}:{f.lineno}" if f is not None else str(path)
+        detail = " ".join(str(e).split())
+        return cls(f"{what} raised {e.__class__.__name__}" + (f": {detail}" if detail else ""), place)

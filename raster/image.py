@@ -13,24 +13,75 @@ from pathlib import Path
 import numpy as np
 import OpenImageIO as oiio
 
-from .errors import RasterError
+from .errors import RasterError, classify, committing, quiet_stderr
 
 AOV_CHANNELS = {"position": ["P.X", "P.Y", "P.Z"], "normal": ["N.X", "N.Y", "N.Z"], "uv": ["uv.U", "uv.V"], "triangle": ["triangle"]}
 
 
-def atomic_write(path: Path, write) -> None:
+def atomic_write(path: Path, write, verify=None) -> None:
     """``write(tmp)`` to a temporary file beside ``path``, then rename it into place: a failure, a
-    signal or a full disk mid-write leaves the previous file (or none), never a truncated one."""
-    fd, tmp = tempfile.mkstemp(prefix=".raster-", suffix=Path(path).suffix, dir=Path(path).parent)
-    os.close(fd)
+    signal or a full disk mid-write leaves the previous file (or none), never a truncated one.
+
+    The output is complete and verified before the rename, or the write fails: the temporary file
+    is flushed to the disk (fsync: a full disk can refuse the data only then) and ``verify(tmp)``
+    (reading it back: libpng reports a write past a full disk, or a file-size limit, to no one)
+    raises if it is not whole. The rename and the clean-up are one commit a signal does not split
+    (errors.committing). The file system's refusals (full, a file-size limit, a name too long) are
+    one-line errors naming the file (errors.classify)."""
+    path = Path(path)
+    tmp = None
     try:
+        fd, tmp = tempfile.mkstemp(prefix=".raster-", suffix=path.suffix, dir=path.parent)
+        os.close(fd)
         write(tmp)
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        if verify is not None:
+            verify(tmp)
         umask = os.umask(0); os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)                  # mkstemp makes it private; give it the usual mode
-        os.replace(tmp, path)
+        with committing():
+            os.replace(tmp, path)
+            tmp = None
+    except OSError as e:
+        err = classify(e)
+        if err is None:
+            raise
+        raise RasterError(err.message, str(path)) from None
     finally:
-        if os.path.exists(tmp):
+        if tmp is not None and os.path.lexists(tmp):
             os.unlink(tmp)
+
+
+def atomic_write_bytes(path: Path, data: bytes | str) -> None:
+    """``data`` (str: UTF-8) to ``path`` atomically, read back and compared before the rename."""
+    data = data.encode() if isinstance(data, str) else bytes(data)
+
+    def same(tmp):
+        if Path(tmp).read_bytes() != data:
+            raise RasterError("the file written does not read back as written (the disk refused part of it)",
+                              str(path))
+    atomic_write(path, lambda tmp: Path(tmp).write_bytes(data), same)
+
+
+def verify_image(path: str | Path, where: str | Path | None = None, shape: tuple | None = None) -> None:
+    """Raise unless ``path`` decodes as a whole image (of ``shape`` (H, W, C) when given)."""
+    with quiet_stderr(), oiio_path(path) as name:
+        inp = oiio.ImageInput.open(name)
+        ok = inp is not None
+        if ok:
+            spec = inp.spec()
+            px = inp.read_image(0, 0, 0, spec.nchannels, oiio.UNKNOWN)
+            ok = px is not None and not inp.has_error
+            err = inp.geterror()
+            inp.close()
+            if ok and shape is not None and (spec.height, spec.width, spec.nchannels) != tuple(shape):
+                ok, err = False, f"it is {spec.width}x{spec.height}x{spec.nchannels}"
+        else:
+            err = oiio.geterror()
+    if not ok:
+        raise RasterError(f"the image written does not read back whole ({(str(err).strip().splitlines() or ['truncated'])[0][:120]}):"
+                          f" the disk is full or a file-size limit was reached", str(where or path))
 
 
 @contextlib.contextmanager
@@ -89,6 +140,13 @@ def check_output(path: str | Path) -> Path:
     """The output path, if raster can write it: its type (.exr or .png), and a folder that exists
     and is writable. Checked before rendering, so that a long render is not lost at the end."""
     path = Path(path)
+    try:
+        longest = os.pathconf(path.parent, "PC_NAME_MAX")
+    except (OSError, ValueError):
+        longest = 255
+    if len(os.fsencode(path.name)) > longest:
+        raise RasterError(f"the file name is too long ({len(os.fsencode(path.name))} bytes; this file system "
+                          f"takes at most {longest})", str(path)[:60] + "...")
     if path.suffix.lower() not in (".exr", ".png"):
         raise RasterError(f"cannot write {path.suffix or 'files without an extension'}: use .exr or .png", str(path))
     if path.is_dir():
@@ -142,7 +200,7 @@ def write_channels(path: str | Path, pixels: np.ndarray, names: list[str], attri
             out.close()
         if not ok:
             raise RasterError(f"cannot write the image: {err}", str(path))
-    atomic_write(path, write)
+    atomic_write(path, write, lambda tmp: verify_image(tmp, path, pixels.shape))
     return path
 
 

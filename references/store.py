@@ -28,7 +28,9 @@ package data.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import fcntl
 import datetime
 import hashlib
 import importlib.util
@@ -192,11 +194,53 @@ class Store:
 
     def _write(self, refs: dict) -> None:
         self.folder.mkdir(parents=True, exist_ok=True)
-        def write(tmp):
-            with open(tmp, "w") as f:
-                json.dump({"harness": HARNESS_VERSION, "references": refs}, f, indent=1, sort_keys=True)
-                f.write("\n")
-        image.atomic_write(self.manifest, write)
+        text = json.dumps({"harness": HARNESS_VERSION, "references": refs}, indent=1, sort_keys=True) + "\n"
+        image.atomic_write_bytes(self.manifest, text)
+
+    @contextlib.contextmanager
+    def locked(self):
+        """The store's writers one at a time: an exclusive lock (flock) on ``.lock`` in the folder,
+        held while a writer reads the manifest, adds its entry and writes it back, so that two
+        builds into one store each keep their entry. Released when the process ends, however."""
+        self.folder.mkdir(parents=True, exist_ok=True)
+        with open(self.folder / ".lock", "a") as f:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+
+    def update(self, change) -> dict:
+        """``change(refs)`` edits the {hash: entry} of the manifest as it is now, under the lock;
+        the result is written back. Returns it."""
+        with self.locked():
+            refs = self.load()
+            change(refs)
+            self._write(refs)
+        return refs
+
+    def verify(self, h: str, entry: dict) -> str | None:
+        """Why the reference file of entry ``h`` is not the one built (None: it is): missing, not
+        the content hash the manifest holds, or (an entry written before hashes) not a whole EXR of
+        that identity. Reads the whole file: 0.1-1 ms per reference here."""
+        path = self.folder / entry["file"]
+        if not path.is_file():
+            return f"its reference file {entry['file']} is missing from {self.folder}"
+        if "sha256" in entry:
+            digest = hashlib.sha256(path.read_bytes()).hexdigest()
+            if digest != entry["sha256"]:
+                return (f"its reference file {entry['file']} is damaged or replaced (its content hash is not "
+                        f"the manifest's)")
+            return None
+        try:
+            _, names, meta = compare.read(path)
+        except RasterError as e:
+            return f"its reference file {entry['file']} does not read ({e.message})"
+        if sorted(names) != sorted(CHANNELS):
+            return f"its reference file {entry['file']} lacks the reference channels"
+        if meta.get("raster:identity") != h:
+            return f"its reference file {entry['file']} was built for another scene (its raster:identity)"
+        return None
 
     def lookup(self, path: Path, sc: scene_mod.Scene | None = None) -> Lookup:
         sc = sc or scene_mod.load(path)
@@ -205,12 +249,18 @@ class Store:
         data = self._read()
         refs = self._references(data)
         rebuild = f"`raster reference build --overwrite {path}`"
-        if h in refs and (self.folder / refs[h]["file"]).exists():
-            return Lookup("ok", self.folder / refs[h]["file"], refs[h], "ok")
+        if h in refs:
+            damaged = self.verify(h, refs[h])
+            if damaged is None:
+                return Lookup("ok", self.folder / refs[h]["file"], refs[h], "ok")
+            return Lookup("damaged", None, refs[h], f"{damaged}: rebuild it with {rebuild}")
         key = _scene_key(path)
         old = [e for e in refs.values() if e.get("scene") == key]
         if old:
             what = changes(old[0]["identity"], doc)
+            if not what:                  # the scene is the one built: its entry's key is not its identity
+                return Lookup("damaged", None, old[0], f"the manifest's entry for this scene is filed under a key "
+                              f"that is not its identity's hash (the manifest was edited): rebuild it with {rebuild}")
             return Lookup("stale", None, old[0], f"the scene changed since its reference was built "
                           f"({', '.join(what[:4])}{', ...' if len(what) > 4 else ''}): rebuild it with {rebuild}")
         if "harness" not in data and Path(path).stem in data:          # harness 2 keyed its entries by stem
@@ -247,20 +297,51 @@ class Store:
         pixels = planes(r)
         settings = r["settings"]
         name = f"{sc.name}-{h[:12]}.exr"
-        image.write_channels(self.folder / name, pixels, CHANNELS,
-                             dict(metadata(sc, settings), **{"raster:identity": h, "raster:harness": HARNESS_VERSION}))
-        old_files = {refs[k]["file"] for k in replaced} - {name}
-        for k in replaced:
-            refs.pop(k)
-        refs[h] = {"name": sc.name, "scene": key, "file": name, "identity": doc, "mitsuba": mi.__version__,
-                   "drjit": dr.__version__, "variant": settings["variant"], "sampler": settings["sampler"],
-                   "spp": settings["spp"], "batches": settings["batches"], "seeds": settings["seeds"],
-                   "bsdf": "diffuse" if mitsuba_scene.uses_mitsuba_diffuse(sc) else "blinn_phong",
-                   "built": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")}
-        self._write(refs)                             # the manifest last: a reference exists once it is complete
-        for f in old_files - {e["file"] for e in refs.values()}:
-            (self.folder / f).unlink(missing_ok=True)
+        entry = {"name": sc.name, "scene": key, "file": name, "identity": doc, "mitsuba": mi.__version__,
+                 "drjit": dr.__version__, "variant": settings["variant"], "sampler": settings["sampler"],
+                 "spp": settings["spp"], "batches": settings["batches"], "seeds": settings["seeds"],
+                 "bsdf": "diffuse" if mitsuba_scene.uses_mitsuba_diffuse(sc) else "blinn_phong"}
+        if settings.get("machines"):
+            entry["machines"] = settings["machines"]
+        attributes = dict(metadata(sc, settings), **{"raster:identity": h, "raster:harness": HARNESS_VERSION})
+        self.commit(h, key, name, entry, lambda path: image.write_channels(path, pixels, CHANNELS, attributes),
+                    overwrite, str(path))
         return self.folder / name
+
+    def commit(self, h: str, key: str, name: str, entry: dict, write, overwrite: bool, where: str) -> None:
+        """Put the EXR ``write(path)`` writes and its manifest entry into the store, as one step:
+        under the store's lock (concurrent builds each keep their entry), against the manifest as it
+        is then (not as it was when the render began), the EXR first (to a temporary name, renamed:
+        the previous one stays whole until then), then the manifest, then the files no entry names;
+        a signal meanwhile waits until all of it is done (errors.committing)."""
+        from raster.errors import committing
+        with self.locked():
+            refs = self.load()
+            replaced = [k for k, e in refs.items() if e.get("scene") == key or k == h]
+            if replaced and not overwrite:
+                raise RasterError(f"a reference was written meanwhile by another build ({refs[replaced[0]]['file']}); "
+                                  f"pass --overwrite to replace it", where)
+            tmp = self.folder / f".building-{os.getpid()}-{name}"
+            try:
+                write(tmp)
+                digest = hashlib.sha256(tmp.read_bytes()).hexdigest()
+                entry = dict(entry, sha256=digest,
+                             built=datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"))
+                old_files = {refs[k]["file"] for k in replaced} - {name}
+                for k in replaced:
+                    refs.pop(k)
+                refs[h] = entry
+                text = json.dumps({"harness": HARNESS_VERSION, "references": refs}, indent=1, sort_keys=True) + "\n"
+                with committing():
+                    os.replace(tmp, self.folder / name)
+                    self._write_text(text)           # the manifest last: a reference exists once it is complete
+                    for f in old_files - {e["file"] for e in refs.values()}:
+                        (self.folder / f).unlink(missing_ok=True)
+            finally:
+                tmp.unlink(missing_ok=True)
+
+    def _write_text(self, text: str) -> None:
+        image.atomic_write_bytes(self.manifest, text)
 
     def size(self) -> int:
         return sum(p.stat().st_size for p in self.folder.glob("*") if p.is_file()) if self.folder.exists() else 0

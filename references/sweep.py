@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import csv
+import io
 import itertools
 import json
 import math
@@ -159,7 +160,7 @@ def converged_reference(sc, cache: Path, progress=None, runner=None) -> dict:
     else:
         d = mitsuba_scene.render_batches(ref_sc, progress, runner=runner)
         d = {k: v for k, v in d.items() if k != "settings"}
-        image.atomic_write(path, lambda tmp: np.savez_compressed(tmp, **d))     # a cut-short cache would fail to load
+        image.atomic_write(path, lambda tmp: np.savez_compressed(tmp, **d), _npz_whole)
     names = ["R", "G", "B", "A", "se.R", "se.G", "se.B", "shape", "depth"]
     stack = np.concatenate([d["mean"], d["alpha"][..., None], d["se"], d["shape"][..., None],
                             d["depth"][..., None]], -1)
@@ -272,6 +273,17 @@ def best_sampler(rows: list[dict]) -> str | None:
     return min(score, key=score.get)
 
 
+def _npz_whole(tmp) -> None:
+    """Raise unless the cache file ``tmp`` loads whole (a cut-short one would fail to load later)."""
+    try:
+        with np.load(tmp) as z:
+            for k in z.files:
+                z[k]
+    except Exception as e:
+        raise RasterError(f"the reference cache written does not read back ({e.__class__.__name__}: {e})",
+                          str(tmp)) from None
+
+
 def write_outputs(rows: list[dict], meta: dict, folder: Path, title: str) -> dict:
     folder.mkdir(parents=True, exist_ok=True)
     best = best_sampler(rows)
@@ -288,16 +300,16 @@ def write_outputs(rows: list[dict], meta: dict, folder: Path, title: str) -> dic
         meta["pareto"] = f"one front per machine ({len(groups)} machines; --pool-machines pools them)"
     paths = {"csv": folder / "sweep.csv", "json": folder / "sweep.json", "png": folder / "sweep.png"}
 
-    def table(tmp):
-        with open(tmp, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
-            w.writeheader()
-            for r in rows:
-                w.writerow(r)
-    image.atomic_write(paths["csv"], table)
-    text = json.dumps({"meta": meta, "rows": rows}, indent=2, default=str)
-    image.atomic_write(paths["json"], lambda tmp: Path(tmp).write_text(text))
-    image.atomic_write(paths["png"], lambda tmp: plot(rows, meta, Path(tmp), title))
+    table = io.StringIO(newline="")
+    w = csv.DictWriter(table, fieldnames=COLUMNS, extrasaction="ignore")
+    w.writeheader()
+    for r in rows:
+        w.writerow(r)
+    # each file complete and read back before it replaces the previous one (image.atomic_write)
+    image.atomic_write_bytes(paths["csv"], table.getvalue())
+    image.atomic_write_bytes(paths["json"], json.dumps({"meta": meta, "rows": rows}, indent=2, default=str))
+    image.atomic_write(paths["png"], lambda tmp: plot(rows, meta, Path(tmp), title),
+                       lambda tmp: image.verify_image(tmp, paths["png"]))
     return paths
 
 

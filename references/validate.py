@@ -395,8 +395,30 @@ def report(outcomes: list[Outcome], folder: Path, title: str = "raster validate"
     """An HTML page: a summary (failing checks first), then per check its table, a slider between
     the rasterizer's image and the reference's, the difference map with its legend and the
     failing pixels. ``test``: the images' key and caption of the image judged (the rasterizer's, or
-    another renderer's for `raster suite run`)."""
+    another renderer's for `raster suite run`).
+
+    Every file is written into a staging folder beside ``folder`` first, and moved into ``folder``
+    only once all are written and read back, index.html last: a full disk or a signal leaves the
+    previous report whole (and no partial one)."""
+    import os
+    import shutil
+    import tempfile
+    from raster.errors import committing
+    folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=".raster-report-", dir=folder.parent))
+    try:
+        _report(outcomes, staging, title, test)
+        names = sorted(os.listdir(staging), key=lambda n: n == "index.html")     # the page last
+        with committing():
+            for n in names:
+                os.replace(staging / n, folder / n)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return folder / "index.html"
+
+
+def _report(outcomes: list[Outcome], folder: Path, title: str, test: str) -> Path:
     ordered = sorted(outcomes, key=lambda o: (o.passed, o.name))
     failing = sum(not o.passed for o in outcomes)
     parts = [f"<!doctype html><meta charset='utf-8'><title>{html.escape(title)}</title>", f"<style>{_STYLE}</style>",
@@ -450,5 +472,5 @@ def report(outcomes: list[Outcome], folder: Path, title: str = "raster validate"
         parts.append("</div>")
     parts.append(f"<script>{_SCRIPT}</script>")
     page = folder / "index.html"
-    page.write_text("\n".join(parts))
+    image.atomic_write_bytes(page, "\n".join(parts))
     return page

@@ -171,7 +171,7 @@ def test_build_refuses_to_overwrite_without_the_flag_and_leaves_no_temporaries(t
     assert main(["reference", "build", str(tmp_store)]) == 2        # stale is not missing: still refused
     assert main(["reference", "build", "--overwrite", str(tmp_store)]) == 0
     new = st.lookup(tmp_store).path
-    assert sorted(p.name for p in st.folder.iterdir()) == sorted(["manifest.json", new.name])   # old file gone
+    assert sorted(p.name for p in st.folder.iterdir()) == sorted([".lock", "manifest.json", new.name])   # old file gone
 
 
 def test_validate_fails_loudly_on_a_stale_reference(tmp_store, capsys):
