@@ -22,7 +22,24 @@ from raster.scene import BACKENDS, PRECISIONS, SHADINGS
 SCENE = click.Path(dir_okay=False, path_type=Path)
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+class _Stop(Exception):
+    """A command stopped by a signal, carried past click's main (which prints a blank line for a
+    KeyboardInterrupt, before our one line)."""
+
+    def __init__(self, terminated: bool):
+        super().__init__("stopped")
+        self.terminated = terminated
+
+
+class _App(click.Group):
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except KeyboardInterrupt as e:
+            raise _Stop(isinstance(e, Terminated)) from None
+
+
+@click.group(cls=_App, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
 @click.version_option(raster.__version__, prog_name="raster")
 def app():
     """A physically-checked rasterizer: the shading lecture's pipeline in Dr.Jit.
@@ -70,6 +87,8 @@ def render(scene, output, width, height, spp, shading, backend, precision, aovs)
                        precision=precision)
     aov_list = tuple(a.strip() for a in aovs.split(",") if a.strip())
     out = image.check_output(output or Path(sc.name + ".exr"))     # before the render, not after it
+    if not sc.objects:
+        click.echo(f"raster: warning: {scene}: the scene has no [[objects]]: the image is empty", err=True)
     # the process's only render (run, not main called in a process that renders on): its compile
     # may be the larger cost (backend.ONE_RENDER_SAMPLES)
     samples = sc.film.width * sc.film.height * sc.render.spp if _ONE_COMMAND else 0
@@ -183,6 +202,7 @@ def _build(paths, overwrite, seed, st, runner):
                 bar.update(k - last[0]); last[0] = k
             out = st.build(p, overwrite=overwrite, progress=step, seed=seed, runner=runner)
         click.echo(f"wrote {out}")
+        _signal_check()           # a signal during its commit: this reference is whole, stop before the next
     click.echo(f"store: {st.size() / 1e6:.2f} MB in {st.folder}")
 
 
@@ -452,12 +472,12 @@ def _table(outcomes) -> None:
 def _rows_json(outcomes, path: Path, **about) -> None:
     """Every row as JSON, with what produced it (``about``: the command, for `raster suite run`)."""
     import json as json_mod
-    from raster.image import atomic_write
+    from raster.image import atomic_write_bytes
     rows = [{"check": r.check, "metric": r.metric, "value": r.value, "threshold": r.threshold,
              "verdict": r.verdict} for o in outcomes for r in o.rows]
     checks = {o.name: "pass" if o.passed else "FAIL" for o in outcomes}
     data = dict(about, checks=checks, rows=rows)
-    atomic_write(path, lambda tmp: Path(tmp).write_text(json_mod.dumps(data, indent=1)))
+    atomic_write_bytes(path, json_mod.dumps(data, indent=1))
 
 
 @app.command()
@@ -808,6 +828,8 @@ def main(argv=None) -> int:
     except click.ClickException as e:
         click.echo(f"raster: error: {e.format_message()}", err=True)
         return 2
+    except _Stop as e:
+        return _stopped(e.terminated)
     except (click.Abort, KeyboardInterrupt) as e:
         # click turns KeyboardInterrupt (and so SIGTERM's Terminated) into Abort, keeping it as the cause
         return _stopped(isinstance(e, Terminated) or isinstance(e.__cause__, Terminated))
@@ -816,7 +838,12 @@ def main(argv=None) -> int:
             # a library caught the signal's exception and failed in its own way (trimesh keeps a
             # KeyboardInterrupt raised during its import and then fails with a TypeError): the
             # signal, not a bug, stopped the command
-            return _stopped(_SIGNALLED[-1] == signal.SIGTERM)
+            return _stopped(_SIGNALLED[-1] != signal.SIGINT)
+        from raster.errors import classify
+        err = classify(e)            # the user's input or the machine's limits: exit 2 (errors.classify)
+        if err is not None:
+            click.echo(f"raster: error: {err}", err=True)
+            return 2
         if os.environ.get("RASTER_DEBUG") == "1":
             raise
         detail = " ".join(str(e).split()) or "no detail"
@@ -839,8 +866,11 @@ def _signal_check() -> None:
     """Before a command writes what it made: a signal that reached the process but whose exception
     a library caught on the way (trimesh catches BaseException; raster.errors.signals_held holds
     signals around it, this is for any other) stops the command here, before its output exists."""
+    from raster.errors import DEFERRED
+    if DEFERRED and not _SIGNALLED:
+        _SIGNALLED.extend(DEFERRED)          # arrived while an output was committed (errors.committing)
     if _SIGNALLED:
-        raise Terminated() if _SIGNALLED[-1] == signal.SIGTERM else KeyboardInterrupt()
+        raise Terminated() if _SIGNALLED[-1] != signal.SIGINT else KeyboardInterrupt()
 
 
 def _stopped(terminated: bool) -> int:
@@ -850,6 +880,11 @@ def _stopped(terminated: bool) -> int:
     signal's exception unwound it. A stopped validate once printed its line and still died by
     SIGINT (exit status -2), in CI, not reproduced here in 40 tries; ended at once, no teardown
     (which gives SIGINT back its default action) is left to turn 130 into a death by signal."""
+    hup = getattr(signal, "SIGHUP", None)
+    if terminated and _SIGNALLED and _SIGNALLED[-1] == hup:
+        click.echo("raster: hung up (SIGHUP)", err=True)
+        _QUICK_EXIT.append(True)
+        return 129
     click.echo("raster: terminated (SIGTERM)" if terminated else "raster: interrupted", err=True)
     _QUICK_EXIT.append(True)
     return 143 if terminated else 130
@@ -885,13 +920,21 @@ def run() -> None:
         gc.freeze()
         gc.enable()
     _ONE_COMMAND.append(True)
+    from raster import errors
     signal.signal(signal.SIGTERM, _terminate)
     signal.signal(signal.SIGINT, _interrupt)
+    if hasattr(signal, "SIGHUP") and signal.getsignal(signal.SIGHUP) is signal.SIG_DFL:
+        signal.signal(signal.SIGHUP, _terminate)     # a closed terminal: clean up as for SIGTERM (exit 129)
+    errors.DEFER[0] = True         # a signal during an output's commit: acted on at the command's next step
     if cli.EARLY_SIGNALS:          # received during the imports: the command never started
         _SIGNALLED.extend(cli.EARLY_SIGNALS)
         code = _stopped(cli.EARLY_SIGNALS[-1] == signal.SIGTERM)
     else:
         code = main()
+    # the command is over and its exit code decided: a signal now would only garble it (a death by
+    # SIGINT with no output, or "Exception ignored in atexit callback" and exit 0)
+    for k in errors._SIGNALS:
+        signal.signal(k, signal.SIG_IGN)
     if _QUICK_EXIT:
         try:
             sys.stdout.flush()
