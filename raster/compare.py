@@ -435,6 +435,11 @@ def compare(test, test_names, ref, ref_names, opts: Options = Options(), ref_met
     t = channels(test, test_names, COLOUR, where[0]).astype(np.float64)
     r = channels(ref, ref_names, COLOUR, where[1]).astype(np.float64)
     reasons, status = [], PASS
+    ref_bad = ~np.isfinite(r).all(-1)
+    if ref_bad.any():          # a reference with NaN or Inf judges nothing there: refuse it, never pass
+        y, x = np.argwhere(ref_bad)[0]
+        raise FileError(f"the reference has {int(ref_bad.sum())} NaN/Inf pixels (first at x={x}, y={y}) of "
+                        f"{ref_bad.size}: it cannot judge them", where[1])
     bad = ~np.isfinite(t)
     metrics = {"width": test.shape[1], "height": test.shape[0], "nonfinite_pixels": int(bad.any(-1).sum())}
     if bad.any():
@@ -528,4 +533,22 @@ def compare_files(test_path, ref_path, opts: Options = Options(), coarse_path=No
                            f"{t.shape[1]}x{t.shape[0]}", str(coarse_path))
         errors = (channels(c, cn, COLOUR, str(coarse_path)).astype(np.float64)
                   - channels(t, tn, COLOUR, str(test_path)).astype(np.float64),)
-    return compare(t, tn, r, rn, opts, meta, (str(test_path), str(ref_path)), tmeta, errors)
+    res = compare(t, tn, r, rn, opts, meta, (str(test_path), str(ref_path)), tmeta, errors)
+    kinds = {p: encoding(p) for p in (test_path, ref_path)}
+    if len(set(kinds.values())) > 1:
+        res.reasons.append(f"note: {test_path} is {kinds[test_path]} and {ref_path} is {kinds[ref_path]}: the values "
+                           f"compared are the files' own (8-bit sRGB codes / 255 against linear radiance), not "
+                           f"converted; compare like with like")
+    return res
+
+
+def encoding(path) -> str:
+    """'8-bit sRGB' (PNG, JPEG and other 8-bit files) or 'linear float' (EXR, PFM, HDR)."""
+    from .image import oiio_path
+    with quiet_stderr(), oiio_path(path) as name:
+        inp = oiio.ImageInput.open(name)
+        if inp is None:
+            return "unknown"
+        basetype = inp.spec().format.basetype
+        inp.close()
+    return "linear float" if basetype in (oiio.FLOAT, oiio.HALF, oiio.DOUBLE) else "8-bit sRGB"
