@@ -85,7 +85,10 @@ class Shading:
                               exponent=self.uniform["p"][0] if "p" in self.uniform else None)
 
     def run(self, frag: shade.Fragment):
-        return self.shader(frag, self.material(frag), self.lights)
+        if shade.is_builtin(self.shader):
+            return self.shader(frag, self.material(frag), self.lights)
+        return shade.call_user(self.shader, f"the shader {getattr(self.shader, '__name__', 'program')}", frag,
+                               self.material(frag), self.lights)
 
 
 def object_mask(T, obj_ids, objects: list[int]):

@@ -371,6 +371,11 @@ def load(path: str | Path) -> Scene:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise RasterError(f"TOML syntax error: {e}", str(path)) from None
+    except RecursionError:
+        raise RasterError("TOML nested too deeply (arrays or inline tables inside one another hundreds of "
+                          "levels deep)", str(path)) from None
+    if not data:
+        raise RasterError("the scene file is empty: nothing to render (docs/scene-format.md)", str(path))
     scene = parse(data, str(path), path.parent)
     scene.path = path
     return scene

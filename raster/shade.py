@@ -30,7 +30,7 @@ import sys
 import drjit as dr
 import numpy as np
 
-from .errors import RasterError
+from .errors import RasterError, UserCodeError
 from .lights import ambient_sum
 from .primitive import callable_module
 from .scene import Scene
@@ -204,6 +204,27 @@ def resolve_shader(scene: Scene):
     if name in SHADERS:
         return SHADERS[name]
     return user_function(scene, name, "shader", f"built-ins: {', '.join(SHADERS)}; or ")
+
+
+def call_user(fn, what: str, *args):
+    """``fn(*args)`` for a function of the user's (a shader, a vertex program): an exception raised
+    in it is the user's (errors.UserCodeError: exit 2 naming its file, line and message), not a bug
+    in raster. Built-in shaders are called directly."""
+    try:
+        return fn(*args)
+    except RasterError:
+        raise
+    except Exception as e:
+        code = getattr(fn, "__code__", None) or getattr(getattr(fn, "__call__", None), "__code__", None)
+        path = code.co_filename if code is not None else None
+        import traceback
+        if path is None or not any(f.filename == path for f in traceback.extract_tb(e.__traceback__)):
+            raise
+        raise UserCodeError.of(e, path, what) from None
+
+
+def is_builtin(fn) -> bool:
+    return any(fn is f for f in SHADERS.values())
 
 
 def user_function(scene: Scene, name: str, key: str, alternatives: str = ""):

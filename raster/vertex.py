@@ -225,7 +225,9 @@ def run_vertex_shader(T, scene, g: Geometry, view_proj: np.ndarray) -> None:
     from .shade import user_function
     fn = user_function(scene, scene.render.vertex_shader, "vertex_shader")
     eye = T.Array3f(*[float(x) for x in scene.camera.eye])
-    v = fn(Vertex(g.world + eye, g.normal, g.uv, dict(g.attributes), g.vobj, float(scene.render.time)))
+    from .shade import call_user
+    v = call_user(fn, f"the vertex shader {scene.render.vertex_shader}",
+                  Vertex(g.world + eye, g.normal, g.uv, dict(g.attributes), g.vobj, float(scene.render.time)))
     where = f"{scene.path or 'scene'}: [render] vertex_shader"
     if not isinstance(v, Vertex):
         raise RasterError(f"{scene.render.vertex_shader} returned {type(v).__name__}, not the Vertex it was given",
