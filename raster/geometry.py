@@ -18,6 +18,7 @@ import dataclasses
 import functools
 import hashlib
 import math
+import re
 
 import sys
 from pathlib import Path
@@ -217,6 +218,7 @@ def load_mesh(obj: Object) -> Mesh:
     where = f"{obj.where}.mesh ({path})"
     if not path.is_file():
         raise RasterError("mesh file not found", where)
+    precheck(path, where)
     trimesh = _trimesh()
     try:
         # without force="mesh", trimesh keeps the file's own vertex normals
@@ -252,11 +254,109 @@ def load_mesh(obj: Object) -> Mesh:
     return Mesh(pos, faces, normals, uv)
 
 
+# An OBJ face index of 0 (OBJ counts from 1; trimesh takes 0 as the last vertex, -1): a component
+# 0 or -0 of any vertex reference on an "f" line
+_OBJ_ZERO = re.compile(rb"(?m)^[ \t]*f[ \t][^\n]*?(?<=[ \t/])-?0+(?=[/ \t\r]|$)")
+
+
+def precheck(path: Path, where: str) -> None:
+    """What trimesh would misread or fail on with an unclear message, said first: a binary STL
+    shorter or longer than its header's triangle count, an OBJ face index of 0, a glTF buffer
+    shorter than its buffer views."""
+    suffix = path.suffix.lower()
+    if suffix == ".stl":
+        size = path.stat().st_size
+        with open(path, "rb") as f:
+            head = f.read(84)
+        text = head.lstrip().lower().startswith(b"solid") and b"facet" in open(path, "rb").read(4096).lower()
+        if not text:
+            if size < 84:
+                raise RasterError(f"truncated binary STL: {size} bytes, shorter than its 84-byte header", where)
+            n = int.from_bytes(head[80:84], "little")
+            if size != 84 + 50 * n:
+                raise RasterError(f"truncated or damaged binary STL: its header declares {n:,} triangles "
+                                  f"(84 + 50 x {n:,} = {84 + 50 * n:,} bytes), the file has {size:,}", where)
+    elif suffix == ".obj":
+        data = path.read_bytes()
+        m = _OBJ_ZERO.search(data)
+        if m:
+            line = data.count(b"\n", 0, m.start()) + 1
+            raise RasterError(f"line {line}: face index 0 (OBJ indices start at 1; negative ones count back "
+                              f"from the last vertex)", where)
+    elif suffix in (".glb", ".gltf"):
+        _gltf_buffers(path, where)
+
+
+def _gltf_buffers(path: Path, where: str) -> None:
+    """A glTF's buffers as long as they say, and its buffer views inside them."""
+    import base64
+    import json
+    import struct
+    raw = path.read_bytes()
+    binary = None
+    try:
+        if raw[:4] == b"glTF":
+            _, _, total = struct.unpack_from("<III", raw, 0)
+            n, kind = struct.unpack_from("<II", raw, 12)
+            doc = json.loads(raw[20:20 + n])
+            at = 20 + n
+            if at + 8 <= len(raw):
+                m, kind = struct.unpack_from("<II", raw, at)
+                binary = raw[at + 8:at + 8 + m]
+            if total > len(raw):
+                raise RasterError(f"truncated glTF binary: its header says {total:,} bytes, the file has "
+                                  f"{len(raw):,}", where)
+        else:
+            doc = json.loads(raw)
+    except (ValueError, struct.error, UnicodeDecodeError):
+        return                                     # not readable as glTF: trimesh's own message then
+    if not isinstance(doc, dict):
+        return
+    lengths = []
+    for i, b in enumerate(doc.get("buffers") or []):
+        if not isinstance(b, dict):
+            return
+        uri, declared = b.get("uri"), int(b.get("byteLength", 0) or 0)
+        if uri is None:
+            have = len(binary) if binary is not None else 0
+        elif str(uri).startswith("data:"):
+            try:
+                have = len(base64.b64decode(str(uri).split(",", 1)[1]))
+            except (ValueError, IndexError):
+                raise RasterError(f"buffers[{i}]: its data URI is not base64", where) from None
+        else:
+            file = path.parent / str(uri)
+            if not file.is_file():
+                raise RasterError(f"buffers[{i}]: its file {uri} is not there", where)
+            have = file.stat().st_size
+        if have < declared:
+            raise RasterError(f"buffers[{i}] holds {have:,} bytes, less than its byteLength {declared:,} "
+                              f"(a truncated or short buffer)", where)
+        lengths.append(have)
+    for i, v in enumerate(doc.get("bufferViews") or []):
+        if not isinstance(v, dict):
+            return
+        b = v.get("buffer", 0)
+        end = int(v.get("byteOffset", 0) or 0) + int(v.get("byteLength", 0) or 0)
+        if isinstance(b, int) and 0 <= b < len(lengths) and end > lengths[b]:
+            raise RasterError(f"bufferViews[{i}] ends at byte {end:,}, past the end of buffers[{b}] "
+                              f"({lengths[b]:,} bytes): a short buffer", where)
+
+
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
 def check_arrays(pos: np.ndarray, faces: np.ndarray, where: str) -> None:
-    """Reject what would silently corrupt a render: non-finite vertices, indices out of range."""
+    """Reject what would silently corrupt a render: non-finite vertices, vertices past float32's
+    range (the pipeline's float32 would make them Inf), indices out of range."""
     bad = ~np.isfinite(pos).all(axis=1)
     if bad.any():
         raise RasterError(f"{int(bad.sum())} vertices are NaN or Inf (first: vertex {int(np.argmax(bad))})", where)
+    big = (np.abs(pos) > FLOAT32_MAX).any(axis=1)
+    if big.any():
+        i = int(np.argmax(big))
+        raise RasterError(f"{int(big.sum())} vertices lie beyond float32's range (+-{FLOAT32_MAX:.4g}; first: "
+                          f"vertex {i}, {float(np.abs(pos[i]).max()):.4g})", where)
     if faces.size and (faces.min() < 0 or faces.max() >= len(pos)):
         raise RasterError(f"face indices out of range (the mesh has {len(pos)} vertices, "
                           f"an index is {int(faces.max() if faces.max() >= len(pos) else faces.min())})", where)
