@@ -99,9 +99,14 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True, kern
         pattern = np.concatenate([pattern, [[0.5, 0.5]]])
     S = len(pattern)
     n_tris = sum(len(m.faces) for m in meshes)
+    textures = {}                       # estimated from the files' headers, before any is decoded
+    for path, filt in {(str(o.material.texture), o.material.filter) for o in scene.objects
+                       if o.material.texture is not None}:
+        textures[path] = textures.get(path, 0) + resources.texture_bytes(path, filt, T.precision == "double")
     budget = resources.check(sum(len(m.positions) for m in meshes), n_tris, W, H, S, T.precision == "double",
                              T.name, sum(AOV_CHANNELS[a] for a in aovs),
-                             pixel_rate=spp > 1 and scene.render.shading_rate == "pixel")
+                             pixel_rate=spp > 1 and scene.render.shading_rate == "pixel",
+                             textures=textures)
 
     kernel_stats = kernel_stats or profile.PROFILE is not None
     dr.set_flag(dr.JitFlag.KernelHistory, kernel_stats)

@@ -8,7 +8,9 @@ triangles are set up, the coverage candidates (two 32-bit words each). The limit
 memory the arrays will live in: on the llvm (CPU) backend the machine's available memory
 (``/proc/meminfo``'s MemAvailable), on cuda the GPU's free memory (``cuMemGetInfo``, after Dr.Jit
 has handed its cached blocks back); RASTER_MEMORY_LIMIT (bytes, or with a K/M/G suffix)
-overrides both.
+overrides both. On llvm the process's own limits count too: its address-space limit (``ulimit -v``)
+and its cgroup's memory limit. Textures are estimated from their files' headers, before they are
+decoded (texture_bytes).
 """
 from __future__ import annotations
 
@@ -66,7 +68,8 @@ _HOST_READ = [-1.0, 0]        # (monotonic time, bytes) of the last /proc/meminf
 
 
 def host_available() -> int:
-    """The machine's available memory (MemAvailable), or all of it where /proc/meminfo is absent.
+    """The machine's available memory (MemAvailable), or all of it where /proc/meminfo is absent, and
+    no more than this process's own limits allow (process_limit).
 
     Read at most every half second: every render checks it twice (0.16 ms a frame), and a figure
     half a second old is as good a guide to what will fit.
@@ -80,6 +83,11 @@ def host_available() -> int:
 
 
 def _read_host_available() -> int:
+    own = process_limit()
+    return _mem_available() if own is None else min(_mem_available(), own)
+
+
+def _mem_available() -> int:
     try:
         with open("/proc/meminfo") as f:
             for line in f:
@@ -90,8 +98,39 @@ def _read_host_available() -> int:
     return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
 
 
+def process_limit() -> int | None:
+    """What this process may still allocate under its own limits, or None where none is set: the
+    address-space limit (RLIMIT_AS, ``ulimit -v``) less the address space in use (VmSize), and the
+    cgroup's memory limit (memory.max, v2; memory.limit_in_bytes, v1) less its usage. A 2M-triangle
+    render under ``ulimit -v`` crashed (SIGSEGV) where MemAvailable alone said it would fit."""
+    limits = []
+    try:
+        import resource
+        soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+        if soft != resource.RLIM_INFINITY:
+            with open("/proc/self/status") as f:
+                size = next((int(l.split()[1]) * 1024 for l in f if l.startswith("VmSize:")), 0)
+            limits.append(max(soft - size, 0))
+    except (ImportError, OSError, ValueError):
+        pass
+    for limit, usage in (("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
+                         ("/sys/fs/cgroup/memory/memory.limit_in_bytes", "/sys/fs/cgroup/memory/memory.usage_in_bytes")):
+        try:
+            with open(limit) as f:
+                text = f.read().strip()
+            if text == "max" or int(text) >= 1 << 60:
+                continue
+            with open(usage) as f:
+                limits.append(max(int(text) - int(f.read().strip()), 0))
+            break
+        except (OSError, ValueError):
+            continue
+    return min(limits) if limits else None
+
+
 def available(backend: str = "llvm") -> int:
-    """Bytes the render may use on ``backend`` (see the module's docstring)."""
+    """Bytes the render may use on ``backend`` (see the module's docstring): on llvm the least of the
+    machine's available memory and this process's own limits (process_limit)."""
     env = os.environ.get("RASTER_MEMORY_LIMIT")
     if env:
         units = {"K": 1 << 10, "M": 1 << 20, "G": 1 << 30}
@@ -108,21 +147,56 @@ def available(backend: str = "llvm") -> int:
     return host_available()
 
 
+# Bytes per texel of a texture at its peak (host memory on llvm; the texels live in Dr.Jit's arrays),
+# fitted to the process's peak resident size (VmHWM) over a warm render of a 4096^2 PNG on a 64^2 film
+# (tests/test_hostile.py::test_memory_estimate_covers_a_large_texture): the linear float32 RGB (12 B)
+# and its texels padded to 4 channels (16 B, 32 in double precision; texture._padded); with a mip
+# filter the pyramid is built in float64 from level 0 (4/3 x 24 B), cast to float32 (4/3 x 12 B) and
+# packed and padded (4/3 x 16 B; texture.MipMap): 61 B measured. While the file decodes, OpenImageIO's
+# buffer and its copy hold the file's own channels as well (ImageBuf, get_pixels).
+TEXEL_BYTES = 28
+TEXEL_BYTES_DOUBLE = 68
+TEXEL_BYTES_MIP = 62
+
+
+def texture_bytes(path, filter: str = "bilinear", double: bool = False) -> int:
+    """Bytes a render's texture at ``path`` needs at its peak, from its header alone (OpenImageIO reads
+    the size without decoding: a 2.6 MB PNG can declare 30000 x 30000 texels, 19.5 GB decoded); 0 for a
+    file that does not open (its read then says why)."""
+    import OpenImageIO as oiio
+    from .errors import quiet_stderr
+    from .image import oiio_path
+    try:
+        with quiet_stderr(), oiio_path(path) as name:
+            inp = oiio.ImageInput.open(name)
+            if inp is None:
+                return 0
+            spec = inp.spec()
+            inp.close()
+    except (OSError, TypeError):
+        return 0
+    n = spec.width * spec.height
+    decode = n * spec.nchannels * (spec.format.size() + (1 if spec.format.basetype == oiio.UINT8 else 4)) + 12 * n
+    per = TEXEL_BYTES_MIP if filter in ("trilinear", "anisotropic") else TEXEL_BYTES_DOUBLE if double else TEXEL_BYTES
+    return max(decode, n * per)
+
+
 def gib(n: float) -> str:
     return f"{n / (1 << 30):.2f} GiB" if n >= 1 << 28 else f"{n / (1 << 20):.1f} MiB"
 
 
 def estimate(vertices: int, triangles: int, width: int, height: int, slots: int, double: bool,
-             aov_channels: int = 0, pixel_rate: bool = False) -> dict:
+             aov_channels: int = 0, pixel_rate: bool = False, textures: int = 0) -> dict:
     """Bytes at the render's peak, by part; ``aov_channels``: the channels of the AOVs asked for;
-    ``pixel_rate``: MSAA's shading rate (shading_rate = "pixel")."""
+    ``pixel_rate``: MSAA's shading rate (shading_rate = "pixel"); ``textures``: the textures' bytes
+    (texture_bytes)."""
     f = 2 if double else 1
     from .resolve import FLOAT64_PAST
     per = SAMPLE_BYTES_DOUBLE if double else SAMPLE_BYTES_1SPP if slots == 1 else \
         SAMPLE_BYTES_PIXEL_RATE if pixel_rate else SAMPLE_BYTES_F64_RESOLVE if slots > FLOAT64_PAST + 1 else \
         SAMPLE_BYTES
     parts = {"vertices": vertices * VERTEX_BYTES * f, "triangles": triangles * TRIANGLE_BYTES,
-             "samples": width * height * (slots * per + aov_channels * AOV_BYTES * f)}
+             "samples": width * height * (slots * per + aov_channels * AOV_BYTES * f), "textures": textures}
     parts["total"] = sum(parts.values())
     return parts
 
@@ -132,18 +206,24 @@ def _where(backend: str) -> str:
 
 
 def check(vertices: int, triangles: int, width: int, height: int, slots: int, double: bool,
-          backend: str = "llvm", aov_channels: int = 0, pixel_rate: bool = False) -> dict:
-    """Raise a RasterError naming the estimate and what to lower when the render cannot fit."""
-    e = estimate(vertices, triangles, width, height, slots, double, aov_channels, pixel_rate)
+          backend: str = "llvm", aov_channels: int = 0, pixel_rate: bool = False, textures: int = 0) -> dict:
+    """Raise a RasterError naming the estimate and what to lower when the render cannot fit;
+    ``textures``: bytes, or {file: bytes} (then the largest is named)."""
+    files = textures if isinstance(textures, dict) else {}
+    textures = sum(files.values()) if isinstance(textures, dict) else textures
+    e = estimate(vertices, triangles, width, height, slots, double, aov_channels, pixel_rate, textures)
     limit = available(backend)
     if e["total"] > limit:
-        biggest = max(("triangles", "samples", "vertices"), key=lambda k: e[k])
+        biggest = max(("triangles", "samples", "vertices", "textures"), key=lambda k: e[k])
         advice = {"triangles": "use a coarser mesh (fewer triangles)",
                   "vertices": "use a coarser mesh (fewer vertices)",
-                  "samples": "lower spp or the film size"}[biggest]
+                  "samples": "lower spp or the film size",
+                  "textures": "use smaller textures (fewer texels)" +
+                              (f": {max(files, key=files.get)} is {gib(max(files.values()))}" if files else "")}[biggest]
+        tex = f"; textures: {gib(textures)}" if textures else ""
         raise RasterError(f"this render needs about {gib(e['total'])} ({triangles:,} triangles: "
-                          f"{gib(e['triangles'])}; {width}x{height} pixels x {slots} samples: {gib(e['samples'])}), "
-                          f"more than the {gib(limit)} {_where(backend)}: {advice}")
+                          f"{gib(e['triangles'])}; {width}x{height} pixels x {slots} samples: {gib(e['samples'])}"
+                          f"{tex}), more than the {gib(limit)} {_where(backend)}: {advice}")
     return e
 
 
