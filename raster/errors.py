@@ -119,8 +119,11 @@ def classify(e: BaseException) -> "RasterError | None":
     out, a recursion too deep for the input (TOML nested hundreds deep), and an exception raised in
     the user's own code (a shader or vertex program: UserCodeError, raised where it is called)."""
     import errno
-    if isinstance(e, RasterError):
-        return e
+    cause = e
+    while cause is not None:          # Dr.Jit's symbolic if and loop re-raise what a body raised as a
+        if isinstance(cause, RasterError):      # RuntimeError "encountered an exception", caused by it
+            return cause
+        cause = cause.__cause__
     if isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS,
                                               errno.ENAMETOOLONG, errno.EACCES, errno.EPERM):
         what = {errno.ENOSPC: "no space left on the device", errno.EDQUOT: "disk quota exceeded",

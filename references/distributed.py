@@ -133,7 +133,8 @@ def reference_unit(path: str, reference: dict, identity: str, kind: str, seed: i
     cache = _CACHE.setdefault((path, identity), {})
     if len(_CACHE) > 8:                      # a worker serves many scenes: keep the last few
         _CACHE.pop(next(iter(_CACHE)))
-    return mitsuba_scene.render_unit(sc, kind, seed, cache)
+    # with the kind of machine it ran on: a build refuses to combine units of different kinds
+    return mitsuba_scene.render_unit(sc, kind, seed, cache), mitsuba_scene.machine_kind(reference.get("variant"))
 
 
 def runner(client):

@@ -256,6 +256,44 @@ def serial(scene: Scene, specs: list[tuple[str, int]], progress=None) -> list[np
     return out
 
 
+def machine_kind(variant: str | None = None) -> dict:
+    """What a unit's floating-point result depends on besides its inputs: on Dr.Jit's LLVM backend
+    the CPU, its vector features and the packet width (lanes) kernels are compiled for. Two machines
+    of one kind give the same bits; an 8-lane AVX2 machine and a 16-lane AVX-512 one differ by float
+    rounding (about 1e-6 relative, FACTS.md)."""
+    import platform
+    if variant is not None and not variant.startswith("llvm"):
+        return {"backend": variant, "machine": platform.machine()}
+    import drjit as dr
+    from raster import backend
+    dr.llvm.Float(0)                                     # the LLVM backend initialised (its target known)
+    core = backend._core()
+    if core is None:
+        return {"backend": "llvm", "machine": platform.machine(), "lanes": None, "features": None}
+    cpu, features, width, _ = core
+    vector = sorted(f for f in (features() or b"").decode().split(",")
+                    if f.startswith("+") and any(k in f for k in ("avx", "sse", "fma", "neon", "sve")))
+    return {"backend": "llvm", "machine": platform.machine(), "cpu": (cpu() or b"").decode(),
+            "lanes": int(width()), "features": ",".join(vector)}
+
+
+def combine_machines(kinds: list[dict], name: str) -> list[dict]:
+    """The machine kinds the units of one reference ran on, with their unit counts; a RasterError
+    when they differ in lane width or CPU features: the reference would then depend on which unit
+    ran where (docs/distributed.md)."""
+    groups = {}
+    for k in kinds:
+        key = (k.get("backend"), k.get("lanes"), k.get("features"))
+        groups.setdefault(key, dict(k, units=0))["units"] += 1
+    if len(groups) > 1:
+        said = "; ".join(f"{g['units']} unit(s) at {g.get('lanes')} lanes ({g.get('cpu', g.get('machine'))}: "
+                         f"{g.get('features') or 'no vector features'})" for g in groups.values())
+        raise RasterError(f"its units ran on machines of different kinds ({said}): Dr.Jit's results differ by "
+                          f"float rounding between them (about 1e-6 relative), so the reference would depend on "
+                          f"where each unit ran; build it on machines of one kind (docs/distributed.md)", name)
+    return list(groups.values())
+
+
 def render_batches(scene: Scene, progress=None, seed: int | None = None, runner=None) -> dict:
     """Render the reference: K batches of spp samples per pixel with seeds seed + k.
 
@@ -279,6 +317,18 @@ def render_batches(scene: Scene, progress=None, seed: int | None = None, runner=
     seed = ref["seed"] if seed is None else seed
     specs = units(scene, seed)
     rendered = (runner or serial)(scene, specs, progress)
+    # a runner's unit may come with the kind of machine it ran on (references.distributed); the
+    # serial one's ran here
+    here = None
+    kinds = []
+    for r in rendered:
+        if isinstance(r, tuple):
+            kinds.append(r[1])
+        else:
+            here = here or machine_kind(ref["variant"])
+            kinds.append(here)
+    rendered = [r[0] if isinstance(r, tuple) else r for r in rendered]
+    machines = combine_machines(kinds, scene.name)
     images = {kind: img for (kind, _), img in zip(specs[K:], rendered[K:])}
     b = np.stack(rendered[:K])
     mean = b.mean(axis=0)
@@ -294,4 +344,4 @@ def render_batches(scene: Scene, progress=None, seed: int | None = None, runner=
     return {"mean": full, "se": se, "spread": spread, "alpha": mean[..., 3], "shape": aovs[..., 0],
             "depth": aovs[..., 1], "region": regions(full, ambient, no_spec), "cut": cut.astype(np.float32),
             "settings": {"variant": ref["variant"], "sampler": ref["sampler"], "spp": spp, "batches": K,
-                         "seeds": [seed + k for k in range(K)]}}
+                         "seeds": [seed + k for k in range(K)], "machines": machines}}
