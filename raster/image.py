@@ -28,29 +28,40 @@ def atomic_write(path: Path, write, verify=None) -> None:
     raises if it is not whole. The rename and the clean-up are one commit a signal does not split
     (errors.committing). The file system's refusals (full, a file-size limit, a name too long) are
     one-line errors naming the file (errors.classify)."""
-    path = Path(path)
-    tmp = None
+    atomic_write_all([(path, write, verify)])
+
+
+def atomic_write_all(outputs) -> None:
+    """atomic_write of several files ``[(path, write, verify)]`` as one: every one is written and
+    verified before any is renamed into place, so a failure leaves all the previous files."""
+    staged = []
+    where = None
     try:
-        fd, tmp = tempfile.mkstemp(prefix=".raster-", suffix=path.suffix, dir=path.parent)
-        os.close(fd)
-        write(tmp)
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
-        if verify is not None:
-            verify(tmp)
-        umask = os.umask(0); os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)                  # mkstemp makes it private; give it the usual mode
+        for path, write, verify in outputs:
+            path = where = Path(path)
+            fd, tmp = tempfile.mkstemp(prefix=".raster-", suffix=path.suffix, dir=path.parent)
+            os.close(fd)
+            staged.append([tmp, path])
+            write(tmp)
+            with open(tmp, "rb+") as f:
+                os.fsync(f.fileno())
+            if verify is not None:
+                verify(tmp)
+            umask = os.umask(0); os.umask(umask)
+            os.chmod(tmp, 0o666 & ~umask)              # mkstemp makes it private; give it the usual mode
         with committing():
-            os.replace(tmp, path)
-            tmp = None
+            for item in staged:
+                os.replace(item[0], item[1])
+                item[0] = None
     except OSError as e:
         err = classify(e)
         if err is None:
             raise
-        raise RasterError(err.message, str(path)) from None
+        raise RasterError(err.message, str(where)) from None
     finally:
-        if tmp is not None and os.path.lexists(tmp):
-            os.unlink(tmp)
+        for tmp, _ in staged:
+            if tmp is not None and os.path.lexists(tmp):
+                os.unlink(tmp)
 
 
 def atomic_write_bytes(path: Path, data: bytes | str) -> None:
@@ -65,23 +76,57 @@ def atomic_write_bytes(path: Path, data: bytes | str) -> None:
 
 
 def verify_image(path: str | Path, where: str | Path | None = None, shape: tuple | None = None) -> None:
-    """Raise unless ``path`` decodes as a whole image (of ``shape`` (H, W, C) when given)."""
-    with quiet_stderr(), oiio_path(path) as name:
-        inp = oiio.ImageInput.open(name)
-        ok = inp is not None
-        if ok:
-            spec = inp.spec()
-            px = inp.read_image(0, 0, 0, spec.nchannels, oiio.UNKNOWN)
-            ok = px is not None and not inp.has_error
-            err = inp.geterror()
-            inp.close()
-            if ok and shape is not None and (spec.height, spec.width, spec.nchannels) != tuple(shape):
-                ok, err = False, f"it is {spec.width}x{spec.height}x{spec.nchannels}"
-        else:
-            err = oiio.geterror()
-    if not ok:
-        raise RasterError(f"the image written does not read back whole ({(str(err).strip().splitlines() or ['truncated'])[0][:120]}):"
-                          f" the disk is full or a file-size limit was reached", str(where or path))
+    """Raise unless ``path`` is a whole image (of ``shape`` (H, W, C) when given), without decoding it
+    all: a PNG's chunks each with its CRC, IEND last at the end of the file (a full disk cut the
+    PNG short with no error); any other file's header and its last scanline (an EXR's last chunk,
+    found through its offset table: a cut-short EXR fails to read it). 1024^2: a few ms, where a
+    full decode of a noisy EXR took 0.5 s here."""
+    where = str(where or path)
+    err, png = None, False
+    with open(path, "rb") as f:
+        png = f.read(8) == b"\x89PNG\r\n\x1a\n"
+        if png:
+            err = _png_chunks(f.read())
+    if err is None:
+        with quiet_stderr(), oiio_path(path) as name:
+            inp = oiio.ImageInput.open(name)
+            if inp is None:
+                err = (oiio.geterror() or "it does not open").strip()
+            else:
+                spec = inp.spec()
+                if png:
+                    px = True                       # its chunks were read whole: the header is enough
+                elif spec.tile_width:
+                    px = inp.read_image(0, 0, 0, spec.nchannels, oiio.UNKNOWN)
+                else:
+                    px = inp.read_scanline(spec.y + spec.height - 1, spec.z, oiio.UNKNOWN)
+                if px is None or inp.has_error:
+                    err = (inp.geterror() or "its last scanline does not read").strip()
+                elif shape is not None and (spec.height, spec.width, spec.nchannels) != tuple(shape):
+                    err = f"it is {spec.width}x{spec.height}x{spec.nchannels}"
+                inp.close()
+    if err:
+        raise RasterError(f"the image written does not read back whole ({(err.splitlines() or ['truncated'])[0][:120]}):"
+                          f" the disk is full or a file-size limit was reached", where)
+
+
+def _png_chunks(data: bytes) -> str | None:
+    """Why the chunks after a PNG's signature are not whole (None: they are)."""
+    import struct
+    import zlib
+    at = 0
+    while at + 12 <= len(data):
+        n, = struct.unpack_from(">I", data, at)
+        kind = data[at + 4:at + 8]
+        end = at + 12 + n
+        if end > len(data):
+            return f"its {kind.decode('latin-1')} chunk is cut short"
+        if zlib.crc32(data[at + 4:end - 4]) != struct.unpack_from(">I", data, end - 4)[0]:
+            return f"its {kind.decode('latin-1')} chunk fails its CRC"
+        if kind == b"IEND":
+            return None if end == len(data) else "bytes after its IEND chunk"
+        at = end
+    return "no IEND chunk: the file is cut short"
 
 
 @contextlib.contextmanager

@@ -305,11 +305,18 @@ def write_outputs(rows: list[dict], meta: dict, folder: Path, title: str) -> dic
     w.writeheader()
     for r in rows:
         w.writerow(r)
-    # each file complete and read back before it replaces the previous one (image.atomic_write)
-    image.atomic_write_bytes(paths["csv"], table.getvalue())
-    image.atomic_write_bytes(paths["json"], json.dumps({"meta": meta, "rows": rows}, indent=2, default=str))
-    image.atomic_write(paths["png"], lambda tmp: plot(rows, meta, Path(tmp), title),
-                       lambda tmp: image.verify_image(tmp, paths["png"]))
+    # the three files complete and read back before any replaces its previous one (image.atomic_write_all)
+    texts = {"csv": table.getvalue().encode(),
+             "json": json.dumps({"meta": meta, "rows": rows}, indent=2, default=str).encode()}
+
+    def same(key):
+        def check(tmp):
+            if Path(tmp).read_bytes() != texts[key]:
+                raise RasterError("the file written does not read back as written", str(paths[key]))
+        return check
+    image.atomic_write_all([(paths[k], lambda tmp, k=k: Path(tmp).write_bytes(texts[k]), same(k)) for k in texts] +
+                           [(paths["png"], lambda tmp: plot(rows, meta, Path(tmp), title),
+                             lambda tmp: image.verify_image(tmp, paths["png"]))])
     return paths
 
 
