@@ -14,6 +14,7 @@ import drjit as dr
 import numpy as np
 
 from . import backend, depth, effects, interpolate, resolve, shade, texture
+from .errors import RasterError
 from .interpolate import fragments
 from .profile import mark
 from .scene import Scene
@@ -87,8 +88,13 @@ class Shading:
     def run(self, frag: shade.Fragment):
         if shade.is_builtin(self.shader):
             return self.shader(frag, self.material(frag), self.lights)
-        return shade.call_user(self.shader, f"the shader {getattr(self.shader, '__name__', 'program')}", frag,
-                               self.material(frag), self.lights)
+        what = f"the shader {getattr(self.shader, '__name__', 'program')}"
+        out = shade.call_user(self.shader, what, frag, self.material(frag), self.lights)
+        if not (dr.is_array_v(out) and dr.size_v(out) == 3 and dr.depth_v(out) == 2):
+            code = getattr(self.shader, "__code__", None)
+            raise RasterError(f"{what} returned {type(out).__name__}, not a colour (an Array3f of the fragments)",
+                              f"{code.co_filename}:{code.co_firstlineno}" if code is not None else None)
+        return out
 
 
 def object_mask(T, obj_ids, objects: list[int]):

@@ -113,45 +113,113 @@ def setup_assets(tmp: Path, rng: random.Random):
     (tmp / "spot.png").write_bytes(png)
 
 
-def one_case(seed: int, tmp: Path, capsys) -> None:
+# A user shader's body that raises (or returns what is not a colour): the user's error, exit 2
+# naming the shader's file and line, never exit 70 (issue 36)
+RAISING = ["return frag.no_such_field", "return 1 / 0", "raise ValueError('mine')", "return None",
+           "return 'red'", "return [frag.position] * 7", "return mat.kd + lights", "import no_such_module"]
+
+
+def families(rng: random.Random, d: dict, tmp: Path, monkeypatch, pick: str | None = None) -> tuple[dict, str]:
+    """Issue 36's families, each in about one case in a hundred: a texture declaring a huge image
+    (a valid PNG of up to 30000 x 30000 texels in a few MB; the memory guard must refuse it from its
+    header), values nested hundreds deep, an output name too long for the file system, a user
+    shader that raises. Returns the document and the output's name. ``pick``: that family, always."""
+    out = "o.exr"
+    x = rng.random()
+    if pick is not None:
+        x = {"huge": 0.005, "deep": 0.015, "long": 0.025, "shader": 0.035}[pick]
+    if x < 0.01:
+        from test_hostile import huge_png
+        w, h = rng.choice([(30000, 30000), (16384, 16384), (65535, 8192), (8192, 65535)])
+        huge_png(tmp / "spot.png", w, h)
+        monkeypatch.setenv("RASTER_MEMORY_LIMIT", "1G")
+    elif x < 0.02:
+        deep = 1
+        for _ in range(rng.randint(100, 3000)):
+            deep = [deep] if rng.random() < 0.5 else {"k": deep}
+        p = rng.choice([p for p in paths(d) if p])
+        parent = d
+        for k in p[:-1]:
+            parent = parent[k]
+        parent[p[-1]] = deep
+    elif x < 0.03:
+        out = "o" * rng.randint(250, 400) + rng.choice([".exr", ".png"])
+    elif x < 0.04:
+        (tmp / "user.py").write_text(f"def shade(frag, mat, lights):\n    {rng.choice(RAISING)}\n")
+        d.setdefault("render", {})["shader"] = "user:shade"
+    return d, out
+
+
+def one_case(seed: int, tmp: Path, capsys, monkeypatch=None) -> None:
     rng = random.Random(seed)
     for f in tmp.iterdir():
         f.unlink()
     setup_assets(tmp, rng)
-    text = document(mutate(rng, BASE) if rng.random() < 0.85 else BASE)
+    doc = mutate(rng, BASE) if rng.random() < 0.85 else json.loads(json.dumps(BASE))
+    doc, out_name = families(rng, doc, tmp, monkeypatch or pytest.MonkeyPatch())
+    try:
+        text = document(doc)
+    except RecursionError:                       # the fuzzer's own writer: nested past Python's limit
+        text = "a = " + "[" * 5000 + "]" * 5000 + "\n"
     if rng.random() < 0.15:
         text = text[: rng.randint(0, len(text))]                    # truncated scene file
     if rng.random() < 0.05:
         text = "".join(rng.choice(["[", "]", "=", "\"", "\n", "☃", "a", "1", "{", ","]) for _ in range(60))
     scene = tmp / "s.toml"
     scene.write_text(text, encoding="utf-8")
-    out = tmp / "o.exr"
-    code = main(["render", str(scene), "-o", str(out)])
+    out = tmp / out_name
+    try:
+        code = main(["render", str(scene), "-o", str(out)])
+    finally:
+        if monkeypatch is not None:
+            monkeypatch.delenv("RASTER_MEMORY_LIMIT", raising=False)
     err = capsys.readouterr().err
     assert code in (0, 2), f"seed {seed}: exit {code}\n{text}"
     if code == 2:
         assert len(err.strip().splitlines()) == 1, f"seed {seed}: {err}"
-        assert not out.exists(), f"seed {seed}: output left after an error"
+        assert not out_name.startswith("o.") or not out.exists(), f"seed {seed}: output left after an error"
     else:
         from raster import compare
         px, names, _ = compare.read(out)
         rgb = px[..., [names.index(c) for c in "RGB"]]
         assert np.isfinite(rgb).all(), f"seed {seed}: rendered NaN/Inf (silent garbage)\n{text}"
-    left = {f.name for f in tmp.iterdir()} - {"spot.obj", "spot.png", "s.toml", "o.exr"}
+    left = {f.name for f in tmp.iterdir()} - {"spot.obj", "spot.png", "s.toml", "user.py", out_name}
     assert not left, f"seed {seed}: temporary files left: {left}"
     return code
 
 
 @pytest.mark.slow
-def test_fuzzed_scenes_never_traceback(tmp_path, capsys):
+def test_fuzzed_scenes_never_traceback(tmp_path, capsys, monkeypatch):
     outcomes = {0: 0, 2: 0}
     for seed in range(CASES):
-        outcomes[one_case(seed, tmp_path, capsys)] += 1
+        outcomes[one_case(seed, tmp_path, capsys, monkeypatch)] += 1
     with capsys.disabled():                     # what was tried, in the test log
         print(f"\nfuzz: seeds 0..{CASES - 1}: {outcomes[0]} rendered, {outcomes[2]} refused with exit 2, "
               f"no traceback, no exit 70, nothing left behind")
     # the generator reaches both sides: some mutants still render, others are refused
     assert outcomes[0] > CASES // 20 and outcomes[2] > CASES // 4, outcomes
+
+
+@pytest.mark.parametrize("family,said", [("huge", "textures"), ("deep", "nested too deeply"),
+                                         ("long", "too long"), ("shader", "user.py:")])
+def test_each_family_is_refused_in_one_line(family, said, tmp_path, capsys, monkeypatch):
+    """Each of issue 36's families (families()) on the unmutated scene: exit 2, one line saying why."""
+    for seed in range(20):
+        rng = random.Random(seed)
+        shutil.copy(ROOT / "scenes" / "assets" / "spot_triangulated.obj", tmp_path / "spot.obj")
+        shutil.copy(ROOT / "scenes" / "assets" / "spot_texture.png", tmp_path / "spot.png")
+        doc, out = families(rng, json.loads(json.dumps(BASE)), tmp_path, monkeypatch, pick=family)
+        try:
+            text = document(doc)
+        except RecursionError:
+            text = "a = " + "[" * 5000 + "]" * 5000 + "\n"
+        (tmp_path / "s.toml").write_text(text)
+        code = main(["render", str(tmp_path / "s.toml"), "-o", str(tmp_path / out)])
+        monkeypatch.delenv("RASTER_MEMORY_LIMIT", raising=False)
+        err = capsys.readouterr().err
+        assert code == 2 and said in err and len(err.strip().splitlines()) == 1, (seed, err)
+        if family != "shader":
+            break
 
 
 def test_the_unmutated_base_renders(tmp_path, capsys):
