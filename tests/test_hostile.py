@@ -403,6 +403,29 @@ def test_memory_estimate_covers_a_large_texture(filt, tmp_path):
     assert 0.75 <= est / peak <= 1.25, f"estimate {est / 2**20:.0f} MiB, peak {peak / 2**20:.0f} MiB"
 
 
+def test_memory_estimate_covers_a_large_mesh():
+    """The same bound for a large mesh (327,680 triangles at 256^2, 1 spp), against Dr.Jit's own
+    watermark (as tests/test_hard_cases.py measures it): 1.22 here."""
+    import drjit as dr
+    from raster import backend, geometry, pipeline
+    from conftest import make_scene
+    sc = make_scene([{"shape": "sphere", "subdivisions": 7, "material": {"ks": 0.5}}],
+                    lights=[{"type": "point", "position": [2, 2, 2]}, {"type": "ambient"}],
+                    film={"width": 256, "height": 256}, render={"spp": 1})
+    T = backend.get("llvm", "single")
+    pipeline.render(sc)
+    m = geometry.object_mesh(sc.objects[0])
+    m.__dict__["_device"].clear()
+    dr.sync_thread()
+    dr.flush_malloc_cache()
+    dr.detail.malloc_clear_statistics()
+    base = dr.detail.malloc_watermark(T.backend)
+    pipeline.render(sc)
+    peak = dr.detail.malloc_watermark(T.backend) - base
+    est = resources.estimate(len(m.positions), len(m.faces), 256, 256, 1, False)["total"]
+    assert 1.0 <= est / peak <= 1.25, f"estimate {est / 2**20:.1f} MiB, peak {peak / 2**20:.1f} MiB"
+
+
 def test_the_guard_sees_the_address_space_limit():
     """2M triangles under `ulimit -v 1.5G`: a segfault in depth.py. The guard read MemAvailable only."""
     prog = ("import resource\nfrom raster import resources\n"
