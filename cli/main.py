@@ -513,7 +513,8 @@ def power(checks, out, store_dir):
     text = pw.markdown(rows, command)
     click.echo(text)
     if out:
-        out.write_text(text)
+        from raster.image import atomic_write_bytes
+        atomic_write_bytes(out, text)          # whole or not at all (image.atomic_write)
         click.echo(f"wrote {out}", err=True)
     missed = [f"{r['check']} {r['param']}" for r in rows if r.get("caught") is False]
     if missed:
@@ -557,7 +558,8 @@ def false_failures(checks, sets, json_out):
                f"{total['compare']} of {n} ({100 * total['compare'] / n:.2f}%); alpha {100 * allowed / n:.2g}% "
                f"(at most {allowed:.3g} expected)")
     if json_out:
-        json_out.write_text(json_mod.dumps(r, indent=1))
+        from raster.image import atomic_write_bytes
+        atomic_write_bytes(json_out, json_mod.dumps(r, indent=1))
     return 1 if max(total.values()) > allowed else 0
 
 
@@ -776,7 +778,8 @@ def bench(compare_llvmpipe, json_out, baseline, repeats, names, sizes, cold_star
                        f"whole process {cold['process_s']:.2f} s (with -X importtime); imports: "
                        + ", ".join(f"{k} {v:.2f} s" for k, v in cold["imports_s"].items()))
     if json_out:
-        json_out.write_text(json_mod.dumps({"llvmpipe": gl.renderer if gl else None, "machine": peaks,
+        from raster.image import atomic_write_bytes
+        atomic_write_bytes(json_out, json_mod.dumps({"llvmpipe": gl.renderer if gl else None, "machine": peaks,
                                             "rows": rows, "cold_start": cold}, indent=2))
         click.echo(f"wrote {json_out}")
     return 0

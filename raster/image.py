@@ -54,6 +54,10 @@ def atomic_write_all(outputs) -> None:
                 os.replace(item[0], item[1])
                 item[0] = None
     except OSError as e:
+        import errno
+        if e.errno in (errno.ENOENT, errno.ENOTDIR, errno.EISDIR):
+            raise RasterError("the output folder does not exist" if e.errno != errno.EISDIR else
+                              "the output is a folder", str(where)) from None
         err = classify(e)
         if err is None:
             raise
