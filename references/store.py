@@ -159,7 +159,7 @@ def _scene_key(path: Path) -> str:
 
 @dataclasses.dataclass
 class Lookup:
-    state: str                   # "ok" | "missing" | "stale"
+    state: str                   # "ok" | "missing" | "stale" | "damaged" (its file is not the one built)
     path: Path | None            # the reference's EXR (when ok)
     entry: dict | None           # its manifest entry (ok), or the stale one
     message: str
@@ -253,7 +253,8 @@ class Store:
             damaged = self.verify(h, refs[h])
             if damaged is None:
                 return Lookup("ok", self.folder / refs[h]["file"], refs[h], "ok")
-            return Lookup("damaged", None, refs[h], f"{damaged}: rebuild it with {rebuild}")
+            state = "missing" if not (self.folder / refs[h]["file"]).is_file() else "damaged"
+            return Lookup(state, None, refs[h], f"{damaged}: rebuild it with {rebuild}")
         key = _scene_key(path)
         old = [e for e in refs.values() if e.get("scene") == key]
         if old:
@@ -288,7 +289,9 @@ class Store:
         refs = self.load()
         key = _scene_key(path)
         replaced = [k for k, e in refs.items() if e.get("scene") == key or k == h]
-        if replaced and not overwrite:
+        there = [k for k in replaced if (self.folder / refs[k]["file"]).is_file()]     # (a deleted one: none)
+        if there and not overwrite:
+            replaced = there
             state = "up to date" if h in refs else "stale"
             raise RasterError(f"a reference exists ({state}: {refs[replaced[0]]['file']}); pass --overwrite to "
                               f"replace it", str(path))
@@ -318,7 +321,7 @@ class Store:
         with self.locked():
             refs = self.load()
             replaced = [k for k, e in refs.items() if e.get("scene") == key or k == h]
-            if replaced and not overwrite:
+            if not overwrite and any((self.folder / refs[k]["file"]).is_file() for k in replaced):
                 raise RasterError(f"a reference was written meanwhile by another build ({refs[replaced[0]]['file']}); "
                                   f"pass --overwrite to replace it", where)
             tmp = self.folder / f".building-{os.getpid()}-{name}"

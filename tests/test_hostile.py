@@ -438,6 +438,20 @@ def test_the_guard_sees_the_address_space_limit():
     assert int(r.stdout) <= 300 << 20
 
 
+def test_the_guard_sees_a_cgroup_limit(monkeypatch):
+    """A cgroup v2 memory.max of 1 GiB with 700 MiB in use leaves 324 MiB, whatever MemAvailable says."""
+    import builtins
+    import io
+    files = {"/sys/fs/cgroup/memory.max": f"{1 << 30}\n", "/sys/fs/cgroup/memory.current": f"{700 << 20}\n"}
+    real = builtins.open
+    monkeypatch.setattr(resources, "open", lambda p, *a, **k: io.StringIO(files[p]) if p in files else real(p, *a, **k),
+                        raising=False)
+    assert resources.process_limit() <= 324 << 20
+    files["/sys/fs/cgroup/memory.max"] = "max\n"
+    limit = resources.process_limit()
+    assert limit is None or limit > 324 << 20
+
+
 # --------------------------------------------------------------------------- silent passes
 def _exr(path, px):
     image.write_channels(path, np.asarray(px, np.float32), ["R", "G", "B"])
@@ -521,6 +535,10 @@ def test_reference_check_opens_the_references(tiny, tmp_path, capsys):
     assert st.lookup(tiny).state == "ok"
     _damage(st, h, "swapped", other)
     assert st.lookup(tiny).state == "damaged"
+    # a deleted EXR is missing: built again without --overwrite (nothing is overwritten)
+    _damage(st, h, "deleted", other)
+    assert st.lookup(tiny).state == "missing"
+    assert main(["reference", "build", str(tiny)]) == 0 and st.lookup(tiny).state == "ok"
 
 
 # --------------------------------------------------------------------------- the user's own code
