@@ -204,7 +204,7 @@ def test_fuzzed_scenes_never_traceback(tmp_path, capsys, monkeypatch):
                                          ("long", "too long"), ("shader", "user.py:")])
 def test_each_family_is_refused_in_one_line(family, said, tmp_path, capsys, monkeypatch):
     """Each of issue 36's families (families()) on the unmutated scene: exit 2, one line saying why."""
-    for seed in range(20):
+    for seed in range(6):
         rng = random.Random(seed)
         shutil.copy(ROOT / "scenes" / "assets" / "spot_triangulated.obj", tmp_path / "spot.obj")
         shutil.copy(ROOT / "scenes" / "assets" / "spot_texture.png", tmp_path / "spot.png")

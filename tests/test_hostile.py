@@ -389,6 +389,7 @@ print(status("VmHWM") - base, resources.texture_bytes("t.png", filt))
 """
 
 
+@pytest.mark.slow                   # 5 s bilinear, 20 s trilinear (the float64 pyramid) on 2 busy cores
 @pytest.mark.skipif(not Path("/proc/self/clear_refs").exists(), reason="needs Linux's /proc peak reset")
 @pytest.mark.parametrize("filt", ["bilinear", "trilinear"])
 def test_memory_estimate_covers_a_large_texture(filt, tmp_path):
