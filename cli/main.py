@@ -194,7 +194,7 @@ def reference_build(scenes, overwrite, seed, store_dir, scheduler, workers):
 
 def _build(paths, overwrite, seed, st, runner):
     from raster import scene as scene_mod
-    for p in paths:
+    for i, p in enumerate(paths):
         K = (scene_mod.load(p).reference or {}).get("batches", 1)
         with click.progressbar(length=K, label=f"{p.stem:<24}", show_pos=True) as bar:
             last = [0]
@@ -202,7 +202,8 @@ def _build(paths, overwrite, seed, st, runner):
                 bar.update(k - last[0]); last[0] = k
             out = st.build(p, overwrite=overwrite, progress=step, seed=seed, runner=runner)
         click.echo(f"wrote {out}")
-        _signal_check()           # a signal during its commit: this reference is whole, stop before the next
+        if i < len(paths) - 1:
+            _signal_check()       # a signal during its commit: this reference is whole, stop before the next
     click.echo(f"store: {st.size() / 1e6:.2f} MB in {st.folder}")
 
 

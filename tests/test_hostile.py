@@ -290,6 +290,16 @@ def test_a_signal_during_the_builds_commit_says_what_was_written(tiny, monkeypat
     assert code == 130 and out.count("wrote") == 1, (out, err)
     assert err.strip().splitlines() == ["raster: interrupted"]
     assert store.Store().lookup(tiny).state == "ok"
+    # at the last scene's commit nothing is left to stop: it is written, said, and exit 0
+    monkeypatch.setattr(errors, "DEFER", [True])
+    try:
+        code = main(["reference", "build", "--overwrite", str(tiny)])
+    finally:
+        errors.DEFERRED.clear()
+        cm._SIGNALLED.clear()
+    out, err = capsys.readouterr()
+    assert code == 0 and out.count("wrote") == 1 and not err, (out, err)
+    assert store.Store().lookup(tiny).state == "ok"
 
 
 def test_a_signal_at_the_images_rename_does_not_call_it_interrupted(tmp_path, monkeypatch, capsys):
