@@ -14,6 +14,8 @@ import drjit as dr
 import numpy as np
 
 from . import backend, depth, effects, interpolate, resolve, setup, shade, texture
+from .errors import RasterError
+from .scene import call_user
 from .interpolate import fragments
 from .profile import mark
 from .scene import Scene
@@ -85,7 +87,15 @@ class Shading:
                               exponent=self.uniform["p"][0] if "p" in self.uniform else None)
 
     def run(self, frag: shade.Fragment):
-        return self.shader(frag, self.material(frag), self.lights)
+        if shade.is_builtin(self.shader):
+            return self.shader(frag, self.material(frag), self.lights)
+        what = f"the shader {getattr(self.shader, '__name__', 'program')}"
+        out = call_user(self.shader, what, frag, self.material(frag), self.lights)
+        if not (dr.is_array_v(out) and dr.size_v(out) == 3 and dr.depth_v(out) == 2):
+            code = getattr(self.shader, "__code__", None)
+            raise RasterError(f"{what} returned {type(out).__name__}, not a colour (an Array3f of the fragments)",
+                              f"{code.co_filename}:{code.co_firstlineno}" if code is not None else None)
+        return out
 
 
 def object_mask(T, obj_ids, objects: list[int]):

@@ -16,11 +16,12 @@ import math
 import os
 import sys
 import tomllib
+import traceback
 from pathlib import Path
 from typing import Any
 
 from . import lights as light_types
-from .errors import RasterError
+from .errors import RasterError, UserCodeError
 from .schema import _Bad, _show, boolean, choice, color, integer, number, samples, string, vec3  # noqa: F401
 
 SHADINGS = ("flat", "gouraud", "phong")
@@ -375,6 +376,11 @@ def load(path: str | Path) -> Scene:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise RasterError(f"TOML syntax error: {e}", str(path)) from None
+    except RecursionError:
+        raise RasterError("TOML nested too deeply (arrays or inline tables inside one another hundreds of "
+                          "levels deep)", str(path)) from None
+    if not data:
+        raise RasterError("the scene file is empty: nothing to render (docs/scene-format.md)", str(path))
     scene = parse(data, str(path), path.parent)
     scene.path = path
     return scene
@@ -427,3 +433,19 @@ def _user_module(path: str, module: str, mtime_ns: int, size: int, shown: str, w
     except Exception as e:  # the user's module failed to import: say where and why, in one line
         raise RasterError(f"shader module {shown} failed to import ({e.__class__.__name__}: {e})", where) from None
     return mod
+
+
+def call_user(fn, what: str, *args):
+    """``fn(*args)`` for a function of the user's (a shader, a vertex program): an exception raised
+    in it is the user's (errors.UserCodeError: exit 2 naming its file, line and message), not a bug
+    in raster. Built-in shaders are called directly."""
+    try:
+        return fn(*args)
+    except RasterError:
+        raise
+    except Exception as e:
+        code = getattr(fn, "__code__", None) or getattr(getattr(fn, "__call__", None), "__code__", None)
+        path = code.co_filename if code is not None else None
+        if path is None or not any(f.filename == path for f in traceback.extract_tb(e.__traceback__)):
+            raise
+        raise UserCodeError.of(e, path, what) from None

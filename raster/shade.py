@@ -162,6 +162,10 @@ def resolve_shader(scene: Scene):
     return user_function(scene, name, "shader", f"built-ins: {', '.join(SHADERS)}; or ")
 
 
+def is_builtin(fn) -> bool:
+    return any(fn is f for f in SHADERS.values())
+
+
 def shade(position, normal, uv=None, *, material: dict | None = None, lights=(), shader="blinn_phong",
           eye=(0.0, 0.0, 0.0), attributes: dict | None = None, backend: str = "llvm"):
     """Run a shader program once per fragment, on numpy arrays.

@@ -24,7 +24,7 @@ import numpy as np
 from . import backend, clip as clipping, geometry
 from .backend import Types
 from .errors import RasterError
-from .scene import user_function
+from .scene import call_user, user_function
 
 
 def look_at(eye, target, up) -> np.ndarray:
@@ -225,7 +225,8 @@ def run_vertex_shader(T, scene, g: Geometry, view_proj: np.ndarray) -> None:
     """
     fn = user_function(scene, scene.render.vertex_shader, "vertex_shader")
     eye = T.Array3f(*[float(x) for x in scene.camera.eye])
-    v = fn(Vertex(g.world + eye, g.normal, g.uv, dict(g.attributes), g.vobj, float(scene.render.time)))
+    v = call_user(fn, f"the vertex shader {scene.render.vertex_shader}",
+                  Vertex(g.world + eye, g.normal, g.uv, dict(g.attributes), g.vobj, float(scene.render.time)))
     where = f"{scene.path or 'scene'}: [render] vertex_shader"
     if not isinstance(v, Vertex):
         raise RasterError(f"{scene.render.vertex_shader} returned {type(v).__name__}, not the Vertex it was given",
