@@ -11,6 +11,8 @@ from raster.compare import Options
 from raster.scene import SHADINGS
 from raster.schema import boolean, choice, integer, number, string
 
+from .topics import TOPICS
+
 # The Mitsuba reference of a check scene (references/, `raster reference build`).
 REFERENCE_KEYS = {
     "geometry": ("mesh", choice("mesh", "analytic")),   # our triangles, or Mitsuba's exact shapes
@@ -30,6 +32,8 @@ REFERENCE_KEYS = {
 _CMP = Options()                         # the comparison's thresholds are written once, there
 CHECK_KEYS = {
     "kind": ("image", choice("image", "highlight")),
+    # the lecture's topics this check judges (ids of references/topics.py TOPICS): a grade per topic
+    "topics": ([], None),
     "alpha": (_CMP.alpha, number(0, 1, lo_open=True, hi_open=True)),  # chance a correct render fails any test
     "floor": (None, number(0)),          # relative float32 floor (default: the reference's, from its p)
     "floor_abs": (None, number(0)),      # absolute floor, x the reference's peak (default: the reference's)
@@ -62,6 +66,14 @@ def parse_check(ctx, raw: dict) -> dict:
             ctx.fail("[check] shadings", f"unknown shading {s_!r} (choose from: {', '.join(SHADINGS)})")
     if not all(isinstance(n, int) and not isinstance(n, bool) and 0 <= n <= 8 for n in check["subdivisions"]):
         ctx.fail("[check] subdivisions", "expected a list of integers 0..8")
+    topics = check["topics"]
+    if not isinstance(topics, list) or not all(isinstance(t, str) for t in topics):
+        ctx.fail("[check] topics", f"expected a list of topic names (choose from: {', '.join(TOPICS)})")
+    for t in topics:
+        if t not in TOPICS:
+            ctx.fail("[check] topics", f"unknown topic {t!r} (choose from: {', '.join(TOPICS)})")
+    if len(set(topics)) != len(topics):
+        ctx.fail("[check] topics", "names a topic twice")
     return check
 
 
