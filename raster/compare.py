@@ -82,6 +82,7 @@ class Options:
 
 CHECK_OPTIONS = ("alpha", "floor", "floor_abs", "spread", "edge_threshold", "edge_fraction", "bands")
 FLOOR, FLOOR_ABS = 1e-6, 1e-7
+SPREAD_ROUNDING = math.sqrt(2.0 ** -23)   # the relative spread REF's float32 moments cannot resolve
 EXCESS_MIN = 30        # pixels: below that the excess test's approximation is poor; the pixel test judges them
 
 
@@ -310,6 +311,12 @@ class Statistics:
         # ``sampled_interior`` judges the interior so too (a renderer whose own integration error is
         # not measured: `raster suite run`)
         s = spread if spread is not None else se * math.sqrt(n_ref or 1)
+        if spread is not None:
+            # REF's spread is sqrt(E[L^2] - E[L]^2) of float32 moments: below about SPREAD_ROUNDING |r|
+            # that difference is rounding, and a pixel whose radiance varies a little reads 0 (a
+            # magnified bilinear texture's flat corners). There it is taken as at least that, but no
+            # more than the pixel's 3x3 neighbourhood varies, so that a uniform region keeps 0
+            s = np.maximum(s, np.minimum(SPREAD_ROUNDING * np.abs(r), _local_range(r)))
         sampling = s ** 2 / max(m or 1, 1)
         sliver = _local_range(r) / max(n_ref or 1, 1)
         self.sigma2_interior = base + sampling if sampled_interior else base
