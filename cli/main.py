@@ -403,7 +403,12 @@ def suite_export(folder, checks, formats, overwrite):
               help="Samples per pixel the renderer takes, where its image does not say (EXR attribute raster:spp). "
                    "[default: the export's samples_per_pixel, 16]")
 @click.option("--judge-edges", is_flag=True,
-              help="Judge edge pixels too (silhouettes, cuts, texel boundaries). [default: reported apart]")
+              help="Judge edge pixels too (silhouettes, cuts, texel boundaries). The limit knows m, the renderer's "
+                   "samples per pixel: an edge pixel may be off by 5% of the peak beyond what m samples explain at "
+                   "the check's alpha, z s / sqrt(m) (s: the reference's spread in the pixel; a boundary of "
+                   "contrast C over a fraction f of it has s = C sqrt(f (1 - f))). So an unbiased renderer is not "
+                   "failed by its own noise at 16 spp, and an image that says 16 spp but leaves its edges "
+                   "unresolved fails; one that says m = 1 is judged as one sample's noise. [default: reported apart]")
 @click.option("--power", is_flag=True,
               help="Also find, per check, the smallest brightness error (a gain 1 +- e on the renderer's own image) "
                    "that the check catches: what the suite can tell about this renderer, given its noise.")

@@ -27,7 +27,9 @@ at alpha / 4, so that alpha bounds the chance that a correct TEST fails at all:
 
 - pixels: every interior pixel and channel, Sidak-corrected over their number;
 - edges: every edge pixel and channel as the pixels test, with the edge sigma; and at most
-  ``edge_fraction`` of them may differ by more than ``edge_threshold`` x the image's peak;
+  ``edge_fraction`` of them may differ by more than ``edge_threshold`` x the image's peak
+  beyond z s / sqrt(m), what TEST's m samples explain at the family's level (z: the normal's
+  two-sided critical value at alpha / 4);
 - bias: per channel, per region of the interior (dim, lit, highlight: REF's ``region``
   channel, from Mitsuba's own partial renders) and over the edge pixels, sum(t - r)
   against sqrt(sum(sigma^2 - f^2) + (|sum q| + sum f)^2): the floors and TEST's
@@ -318,6 +320,7 @@ class Statistics:
             # more than the pixel's 3x3 neighbourhood varies, so that a uniform region keeps 0
             s = np.maximum(s, np.minimum(SPREAD_ROUNDING * np.abs(r), _local_range(r)))
         sampling = s ** 2 / max(m or 1, 1)
+        self.m, self.sampling = max(m or 1, 1), sampling
         sliver = _local_range(r) / max(n_ref or 1, 1)
         self.sigma2_interior = base + sampling if sampled_interior else base
         self.sigma2_edge = est + sampling + known + sliver ** 2
@@ -418,10 +421,18 @@ class Statistics:
             tests.append(Test("excess", f"excess {COLOUR[c]} {g}", zx, f"z <= {crit:.3g} (p >= {lb:.1e})", px >= lb,
                               int(z2.size)))
         if self.edge.any():
+            # an edge pixel is past when it is off by more than edge_threshold x peak beyond what TEST's
+            # m samples of the pixel explain at the family's level: z s / sqrt(m), s REF's spread (at a
+            # boundary of contrast C covering f of the pixel, s = C sqrt(f (1 - f)), the binomial
+            # spread of the coverage). A converged TEST (validate: m = its spp) is held to nearly
+            # edge_threshold alone; an unbiased one at 16 spp is not failed by its own noise
             peak = max(float(self.r.max()), 1e-30)
-            err = np.abs(self.t - self.r)[self.edge].max(-1)
-            frac = float(np.mean(err > o.edge_threshold * peak))
-            tests.append(Test("edges", f"edges past {o.edge_threshold:g} x peak", frac, f"<= {o.edge_fraction:g}",
+            z = t_isf(a, None)
+            allowed = o.edge_threshold * peak + z * np.sqrt(self.sampling)
+            past = (np.abs(self.t - self.r) > allowed)[self.edge].any(-1)
+            frac = float(np.mean(past))
+            tests.append(Test("edges", f"edges past {o.edge_threshold:g} x peak", frac,
+                              f"<= {o.edge_fraction:g} (beyond {z:.3g} s / sqrt({self.m:g}))",
                               frac <= o.edge_fraction, int(self.edge.sum())))
         return tests, failing
 

@@ -228,9 +228,15 @@ def test_a_renderer_without_antialiasing_is_judged_at_interior_pixels_and_its_ed
     rows = {r.metric: r for o in out for r in o.rows}
     assert rows["samples per pixel judged (image)"].value == 1
     assert rows["edges past 0.05 x peak [edges: reported apart]"].passed is None
+    # under --judge-edges the limit knows m: judged as the one sample it says it took, its edges are
+    # one sample's noise; the same image said to hold 16 samples fails, its texel boundaries unresolved
     judged = suite.run(f"{GL} --supersample 1 {{scene}} {{out}}", [CHECKS["checkerboard"]], folder=tmp_path,
                        judge_edges=True)
-    assert failing(judged) == {"checkerboard"}          # its texel boundaries, unresolved at 1 spp
+    assert failing(judged) == set()
+    image_1spp = suite.read_image(tmp_path / "images" / "checkerboard.exr")
+    ref = store.reference(CHECKS["checkerboard"], scene("checkerboard"), store.Store())
+    as_16 = suite.judge(scene("checkerboard"), image_1spp, ref, 16, judge_edges=True)
+    assert not as_16.passed and any(r.metric.startswith("edges") and r.passed is False for r in as_16.rows)
 
 
 def test_the_power_row_is_the_gain_at_which_the_check_starts_failing(tmp_path):
