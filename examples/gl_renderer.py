@@ -156,7 +156,12 @@ def load_obj(path: Path) -> dict:
     loaded = trimesh.load(path, process=False, group_material=False, split_object=True, maintain_order=True)
     geometry = loaded.geometry if hasattr(loaded, "geometry") else {"object0": loaded}
     scene["objects"] = []
-    for i, name in enumerate(sorted(geometry, key=lambda n: int("".join(c for c in n if c.isdigit()) or 0))):
+    def index(n):
+        # each object's material is usemtl object{i}; trimesh names the geometries in its own order
+        # (object0 holds the last object of three), so the material names the object
+        mat = getattr(getattr(geometry[n], "visual", None), "material", None)
+        return int("".join(c for c in (getattr(mat, "name", None) or n) if c.isdigit()) or 0)
+    for i, name in enumerate(sorted(geometry, key=index)):
         m, props = geometry[name], mtl[f"object{i}"]
         mat = {"ka": props["ka"], "kd": props["kd"], "ks": props["ks"], "p": props["p"], "shading": shading[i]}
         if "file" in props:

@@ -187,12 +187,12 @@ def test_each_planted_mistake_fails_exactly_the_checks_that_should_catch_it(bug,
 
 def test_llvmpipes_own_srgb_decoding_fails_the_checks_with_mid_tone_texels(tmp_path):
     """GL_SRGB8 on llvmpipe decodes up to 2.5% off the sRGB curve; the checkerboard's texels are 0
-    and 255, which decode exactly, Spot's are mid-tones."""
+    and 255, which decode exactly, Spot's and the magnified mosaic's are mid-tones."""
     needs_gl()
-    names = ["checkerboard", "spot"]
+    names = ["checkerboard", "spot", "magnify"]
     mid = {n for n in names if not np.isin(np.unique(image.read(scene(n).objects[0].material.texture)[0][..., :3]
                                                      * 255).round(), (0, 255)).all()}
-    assert mid == {"spot"}
+    assert mid == {"spot", "magnify"}
     out = suite.run(f"{GL} --gl-srgb {{scene}} {{out}}", [CHECKS[n] for n in names], folder=tmp_path)
     assert failing(out) == mid
 
