@@ -300,3 +300,22 @@ def test_srgb8_takes_a_channel_slice_of_any_layout():
     wide = rng.random((8, 8, 14))
     view = np.asfortranarray(wide)[..., [0, 1, 2]]
     assert np.array_equal(image.srgb8(view), image.srgb8(np.ascontiguousarray(view)))
+
+
+@pytest.mark.parametrize("name", ["occlusion", "lights"])
+def test_the_gl_example_reads_each_object_of_an_obj_export_with_its_own_material(name, tmp_path):
+    """trimesh names a multi-object OBJ's geometries in its own order (object0 held the last object):
+    the example must match each to its usemtl, so its triangles and material equal the JSON's."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("gl_renderer", ROOT / "examples" / "gl_renderer.py")
+    gl = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gl)
+    files = export.export(scene(name), tmp_path, ("json", "obj"))
+    js, ob = gl.load(files["json"]), gl.load(files["obj"])
+    assert len(js["objects"]) == len(ob["objects"]) == len(scene(name).objects) > 1
+    for a, b in zip(js["objects"], ob["objects"]):
+        ta = np.asarray(a["positions"])[np.asarray(a["triangles"])]
+        tb = np.asarray(b["positions"])[np.asarray(b["triangles"])]
+        assert ta.shape == tb.shape and np.allclose(np.sort(ta.mean(1), 0), np.sort(tb.mean(1), 0), atol=1e-6)
+        assert np.allclose(a["material"]["kd"], b["material"]["kd"]) and np.allclose(a["material"]["ka"],
+                                                                                      b["material"]["ka"])
