@@ -187,12 +187,12 @@ def test_each_planted_mistake_fails_exactly_the_checks_that_should_catch_it(bug,
 
 def test_llvmpipes_own_srgb_decoding_fails_the_checks_with_mid_tone_texels(tmp_path):
     """GL_SRGB8 on llvmpipe decodes up to 2.5% off the sRGB curve; the checkerboard's texels are 0
-    and 255, which decode exactly, Spot's are mid-tones."""
+    and 255, which decode exactly, Spot's and the magnified mosaic's are mid-tones."""
     needs_gl()
-    names = ["checkerboard", "spot"]
+    names = ["checkerboard", "spot", "magnify"]
     mid = {n for n in names if not np.isin(np.unique(image.read(scene(n).objects[0].material.texture)[0][..., :3]
                                                      * 255).round(), (0, 255)).all()}
-    assert mid == {"spot"}
+    assert mid == {"spot", "magnify"}
     out = suite.run(f"{GL} --gl-srgb {{scene}} {{out}}", [CHECKS[n] for n in names], folder=tmp_path)
     assert failing(out) == mid
 
@@ -228,9 +228,15 @@ def test_a_renderer_without_antialiasing_is_judged_at_interior_pixels_and_its_ed
     rows = {r.metric: r for o in out for r in o.rows}
     assert rows["samples per pixel judged (image)"].value == 1
     assert rows["edges past 0.05 x peak [edges: reported apart]"].passed is None
+    # under --judge-edges the limit knows m: judged as the one sample it says it took, its edges are
+    # one sample's noise; the same image said to hold 16 samples fails, its texel boundaries unresolved
     judged = suite.run(f"{GL} --supersample 1 {{scene}} {{out}}", [CHECKS["checkerboard"]], folder=tmp_path,
                        judge_edges=True)
-    assert failing(judged) == {"checkerboard"}          # its texel boundaries, unresolved at 1 spp
+    assert failing(judged) == set()
+    image_1spp = suite.read_image(tmp_path / "images" / "checkerboard.exr")
+    ref = store.reference(CHECKS["checkerboard"], scene("checkerboard"), store.Store())
+    as_16 = suite.judge(scene("checkerboard"), image_1spp, ref, 16, judge_edges=True)
+    assert not as_16.passed and any(r.metric.startswith("edges") and r.passed is False for r in as_16.rows)
 
 
 def test_the_power_row_is_the_gain_at_which_the_check_starts_failing(tmp_path):
@@ -294,3 +300,22 @@ def test_srgb8_takes_a_channel_slice_of_any_layout():
     wide = rng.random((8, 8, 14))
     view = np.asfortranarray(wide)[..., [0, 1, 2]]
     assert np.array_equal(image.srgb8(view), image.srgb8(np.ascontiguousarray(view)))
+
+
+@pytest.mark.parametrize("name", ["occlusion", "lights"])
+def test_the_gl_example_reads_each_object_of_an_obj_export_with_its_own_material(name, tmp_path):
+    """trimesh names a multi-object OBJ's geometries in its own order (object0 held the last object):
+    the example must match each to its usemtl, so its triangles and material equal the JSON's."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("gl_renderer", ROOT / "examples" / "gl_renderer.py")
+    gl = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gl)
+    files = export.export(scene(name), tmp_path, ("json", "obj"))
+    js, ob = gl.load(files["json"]), gl.load(files["obj"])
+    assert len(js["objects"]) == len(ob["objects"]) == len(scene(name).objects) > 1
+    for a, b in zip(js["objects"], ob["objects"]):
+        ta = np.asarray(a["positions"])[np.asarray(a["triangles"])]
+        tb = np.asarray(b["positions"])[np.asarray(b["triangles"])]
+        assert ta.shape == tb.shape and np.allclose(np.sort(ta.mean(1), 0), np.sort(tb.mean(1), 0), atol=1e-6)
+        assert np.allclose(a["material"]["kd"], b["material"]["kd"]) and np.allclose(a["material"]["ka"],
+                                                                                      b["material"]["ka"])
