@@ -121,6 +121,33 @@ STORE_OPTION = click.option("--store", "store_dir", type=click.Path(file_okay=Fa
                             help="The reference store folder. [default: RASTER_STORE, else the shipped references/store]")
 
 
+class CheckParam(click.ParamType):
+    """A check scene: a path to its TOML, or the name of a shipped check (scenes/checks/NAME.toml)."""
+    name = "CHECK"
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, Path):
+            return value
+        p = Path(value)
+        if p.is_file():
+            return p
+        if p.suffix != ".toml" and "/" not in value:
+            from references import store
+            named = {c.stem: c for c in store.check_scenes()}
+            if value in named:
+                return named[value]
+            self.fail(f"no check named {value!r} and no such file (checks: {', '.join(sorted(named))})", param, ctx)
+        self.fail(f"file {value!r} does not exist", param, ctx)
+
+
+CHECK = CheckParam()
+VERBOSE_OPTION = click.option("-v", "--verbose", is_flag=True,
+                              help="Also print every check's table of tests (metric, value, threshold, verdict).")
+DIAGNOSIS_OPTION = click.option("--diagnosis/--no-diagnosis", default=True, show_default=True,
+                                help="For a failing check, name the catalogue's mistakes (references/mistakes.py) "
+                                     "that its image is consistent with.")
+
+
 SCHEDULER_OPTION = click.option("--scheduler", default=None, metavar="ADDRESS",
                                 help="Run the work units on this Dask scheduler, e.g. tcp://host:8786 "
                                      "(pip install '.[distributed]'). [default: in this process]")
@@ -300,7 +327,7 @@ def compare_cmd(test, ref, coarse, diff_out, as_json, alpha, floor, floor_abs, s
 
 
 @app.command()
-@click.argument("checks", nargs=-1, type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.argument("checks", nargs=-1, type=CHECK)
 @click.option("--report", "report_dir", type=click.Path(file_okay=False, path_type=Path), default=Path("validate-report"),
               show_default=True, help="Folder for the HTML report (index.html) and its images.")
 @STORE_OPTION
@@ -311,14 +338,20 @@ def compare_cmd(test, ref, coarse, diff_out, as_json, alpha, floor, floor_abs, s
               help="Heavier statistics: a fresh Mitsuba reference with other seeds (it must agree with the stored "
                    "one, and the render must pass against it), and convergence at 4x the samples.")
 @click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path),
-              help="Also write every row (check, metric, value, threshold, verdict) as JSON here.")
-def validate(checks, report_dir, store_dir, reference, thorough, json_out):
-    """Render every check scene (default: the shipped checks) and judge it against its reference.
+              help="Also write every row (check, metric, value, threshold, verdict), each check's diagnosis and "
+                   "the grade table per lecture topic as JSON here.")
+@VERBOSE_OPTION
+@DIAGNOSIS_OPTION
+def validate(checks, report_dir, store_dir, reference, thorough, json_out, verbose, diagnosis):
+    """Render every check scene (default: the shipped checks; CHECKS by name or path) and judge it
+    against its reference.
 
-    Prints a table (check, metric, value, threshold, verdict), writes an HTML report with
-    the rasterizer image, the reference, the difference and the failing pixels of each
-    check (failures first); exits 0 when every check passes, 1 otherwise, 2 on bad input:
-    a missing or stale reference, no check scenes, a check that tests nothing.
+    Prints the summary, one line per check (a failing one with the catalogue's mistakes its image
+    matches, references/mistakes.py) and the grade table per lecture topic; -v adds every check's
+    table (metric, value, threshold, verdict). Writes an HTML report with the rasterizer image, the
+    reference, the difference and the failing pixels of each check (failures first); exits 0 when
+    every check passes, 1 otherwise, 2 on bad input: a missing or stale reference, no check scenes,
+    a check that tests nothing.
     """
     from references import store, validate as val
     from raster import compare as cmp, scene as scene_mod
@@ -335,14 +368,11 @@ def validate(checks, report_dir, store_dir, reference, thorough, json_out):
         outcomes = val.run(paths, progress=lambda k, n: bar.update(1), ref_store=st, reference=reference,
                            thorough=thorough)
     _signal_check()
-    _table(outcomes)         # the threshold names the critical value of each statistic, and its p-value
+    _annotate(outcomes, paths, st, "validate", diagnosis, reference)
     page = val.report(outcomes, report_dir)
     if json_out:
         _rows_json(outcomes, json_out)
-    failed = [o.name for o in outcomes if not o.passed]
-    click.echo(f"{len(outcomes) - len(failed)} of {len(outcomes)} checks pass"
-               + (f"; failing: {', '.join(failed)}" if failed else "") + f". Report: {page}")
-    return 1 if failed else 0
+    return _summary(outcomes, verbose, page)
 
 
 @app.group()
@@ -387,7 +417,7 @@ def suite_export(folder, checks, formats, overwrite):
 
 
 @suite.command("run")
-@click.argument("checks", nargs=-1, type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.argument("checks", nargs=-1, type=CHECK)
 @click.option("--renderer", "template", required=True, metavar="'CMD {scene} {out}'",
               help="The renderer's command line, run by the shell once per check: {scene} is the exported scene "
                    "file, {out} the image it must write.")
@@ -407,10 +437,13 @@ def suite_export(folder, checks, formats, overwrite):
 @click.option("--power", is_flag=True,
               help="Also find, per check, the smallest brightness error (a gain 1 +- e on the renderer's own image) "
                    "that the check catches: what the suite can tell about this renderer, given its noise.")
-@click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path), help="Write every row as JSON.")
+@click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path),
+              help="Write every row, each check's diagnosis and the grade table per lecture topic as JSON.")
 @STORE_OPTION
+@VERBOSE_OPTION
+@DIAGNOSIS_OPTION
 def suite_run(checks, template, fmt, output_format, report_dir, timeout, spp, judge_edges, power, json_out,
-              store_dir):
+              store_dir, verbose, diagnosis):
     """Run another renderer on every check (default: the shipped checks) and judge its images
     against the stored Mitsuba references, with validate's statistics: each pixel as the renderer's
     spp samples of the pixel's area average (docs/suite.md). Prints a table and writes the HTML
@@ -426,14 +459,57 @@ def suite_run(checks, template, fmt, output_format, report_dir, timeout, spp, ju
     with click.progressbar(length=len(paths), label="checks", show_pos=True, file=sys.stderr) as bar:
         outcomes = su.run(template, paths, report_dir, fmt, output_format, timeout, spp, judge_edges, st,
                           progress=lambda k, n: bar.update(1), power=power)
-    _table(outcomes)
+    _annotate(outcomes, paths, st, "suite", diagnosis)
     page = val.report(outcomes, report_dir, "raster suite run", "renderer")
     if json_out:
         _rows_json(outcomes, json_out, renderer=template, format=fmt, output_format=output_format)
+    return _summary(outcomes, verbose, page)
+
+
+def _annotate(outcomes, paths, st, setting: str, diagnosis: bool, reference=None) -> None:
+    """Each outcome's lecture topics and, for a failing one, which mistakes of the catalogue its image matches."""
+    from references import score, store, validate as val
+    scenes = {}
+    refs = {}
+    for p in paths:
+        sc = val.check_scene(p)
+        scenes[sc.name] = sc
+        refs[sc.name] = Path(reference) if reference is not None else store.reference(p, sc, st)
+    failing = [o for o in outcomes if not o.passed]
+    if diagnosis and failing:
+        click.echo(f"diagnosing {len(failing)} failing check(s) against the catalogue of mistakes "
+                   f"(references/mistakes.py; --no-diagnosis skips it)", err=True)
+    score.annotate(outcomes, scenes, refs, setting, diagnosis)
+
+
+def _summary(outcomes, verbose: bool, page) -> int:
+    """The summary first, then one line per check (a failing one with its diagnosis), the grade table per lecture
+    topic, and under -v every check's table; the exit code."""
+    from references import score
     failed = [o.name for o in outcomes if not o.passed]
     click.echo(f"{len(outcomes) - len(failed)} of {len(outcomes)} checks pass"
                + (f"; failing: {', '.join(failed)}" if failed else "") + f". Report: {page}")
+    click.echo(_check_lines(outcomes))
+    if any(o.topics for o in outcomes):
+        click.echo("by lecture topic (checks passed of those naming it):")
+        click.echo("\n".join(score.grade_lines(score.grades(outcomes))))
+    if verbose:
+        _table(outcomes)     # the threshold names the critical value of each statistic, and its p-value
     return 1 if failed else 0
+
+
+def _check_lines(outcomes) -> str:
+    """One line per check: its name, its verdict, and for a failing one how many tests failed and what it matches."""
+    w = max([len(o.name) for o in outcomes] + [5])
+    lines = []
+    for o in outcomes:
+        if o.passed:
+            lines.append(f"  {o.name:<{w}}  pass")
+            continue
+        n = sum(r.passed is False for r in o.rows)
+        what = o.diagnosis or o.note
+        lines.append(f"  {o.name:<{w}}  FAIL ({n} test{'s' * (n != 1)})" + (f": {what}" if what else ""))
+    return "\n".join(lines)
 
 
 def _table(outcomes) -> None:
@@ -456,7 +532,9 @@ def _rows_json(outcomes, path: Path, **about) -> None:
     rows = [{"check": r.check, "metric": r.metric, "value": r.value, "threshold": r.threshold,
              "verdict": r.verdict} for o in outcomes for r in o.rows]
     checks = {o.name: "pass" if o.passed else "FAIL" for o in outcomes}
-    data = dict(about, checks=checks, rows=rows)
+    from references import score
+    data = dict(about, checks=checks, diagnoses={o.name: o.diagnosis for o in outcomes if not o.passed},
+                topics={o.name: list(o.topics) for o in outcomes}, grades=score.grades(outcomes), rows=rows)
     atomic_write(path, lambda tmp: Path(tmp).write_text(json_mod.dumps(data, indent=1)))
 
 
@@ -498,6 +576,59 @@ def power(checks, out, store_dir):
     missed = [f"{r['check']} {r['param']}" for r in rows if r.get("caught") is False]
     if missed:
         click.echo(f"not caught: {', '.join(missed)}", err=True)
+    return 1 if missed else 0
+
+
+@app.command("mistakes")
+@click.option("--mistake", "ids", multiple=True, metavar="ID", help="Only this mistake (repeatable). [default: all]")
+@click.option("--check", "checks", multiple=True, type=CHECK, help="Only this check, by name or path (repeatable).")
+@click.option("--setting", type=click.Choice(["validate", "suite", "both"]), default="both", show_default=True,
+              help="validate: raster's own render at the check's spp, judged as `raster validate` does; suite: "
+                   "rendered at 16 spp and judged as a foreign image, as `raster suite run` does.")
+@click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Write the results as JSON here (docs/data/mistakes.json feeds docs/power.md's table).")
+@click.option("--fresh", is_flag=True, help="Ignore the cache of earlier results (RASTER_MISTAKES_CACHE).")
+@click.option("--list", "list_only", is_flag=True, help="List the catalogue (id, stage, topics, how) and stop.")
+@STORE_OPTION
+def mistakes_cmd(ids, checks, setting, json_out, fresh, list_only, store_dir):
+    """Score the checks against the catalogue of implementation mistakes (references/mistakes.py):
+    each mistake rendered by raster on each check and judged in both settings; prints, per mistake,
+    the checks that catch it and by how much, and the mutation score (caught / counted) of each
+    setting. An equivalent mistake (no scene of the format can show it) is listed, not counted.
+    Results are cached per mistake, check and setting; all of it takes about 25 minutes cold on
+    this 2-core machine. Exits 1 if a counted mistake is caught by no check.
+    """
+    from references import mistakes as mist, score, store
+    if list_only:
+        for m in mist.CATALOGUE:
+            click.echo(f"{m.id:<24} {m.stage:<13} {','.join(m.topics):<24} {m.how:<6} "
+                       f"{'(equivalent) ' if m.equivalent else ''}{m.says}")
+        return 0
+    mist.select(list(ids))                           # an unknown id: one line, before any render
+    settings = score.SETTINGS if setting == "both" else (setting,)
+    tty = sys.stderr.isatty()
+    n = [0]
+
+    def step(mid, s, check):
+        n[0] += 1
+        if tty:
+            click.echo(f"\r\033[K  {n[0]} judged, last: {mid} / {check} ({s})", err=True, nl=False)
+    data = score.score(list(ids) or None, list(checks) or None, settings, store.Store(store_dir), step, not fresh)
+    if tty and n[0]:
+        click.echo("", err=True)
+    for s in settings:
+        base = data["baseline"][s]
+        if base:
+            click.echo(f"warning: the correct renderer fails {', '.join(base)} in the {s} setting: those checks "
+                       f"catch nothing there", err=True)
+    click.echo(score.markdown(data))
+    click.echo(f"({data['seconds']:.0f} s)", err=True)
+    if json_out:
+        from raster.image import atomic_write
+        import json as json_mod
+        atomic_write(json_out, lambda tmp: Path(tmp).write_text(json_mod.dumps(data, indent=1)))
+        click.echo(f"wrote {json_out}", err=True)
+    missed = sorted({m for sc in data["scores"].values() for m in sc["missed"]})
     return 1 if missed else 0
 
 

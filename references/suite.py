@@ -186,7 +186,8 @@ def _judge(sc, rendered: Rendered, reference: tuple, spp: int, judge_edges: bool
     images = {"renderer": rgb, "reference": ref[..., :3], "difference": res.error,
               "failing": validate._failing(res)}
     reasons = [x for x in res.reasons if judge_edges or not x.startswith("edges")]
-    return validate.Outcome(name, rows, images, all(r.passed for r in judged), "; ".join(reasons))
+    return validate.Outcome(name, rows, images, all(r.passed for r in judged), "; ".join(reasons), res,
+                            rendered=rendered)
 
 
 def smallest_gain(sc, rendered: Rendered, ref_path: Path, spp: int, judge_edges: bool = False,

@@ -58,6 +58,10 @@ class Outcome:
     images: dict              # label -> (H, W, 3) linear RGB for the report
     passed: bool
     note: str = ""
+    result: object = None     # the image comparison (raster.compare.Result), where there is one
+    diagnosis: str = ""       # which mistakes of the catalogue a failing image matches (references/score.py)
+    topics: list = dataclasses.field(default_factory=list)    # the check's lecture topics
+    rendered: object = None   # a foreign renderer's image as read (references/suite.Rendered), for the diagnosis
 
 
 def options(sc) -> compare.Options:
@@ -352,20 +356,25 @@ def run(paths: list[Path] | None = None, progress=None, ref_store: store.Store |
     for i, p in enumerate(paths):
         sc = check_scene(p)
         ref_path = Path(reference) if reference is not None else store.reference(p, sc, ref_store)
-        rows, images, res, ref, names = image_check(p, sc, ref_path, thorough)
-        if analytic_oracle and analytic.unsupported(sc) is None:
-            rows += analytic_rows(sc, ref, names, res, options(sc))
-        if sc.check["kind"] == "highlight":
-            hrows, himages = highlight_rows(sc, ref)
-            rows += hrows
-            images.update(himages)
-        judged = [r for r in rows if r.passed is not None]
-        if not judged:
-            raise RasterError("no test judged anything (a check must fail or pass on something)", str(p))
-        out.append(Outcome(sc.name, rows, images, all(r.passed for r in judged), "; ".join(res.reasons)))
+        out.append(judge(p, sc, ref_path, thorough, analytic_oracle))
         if progress:
             progress(i + 1, len(paths))
     return out
+
+
+def judge(p: Path, sc, ref_path: Path, thorough: bool = False, analytic_oracle: bool = True) -> Outcome:
+    """One check scene ``sc`` (from ``p``) rendered and judged against the reference at ``ref_path``."""
+    rows, images, res, ref, names = image_check(p, sc, ref_path, thorough)
+    if analytic_oracle and analytic.unsupported(sc) is None:
+        rows += analytic_rows(sc, ref, names, res, options(sc))
+    if sc.check["kind"] == "highlight":
+        hrows, himages = highlight_rows(sc, ref)
+        rows += hrows
+        images.update(himages)
+    judged = [r for r in rows if r.passed is not None]
+    if not judged:
+        raise RasterError("no test judged anything (a check must fail or pass on something)", str(p))
+    return Outcome(sc.name, rows, images, all(r.passed for r in judged), "; ".join(res.reasons), res)
 
 
 def _png(rgb: np.ndarray, path: Path, scale: float = 1.0) -> str:
@@ -401,13 +410,25 @@ def report(outcomes: list[Outcome], folder: Path, title: str = "raster validate"
     failing = sum(not o.passed for o in outcomes)
     parts = [f"<!doctype html><meta charset='utf-8'><title>{html.escape(title)}</title>", f"<style>{_STYLE}</style>",
              f"<h1>{html.escape(title)}: {failing} failing of {len(outcomes)} checks</h1>",
-             "<table id='summary'><tr><th>check</th><th>verdict</th><th>failing tests</th><th>note</th></tr>"]
+             "<table id='summary'><tr><th>check</th><th>verdict</th><th>failing tests</th><th>what it matches</th>"
+             "<th>note</th></tr>"]
     for o in ordered:
         bad = [r.metric for r in o.rows if r.passed is False]
         parts.append(f"<tr><td><a href='#{html.escape(o.name)}'>{html.escape(o.name)}</a></td>"
                      f"<td class='{'pass' if o.passed else 'FAIL'}'>{'pass' if o.passed else 'FAIL'}</td>"
-                     f"<td>{html.escape(', '.join(bad)) or '-'}</td><td>{html.escape(o.note)}</td></tr>")
+                     f"<td>{html.escape(', '.join(bad)) or '-'}</td><td class='diagnosis'>"
+                     f"{html.escape(o.diagnosis) or '-'}</td><td>{html.escape(o.note)}</td></tr>")
     parts.append("</table>")
+    if any(o.topics for o in outcomes):
+        from .score import grades
+        parts.append("<h2>By lecture topic</h2><table id='grades'><tr><th>topic</th><th>checks passed</th>"
+                     "<th>failing checks: what they match</th></tr>")
+        for g in grades(outcomes):
+            share = f"{g['passed']} of {g['checks']}" if g["checks"] else "no check"
+            fails = "; ".join(f"{f['check']}: {f['diagnosis']}" for f in g["failing"])
+            parts.append(f"<tr><td>{html.escape(g['name'])}</td><td>{share}</td><td>{html.escape(fails) or '-'}"
+                         f"</td></tr>")
+        parts.append("</table>")
     # the difference map's ramp, through the same colouring and PNG encoding as the maps
     ramp = np.repeat(np.linspace(0.0, 0.05, 256)[None, :, None], 12, axis=0).repeat(3, axis=2)
     legend = _png(_false_colour(ramp, 1.0), folder / "legend.png")
