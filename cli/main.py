@@ -424,7 +424,7 @@ def suite_export(folder, checks, formats, overwrite):
 @click.option("--format", "fmt", type=click.Choice(["json", "gltf", "obj"]), default="json", show_default=True,
               help="Which export {scene} is.")
 @click.option("--output-format", type=click.Choice(["exr", "pfm", "png"]), default="exr", show_default=True,
-              help="The extension of {out}. PNG is read as 8-bit sRGB (its rounding is allowed for).")
+              help="The extension of {out}. PNG (8 or 16 bits) is read as sRGB (its rounding is allowed for).")
 @click.option("--report", "report_dir", type=click.Path(file_okay=False, path_type=Path), default=Path("suite-report"),
               show_default=True, help="Folder of the HTML report, the exported scenes and the images.")
 @click.option("--timeout", type=click.FloatRange(0.1, 86400), default=300.0, show_default=True,

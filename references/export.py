@@ -58,6 +58,22 @@ CONVENTIONS = {
     "frequency": "flat: once per triangle with the face normal; gouraud: per vertex with the vertex normal, "
                  "colours interpolated; phong: per sample with the interpolated, re-normalized normal "
                  "(perspective-correct interpolation in all cases)",
+    "directions": "l: the unit vector from the surface point towards the light ((p_light - x) / r for a point "
+                  "light, -direction / |direction| for a directional one); v: the unit vector from the surface "
+                  "point towards the eye",
+    "ambient": "the top-level ambient is the sum of the {type: ambient} lights: the same light, count it once",
+    "clipping": "triangles are clipped against the near plane (clip z >= -w); samples whose view depth is "
+                "outside [near, far] are not drawn",
+    "texels": "texel (i, j) of a W x H image (row j = 0 at the image's top) has its centre at u = (i + 0.5) / W, "
+              "v = 1 - (j + 0.5) / H; wrap repeat: u - floor(u); clamp: the border texel beyond [0, 1]; "
+              "mirror: period 2, the second half reversed",
+    "texture_frequency": "phong: k_d read at each sample's uv; gouraud: at each vertex's uv (a mip filter reads "
+                         "level 0 bilinearly there), the texture then in the vertex colours that are "
+                         "interpolated; flat: at the centroid's uv",
+    "level_of_detail": "per sample: lambda = log2(max(rho_x, rho_y)) + lod_bias, rho_x = |(du/dx W, dv/dx H)| "
+                       "(and rho_y with d/dy): the texel coordinates' perspective-correct derivatives per screen "
+                       "pixel, times 1 / sqrt(spp) where each of spp samples shades (its footprint; the samples' "
+                       "average filters the rest); trilinear blends the two levels around lambda",
 }
 
 

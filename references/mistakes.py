@@ -552,6 +552,10 @@ CATALOGUE: list[Mistake] = [
 ]
 
 BY_ID = {m.id: m for m in CATALOGUE}
+# The counted mistakes that no check of this project fails yet, and the check each calls for (measured by
+# `raster mistakes`, docs/power.md; tests/test_mistakes.py expects these to fail its every-mistake test)
+NO_CHECK_YET: dict[str, str] = {}
+
 # no mistake: the correct renderer, the scoring's control (every check must pass it in every setting)
 NONE = Mistake("none", "resolve", "no mistake", (), "scene", lambda stack, sc: sc)
 

@@ -126,9 +126,17 @@ def suite_power() -> str:
     return "\n".join(lines)
 
 
+def mistakes() -> str:
+    """The catalogue of mistakes against the checks (`raster mistakes --json docs/data/mistakes.json`)."""
+    sys.path.insert(0, str(ROOT))
+    from references.score import markdown
+    return markdown(json.loads((DOCS / "data" / "mistakes.json").read_text()))
+
+
 TABLES = {"bench-ratios": ("performance.md", bench_ratios), "steps": ("performance.md", steps),
           "highlight-p100": ("validation.md", highlight_variants), "hard-cases": ("hard-cases.md", hard_cases),
-          "suite-renderers": ("suite.md", suite_renderers), "suite-power": ("suite.md", suite_power)}
+          "suite-renderers": ("suite.md", suite_renderers), "suite-power": ("suite.md", suite_power),
+          "mistakes": ("power.md", mistakes)}
 # an empty body too (the closing mark right after the opening one), never reaching past it into the
 # next table: an empty table once swallowed the text up to the next table's end
 MARK = re.compile(r"(<!-- table:(?P<name>[\w-]+) -->\n)(?P<body>(?:(?!<!-- /?table).)*?)(\n?<!-- /table -->)", re.S)

@@ -167,7 +167,8 @@ def test_every_command_has_help(capsys):
               ["reference", "--help"], ["reference", "build", "--help"], ["reference", "check", "--help"],
               ["reference", "samplers", "--help"],
               ["sweep", "--help"], ["bench", "--help"], ["power", "--help"], ["false-failures", "--help"],
-              ["suite", "--help"], ["suite", "export", "--help"], ["suite", "run", "--help"]]
+              ["suite", "--help"], ["suite", "export", "--help"], ["suite", "run", "--help"],
+              ["mistakes", "--help"]]
     assert {a[0] for a in listed[1:]} == set(app.commands)       # a new command is added here too
     for args in listed:
         assert main(args) == 0
