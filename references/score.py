@@ -19,7 +19,8 @@ unrelated edit of docs costs nothing.
 
 Diagnosis (:func:`diagnose`): for a failing check, the catalogue's mistakes that can show in it
 (those its scoring caught there, where docs/data/mistakes.json has the check; else those whose
-``needs`` the scene meets) are rendered at a modest spp (the check's own for a mip-mapped one,
+``needs`` the scene meets; and of those, the ones whose rendering fails against the reference itself: a mistake
+the check cannot see would fit any failure) are rendered at a modest spp (the check's own for a mip-mapped one,
 whose level of detail depends on it) and the failing image is judged against each rendering, as
 the reference: the stored reference's se and the float floor, plus the rendering's integration
 error measured at a quarter of its samples (and, for a foreign image, its m samples a pixel), at
@@ -56,7 +57,7 @@ _CODE = None
 # the modules of references/ whose code decides a mistake's image and verdict (the report's and the terminal's
 # code is not keyed: editing it keeps the cache; nor is the catalogue's text: a mistake is keyed by its id, so
 # after changing how one renders, run `raster mistakes --fresh --mistake ID`)
-KEYED = ("analytic", "store", "tables", "export", "mitsuba_scene", "plugins")
+KEYED = ("analytic", "store", "tables", "mitsuba_scene", "plugins")
 
 
 def code_key() -> str:
@@ -236,14 +237,15 @@ def candidates(sc) -> list[M.Mistake]:
             and (caught is None or m.id in caught)]
 
 
-def consistent(t: np.ndarray, sc, reference: tuple, rendering: np.ndarray, err: np.ndarray, setting: str,
+def consistent(t: np.ndarray, sc, reference: tuple, rendering: np.ndarray, err, setting: str,
                spp_test: int | None, rounding=None) -> tuple[bool, float]:
     """Whether image ``t`` passes against ``rendering`` as the reference (the stored reference's se, spread and
-    floors; the rendering's own error ``err`` added): (passes, the largest interior |z|)."""
+    floors; the rendering's own error ``err``, one estimate or a list, added): (passes, the largest interior
+    |z|)."""
     ref, names, meta = reference
     fake = np.array(ref, dtype=np.float32, copy=True)
     fake[..., :3] = rendering
-    errors = [err] + ([rounding] if rounding is not None else [])
+    errors = (list(err) if isinstance(err, (list, tuple)) else [err]) + ([rounding] if rounding is not None else [])
     res = compare.compare(np.asarray(t, np.float32), list("RGB"), fake, names, validate.options(sc), meta,
                           test_meta={"raster:spp": spp_test or SUITE_SPP}, test_error=errors,
                           sampled_interior=setting == "suite")
@@ -261,9 +263,13 @@ def diagnose(sc, t: np.ndarray, ref_path: Path, setting: str, spp_test: int | No
     spp = _modest_spp(sc, setting)
     fits = []
     tested = candidates(sc)
+    right = reference[0][..., :3].astype(np.float64)        # the truth: the stored reference (raster may be broken)
     for m in tested:
         img, err = mistake_render(m, sc, spp, cache)
         if img.shape != t.shape:
+            continue
+        # a mistake whose image passes against the reference fits any failure equally: it is no diagnosis
+        if np.isfinite(img).all() and consistent(img, sc, reference, right, err, "validate", spp)[0]:
             continue
         ok, z = consistent(t, sc, reference, img, err, setting, spp_test, rounding)
         if ok:

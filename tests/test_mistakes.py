@@ -173,3 +173,21 @@ def test_a_planted_mistake_is_diagnosed_by_validate(tmp_path, capsys, monkeypatc
         stack.close()
     out = capsys.readouterr().out
     assert code == 1 and m.says in out, out
+
+
+@pytest.mark.slow
+def test_suite_run_by_name_names_the_mistake_of_a_foreign_image(tmp_path, capsys):
+    """A 'renderer' that hands in raster's image of falloff_above with 1/r falloff at 16 spp: suite run, given the
+    check by name, fails it and its line names the mistake; --json has the diagnosis and the grades."""
+    from raster.image import write_channels
+    _, img = _planted("falloff-r", "falloff_above", "suite")
+    pre = tmp_path / "pre.exr"
+    write_channels(pre, np.ascontiguousarray(img, np.float32), ["R", "G", "B"])
+    code = main(["suite", "run", "falloff_above", "--renderer", f"cp {pre} {{out}} # {{scene}}",
+                 "--report", str(tmp_path / "r"), "--json", str(tmp_path / "s.json")])
+    out = capsys.readouterr().out
+    assert code == 1 and M.BY_ID["falloff-r"].says in out, out
+    data = json.loads((tmp_path / "s.json").read_text())
+    assert data["diagnoses"]["falloff_above"].startswith(M.BY_ID["falloff-r"].says)
+    g = {x["topic"]: x for x in data["grades"]}
+    assert (g["diffuse"]["passed"], g["diffuse"]["checks"]) == (0, 1)
