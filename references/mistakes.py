@@ -554,7 +554,21 @@ CATALOGUE: list[Mistake] = [
 BY_ID = {m.id: m for m in CATALOGUE}
 # The counted mistakes that no check of this project fails yet, and the check each calls for (measured by
 # `raster mistakes`, docs/power.md; tests/test_mistakes.py expects these to fail its every-mistake test)
-NO_CHECK_YET: dict[str, str] = {}
+NO_CHECK_YET: dict[str, str] = {
+    "near-plane-d3d": "a surface in view between the near plane and twice its distance (a plane the camera "
+                      "looks along, its near end on the film)",
+    "fill-rule-cracks": "shared edges through sample positions (screen-aligned quads whose edges lie on pixel "
+                        "centres), judged for holes",
+    "wrap-clamp": "a texture whose UVs leave [0, 1] under wrap = repeat (every check's UVs stay inside)",
+    "nearest-for-bilinear": "a magnified texture, several pixels a texel (suite run at 16 spp: spot's texels are "
+                            "about a pixel)",
+    "no-mipmap": "a minified texture judged per pixel or per band contrast (horizon judges band means, which "
+                 "every filter keeps)",
+    "lod-coarsest": "a minified texture judged per pixel or per band contrast (in suite run at 16 spp horizon's "
+                    "band means keep the average)",
+    "lod-one-coarse": "a minified texture judged per pixel or per band contrast",
+    "lod-pixel-footprint": "a minified texture judged per pixel or per band contrast",
+}
 
 # no mistake: the correct renderer, the scoring's control (every check must pass it in every setting)
 NONE = Mistake("none", "resolve", "no mistake", (), "scene", lambda stack, sc: sc)

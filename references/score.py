@@ -109,7 +109,7 @@ def judge_mistake(m: M.Mistake, path: Path, setting: str, ref_store=None, cache:
     elif why:                  # the image is the correct one by construction: nothing to render
         out = {"caught": False, "failing": [], "skip": why}
     else:
-        with M.active(m, copy.deepcopy(sc)) as s2:
+        with M.active(m, copy.deepcopy(sc)) as s2, np.errstate(all="ignore"):     # (a NaN image is a verdict)
             if setting == "validate":
                 o = validate.judge(path, s2, ref_path)
             else:
@@ -187,7 +187,20 @@ def markdown(data: dict) -> str:
             if not how and caught:
                 r = res[caught[0]]["failing"]
                 how = f"{caught[0]} ({s}): {_short(r[0])}" if r else ""
+        if "**none**" in cells and m["id"] in M.NO_CHECK_YET:
+            how = (how + "; " if how else "") + f"calls for a check: {M.NO_CHECK_YET[m['id']]}"
         lines.append(f"| {m['id']} | {m['stage']} | {cells[0]} | {cells[1]} | {how} |")
+    lines += ["", "Which mistakes each check catches (validate; suite run at 16 spp where it differs):", "",
+              "| check | mistakes caught | count |", "|---|---|---|"]
+    for c in data["checks"]:
+        got = {s: [m["id"] for m in data["mistakes"]
+                   if data["results"].get(s, {}).get(m["id"], {}).get(c, {}).get("caught")] for s in data["settings"]}
+        v, u = got.get("validate", []), got.get("suite", [])
+        extra = ""
+        if "suite" in got and set(u) != set(v):
+            only_v, only_u = [x for x in v if x not in u], [x for x in u if x not in v]
+            extra = "; suite run: " + ", ".join([f"not {x}" for x in only_v] + [f"also {x}" for x in only_u])
+        lines.append(f"| {c} | {', '.join(v) or 'none'}{extra} | {len(v)} / {len(u)} |")
     return "\n".join(lines)
 
 
