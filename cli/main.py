@@ -595,8 +595,9 @@ def mistakes_cmd(ids, checks, setting, json_out, fresh, list_only, store_dir):
     each mistake rendered by raster on each check and judged in both settings; prints, per mistake,
     the checks that catch it and by how much, and the mutation score (caught / counted) of each
     setting. An equivalent mistake (no scene of the format can show it) is listed, not counted.
-    Results are cached per mistake, check and setting; all of it takes about 25 minutes cold on
-    this 2-core machine. Exits 1 if a counted mistake is caught by no check.
+    Results are cached per mistake, check and setting; all of it took 38 minutes cold on this
+    shared 2-core machine (540 renders judged; a mistake that cannot show in a check is not
+    rendered there), seconds warm. Exits 1 if a counted mistake is caught by no check.
     """
     from references import mistakes as mist, score, store
     if list_only:

@@ -191,3 +191,16 @@ def test_suite_run_by_name_names_the_mistake_of_a_foreign_image(tmp_path, capsys
     assert data["diagnoses"]["falloff_above"].startswith(M.BY_ID["falloff-r"].says)
     g = {x["topic"]: x for x in data["grades"]}
     assert (g["diffuse"]["passed"], g["diffuse"]["checks"]) == (0, 1)
+
+
+def test_the_mistakes_command_lists_scores_and_filters(tmp_path, capsys):
+    assert main(["mistakes", "--list"]) == 0
+    assert len(capsys.readouterr().out.splitlines()) == len(M.CATALOGUE)
+    out = tmp_path / "m.json"
+    assert main(["mistakes", "--mistake", "phong-reflect", "--check", "highlight_p10", "--setting", "suite",
+                 "--json", str(out)]) == 0
+    data = json.loads(out.read_text())
+    assert data["scores"]["suite"] == {"caught": 1, "counted": 1, "missed": []}
+    assert data["results"]["suite"]["phong-reflect"]["highlight_p10"]["caught"]
+    assert "| phong-reflect | shading |" in capsys.readouterr().out
+    assert main(["mistakes", "--mistake", "no-such-mistake"]) == 2
