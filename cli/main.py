@@ -587,10 +587,12 @@ def power(checks, out, store_dir):
                    "rendered at 16 spp and judged as a foreign image, as `raster suite run` does.")
 @click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Write the results as JSON here (docs/data/mistakes.json feeds docs/power.md's table).")
+@click.option("--update", is_flag=True,
+              help="Merge these results into the --json file's (scored on the same checks), recomputing the scores.")
 @click.option("--fresh", is_flag=True, help="Ignore the cache of earlier results (RASTER_MISTAKES_CACHE).")
 @click.option("--list", "list_only", is_flag=True, help="List the catalogue (id, stage, topics, how) and stop.")
 @STORE_OPTION
-def mistakes_cmd(ids, checks, setting, json_out, fresh, list_only, store_dir):
+def mistakes_cmd(ids, checks, setting, json_out, update, fresh, list_only, store_dir):
     """Score the checks against the catalogue of implementation mistakes (references/mistakes.py):
     each mistake rendered by raster on each check and judged in both settings; prints, per mistake,
     the checks that catch it and by how much, and the mutation score (caught / counted) of each
@@ -614,7 +616,12 @@ def mistakes_cmd(ids, checks, setting, json_out, fresh, list_only, store_dir):
         n[0] += 1
         if tty:
             click.echo(f"\r\033[K  {n[0]} judged, last: {mid} / {check} ({s})", err=True, nl=False)
+    if update and not (json_out and json_out.is_file()):
+        raise RasterError("--update needs --json FILE, an earlier scoring to merge into")
     data = score.score(list(ids) or None, list(checks) or None, settings, store.Store(store_dir), step, not fresh)
+    if update:
+        import json as json_mod
+        data = score.merge(json_mod.loads(json_out.read_text()), data)
     if tty and n[0]:
         click.echo("", err=True)
     for s in settings:

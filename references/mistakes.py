@@ -114,6 +114,8 @@ def lecture(frag, mat, lights, *, half="unit", view=1.0, guard=True, p_offset=0.
             I = V(*[float(x) for x in light.intensity])
             if falloff == "r":
                 E = I * inv
+            elif falloff == "none":
+                E = I
             elif falloff == "eye":
                 E = I / dr.maximum(dr.squared_norm(frag.position), L.MIN_R2)
             elif falloff == "centre":
@@ -498,6 +500,8 @@ CATALOGUE: list[Mistake] = [
     # lights
     Mistake("falloff-r", "lights", "the light falls off as 1/r: a point light's irradiance is I / r^2",
             ("diffuse",), "shader", shader(falloff="r"), _light("point")),
+    Mistake("no-falloff", "lights", "the light does not fall off with distance: a point light's irradiance is "
+            "I / r^2, not I", ("diffuse",), "shader", shader(falloff="none"), _light("point")),
     Mistake("falloff-from-eye", "lights", "the falloff is measured from the eye: r is the distance from the surface "
             "point to the light", ("diffuse",), "shader", shader(falloff="eye"), _light("point")),
     Mistake("falloff-from-centre", "lights", "the falloff is measured from the object's centre (one r for the "

@@ -342,7 +342,8 @@ def mistakes_section() -> str:
         "check). An equivalent mistake gives the same image in every scene the format can describe; it is "
         "not counted. A mistake that cannot show in a check (a specular mistake where nothing is specular, a "
         "texture's where there is none) is not rendered there. The correct renderer passes every check in "
-        "both settings (the scoring's control). The mutation score of each setting:", "",
+        "both settings (the scoring's control). `--mistake ID --check NAME` rescores a part, and `--update` merges "
+        "it into the JSON (no-falloff was added so). The mutation score of each setting:", "",
         "<!-- table:mistakes -->", body, "<!-- /table -->", ""])
 
 

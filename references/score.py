@@ -137,6 +137,11 @@ def score(mistake_ids=None, checks=None, settings=SETTINGS, ref_store=None, prog
                 results[s].setdefault(m.id, {})[name] = judge_mistake(m, Path(p), s, ref_store, cache)
                 if progress:
                     progress(m.id, s, name)
+    return summarise(ms, paths, settings, results, time.perf_counter() - t0)
+
+
+def summarise(ms, paths, settings, results, seconds) -> dict:
+    """The JSON of a scoring: the mistakes, per setting the results and the mutation score."""
     scores = {}
     for s in settings:
         counted = [m for m in ms if not m.equivalent]
@@ -154,7 +159,24 @@ def score(mistake_ids=None, checks=None, settings=SETTINGS, ref_store=None, prog
             "mistakes": [{"id": m.id, "stage": m.stage, "says": m.says, "topics": list(m.topics), "how": m.how,
                           "equivalent": m.equivalent} for m in ms],
             "baseline": {s: [c for c, r in results[s][M.NONE.id].items() if r["caught"]] for s in settings},
-            "results": results, "scores": scores, "seconds": time.perf_counter() - t0}
+            "results": results, "scores": scores, "seconds": seconds}
+
+
+def merge(old: dict, new: dict) -> dict:
+    """``old`` (a scoring's JSON) with ``new``'s results in place of its own (the same checks and settings):
+    the mistakes in the catalogue's order, the scores recomputed, the seconds summed."""
+    if old["checks"] != new["checks"] or old["settings"] != new["settings"]:
+        from raster.errors import RasterError
+        raise RasterError("--update: the file was scored on other checks or settings; score it whole instead")
+    results = {s: {**old["results"][s], **new["results"][s]} for s in old["settings"]}
+    ids = [m.id for m in M.CATALOGUE if m.id in results[old["settings"][0]]]
+    for s in old["settings"]:         # (the control's verdicts were voided into the results: recompute them)
+        for mid in ids:
+            for c, r in results[s][mid].items():
+                if r.pop("void", None):
+                    r["caught"] = bool(r["failing"])
+    paths = [store.CHECKS / f"{c}.toml" for c in old["checks"]]
+    return summarise(M.select(ids), paths, old["settings"], results, old["seconds"] + new["seconds"])
 
 
 def _short(row: dict) -> str:
