@@ -204,3 +204,23 @@ def test_the_mistakes_command_lists_scores_and_filters(tmp_path, capsys):
     assert data["results"]["suite"]["phong-reflect"]["highlight_p10"]["caught"]
     assert "| phong-reflect | shading |" in capsys.readouterr().out
     assert main(["mistakes", "--mistake", "no-such-mistake"]) == 2
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("bug,check,mid", [("reflect", "highlight_p100", "phong-reflect"),
+                                           ("no-falloff", "falloff_above", "no-falloff")])
+def test_a_foreign_renderers_planted_bug_is_named(bug, check, mid, tmp_path):
+    """An independent renderer (examples/gl_renderer.py, OpenGL on llvmpipe) with one of its planted bugs: suite
+    run's diagnosis names the catalogue's mistake, though raster rendered the catalogue's image, not GL."""
+    import sys
+    from test_suite import needs_gl
+    from references import suite
+    needs_gl()
+    from pathlib import Path
+    example = Path(__file__).resolve().parents[1] / "examples" / "gl_renderer.py"
+    gl = f"{sys.executable} {example} --bug {bug} {{scene}} {{out}}"
+    sc = validate.check_scene(CHECKS[check])
+    o = suite.run(gl, [CHECKS[check]], folder=tmp_path)[0]
+    assert not o.passed
+    score.annotate([o], {check: sc}, {check: store.reference(CHECKS[check], sc)}, "suite")
+    assert o.diagnosis.startswith(M.BY_ID[mid].says), o.diagnosis
