@@ -286,10 +286,13 @@ def assert_passes(check: Path, renderer, ref_store: store.Store | None = None) -
     folder = renderer.folder / sc.name
     o = one(sc, ref_path, renderer.template, folder, renderer.fmt, renderer.output_format, renderer.timeout,
             renderer.spp, renderer.judge_edges)
+    if not o.passed:
+        from . import score
+        score.annotate([o], {sc.name: sc}, {sc.name: ref_path}, "suite")
     page = validate.report([o], folder, "raster suite", "renderer")
     if not o.passed:
         bad = [f"{r.metric} = {r.value:.4g} ({r.threshold})" for r in o.rows if r.passed is False]
         raise AssertionError(f"{sc.name} fails: {'; '.join(bad)}" + (f". {o.note}" if o.note else "")
-                             + f". Report: {page}")
+                             + (f". It matches: {o.diagnosis}" if o.diagnosis else "") + f". Report: {page}")
     return o
 
