@@ -42,7 +42,7 @@ from raster import compare
 from raster.texture import srgb_to_linear
 from raster.errors import RasterError
 
-from . import export, store, validate
+from . import diagnosis, export, store, validate
 
 OUTPUT_FORMATS = ("exr", "pfm", "png")
 DEFAULT_TIMEOUT = 300.0
@@ -143,10 +143,6 @@ def render(template: str, scene_file: Path, out: Path, timeout: float) -> Render
     return r
 
 
-def _edge_test(t: compare.Test) -> bool:
-    return t.family == "edges" or t.name.endswith(" edges")
-
-
 def judge(sc, rendered: Rendered, ref_path: Path, spp: int, judge_edges: bool = False,
           highlight: bool = True) -> validate.Outcome:
     """One check's image against its reference: validate's statistics, TEST as ``spp`` samples a pixel."""
@@ -175,7 +171,7 @@ def _judge(sc, rendered: Rendered, reference: tuple, spp: int, judge_edges: bool
                           ("renderer", "reference"), {"raster:spp": spp}, errors, sampled_interior=True)
     rows = validate._rows(name, res)          # one row per test first, in the tests' order
     for r, t in zip(rows, res.tests):
-        if _edge_test(t) and not judge_edges:
+        if validate.edge_test(t) and not judge_edges:
             r.metric, r.passed = r.metric + " [edges: reported apart]", None
     rows.append(validate.Row(name, f"samples per pixel judged ({'image' if rendered.spp else 'assumed'})", spp, "",
                              None))
@@ -186,7 +182,8 @@ def _judge(sc, rendered: Rendered, reference: tuple, spp: int, judge_edges: bool
     images = {"renderer": rgb, "reference": ref[..., :3], "difference": res.error,
               "failing": validate._failing(res)}
     reasons = [x for x in res.reasons if judge_edges or not x.startswith("edges")]
-    return validate.Outcome(name, rows, images, all(r.passed for r in judged), "; ".join(reasons))
+    return validate.Outcome(name, rows, images, all(r.passed for r in judged), "; ".join(reasons), res,
+                            rendered=rendered)
 
 
 def smallest_gain(sc, rendered: Rendered, ref_path: Path, spp: int, judge_edges: bool = False,
@@ -293,10 +290,12 @@ def assert_passes(check: Path, renderer, ref_store: store.Store | None = None) -
     folder = renderer.folder / sc.name
     o = one(sc, ref_path, renderer.template, folder, renderer.fmt, renderer.output_format, renderer.timeout,
             renderer.spp, renderer.judge_edges)
+    if not o.passed:
+        diagnosis.annotate([o], {sc.name: sc}, {sc.name: ref_path}, "suite")
     page = validate.report([o], folder, "raster suite", "renderer")
     if not o.passed:
         bad = [f"{r.metric} = {r.value:.4g} ({r.threshold})" for r in o.rows if r.passed is False]
         raise AssertionError(f"{sc.name} fails: {'; '.join(bad)}" + (f". {o.note}" if o.note else "")
-                             + f". Report: {page}")
+                             + (f". It matches: {o.diagnosis}" if o.diagnosis else "") + f". Report: {page}")
     return o
 
