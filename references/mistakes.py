@@ -197,11 +197,11 @@ def _view_not_inverted(stack, sc):
 
 def _viewport(dx=0.0, flip_y=False):
     def apply(stack, sc):
-        from raster import coverage
+        from raster import setup
         def viewport(ndc_x, ndc_y, width, height):
             y = (1.0 + ndc_y) if flip_y else (1.0 - ndc_y)
             return (ndc_x + 1.0) * (0.5 * width) + dx, y * (0.5 * height) + dx
-        _patch(stack, coverage, "viewport", viewport)
+        _patch(stack, setup, "viewport", viewport)
     return apply
 
 

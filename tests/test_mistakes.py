@@ -49,14 +49,14 @@ def test_the_lecture_shader_with_no_knob_turned_is_the_builtin():
 
 
 def test_a_mistake_is_undone_when_it_ends():
-    from raster import coverage, depth, resolve, shade, texture, vertex
-    before = (shade.SHADERS["blinn_phong"], resolve.box, vertex.perspective, coverage.viewport, depth.FROZEN_PASS,
+    from raster import depth, resolve, setup, shade, texture, vertex
+    before = (shade.SHADERS["blinn_phong"], resolve.box, vertex.perspective, setup.viewport, depth.FROZEN_PASS,
               texture.read_linear, texture.Texture.fetch)
     sc = _scene("spot", 4)
     for m in M.CATALOGUE:
         with M.active(m, sc):
             pass
-    assert before == (shade.SHADERS["blinn_phong"], resolve.box, vertex.perspective, coverage.viewport,
+    assert before == (shade.SHADERS["blinn_phong"], resolve.box, vertex.perspective, setup.viewport,
                       depth.FROZEN_PASS, texture.read_linear, texture.Texture.fetch)
 
 
