@@ -230,6 +230,67 @@ class _Mesh:
         return shade(o, lights, p, n, v)
 
 
+def _meshes(sc, surface: str) -> dict:
+    """The objects shaded on their triangles (a phong plane's are the plane itself), set up once."""
+    return {i: _Mesh(o) for i, o in enumerate(sc.objects)
+            if surface == "mesh" and (o.shape != "plane" or sc.shading_of(o) != "phong")}
+
+
+def trace(sc, meshes: dict, eye, d) -> dict:
+    """The closed form along rays d (..., 3) from ``eye``: per ray its colour (..., 3), the object it
+    hits (owner, -1: none), the distance to the hit (0: none) and a key that changes where the
+    radiance jumps on the surface (cut): the face of a flat-shaded object, and for an object with a
+    specular term shaded per point (phong, exact) which lights have n.l > 0."""
+    best, normal, owner = np.full(d.shape[:-1], np.inf), np.zeros(d.shape), np.full(d.shape[:-1], -1)
+    face, bary = np.zeros(d.shape[:-1], np.int64), np.zeros(d.shape)
+    for i, o in enumerate(sc.objects):
+        if i in meshes:
+            s, f, b = meshes[i].hit(eye, d)
+            nrm = np.zeros(d.shape)
+            face = np.where(s < best, f, face)
+            bary = np.where((s < best)[..., None], b, bary)
+        else:
+            s, nrm = _hit(o, eye, d)
+        closer = s < best
+        best = np.where(closer, s, best)
+        normal = np.where(closer[..., None], nrm, normal)
+        owner = np.where(closer, i, owner)
+    hit = np.isfinite(best)
+    p = eye + np.where(hit, best, 0.0)[..., None] * d
+    v = -d / np.linalg.norm(d, axis=-1, keepdims=True)
+    colour, key = np.zeros(d.shape), np.zeros(d.shape[:-1], np.int64)
+    direct = [l for l in sc.lights if l.type in ("point", "directional")]
+    for i, o in enumerate(sc.objects):
+        m = owner == i
+        if not m.any():
+            continue
+        freq = sc.shading_of(o)
+        if i in meshes:
+            colour[m] = meshes[i].shade(o, sc.lights, eye, d[m], best[m], face[m], bary[m], freq)
+            if freq == "flat":
+                key[m] = face[m] + 1
+                continue
+            if freq == "gouraud" or max(o.material.ks) == 0:
+                continue
+            tri = meshes[i].F[face[m]]
+            n = np.einsum("rk,rkc->rc", bary[m], meshes[i].N[tri])
+        else:
+            colour[m] = shade(o, sc.lights, p[m], normal[m], v[m])
+            if max(o.material.ks) == 0:
+                continue
+            n = normal[m]
+        bits = np.zeros(int(m.sum()), np.int64)
+        for j, l in enumerate(direct):
+            if l.type == "point":
+                L = np.asarray(l.position, float) - p[m]
+            else:
+                L = np.broadcast_to(-np.asarray(l.direction, float), n.shape)
+            bits |= (np.einsum("rc,rc->r", n, L) > 0).astype(np.int64) << j
+        key[m] = bits
+    dist = np.where(hit, best, 0.0) * np.linalg.norm(d, axis=-1)
+    return {"colour": colour, "owner": owner, "depth": dist, "key": key}
+
+
 def render(sc, n: int = 16, rows: int = 16, surface: str = "exact") -> tuple[np.ndarray, np.ndarray]:
     """(L, A): the pixel averages (H, W, 3) of the closed form over an n x n grid per pixel, and
     the fraction of those points that hit a surface (H, W). Computed ``rows`` image rows at a time.
@@ -243,36 +304,106 @@ def render(sc, n: int = 16, rows: int = 16, surface: str = "exact") -> tuple[np.
     W, H = sc.film.width, sc.film.height
     L, A = np.zeros((H, W, 3)), np.zeros((H, W))
     eye, d_all = camera_rays(sc.camera, W, H, n)
-    # an object as its triangles (a phong plane's are the plane itself), set up once
-    meshes = {i: _Mesh(o) for i, o in enumerate(sc.objects)
-              if surface == "mesh" and (o.shape != "plane" or sc.shading_of(o) != "phong")}
+    meshes = _meshes(sc, surface)
     for y0 in range(0, H, rows):
-        d = d_all[y0:y0 + rows]
-        best, normal, owner = np.full(d.shape[:-1], np.inf), np.zeros(d.shape), np.full(d.shape[:-1], -1)
-        face, bary = np.zeros(d.shape[:-1], np.int64), np.zeros(d.shape)
-        for i, o in enumerate(sc.objects):
-            if i in meshes:
-                s, f, b = meshes[i].hit(eye, d)
-                nrm = np.zeros(d.shape)
-                face = np.where(s < best, f, face)
-                bary = np.where((s < best)[..., None], b, bary)
-            else:
-                s, nrm = _hit(o, eye, d)
-            closer = s < best
-            best = np.where(closer, s, best)
-            normal = np.where(closer[..., None], nrm, normal)
-            owner = np.where(closer, i, owner)
-        p = eye + np.where(np.isfinite(best), best, 0.0)[..., None] * d
-        v = -d / np.linalg.norm(d, axis=-1, keepdims=True)
-        colour = np.zeros(d.shape)
-        for i, o in enumerate(sc.objects):
-            m = owner == i
-            if not m.any():
-                continue
-            if i in meshes:
-                colour[m] = meshes[i].shade(o, sc.lights, eye, d[m], best[m], face[m], bary[m], sc.shading_of(o))
-            else:
-                colour[m] = shade(o, sc.lights, p[m], normal[m], v[m])
-        L[y0:y0 + rows] = colour.mean(axis=2)
-        A[y0:y0 + rows] = (owner >= 0).mean(axis=2)
+        r = trace(sc, meshes, eye, d_all[y0:y0 + rows])
+        L[y0:y0 + rows] = r["colour"].mean(axis=2)
+        A[y0:y0 + rows] = (r["owner"] >= 0).mean(axis=2)
     return L, A
+
+
+def jittered_rays(cam, width: int, height: int, n: int, rng):
+    """(eye, d) as camera_rays, through one jittered stratified n x n pattern per pixel: the point
+    of stratum (a, b) uniform in [(i + a) / n, (i + a + 1) / n] x [(j + b) / n, (j + b + 1) / n],
+    independently in every pixel (Mitsuba's stratified sampler, with its jitter)."""
+    eye, target = np.asarray(cam.eye, float), np.asarray(cam.target, float)
+    f = (target - eye) / np.linalg.norm(target - eye)
+    r = np.cross(f, np.asarray(cam.up, float)); r /= np.linalg.norm(r)
+    u = np.cross(r, f)
+    t = math.tan(math.radians(cam.fov) / 2)
+    g = np.arange(n)
+    sx = np.arange(width)[None, :, None, None] + (g[None, None, None, :] + rng.random((height, width, n, n))) / n
+    sy = np.arange(height)[:, None, None, None] + (g[None, None, :, None] + rng.random((height, width, n, n))) / n
+    x = ((sx * 2 / width - 1) * t * width / height).reshape(height, width, n * n)
+    y = ((1 - sy * 2 / height) * t).reshape(height, width, n * n)
+    return eye, f + x[..., None] * r + y[..., None] * u
+
+
+def _terms(sc, kind: str):
+    """The scene with only the ambient light ("ambient") or no specular term ("no_specular")."""
+    import copy
+    v = copy.deepcopy(sc)
+    if kind == "ambient":
+        v.lights = [l for l in v.lights if l.type == "ambient"]
+    else:
+        for o in v.objects:
+            o.material.ks = (0.0, 0.0, 0.0)
+    return v
+
+
+def render_batches(sc, progress=None, seed: int | None = None, rows: int = 8) -> dict:
+    """The closed-form reference (``[reference] renderer = "closed_form"``) in the store's format,
+    as mitsuba_scene.render_batches gives Mitsuba's: K = batches independent jittered stratified
+    patterns of spp (a square) points per pixel, on the scene's own triangles at each object's
+    shading frequency (surface = "mesh"). mean and se over the K batch means (K - 1 degrees of
+    freedom), spread from E[L^2] - E[L]^2 over all K spp points, A, shape (the object's 1-based
+    place, 0: none) and depth (distance to the hit) as pixel averages, cut where trace's key takes
+    two values in a pixel's hits (a flat face's boundary, the specular term's n.l = 0), region from
+    one batch each without the direct lights and without the specular term (mitsuba_scene.regions).
+    Batch k draws its jitter from numpy's default_rng(seed + k)."""
+    from . import mitsuba_scene
+    why = unsupported(sc)
+    if why:
+        raise ValueError(f"no closed form: {why}")
+    ref = sc.reference
+    K, spp = ref["batches"], ref["spp"]
+    n = math.isqrt(spp)
+    if n * n != spp:
+        raise ValueError(f"[reference] spp = {spp}: the closed form's stratified pattern needs a square")
+    seed = ref["seed"] if seed is None else seed
+    W, H = sc.film.width, sc.film.height
+    meshes = _meshes(sc, "mesh")
+
+    def one(scene, s, moments=False):
+        eye, d = jittered_rays(scene.camera, W, H, n, np.random.default_rng(s))
+        out = {k: np.zeros((H, W) + sh) for k, sh in (("mean", (3,)), ("L2", (3,)), ("A", ()), ("shape", ()),
+                                                          ("depth", ()), ("kmin", ()), ("kmax", ()))}
+        for y0 in range(0, H, rows):
+            r = trace(scene, meshes, eye, d[y0:y0 + rows])
+            sl = slice(y0, y0 + rows)
+            c, hit = r["colour"], r["owner"] >= 0
+            out["mean"][sl] = c.mean(axis=2)
+            if moments:
+                out["L2"][sl] = (c ** 2).mean(axis=2)
+                out["A"][sl] = hit.mean(axis=2)
+                out["shape"][sl] = (r["owner"] + 1).mean(axis=2)
+                out["depth"][sl] = r["depth"].mean(axis=2)
+                key = r["key"] + (r["owner"] + 1) * (1 << 40)
+                big = np.iinfo(np.int64).max
+                out["kmin"][sl] = np.where(hit, key, big).min(axis=2)
+                out["kmax"][sl] = np.where(hit, key, -1).max(axis=2)
+        return out
+
+    batches = []
+    for k in range(K):
+        batches.append(one(sc, seed + k, moments=True))
+        if progress:
+            progress(k + 1, K)
+    b = np.stack([x["mean"] for x in batches])
+    mean = b.mean(axis=0)
+    se = b.std(axis=0, ddof=1) / math.sqrt(K)
+    L2 = np.mean([x["L2"] for x in batches], axis=0)
+    spread = np.sqrt(np.maximum(L2 - mean ** 2, 0.0))
+    kmin = np.min([x["kmin"] for x in batches], axis=0)
+    kmax = np.max([x["kmax"] for x in batches], axis=0)
+    cut = (kmax >= 0) & (kmin != kmax)       # two values of the key among one object's hits
+    avg = lambda key: np.mean([x[key] for x in batches], axis=0)
+    direct = any(l.type in ("point", "directional") for l in sc.lights)
+    specular = any(max(o.material.ks) > 0 for o in sc.objects)
+    ambient = one(_terms(sc, "ambient"), seed + K + 1)["mean"] if direct else mean
+    no_spec = one(_terms(sc, "no_specular"), seed + K + 2)["mean"] if direct and specular else mean
+    return {"mean": mean, "se": se, "spread": spread, "alpha": avg("A"), "shape": avg("shape"),
+            "depth": avg("depth"), "region": mitsuba_scene.regions(mean, ambient, no_spec),
+            "cut": cut.astype(np.float32),
+            "settings": {"variant": "numpy", "sampler": "stratified", "spp": spp, "batches": K,
+                         "seeds": [seed + k for k in range(K)]}}

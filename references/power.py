@@ -331,7 +331,6 @@ def false_failures(paths: list[Path], sets: int = 20, progress=None, first_seed:
     reference, by validate's statistics and by compare's (the image taken as converged). Set j
     seeds its batches from first_seed + 10,000 j. Returns per check the failures of each.
     """
-    from . import mitsuba_scene
     out = {"sets": sets, "checks": {}}
     for p in paths:
         sc = validate.check_scene(p)
@@ -339,7 +338,7 @@ def false_failures(paths: list[Path], sets: int = 20, progress=None, first_seed:
         fails = {"validate": [], "compare": []}
         for j in range(sets):
             seed = first_seed + 10_000 * j
-            r = mitsuba_scene.render_batches(sc, seed=seed)
+            r = store.render(sc, seed=seed)
             judged = judge_both(sc, img, errors, store.planes(r), store.CHANNELS, store.metadata(sc, r["settings"]))
             for how, res in judged.items():
                 if res.status > compare.WARN:

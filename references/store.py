@@ -80,6 +80,18 @@ def planes(r: dict) -> np.ndarray:
                            r["depth"][..., None], r["region"][..., None], r["cut"][..., None]], -1).astype(np.float32)
 
 
+def render(sc: scene_mod.Scene, progress=None, seed: int | None = None, runner=None) -> dict:
+    """The reference of ``sc`` as its [reference] renderer gives it: Mitsuba's batches
+    (mitsuba_scene.render_batches, on ``runner``) or the closed form's (analytic.render_batches)."""
+    from . import analytic, mitsuba_scene
+    if (sc.reference or {}).get("renderer") == "closed_form":
+        why = analytic.unsupported(sc)
+        if why:
+            raise RasterError(f"[reference] renderer = \"closed_form\": {why}", str(sc.path or "scene"))
+        return analytic.render_batches(sc, progress, seed=seed)
+    return mitsuba_scene.render_batches(sc, progress, seed=seed, runner=runner)
+
+
 def metadata(sc: scene_mod.Scene, settings: dict) -> dict:
     """The EXR attributes raster.compare reads from a reference of ``sc`` rendered with ``settings``
     (mitsuba_scene.render_batches'): K, spp per batch and the scene's float floor."""
@@ -117,7 +129,10 @@ def identity(sc: scene_mod.Scene) -> dict:
         d["material"] = {"ka": m.ka, "kd": m.kd, "ks": m.ks, "p": m.p, "filter": m.filter, "wrap": m.wrap,
                          "texture": _file_digest(m.texture) if m.texture is not None else None}
         objects.append(d)
-    ref = {k: v for k, v in (sc.reference or {}).items() if k != "seed"}
+    # the seed is no part of it, nor the renderer where it is the default (the references built
+    # before the key existed keep their identity)
+    ref = {k: v for k, v in (sc.reference or {}).items()
+           if k != "seed" and not (k == "renderer" and v == "mitsuba")}
     doc = {"harness": HARNESS_VERSION, "camera": dataclasses.asdict(sc.camera), "film": dataclasses.asdict(sc.film),
            "lights": [{k: v for k, v in dataclasses.asdict(l).items() if v is not None} for l in sc.lights],
            "objects": objects, "reference": ref}
@@ -243,7 +258,8 @@ class Store:
             raise RasterError(f"a reference exists ({state}: {refs[replaced[0]]['file']}); pass --overwrite to "
                               f"replace it", str(path))
         self.folder.mkdir(parents=True, exist_ok=True)
-        r = mitsuba_scene.render_batches(sc, progress, seed=seed, runner=runner)
+        closed = sc.reference.get("renderer") == "closed_form"
+        r = render(sc, progress, seed=seed, runner=runner)
         pixels = planes(r)
         settings = r["settings"]
         name = f"{sc.name}-{h[:12]}.exr"
@@ -255,7 +271,9 @@ class Store:
         refs[h] = {"name": sc.name, "scene": key, "file": name, "identity": doc, "mitsuba": mi.__version__,
                    "drjit": dr.__version__, "variant": settings["variant"], "sampler": settings["sampler"],
                    "spp": settings["spp"], "batches": settings["batches"], "seeds": settings["seeds"],
-                   "bsdf": "diffuse" if mitsuba_scene.uses_mitsuba_diffuse(sc) else "blinn_phong",
+                   "renderer": "closed_form" if closed else "mitsuba",
+                   "bsdf": "closed form" if closed else
+                   "diffuse" if mitsuba_scene.uses_mitsuba_diffuse(sc) else "blinn_phong",
                    "built": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")}
         self._write(refs)                             # the manifest last: a reference exists once it is complete
         for f in old_files - {e["file"] for e in refs.values()}:

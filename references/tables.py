@@ -25,6 +25,9 @@ REFERENCE_KEYS = {
     "sampler": ("stratified", choice("stratified", "multijitter", "ldsampler", "independent")),
     "variant": ("llvm_ad_rgb", choice("llvm_ad_rgb", "cuda_ad_rgb")),
     "bsdf": ("auto", choice("auto", "diffuse", "blinn_phong")),   # auto: Mitsuba's diffuse where k_s = 0
+    # who renders it: Mitsuba, or references/analytic.py's numpy closed form on the scene's own
+    # triangles at each object's shading frequency (flat and Gouraud, which Mitsuba cannot shade)
+    "renderer": ("mitsuba", choice("mitsuba", "closed_form")),
 }
 # How `raster validate` judges a check scene against its reference (defaults: raster.compare.Options).
 _CMP = Options()                         # the comparison's thresholds are written once, there
@@ -46,7 +49,10 @@ CHECK_KEYS = {
     "peak_pixels": (1.5, number(0)),      # peak position, pixels
     "peak_value": (0.03, number(0)),      # peak value, relative
     "half_area": (0.05, number(0)),       # area above half the peak, relative
+    "topics": ([], None),                 # the lecture topics the check judges (ids, in this order:)
 }
+_TOPIC_IDS = ("transforms", "coverage", "zbuffer", "perspective", "diffuse", "specular", "frequencies", "normals",
+              "texture", "filtering", "ambient")
 
 
 def parse_reference(ctx, raw: dict) -> dict:
@@ -62,6 +68,8 @@ def parse_check(ctx, raw: dict) -> dict:
             ctx.fail("[check] shadings", f"unknown shading {s_!r} (choose from: {', '.join(SHADINGS)})")
     if not all(isinstance(n, int) and not isinstance(n, bool) and 0 <= n <= 8 for n in check["subdivisions"]):
         ctx.fail("[check] subdivisions", "expected a list of integers 0..8")
+    if not isinstance(check["topics"], list) or any(t not in _TOPIC_IDS for t in check["topics"]):
+        ctx.fail("[check] topics", f"expected a list of topic ids (from: {', '.join(_TOPIC_IDS)})")
     return check
 
 

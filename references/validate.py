@@ -175,11 +175,10 @@ def image_check(path: Path, sc, ref_path: Path, thorough: bool = False) -> tuple
 
 def _thorough(path, sc, img, errors, ref, names, first: compare.Result, o) -> list[Row]:
     """A fresh reference with other seeds: it must agree with the stored one, and judge the image the same."""
-    from . import mitsuba_scene
     rows, name = [], sc.name
     fresh = copy.deepcopy(sc)
     fresh.reference = dict(fresh.reference, batches=16, seed=fresh.reference["seed"] + 100_000)
-    r = mitsuba_scene.render_batches(fresh)
+    r = store.render(fresh)
     se_old = compare.channels(ref, names, compare.SE, "reference").astype(np.float64)
     inner = ~first.edge
     z = (r["mean"] - ref[..., :3]) / np.sqrt(compare.sigma2(r["se"], first.floor, [se_old]) + 1e-300)
