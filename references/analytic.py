@@ -152,7 +152,7 @@ def _triangles(P, F, eye, d, cand):
 
 class _Mesh:
     """An object's triangles as both renderers get them (world positions P, faces F, unit vertex
-    normals N), set up once per render: for more than 256 faces (a sphere), a tree of the faces'
+    normals N), set up once per render: for more than 64 faces (a sphere), a tree of the faces'
     centroid directions, whose nearest entries to a ray's hits on the inscribed and circumscribed
     spheres are the candidate faces."""
 
@@ -164,7 +164,7 @@ class _Mesh:
         self.P, self.N = vertex.to_world(M, m.positions, m.normals)
         self.F = F = np.asarray(m.faces)
         self.tree = None
-        if len(F) > 256:
+        if len(F) > 64:          # the 80-face icosphere: the same hits as every face tested, 2.6x faster
             P = self.P
             self.c = c = M[:3, 3]
             cen = P[F].mean(axis=1)

@@ -282,10 +282,21 @@ def highlight_gate_rows(name: str, c: dict, rgb: np.ndarray, true: tuple, gated:
                 abs(darea) <= c["half_area"] if gated else None)]
 
 
+def mesh_highlight(v) -> tuple:
+    """The highlight (peak, peak value, half-peak area) of the closed form of variant ``v`` on its
+    own triangles at its own shading frequency (analytic.render, surface = "mesh"), at pixel centres."""
+    own, _ = analytic.render(v, 1, surface="mesh")
+    return highlight_metrics(own, own.mean(-1).max())
+
+
 def highlight_rows(sc, ref) -> tuple[list, dict]:
     """Every shading x tessellation of the check, its highlight against the true sphere's
-    (true_highlight). The reference (Mitsuba on the scene's own triangles) is measured the same
-    way, for comparison."""
+    (true_highlight): gated for the scene as written, reported for the others. Each of the others
+    is gated against the closed form of that same variant on its own triangles instead (the
+    rasterizer's pixel centres against the closed form's, mesh_highlight), with the check's
+    tolerances: a flat or Gouraud highlight is judged as what flat or Gouraud shading of those
+    triangles gives, not as the true sphere's. The reference (Mitsuba on the scene's own
+    triangles) is measured against the true sphere too, for comparison."""
     c = sc.check
     truth, true = true_highlight(sc)
     _, rvalue, rarea = true
@@ -300,11 +311,15 @@ def highlight_rows(sc, ref) -> tuple[list, dict]:
             v.objects[0].subdivisions = sub
             v.objects[0].shading = shading
             v.objects[0].data = None
-            v.render.spp = min(v.render.spp, 64)      # reported, not judged pixel by pixel: 64 spp is enough
+            v.render.spp = min(v.render.spp, 64)      # against the true sphere: 64 spp is enough
             img = pipeline.render(v)
             label = f"{shading}:{sub}"
             rows += highlight_gate_rows(f"{sc.name} [{label}]", c, img.rgb, true, gated=label == gate)
             images[label] = img.rgb
+            if label != gate:
+                centres = pipeline.render(_with(v, 1)).rgb
+                rows += highlight_gate_rows(f"{sc.name} [{label}]", c, centres, mesh_highlight(v),
+                                            prefix="vs its own triangles' closed form (pixel centres): ")
     return rows, images
 
 
