@@ -8,7 +8,8 @@ at k times its size and each pixel is the mean of its k x k samples, a box filte
 the EXR attribute raster:spp = k^2 so that the judge knows the sample count.
 
 The shading is the lecture's Blinn-Phong at the exported frequency (phong: per fragment with the
-interpolated, re-normalized normal; gouraud: per vertex), with GL doing the perspective-correct
+interpolated, re-normalized normal; gouraud: per vertex; flat: per face, each corner lit at the
+centroid with the face normal), with GL doing the perspective-correct
 interpolation. The texture is decoded from sRGB to linear on the CPU, by the curve's formula, and
 uploaded as float texels: Mesa llvmpipe's own decoding of a GL_SRGB8 texture is up to 2.5% off the sRGB
 curve (0.7% at mid-grey, measured), which the suite's spot check catches (``--gl-srgb``).
@@ -31,13 +32,13 @@ MAX_LIGHTS = 8
 VERTEX = """
 #version 330
 uniform mat4 mvp;
-in vec3 in_pos; in vec3 in_nrm; in vec2 in_uv;
+in vec3 in_pos; in vec3 in_nrm; in vec2 in_uv; in vec3 in_lit;
 out vec3 v_pos; out vec3 v_nrm; out vec2 v_uv; out vec3 v_diffuse; out vec3 v_specular;
 %(lighting)s
 void main() {
     v_pos = in_pos; v_nrm = in_nrm; v_uv = in_uv;
     v_diffuse = vec3(0.0); v_specular = vec3(0.0);
-    if (per_vertex) light(in_pos, normalize(in_nrm), v_diffuse, v_specular);
+    if (per_vertex) light(in_lit, normalize(in_nrm), v_diffuse, v_specular);
     gl_Position = mvp * vec4(in_pos, 1.0);
 }
 """
@@ -206,16 +207,22 @@ def draw(scene: dict, folder: Path, k: int, bug: str | None, gl_srgb: bool = Fal
     fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
     for obj in scene["objects"]:
         mat = obj["material"]
-        if mat["shading"] == "flat":
-            sys.exit("this renderer draws gouraud and phong shading only")
         pos = np.asarray(obj["positions"], "f4")
         uv = np.asarray(obj.get("uv", np.zeros((len(pos), 2))), "f4")
-        data = np.concatenate([pos, np.asarray(obj["normals"], "f4"), uv], 1)
-        vao = ctx.vertex_array(prog, [(ctx.buffer(data.tobytes()), "3f 3f 2f", "in_pos", "in_nrm", "in_uv")],
-                               ctx.buffer(np.asarray(obj["triangles"], "i4").tobytes()))
+        nrm, tris = np.asarray(obj["normals"], "f4"), np.asarray(obj["triangles"], "i4").reshape(-1, 3)
+        lit = pos
+        if mat["shading"] == "flat":          # per face: its three corners lit at the centroid, face normal
+            p3 = pos[tris]
+            fn = np.cross(p3[:, 1] - p3[:, 0], p3[:, 2] - p3[:, 0])
+            pos, uv = p3.reshape(-1, 3), np.repeat(uv[tris].mean(axis=1), 3, 0)
+            lit, nrm = np.repeat(p3.mean(axis=1), 3, 0), np.repeat(fn, 3, 0)
+            tris = np.arange(len(pos), dtype="i4").reshape(-1, 3)
+        data = np.concatenate([pos, nrm, uv, lit], 1).astype("f4")
+        vao = ctx.vertex_array(prog, [(ctx.buffer(data.tobytes()), "3f 3f 2f 3f", "in_pos", "in_nrm", "in_uv",
+                                       "in_lit")], ctx.buffer(tris.tobytes()))
         prog["ka"].value, prog["kd"].value, prog["ks"].value = mat["ka"], mat["kd"], mat["ks"]
         prog["p"].value = mat["p"]
-        prog["per_vertex"].value = mat["shading"] == "gouraud" or bug == "gouraud"
+        prog["per_vertex"].value = mat["shading"] in ("gouraud", "flat") or bug == "gouraud"
         prog["textured"].value = "kd_texture" in mat
         if "kd_texture" in mat:
             t = mat["kd_texture"]

@@ -42,7 +42,7 @@ from raster import compare
 from raster.texture import srgb_to_linear
 from raster.errors import RasterError
 
-from . import export, store, validate
+from . import export, minify, store, validate
 
 OUTPUT_FORMATS = ("exr", "pfm", "png")
 DEFAULT_TIMEOUT = 300.0
@@ -171,9 +171,15 @@ def _judge(sc, rendered: Rendered, reference: tuple, spp: int, judge_edges: bool
         # be anything above 1
         r = ref[..., :3].astype(np.float64)
         errors.append(rendered.rounding + np.where(rendered.clipped[..., None], np.maximum(r - 1.0, 0.0), 0.0))
-    res = compare.compare(rgb.astype(np.float32), ["R", "G", "B"], ref, names, validate.options(sc), meta,
+    o = validate.options(sc)
+    minified = bool(o.bands) and minify.unsupported(sc) is None
+    if minified:              # a mip-map's own error at m spp, from the closed form (validate.converged)
+        errors.append(minify.mip_bias(sc, spp))
+    res = compare.compare(rgb.astype(np.float32), ["R", "G", "B"], ref, names, o, meta,
                           ("renderer", "reference"), {"raster:spp": spp}, errors, sampled_interior=True)
     rows = validate._rows(name, res)          # one row per test first, in the tests' order
+    if minified:
+        rows += minify.contrast_rows(name, sc, rgb.astype(np.float64), ref, names, spp, o.alpha)
     for r, t in zip(rows, res.tests):
         if _edge_test(t) and not judge_edges:
             r.metric, r.passed = r.metric + " [edges: reported apart]", None

@@ -33,7 +33,7 @@ import numpy as np
 from raster import compare, image, pipeline, scene as scene_mod
 from raster.errors import RasterError
 
-from . import analytic, store, tables
+from . import analytic, minify, store, tables
 
 CONVERGED = 0.5       # the rasterizer's measured integration error, / the reference's se, 99th percentile
 
@@ -91,6 +91,10 @@ def _with(sc, spp=None, coarser_tessellation=False):
 def converged(sc) -> tuple[np.ndarray, list[tuple[str, np.ndarray]]]:
     """The rasterizer's image of ``sc`` and signed estimates of its own error: (label, coarser - image)."""
     img = pipeline.render(sc).rgb.astype(np.float64)
+    if (sc.check or {}).get("bands") and minify.unsupported(sc) is None:
+        # a mip-map's error grows as spp falls: the renderer's own spp difference would widen the band
+        # test with a mistake that changes with spp; the closed form's mip-map error cannot
+        return img, [(f"closed form's mip-map error at spp {sc.render.spp}", minify.mip_bias(sc, sc.render.spp))]
     errors = []
     low = coarser_spp(sc.render.spp)
     if low is None:
@@ -167,6 +171,8 @@ def image_check(path: Path, sc, ref_path: Path, thorough: bool = False) -> tuple
     rows = _rows(name, res) + [_band_convergence(name, f"integration error / se of the band means (max; {label})",
                                                  errors, ref, names, res, o) if o.bands else
                                _convergence(name, f"integration error / se (p99; {label})", q, ref, names, res)]
+    if o.bands and minify.unsupported(sc) is None:
+        rows += minify.contrast_rows(name, sc, img, ref, names, sc.render.spp, o.alpha)
     if thorough:
         rows += _thorough(path, sc, img, errors, ref, names, res, o)
     images = {"rasterizer": img, "reference": ref[..., :3], "difference": res.error, "failing": _failing(res)}

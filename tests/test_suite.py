@@ -170,8 +170,10 @@ EXPECTED = {
     # 1/r^2 matters wherever a point light is
     "no-falloff": _has_point,
     # per-vertex shading is exact only where the lighting is affine over each triangle: a plane
-    # (one normal) under directional light (one l, one E); a point light or a curved surface breaks it
-    "gouraud": lambda sc: _has_point(sc) or any(o.shape != "plane" for o in sc.objects),
+    # (one normal) under directional light (one l, one E); a point light or a curved surface breaks it;
+    # it changes only what the scene shades per sample (phong)
+    "gouraud": lambda sc: (_has_point(sc) or any(o.shape != "plane" for o in sc.objects))
+    and any(sc.shading_of(o) == "phong" for o in sc.objects),
 }
 
 
