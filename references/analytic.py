@@ -238,7 +238,8 @@ def _meshes(sc, surface: str) -> dict:
 
 def trace(sc, meshes: dict, eye, d) -> dict:
     """The closed form along rays d (..., 3) from ``eye``: per ray its colour (..., 3), the object it
-    hits (owner, -1: none), the distance to the hit (0: none) and a key that changes where the
+    hits (owner, -1: none), the distance to the hit from the near plane along the ray (0: none;
+    Mitsuba's si.t, whose rays start there) and a key that changes where the
     radiance jumps on the surface (cut): the face of a flat-shaded object, and for an object with a
     specular term shaded per point (phong, exact) which lights have n.l > 0."""
     best, normal, owner = np.full(d.shape[:-1], np.inf), np.zeros(d.shape), np.full(d.shape[:-1], -1)
@@ -287,7 +288,8 @@ def trace(sc, meshes: dict, eye, d) -> dict:
                 L = np.broadcast_to(-np.asarray(l.direction, float), n.shape)
             bits |= (np.einsum("rc,rc->r", n, L) > 0).astype(np.int64) << j
         key[m] = bits
-    dist = np.where(hit, best, 0.0) * np.linalg.norm(d, axis=-1)
+    # as Mitsuba's depth AOV measures it: along the ray from where it crosses the near plane
+    dist = np.where(hit, best - sc.camera.near, 0.0) * np.linalg.norm(d, axis=-1)
     return {"colour": colour, "owner": owner, "depth": dist, "key": key}
 
 

@@ -248,6 +248,12 @@ class Store:
         sc = scene_mod.load(path)
         if sc.reference is None:
             raise RasterError("has no [reference] table: it is not a check scene", str(path))
+        closed = sc.reference.get("renderer") == "closed_form"
+        if closed:                                     # refused before anything is written
+            from . import analytic
+            why = analytic.unsupported(sc)
+            if why:
+                raise RasterError(f"[reference] renderer = \"closed_form\": {why}", str(path))
         doc = identity(sc)
         h = identity_hash(doc)
         refs = self.load()
@@ -258,7 +264,6 @@ class Store:
             raise RasterError(f"a reference exists ({state}: {refs[replaced[0]]['file']}); pass --overwrite to "
                               f"replace it", str(path))
         self.folder.mkdir(parents=True, exist_ok=True)
-        closed = sc.reference.get("renderer") == "closed_form"
         r = render(sc, progress, seed=seed, runner=runner)
         pixels = planes(r)
         settings = r["settings"]
