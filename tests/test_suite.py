@@ -154,7 +154,10 @@ def test_an_opengl_renderer_passes_every_check_from_any_format(fmt, tmp_path):
 
 @pytest.mark.slow
 def test_mitsuba_at_64_spp_passes_every_check(tmp_path):
-    out = suite.run(f"{MITSUBA} --spp 64 {{scene}} {{out}}", folder=tmp_path)
+    """Every check Mitsuba can render: it shades per sample (phong), not flat or Gouraud."""
+    phong = [p for n, p in CHECKS.items() if all(scene(n).shading_of(o) == "phong" for o in scene(n).objects)]
+    assert len(phong) < len(CHECKS)
+    out = suite.run(f"{MITSUBA} --spp 64 {{scene}} {{out}}", phong, folder=tmp_path)
     assert failing(out) == set(), [o.note for o in out if not o.passed]
     assert all(next(r.value for r in o.rows if r.metric.startswith("samples per pixel")) == 64 for o in out)
 
