@@ -13,8 +13,11 @@ Each check (docs/statistics.md):
    the rasterizer's pixel centres and the reference's pixel averages with it too;
 5. for ``kind = "highlight"``, renders every shading frequency x tessellation of [check]
    shadings x subdivisions and reports the highlight's peak position, peak value and
-   half-peak area against the true sphere's (its closed form); the scene as written is the
-   gated variant.
+   half-peak area against the true sphere's (its closed form); the scene as written is gated
+   against it, every other variant against the closed form of that variant on its own triangles;
+6. for ``bands`` (a minified texture), judges each band's contrast against a closed-form trilinear
+   mip-map (references/minify.py), whose mip-map error is also the band means' allowance in place
+   of the renderer's own spp difference.
 
 ``thorough`` adds heavier statistics: a fresh Mitsuba render with other seeds (the stored
 reference must agree with it, and the rasterizer must pass against it too), and the
