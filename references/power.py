@@ -157,8 +157,8 @@ def mutations(sc: scene_mod.Scene, doc: dict, ref=None, names=None) -> list[Muta
     for f in ("nearest", "bilinear"):
         why = None if textured else "no texture"
         if textured and bands:
-            why = "judged by band means, which every filter keeps (each averages the same texels); the bands' " \
-                  "pixel errors, reported, show the filters apart"
+            why = "judged here by band means, which every filter keeps (each averages the same texels); " \
+                  "validate's per-band contrast (references/minify.py) tells the filters apart"
         if textured and all(o.material.filter == f for o in textured):
             continue
         def edit(d, scale, f=f):
@@ -188,9 +188,6 @@ def mutations(sc: scene_mod.Scene, doc: dict, ref=None, names=None) -> list[Muta
                 o["normals"] = n
         out.append(Mutation("normals", f"normals {n}", None, edit, why))
     why = "the reference is uniform: every pixel sees the same radiance" if uniform else None
-    if bands:
-        why = "judged by band means: 0.1 deg of view moves a band's mean by the falloff across a fraction of " \
-              "a pixel, below the band test's sigma (the mip-mapped render's own integration error)"
     for sign in (+1, -1):
         def edit(d, scale, sign=sign):
             cam = d.setdefault("camera", {})
