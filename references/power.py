@@ -158,8 +158,8 @@ def mutations(sc: scene_mod.Scene, doc: dict, ref=None, names=None) -> list[Muta
     for f in ("nearest", "bilinear"):
         why = None if textured else "no texture"
         if textured and bands:
-            why = "judged by band means, which every filter keeps (each averages the same texels); the bands' " \
-                  "pixel errors, reported, show the filters apart"
+            why = "judged here by band means, which every filter keeps (each averages the same texels); " \
+                  "validate's per-band contrast (references/minify.py) tells the filters apart"
         if textured and all(o.material.filter == f for o in textured):
             continue
         def edit(d, scale, f=f):
@@ -189,9 +189,6 @@ def mutations(sc: scene_mod.Scene, doc: dict, ref=None, names=None) -> list[Muta
                 o["normals"] = n
         out.append(Mutation("normals", f"normals {n}", None, edit, why))
     why = "the reference is uniform: every pixel sees the same radiance" if uniform else None
-    if bands:
-        why = "judged by band means: 0.1 deg of view moves a band's mean by the falloff across a fraction of " \
-              "a pixel, below the band test's sigma (the mip-mapped render's own integration error)"
     for sign in (+1, -1):
         def edit(d, scale, sign=sign):
             cam = d.setdefault("camera", {})
@@ -355,7 +352,6 @@ def false_failures(paths: list[Path], sets: int = 20, progress=None, first_seed:
     reference, by validate's statistics and by compare's (the image taken as converged). Set j
     seeds its batches from first_seed + 10,000 j. Returns per check the failures of each.
     """
-    from . import mitsuba_scene
     out = {"sets": sets, "checks": {}}
     for p in paths:
         sc = validate.check_scene(p)
@@ -363,7 +359,7 @@ def false_failures(paths: list[Path], sets: int = 20, progress=None, first_seed:
         fails = {"validate": [], "compare": []}
         for j in range(sets):
             seed = first_seed + 10_000 * j
-            r = mitsuba_scene.render_batches(sc, seed=seed)
+            r = store.render(sc, seed=seed)
             judged = judge_both(sc, img, errors, store.planes(r), store.CHANNELS, store.metadata(sc, r["settings"]))
             for how, res in judged.items():
                 if res.status > compare.WARN:

@@ -27,6 +27,9 @@ REFERENCE_KEYS = {
     "sampler": ("stratified", choice("stratified", "multijitter", "ldsampler", "independent")),
     "variant": ("llvm_ad_rgb", choice("llvm_ad_rgb", "cuda_ad_rgb")),
     "bsdf": ("auto", choice("auto", "diffuse", "blinn_phong")),   # auto: Mitsuba's diffuse where k_s = 0
+    # who renders it: Mitsuba, or references/analytic.py's numpy closed form on the scene's own
+    # triangles at each object's shading frequency (flat and Gouraud, which Mitsuba cannot shade)
+    "renderer": ("mitsuba", choice("mitsuba", "closed_form")),
 }
 # How `raster validate` judges a check scene against its reference (defaults: raster.compare.Options).
 _CMP = Options()                         # the comparison's thresholds are written once, there

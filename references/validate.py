@@ -13,8 +13,11 @@ Each check (docs/statistics.md):
    the rasterizer's pixel centres and the reference's pixel averages with it too;
 5. for ``kind = "highlight"``, renders every shading frequency x tessellation of [check]
    shadings x subdivisions and reports the highlight's peak position, peak value and
-   half-peak area against the true sphere's (its closed form); the scene as written is the
-   gated variant.
+   half-peak area against the true sphere's (its closed form); the scene as written is gated
+   against it, every other variant against the closed form of that variant on its own triangles;
+6. for ``bands`` (a minified texture), judges each band's contrast against a closed-form trilinear
+   mip-map (references/minify.py), whose mip-map error is also the band means' allowance in place
+   of the renderer's own spp difference.
 
 ``thorough`` adds heavier statistics: a fresh Mitsuba render with other seeds (the stored
 reference must agree with it, and the rasterizer must pass against it too), and the
@@ -33,7 +36,7 @@ import numpy as np
 from raster import compare, image, pipeline, scene as scene_mod
 from raster.errors import RasterError
 
-from . import analytic, store, tables
+from . import analytic, minify, store, tables
 from .topics import grades
 
 CONVERGED = 0.5       # the rasterizer's measured integration error, / the reference's se, 99th percentile
@@ -101,6 +104,10 @@ def _with(sc, spp=None, coarser_tessellation=False):
 def converged(sc) -> tuple[np.ndarray, list[tuple[str, np.ndarray]]]:
     """The rasterizer's image of ``sc`` and signed estimates of its own error: (label, coarser - image)."""
     img = pipeline.render(sc).rgb.astype(np.float64)
+    if (sc.check or {}).get("bands") and minify.unsupported(sc) is None:
+        # a mip-map's error grows as spp falls: the renderer's own spp difference would widen the band
+        # test with a mistake that changes with spp; the closed form's mip-map error cannot
+        return img, [(f"closed form's mip-map error at spp {sc.render.spp}", minify.mip_bias(sc, sc.render.spp))]
     errors = []
     low = coarser_spp(sc.render.spp)
     if low is None:
@@ -177,6 +184,8 @@ def image_check(path: Path, sc, ref_path: Path, thorough: bool = False) -> tuple
     rows = _rows(name, res) + [_band_convergence(name, f"integration error / se of the band means (max; {label})",
                                                  errors, ref, names, res, o) if o.bands else
                                _convergence(name, f"integration error / se (p99; {label})", q, ref, names, res)]
+    if o.bands and minify.unsupported(sc) is None:
+        rows += [Row(*r) for r in minify.contrast_rows(name, sc, img, ref, names, sc.render.spp, o.alpha)]
     if thorough:
         rows += _thorough(path, sc, img, errors, ref, names, res, o)
     images = {"rasterizer": img, "reference": ref[..., :3], "difference": res.error, "failing": _failing(res)}
@@ -185,11 +194,10 @@ def image_check(path: Path, sc, ref_path: Path, thorough: bool = False) -> tuple
 
 def _thorough(path, sc, img, errors, ref, names, first: compare.Result, o) -> list[Row]:
     """A fresh reference with other seeds: it must agree with the stored one, and judge the image the same."""
-    from . import mitsuba_scene
     rows, name = [], sc.name
     fresh = copy.deepcopy(sc)
     fresh.reference = dict(fresh.reference, batches=16, seed=fresh.reference["seed"] + 100_000)
-    r = mitsuba_scene.render_batches(fresh)
+    r = store.render(fresh)
     se_old = compare.channels(ref, names, compare.SE, "reference").astype(np.float64)
     inner = ~first.edge
     z = (r["mean"] - ref[..., :3]) / np.sqrt(compare.sigma2(r["se"], first.floor, [se_old]) + 1e-300)
@@ -293,10 +301,21 @@ def highlight_gate_rows(name: str, c: dict, rgb: np.ndarray, true: tuple, gated:
                 abs(darea) <= c["half_area"] if gated else None)]
 
 
+def mesh_highlight(v) -> tuple:
+    """The highlight (peak, peak value, half-peak area) of the closed form of variant ``v`` on its
+    own triangles at its own shading frequency (analytic.render, surface = "mesh"), at pixel centres."""
+    own, _ = analytic.render(v, 1, surface="mesh")
+    return highlight_metrics(own, own.mean(-1).max())
+
+
 def highlight_rows(sc, ref) -> tuple[list, dict]:
     """Every shading x tessellation of the check, its highlight against the true sphere's
-    (true_highlight). The reference (Mitsuba on the scene's own triangles) is measured the same
-    way, for comparison."""
+    (true_highlight): gated for the scene as written, reported for the others. Each of the others
+    is gated against the closed form of that same variant on its own triangles instead (the
+    rasterizer's pixel centres against the closed form's, mesh_highlight), with the check's
+    tolerances: a flat or Gouraud highlight is judged as what flat or Gouraud shading of those
+    triangles gives, not as the true sphere's. The reference (Mitsuba on the scene's own
+    triangles) is measured against the true sphere too, for comparison."""
     c = sc.check
     truth, true = true_highlight(sc)
     _, rvalue, rarea = true
@@ -311,11 +330,15 @@ def highlight_rows(sc, ref) -> tuple[list, dict]:
             v.objects[0].subdivisions = sub
             v.objects[0].shading = shading
             v.objects[0].data = None
-            v.render.spp = min(v.render.spp, 64)      # reported, not judged pixel by pixel: 64 spp is enough
+            v.render.spp = min(v.render.spp, 64)      # against the true sphere: 64 spp is enough
             img = pipeline.render(v)
             label = f"{shading}:{sub}"
             rows += highlight_gate_rows(f"{sc.name} [{label}]", c, img.rgb, true, gated=label == gate)
             images[label] = img.rgb
+            if label != gate:
+                centres = pipeline.render(_with(v, 1)).rgb
+                rows += highlight_gate_rows(f"{sc.name} [{label}]", c, centres, mesh_highlight(v),
+                                            prefix="vs its own triangles' closed form (pixel centres): ")
     return rows, images
 
 
