@@ -68,14 +68,38 @@ def test_a_few_mistakes_fail_a_check_in_both_settings(mid, check):
         assert r["caught"] and r["failing"], (setting, r)
 
 
+def _stored():
+    return json.loads(diagnosis.DATA.read_text())
+
+
+def test_the_stored_scoring_covers_the_catalogue_and_the_checks():
+    """docs/data/mistakes.json (docs/power.md's table, the diagnosis's candidates) was scored on every check
+    and every mistake of today's catalogue: a new check or mistake means `raster mistakes --json` again."""
+    data = _stored()
+    assert sorted(data["checks"]) == sorted(CHECKS)
+    assert [m["id"] for m in data["mistakes"]] == [m.id for m in M.CATALOGUE]
+    for s in score.SETTINGS:
+        assert set(data["results"][s]) == {M.NONE.id} | {m.id for m in M.CATALOGUE}, s
+        assert not data["baseline"][s], f"the correct renderer fails {data['baseline'][s]} in the {s} setting"
+
+
+def _cost(name: str) -> float:
+    sc = validate.check_scene(CHECKS[name])
+    return sc.film.width * sc.film.height * sc.render.spp
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("m", [m for m in M.CATALOGUE if not m.equivalent], ids=lambda m: m.id)
 def test_every_mistake_fails_a_check_in_both_settings(m):
     """The catalogue's promise: each counted mistake fails at least one check in validate and in suite run at
-    16 spp. The mistakes that no check sees yet are expected to fail this (the report lists them)."""
+    16 spp, judged afresh here. The stored scoring only orders the checks tried (those it says catch the
+    mistake first, cheapest first), so a stale file cannot make a mistake pass for caught."""
+    data = _stored()
     for setting in score.SETTINGS:
-        caught = [p.stem for p in CHECKS.values() if score.judge_mistake(m, p, setting)["caught"]]
-        if not caught and m.id in M.NO_CHECK_YET:
+        said = [c for c, r in data["results"][setting].get(m.id, {}).items() if r.get("caught") and c in CHECKS]
+        order = sorted(said, key=_cost) + sorted((c for c in CHECKS if c not in said), key=_cost)
+        caught = next((c for c in order if score.judge_mistake(m, CHECKS[c], setting)["caught"]), None)
+        if caught is None and m.id in M.NO_CHECK_YET:
             pytest.xfail(f"no check sees {m.id} yet: {M.NO_CHECK_YET[m.id]}")
         assert caught, f"{m.id}: no check fails in the {setting} setting"
 
