@@ -13,7 +13,7 @@ from __future__ import annotations
 import drjit as dr
 import numpy as np
 
-from . import backend, depth, effects, interpolate, resolve, setup, shade, texture
+from . import backend, depth, effects, interpolate, masks, resolve, setup, shade, texture
 from .interpolate import fragments
 from .profile import mark
 from .scene import Scene
@@ -53,7 +53,8 @@ class Shading:
         # a sample's footprint for the mip level: 1/sqrt(spp) of the pixel when each sample shades (the
         # samples' average then filters the rest, as supersampling does); the pixel's at MSAA's rate
         r = scene.render
-        self.footprint = 1.0 / r.spp ** 0.5 if r.spp > 1 and r.shading_rate == "sample" else 1.0
+        self.footprint = 1.0 / r.spp ** 0.5 if r.spp > 1 and r.shading_rate == "sample" and \
+            not r.coverage_samples else 1.0
         self.textures = {i: texture.load(T, m.texture, m.filter, m.wrap, f"{o.where}.material.texture")
                          for i, (o, m) in enumerate(zip(scene.objects, mats)) if m.texture is not None}
 
@@ -286,6 +287,22 @@ def pixel_rate(T, scene: Scene, pattern, S: int, spp: int, vis, idx):
 PIXEL_RATE_PACKETS = True
 
 
+def coverage_stage(T, scene: Scene, g, st, pattern, vis, sh: Shading):
+    """[render] coverage_samples = N (masks.py): the shader once per pixel and visible triangle, at the
+    centroid of the triangle's samples in the pixel; the pixel its fragments' colours weighted by their
+    shares of the N samples. Returns (rgb, alpha)."""
+    W, H, N = scene.film.width, scene.film.height, scene.render.coverage_samples
+    S = len(pattern)
+    lead, sx, sy, count, first, K, cov = masks.fragments(T, vis, S, N, W, H, pattern)
+    if dr.width(lead) == 0:
+        return dr.zeros(T.Array3f, W * H), dr.zeros(T.Float, W * H)
+    colour = shade_samples(T, scene, g, st, pattern, S, vis, lead, sh, at=(sx, sy))
+    mark("shading", colour)
+    rgb, alpha = masks.resolve(T, colour, count, first, K, cov, N)
+    mark("resolve", rgb, alpha)
+    return rgb, alpha
+
+
 # At 1 spp, shade every pixel in a branch on coverage (stage). Off (for bench.experiments toggle and
 # the bit-for-bit test of the paths): count the covered pixels, then with at least DENSE of them
 # covered shade every pixel and mask the uncovered ones, else compress the covered ones and clear
@@ -312,6 +329,9 @@ def stage(T, scene: Scene, g, st, pattern, vis, shader=None, prune: bool = True)
     s = dr.arange(T.UInt32, W * H * S) % S if S > 1 else dr.zeros(T.UInt32, W * H)
     # (set up on the host while the z-buffer's kernels still run)
     sh = Shading(T, scene, shader, prune)
+    if scene.render.coverage_samples:
+        rgb, alpha = coverage_stage(T, scene, g, st, pattern, vis, sh)
+        return rgb, alpha, covered, s
     if S == 1 and MASKED:
         # One lane per pixel, the shading in a branch on coverage: Dr.Jit's LLVM backend skips it for
         # a SIMD packet of 8 row neighbours with none covered. No count of the covered pixels, no

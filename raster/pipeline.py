@@ -94,14 +94,15 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True, kern
     cam, W, H, spp = scene.camera, scene.film.width, scene.film.height, scene.render.spp
     meshes = [geometry.object_mesh(o) for o in scene.objects]
     # One visibility slot per colour sample, plus one at the pixel centre for Z and the AOVs.
-    pattern = coverage.sample_pattern(spp)
-    if spp > 1 and (z or aovs):
+    N = scene.render.coverage_samples or spp            # coverage samples (masks.py where set)
+    pattern = coverage.sample_pattern(N)
+    if N > 1 and (z or aovs):
         pattern = np.concatenate([pattern, [[0.5, 0.5]]])
     S = len(pattern)
     n_tris = sum(len(m.faces) for m in meshes)
     budget = resources.check(sum(len(m.positions) for m in meshes), n_tris, W, H, S, T.precision == "double",
                              T.name, sum(AOV_CHANNELS[a] for a in aovs),
-                             pixel_rate=spp > 1 and scene.render.shading_rate == "pixel")
+                             pixel_rate=N > 1 and (scene.render.shading_rate == "pixel" or bool(scene.render.coverage_samples)))
 
     kernel_stats = kernel_stats or profile.PROFILE is not None
     dr.set_flag(dr.JitFlag.KernelHistory, kernel_stats)

@@ -54,6 +54,14 @@ def file_path(ctx: "_Ctx", base: Path, value: str, place: str) -> Path:
 
 
 # --------------------------------------------------------------------------- schema
+def coverage_samples(v) -> int:
+    """[render] coverage_samples: a sample pattern of 2 to 64 samples (a pixel's mask is 64 bits)."""
+    n = samples(v)
+    if not 2 <= n <= 64:
+        raise _Bad(f"must be 2 to 64 (a pixel's coverage mask is 64 bits), got {n}")
+    return n
+
+
 # key: (default, check). A default of None means "absent unless given".
 CAMERA_KEYS = {
     "eye": ((0.0, 1.0, 3.0), vec3),
@@ -76,6 +84,10 @@ RENDER_KEYS = {
     # "sample": the shader runs for every sample (supersampling); "pixel": as MSAA does, coverage
     # and depth per sample, the shader once per pixel and triangle at the centroid of its samples
     "shading_rate": ("sample", choice("sample", "pixel")),
+    # N coverage samples per pixel apart from shading (masks.py): coverage and depth at N samples, the
+    # shader once per pixel and visible triangle, each weighted by its share of the N; absent: off
+    # (coverage at spp, as spp and shading_rate say)
+    "coverage_samples": (None, lambda v: coverage_samples(v)),
     "shader": ("blinn_phong", string),    # a built-in (shade.SHADERS) or "module:function" beside the scene
     "vertex_shader": (None, string),      # "module:function" beside the scene, run on every vertex (vertex.py)
     "time": (0.0, number()),              # seconds, handed to the vertex shader (for animation)
@@ -149,6 +161,7 @@ class Render:
     shader: str
     vertex_shader: str | None = None
     time: float = 0.0
+    coverage_samples: int | None = None
 
 
 Light = light_types.Light

@@ -1,0 +1,128 @@
+"""[render] coverage_samples = N: coverage and depth at N samples a pixel, the shader once per pixel and
+visible triangle, the pixel resolved with the covered fractions (raster/masks.py).
+
+Oracles: exact counting (the pattern's points inside a triangle by integer edge functions with the
+top-left rule, computed here in numpy apart from the rasterizer), watertightness (two triangles
+sharing an edge split its samples, none lost, none twice), MSAA's pixel rate at spp = N (the same
+fragments and sums: the same bits) and convergence (a silhouette's error against a 1024-sample
+render falls as N grows)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from raster import coverage, pipeline, scene
+from raster.errors import RasterError
+from conftest import canon_scene, flat_mesh, make_scene
+
+N = 24
+
+
+def kd_colour(frag, mat, lights):
+    """The material's k_d: a constant per object, so a pixel's colour is its objects' covered shares."""
+    return mat.kd
+
+
+def exact_counts(tri, n: int, samples: int) -> np.ndarray:
+    """(n, n): how many of each pixel's ``samples`` pattern points lie in the triangle ``tri`` (screen
+    coordinates), in integers: vertices and points on the 2^-16 grid, E_ab(p) = (b - a) x (p - a)
+    exact in int64, a point on an edge kept where the edge is top (dy = 0, dx > 0) or left (dy < 0)
+    for the clockwise-on-screen winding."""
+    v = np.round(np.asarray(tri, float) * 65536).astype(np.int64)
+    cross = lambda a, b, p: (b[0] - a[0]) * (p[1] - a[1]) - (b[1] - a[1]) * (p[0] - a[0])
+    if cross(v[0], v[1], v[2]) < 0:
+        v = v[[0, 2, 1]]
+    pat = np.round(coverage.sample_pattern(samples) * 65536).astype(np.int64)
+    py, px, s = np.meshgrid(np.arange(n), np.arange(n), np.arange(samples), indexing="ij")
+    p = (px * 65536 + pat[s, 0], py * 65536 + pat[s, 1])
+    inside = np.ones(px.shape, bool)
+    for a, b in ((v[1], v[2]), (v[2], v[0]), (v[0], v[1])):
+        e, dx, dy = cross(a, b, p), b[0] - a[0], b[1] - a[1]
+        inside &= (e > 0) | ((e == 0) & ((dy < 0) | ((dy == 0) & (dx > 0))))
+    return inside.sum(-1)
+
+
+def render_n(tris_objects, samples, n=N, **render):
+    objs = [{"data": flat_mesh([t], n), "material": {"kd": kd}} for t, kd in tris_objects]
+    extra = {"coverage_samples": samples} if samples else {}
+    return pipeline.render(canon_scene(objs, n, 1, **extra, **render), shader=kd_colour)
+
+
+@pytest.mark.parametrize("samples", [16, 64])
+def test_covered_counts_are_the_exact_counts_of_the_pattern_inside(samples):
+    rng = np.random.default_rng(samples)
+    for _ in range(3):
+        tri = rng.uniform(1, N - 1, (3, 2))
+        img = render_n([(tri, [1.0, 1.0, 1.0])], samples)
+        expected = exact_counts(tri, N, samples)
+        edge = (expected > 0) & (expected < samples)
+        assert edge.sum() > 10
+        np.testing.assert_array_equal(img.alpha * samples, expected)
+        np.testing.assert_array_equal(img.rgb[..., 0] * samples, expected)      # colour x covered share
+
+
+@pytest.mark.parametrize("samples", [16, 64])
+def test_two_triangles_sharing_an_edge_count_every_sample_once(samples):
+    """A shared diagonal through the 8 x 8 grid's sample points (and the quad's edges on sample
+    columns and rows): each sample goes to one triangle, by the fill rule."""
+    o = coverage.sample_pattern(samples).min(0)
+    a, b, c, d = [(3 + o[0], 2 + o[1]), (20 + o[0], 2 + o[1]), (20 + o[0], 19 + o[1]), (3 + o[0], 19 + o[1])]
+    left, right = [a, c, d], [a, b, c]
+    red, green = render_n([(left, [1.0, 0, 0])], samples), render_n([(right, [0, 1.0, 0])], samples)
+    both = render_n([(left, [1.0, 0, 0]), (right, [0, 1.0, 0])], samples)
+    np.testing.assert_array_equal(red.alpha * samples, exact_counts(left, N, samples))
+    np.testing.assert_array_equal(green.alpha * samples, exact_counts(right, N, samples))
+    np.testing.assert_array_equal(both.alpha, red.alpha + green.alpha)       # none twice, none lost
+    np.testing.assert_array_equal(both.rgb[..., 0], red.alpha)             # each keeps its own samples
+    np.testing.assert_array_equal(both.rgb[..., 1], green.alpha)
+    diagonal = (red.alpha > 0) & (green.alpha > 0)
+    assert diagonal.sum() >= 17 and (both.alpha[diagonal] == 1).all()
+
+
+def sphere_scene(**render):
+    sphere = [{"shape": "sphere", "subdivisions": 2, "translate": [0, 0, -3], "material": {"ks": 0.6, "p": 40.0}},
+              {"shape": "sphere", "subdivisions": 2, "radius": 0.5, "translate": [0.6, 0.3, -2.2]}]
+    lights = [{"type": "point", "position": [1, 1, 0], "intensity": [4, 4, 4]}]
+    return make_scene(sphere, lights=lights, camera={"eye": [0, 0, 0], "target": [0, 0, -1]},
+                      film={"width": 64, "height": 64}, render=render)
+
+
+@pytest.mark.parametrize("samples", [16, 64])
+def test_the_image_is_msaa_pixel_rate_at_n_samples_bit_for_bit(samples):
+    """The same fragments (one per pixel and visible triangle, shaded at the centroid of its samples)
+    and the same sums: in particular a pixel wholly covered by one triangle shades once, at its
+    centre, with the bits of pixel-rate shading. spp is not what decides coverage here (4 or 1)."""
+    msaa = pipeline.render(sphere_scene(spp=samples, shading_rate="pixel"), aovs=("triangle",))
+    for spp in (1, 4):
+        img = pipeline.render(sphere_scene(spp=spp, coverage_samples=samples), aovs=("triangle",))
+        full = img.alpha == 1
+        assert full.sum() > 500 and ((img.alpha > 0) & ~full).sum() > 100      # interior and edges tested
+        np.testing.assert_array_equal(img.rgb, msaa.rgb)
+        np.testing.assert_array_equal(img.alpha, msaa.alpha)
+        np.testing.assert_array_equal(img.z, msaa.z)
+        np.testing.assert_array_equal(img.aovs["triangle"], msaa.aovs["triangle"])
+
+
+def test_a_silhouettes_error_falls_with_the_coverage_samples():
+    """Two overlapping constant-colour triangles (one silhouette over another, one over the background)
+    against 1024 samples a pixel: the mean error of the edge pixels falls as N grows."""
+    tris = [([[2.2, 3.1], [21.7, 6.3], [7.9, 22.4]], [1.0, 0.2, 0.0]),
+            ([[4.4, 20.3], [13.1, 1.6], [22.6, 17.2]], [0.0, 0.5, 1.0])]
+    ref = pipeline.render(canon_scene([{"data": flat_mesh([t], N), "material": {"kd": kd}} for t, kd in tris],
+                                      N, 1024), shader=kd_colour)
+    counts = [exact_counts(t, N, 1024) for t, _ in tris]
+    edge = np.any([(c > 0) & (c < 1024) for c in counts], axis=0)          # a silhouette crosses the pixel
+    assert edge.sum() > 60
+    err = {n: np.abs(render_n(tris, n).rgb - ref.rgb)[edge].mean() for n in (4, 16, 64)}
+    one = np.abs(render_n(tris, None).rgb - ref.rgb)[edge].mean()
+    assert one > err[4] > err[16] > err[64]
+    assert err[64] < 0.25 * err[4]
+
+
+def test_the_key_is_checked():
+    base = {"objects": [{"shape": "sphere"}]}
+    assert scene.parse(base, "s.toml").render.coverage_samples is None               # off unless given
+    assert scene.parse({**base, "render": {"coverage_samples": 64}}, "s.toml").render.coverage_samples == 64
+    for bad, why in ((3, "no sample pattern"), (256, "2 to 64"), (1, "2 to 64"), ("16", "integer")):
+        with pytest.raises(RasterError, match=f"coverage_samples.*{why}"):
+            scene.parse({**base, "render": {"coverage_samples": bad}}, "s.toml")
