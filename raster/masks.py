@@ -20,7 +20,7 @@ from __future__ import annotations
 import drjit as dr
 import numpy as np
 
-from . import coverage
+from . import backend, coverage
 from .depth import EMPTY
 from .resources import FLOAT64_PAST
 
@@ -30,34 +30,54 @@ def _triangle(key):
     return key & 0xFFFFFFFF
 
 
-def _mask_of(T, vis, base, N: int, tri):
-    """The mask of the samples base .. base + N - 1 of ``vis`` that show triangle ``tri`` (UInt64)."""
-    m = dr.zeros(T.UInt64, dr.width(base))
-    for k in range(N):
-        same = _triangle(dr.gather(T.UInt64, vis, base + k)) == tri
-        m |= dr.select(same, T.UInt64(1 << k), T.UInt64(0))
+def _mask_of(T, tris, tri):
+    """The mask of the samples whose triangles ``tris`` (a pixel's N, in registers) are ``tri`` (UInt64)."""
+    m = dr.zeros(T.UInt64, dr.width(tri))
+    for k, t in enumerate(tris):
+        m |= dr.select(t == tri, T.UInt64(1 << k), T.UInt64(0))
     return m
+
+
+def _keys(T, vis, pixel, S: int, N: int) -> list:
+    """The N coverage samples' keys of each of ``pixel`` (S slots a pixel), read once into registers:
+    as packets of 16 where a pixel's slots are whole packets (no centre slot), else one gather each."""
+    if S == N and N % 16 == 0 and PACKETS:
+        q = N // 16
+        rows = [backend.packets(vis, pixel * q + j, 16) for j in range(q)] if q > 1 else \
+            [backend.packets(vis, pixel, 16)]
+        return [r[k] for r in rows for k in range(16)]
+    if S == N and N in (2, 4, 8) and PACKETS:
+        r = backend.packets(vis, pixel, N)
+        return [r[k] for k in range(N)]
+    base = pixel * S
+    return [dr.gather(T.UInt64, vis, base + k) for k in range(N)]
+
+
+# A pixel's keys read as packets where its slots are whole packets (off: a gather a key, the same bits;
+# for bench.experiments toggle)
+PACKETS = True
 
 
 def pixel_fragments(T, vis, S: int, N: int, pixels: int):
     """Per pixel of the visibility buffer ``vis`` (S slots a pixel, the first N its coverage samples):
     (covered, leaders), UInt64 masks: the covered samples, and the first sample of each visible
     triangle (a fragment's leader; popcount(leaders) = K, the pixel's fragment count)."""
-    base = dr.arange(T.UInt32, pixels) * S
-    first = _triangle(dr.gather(T.UInt64, vis, base))
+    keys = _keys(T, vis, dr.arange(T.UInt32, pixels), S, N)
+    tris = [_triangle(key) for key in keys]
     covered, m0 = dr.zeros(T.UInt64, pixels), dr.zeros(T.UInt64, pixels)
-    for k in range(N):                       # one pass: what is covered, and sample 0's fragment
-        key = dr.gather(T.UInt64, vis, base + k)
+    for k, key in enumerate(keys):           # one pass: what is covered, and sample 0's fragment
         bit = T.UInt64(1 << k)
         covered |= dr.select(key != EMPTY, bit, T.UInt64(0))
-        m0 |= dr.select(_triangle(key) == first, bit, T.UInt64(0))
+        m0 |= dr.select(tris[k] == tris[0], bit, T.UInt64(0))
     m0 &= covered
     leaders = m0 & T.UInt64(1)
 
     def next_fragment(rest, leaders):
         j = dr.tzcnt(rest)                   # the first sample no fragment found so far holds
-        tri = _triangle(dr.gather(T.UInt64, vis, base + T.UInt32(j)))
-        return rest & ~_mask_of(T, vis, base, N, tri), leaders | (T.UInt64(1) << j)
+        tri = tris[0]
+        for k in range(1, N):                # (the keys stay in registers: no gather by j)
+            tri = dr.select(j == k, tris[k], tri)
+        return rest & ~_mask_of(T, tris, tri), leaders | (T.UInt64(1) << j)
 
     # interior pixels (one triangle) leave the loop at once: their first pass found everything
     _, leaders = dr.while_loop(state=(covered & ~m0, leaders), cond=lambda rest, _: rest != 0,
@@ -73,9 +93,10 @@ def fragments(T, vis, S: int, N: int, width: int, height: int, pattern: np.ndarr
     and their number; per pixel its first fragment's index, its fragment count K and covered mask."""
     pixels = width * height
     covered, leaders = pixel_fragments(T, vis, S, N, pixels)
+    dr.eval(covered, leaders)                # one kernel (lane_count's alone would run the search again)
     K, total = coverage.lane_count(T, dr.popcnt(leaders))
     first = T.UInt32(dr.prefix_sum(K))
-    dr.eval(covered, leaders, first)
+    dr.eval(first)
     if total == 0:
         z = dr.zeros(T.UInt32, 0)
         F64 = dr.float64_array_t(T.Float)
@@ -92,14 +113,13 @@ def fragments(T, vis, S: int, N: int, width: int, height: int, pattern: np.ndarr
 
     _, bits = dr.while_loop(state=(dr.zeros(T.UInt32, total), dr.gather(T.UInt64, leaders, pixel)),
                             cond=lambda n, _: n < i, body=drop_lowest)
-    base = pixel * S
-    lead = base + T.UInt32(dr.tzcnt(bits))                   # the fragment's i-th leader
+    lead = pixel * S + T.UInt32(dr.tzcnt(bits))              # the fragment's i-th leader
     tri = _triangle(dr.gather(T.UInt64, vis, lead))
     # its count and centroid: fragment.pixel_rate's sums, in its order (the same bits)
     F64 = dr.float64_array_t(T.Float)
     count, cx, cy = dr.zeros(T.UInt32, total), dr.zeros(F64, total), dr.zeros(F64, total)
-    for k in range(N):
-        same = _triangle(dr.gather(T.UInt64, vis, base + k)) == tri
+    for k, key in enumerate(_keys(T, vis, pixel, S, N)):
+        same = _triangle(key) == tri
         count += dr.select(same, 1, 0)
         cx += dr.select(same, F64(float(pattern[k, 0])), 0.0)
         cy += dr.select(same, F64(float(pattern[k, 1])), 0.0)

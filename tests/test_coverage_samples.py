@@ -101,6 +101,10 @@ def test_the_image_is_msaa_pixel_rate_at_n_samples_bit_for_bit(samples):
         np.testing.assert_array_equal(img.alpha, msaa.alpha)
         np.testing.assert_array_equal(img.z, msaa.z)
         np.testing.assert_array_equal(img.aovs["triangle"], msaa.aovs["triangle"])
+    # without Z a pixel's slots are its samples, read as packets (masks.PACKETS)
+    rgba = pipeline.render(sphere_scene(spp=1, coverage_samples=samples), z=False)
+    np.testing.assert_array_equal(rgba.rgb, msaa.rgb)
+    np.testing.assert_array_equal(rgba.alpha, msaa.alpha)
 
 
 def test_a_silhouettes_error_falls_with_the_coverage_samples():
