@@ -33,6 +33,7 @@ AXES = {
     "filter": ("str", ["nearest", "bilinear", "trilinear", "anisotropic"]),
     "normals": ("str", ["average", "area", "angle", "analytic"]),
     "shading_rate": ("str", ["sample", "pixel"]),
+    "coverage_samples": ("int", [16, 64]),     # 0: off (coverage at spp)
 }
 MITSUBA_SPP = [1, 4, 16, 64, 256]      # Mitsuba on the scene's own triangles, the ray-tracing alternative
 # Mitsuba's samplers: every one is tried, and the rows of the one with the lowest error per millisecond
@@ -40,6 +41,7 @@ MITSUBA_SPP = [1, 4, 16, 64, 256]      # Mitsuba on the scene's own triangles, t
 MITSUBA_SAMPLERS = ["independent", "stratified", "multijitter", "ldsampler"]
 PARETO_TIME, PARETO_ERROR = 0.10, 0.10    # a row must be this much faster, or this much more accurate, to count
 COLUMNS = ["renderer", "sampler", "spp", "shading", "tessellation", "precision", "filter", "normals", "shading_rate",
+           "coverage_samples",
            "time_ms", "time_ms_min", "time_ms_max", "compile_ms", "peak_mb",
            "rel_mse", "rel_mse_interior", "rel_mse_edge", "mae_interior", "mae_edge", "flip", "pareto", "host",
            "machine"]
@@ -102,6 +104,11 @@ def apply(sc, combo: dict):
             v.render.precision = value
         elif name == "shading_rate":
             v.render.shading_rate = value
+        elif name == "coverage_samples":
+            try:
+                v.render.coverage_samples = scene_mod.coverage_samples(value) if value else None
+            except scene_mod._Bad as e:
+                raise RasterError(f"coverage_samples = {value} {e}", "--axis coverage_samples") from None
         elif name == "tessellation":
             for o in v.objects:
                 if o.shape == "sphere":
@@ -422,7 +429,8 @@ def _value(sc, axis):
             "tessellation": (o.subdivisions if o and o.shape == "sphere" else o.segments if o and o.shape == "uv_sphere"
                              else None),
             "filter": o.material.filter if o and o.material.texture else None,
-            "normals": o.normals if o else None, "shading_rate": sc.render.shading_rate}[axis]
+            "normals": o.normals if o else None, "shading_rate": sc.render.shading_rate,
+            "coverage_samples": sc.render.coverage_samples}[axis]
 
 
 def _baseline(sc, axis, values):

@@ -138,3 +138,19 @@ def test_shading_rate_is_an_axis_and_shows_its_accuracy_cost(small_highlight, tm
     assert err[(4, "sample")]["rel_mse"] < err[(4, "pixel")]["rel_mse"] < err[(1, "sample")]["rel_mse"]
     assert err[(4, "pixel")]["rel_mse_edge"] < 0.5 * err[(1, "sample")]["rel_mse_edge"]
     assert err[(1, "pixel")]["rel_mse"] == err[(1, "sample")]["rel_mse"]      # one sample: the same render
+
+
+@pytest.mark.slow
+def test_coverage_samples_is_an_axis_and_shows_its_accuracy_cost(small_highlight, tmp_path):
+    """More coverage samples at one shading a pixel and triangle: the silhouette's error falls with N,
+    and N = 16 is MSAA's 16 samples (the same image, so the same error)."""
+    rows, _, _ = sw.run(small_highlight, {"spp": [1], "coverage_samples": [0, 16, 64]}, tmp_path, repeats=1,
+                        mitsuba_spp=[])
+    err = {r["coverage_samples"]: r for r in rows}
+    assert err[16]["rel_mse_edge"] < 0.5 * err[0]["rel_mse_edge"]
+    assert err[64]["rel_mse_edge"] < err[16]["rel_mse_edge"]
+    msaa, _, _ = sw.run(small_highlight, {"spp": [16], "shading_rate": ["pixel"]}, tmp_path / "msaa", repeats=1,
+                        mitsuba_spp=[])
+    assert msaa[0]["rel_mse"] == err[16]["rel_mse"]
+    with pytest.raises(RasterError, match="coverage_samples = 3"):
+        sw.apply(scene.load(small_highlight), {"coverage_samples": 3})
