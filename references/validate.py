@@ -79,6 +79,8 @@ def _with(sc, spp=None, coarser_tessellation=False):
     v = copy.deepcopy(sc)
     if spp is not None:
         v.render.spp = spp
+        if v.render.coverage_samples:           # a coverage render's samples are its coverage samples
+            v.render.coverage_samples = spp if spp > 1 else None
     if coarser_tessellation:
         for o in v.objects:
             if o.shape == "sphere":
@@ -92,7 +94,7 @@ def converged(sc) -> tuple[np.ndarray, list[tuple[str, np.ndarray]]]:
     """The rasterizer's image of ``sc`` and signed estimates of its own error: (label, coarser - image)."""
     img = pipeline.render(sc).rgb.astype(np.float64)
     errors = []
-    low = coarser_spp(sc.render.spp)
+    low = coarser_spp(sc.render.coverage_samples or sc.render.spp)
     if low is None:
         raise RasterError(f"[render] spp = {sc.render.spp} leaves no coarser pattern to measure the integration "
                           f"error with: a check needs spp >= 4 (and far more to be converged)", str(sc.path))

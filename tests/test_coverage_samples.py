@@ -130,3 +130,19 @@ def test_the_key_is_checked():
     for bad, why in ((3, "no sample pattern"), (256, "2 to 64"), (1, "2 to 64"), ("16", "integer")):
         with pytest.raises(RasterError, match=f"coverage_samples.*{why}"):
             scene.parse({**base, "render": {"coverage_samples": bad}}, "s.toml")
+
+
+def test_the_harness_measures_a_coverage_renders_error_with_fewer_coverage_samples():
+    """references.validate.converged's integration error of a coverage render: the render at the
+    coarser pattern of its coverage samples (64 -> 16), not of its spp (which it does not use)."""
+    from references import validate
+    tris = [([[2.2, 3.1], [21.7, 6.3], [7.9, 22.4]], [1.0, 0.2, 0.0])]
+    sc = canon_scene([{"data": flat_mesh([t], N), "material": {"kd": kd}} for t, kd in tris], N, 1024,
+                     coverage_samples=64, shader="normal")
+    img, errors = validate.converged(sc)
+    assert [label for label, _ in errors] == ["spp 16"]
+    coarse = pipeline.render(canon_scene([{"data": flat_mesh([t], N), "material": {"kd": kd}} for t, kd in tris],
+                                         N, 1, coverage_samples=16, shader="normal")).rgb
+    np.testing.assert_array_equal(errors[0][1], coarse - img)
+    partial = (exact_counts(tris[0][0], N, 64) % 64) != 0
+    assert (np.abs(errors[0][1]).max(-1)[partial] > 0).sum() > 10 and (errors[0][1][~partial] == 0).all()
