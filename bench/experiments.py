@@ -10,6 +10,7 @@
     python -m bench.experiments without-z "WORKLOAD|..." [--size 1024]
     python -m bench.experiments toggle raster.setup.PACKED|raster.depth.PACKED|raster.depth.TRIVIAL_ACCEPT|raster.fragment.MASKED|raster.depth.MATRIX_BINS|raster.setup.SCREEN_ROWS|raster.resolve.PACKETS|... "WORKLOAD|..." [--size 1024] [--z]
     python -m bench.experiments cold-stages [--runs 8] [--scene scenes/spot.toml]
+    python -m bench.experiments coverage-samples "WORKLOAD|..." [--size 1024] [--repeats 5] [--error-size 256]
 
 Each prints medians; compare variants run one after the other, in one sitting (these machines are
 noisy). A variant that changes the pipeline (noedge, noatomic, f32, width 8) does so by patching it
@@ -363,6 +364,54 @@ def cold_stages(runs: int = 8, scene: str = "scenes/spot.toml") -> None:
         print(f"  {name:<24} {med(v):6.0f} ms{extra}")
 
 
+COVERAGE_VARIANTS = {"1 spp": {"spp": 1}, "16 spp": {"spp": 16}, "16x MSAA": {"spp": 16, "shading_rate": "pixel"},
+                     "coverage 16": {"spp": 1, "coverage_samples": 16},
+                     "coverage 64": {"spp": 1, "coverage_samples": 64},
+                     "64x MSAA": {"spp": 64, "shading_rate": "pixel"}, "64 spp": {"spp": 64}}
+
+
+def coverage_samples(names: str, size: str = "1024", repeats: int = 5, error_size: str = "256") -> None:
+    """[render] coverage_samples against spp: the RGBA frame of each variant, interleaved frame by frame
+    (warm medians, and each as a multiple of 1 spp's); then, at ``error_size``, each variant's mean
+    |error| against a 1024-spp render shaded per sample, at the silhouettes (0 < A < 1 there) and
+    inside (A = 1). 0 repeats: the errors only."""
+    import numpy as np
+
+    def scene(n, dims, settings):
+        sc = b.make(b.workloads()[n][0], dims, 1)
+        for key, value in settings.items():
+            setattr(sc.render, key, value)
+        return sc
+
+    for n in names.split("|"):
+        if repeats:
+            dims = b.SIZES.get(size) or tuple(int(v) for v in size.split("x"))
+            scenes = {v: scene(n, dims, r) for v, r in COVERAGE_VARIANTS.items() if v != "64 spp"}
+            frames = {v: (lambda sc=sc: pipeline.render(sc, kernel_stats=False, z=False)) for v, sc in scenes.items()}
+            for f in frames.values():
+                f()                                                      # compiled (and warm) first
+            ts = {v: [] for v in frames}
+            for _ in range(repeats):
+                for v, f in frames.items():
+                    dr.sync_thread()
+                    t0 = time.perf_counter()
+                    f()
+                    ts[v].append(time.perf_counter() - t0)
+            one = statistics.median(ts["1 spp"])
+            print(f"{n} at {size}, RGBA frame, median of {repeats} warm frames interleaved:")
+            for v, t in ts.items():
+                m = statistics.median(t)
+                print(f"  {v:<12} {1e3 * m:9.1f} ms (min {1e3 * min(t):8.1f})  {m / one:6.2f}x 1 spp")
+        dims = b.SIZES.get(error_size) or tuple(int(v) for v in error_size.split("x"))
+        ref = pipeline.render(scene(n, dims, {"spp": 1024}), z=False)
+        edge, inside = (ref.alpha > 0) & (ref.alpha < 1), ref.alpha == 1
+        print(f"{n} at {error_size}: mean |error| against 1024 spp shaded per sample "
+              f"({int(edge.sum())} silhouette pixels):")
+        for v, r in COVERAGE_VARIANTS.items():
+            d = np.abs(pipeline.render(scene(n, dims, r), z=False).rgb - ref.rgb)
+            print(f"  {v:<12} silhouettes {d[edge].mean():.2e}  inside {d[inside].mean():.2e}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="what", required=True)
@@ -381,6 +430,8 @@ def main() -> None:
     z.add_argument("--repeats", type=int, default=11)
     t = sub.add_parser("toggle"); t.add_argument("flag", choices=TOGGLES); t.add_argument("--z", action="store_true")
     t.add_argument("names"); t.add_argument("--size", default="1024"); t.add_argument("--repeats", type=int, default=15)
+    v = sub.add_parser("coverage-samples"); v.add_argument("names"); v.add_argument("--size", default="1024")
+    v.add_argument("--repeats", type=int, default=5); v.add_argument("--error-size", default="256")
     k = sub.add_parser("cold-stages"); k.add_argument("--runs", type=int, default=8)
     k.add_argument("--scene", default="scenes/spot.toml")
     a = ap.parse_args()
@@ -402,6 +453,8 @@ def main() -> None:
         ladder(a.names, a.size, a.repeats)
     elif a.what == "gathers":
         gathers()
+    elif a.what == "coverage-samples":
+        coverage_samples(a.names, a.size, a.repeats, a.error_size)
     elif a.what == "stores":
         stores(a.counts)
     else:

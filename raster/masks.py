@@ -53,8 +53,8 @@ def _keys(T, vis, pixel, S: int, N: int) -> list:
     return [dr.gather(T.UInt64, vis, base + k) for k in range(N)]
 
 
-# A pixel's keys read as packets where its slots are whole packets (off: a gather a key, the same bits;
-# for bench.experiments toggle)
+# A pixel's keys read as packets where its slots are whole packets, as in the frame without Z (off, and
+# with Z's centre slot: a gather a key; the same bits, tests/test_coverage_samples.py)
 PACKETS = True
 
 

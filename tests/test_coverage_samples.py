@@ -15,6 +15,7 @@ from raster import coverage, pipeline, scene
 from raster.errors import RasterError
 from conftest import canon_scene, flat_mesh, make_scene
 
+pytestmark = pytest.mark.usefixtures("each_backend")   # on llvm, and on cuda where there is a GPU
 N = 24
 
 
