@@ -69,8 +69,11 @@ def analyse(scene: Scene, aovs: tuple = ()) -> dict[str, Effect]:
     out["back-face culling"] = Effect("back-face culling", scene.render.cull_backfaces,
                                       "[render] cull_backfaces = true" if scene.render.cull_backfaces
                                       else "[render] cull_backfaces = false")
-    out["antialiasing"] = Effect(f"antialiasing ({scene.render.spp} samples per pixel)", scene.render.spp > 1,
-                                 f"[render] spp = {scene.render.spp}")
+    n = scene.render.coverage_samples
+    out["antialiasing"] = Effect(f"antialiasing ({n} coverage samples per pixel, one shading a pixel and triangle)",
+                                 True, f"[render] coverage_samples = {n}") if n else \
+        Effect(f"antialiasing ({scene.render.spp} samples per pixel)", scene.render.spp > 1,
+               f"[render] spp = {scene.render.spp}")
     ref = scene.reference or {}
     if ref.get("shadows") or ref.get("bounces"):
         what = ", ".join(x for x, on in (("shadows", ref.get("shadows")), (f"{ref.get('bounces')} bounces",

@@ -147,3 +147,9 @@ def test_the_harness_measures_a_coverage_renders_error_with_fewer_coverage_sampl
     np.testing.assert_array_equal(errors[0][1], coarse - img)
     partial = (exact_counts(tris[0][0], N, 64) % 64) != 0
     assert (np.abs(errors[0][1]).max(-1)[partial] > 0).sum() > 10 and (errors[0][1][~partial] == 0).all()
+
+
+def test_raster_info_names_the_coverage_samples():
+    from raster import effects
+    fx = effects.analyse(canon_scene([{"shape": "sphere"}], 8, 4, coverage_samples=16))["antialiasing"]
+    assert fx.on and "16 coverage samples" in fx.name and fx.why == "[render] coverage_samples = 16"
