@@ -377,6 +377,9 @@ def coverage_samples(names: str, size: str = "1024", repeats: int = 5, error_siz
     inside (A = 1). 0 repeats: the errors only."""
     import numpy as np
 
+    def film(text):                         # 1024, 1080p, WxH, or N for N x N
+        return b.SIZES.get(text) or tuple(int(v) for v in (text.split("x") if "x" in text else (text, text)))
+
     def scene(n, dims, settings):
         sc = b.make(b.workloads()[n][0], dims, 1)
         for key, value in settings.items():
@@ -385,7 +388,7 @@ def coverage_samples(names: str, size: str = "1024", repeats: int = 5, error_siz
 
     for n in names.split("|"):
         if repeats:
-            dims = b.SIZES.get(size) or tuple(int(v) for v in size.split("x"))
+            dims = film(size)
             scenes = {v: scene(n, dims, r) for v, r in COVERAGE_VARIANTS.items() if v != "64 spp"}
             frames = {v: (lambda sc=sc: pipeline.render(sc, kernel_stats=False, z=False)) for v, sc in scenes.items()}
             for f in frames.values():
@@ -402,14 +405,15 @@ def coverage_samples(names: str, size: str = "1024", repeats: int = 5, error_siz
             for v, t in ts.items():
                 m = statistics.median(t)
                 print(f"  {v:<12} {1e3 * m:9.1f} ms (min {1e3 * min(t):8.1f})  {m / one:6.2f}x 1 spp")
-        dims = b.SIZES.get(error_size) or tuple(int(v) for v in error_size.split("x"))
+        dims = film(error_size)
         ref = pipeline.render(scene(n, dims, {"spp": 1024}), z=False)
         edge, inside = (ref.alpha > 0) & (ref.alpha < 1), ref.alpha == 1
         print(f"{n} at {error_size}: mean |error| against 1024 spp shaded per sample "
               f"({int(edge.sum())} silhouette pixels):")
         for v, r in COVERAGE_VARIANTS.items():
             d = np.abs(pipeline.render(scene(n, dims, r), z=False).rgb - ref.rgb)
-            print(f"  {v:<12} silhouettes {d[edge].mean():.2e}  inside {d[inside].mean():.2e}")
+            sil = f"{d[edge].mean():.2e}" if edge.any() else "(none)"
+            print(f"  {v:<12} silhouettes {sil}  inside {d[inside].mean():.2e}")
 
 
 def main() -> None:
