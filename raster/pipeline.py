@@ -102,7 +102,8 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True, kern
     n_tris = sum(len(m.faces) for m in meshes)
     budget = resources.check(sum(len(m.positions) for m in meshes), n_tris, W, H, S, T.precision == "double",
                              T.name, sum(AOV_CHANNELS[a] for a in aovs),
-                             pixel_rate=N > 1 and (scene.render.shading_rate == "pixel" or bool(scene.render.coverage_samples)))
+                             pixel_rate=N > 1 and scene.render.shading_rate == "pixel",
+                             coverage=bool(scene.render.coverage_samples))
 
     kernel_stats = kernel_stats or profile.PROFILE is not None
     dr.set_flag(dr.JitFlag.KernelHistory, kernel_stats)

@@ -31,6 +31,8 @@ SAMPLE_BYTES = 42
 SAMPLE_BYTES_1SPP = 36     # one slot a pixel: the shading writes straight into the image (fragment.stage)
 SAMPLE_BYTES_F64_RESOLVE = 56
 SAMPLE_BYTES_PIXEL_RATE = 58
+SAMPLE_BYTES_COVERAGE = 24  # [render] coverage_samples (masks.py): a key a slot, colours per fragment (20.2
+                            # measured at 16 coverage samples, 17.1 at 64)
 SAMPLE_BYTES_DOUBLE = 70
 # Samples per pixel past which the box filter (resolve.box) sums in float64: its temporaries are
 # SAMPLE_BYTES_F64_RESOLVE's. Defined here, below every stage, as the guard and the filter both read it
@@ -116,11 +118,12 @@ def gib(n: float) -> str:
 
 
 def estimate(vertices: int, triangles: int, width: int, height: int, slots: int, double: bool,
-             aov_channels: int = 0, pixel_rate: bool = False) -> dict:
+             aov_channels: int = 0, pixel_rate: bool = False, coverage: bool = False) -> dict:
     """Bytes at the render's peak, by part; ``aov_channels``: the channels of the AOVs asked for;
-    ``pixel_rate``: MSAA's shading rate (shading_rate = "pixel")."""
+    ``pixel_rate``: MSAA's shading rate (shading_rate = "pixel"); ``coverage``: coverage samples."""
     f = 2 if double else 1
     per = SAMPLE_BYTES_DOUBLE if double else SAMPLE_BYTES_1SPP if slots == 1 else \
+        SAMPLE_BYTES_COVERAGE if coverage else \
         SAMPLE_BYTES_PIXEL_RATE if pixel_rate else SAMPLE_BYTES_F64_RESOLVE if slots > FLOAT64_PAST + 1 else \
         SAMPLE_BYTES
     parts = {"vertices": vertices * VERTEX_BYTES * f, "triangles": triangles * TRIANGLE_BYTES,
@@ -134,9 +137,9 @@ def _where(backend: str) -> str:
 
 
 def check(vertices: int, triangles: int, width: int, height: int, slots: int, double: bool,
-          backend: str = "llvm", aov_channels: int = 0, pixel_rate: bool = False) -> dict:
+          backend: str = "llvm", aov_channels: int = 0, pixel_rate: bool = False, coverage: bool = False) -> dict:
     """Raise a RasterError naming the estimate and what to lower when the render cannot fit."""
-    e = estimate(vertices, triangles, width, height, slots, double, aov_channels, pixel_rate)
+    e = estimate(vertices, triangles, width, height, slots, double, aov_channels, pixel_rate, coverage)
     limit = available(backend)
     if e["total"] > limit:
         biggest = max(("triangles", "samples", "vertices"), key=lambda k: e[k])

@@ -153,3 +153,29 @@ def test_raster_info_names_the_coverage_samples():
     from raster import effects
     fx = effects.analyse(canon_scene([{"shape": "sphere"}], 8, 4, coverage_samples=16))["antialiasing"]
     assert fx.on and "16 coverage samples" in fx.name and fx.why == "[render] coverage_samples = 16"
+
+
+@pytest.mark.parametrize("width, samples", [(512, 16), (256, 64)])
+def test_the_memory_estimate_covers_the_measured_peak(width, samples):
+    """The guard's estimate of a coverage render against Dr.Jit's watermark (as
+    tests/test_hard_cases.py measures it): never under, and not so far over that it refuses renders
+    that fit (MSAA's per-slot bytes were 3x over)."""
+    import drjit as dr
+    from raster import backend, geometry, resources
+    sc = make_scene([{"shape": "sphere", "subdivisions": 3, "material": {"ks": 0.5}}],
+                    lights=[{"type": "point", "position": [2, 2, 2]}, {"type": "ambient"}],
+                    film={"width": width, "height": width}, render={"spp": 1, "coverage_samples": samples})
+    if sc.render.backend != "llvm":
+        pytest.skip("Dr.Jit's watermark is measured on llvm")
+    T = backend.get("llvm", "single")
+    pipeline.render(sc)
+    m = geometry.object_mesh(sc.objects[0])
+    m.__dict__["_device"].clear()
+    dr.sync_thread()
+    dr.flush_malloc_cache()
+    dr.detail.malloc_clear_statistics()
+    baseline = dr.detail.malloc_watermark(T.backend)
+    pipeline.render(sc)
+    peak = dr.detail.malloc_watermark(T.backend) - baseline
+    est = resources.estimate(len(m.positions), len(m.faces), width, width, samples + 1, False, 0, coverage=True)
+    assert 1.0 <= est["total"] / peak <= 1.5, f"estimate {est['total'] / 2**20:.1f} MiB, peak {peak / 2**20:.1f} MiB"
