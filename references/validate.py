@@ -92,6 +92,8 @@ def _with(sc, spp=None, coarser_tessellation=False):
     v = copy.deepcopy(sc)
     if spp is not None:
         v.render.spp = spp
+        if v.render.coverage_samples:           # a coverage render's samples are its coverage samples
+            v.render.coverage_samples = spp if spp > 1 else None
     if coarser_tessellation:
         for o in v.objects:
             if o.shape == "sphere":
@@ -109,7 +111,7 @@ def converged(sc) -> tuple[np.ndarray, list[tuple[str, np.ndarray]]]:
         # test with a mistake that changes with spp; the closed form's mip-map error cannot
         return img, [(f"closed form's mip-map error at spp {sc.render.spp}", minify.mip_bias(sc, sc.render.spp))]
     errors = []
-    low = coarser_spp(sc.render.spp)
+    low = coarser_spp(sc.render.coverage_samples or sc.render.spp)
     if low is None:
         raise RasterError(f"[render] spp = {sc.render.spp} leaves no coarser pattern to measure the integration "
                           f"error with: a check needs spp >= 4 (and far more to be converged)", str(sc.path))
