@@ -227,7 +227,11 @@ _CMP_DEFAULTS = Options()
 
 @app.command("compare")
 @click.argument("test", type=click.Path(path_type=Path))
-@click.argument("ref", type=click.Path(path_type=Path))
+@click.argument("ref", type=click.Path(path_type=Path), required=False)
+@click.option("--check", "check", metavar="NAME", default=None,
+              help="Judge TEST against the stored reference of check NAME (e.g. spot; `raster reference check` "
+                   "lists them) instead of a REF file.")
+@STORE_OPTION
 @click.option("--coarse", "coarse", type=click.Path(path_type=Path), default=None,
               help="TEST's renderer at a quarter of the samples: TEST's own integration error is measured from "
                    "it. [default: none, TEST is taken as converged at interior pixels]")
@@ -253,9 +257,10 @@ _CMP_DEFAULTS = Options()
               help="Without standard errors in REF: a pixel warns past this absolute error.")
 @click.option("--failpercent", type=float, default=_CMP_DEFAULTS.failpercent, show_default=True,
               help="Without standard errors in REF: the images fail when more than this % of pixels fail.")
-def compare_cmd(test, ref, coarse, diff_out, as_json, alpha, floor, floor_abs, spread, edge_threshold,
-                edge_fraction, fail_t, warn_t, failpercent):
-    """Compare image TEST against REF (R, G, B channels), with idiff's exit codes.
+def compare_cmd(test, ref, check, store_dir, coarse, diff_out, as_json, alpha, floor, floor_abs, spread,
+                edge_threshold, edge_fraction, fail_t, warn_t, failpercent):
+    """Compare image TEST against REF, or against check NAME's stored reference with --check NAME
+    (R, G, B channels), with idiff's exit codes.
 
     0 pass, 1 warning, 2 failure, 3 size or channel mismatch, 4 file error. NaN or Inf
     in TEST always fails. When REF holds standard errors (a stored reference), the
@@ -265,6 +270,11 @@ def compare_cmd(test, ref, coarse, diff_out, as_json, alpha, floor, floor_abs, s
     """
     import json as json_mod
     from raster import compare as cmp
+    if (ref is None) == (check is None):
+        raise click.UsageError("give REF or --check NAME (one of them)")
+    if check is not None:
+        from references import store
+        ref = store.Store(store_dir).named(check)
     opts = cmp.Options(alpha=alpha, floor=floor, floor_abs=floor_abs, spread=spread, edge_threshold=edge_threshold,
                        edge_fraction=edge_fraction, fail=fail_t, warn=warn_t, failpercent=failpercent)
     try:

@@ -219,6 +219,19 @@ class Store:
         return Lookup("missing", None, None, f"no reference for this scene in {self.folder}: build it with "
                                              f"`raster reference build {path}`")
 
+    def named(self, name: str) -> Path:
+        """The reference of the check called ``name`` (its scene's stem, as the manifest records it):
+        looked up by the shipped check scene's identity where there is one, else by the manifest's name."""
+        scene_path = CHECKS / f"{name}.toml"
+        if scene_path.is_file():
+            return reference(scene_path, store=self)
+        found = [e for e in self.load().values() if e.get("name") == name and (self.folder / e["file"]).exists()]
+        if len(found) != 1:
+            names = sorted({e.get("name", "?") for e in self.load().values()})
+            raise RasterError(f"no check called {name!r} in this store (checks: {', '.join(names) or 'none'})",
+                              str(self.manifest))
+        return self.folder / found[0]["file"]
+
     def status(self, paths: list[Path] | None = None) -> list[tuple[Path, Lookup]]:
         return [(p, self.lookup(p)) for p in (paths or check_scenes())]
 

@@ -54,6 +54,24 @@ def test_matching_pair_passes_with_and_without_the_coarse_image(rendered, capsys
     assert code == 0 and "measured from --coarse" in out
 
 
+def test_check_names_the_stored_reference(rendered, capsys, tmp_path):
+    """--check NAME judges TEST against that check's stored reference (found through the manifest):
+    the same verdict as naming the file; a 1% gain fails it; an unknown name or both REF and --check
+    is one line and exit 2; --store names another store."""
+    test, ref, _ = rendered
+    code, out, _ = run(["compare", test, "--check", CHECK.stem], capsys)
+    assert code == 0 and f"vs {ref}:" in out and out.strip().endswith("PASS"), out
+    brighter = variant(test, tmp_path / "g.exr", lambda p, n: p * np.where(
+        np.isin(n, ["R", "G", "B"]), 1.01, 1.0).astype(np.float32))
+    assert run(["compare", brighter, "--check", CHECK.stem], capsys)[0] == 2
+    code, _, err = run(["compare", test, "--check", "no_such_check"], capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "no_such_check" in err and "cosine_30" in err, err
+    code, _, err = run(["compare", test, ref, "--check", CHECK.stem], capsys)
+    assert code == 2 and "one of them" in err
+    code, _, err = run(["compare", test, "--check", CHECK.stem, "--store", tmp_path / "empty"], capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "build it with" in err, err
+
+
 def test_a_bias_in_one_channel_fails_though_no_single_pixel_does(rendered, capsys, tmp_path):
     """The old global test pooled R, G and B, so a bias in one channel hid: it is tested per channel.
     2e-5 of G is about 0.4 se at a typical pixel of this check, so no pixel fails; the bias test does."""
