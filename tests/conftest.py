@@ -1,12 +1,67 @@
-"""Shared helpers: scenes built in Python, and the screen <-> world map of a canonical camera."""
+"""Shared helpers: scenes built in Python, and the screen <-> world map of a canonical camera; the
+suite's two tiers and its platform skips (tests/README.md).
+
+Tiers: ``pytest`` runs the quick tier, every test not marked ``slow``; ``pytest -m slow`` runs the
+rest of the full tier, ``pytest --full`` both (CI: the quick tier, then ``-m slow``). A slow test is
+the full-size or full-count complement of a quick one (the fuzz's seeds 300..9,999 beside the quick
+tier's 0..299), never a copy of it, so the two runs together test each case once.
+"""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from raster import geometry, pipeline, scene
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# A platform skip, whatever test or fixture raised it, is reported once per cause, naming what
+# enables it: (a word of the skip's reason, the one line said for all of them).
+PLATFORM = [("no cuda", "needs the cuda backend: an NVIDIA GPU and its driver (drjit.cuda)"),
+            ("moderngl", "needs moderngl and Mesa's EGL: bash setup.sh --bench"),
+            ("no opengl", "needs moderngl and Mesa's EGL: bash setup.sh --bench"),
+            ("no egl", "needs moderngl and Mesa's EGL: bash setup.sh --bench"),
+            ("playwright", "needs playwright and chromium: bash setup.sh --browser"),
+            ("no chromium", "needs playwright and chromium: bash setup.sh --browser")]
+
+
+def pytest_addoption(parser):
+    parser.addoption("--full", action="store_true",
+                     help="the full tier: the quick tier and every test marked slow (tests/README.md)")
+
+
+def pytest_collection_modifyitems(config, items):
+    """The quick tier by default: tests marked slow are deselected unless -m, --full or a test's
+    node id (path::name) asks for them."""
+    if config.getoption("--full") or config.option.markexpr or any("::" in str(a) for a in config.args):
+        return
+    slow = [i for i in items if i.get_closest_marker("slow")]
+    if slow:
+        config.hook.pytest_deselected(items=slow)
+        items[:] = [i for i in items if not i.get_closest_marker("slow")]
+        config._raster_slow = len(slow)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    rep = (yield).get_result()
+    if rep.skipped and isinstance(rep.longrepr, tuple) and len(rep.longrepr) == 3:
+        reason = str(rep.longrepr[2]).lower()
+        for word, line in PLATFORM:
+            if word in reason:
+                rep.longrepr = ("platform", None, line)      # -ra then counts them on one line
+                break
+
+
+def pytest_terminal_summary(terminalreporter, config):
+    n = getattr(config, "_raster_slow", 0)
+    if n:
+        terminalreporter.write_line(f"quick tier: {n} slow tests of the full tier not run "
+                                    f"(.venv/bin/python -m pytest -q -m slow runs them)")
 
 
 # The backend scenes are built for: each_backend (below) sets it per test.
@@ -23,7 +78,7 @@ def each_backend(request):
     """Run a test on every backend (cuda where this machine has a GPU and driver): modules opt in
     with ``pytestmark = pytest.mark.usefixtures("each_backend")``; their scenes get the backend."""
     if not _has(request.param):
-        pytest.skip(f"no {request.param} backend on this machine")
+        pytest.skip(f"no {request.param} backend on this machine")   # one summary line (PLATFORM)
     BACKEND["name"] = request.param
     yield request.param
     BACKEND["name"] = "llvm"

@@ -199,7 +199,7 @@ def test_edges_and_vertices_exactly_on_samples_follow_the_fill_rule(spp):
 
 
 @pytest.mark.parametrize("spp", [1, 4, 16])
-@pytest.mark.parametrize("seed", range(3))
+@pytest.mark.parametrize("seed", [0] + [pytest.param(s, marks=pytest.mark.slow) for s in (1, 2)])  # seed 0 quick
 def test_the_tiled_pass_and_the_candidate_pass_build_the_same_zbuffer(spp, seed, monkeypatch):
     """Big triangles take a tiled pass (bins of TILE x TILE pixels, trivial reject at the tiles'
     corners, a per-pixel minimum in registers), small ones candidates and an atomic minimum: both

@@ -1,8 +1,9 @@
 """Fuzzed input: mutated scene files, truncated meshes and images. Every case renders or fails with
 exit code 2 and one line: never a traceback, never a partial output file.
 
-Every run of the suite tries 10,000 cases (about 80 s on this project's 2-core machine; marked slow,
-and CI runs it); RASTER_FUZZ_CASES=N changes the count, and a failure names its seed.
+The full tier tries 10,000 cases: seeds 0..299 in the quick tier, 300..9,999 in the slow test (about
+8 minutes on this project's 2-core machine; CI runs it). RASTER_FUZZ_CASES=N changes the full count,
+and a failure names its seed.
 """
 from __future__ import annotations
 
@@ -21,6 +22,7 @@ from cli.main import main
 
 ROOT = Path(__file__).resolve().parents[1]
 CASES = int(os.environ.get("RASTER_FUZZ_CASES", "10000"))
+QUICK = min(300, CASES)           # the quick tier's seeds; the slow test runs the rest
 
 BASE = {
     "camera": {"eye": [2.5, 1.0, -2.0], "target": [0.0, 0.1, 0.15], "up": [0.0, 1.0, 0.0], "fov": 38.0,
@@ -142,16 +144,25 @@ def one_case(seed: int, tmp: Path, capsys) -> None:
     return code
 
 
-@pytest.mark.slow
-def test_fuzzed_scenes_never_traceback(tmp_path, capsys):
+def fuzz(seeds, tmp_path, capsys):
     outcomes = {0: 0, 2: 0}
-    for seed in range(CASES):
+    for seed in seeds:
         outcomes[one_case(seed, tmp_path, capsys)] += 1
     with capsys.disabled():                     # what was tried, in the test log
-        print(f"\nfuzz: seeds 0..{CASES - 1}: {outcomes[0]} rendered, {outcomes[2]} refused with exit 2, "
-              f"no traceback, no exit 70, nothing left behind")
+        print(f"\nfuzz: seeds {seeds.start}..{seeds.stop - 1}: {outcomes[0]} rendered, {outcomes[2]} refused "
+              f"with exit 2, no traceback, no exit 70, nothing left behind")
     # the generator reaches both sides: some mutants still render, others are refused
-    assert outcomes[0] > CASES // 20 and outcomes[2] > CASES // 4, outcomes
+    assert outcomes[0] > len(seeds) // 20 and outcomes[2] > len(seeds) // 4, outcomes
+
+
+def test_fuzzed_scenes_never_traceback(tmp_path, capsys):
+    fuzz(range(QUICK), tmp_path, capsys)
+
+
+@pytest.mark.slow
+def test_fuzzed_scenes_never_traceback_full_count(tmp_path, capsys):
+    if CASES > QUICK:
+        fuzz(range(QUICK, CASES), tmp_path, capsys)
 
 
 def test_the_unmutated_base_renders(tmp_path, capsys):

@@ -8,12 +8,14 @@ import math
 import os
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 from cli.main import main
 from test_fuzz import document
 
-EXAMPLES = int(os.environ.get("RASTER_GRAMMAR_CASES", "300"))
+EXAMPLES = int(os.environ.get("RASTER_GRAMMAR_CASES", "300"))     # the full tier's documents
+QUICK = min(60, EXAMPLES)       # the quick tier's (hypothesis's own random draws: another 240 in the full tier)
 finite = st.floats(-1e3, 1e3, allow_nan=False)
 extreme = st.sampled_from([0.0, -0.0, 1e-320, 1e308, -1e308, math.inf, -math.inf, math.nan])
 number = st.one_of(finite, finite, finite, extreme, st.integers(-10, 10))
@@ -103,9 +105,19 @@ def scene(draw):
     return maybe(doc, draw)
 
 
-@settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck))
-@given(scene())
-def test_generated_scenes_render_or_fail_in_one_line(tmp_path_factory, doc):
+def test_generated_scenes_render_or_fail_in_one_line(tmp_path_factory):
+    settings(max_examples=QUICK, deadline=None, suppress_health_check=list(HealthCheck))(
+        given(scene())(lambda doc: one_document(tmp_path_factory, doc)))()
+
+
+@pytest.mark.slow
+def test_generated_scenes_render_or_fail_in_one_line_full_count(tmp_path_factory):
+    if EXAMPLES > QUICK:
+        settings(max_examples=EXAMPLES - QUICK, deadline=None, suppress_health_check=list(HealthCheck))(
+            given(scene())(lambda doc: one_document(tmp_path_factory, doc)))()
+
+
+def one_document(tmp_path_factory, doc):
     tmp = tmp_path_factory.mktemp("g")
     (tmp / "m.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
     from test_fuzz_files import image

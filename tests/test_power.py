@@ -21,16 +21,18 @@ def judge(path):
 
 
 def _cases():
+    """Every mutation a check can see (those it cannot are not tests: their reasons are checked
+    below): one of each check's in the quick tier (the i-th check's i-th, so that they differ in kind),
+    the rest in the full tier."""
     out = []
-    for p in CHECKS:
-        j = judge(p)
-        for m in j.mutations():
+    for i, p in enumerate(CHECKS):
+        seen = [m for m in judge(p).mutations() if m.skip is None]
+        for k, m in enumerate(seen):
             out.append(pytest.param(p, m.label, id=f"{p.stem}: {m.label}",
-                                    marks=[pytest.mark.skip(reason=m.skip)] if m.skip else []))
+                                    marks=[] if k == i % len(seen) else [pytest.mark.slow]))
     return out
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("path,label", _cases())
 def test_the_check_catches_the_mutation(path, label):
     j = judge(path)

@@ -80,23 +80,44 @@ def test_rerendered_reference_is_consistent_with_the_stored_one():
     assert (compare.t_sf(np.abs(z), 15) >= level).all(), f"max |z| = {np.abs(z).max():.2f}"
 
 
-@pytest.mark.slow
-def test_thorough_validation_passes(tmp_path, capsys):
+# The quick tier runs the two Mitsuba-rendering tests below on two checks, the full tier on the rest.
+QUICK_CHECKS = [p for p in CHECKS if p.stem in ("cosine_30", "highlight_p100")]
+OTHER_CHECKS = [p for p in CHECKS if p not in QUICK_CHECKS]
+
+
+def thorough(paths, tmp_path, capsys):
     """`raster validate --thorough`: each stored reference agrees with a fresh one of other seeds, the
     rasterizer passes against that one too, and it is converged at four times its spp."""
-    assert main(["validate", "--thorough", "--report", str(tmp_path / "r")]) == 0
+    assert main(["validate", "--thorough", "--report", str(tmp_path / "r"), *map(str, paths)]) == 0
     out = capsys.readouterr().out
-    assert out.count("against a fresh reference (other seeds)") == len(CHECKS)
-    assert "integration error / se at spp 4096" in out
+    assert out.count("against a fresh reference (other seeds)") == len(paths)
+    return out
+
+
+def test_thorough_validation_passes(tmp_path, capsys):
+    thorough(QUICK_CHECKS, tmp_path, capsys)
 
 
 @pytest.mark.slow
-def test_no_false_failures_against_references_rebuilt_with_other_seeds():
-    """Every unmutated check against 2 references rebuilt with other seeds, by validate's statistics and
+def test_thorough_validation_passes_on_the_other_checks(tmp_path, capsys):
+    assert "integration error / se at spp 4096" in thorough(OTHER_CHECKS, tmp_path, capsys)
+
+
+def no_false_failures(paths):
+    """Each unmutated check against 2 references rebuilt with other seeds, by validate's statistics and
     compare's (`raster false-failures --sets 20` runs 20; docs/statistics.md has its figures)."""
-    r = power.false_failures(CHECKS, sets=2, first_seed=7_000_001)
+    r = power.false_failures(paths, sets=2, first_seed=7_000_001)
     failed = {name: f for name, f in r["checks"].items() if f["validate"] or f["compare"]}
-    assert not failed, failed
+    assert len(r["checks"]) == len(paths) and not failed, failed
+
+
+def test_no_false_failures_against_references_rebuilt_with_other_seeds():
+    no_false_failures(QUICK_CHECKS)
+
+
+@pytest.mark.slow
+def test_no_false_failures_against_references_rebuilt_with_other_seeds_other_checks():
+    no_false_failures(OTHER_CHECKS)
 
 
 # --------------------------------------------------------------------------- the store
