@@ -427,7 +427,7 @@ def suite_run(checks, template, fmt, output_format, report_dir, timeout, spp, ju
     report; exits 0 when every check passes, 1 otherwise (a renderer that fails, times out or writes
     no image fails its check), 2 on bad input.
 
-    Example: raster suite run --renderer 'python examples/gl_renderer.py {scene} {out}'
+    Example: raster suite run --renderer '.venv/bin/python examples/gl_renderer.py {scene} {out}'
     """
     from references import store, suite as su, validate as val
     st = store.Store(store_dir)

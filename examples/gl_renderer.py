@@ -1,6 +1,6 @@
 """An OpenGL renderer of the suite's exported scenes, as a user would write one: an example adapter.
 
-    raster suite run --renderer 'python examples/gl_renderer.py {scene} {out}'
+    raster suite run --renderer '.venv/bin/python examples/gl_renderer.py {scene} {out}'
 
 It reads NAME.json, NAME.glb or NAME.obj (`raster suite export`, any one), draws it with moderngl (Mesa's llvmpipe on a machine
 without a GPU) and writes a linear float EXR. Antialiasing by supersampling: the film is drawn
@@ -248,6 +248,27 @@ def draw(scene: dict, folder: Path, k: int, bug: str | None, gl_srgb: bool = Fal
     return big.reshape(H, k, W, k, 4).mean(axis=(1, 3))     # the box filter: each pixel's k x k samples
 
 
+UNAVAILABLE = 69     # EX_UNAVAILABLE: raster suite run stops at once and prints the line, a set-up hint
+
+
+def unavailable() -> str | None:
+    """Why this adapter cannot run here, as one line naming the set-up step; None when it can."""
+    try:
+        import OpenImageIO  # noqa: F401
+    except ImportError:
+        return ("examples/gl_renderer.py needs the project's environment: run it as "
+                "'.venv/bin/python examples/gl_renderer.py' (bash setup.sh makes .venv)")
+    try:
+        import moderngl
+    except ImportError:
+        return "examples/gl_renderer.py needs moderngl and Mesa's EGL: bash setup.sh --bench"
+    try:
+        moderngl.create_context(standalone=True, backend="egl").release()
+    except Exception as e:
+        return f"examples/gl_renderer.py found no OpenGL context ({' '.join(str(e).split())[:120]}): bash setup.sh --bench"
+    return None
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("scene", type=Path, help="NAME.json, NAME.glb or NAME.obj from raster suite export")
@@ -257,6 +278,10 @@ def main(argv=None) -> int:
     ap.add_argument("--gl-srgb", action="store_true",
                     help="let GL decode the sRGB texture (GL_SRGB8): llvmpipe's decoding is up to 2.5%% off")
     a = ap.parse_args(argv)
+    why = unavailable()
+    if why:
+        print(why, file=sys.stderr)
+        return UNAVAILABLE
     import OpenImageIO as oiio
     scene = load(a.scene)
     px = draw(scene, a.scene.parent, a.supersample, a.bug, a.gl_srgb)

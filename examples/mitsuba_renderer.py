@@ -1,6 +1,6 @@
 """Mitsuba 3 as a renderer of the suite's exported scenes: an example adapter.
 
-    raster suite run --renderer 'python examples/mitsuba_renderer.py --spp 64 {scene} {out}'
+    raster suite run --renderer '.venv/bin/python examples/mitsuba_renderer.py --spp 64 {scene} {out}'
 
 It reads NAME.json (`raster suite export`) and builds the Mitsuba scene from it alone: the
 triangles as an mi.Mesh filled from the arrays, the camera from the exported eye, target, up and

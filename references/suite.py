@@ -110,6 +110,12 @@ def read_image(path: Path) -> Rendered:
     return Rendered(rgb, spp if spp and spp > 0 else None, rounding, clipped, 0.0)
 
 
+# A renderer exits with this (EX_UNAVAILABLE) and one line on stderr when it cannot run on this
+# machine at all (a missing optional dependency): suite run stops there with that line, exit 2,
+# rather than failing every check with it (examples/gl_renderer.py does; docs/suite.md).
+UNAVAILABLE = 69
+
+
 def render(template: str, scene_file: Path, out: Path, timeout: float) -> Rendered:
     """Run the renderer on one exported scene; the image it wrote, or why there is none."""
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -130,6 +136,9 @@ def render(template: str, scene_file: Path, out: Path, timeout: float) -> Render
         os.killpg(p.pid, signal.SIGKILL)
         raise
     dt = time.perf_counter() - t0
+    if p.returncode == UNAVAILABLE:        # the renderer cannot run here (a missing dependency): say its line, once
+        line = ((stderr or stdout).strip().splitlines() or [f"exit code {UNAVAILABLE}, no output"])[-1]
+        raise RasterError(f"the renderer cannot run here: {line}", cmd)
     if p.returncode != 0:
         tail = " | ".join((stderr or stdout).strip().splitlines()[-3:])
         return Rendered(None, None, None, None, dt, f"exit code {p.returncode}: {tail or 'no output'}")
