@@ -294,3 +294,22 @@ def test_srgb8_takes_a_channel_slice_of_any_layout():
     wide = rng.random((8, 8, 14))
     view = np.asfortranarray(wide)[..., [0, 1, 2]]
     assert np.array_equal(image.srgb8(view), image.srgb8(np.ascontiguousarray(view)))
+
+
+@pytest.mark.parametrize("missing, hint", [("moderngl", "needs moderngl and Mesa's EGL: bash setup.sh --bench"),
+                                           ("OpenImageIO", "run it as '.venv/bin/python examples/gl_renderer.py'")])
+def test_an_adapter_missing_a_dependency_is_one_hint_before_any_check(missing, hint, tmp_path, capsys):
+    """The GL adapter in an environment without moderngl (or without the project's packages: the
+    system python): it exits 69 with one line naming the set-up step, and suite run stops at its first
+    check with that line and exit 2, judging nothing (no FAIL rows, no report)."""
+    fake = tmp_path / "fake"
+    fake.mkdir()
+    (fake / f"{missing}.py").write_text(f"raise ImportError({'No module named ' + missing!r})\n")
+    renderer = f"PYTHONPATH={fake} {GL} {{scene}} {{out}}"
+    code = main(["suite", "run", "--renderer", renderer, "--report", str(tmp_path / "r")])
+    out = capsys.readouterr()
+    assert code == 2, out.out[:1500]
+    lines = [l for l in out.err.splitlines() if l.strip() and not l.startswith("checks")]   # (the bar's label)
+    assert len(lines) == 1 and "the renderer cannot run here" in lines[0] and hint in lines[0], out.err
+    assert "FAIL" not in out.out and not (tmp_path / "r" / "index.html").exists()
+    assert len(list((tmp_path / "r" / "scenes").glob("*"))) <= 2          # the first check's export only
