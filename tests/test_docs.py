@@ -1,12 +1,16 @@
 """The docs stay true: every generated table equals what its data gives, the README stays a page
-whose links resolve and whose Python snippet runs."""
+whose links resolve, and every code block of README.md and docs/ runs as written."""
 from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import re
 import shutil
+import sys
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -62,17 +66,80 @@ def test_the_readme_is_a_page_and_its_links_resolve():
                 assert (md.parent / link).exists(), f"{md.name}: {link}"
 
 
-def test_the_readme_python_snippet_runs(monkeypatch):
-    """The quick start's library lines, as written (the figure shown to no screen; the two
-    primitive lines given a triangle)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import numpy as np
-    text = (ROOT / "README.md").read_text()
-    code = re.search(r"```python\n(.*?)```", text, re.S).group(1)
-    monkeypatch.chdir(ROOT)
-    env = {"clip_pos": np.array([[-0.5, -0.5, 0, 1], [0.5, -0.5, 0, 1], [0, 0.5, 0, 1]]),
-           "triangles": [[0, 1, 2]], "uv_per_vertex": np.array([[0, 0], [1, 0], [0.5, 1]])}
-    exec(compile(code, "README.md", "exec"), env)
-    assert env["img"].rgb.shape == (512, 512, 3) and env["uv"].shape == (480, 640, 4, 2)
-    assert (env["rast"].triangle > 0).sum() > 1000
+# ---------------------------------------------------------------- every code block runs as written
+# Each ```bash and ```python block of README.md and docs/*.md runs, as written, in a copy of the
+# checkout (its .venv the real one, RASTER_STORE a copy of the store, so that nothing here changes).
+# The HTML comment on the line above a block may say
+#     <!-- docs-test: slow -->              the full tier runs it (it takes more than a few seconds)
+#     <!-- docs-test: skip: REASON -->      it cannot run here (other machines, a GPU, an hour): no test
+MARK = re.compile(r"<!-- docs-test: (slow|skip: ([^>]*\S)) -->\s*$")
+BLOCK = re.compile(r"^```(bash|python)\n(.*?)^```", re.S | re.M)
+
+
+def blocks():
+    out = []
+    for md in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]:
+        text = md.read_text()
+        for k, m in enumerate(BLOCK.finditer(text)):
+            line = text.count("\n", 0, m.start()) + 1
+            above = text[:m.start()].rstrip("\n").rsplit("\n", 1)[-1]
+            mark = MARK.search(above)
+            marks = []
+            if mark and mark.group(1) == "slow":
+                marks = [pytest.mark.slow]
+            elif mark:
+                continue             # not a test: it cannot run here, and its mark says why
+            else:
+                assert "docs-test" not in above, f"{md.name}:{line}: a docs-test mark this test cannot read: {above}"
+            out.append(pytest.param(m.group(1), m.group(2), id=f"{md.relative_to(ROOT)}:{line}", marks=marks))
+    return out
+
+
+@pytest.fixture(scope="module")
+def checkout(tmp_path_factory):
+    """A copy of the tracked files, with this checkout's .venv and a store of its own."""
+    import subprocess
+    dst = tmp_path_factory.mktemp("checkout")
+    files = subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True, check=True).stdout.split(b"\0")
+    for f in filter(None, files):
+        if (ROOT / f.decode()).is_file():
+            (dst / f.decode()).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(ROOT / f.decode(), dst / f.decode())
+    # .venv: this one's entries, and a set-up stamp of its own newer than the copied pyproject.toml,
+    # so that a block's `bash setup.sh` finds it installed (it would otherwise install the copy,
+    # editable, into this environment)
+    venv = dst / ".venv"
+    venv.mkdir()
+    for entry in Path(sys.prefix).iterdir():
+        if entry.name != ".installed":
+            (venv / entry.name).symlink_to(entry)
+    (venv / ".installed").touch()
+    return dst
+
+
+def installed_from() -> str:
+    """Where this environment imports the project from (outside any checkout's folder)."""
+    import subprocess
+    return subprocess.run([sys.executable, "-c", "import cli; print(cli.__file__)"], cwd="/", capture_output=True,
+                          text=True).stdout.strip()
+
+
+@pytest.mark.parametrize("lang,code", blocks())
+def test_every_code_block_runs_as_written(lang, code, checkout, tmp_path):
+    import os
+    import subprocess
+    store_copy = tmp_path / "store"
+    shutil.copytree(ROOT / "references" / "store", store_copy)
+    env = dict(os.environ, RASTER_STORE=str(store_copy), MPLBACKEND="Agg")
+    if lang == "bash":
+        cmd = ["bash", "-euo", "pipefail", "-c", code]
+    else:
+        cmd = [sys.executable, "-c", code]
+    p = subprocess.run(cmd, cwd=checkout, env=env, capture_output=True, text=True, timeout=1800)
+    if p.returncode and "the renderer cannot run here" in p.stderr:      # the GL adapter without moderngl
+        pytest.skip("needs moderngl and Mesa's EGL: bash setup.sh --bench")
+    assert p.returncode == 0, f"exit {p.returncode}\n{code}\n--- stdout\n{p.stdout[-3000:]}\n--- stderr\n{p.stderr[-3000:]}"
+    assert "Traceback" not in p.stderr, p.stderr[-3000:]
+    if lang == "bash":
+        assert installed_from() == str(ROOT / "cli" / "__init__.py"), "the block re-installed the environment"
+
