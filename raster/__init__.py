@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import importlib
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 # each primitive is its stage's module, callable (primitive.py)
 _PRIMITIVES = ("rasterize", "interpolate", "texture", "shade", "resolve")

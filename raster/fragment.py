@@ -15,6 +15,7 @@ import numpy as np
 
 from . import backend, depth, effects, interpolate, resolve, shade, texture
 from .interpolate import fragments
+from .errors import RasterError
 from .profile import mark
 from .scene import Scene
 
@@ -320,9 +321,14 @@ def stage(T, scene: Scene, g, st, pattern, vis, shader=None, prune: bool = True)
         idx = dr.arange(T.UInt32, W * H)
         pre = per_vertex_and_face(T, scene, g, sh)
         phong_rows(T, scene, st, g)          # before the symbolic region (interpolate.has_rows)
-        colour = dr.if_stmt(args=(idx,), cond=covered,
-                            true_fn=lambda idx: shade_samples(T, scene, g, st, pattern, S, vis, idx, sh, pre=pre),
-                            false_fn=lambda idx: _black(T))
+        try:
+            colour = dr.if_stmt(args=(idx,), cond=covered,
+                                true_fn=lambda idx: shade_samples(T, scene, g, st, pattern, S, vis, idx, sh, pre=pre),
+                                false_fn=lambda idx: _black(T))
+        except RuntimeError as e:          # Dr.Jit wraps what the branch raised: a user shader's error is the user's
+            if isinstance(e.__cause__, RasterError):
+                raise e.__cause__ from None
+            raise
         if dr.width(colour) != W * H:      # coverage a literal False (no triangle left): Dr.Jit took the branch
             colour = dr.zeros(T.Array3f, W * H)                           # not taken alone, width 1
         rgb = colour                  # (interleaved with alpha by the pipeline: backend.rgba)

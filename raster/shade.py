@@ -221,7 +221,32 @@ def user_function(scene: Scene, name: str, key: str, alternatives: str = ""):
     fn = getattr(mod, func, None)
     if not callable(fn):
         raise RasterError(f"{path} has no function {func!r}", where)
-    return fn
+    return _interface_checked(fn, name, where)
+
+
+API = "the 0.x shader interface: docs/api.md"
+# Names the shader interface had and no longer has: what replaces each (docs/api.md, CHANGELOG 0.2.0).
+REMOVED = {("Lights", "point"): "lights.point was removed in 0.2.0: `for l, E in incident(frag, lights)` "
+                                "(raster.shade.incident) yields every light's direction and irradiance",
+           ("Lights", "directional"): "lights.directional was removed in 0.2.0: `for l, E in incident(frag, "
+                                      "lights)` (raster.shade.incident) yields every light's direction and irradiance"}
+INTERFACE = ("Fragment", "Material", "Lights", "Vertex")
+
+
+def _interface_checked(fn, name: str, where: str):
+    """``fn`` as it is, except that reading a name the interface objects do not have (one removed in
+    an earlier version, or misspelt) is a one-line error naming it (exit 2), not an internal error."""
+    @functools.wraps(fn)
+    def call(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except AttributeError as e:
+            kind = type(getattr(e, "obj", None)).__name__
+            if kind not in INTERFACE or not any(a is e.obj for a in args):
+                raise
+            why = REMOVED.get((kind, e.name)) or f"{kind} has no {e.name!r}"
+            raise RasterError(f"{name}: {why} ({API})", where) from None
+    return call
 
 
 @functools.lru_cache(maxsize=32)

@@ -591,3 +591,38 @@ pipeline.render = render
     finally:
         pipeline.render = original
     assert seen == [False] and not backend._EVERYWHERE
+
+
+OLD_SHADER = '''
+import drjit as dr
+
+def shade(frag, mat, lights):
+    out = dr.zeros(type(frag.position), dr.width(frag.depth))
+    for position, intensity in lights.%s:          # the shader interface before 0.2.0
+        out += mat.kd
+    return out
+'''
+
+
+@pytest.mark.parametrize("name, message", [
+    ("point", "lights.point was removed in 0.2.0: `for l, E in incident(frag, lights)`"),
+    ("directional", "lights.directional was removed in 0.2.0"),
+    ("sources", "Lights has no 'sources'")])
+def test_a_shader_written_to_a_name_the_interface_lacks_is_one_line_and_exit_2(tmp_path, capsys, name, message):
+    """A user shader reading a removed name (lights.point, gone in 0.2.0) or one that never existed:
+    exit 2 and one line naming it and docs/api.md, not an internal error (exit 70); no output file."""
+    (tmp_path / "old.py").write_text(OLD_SHADER % name)
+    scene = write(tmp_path, GOOD.replace("spp = 1", 'spp = 1\nshader = "old:shade"'))
+    code, out, err = run(["render", scene, "-o", tmp_path / "o.exr"], tmp_path, capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert message in err and "docs/api.md" in err and "old:shade" in err, err
+    assert not (tmp_path / "o.exr").exists()
+
+
+def test_an_attribute_error_inside_a_shader_of_its_own_making_stays_a_bug(tmp_path, capsys):
+    """Only names read from the interface's objects become exit 2: the shader's own AttributeError
+    (here on a list) is still reported as what it is, exit 70."""
+    (tmp_path / "bad.py").write_text("def shade(frag, mat, lights):\n    return [].nothing\n")
+    scene = write(tmp_path, GOOD.replace("spp = 1", 'spp = 1\nshader = "bad:shade"'))
+    code, _, err = run(["render", scene, "-o", tmp_path / "o.exr"], tmp_path, capsys)
+    assert code == 70 and "internal error" in err, err
