@@ -193,11 +193,12 @@ def reference_check(scenes, store_dir):
     """List the references that are missing or stale (their scene, its files or the harness changed); exit 1 if any."""
     from references import store
     bad = 0
-    for p, look in store.Store(store_dir).status(list(scenes) or None):
+    st = store.Store(store_dir)
+    for p, look in st.status(list(scenes) or None):
         click.echo(f"{look.state:<8} {p}" + ("" if look.state == "ok" else f": {look.message}"))
         bad += look.state != "ok"
     if bad:
-        click.echo(f"{bad} reference(s) to build: raster reference build --overwrite SCENE...")
+        click.echo(f"{bad} reference(s) to build: raster reference build --overwrite{st.option()} SCENE...")
     return 1 if bad else 0
 
 

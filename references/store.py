@@ -168,6 +168,7 @@ class Store:
 
     def __init__(self, folder: str | Path | None = None):
         self.folder = Path(folder or os.environ.get("RASTER_STORE") or STORE)
+        self.given = folder is not None          # named by --store: the commands it suggests name it too
         self.manifest = self.folder / "manifest.json"
 
     def _read(self) -> dict:
@@ -204,7 +205,7 @@ class Store:
         h = identity_hash(doc)
         data = self._read()
         refs = self._references(data)
-        rebuild = f"`raster reference build --overwrite {path}`"
+        rebuild = f"`raster reference build --overwrite{self.option()} {path}`"
         if h in refs and (self.folder / refs[h]["file"]).exists():
             return Lookup("ok", self.folder / refs[h]["file"], refs[h], "ok")
         key = _scene_key(path)
@@ -217,7 +218,11 @@ class Store:
             return Lookup("stale", None, None, f"its reference was built by an older harness (version 2; now "
                           f"{HARNESS_VERSION}): rebuild it with {rebuild}")
         return Lookup("missing", None, None, f"no reference for this scene in {self.folder}: build it with "
-                                             f"`raster reference build {path}`")
+                                             f"`raster reference build{self.option()} {path}`")
+
+    def option(self) -> str:
+        """' --store FOLDER' where this store was named by --store (a command it suggests must use it too)."""
+        return f" --store {self.folder}" if self.given and self.folder.resolve() != STORE.resolve() else ""
 
     def named(self, name: str) -> Path:
         """The reference of the check called ``name`` (its scene's stem, as the manifest records it):

@@ -154,6 +154,14 @@ def test_build_writes_the_reference_and_manifest_and_lookup_follows_the_identity
     assert look.state == "stale" and "lights[0].position" in look.message
     assert f"raster reference build --overwrite {tmp_store}" in look.message
     assert main(["reference", "check", str(tmp_store)]) == 1
+    # a store named by --store: the commands suggested name it too (else they would write the shipped one)
+    other = tmp_store.parent / "other_store"
+    shutil.copytree(st.folder, other)
+    capsys.readouterr()
+    assert main(["reference", "check", "--store", str(other), str(tmp_store)]) == 1
+    out = capsys.readouterr().out
+    assert f"raster reference build --overwrite --store {other} {tmp_store}" in out
+    assert f"raster reference build --overwrite --store {other} SCENE..." in out
 
 
 def test_an_asset_or_the_harness_changing_makes_a_reference_stale(tmp_path, monkeypatch):
