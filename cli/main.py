@@ -642,6 +642,12 @@ def sweep(scene, axes, out_dir, repeats, mitsuba_spp, mitsuba_samplers, schedule
     return 130 if interrupted else 0
 
 
+# bench.workloads.workloads()'s names, here so that --help needs no import of the pipeline (a test
+# keeps the two equal)
+WORKLOADS = ("sphere 81,920", "sphere 327,680", "spot", "bunny", "full-screen quad", "sphere 81,920 4 spp",
+             "sphere 81,920 4x MSAA", "sphere 81,920 8x MSAA", "sphere 81,920 16 spp")
+
+
 @app.command()
 @click.option("--compare-llvmpipe", is_flag=True,
               help="Time the same workloads in OpenGL on Mesa's llvmpipe, with a program specialised to each "
@@ -653,7 +659,8 @@ def sweep(scene, axes, out_dir, repeats, mitsuba_spp, mitsuba_samplers, schedule
 @click.option("--repeats", type=click.IntRange(1, 1000), default=7, show_default=True,
               help="Warm frames timed per workload and phase (median, min and max reported).")
 @click.option("--workload", "names", multiple=True, metavar="NAME",
-              help="Only these workloads (repeatable). [default: all]")
+              help="Only these workloads (repeatable; quote the name): "
+                   + ", ".join(f"'{w}'" for w in WORKLOADS) + ". [default: all]")
 @click.option("--size", "sizes", multiple=True, type=click.Choice(["512", "1024", "1080p"]),
               help="Only these resolutions (repeatable). [default: 512, 1024, 1080p]")
 @click.option("--cold-start", is_flag=True,

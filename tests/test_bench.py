@@ -108,3 +108,13 @@ def test_the_bench_runs_on_a_chosen_backend_and_compares_like_with_like(capsys):
     out, err = capsys.readouterr()
     assert err.count("\n") == 1 and "backend 'cuda' needs an NVIDIA GPU" in err and "Traceback" not in err
     assert out == ""                             # no limit measured, no header: nothing done
+
+
+def test_bench_help_lists_every_workload(capsys):
+    """`raster bench --help` names each workload --workload takes, and only those (cli.main.WORKLOADS
+    is kept beside the help so that it imports no pipeline)."""
+    from cli import main as cli_main
+    assert cli_main.WORKLOADS == tuple(b.workloads())
+    assert cli_main.main(["bench", "--help"]) == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert all(f"'{w}'" in text for w in b.workloads())
