@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from pathlib import Path
 
 import raster
@@ -40,7 +41,21 @@ def frames(n: int = 8, size: int = 256):
     return out
 
 
-def main(argv=None) -> None:
+def no_display() -> str | None:
+    """Why plt.show() would show nothing here (matplotlib fell back to a file-only backend, as it
+    does without a display), or None."""
+    import matplotlib
+    import matplotlib.pyplot  # noqa: F401  (it picks the backend)
+    backend = matplotlib.get_backend().lower()
+    try:
+        from matplotlib.backends import BackendFilter, backend_registry
+        files_only = backend_registry.list_builtin(BackendFilter.NON_INTERACTIVE)
+    except ImportError:          # matplotlib < 3.9
+        files_only = ["agg", "cairo", "pdf", "pgf", "ps", "svg", "template"]
+    return f"matplotlib's backend is {backend!r}" if backend in files_only else None
+
+
+def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=8)
     ap.add_argument("--size", type=int, default=256)
@@ -49,6 +64,10 @@ def main(argv=None) -> None:
     import matplotlib
     if a.out is not None:
         matplotlib.use("Agg")
+    elif why := no_display():       # before the frames render: plt.show() would show nothing
+        print(f"examples/turntable.py: no display to show the turntable on ({why}); "
+              f"write it to a file with --out turntable.png", file=sys.stderr)
+        return 2
     import matplotlib.pyplot as plt
     imgs = frames(a.frames, a.size)
     cols = min(4, len(imgs))
@@ -65,7 +84,8 @@ def main(argv=None) -> None:
         print(f"wrote {a.out}")
     else:
         plt.show()
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
