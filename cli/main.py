@@ -625,7 +625,8 @@ def sweep(scene, axes, out_dir, repeats, mitsuba_spp, mitsuba_samplers, schedule
 
     from references import distributed
     with distributed.cluster(scheduler, workers) as client, \
-            click.progressbar(length=n, label="sweep", show_pos=True, file=sys.stderr) as bar:
+            click.progressbar(length=n, label="sweep", show_pos=True, file=sys.stderr,
+                              hidden=not sys.stderr.isatty()) as bar:     # (else a stray 'sweep' line)
         rows, meta, interrupted = sw.run(scene, parsed, folder, repeats, m_spp, progress=bar.update,
                                          on_row=show, samplers=samplers, client=client,
                                          pool_machines=pool_machines)

@@ -7,6 +7,7 @@ JIT compile of the first render are reported apart, measured side by side in one
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 import csv
 import itertools
@@ -185,11 +186,25 @@ def measure_raster(sc, repeats: int) -> tuple[np.ndarray, dict]:
                      "peak_mb": peak / 2 ** 20}
 
 
+@contextlib.contextmanager
+def errors_only(mi):
+    """Mitsuba's log held to errors: its warning that a sampler rounds the sample count (ldsampler:
+    a square power of two) is known here, the row reports the spp taken, and printed it broke the table."""
+    logger = mi.logger()
+    level = logger.log_level()
+    logger.set_log_level(mi.LogLevel.Error)
+    try:
+        yield
+    finally:
+        logger.set_log_level(level)
+
+
 def spp_taken(sampler: str, spp: int) -> int:
     """The samples per pixel Mitsuba's ``sampler`` takes when asked for ``spp`` (ldsampler takes at least 4)."""
     from . import mitsuba_scene
     mi = mitsuba_scene.set_variant("llvm_ad_rgb")
-    return int(mi.load_dict({"type": sampler, "sample_count": spp}).sample_count())
+    with errors_only(mi):
+        return int(mi.load_dict({"type": sampler, "sample_count": spp}).sample_count())
 
 
 def mitsuba_rows(samplers, mitsuba_spp) -> list[tuple[str, int]]:
@@ -214,7 +229,8 @@ def measure_mitsuba(sc, spp: int, repeats: int, sampler: str = "independent") ->
     ref_sc = copy.deepcopy(sc)
     ref_sc.reference = dict(ref_sc.reference or tables.defaults())
     ref_sc.reference["geometry"] = "mesh"      # the ray-tracing alternative renders the scene's own triangles
-    mscene = mi.load_dict(mitsuba_scene.to_dict(ref_sc, spp, sampler=sampler))
+    with errors_only(mi):
+        mscene = mi.load_dict(mitsuba_scene.to_dict(ref_sc, spp, sampler=sampler))
     # a sampler may take more samples than asked for (ldsampler takes at least 4): report what it took
     spp = int(mscene.sensors()[0].sampler().sample_count())
     dr.set_flag(dr.JitFlag.KernelHistory, True)

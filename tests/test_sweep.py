@@ -116,17 +116,24 @@ def test_interrupt_keeps_the_finished_rows(small_highlight, tmp_path):
     assert interrupted and len(rows) == 2
 
 
-def test_the_command_writes_its_outputs_and_rejects_bad_axes(small_highlight, tmp_path, capsys):
+def test_the_command_writes_its_outputs_and_rejects_bad_axes(small_highlight, tmp_path, capfd):
+    """(Its output is the table alone: no line of Mitsuba's log, which ldsampler's rounding of 1 spp
+    to 4 wrote over it in red, and no progress bar's label off a terminal; capfd sees the C++ log.)"""
     out = tmp_path / "o"
     assert main(["sweep", str(small_highlight), "--axis", "spp=1,4", "--repeats", "1", "--mitsuba-spp", "1,4",
-                 "--mitsuba-samplers", "independent,multijitter", "--out", str(out)]) == 0
-    text = capsys.readouterr().out
-    assert "mitsuba" in text and "Pareto" in text and "best sampler here:" in text
+                 "--mitsuba-samplers", "independent,ldsampler", "--out", str(out)]) == 0
+    got = capfd.readouterr()
+    text = got.out
+    assert "mitsuba" in text and "Pareto" in text and "best sampler here:" in text and "ldsampler" in text
+    lines = text.splitlines()
+    assert lines[0].split()[:2] == ["renderer", "settings"] and lines[-1].startswith("* on the Pareto front"), text
+    assert all(l.split()[0] in ("raster", "mitsuba") for l in lines[1:-1]), text
+    assert got.err == "" and "WARN" not in text, got.err
     assert main(["sweep", str(small_highlight), "--mitsuba-samplers", "sobol"]) == 2
-    assert "unknown sampler 'sobol'" in capsys.readouterr().err
+    assert "unknown sampler 'sobol'" in capfd.readouterr().err
     assert {p.name for p in out.iterdir()} >= {"sweep.csv", "sweep.json", "sweep.png"}
     assert main(["sweep", str(small_highlight), "--axis", "bogus=1"]) == 2
-    assert "unknown axis 'bogus'" in capsys.readouterr().err
+    assert "unknown axis 'bogus'" in capfd.readouterr().err
 
 
 def test_shading_rate_is_an_axis_and_shows_its_accuracy_cost(small_highlight, tmp_path):
