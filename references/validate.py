@@ -373,6 +373,17 @@ def _png(rgb: np.ndarray, path: Path, scale: float = 1.0) -> str:
     return path.name
 
 
+def _scale(rgb: np.ndarray, label: str) -> str:
+    """What an image's pixels and shades stand for: its size and zoom on the page, and its range of
+    values (sRGB-encoded as shown, 1 = white), so that a flat image reads as a number, not a blank."""
+    h, w = rgb.shape[:2]
+    size = f"{w} x {h} px, shown {192 / w:.3g}x"
+    if label in ("difference", "failing"):
+        return size
+    v = np.nan_to_num(np.asarray(rgb, np.float64))
+    return f"{size}; values {v.min():.3g} to {v.max():.3g} (1 = white)"
+
+
 def _false_colour(err: np.ndarray, peak: float) -> np.ndarray:
     """|t - r| on a black-red-yellow-white ramp, 1 = 5% of the image's peak."""
     x = np.clip(err.max(-1) / max(0.05 * peak, 1e-12), 0, 1)[..., None]
@@ -383,6 +394,9 @@ _STYLE = ("body{font:14px sans-serif;margin:2em}table{border-collapse:collapse}t
           "border-bottom:1px solid #ddd;text-align:left}.FAIL{color:#b00;font-weight:bold}.pass{color:#070}"
           "img{image-rendering:pixelated;width:192px;margin:4px}figure{display:inline-block;margin:0;"
           "vertical-align:top}figcaption{font-size:12px;max-width:200px}"
+          # an outline (outside the box: no change to the layout or to a screenshot of the image) so that
+          # an image as white as the page (a cosine check's lit plane) is seen to be there
+          "figure.image img,.slider{outline:1px solid #999}"
           ".slider{position:relative;width:192px;margin:4px}.slider img{position:absolute;left:0;top:0;margin:0}"
           "img.ramp{width:192px;height:12px;margin:4px 4px 0 4px}.legend span{font-size:12px}")
 # the slider: the rasterizer's image over the reference's, clipped at the slider's position
@@ -416,9 +430,10 @@ def report(outcomes: list[Outcome], folder: Path, title: str = "raster validate"
                      f"{html.escape(o.name)}: {'pass' if o.passed else 'FAIL'}</h2>")
         if o.note:
             parts.append(f"<p>{html.escape(o.note)}</p>")
-        parts.append("<table><tr><th>check</th><th>metric</th><th>value</th><th>threshold</th><th></th></tr>")
-        for r in o.rows:
-            parts.append(f"<tr><td>{html.escape(r.check)}</td><td>{html.escape(r.metric)}</td><td>{r.value:.4g}</td>"
+        parts.append("<table><tr><th>metric</th><th>value</th><th>threshold</th><th></th></tr>")
+        for r in o.rows:              # (the heading names the check; a row of another says so)
+            metric = r.metric if r.check == o.name else f"{r.check}: {r.metric}"
+            parts.append(f"<tr><td>{html.escape(metric)}</td><td>{r.value:.4g}</td>"
                          f"<td>{html.escape(r.threshold)}</td><td class='{r.verdict}'>{r.verdict}</td></tr>")
         parts.append("</table><div>")
         peak = max(float(np.nan_to_num(v).max()) for v in o.images.values()) if o.images else 1.0
@@ -434,7 +449,8 @@ def report(outcomes: list[Outcome], folder: Path, title: str = "raster validate"
                 link = ""
             pngs[label] = _png(rgb, folder / f"{stem}.png")
             parts.append(f"<figure class='image'><img src='{pngs[label]}' alt='{html.escape(label)}'>"
-                         f"<figcaption>{html.escape(label)} {link}</figcaption></figure>")
+                         f"<figcaption>{html.escape(label)} {link}<br>{_scale(o.images[label], label)}</figcaption>"
+                         f"</figure>")
             if label == "difference":
                 parts.append(f"<figure class='legend'><img class='ramp' src='{legend}' alt='legend'><br>"
                              f"<span>|{test} - reference|: 0 (black) to {0.05 * peak:.3g} and above (white), "

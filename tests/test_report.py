@@ -96,3 +96,25 @@ def test_the_difference_map_has_a_legend(page):
     assert row[2].max() < 60 and row[-3].min() > 245                  # (the outer pixels meet the page)
     mid = row[len(row) // 3 + 4]
     assert mid[0] > 200 and mid[2] < 60                                 # red a third of the way
+
+
+def test_images_have_an_outline_and_a_scale_and_rows_do_not_repeat_the_check(page, tmp_path):
+    """A flat image as white as the page (the cosine checks' lit plane) still shows where it is (an
+    outline) and what it holds (its size, zoom and range of values); each check's table leaves the
+    name its heading gives out of every row."""
+    white = val.Outcome("cosine_00", [val.Row("cosine_00", "rel MSE", 1e-6, "", None),
+                                      val.Row("fresh", "pixels: max |z|", 2.0, "|z| <= 5.8", True)],
+                        {"rasterizer": np.ones((48, 48, 3), np.float32), "reference": np.ones((48, 48, 3), np.float32)},
+                        True)
+    index = val.report([white], tmp_path)
+    pg = page.context.browser.new_page()    # (the module's browser; its page stays on its report)
+    pg.goto(index.as_uri())
+    img = pg.locator("figure.image img[alt='rasterizer']")
+    assert img.evaluate("i => getComputedStyle(i).outlineStyle") == "solid"
+    assert img.evaluate("i => getComputedStyle(i).outlineColor") != "rgb(255, 255, 255)"
+    caption = pg.locator("figure.image figcaption").first.inner_text()
+    assert "48 x 48 px, shown 4x" in caption and "values 1 to 1 (1 = white)" in caption, caption
+    rows = pg.locator("h2 + table tr").all_inner_texts()
+    pg.close()
+    assert rows[0].split("\t")[0] == "metric" and not any("cosine_00" in r for r in rows), rows
+    assert any(r.startswith("fresh: pixels") for r in rows), rows
