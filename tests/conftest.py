@@ -3,8 +3,8 @@ suite's two tiers and its platform skips (tests/README.md).
 
 Tiers: ``pytest`` runs the quick tier, every test not marked ``slow``; ``pytest -m slow`` runs the
 rest of the full tier, ``pytest --full`` both (CI: the quick tier, then ``-m slow``). A slow test is
-the full-size or full-count complement of a quick one (the fuzz's seeds 300..9,999 beside the quick
-tier's 0..299), never a copy of it, so the two runs together test each case once.
+the full-size or full-count complement of a quick one (the fuzz's seeds 200..9,999 beside the quick
+tier's 0..199), never a copy of it, so the two runs together test each case once.
 """
 from __future__ import annotations
 

@@ -39,8 +39,8 @@ def snapped(tri):
     return np.round(np.asarray(tri) * coverage.ONE) / coverage.ONE
 
 
-@pytest.mark.parametrize("spp", [1, 4, 16])
-@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("seed,spp", [pytest.param(s, n, marks=pytest.mark.slow if (n == 16 and s) else [])
+                                      for s in range(4) for n in (1, 4, 16)])      # 16 spp: seed 0 quick
 def test_single_triangle_covers_exactly_the_samples_inside_it(spp, seed):
     rng = np.random.default_rng(seed)
     tri = snapped(rng.uniform(-8, N + 8, size=(3, 2)) + rng.uniform(0, 1e-3, size=(3, 2)))
@@ -198,8 +198,8 @@ def test_edges_and_vertices_exactly_on_samples_follow_the_fill_rule(spp):
         np.testing.assert_array_equal(counts, expected.astype(counts.dtype), err_msg=str(tri))
 
 
-@pytest.mark.parametrize("spp", [1, 4, 16])
-@pytest.mark.parametrize("seed", [0] + [pytest.param(s, marks=pytest.mark.slow) for s in (1, 2)])  # seed 0 quick
+@pytest.mark.parametrize("seed,spp", [pytest.param(s, n, marks=[] if (s, n) in ((0, 1), (1, 4)) else pytest.mark.slow)
+                                      for s in range(3) for n in (1, 4, 16)])   # two of the nine quick
 def test_the_tiled_pass_and_the_candidate_pass_build_the_same_zbuffer(spp, seed, monkeypatch):
     """Big triangles take a tiled pass (bins of TILE x TILE pixels, trivial reject at the tiles'
     corners, a per-pixel minimum in registers), small ones candidates and an atomic minimum: both
@@ -465,7 +465,7 @@ def test_float32_edge_functions_are_exact_on_narrow_triangles(seed):
         assert (np.array(coverage.narrow(T, st)) == expected).all(), extent
 
 
-@pytest.mark.parametrize("spp", [1, 4])
+@pytest.mark.parametrize("spp", [1, pytest.param(4, marks=pytest.mark.slow)])
 def test_triangles_too_wide_for_float32_edges_take_the_tiled_pass(spp, monkeypatch):
     """A triangle whose box on the film is small but whose vertices reach far beyond it (a vertex
     thousands of pixels off the film, a sliver of 3 rows and 300 pixels) is too wide for the candidate
@@ -635,8 +635,7 @@ def test_row_spans_hold_every_pixel_the_triangle_can_cover(spp, far, float32, mo
     assert wider <= checked // 50                           # and rarely wider at all
 
 
-@pytest.mark.parametrize("spp", [1, 4])
-@pytest.mark.parametrize("far", [False, True])
+@pytest.mark.parametrize("spp,far", [(1, False), (4, False), (1, True), pytest.param(4, True, marks=pytest.mark.slow)])
 def test_band_rows_are_exactly_the_rows_whose_samples_can_meet_the_triangle(spp, far):
     """The candidate pass's rows (coverage.band_rows) against each triangle's exact extent in y: the
     rows of its box whose band of sample heights meets the closed triangle, no row fewer (a covered

@@ -1,7 +1,7 @@
 """Fuzzed input: mutated scene files, truncated meshes and images. Every case renders or fails with
 exit code 2 and one line: never a traceback, never a partial output file.
 
-The full tier tries 10,000 cases: seeds 0..299 in the quick tier, 300..9,999 in the slow test (about
+The full tier tries 10,000 cases: seeds 0..199 in the quick tier, 200..9,999 in the slow test (about
 8 minutes on this project's 2-core machine; CI runs it). RASTER_FUZZ_CASES=N changes the full count,
 and a failure names its seed.
 """
@@ -22,7 +22,7 @@ from cli.main import main
 
 ROOT = Path(__file__).resolve().parents[1]
 CASES = int(os.environ.get("RASTER_FUZZ_CASES", "10000"))
-QUICK = min(300, CASES)           # the quick tier's seeds; the slow test runs the rest
+QUICK = min(200, CASES)           # the quick tier's seeds; the slow test runs the rest
 
 BASE = {
     "camera": {"eye": [2.5, 1.0, -2.0], "target": [0.0, 0.1, 0.15], "up": [0.0, 1.0, 0.0], "fov": 38.0,

@@ -22,14 +22,14 @@ def judge(path):
 
 def _cases():
     """Every mutation a check can see (those it cannot are not tests: their reasons are checked
-    below): one of each check's in the quick tier (the i-th check's i-th, so that they differ in kind),
-    the rest in the full tier."""
+    below): one of every second check's in the quick tier (the i-th check's i-th, so that they differ
+    in kind), the rest in the full tier."""
     out = []
     for i, p in enumerate(CHECKS):
         seen = [m for m in judge(p).mutations() if m.skip is None]
         for k, m in enumerate(seen):
             out.append(pytest.param(p, m.label, id=f"{p.stem}: {m.label}",
-                                    marks=[] if k == i % len(seen) else [pytest.mark.slow]))
+                                    marks=[] if i % 2 == 0 and k == i % len(seen) else [pytest.mark.slow]))
     return out
 
 

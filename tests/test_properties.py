@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 import oracles
@@ -62,13 +63,18 @@ light = st.fixed_dictionaries({"type": st.just("point"),
                                "intensity": st.lists(st.floats(0, 20), min_size=3, max_size=3)})
 
 
-@SETTINGS
-@given(light, light, st.floats(0, 1), st.floats(1, 200))
-def test_superposition_of_random_lights(l1, l2, ks, p):
+def superposition(l1, l2, ks, p):
     objs = [{"shape": "sphere", "subdivisions": 2, "translate": [0, 0, -3.0], "material": {"kd": 0.5, "ks": ks, "p": p}}]
     cam = dict(CANON)
     r = lambda ls: pipeline.render(make_scene(objs, lights=ls, camera=cam, film={"width": N, "height": N})).rgb
     np.testing.assert_allclose(r([l1, l2]), r([l1]) + r([l2]), rtol=1e-5, atol=1e-6)
+
+
+# the two slowest properties: a few examples in the quick tier, the rest of the 25 in the full tier
+LIGHTS = (light, light, st.floats(0, 1), st.floats(1, 200))
+test_superposition_of_random_lights = settings(SETTINGS, max_examples=8)(given(*LIGHTS)(superposition))
+test_superposition_of_random_lights_more_examples = pytest.mark.slow(
+    settings(SETTINGS, max_examples=17)(given(*LIGHTS)(superposition)))
 
 
 @SETTINGS
@@ -87,9 +93,7 @@ def test_translation_and_scale_invariance(offset, s):
     assert np.abs(moved - base).max() <= 1e-5 * base.max()
 
 
-@SETTINGS
-@given(triangles_3d(6), st.randoms(use_true_random=False))
-def test_submission_order_does_not_change_the_image(tris, rnd):
+def submission_order(tris, rnd):
     """The scene's objects (here one triangle each) in any order: the same image, bit for bit."""
     order = list(range(len(tris)))
     rnd.shuffle(order)
@@ -103,3 +107,9 @@ def test_submission_order_does_not_change_the_image(tris, rnd):
     np.testing.assert_array_equal(a.rgb, b.rgb)
     np.testing.assert_array_equal(a.z, b.z)
     np.testing.assert_array_equal(a.aovs["normal"], b.aovs["normal"])
+
+
+ORDERS = (triangles_3d(6), st.randoms(use_true_random=False))
+test_submission_order_does_not_change_the_image = settings(SETTINGS, max_examples=4)(given(*ORDERS)(submission_order))
+test_submission_order_does_not_change_the_image_more_examples = pytest.mark.slow(
+    settings(SETTINGS, max_examples=21)(given(*ORDERS)(submission_order)))

@@ -80,8 +80,8 @@ def test_rerendered_reference_is_consistent_with_the_stored_one():
     assert (compare.t_sf(np.abs(z), 15) >= level).all(), f"max |z| = {np.abs(z).max():.2f}"
 
 
-# The quick tier runs the two Mitsuba-rendering tests below on two checks, the full tier on the rest.
-QUICK_CHECKS = [p for p in CHECKS if p.stem in ("cosine_30", "highlight_p100")]
+# The quick tier runs the two Mitsuba-rendering tests below on one check, the full tier on the rest.
+QUICK_CHECKS = [p for p in CHECKS if p.stem == "cosine_30"]
 OTHER_CHECKS = [p for p in CHECKS if p not in QUICK_CHECKS]
 
 
