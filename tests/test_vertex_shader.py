@@ -161,7 +161,7 @@ def test_a_shader_module_is_imported_once_per_version_of_its_file(tmp_path):
     raster.render(sc)
     from raster import shade
     fn = shade.resolve_shader(sc)
-    assert len(fn.__globals__["N"]) == 2                     # one module, run by both renders
+    assert len(fn.__wrapped__.__globals__["N"]) == 2         # one module, run by both renders (fn: checked, shade.py)
     (tmp_path / "progs.py").write_text("def grey(frag, mat, lights):\n    return type(frag.position)(0.5, 0.5, 0.5)\n")
     st = (tmp_path / "progs.py").stat()
     os.utime(tmp_path / "progs.py", ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
