@@ -38,3 +38,24 @@ def test_a_non_editable_install_validates_its_shipped_checks(tmp_path):
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     n = len(list((ROOT / "scenes" / "checks").glob("*.toml")))
     assert f"{n} of {n} checks pass" in done.stdout and (work / "validate-report" / "index.html").exists()
+
+
+def test_the_package_data_patterns_match_every_shipped_file():
+    """The quick tier's part of the above (which installs and validates): every tracked file under
+    scenes/ and references/store/ matches one of pyproject's package-data patterns for its package
+    (a pattern's '*' stops at a '/', as setuptools' glob does), so the wheel carries it."""
+    import fnmatch
+    import tomllib
+    cfg = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    roots = {"raster_scenes": cfg["package-dir"]["raster_scenes"] + "/", "references": "references/"}
+    files = subprocess.run(["git", "ls-files", "scenes", "references/store"], cwd=ROOT, capture_output=True,
+                           text=True, check=True).stdout.split()
+    assert len(files) > 20
+    missed = []
+    for f in files:
+        package = "raster_scenes" if f.startswith(roots["raster_scenes"]) else "references"
+        rel = f[len(roots[package]):]
+        if not any(fnmatch.fnmatchcase(rel, p) and rel.count("/") == p.count("/")
+                   for p in cfg["package-data"][package]):
+            missed.append(f)
+    assert not missed, f"not shipped by any package-data pattern: {missed}"
