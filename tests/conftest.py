@@ -9,15 +9,12 @@ tier's 0..199), never a copy of it, so the two runs together test each case once
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from raster import geometry, pipeline, scene
 
-
-ROOT = Path(__file__).resolve().parents[1]
 
 # A platform skip, whatever test or fixture raised it, is reported once per cause, naming what
 # enables it: (a word of the skip's reason, the one line said for all of them).
