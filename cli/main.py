@@ -241,11 +241,12 @@ def reference_check(scenes, store_dir):
     """List the references that are missing or stale (their scene, its files or the harness changed); exit 1 if any."""
     from references import store
     bad = 0
-    for p, look in store.Store(store_dir).status(list(scenes) or None):
+    st = store.Store(store_dir)
+    for p, look in st.status(list(scenes) or None):
         click.echo(f"{look.state:<8} {p}" + ("" if look.state == "ok" else f": {look.message}"))
         bad += look.state != "ok"
     if bad:
-        click.echo(f"{bad} reference(s) to build: raster reference build --overwrite SCENE...")
+        click.echo(f"{bad} reference(s) to build: raster reference build --overwrite{st.option()} SCENE...")
     return 1 if bad else 0
 
 
@@ -275,7 +276,11 @@ _CMP_DEFAULTS = Options()
 
 @app.command("compare")
 @click.argument("test", type=click.Path(path_type=Path))
-@click.argument("ref", type=click.Path(path_type=Path))
+@click.argument("ref", type=click.Path(path_type=Path), required=False)
+@click.option("--check", "check", metavar="NAME", default=None,
+              help="Judge TEST against the stored reference of check NAME (e.g. spot; `raster reference check` "
+                   "lists them) instead of a REF file.")
+@STORE_OPTION
 @click.option("--coarse", "coarse", type=click.Path(path_type=Path), default=None,
               help="TEST's renderer at a quarter of the samples: TEST's own integration error is measured from "
                    "it. [default: none, TEST is taken as converged at interior pixels]")
@@ -301,9 +306,10 @@ _CMP_DEFAULTS = Options()
               help="Without standard errors in REF: a pixel warns past this absolute error.")
 @click.option("--failpercent", type=float, default=_CMP_DEFAULTS.failpercent, show_default=True,
               help="Without standard errors in REF: the images fail when more than this % of pixels fail.")
-def compare_cmd(test, ref, coarse, diff_out, as_json, alpha, floor, floor_abs, spread, edge_threshold,
-                edge_fraction, fail_t, warn_t, failpercent):
-    """Compare image TEST against REF (R, G, B channels), with idiff's exit codes.
+def compare_cmd(test, ref, check, store_dir, coarse, diff_out, as_json, alpha, floor, floor_abs, spread,
+                edge_threshold, edge_fraction, fail_t, warn_t, failpercent):
+    """Compare image TEST against REF, or against check NAME's stored reference with --check NAME
+    (R, G, B channels), with idiff's exit codes.
 
     0 pass, 1 warning, 2 failure, 3 size or channel mismatch, 4 file error. NaN or Inf
     in TEST always fails. When REF holds standard errors (a stored reference), the
@@ -313,6 +319,11 @@ def compare_cmd(test, ref, coarse, diff_out, as_json, alpha, floor, floor_abs, s
     """
     import json as json_mod
     from raster import compare as cmp
+    if (ref is None) == (check is None):
+        raise click.UsageError("give REF or --check NAME (one of them)")
+    if check is not None:
+        from references import store
+        ref = store.Store(store_dir).named(check)
     opts = cmp.Options(alpha=alpha, floor=floor, floor_abs=floor_abs, spread=spread, edge_threshold=edge_threshold,
                        edge_fraction=edge_fraction, fail=fail_t, warn=warn_t, failpercent=failpercent)
     try:
@@ -476,7 +487,7 @@ def suite_run(checks, template, fmt, output_format, report_dir, timeout, spp, ju
     report; exits 0 when every check passes, 1 otherwise (a renderer that fails, times out or writes
     no image fails its check), 2 on bad input.
 
-    Example: raster suite run --renderer 'python examples/gl_renderer.py {scene} {out}'
+    Example: raster suite run --renderer '.venv/bin/python examples/gl_renderer.py {scene} {out}'
     """
     from references import store, suite as su, validate as val
     st = store.Store(store_dir)
@@ -781,7 +792,8 @@ def sweep(scene, axes, out_dir, repeats, mitsuba_spp, mitsuba_samplers, schedule
 
     from references import distributed
     with distributed.cluster(scheduler, workers) as client, \
-            click.progressbar(length=n, label="sweep", show_pos=True, file=sys.stderr) as bar:
+            click.progressbar(length=n, label="sweep", show_pos=True, file=sys.stderr,
+                              hidden=not sys.stderr.isatty()) as bar:     # (else a stray 'sweep' line)
         rows, meta, interrupted = sw.run(scene, parsed, folder, repeats, m_spp, progress=bar.update,
                                          on_row=show, samplers=samplers, client=client,
                                          pool_machines=pool_machines)
@@ -798,6 +810,12 @@ def sweep(scene, axes, out_dir, repeats, mitsuba_spp, mitsuba_samplers, schedule
     return 130 if interrupted else 0
 
 
+# bench.workloads.workloads()'s names, here so that --help needs no import of the pipeline (a test
+# keeps the two equal)
+WORKLOADS = ("sphere 81,920", "sphere 327,680", "spot", "bunny", "full-screen quad", "sphere 81,920 4 spp",
+             "sphere 81,920 4x MSAA", "sphere 81,920 8x MSAA", "sphere 81,920 16 spp")
+
+
 @app.command()
 @click.option("--compare-llvmpipe", is_flag=True,
               help="Time the same workloads in OpenGL on Mesa's llvmpipe, with a program specialised to each "
@@ -809,7 +827,8 @@ def sweep(scene, axes, out_dir, repeats, mitsuba_spp, mitsuba_samplers, schedule
 @click.option("--repeats", type=click.IntRange(1, 1000), default=7, show_default=True,
               help="Warm frames timed per workload and phase (median, min and max reported).")
 @click.option("--workload", "names", multiple=True, metavar="NAME",
-              help="Only these workloads (repeatable). [default: all]")
+              help="Only these workloads (repeatable; quote the name): "
+                   + ", ".join(f"'{w}'" for w in WORKLOADS) + ". [default: all]")
 @click.option("--size", "sizes", multiple=True, type=click.Choice(["512", "1024", "1080p"]),
               help="Only these resolutions (repeatable). [default: 512, 1024, 1080p]")
 @click.option("--cold-start", is_flag=True,

@@ -185,6 +185,7 @@ class Store:
 
     def __init__(self, folder: str | Path | None = None):
         self.folder = Path(folder or os.environ.get("RASTER_STORE") or STORE)
+        self.given = folder is not None          # named by --store: the commands it suggests name it too
         self.manifest = self.folder / "manifest.json"
 
     def _read(self) -> dict:
@@ -263,7 +264,7 @@ class Store:
         h = identity_hash(doc)
         data = self._read()
         refs = self._references(data)
-        rebuild = f"`raster reference build --overwrite {path}`"
+        rebuild = f"`raster reference build --overwrite{self.option()} {path}`"
         if h in refs:
             damaged = self.verify(h, refs[h])
             if damaged is None:
@@ -283,7 +284,24 @@ class Store:
             return Lookup("stale", None, None, f"its reference was built by an older harness (version 2; now "
                           f"{HARNESS_VERSION}): rebuild it with {rebuild}")
         return Lookup("missing", None, None, f"no reference for this scene in {self.folder}: build it with "
-                                             f"`raster reference build {path}`")
+                                             f"`raster reference build{self.option()} {path}`")
+
+    def option(self) -> str:
+        """' --store FOLDER' where this store was named by --store (a command it suggests must use it too)."""
+        return f" --store {self.folder}" if self.given and self.folder.resolve() != STORE.resolve() else ""
+
+    def named(self, name: str) -> Path:
+        """The reference of the check called ``name`` (its scene's stem, as the manifest records it):
+        looked up by the shipped check scene's identity where there is one, else by the manifest's name."""
+        scene_path = CHECKS / f"{name}.toml"
+        if scene_path.is_file():
+            return reference(scene_path, store=self)
+        found = [e for e in self.load().values() if e.get("name") == name and (self.folder / e["file"]).exists()]
+        if len(found) != 1:
+            names = sorted({e.get("name", "?") for e in self.load().values()})
+            raise RasterError(f"no check called {name!r} in this store (checks: {', '.join(names) or 'none'})",
+                              str(self.manifest))
+        return self.folder / found[0]["file"]
 
     def status(self, paths: list[Path] | None = None) -> list[tuple[Path, Lookup]]:
         return [(p, self.lookup(p)) for p in (paths or check_scenes())]
