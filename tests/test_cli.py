@@ -620,10 +620,12 @@ def test_a_shader_written_to_a_name_the_interface_lacks_is_one_line_and_exit_2(t
     assert not (tmp_path / "o.exr").exists()
 
 
-def test_an_attribute_error_inside_a_shader_of_its_own_making_stays_a_bug(tmp_path, capsys):
-    """Only names read from the interface's objects become exit 2: the shader's own AttributeError
-    (here on a list) is still reported as what it is, exit 70."""
+def test_an_attribute_error_inside_a_shader_of_its_own_making_is_named_at_its_line(tmp_path, capsys):
+    """A name the interface lacks gets its replacement's hint; the shader's own AttributeError (here on
+    a list) is the user's error too (issue 36): exit 2 at the shader's file and line, without the
+    interface's hint."""
     (tmp_path / "bad.py").write_text("def shade(frag, mat, lights):\n    return [].nothing\n")
     scene = write(tmp_path, GOOD.replace("spp = 1", 'spp = 1\nshader = "bad:shade"'))
     code, _, err = run(["render", scene, "-o", tmp_path / "o.exr"], tmp_path, capsys)
-    assert code == 70 and "internal error" in err, err
+    assert code == 2 and "bad.py:2:" in err and "AttributeError" in err and "docs/api.md" not in err, err
+    assert len(err.strip().splitlines()) == 1, err
