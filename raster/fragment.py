@@ -10,6 +10,8 @@ for MSAA's shading rate, the one sample per pixel and triangle that shades.
 """
 from __future__ import annotations
 
+import inspect
+
 import drjit as dr
 import numpy as np
 
@@ -93,7 +95,7 @@ class Shading:
         what = f"the shader {getattr(self.shader, '__name__', 'program')}"
         out = call_user(self.shader, what, frag, self.material(frag), self.lights)
         if not (dr.is_array_v(out) and dr.size_v(out) == 3 and dr.depth_v(out) == 2):
-            code = getattr(self.shader, "__code__", None)
+            code = getattr(inspect.unwrap(self.shader), "__code__", None)   # (the user's own, not its wrapper's)
             raise RasterError(f"{what} returned {type(out).__name__}, not a colour (an Array3f of the fragments)",
                               f"{code.co_filename}:{code.co_firstlineno}" if code is not None else None)
         return out

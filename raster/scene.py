@@ -439,7 +439,10 @@ def _interface_checked(fn, name: str, where: str):
             if kind not in INTERFACE or not any(a is e.obj for a in args):
                 raise
             why = REMOVED.get((kind, e.name)) or f"{kind} has no {e.name!r}"
-            raise RasterError(f"{name}: {why} ({API})", where) from None
+            # at the line of the user's file that read it (errors.UserCodeError's place), else the scene's key
+            mine = [f for f in traceback.extract_tb(e.__traceback__) if f.filename == fn.__code__.co_filename]
+            at = f"{mine[-1].filename}:{mine[-1].lineno}" if mine else where
+            raise RasterError(f"{name} raised AttributeError: {why} ({API})", at) from None
     return call
 
 

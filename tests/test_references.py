@@ -88,7 +88,7 @@ OTHER_CHECKS = [p for p in CHECKS if p not in QUICK_CHECKS]
 def thorough(paths, tmp_path, capsys):
     """`raster validate --thorough`: each stored reference agrees with a fresh one of other seeds, the
     rasterizer passes against that one too, and it is converged at four times its spp."""
-    assert main(["validate", "--thorough", "--report", str(tmp_path / "r"), *map(str, paths)]) == 0
+    assert main(["validate", "--thorough", "-v", "--report", str(tmp_path / "r"), *map(str, paths)]) == 0
     out = capsys.readouterr().out
     assert out.count("against a fresh reference (other seeds)") == len(paths)
     return out
