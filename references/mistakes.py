@@ -504,9 +504,10 @@ CATALOGUE: list[Mistake] = [
     Mistake("bilinear-for-nearest", "filtering", "the texels are blurred: the scene asks for nearest filtering",
             ("filtering",), "scene", scene_edit(_set_material("filter", "bilinear", only=("nearest",))),
             _filter_is("nearest")),
+    # (as lambda clamped to 0, not as filter = "bilinear": a scene edit of the filter would take the check's
+    # minified-texture judging away with it, and the image is the same: trilinear at lambda 0 is level 0 bilinear)
     Mistake("no-mipmap", "filtering", "the far field aliases: the scene asks for a mip-mapped (trilinear) filter, "
-            "not bilinear on level 0", ("filtering",), "scene",
-            scene_edit(_set_material("filter", "bilinear", only=("trilinear", "anisotropic"))), _mip),
+            "not bilinear on level 0", ("filtering",), "scene", scene_edit(_set_material("lod_bias", -16.0)), _mip),
     Mistake("half-texel", "filtering", "the texture is shifted by half a texel: texel centres are at "
             "(i + 0.5) / W (bilinear weights from u W - 0.5)", ("filtering", "texture"), "patch",
             patch(_half_texel, textures=True), _textured),
@@ -530,19 +531,12 @@ BY_ID = {m.id: m for m in CATALOGUE}
 # The counted mistakes that no check of this project fails yet, and the check each calls for (measured by
 # `raster mistakes`, docs/power.md; tests/test_mistakes.py expects these to fail its every-mistake test)
 NO_CHECK_YET: dict[str, str] = {
-    "near-plane-d3d": "a surface in view between the near plane and twice its distance (a plane the camera "
-                      "looks along, its near end on the film)",
-    "fill-rule-cracks": "shared edges through sample positions (screen-aligned quads whose edges lie on pixel "
-                        "centres), judged for holes",
-    "wrap-clamp": "a texture whose UVs leave [0, 1] under wrap = repeat (every check's UVs stay inside)",
-    "nearest-for-bilinear": "a magnified texture, several pixels a texel (suite run at 16 spp: spot's texels are "
-                            "about a pixel)",
-    "no-mipmap": "a minified texture judged per pixel or per band contrast (horizon judges band means, which "
-                 "every filter keeps)",
-    "lod-coarsest": "a minified texture judged per pixel or per band contrast (in suite run at 16 spp horizon's "
-                    "band means keep the average)",
-    "lod-one-coarse": "a minified texture judged per pixel or per band contrast",
-    "lod-pixel-footprint": "a minified texture judged per pixel or per band contrast",
+    # suite run at 16 spp only (validate catches it on horizon): level-0 bilinear at 16 samples a pixel is an
+    # unbiased estimate of the pixel's area average with the spread the suite's noise model allows any
+    # renderer (s^2 / m), and horizon's contrast window at m = 16 (a regular 4 x 4 grid's own aliasing at
+    # lambda - 1/2) leaves band 3 no upper bound that it passes
+    "no-mipmap": "a minified texture whose level-0 aliasing at 16 samples a pixel exceeds what a regular 4 x 4 "
+                 "grid's trilinear lookup shows (suite run at 16 spp)",
 }
 
 # no mistake: the correct renderer, the scoring's control (every check must pass it in every setting)
