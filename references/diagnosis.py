@@ -16,6 +16,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
+import math
 import os
 from pathlib import Path
 
@@ -88,7 +89,8 @@ def mistake_render(m: M.Mistake, sc, spp: int, cache: bool = True) -> tuple[np.n
             v = copy.deepcopy(s2)
             v.render.spp = n
             out.append(pipeline.render(v).rgb.astype(np.float64))
-    img, err = out[0], out[1] - out[0]
+    with np.errstate(invalid="ignore"):          # (a mistake's NaN pixels stay NaN: diagnose() reads them)
+        img, err = out[0], out[1] - out[0]
     if cache:
         f.parent.mkdir(parents=True, exist_ok=True)
         np.savez_compressed(f, img=img, err=err)
@@ -144,6 +146,12 @@ def diagnose(sc, t: np.ndarray, ref_path: Path, setting: str, spp_test: int | No
             continue
         # a mistake whose image passes against the reference fits any failure equally: it is no diagnosis
         if np.isfinite(img).all() and consistent(img, sc, reference, right, err, "validate", spp)[0]:
+            continue
+        if not np.isfinite(img).all():
+            # a rendering with NaN or Inf judges nothing as a reference: the image fits it where its own
+            # non-finite pixels are the same ones (and then last, as the least specific fit)
+            if np.array_equal(~np.isfinite(img).all(-1), ~np.isfinite(np.asarray(t)).all(-1)):
+                fits.append((math.inf, m))
             continue
         ok, z = consistent(t, sc, reference, img, err, setting, spp_test, rounding)
         if ok:

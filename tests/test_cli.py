@@ -428,7 +428,7 @@ import os, signal, sys
 import raster.pipeline
 def render(*args, **kwargs):
     try:
-        os.kill(os.getpid(), signal.{sig})
+        signal.raise_signal(signal.{sig})
     except BaseException as e:                 # as trimesh's optional imports do
         kept = e
     raise TypeError("unsupported operand type(s) for |: 'ExceptionWrapper' and 'NoneType'")
@@ -450,11 +450,11 @@ def test_a_stopped_command_ends_without_the_teardown(sig, code, tmp_path):
 import atexit, os, signal, sys
 def die():
     signal.signal(signal.SIGINT, signal.SIG_DFL)
-    os.kill(os.getpid(), signal.SIGINT)
+    signal.raise_signal(signal.SIGINT)
 atexit.register(die)
 import raster.pipeline
 def render(*args, **kwargs):
-    os.kill(os.getpid(), signal.{sig})
+    signal.raise_signal(signal.{sig})
 raster.pipeline.render = render
 """
     p = _run_patched(setup, ["render", scene, "-o", tmp_path / "out.exr"], tmp_path)
@@ -489,7 +489,7 @@ m = importlib.import_module({module!r})
 original = getattr(m, {name!r})
 def patched(*args, **kwargs):
     try:
-        os.kill(os.getpid(), signal.{sig})
+        signal.raise_signal(signal.{sig})
     except BaseException:                      # as trimesh's code does
         pass
     return original(*args, **kwargs)
@@ -520,7 +520,7 @@ original = getattr(m, {target[1]!r})
 def patched(*args, **kwargs):
     out = original(*args, **kwargs)
     try:
-        os.kill(os.getpid(), signal.{sig})
+        signal.raise_signal(signal.{sig})
     except BaseException:                      # a library that drops it
         pass
     return out

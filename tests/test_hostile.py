@@ -327,7 +327,7 @@ def test_sighup_during_the_write_leaves_no_temporary(tmp_path):
     scene = write(tmp_path, GOOD)
     (tmp_path / "o.exr").write_bytes(b"before")
     setup = ("import os, signal\nimport raster.image as im\nreal = im.verify_image\n"
-             "def hup(*a, **k):\n    os.kill(os.getpid(), signal.SIGHUP)\n    return real(*a, **k)\n"
+             "def hup(*a, **k):\n    signal.raise_signal(signal.SIGHUP)\n    return real(*a, **k)\n"
              "im.verify_image = hup")
     r = _run_patched(setup, ["render", scene, "-o", tmp_path / "o.exr"], tmp_path)
     assert r.returncode == 129, r.stderr
