@@ -82,6 +82,17 @@ def _uniform(ref, names) -> bool:
     return bool((a == 1).all() and np.ptp(rgb.reshape(-1, 3), axis=0).max() <= 1e-6 * max(float(rgb.max()), 1e-30))
 
 
+def _planar(o) -> bool:
+    """Whether an object's triangles all lie in one plane (then every vertex normal mode gives the face
+    normal: a flat mesh, like clip_wrap's quad)."""
+    from raster import geometry
+    m = geometry.object_mesh(o)
+    P, F = np.asarray(m.positions, np.float64), np.asarray(m.faces)
+    n = np.cross(P[F[:, 1]] - P[F[:, 0]], P[F[:, 2]] - P[F[:, 0]])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    return bool(np.all(np.abs(n @ n[0]) > 1 - 1e-9) and np.allclose((P - P[F[0, 0]]) @ n[0], 0, atol=1e-9))
+
+
 def mutations(sc: scene_mod.Scene, doc: dict, ref=None, names=None) -> list[Mutation]:
     """Every mutation of the issue's list for one check scene, with skip reasons."""
     out = []
@@ -90,6 +101,7 @@ def mutations(sc: scene_mod.Scene, doc: dict, ref=None, names=None) -> list[Muta
     textured = [o for o in objs if o.material.texture is not None]
     specular = direct and any(max(o.material.ks) > 0 for o in objs)
     planes = all(o.shape == "plane" for o in objs)
+    planar = all(o.shape == "plane" or _planar(o) for o in objs)   # every vertex normal mode: the face normal
     uniform = ref is not None and _uniform(ref, names)
     bands = bool((sc.check or {}).get("bands"))     # judged by band means (compare.Options.bands)
 
@@ -181,7 +193,7 @@ def mutations(sc: scene_mod.Scene, doc: dict, ref=None, names=None) -> list[Muta
             continue
         if n == "analytic" and not all(o.shape in ("sphere", "uv_sphere") for o in objs):
             continue
-        why = "a plane's vertex normals are its face normal in every mode" if planes else None
+        why = "a plane's vertex normals are its face normal in every mode" if planar else None
         if all(sc.shading_of(o) == "flat" for o in objs):
             why = "flat shading uses the face normal"
         def edit(d, scale, n=n):

@@ -326,7 +326,9 @@ def test_sighup_during_the_write_leaves_no_temporary(tmp_path):
     from test_cli import _run_patched
     scene = write(tmp_path, GOOD)
     (tmp_path / "o.exr").write_bytes(b"before")
-    setup = ("import os, signal\nimport raster.image as im\nreal = im.verify_image\n"
+    # (SIGHUP at its default, as in a terminal: under nohup it is ignored, and raster then leaves it so)
+    setup = ("import os, signal\nsignal.signal(signal.SIGHUP, signal.SIG_DFL)\nimport raster.image as im\n"
+             "real = im.verify_image\n"
              "def hup(*a, **k):\n    signal.raise_signal(signal.SIGHUP)\n    return real(*a, **k)\n"
              "im.verify_image = hup")
     r = _run_patched(setup, ["render", scene, "-o", tmp_path / "o.exr"], tmp_path)
