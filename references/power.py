@@ -84,7 +84,7 @@ def _uniform(ref, names) -> bool:
 
 def _planar(o) -> bool:
     """Whether an object's triangles all lie in one plane (then every vertex normal mode gives the face
-    normal: a flat mesh, like clip_wrap's quad)."""
+    normal: a flat mesh)."""
     from raster import geometry
     m = geometry.object_mesh(o)
     P, F = np.asarray(m.positions, np.float64), np.asarray(m.faces)
