@@ -531,11 +531,6 @@ BY_ID = {m.id: m for m in CATALOGUE}
 # The counted mistakes that no check of this project fails yet, and the check each calls for (measured by
 # `raster mistakes`, docs/power.md; tests/test_mistakes.py expects these to fail its every-mistake test)
 NO_CHECK_YET: dict[str, str] = {
-    "near-plane-d3d": "a surface in view between the near plane and twice its distance (a card just past the "
-                      "near plane, in front of 2 near far / (far + near))",
-    "fill-rule-cracks": "shared edges through sample positions (a quad whose diagonal runs through the film's "
-                        "centre, on the samples of every regular grid), judged for holes",
-    "wrap-clamp": "a texture whose UVs leave [0, 1] under wrap = repeat (every check's UVs stay inside)",
     # suite run at 16 spp only (validate catches it on horizon): level-0 bilinear at 16 samples a pixel is an
     # unbiased estimate of the pixel's area average with the spread the suite's noise model allows any
     # renderer (s^2 / m), and horizon's contrast window at m = 16 (a regular 4 x 4 grid's own aliasing at

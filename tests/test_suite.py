@@ -166,6 +166,12 @@ def _has_point(sc):
     return any(l.type == "point" for l in sc.lights)
 
 
+def _one_normal(o):
+    """A surface shaded with one normal everywhere (a plane, or a mesh whose vertex normals agree)."""
+    n = np.asarray(geometry.object_mesh(o).normals, np.float64)
+    return o.shape == "plane" or bool(np.all(n @ n[0] > 1 - 1e-9))
+
+
 # Which checks each mistake must fail, from the scenes' physics alone
 EXPECTED = {
     # the reflection vector changes the lobe wherever there is one
@@ -175,7 +181,7 @@ EXPECTED = {
     # per-vertex shading is exact only where the lighting is affine over each triangle: a plane
     # (one normal) under directional light (one l, one E); a point light or a curved surface breaks it;
     # it changes only what the scene shades per sample (phong)
-    "gouraud": lambda sc: (_has_point(sc) or any(o.shape != "plane" for o in sc.objects))
+    "gouraud": lambda sc: (_has_point(sc) or not all(_one_normal(o) for o in sc.objects))
     and any(sc.shading_of(o) == "phong" for o in sc.objects),
 }
 
