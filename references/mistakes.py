@@ -529,15 +529,9 @@ CATALOGUE: list[Mistake] = [
 
 BY_ID = {m.id: m for m in CATALOGUE}
 # The counted mistakes that no check of this project fails yet, and the check each calls for (measured by
-# `raster mistakes`, docs/power.md; tests/test_mistakes.py expects these to fail its every-mistake test)
-NO_CHECK_YET: dict[str, str] = {
-    # suite run at 16 spp only (validate catches it on horizon): level-0 bilinear at 16 samples a pixel is an
-    # unbiased estimate of the pixel's area average with the spread the suite's noise model allows any
-    # renderer (s^2 / m), and horizon's contrast window at m = 16 (a regular 4 x 4 grid's own aliasing at
-    # lambda - 1/2) leaves band 3 no upper bound that it passes
-    "no-mipmap": "a minified texture whose level-0 aliasing at 16 samples a pixel exceeds what a regular 4 x 4 "
-                 "grid's trilinear lookup shows (suite run at 16 spp)",
-}
+# `raster mistakes`, docs/power.md; tests/test_mistakes.py expects these to fail its every-mistake test).
+# None today: clip_wrap took near-plane-d3d, wrap-clamp and fill-rule-cracks, alias no-mipmap at 16 spp.
+NO_CHECK_YET: dict[str, str] = {}
 
 # no mistake: the correct renderer, the scoring's control (every check must pass it in every setting)
 NONE = Mistake("none", "resolve", "no mistake", (), "scene", lambda stack, sc: sc)

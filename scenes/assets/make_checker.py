@@ -2,6 +2,7 @@
 
     python assets/make_checker.py                  # assets/checker.png: 32 x 32, one texel per square
     python assets/make_checker.py 1024 2 assets/checker_horizon.png   # 1024 x 1024, 2-texel squares
+    python assets/make_checker.py 512 1 assets/checker_fine.png       # 512 x 512, one texel per square
 """
 import sys
 
