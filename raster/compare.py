@@ -322,8 +322,12 @@ class Statistics:
         sampling = s ** 2 / max(m or 1, 1)
         self.m, self.sampling = max(m or 1, 1), sampling
         sliver = _local_range(r) / max(n_ref or 1, 1)
+        # and TEST may have caught a sliver with one of its m samples: where a boundary covers f < 1/m of
+        # a pixel, one hit moves it by the contrast / m, a binomial tail that s^2 / m (the normal's
+        # spread, f (1 - f) / m) puts at |z| ~ 1 / sqrt(m f); the pixel's 3x3 range stands for the contrast
+        quantum = _local_range(r) / self.m
         self.sigma2_interior = base + sampling if sampled_interior else base
-        self.sigma2_edge = est + sampling + known + sliver ** 2
+        self.sigma2_edge = est + sampling + known + sliver ** 2 + quantum ** 2
         self.z = (t - r) / np.sqrt(np.where(self.edge[..., None], self.sigma2_edge, self.sigma2_interior) + 1e-300)
         self.nu = self._dof(est)
         self.bands = bands

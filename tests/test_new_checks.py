@@ -99,7 +99,7 @@ def _margin(res: compare.Result) -> float:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["occlusion", "lights", "magnify"])
+@pytest.mark.parametrize("name", ["occlusion", "lights", "magnify", "clip_wrap", "alias"])
 def test_each_new_check_passes_raster_as_it_is(name):
     (out,) = validate.run([CHECKS[name]])
     assert out.passed, out.note
@@ -249,6 +249,53 @@ def test_the_magnified_texture_is_mid_tone_and_magnified():
     assert tomllib.loads(CHECKS["magnify"].read_text())["objects"][0]["material"]["texture"].endswith("mosaic.png")
 
 
+def _pixel_size(sc, depth: float) -> float:
+    """The world size of a pixel at this view depth (the camera's vertical field of view)."""
+    return 2 * depth * np.tan(np.radians(sc.camera.fov) / 2) / sc.film.height
+
+
+def test_the_clip_card_lies_where_opengl_and_direct3d_clip_apart():
+    """clip_wrap's card is past the near plane but in front of 2 n f / (n + f), where GL's clip z turns
+    negative; its edges are off the pixel grid's axes (a regular grid quantises an axis-aligned edge the
+    same way all along it); the quad's UVs leave [0, 1] under repeat; its diagonal runs through the film's
+    centre at 45 degrees (on a sample of every regular grid's pixels along it)."""
+    sc = validate.check_scene(CHECKS["clip_wrap"])
+    quad, card = sc.objects
+    eye, target = np.array(sc.camera.eye), np.array(sc.camera.target)
+    view = (target - eye) / np.linalg.norm(target - eye)
+    depth_ = float((np.array(card.translate) - eye) @ view)
+    n, f = sc.camera.near, sc.camera.far
+    assert n < depth_ < 2 * n * f / (n + f)
+    assert card.rotate[2] % 90 != 0
+    from raster import geometry
+    m = geometry.object_mesh(quad)
+    assert m.uv.min() < 0 and m.uv.max() > 1 and quad.material.wrap == "repeat"
+    diagonal = m.positions[m.faces[0]][[0, 2]]                     # the edge both triangles share
+    assert np.allclose(diagonal[:, 0], diagonal[:, 1]) and np.allclose(diagonal.sum(0), 0)
+    assert sc.film.width == sc.film.height and np.allclose(eye[:2], 0) and np.allclose(target[:2], 0)
+    half = float(np.abs(m.positions[:, 0]).max())
+    assert half > np.linalg.norm(eye) * np.tan(np.radians(sc.camera.fov) / 2)   # the quad fills the film
+
+
+def test_the_alias_board_aliases_at_16_samples_and_resolves_at_the_checks_own():
+    """alias's texels are 0.15 pixels wide (a board period of 0.3 pixels beats against the 16-sample
+    pattern: numpy over D3D's pattern gives 2.6 times an unbiased renderer's variance at 0.14 to 0.17);
+    at 16 spp a sample's footprint (1/4 pixel) reads levels 0 and 1, and level 1 of one-texel squares
+    is their mean; at the check's spp the samples are under half a texel apart."""
+    sc = validate.check_scene(CHECKS["alias"])
+    (plane,) = sc.objects
+    from raster import image
+    tex = image.read(plane.material.texture)[0]
+    assert tex.shape[:2] == (512, 512) and set(np.unique(tex[..., 0])) == {0.0, 1.0}
+    assert (tex[::2, ::2, 0] == tex[1::2, 1::2, 0]).all() and (tex[::2, ::2, 0] != tex[1::2, ::2, 0]).all()
+    texel = plane.size / 512 / _pixel_size(sc, float(np.linalg.norm(sc.camera.eye)))
+    assert 0.14 < texel < 0.17
+    lam16 = np.log2((1 / 4) / texel)
+    assert 0 < lam16 < 1 and plane.material.filter == "trilinear"
+    assert 1 / np.sqrt(sc.render.spp) < texel / 2
+    assert plane.size / 2 > np.linalg.norm(sc.camera.eye) * np.tan(np.radians(sc.camera.fov) / 2)
+
+
 # --------------------------------------------------------------------------- the edge rule knows m
 def _edge_image(rng, m: int, how: str, n: int = 48):
     """A reference with an interior half (uniform) and an edge half (cut pixels: a boundary of contrast
@@ -293,6 +340,24 @@ def test_the_edge_limit_is_derived_from_the_samples_per_pixel():
                           {"raster:batches": 64, "raster:spp": 64}, test_meta={"raster:spp": 16})
     assert any(x.family == "excess" and "edges" in x.name and not x.passed for x in res.tests)
     assert _edges_past(t, ref, 1).passed
+
+
+def test_one_sample_on_a_sliver_is_no_edge_failure():
+    """A corner pixel a boundary covers by f = 1/2000: an unbiased 16-sample renderer's one hit there
+    (probability 16 f) moves it by 1/16, |z| = 11 under the normal's s^2 / m. The sample's own quantum
+    (the contrast / m) is in an edge pixel's sigma: that passes, and an unresolved edge still fails."""
+    rng = np.random.default_rng(5)
+    t, ref = _edge_image(rng, 16, "unbiased")
+    ref[-1, 5, :3], ref[-1, 5, 7:10] = 0.0005, np.sqrt(0.0005 * 0.9995)
+    t[-1, 5] = 1 / 16
+    res = compare.compare(t, list("RGB"), ref, store.CHANNELS, compare.Options(),
+                          {"raster:batches": 64, "raster:spp": 64}, test_meta={"raster:spp": 16})
+    edges = next(x for x in res.tests if x.name == "edges: max |z|")
+    assert edges.passed, edges                       # 11.1 without the quantum
+    t, ref = _edge_image(rng, 16, "unresolved")
+    res = compare.compare(t, list("RGB"), ref, store.CHANNELS, compare.Options(),
+                          {"raster:batches": 64, "raster:spp": 64}, test_meta={"raster:spp": 16})
+    assert res.status > compare.WARN
 
 
 @pytest.mark.slow
