@@ -107,6 +107,43 @@ CANON = {"eye": [0.0, 0.0, 0.0], "target": [0.0, 0.0, -1.0], "up": [0.0, 1.0, 0.
          "near": 0.1, "far": 100.0}
 
 
+def sphere_scene(width: int, subdivisions: int, **render) -> scene.Scene:
+    """The memory tests' scene: a Blinn-Phong sphere under a point and an ambient light, width^2 pixels."""
+    return make_scene([{"shape": "sphere", "subdivisions": subdivisions, "material": {"ks": 0.5}}],
+                      lights=[{"type": "point", "position": [2, 2, 2]}, {"type": "ambient"}],
+                      film={"width": width, "height": width}, render=render)
+
+
+def render_peak(sc: scene.Scene, precision: str = "single", aovs=()) -> tuple[int, geometry.Mesh]:
+    """(bytes, mesh): Dr.Jit's watermark of a warm render of ``sc`` on llvm, over what the process
+    kept alive before it, and the scene's first mesh. The malloc cache is flushed first (else the
+    watermark counts freed blocks), and the mesh is uploaded again, as a first render does."""
+    import drjit as dr
+    from raster import backend
+    T = backend.get("llvm", precision)
+    pipeline.render(sc, aovs=aovs)
+    m = geometry.object_mesh(sc.objects[0])
+    m.__dict__["_device"].clear()
+    dr.sync_thread()
+    dr.flush_malloc_cache()
+    dr.detail.malloc_clear_statistics()
+    baseline = dr.detail.malloc_watermark(T.backend)
+    pipeline.render(sc, aovs=aovs)
+    return dr.detail.malloc_watermark(T.backend) - baseline, m
+
+
+@pytest.fixture
+def tiny_store(tmp_path, monkeypatch):
+    """A store in tmp_path (RASTER_STORE) and a tiny check scene beside it: 12 x 10, one point light,
+    a sphere of one subdivision, its reference 4 spp x 8 batches."""
+    monkeypatch.setenv("RASTER_STORE", str(tmp_path / "store"))
+    src = tmp_path / "tiny.toml"
+    src.write_text('[film]\nwidth = 12\nheight = 10\n[render]\nspp = 16\n[[lights]]\ntype = "point"\n'
+                   'position = [1, 2, 3]\n[[objects]]\nshape = "sphere"\nsubdivisions = 1\n'
+                   '[reference]\nspp = 4\nbatches = 8\n[check]\nkind = "image"\n')
+    return src
+
+
 def screen_to_world(sx, sy, n: int, depth: float = 1.0):
     """World point at view depth ``depth`` seen at screen position (sx, sy) of an n x n film."""
     x = (2.0 * np.asarray(sx, float) / n - 1.0) * depth

@@ -10,7 +10,7 @@ import pytest
 import oracles
 from raster import geometry, pipeline, resources
 from raster.errors import RasterError
-from conftest import CANON, canon_scene, flat_mesh, make_scene, plane_hits
+from conftest import CANON, canon_scene, flat_mesh, make_scene, plane_hits, render_peak, sphere_scene
 
 N = 48
 
@@ -315,22 +315,8 @@ def test_memory_estimate_matches_the_measured_peak(width, spp, subdivisions, pre
     first, or the watermark counts freed blocks): never under (it under-counted by 1.8x at 512^2, 16
     spp and 1024^2, 4 spp, and by 2.0x with every AOV at 1 spp), and not so far over that it refuses
     renders that fit."""
-    import drjit as dr
-    from raster import backend
-    sc = make_scene([{"shape": "sphere", "subdivisions": subdivisions, "material": {"ks": 0.5}}],
-                    lights=[{"type": "point", "position": [2, 2, 2]}, {"type": "ambient"}],
-                    film={"width": width, "height": width},
-                    render={"spp": spp, "precision": precision, "shading_rate": rate})
-    T = backend.get("llvm", precision)
-    pipeline.render(sc, aovs=aovs)
-    m = geometry.object_mesh(sc.objects[0])
-    m.__dict__["_device"].clear()       # the measured render uploads the mesh again, as its first render did
-    dr.sync_thread()
-    dr.flush_malloc_cache()
-    dr.detail.malloc_clear_statistics()
-    baseline = dr.detail.malloc_watermark(T.backend)     # what other tests keep alive in this process
-    pipeline.render(sc, aovs=aovs)
-    peak = dr.detail.malloc_watermark(T.backend) - baseline
+    sc = sphere_scene(width, subdivisions, spp=spp, precision=precision, shading_rate=rate)
+    peak, m = render_peak(sc, precision, aovs)
     est = resources.estimate(len(m.positions), len(m.faces), width, width, spp + (spp > 1), precision == "double",
                              sum(pipeline.AOV_CHANNELS[a] for a in aovs), rate == "pixel")
     assert 1.0 <= est["total"] / peak <= 1.5, f"estimate {est['total'] / 2**20:.1f} MiB, peak {peak / 2**20:.1f} MiB"

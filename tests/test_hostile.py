@@ -261,13 +261,8 @@ def test_a_signal_while_the_store_commits_leaves_it_consistent(tmp_path, monkeyp
 
 
 @pytest.fixture
-def tiny(tmp_path, monkeypatch):
-    monkeypatch.setenv("RASTER_STORE", str(tmp_path / "store"))
-    src = tmp_path / "tiny.toml"
-    src.write_text('[film]\nwidth = 12\nheight = 10\n[render]\nspp = 16\n[[lights]]\ntype = "point"\n'
-                   'position = [1, 2, 3]\n[[objects]]\nshape = "sphere"\nsubdivisions = 1\n'
-                   '[reference]\nspp = 4\nbatches = 8\n[check]\nkind = "image"\n')
-    return src
+def tiny(tiny_store):
+    return tiny_store
 
 
 def test_a_signal_during_the_builds_commit_says_what_was_written(tiny, monkeypatch, capsys):
@@ -419,22 +414,8 @@ def test_memory_estimate_covers_a_large_texture(filt, tmp_path):
 def test_memory_estimate_covers_a_large_mesh():
     """The same bound for a large mesh (327,680 triangles at 256^2, 1 spp), against Dr.Jit's own
     watermark (as tests/test_hard_cases.py measures it): 1.22 here."""
-    import drjit as dr
-    from raster import backend, geometry, pipeline
-    from conftest import make_scene
-    sc = make_scene([{"shape": "sphere", "subdivisions": 7, "material": {"ks": 0.5}}],
-                    lights=[{"type": "point", "position": [2, 2, 2]}, {"type": "ambient"}],
-                    film={"width": 256, "height": 256}, render={"spp": 1})
-    T = backend.get("llvm", "single")
-    pipeline.render(sc)
-    m = geometry.object_mesh(sc.objects[0])
-    m.__dict__["_device"].clear()
-    dr.sync_thread()
-    dr.flush_malloc_cache()
-    dr.detail.malloc_clear_statistics()
-    base = dr.detail.malloc_watermark(T.backend)
-    pipeline.render(sc)
-    peak = dr.detail.malloc_watermark(T.backend) - base
+    from conftest import render_peak, sphere_scene
+    peak, m = render_peak(sphere_scene(256, 7, spp=1))
     est = resources.estimate(len(m.positions), len(m.faces), 256, 256, 1, False)["total"]
     assert 1.0 <= est / peak <= 1.25, f"estimate {est / 2**20:.1f} MiB, peak {peak / 2**20:.1f} MiB"
 

@@ -122,13 +122,8 @@ def test_no_false_failures_against_references_rebuilt_with_other_seeds_other_che
 
 # --------------------------------------------------------------------------- the store
 @pytest.fixture
-def tmp_store(tmp_path, monkeypatch):
-    monkeypatch.setenv("RASTER_STORE", str(tmp_path / "store"))
-    src = tmp_path / "tiny.toml"
-    src.write_text('[film]\nwidth = 12\nheight = 10\n[render]\nspp = 16\n[[lights]]\ntype = "point"\n'
-                   'position = [1, 2, 3]\n[[objects]]\nshape = "sphere"\nsubdivisions = 1\n'
-                   '[reference]\nspp = 4\nbatches = 8\n[check]\nkind = "image"\n')
-    return src
+def tmp_store(tiny_store):
+    return tiny_store
 
 
 def test_build_writes_the_reference_and_manifest_and_lookup_follows_the_identity(tmp_store, capsys):
