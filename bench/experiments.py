@@ -11,6 +11,7 @@
     python -m bench.experiments toggle raster.setup.PACKED|raster.depth.PACKED|raster.depth.TRIVIAL_ACCEPT|raster.fragment.MASKED|raster.depth.MATRIX_BINS|raster.setup.SCREEN_ROWS|raster.resolve.PACKETS|... "WORKLOAD|..." [--size 1024] [--z]
     python -m bench.experiments cold-stages [--runs 8] [--scene scenes/spot.toml]
     python -m bench.experiments coverage-samples "WORKLOAD|..." [--size 1024] [--repeats 5] [--error-size 256]
+    python -m bench.experiments coverage-vs-gl "WORKLOAD|..." [--size 1024] [--repeats 5] [--error-size 256]
 
 Each prints medians; compare variants run one after the other, in one sitting (these machines are
 noisy). A variant that changes the pipeline (noedge, noatomic, f32, width 8) does so by patching it
@@ -416,6 +417,64 @@ def coverage_samples(names: str, size: str = "1024", repeats: int = 5, error_siz
             print(f"  {v:<12} silhouettes {sil}  inside {d[inside].mean():.2e}")
 
 
+GL_VARIANTS = {"GL 4x MSAA": {"spp": 4, "shading_rate": "pixel"}, "4x MSAA": {"spp": 4, "shading_rate": "pixel"},
+               "coverage 16": {"spp": 1, "coverage_samples": 16}, "coverage 64": {"spp": 1, "coverage_samples": 64}}
+
+
+def coverage_vs_gl(names: str, size: str = "1024", repeats: int = 5, error_size: str = "256") -> None:
+    """Our coverage samples against GL's best antialiasing on llvmpipe, 4x MSAA (its most samples): the
+    frame of each, interleaved frame by frame (warm medians; GL's program as bench.llvmpipe writes it,
+    RGBA32F read back, as ours), each as a multiple of GL's; then, at ``error_size``, each one's mean
+    |error| against a 1024-spp render shaded per sample, at the silhouettes (0 < A < 1) and inside."""
+    import numpy as np
+    from bench.llvmpipe import LLVMpipe
+    gl = LLVMpipe()
+
+    def scene(n, dims, settings):
+        sc = b.make(b.workloads()[n][0], dims, 1)
+        for key, value in settings.items():
+            setattr(sc.render, key, value)
+        return sc
+
+    def frames(n, dims):
+        out = {}
+        for v, r in GL_VARIANTS.items():
+            sc = scene(n, dims, r)
+            if v.startswith("GL"):
+                prep = gl.prepare(sc)
+                out[v] = lambda prep=prep: gl.render(prep)
+            else:
+                out[v] = lambda sc=sc: pipeline.render(sc, kernel_stats=False, z=False).rgb
+        return out
+
+    for n in names.split("|"):
+        if repeats:
+            f = frames(n, b.SIZES.get(size) or (int(size), int(size)))
+            for g in f.values():
+                g()                                                      # compiled (and warm) first
+            ts = {v: [] for v in f}
+            for _ in range(repeats):
+                for v, g in f.items():
+                    dr.sync_thread()
+                    t0 = time.perf_counter()
+                    g()
+                    ts[v].append(time.perf_counter() - t0)
+            base = statistics.median(ts["GL 4x MSAA"])
+            print(f"{n} at {size}, RGBA frame, median of {repeats} warm frames interleaved ({gl.renderer}):")
+            for v, t in ts.items():
+                m = statistics.median(t)
+                print(f"  {v:<12} {1e3 * m:9.1f} ms (min {1e3 * min(t):8.1f})  {m / base:6.2f}x GL 4x MSAA")
+        dims = b.SIZES.get(error_size) or (int(error_size), int(error_size))
+        ref = pipeline.render(scene(n, dims, {"spp": 1024}), z=False)
+        edge, inside = (ref.alpha > 0) & (ref.alpha < 1), ref.alpha == 1
+        print(f"{n} at {error_size}: mean |error| against 1024 spp shaded per sample "
+              f"({int(edge.sum())} silhouette pixels):")
+        for v, g in frames(n, dims).items():
+            img = np.asarray(g())[..., :3]
+            d = np.abs(img - ref.rgb)
+            print(f"  {v:<12} silhouettes {d[edge].mean():.2e}  inside {d[inside].mean():.2e}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="what", required=True)
@@ -436,6 +495,8 @@ def main() -> None:
     t.add_argument("names"); t.add_argument("--size", default="1024"); t.add_argument("--repeats", type=int, default=15)
     v = sub.add_parser("coverage-samples"); v.add_argument("names"); v.add_argument("--size", default="1024")
     v.add_argument("--repeats", type=int, default=5); v.add_argument("--error-size", default="256")
+    q = sub.add_parser("coverage-vs-gl"); q.add_argument("names"); q.add_argument("--size", default="1024")
+    q.add_argument("--repeats", type=int, default=5); q.add_argument("--error-size", default="256")
     k = sub.add_parser("cold-stages"); k.add_argument("--runs", type=int, default=8)
     k.add_argument("--scene", default="scenes/spot.toml")
     a = ap.parse_args()
@@ -459,6 +520,8 @@ def main() -> None:
         gathers()
     elif a.what == "coverage-samples":
         coverage_samples(a.names, a.size, a.repeats, a.error_size)
+    elif a.what == "coverage-vs-gl":
+        coverage_vs_gl(a.names, a.size, a.repeats, a.error_size)
     elif a.what == "stores":
         stores(a.counts)
     else:
