@@ -245,6 +245,20 @@ class Judge:
     def mutations(self) -> list[Mutation]:
         return mutations(self.sc, self.doc, self.ref, self.names)
 
+    def unseen(self, m: Mutation) -> str | None:
+        """Why a texture filter's mutation cannot show here, found by rendering (so not in mutations(),
+        which decides from the scene alone): it gives the check's image bit for bit, as trilinear does
+        at a spp whose samples all read level 0 (their footprint under a texel). None: it shows."""
+        if m.param != "filter" or m.skip is not None:
+            return m.skip
+        from raster import pipeline
+        a = pipeline.render(self.sc, z=False)
+        b = pipeline.render(validate.check_scene(self.write(m)), z=False)
+        if np.array_equal(a.rgb, b.rgb) and np.array_equal(a.alpha, b.alpha):
+            return "the same image bit for bit at the check's spp: every sample's footprint is under a texel, " \
+                   "so the mip-map reads level 0"
+        return None
+
     def write(self, m: Mutation, scale: float = 1.0) -> Path:
         import tomli_w
         d = copy.deepcopy(self.doc)
@@ -294,9 +308,11 @@ def table(paths: list[Path], progress=None, ref_store: store.Store | None = None
         for m in j.mutations():
             by_param.setdefault(m.param, []).append(m)
         for param, ms in by_param.items():
-            if ms[0].skip:
-                rows.append({"check": j.sc.name, "param": param, "skip": ms[0].skip})
+            why = [j.unseen(m) for m in ms]
+            if all(why):
+                rows.append({"check": j.sc.name, "param": param, "skip": why[0]})
                 continue
+            ms = [m for m, w in zip(ms, why) if not w]
             caught = all(not any(v for k, v in j.verdicts(m).items() if k != "reasons") for m in ms)
             row = {"check": j.sc.name, "param": param, "size": ms[0].size, "unit": ms[0].unit, "caught": caught,
                    "mutations": [m.label for m in ms]}

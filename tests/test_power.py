@@ -37,6 +37,9 @@ def _cases():
 def test_the_check_catches_the_mutation(path, label):
     j = judge(path)
     (m,) = [m for m in j.mutations() if m.label == label]
+    why = j.unseen(m)
+    if why:
+        pytest.skip(f"cannot show in {path.stem}: {why}")
     v = j.verdicts(m)
     assert not v["validate"] and not v["compare"], f"passed: validate {v['validate']}, compare {v['compare']}"
 
@@ -65,3 +68,14 @@ def test_the_command_line_fails_a_mutated_scene(tmp_path, capsys):
         assert main(["render", str(scene_path), "-o", str(exr)]) == 0
         assert main(["compare", str(exr), str(j.ref_path)]) == code
     assert "FAILURE" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_a_filter_mutation_that_renders_the_same_image_cannot_show():
+    """alias at 4096 spp: its samples read level 0 only, so bilinear for trilinear is the same image bit
+    for bit (not counted), where nearest differs (counted, and caught)."""
+    j = judge(store.CHECKS / "alias.toml")
+    by = {m.label: m for m in j.mutations()}
+    assert "level 0" in j.unseen(by["filter bilinear"])
+    assert j.unseen(by["filter nearest"]) is None
+    assert not any(v for k, v in j.verdicts(by["filter nearest"]).items() if k != "reasons")
