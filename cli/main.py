@@ -724,7 +724,8 @@ def false_failures(checks, sets, json_out):
 @click.option("--axis", "axes", multiple=True, metavar="NAME=V1,V2,...",
               help="A setting to sweep, repeatable; their product is swept. Names: spp, shading, tessellation "
                    "(sphere subdivisions or uv_sphere segments), precision, filter, normals, shading_rate (sample "
-                   "or pixel: MSAA, the shader once per pixel and triangle). NAME alone takes "
+                   "or pixel: MSAA, the shader once per pixel and triangle), coverage_samples (N coverage samples a "
+                   "pixel, the shader once per pixel and visible triangle; 0: off). NAME alone takes "
                    "its standard values. [default: spp, shading and, for spheres, tessellation]")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Folder for sweep.csv, sweep.json and sweep.png. [default: sweep-SCENE]")
