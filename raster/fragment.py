@@ -305,12 +305,12 @@ def coverage_stage(T, scene: Scene, g, st, pattern, vis, sh: Shading):
     shares of the N samples. Returns (rgb, alpha)."""
     W, H, N = scene.film.width, scene.film.height, scene.render.coverage_samples
     S = len(pattern)
-    lead, sx, sy, count, first, K, cov = masks.fragments(T, vis, S, N, W, H, pattern)
-    if dr.width(lead) == 0:
+    if dr.width(vis.keys) == 0:
         return dr.zeros(T.Array3f, W * H), dr.zeros(T.Float, W * H)
-    colour = shade_samples(T, scene, g, st, pattern, S, vis, lead, sh, at=(sx, sy))
+    colour = shade_samples(T, scene, g, st, pattern, S, vis.keys, dr.arange(T.UInt32, dr.width(vis.keys)), sh,
+                           at=(vis.sx, vis.sy))
     mark("shading", colour)
-    rgb, alpha = masks.resolve(T, colour, count, first, K, cov, N)
+    rgb, alpha = masks.resolve(T, colour, vis.count, vis.first, vis.K, vis.covered, N)
     mark("resolve", rgb, alpha)
     return rgb, alpha
 
@@ -336,14 +336,16 @@ def stage(T, scene: Scene, g, st, pattern, vis, shader=None, prune: bool = True)
     """
     W, H, spp = scene.film.width, scene.film.height, scene.render.spp
     S = len(pattern)
+    if scene.render.coverage_samples:
+        # masks.visibility's fragments; the pixel centres' keys (the last slot's) for Z and the AOVs
+        rgb, alpha = coverage_stage(T, scene, g, st, pattern, vis, Shading(T, scene, shader, prune))
+        covered = depth.decode(T, vis.centre)[0] if vis.centre is not None else None
+        return rgb, alpha, covered, dr.zeros(T.UInt32, W * H)
     rgb, alpha = dr.zeros(T.Array3f, W * H), dr.zeros(T.Float, W * H)
     covered, _ = depth.decode(T, vis)
     s = dr.arange(T.UInt32, W * H * S) % S if S > 1 else dr.zeros(T.UInt32, W * H)
     # (set up on the host while the z-buffer's kernels still run)
     sh = Shading(T, scene, shader, prune)
-    if scene.render.coverage_samples:
-        rgb, alpha = coverage_stage(T, scene, g, st, pattern, vis, sh)
-        return rgb, alpha, covered, s
     if S == 1 and MASKED:
         # One lane per pixel, the shading in a branch on coverage: Dr.Jit's LLVM backend skips it for
         # a SIMD packet of 8 row neighbours with none covered. No count of the covered pixels, no

@@ -1,26 +1,30 @@
 """Coverage masks: coverage apart from shading ([render] coverage_samples = N).
 
-The z-buffer decided coverage and depth at N samples a pixel (the exact fixed-point edge functions
-and the top-left rule, depth.py); a pixel's samples that show one triangle are that triangle's
-fragment in the pixel, its mask m (bit k: sample k), of N <= 64 bits. The shader then runs once a
-fragment, not once a sample, and the resolve weights each fragment by its share of the pixel:
+The z-buffer decides coverage and depth at N samples a pixel (the exact fixed-point edge functions
+and the top-left rule); a pixel's samples that show one triangle are that triangle's fragment in the
+pixel, its mask m (bit k: sample k), of N <= 64 bits. The shader then runs once a fragment, not once a
+sample, and the resolve weights each fragment by its share of the pixel:
 
     colour(pixel) = sum_f popcount(m_f) colour_f / N,    A = popcount(m_1 | ... | m_K) / N
 
-Finding a pixel's K fragments takes K + 1 passes over its N keys (pixel_fragments: the first
-uncovered-by-a-found-mask sample leads the next one), where comparing every sample with every
-earlier one (fragment.pixel_rate, MSAA's rate) takes N(N-1)/2 comparisons a pixel. A fragment
-shades where fragment.pixel_rate's leader does: at the centroid of its samples (the pixel centre
-where one triangle covers the pixel, the pattern being centred), with the same sums in the same
-order, so the image is MSAA's at spp = N and shading_rate = "pixel", bit for bit
-(tests/test_coverage_samples.py).
+visibility finds the fragments without a key a sample where it can: a (triangle, pixel) candidate's
+mask is computed in registers, and where a pixel's front faces have disjoint masks and lie wholly in
+front of everything else there (a mesh's inside, a pixel inside one triangle) those masks are its
+fragments. The other pixels (silhouettes over other surfaces) keep MSAA's z-buffer, a 64-bit key a
+sample, in a buffer of theirs alone, and their fragments are found in it in K + 1 passes over its N
+keys (pixel_fragments: the first sample no found mask holds leads the next). A fragment shades at the
+centroid of its samples (the pixel centre where one triangle covers the pixel, the pattern being
+centred), with the sums of fragment.pixel_rate in its order, so the image is MSAA's at spp = N and
+shading_rate = "pixel", bit for bit (tests/test_coverage_samples.py).
 """
 from __future__ import annotations
+
+import dataclasses
 
 import drjit as dr
 import numpy as np
 
-from . import backend, coverage
+from . import backend, coverage, depth, setup
 from .depth import EMPTY
 from .resources import FLOAT64_PAST
 
@@ -85,54 +89,12 @@ def pixel_fragments(T, vis, S: int, N: int, pixels: int):
     return covered, leaders
 
 
-def fragments(T, vis, S: int, N: int, width: int, height: int, pattern: np.ndarray):
-    """The fragments of every pixel, pixel after pixel, each pixel's in the order of their leaders.
-
-    Returns (lead, sx, sy, count, first, K, covered): each fragment's leading sample (an index into
-    ``vis``, as fragment.shade_samples takes), the centroid of its samples (Float64 screen position)
-    and their number; per pixel its first fragment's index, its fragment count K and covered mask."""
-    pixels = width * height
-    covered, leaders = pixel_fragments(T, vis, S, N, pixels)
-    dr.eval(covered, leaders)                # one kernel (lane_count's alone would run the search again)
-    K, total = coverage.lane_count(T, dr.popcnt(leaders))
-    first = T.UInt32(dr.prefix_sum(K))
-    dr.eval(first)
-    if total == 0:
-        z = dr.zeros(T.UInt32, 0)
-        F64 = dr.float64_array_t(T.Float)
-        return z, F64(z), F64(z), z, first, T.UInt32(K), covered
-    # (expand takes items of at least one lane: the pixels with fragments, their K gathered)
-    shown = dr.compress(K > 0)
-    count = T.UInt64(dr.gather(T.UInt64, K, shown))
-    dr.eval(count)
-    owner, i = coverage.expand(T, count, total)
-    pixel = dr.gather(T.UInt32, shown, owner)
-
-    def drop_lowest(n, bits):
-        return n + 1, bits & (bits - 1)
-
-    _, bits = dr.while_loop(state=(dr.zeros(T.UInt32, total), dr.gather(T.UInt64, leaders, pixel)),
-                            cond=lambda n, _: n < i, body=drop_lowest)
-    lead = pixel * S + T.UInt32(dr.tzcnt(bits))              # the fragment's i-th leader
-    tri = _triangle(dr.gather(T.UInt64, vis, lead))
-    # its count and centroid: fragment.pixel_rate's sums, in its order (the same bits)
-    F64 = dr.float64_array_t(T.Float)
-    count, cx, cy = dr.zeros(T.UInt32, total), dr.zeros(F64, total), dr.zeros(F64, total)
-    for k, key in enumerate(_keys(T, vis, pixel, S, N)):
-        same = _triangle(key) == tri
-        count += dr.select(same, 1, 0)
-        cx += dr.select(same, F64(float(pattern[k, 0])), 0.0)
-        cy += dr.select(same, F64(float(pattern[k, 1])), 0.0)
-    c = F64(count)
-    py = pixel // width
-    return lead, F64(pixel - py * width) + cx / c, F64(py) + cy / c, count, first, T.UInt32(K), covered
-
-
 def resolve(T, colour, count, first, K, covered, N: int):
     """Each pixel's colour, sum_f count_f colour_f / N over its K fragments in order (first .. first +
     K - 1), and A = popcount(covered) / N. The sums are resolve.box's over MSAA's leader slots: Float32
     up to FLOAT64_PAST samples, Float64 past them."""
     weighted = colour * T.Float(count)
+    dr.eval(weighted)           # one kernel: the loop's gathers evaluated each channel in a kernel of its own
     wide = N > FLOAT64_PAST
     Acc = dr.float64_array_t(T.Array3f) if wide else T.Array3f
     pixels = dr.width(first)
@@ -146,3 +108,315 @@ def resolve(T, colour, count, first, K, covered, N: int):
     rgb = T.Array3f(total * (1.0 / N))
     alpha = T.Float(dr.popcnt(covered)) * (1.0 / N)
     return rgb, alpha
+
+
+# ---------------------------------------------------------------------------------------------------
+# The z-buffer of coverage samples: fragments from the candidates themselves where a pixel's nearest
+# layer is plain, a key a sample only in the other pixels.
+
+FULL_64 = (1 << 64) - 1
+EMPTY32 = 0xFFFFFFFF
+# the bounds of a candidate's depth over its pixel, widened by this many ulps of Float32 w: the keys
+# at its samples (1/w from the Float64 plane, rounded to Float32, its reciprocal) lie inside them
+ULPS = 4
+# The reductions into per-pixel buffers (candidate lanes in pixel order, a triangle's after another's)
+REDUCE = dr.ReduceMode.Expand
+SAMPLE_REDUCE = dr.ReduceMode.Direct
+
+# Fragments from the candidates where a pixel's nearest layer is plain (off: every pixel through the
+# per-sample keys, as MSAA's z-buffer; for bench.experiments toggle and the test of the two paths)
+LAYERS = True
+
+
+@dataclasses.dataclass
+class Visibility:
+    """visibility's result: the fragments, pixel after pixel, each pixel's in the order of their
+    leaders (the lowest sample of their masks), as fragments' (keys: their triangles, as
+    depth.triangle_at reads them; sx, sy: the centroids of their samples; count: their number; per
+    pixel first, K and covered) and ``centre``: the pixel centres' keys (None without a centre slot)."""
+    keys: object
+    sx: object
+    sy: object
+    count: object
+    first: object
+    K: object
+    covered: object
+    centre: object
+
+
+def _corners(fixed: np.ndarray):
+    """The corners of the samples' extent inside the pixel, fixed point."""
+    xs = (int(fixed[:, 0].min()), int(fixed[:, 0].max()))
+    ys = (int(fixed[:, 1].min()), int(fixed[:, 1].max()))
+    return [(x, y) for x in xs for y in ys]
+
+
+def _mask(T, st, tri, X0, Y0, fixed: np.ndarray, f32: bool):
+    """The mask of the samples ``fixed`` of pixels (X0, Y0) (fixed point) that triangles ``tri`` cover:
+    the edge functions at each (coverage.edges_at: exact in sign and zero, the top-left rule)."""
+    edges = depth.edge_inputs(T, st, tri, f32)
+    m = dr.zeros(T.UInt64, dr.width(tri))
+    for k in range(len(fixed)):
+        inside = coverage.edges_at(edges, X0 + int(fixed[k, 0]), Y0 + int(fixed[k, 1]))[1]
+        m |= dr.select(inside, T.UInt64(1 << k), T.UInt64(0))
+    return m
+
+
+def _grid(fixed: np.ndarray):
+    """The pattern's grid g: the largest power of two, at most 2^12 and at least 2^10, of which every
+    offset is a multiple (2^11 for Direct3D's centred 16 and the 8 x 8 grid's 64), or None."""
+    for g in (1 << 12, 1 << 11, 1 << 10):
+        if not np.any(fixed % g):
+            return g
+    return None
+
+
+def _mask_grid(T, st, tri, X0, Y0, fixed: np.ndarray, g: int):
+    """_mask's bits in Int32, for triangles coverage.narrow holds and offsets on the grid g:
+
+        E(X0 + g i, Y0 + g j) = E0 + g d,   d = dx j - dy i,   E0 = dx (Y0 - ay) - dy (X0 - ax),
+
+    E0 exact in Float64 (products under 2^49), d exact in Int32 (|dx| < 2^24, |i|, |j| <= 2^16 / g), so
+    E > 0 iff d > floor(-E0 / g) and E = 0 iff d = -E0 / g: per sample and edge two integer products
+    and a comparison, where edges_at's exact determinant took seven floating-point operations."""
+    edges = depth.edge_inputs(T, st, tri, True)
+    F64 = dr.float64_array_t(T.Float)
+    tests = []
+    for ax, ay, dx, dy, tl in edges:
+        e0 = dr.fma(F64(dx), F64(Y0 - ay), -(F64(dy) * F64(X0 - ax)))
+        t = -e0 * (1.0 / g)
+        q = dr.floor(t)
+        on = (t == q) & tl & (dr.abs(q) < 2.0 ** 31 - 1)     # (beyond: no d reaches q)
+        q = T.Int32(dr.clip(q, -(2.0 ** 31) + 1, 2.0 ** 31 - 1))
+        tests.append((T.Int32(dx), T.Int32(dy), q, on))
+    m = dr.zeros(T.UInt64, dr.width(tri))
+    for k in range(len(fixed)):
+        i, j = int(fixed[k, 0]) // g, int(fixed[k, 1]) // g
+        inside = T.Bool(True)
+        for dx, dy, q, on in tests:
+            d = dx * j - dy * i
+            inside &= (d > q) | (on & (d == q))
+        m |= dr.select(inside, T.UInt64(1 << k), T.UInt64(0))
+    return m
+
+
+def _bits_w(T, w):
+    return dr.reinterpret_array(T.UInt32, T.Float32(w))
+
+
+def visibility(T, st, width: int, height: int, pattern: np.ndarray, N: int, near: float, far: float,
+               allocated: int = 0, rows=None) -> Visibility:
+    """Coverage and depth at the N samples of ``pattern`` (its first N rows; a last, N + 1st row the
+    pixel centre, for Z and the AOVs), a pixel's visible triangles as fragments with N-bit masks.
+
+    One lane per (triangle, pixel) candidate (coverage.candidates) bounds the triangle's w over the
+    samples' extent from the plane of 1/w at its four corners (affine: its extremes are there), widened
+    by ULPS. Where a pixel's nearest layer G (the candidates whose least w is at most the least of
+    their greatest) has disjoint masks (the exact edge functions at the N samples, in registers), and
+    either nothing else covers the pixel or G covers all N samples and every other candidate lies
+    wholly behind all of G, G's masks are the pixel's fragments: each sample's nearest triangle, as a
+    key a sample would find, with no key written. A mesh's inside is such a pixel (its front triangles
+    share the pixel's samples, the back faces lie behind), and so is a pixel inside one triangle. The
+    others (silhouettes over other surfaces, crossings, triangles that near or far clip) take MSAA's
+    z-buffer, a key a sample and an atomic minimum, in a buffer of theirs alone; their fragments are
+    found in it as pixel_fragments does. Either way a fragment's mask is the samples where its
+    triangle holds the nearest key, so the fragments are MSAA's at spp = N."""
+    S = len(pattern)
+    centre = S > N
+    fixed = coverage.fixed_pattern(pattern)
+    pixels = width * height
+    if len(st) == 0:
+        return _empty(T, pixels, centre)
+    band = coverage.band_rows(T, st, pattern)
+    wide = ~coverage.narrow(T, st)
+    specs = {"coverage": lambda: coverage.row_columns(T, st), "depth": lambda: depth.plane_columns(T, st)}
+    if setup.packed(T):
+        specs["core"] = lambda: setup.core_columns(T, st)
+        if setup.SCREEN_ROWS:
+            specs["screen"] = lambda: setup.screen_columns(T, st)
+    n_wide = dr.count(wide)
+    setup.prepare_rows(T, st, {**specs, **(rows(st) if rows else {})}, (*band, n_wide))
+    f32 = int(n_wide[0]) == 0 if dr.width(n_wide) else True
+    tri, px, py, _ = coverage.candidates(T, st, 1, allocated, samples_per_pixel=S, pattern=pattern, rows=band)
+    if dr.width(tri) == 0:
+        return _empty(T, pixels, centre)
+    pixel = T.UInt32(py) * width + T.UInt32(px)
+    X0, Y0 = T.Int32(px) << setup.SUBPIXEL_BITS, T.Int32(py) << setup.SUBPIXEL_BITS
+    edges, plane = depth.triangle_inputs(T, st, tri, f32)
+    x0, y0, iw0, a, b = plane
+    F64 = type(a)
+
+    # the candidate's w over the samples' extent, from 1/w at its corners; "safe" where 1/w stays
+    # positive there and w inside the depth range (then every sample is in range)
+    # the samples' extent in the pixel: its middle (xm, ym) and half-sizes (hx, hy), fixed point
+    xs, ys = fixed[:N, 0], fixed[:N, 1]
+    xm, ym = int(xs.min() + xs.max()) // 2, int(ys.min() + ys.max()) // 2
+    hx, hy = max(int(xs.max()) - xm, xm - int(xs.min())), max(int(ys.max()) - ym, ym - int(ys.min()))
+    # 1/w is affine: over the extent it lies within its middle's value +- |a| hx + |b| hy (Float64, to
+    # ~1e-16 relative, far inside the ULPS of Float32 w that the bounds are widened by)
+    iw = dr.fma(a, F64(X0 + xm) - F64(x0), dr.fma(b, F64(Y0 + ym) - F64(y0), F64(iw0)))
+    spread = dr.abs(a) * hx + dr.abs(b) * hy
+    iw_near, iw_far = iw + spread, iw - spread
+    lo = _bits_w(T, dr.rcp(T.Float32(iw_near)))
+    hi = _bits_w(T, dr.rcp(T.Float32(iw_far)))
+    lo = dr.select(lo > ULPS, lo - ULPS, 0)
+    hi = dr.minimum(hi, 0x7F7FFFFF - ULPS) + ULPS
+    # "safe": 1/w positive over the extent and every sample's w (between the bounds) in the depth range
+    limit = lambda v: int(np.float32(v).view(np.uint32))
+    safe = (iw_far > 0) & (hi <= limit(far)) & (lo >= limit(near * (1 - 1e-6)))
+    # the edge functions over the extent likewise: E(middle) +- |dy| hx + |dx| hy, with a tolerance for
+    # the roundings (E's own 2 ulp, the spread's): "alive" unless every sample lies outside an edge,
+    # "whole" only where every sample lies strictly inside all three
+    es = coverage.edges_at(edges, X0 + xm, Y0 + ym)[0]
+    alive, whole = T.Bool(True), T.Bool(True)
+    for e, (_, _, dx, dy, _) in zip(es, edges):
+        r = dr.abs(dy) * hx + dr.abs(dx) * hy
+        tol = (dr.abs(e) + r) * 2.0 ** -18
+        alive &= e + r >= -tol
+        whole &= e - r > tol
+    flags = dr.zeros(T.UInt32, pixels)          # a pixel some unsafe candidate reaches: per sample
+    dr.scatter_reduce(dr.ReduceOp.Max, flags, T.UInt32(1), pixel, alive & ~safe, mode=REDUCE)
+    cbuf = None
+    if centre:                                  # the pixel centre's key, for Z and the AOVs
+        cbuf = dr.full(T.UInt64, EMPTY, pixels)
+        key, cov = depth.sample_key(T, st, tri, X0 + int(fixed[N, 0]), Y0 + int(fixed[N, 1]), near, far,
+                                    (edges, plane))
+        dr.scatter_reduce(dr.ReduceOp.Min, cbuf, key, pixel, cov, mode=REDUCE)
+    full = T.UInt64(FULL_64 if N == 64 else (1 << N) - 1)
+    if LAYERS:
+        # the nearest layer's guess: the front faces (a closed mesh's visible side; counter-clockwise in
+        # NDC, so flipped by setup, whose winding is the y-down screen's clockwise), judged below
+        front = alive & dr.gather(T.Bool, st.flip, tri)
+        grid = _grid(fixed[:N]) if f32 else None
+        mask = (lambda tri, X0, Y0: _mask_grid(T, st, tri, X0, Y0, fixed[:N], grid)) if grid else \
+            (lambda tri, X0, Y0: _mask(T, st, tri, X0, Y0, fixed[:N], f32))
+        # the samples' edge tests only where the pixel is neither wholly inside nor behind: Dr.Jit's
+        # branch skips them for a SIMD packet (a triangle's neighbouring pixels) with none to test
+        m = dr.if_stmt(args=(tri, X0, Y0), cond=front & ~whole, true_fn=mask,
+                       false_fn=lambda tri, X0, Y0: dr.zeros(T.UInt64, dr.width(tri)))
+        m = dr.select(front, dr.select(whole, full, m), 0)
+        # the masks' integer sum and their popcounts' sum: popcnt(a + b) = popcnt(a) + popcnt(b) less the
+        # carries, so the sums' popcounts agree exactly where the masks are disjoint, and the sum is
+        # then their union. Up to 16 samples both sums are one 64-bit word, one atomic addition (a mask
+        # sum past 32 bits carries into the count: it was carried, so it fails the test, as it should)
+        far_g, near_r = dr.zeros(T.UInt32, pixels), dr.full(T.UInt32, EMPTY32, pixels)
+        shown = front & (m != 0)
+        count = T.UInt64(dr.popcnt(m))
+        sums = dr.zeros(T.UInt64, pixels)
+        packed = N <= 16
+        dr.scatter_reduce(dr.ReduceOp.Add, sums, (count << 32) | m if packed else m, pixel, shown, mode=REDUCE)
+        if not packed:
+            counts = dr.zeros(T.UInt32, pixels)
+            dr.scatter_reduce(dr.ReduceOp.Add, counts, T.UInt32(count), pixel, shown, mode=REDUCE)
+        dr.scatter_reduce(dr.ReduceOp.Max, far_g, hi, pixel, shown, mode=REDUCE)
+        dr.scatter_reduce(dr.ReduceOp.Min, near_r, lo, pixel, alive & ~front, mode=REDUCE)
+        dr.eval(alive, m, flags, sums, *([] if packed else [counts]), far_g, near_r, *([cbuf] if centre else []))
+        union, total = (sums & 0xFFFFFFFF, T.UInt32(sums >> 32)) if packed else (sums, counts)
+        plain = (flags == 0) & (total == T.UInt32(dr.popcnt(union))) & \
+            ((near_r == EMPTY32) | ((union == full) & (far_g < near_r)))
+    else:
+        dr.eval(alive, flags, *([cbuf] if centre else []))
+        plain = dr.full(T.Bool, False, pixels)
+    dr.eval(plain)
+    # the other pixels: MSAA's z-buffer, in a buffer of their own
+    others = dr.compress(~plain)
+    parts = []
+    if LAYERS:
+        mine = dr.compress(shown & dr.gather(T.Bool, plain, pixel))
+        parts.append((dr.gather(T.UInt32, tri, mine), dr.gather(T.UInt32, pixel, mine), dr.gather(T.UInt64, m, mine)))
+    C = dr.width(others)
+    if C:
+        slot = dr.zeros(T.UInt32, pixels)
+        dr.scatter(slot, dr.arange(T.UInt32, C), others)
+        lanes = dr.compress(alive & ~dr.gather(T.Bool, plain, pixel))
+        if dr.width(lanes):
+            ctri = dr.gather(T.UInt32, tri, lanes)
+            cpx, cpy = dr.gather(T.Int32, px, lanes), dr.gather(T.Int32, py, lanes)
+            base = dr.gather(T.UInt32, slot, dr.gather(T.UInt32, pixel, lanes)) * N
+            cX, cY = cpx << setup.SUBPIXEL_BITS, cpy << setup.SUBPIXEL_BITS
+            inputs = depth.triangle_inputs(T, st, ctri, f32)
+            vis = dr.full(T.UInt64, EMPTY, C * N)
+            for k in range(N):
+                key, cov = depth.sample_key(T, st, ctri, cX + int(fixed[k, 0]), cY + int(fixed[k, 1]), near, far, inputs)
+                dr.scatter_reduce(dr.ReduceOp.Min, vis, key, base + k, cov, mode=SAMPLE_REDUCE)
+            dr.eval(vis)
+            parts.append(_sample_fragments(T, vis, N, C, others))
+    parts = [part for part in parts if dr.width(part[0])]
+    frags = parts[0] if len(parts) == 1 else tuple(_cat(T, u, v) for u, v in zip(*parts)) if parts else None
+    return _ordered(T, frags, pixels, width, N, pattern, cbuf)
+
+
+def _cat(T, u, v):
+    out = dr.empty(type(u), dr.width(u) + dr.width(v))
+    dr.scatter(out, u, dr.arange(T.UInt32, dr.width(u)))
+    dr.scatter(out, v, dr.arange(T.UInt32, dr.width(v)) + dr.width(u))
+    return out
+
+
+def _empty(T, pixels: int, centre: bool) -> Visibility:
+    z = dr.zeros(T.UInt32, 0)
+    F64 = dr.float64_array_t(T.Float)
+    return Visibility(T.UInt64(z), F64(z), F64(z), z, dr.zeros(T.UInt32, pixels), dr.zeros(T.UInt32, pixels),
+                      dr.zeros(T.UInt64, pixels), dr.full(T.UInt64, EMPTY, pixels) if centre else None)
+
+
+def _sample_fragments(T, vis, N: int, C: int, pixel_of):
+    """(triangle, pixel, mask) of the fragments of the C pixels ``pixel_of`` whose N keys ``vis`` holds."""
+    covered, leaders = pixel_fragments(T, vis, N, N, C)
+    dr.eval(covered, leaders)
+    K, total = coverage.lane_count(T, dr.popcnt(leaders))
+    if total == 0:
+        z = dr.zeros(T.UInt32, 0)
+        return z, z, T.UInt64(z)
+    shown = dr.compress(K > 0)
+    count = T.UInt64(dr.gather(T.UInt64, K, shown))
+    dr.eval(count)
+    owner, i = coverage.expand(T, count, total)
+    local = dr.gather(T.UInt32, shown, owner)
+
+    def drop_lowest(n, bits):
+        return n + 1, bits & (bits - 1)
+
+    _, bits = dr.while_loop(state=(dr.zeros(T.UInt32, total), dr.gather(T.UInt64, leaders, local)),
+                            cond=lambda n, _: n < i, body=drop_lowest)
+    tri = _triangle(dr.gather(T.UInt64, vis, local * N + T.UInt32(dr.tzcnt(bits))))
+    m = dr.zeros(T.UInt64, total)
+    for k, key in enumerate(_keys(T, vis, local, N, N)):
+        m |= dr.select(_triangle(key) == tri, T.UInt64(1 << k), T.UInt64(0))
+    return T.UInt32(tri), dr.gather(T.UInt32, pixel_of, local), m
+
+
+def _ordered(T, frags, pixels: int, width: int, N: int, pattern, cbuf) -> Visibility:
+    """The fragments (triangle, pixel, mask) put pixel after pixel, each pixel's in the order of their
+    leaders, with their counts and centroids (fragments' sums, in its order: the same bits)."""
+    if frags is None:
+        return dataclasses.replace(_empty(T, pixels, False), centre=cbuf)
+    tri, pixel, m = frags
+    lead = m & (~m + 1)                                     # the lowest sample of each
+    covered, leaders = dr.zeros(T.UInt64, pixels), dr.zeros(T.UInt64, pixels)
+    dr.scatter_reduce(dr.ReduceOp.Or, covered, m, pixel, mode=REDUCE)
+    dr.scatter_reduce(dr.ReduceOp.Or, leaders, lead, pixel, mode=REDUCE)
+    dr.eval(covered, leaders)
+    K = T.UInt32(dr.popcnt(leaders))
+    first = T.UInt32(dr.prefix_sum(K))
+    dr.eval(K, first)
+    order = dr.gather(T.UInt32, first, pixel) + T.UInt32(dr.popcnt(dr.gather(T.UInt64, leaders, pixel) & (lead - 1)))
+    n = dr.width(tri)
+    o_tri, o_m = dr.empty(T.UInt32, n), dr.empty(T.UInt64, n)
+    o_pixel = dr.empty(T.UInt32, n)
+    dr.scatter(o_tri, tri, order)
+    dr.scatter(o_m, m, order)
+    dr.scatter(o_pixel, pixel, order)
+    dr.eval(o_tri, o_m, o_pixel)
+    F64 = dr.float64_array_t(T.Float)
+    count, cx, cy = dr.zeros(T.UInt32, n), dr.zeros(F64, n), dr.zeros(F64, n)
+    for k in range(N):
+        same = (o_m & T.UInt64(1 << k)) != 0
+        count += dr.select(same, 1, 0)
+        cx += dr.select(same, F64(float(pattern[k, 0])), 0.0)
+        cy += dr.select(same, F64(float(pattern[k, 1])), 0.0)
+    c = F64(count)
+    py = o_pixel // width
+    keys, sx, sy = T.UInt64(o_tri), F64(o_pixel - py * width) + cx / c, F64(py) + cy / c
+    dr.eval(keys, sx, sy, count)            # one kernel (the shading's kernels would each compute them)
+    return Visibility(keys, sx, sy, count, first, K, covered, cbuf)

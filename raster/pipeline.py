@@ -17,7 +17,7 @@ import time
 import drjit as dr
 import numpy as np
 
-from . import backend, coverage, fragment, geometry, profile, rasterize, resolve, resources, vertex
+from . import backend, coverage, fragment, geometry, masks, profile, rasterize, resolve, resources, vertex
 from .errors import RasterError
 from .profile import mark
 from .resolve import AOV_TYPES
@@ -119,13 +119,24 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True, kern
     aov_out = {n: dr.zeros(getattr(T, AOV_TYPES[n]), W * H) for n in aovs}
     if n_tris:
         g = vertex_stage(T, scene, meshes)                                          # vertex
-        rast = rasterize.run(T, g.clip, g.faces, W, H, pattern, scene.render.cull_backfaces, cam.near, cam.far,
-                             budget["total"], lambda st: fragment.row_specs(T, scene, st, g), g.clip_rows)
-                                                                                    # clip -> z-buffer
-        g.clipped = rast.clipped
-        rgb, alpha, covered, s = fragment.stage(T, scene, g, rast.st, pattern, rast.vis, shader, prune)
-        if z or aovs:
-            zbuf, aov_out = resolve.centre_samples(T, scene, g, rast.st, pattern, S, rast.vis, covered, s, aovs, z)
+        specs = lambda st: fragment.row_specs(T, scene, st, g)
+        if scene.render.coverage_samples:
+            # coverage samples: the z-buffer's fragments (masks.visibility), and the pixel centres' keys
+            st, g.clipped = rasterize.triangles(T, g.clip, g.faces, W, H, scene.render.cull_backfaces, g.clip_rows)
+            vis = masks.visibility(T, st, W, H, pattern, N, cam.near, cam.far, budget["total"], specs)
+            mark("coverage + z-buffer", vis.keys, vis.covered)
+            rgb, alpha, covered, s = fragment.stage(T, scene, g, st, pattern, vis, shader, prune)
+            if z or aovs:
+                zbuf, aov_out = resolve.centre_samples(T, scene, g, st, pattern[N:], 1, vis.centre, covered, s,
+                                                       aovs, z)
+        else:
+            rast = rasterize.run(T, g.clip, g.faces, W, H, pattern, scene.render.cull_backfaces, cam.near, cam.far,
+                                 budget["total"], specs, g.clip_rows)              # clip -> z-buffer
+            g.clipped = rast.clipped
+            rgb, alpha, covered, s = fragment.stage(T, scene, g, rast.st, pattern, rast.vis, shader, prune)
+            if z or aovs:
+                zbuf, aov_out = resolve.centre_samples(T, scene, g, rast.st, pattern, S, rast.vis, covered, s, aovs,
+                                                       z)
     packed = backend.RGBA and dr.depth_v(rgb) > 1
     if packed:
         rgb, alpha = backend.rgba(T, rgb, alpha), None              # one packet scatter (backend.RGBA)
