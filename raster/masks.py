@@ -274,8 +274,6 @@ def visibility(T, st, width: int, height: int, pattern: np.ndarray, N: int, near
         tol = (dr.abs(e) + r) * 2.0 ** -18
         alive &= e + r >= -tol
         whole &= e - r > tol
-    flags = dr.zeros(T.UInt32, pixels)          # a pixel some unsafe candidate reaches: per sample
-    dr.scatter_reduce(dr.ReduceOp.Max, flags, T.UInt32(1), pixel, alive & ~safe, mode=REDUCE)
     cbuf = None
     if centre:                                  # the pixel centre's key, for Z and the AOVs
         cbuf = dr.full(T.UInt64, EMPTY, pixels)
@@ -286,7 +284,7 @@ def visibility(T, st, width: int, height: int, pattern: np.ndarray, N: int, near
     if LAYERS:
         # the nearest layer's guess: the front faces (a closed mesh's visible side; counter-clockwise in
         # NDC, so flipped by setup, whose winding is the y-down screen's clockwise), judged below
-        front = alive & dr.gather(T.Bool, st.flip, tri)
+        front = alive & safe & dr.gather(T.Bool, st.flip, tri)
         grid = _grid(fixed[:N]) if f32 else None
         mask = (lambda tri, X0, Y0: _mask_grid(T, st, tri, X0, Y0, fixed[:N], grid)) if grid else \
             (lambda tri, X0, Y0: _mask(T, st, tri, X0, Y0, fixed[:N], f32))
@@ -295,62 +293,84 @@ def visibility(T, st, width: int, height: int, pattern: np.ndarray, N: int, near
         m = dr.if_stmt(args=(tri, X0, Y0), cond=front & ~whole, true_fn=mask,
                        false_fn=lambda tri, X0, Y0: dr.zeros(T.UInt64, dr.width(tri)))
         m = dr.select(front, dr.select(whole, full, m), 0)
-        # the masks' integer sum and their popcounts' sum: popcnt(a + b) = popcnt(a) + popcnt(b) less the
-        # carries, so the sums' popcounts agree exactly where the masks are disjoint, and the sum is
-        # then their union. Up to 16 samples both sums are one 64-bit word, one atomic addition (a mask
-        # sum past 32 bits carries into the count: it was carried, so it fails the test, as it should)
-        far_g, near_r = dr.zeros(T.UInt32, pixels), dr.full(T.UInt32, EMPTY32, pixels)
         shown = front & (m != 0)
+        lead = m & (~m + 1)                                 # each mask's lowest sample: its leader
         count = T.UInt64(dr.popcnt(m))
-        sums = dr.zeros(T.UInt64, pixels)
+        # Per pixel, the front masks' integer sum, their leaders' and their popcounts': popcnt(a + b) =
+        # popcnt(a) + popcnt(b) less the carries, so the popcounts agree exactly where the masks are
+        # disjoint, and the sums are then the unions (disjoint masks have distinct leaders). Up to 16
+        # samples the three sums are one 64-bit word (count << 32 | leaders << 16 | mask), one atomic
+        # addition: a sum that carries past its 16 bits was carried, so its pixel fails the test
         packed = N <= 16
-        dr.scatter_reduce(dr.ReduceOp.Add, sums, (count << 32) | m if packed else m, pixel, shown, mode=REDUCE)
+        sums = dr.zeros(T.UInt64, pixels)
+        dr.scatter_reduce(dr.ReduceOp.Add, sums, (count << 32) | (lead << 16) | m if packed else m, pixel, shown,
+                          mode=REDUCE)
         if not packed:
-            counts = dr.zeros(T.UInt32, pixels)
+            counts, firsts = dr.zeros(T.UInt32, pixels), dr.zeros(T.UInt64, pixels)
             dr.scatter_reduce(dr.ReduceOp.Add, counts, T.UInt32(count), pixel, shown, mode=REDUCE)
+            dr.scatter_reduce(dr.ReduceOp.Add, firsts, lead, pixel, shown, mode=REDUCE)
+        # the front's farthest w, and the nearest of the rest; a candidate some of whose samples may be
+        # out of the depth range (or whose 1/w nears 0) counts as at w = 0: its pixel takes the keys
+        far_g, near_r = dr.zeros(T.UInt32, pixels), dr.full(T.UInt32, EMPTY32, pixels)
         dr.scatter_reduce(dr.ReduceOp.Max, far_g, hi, pixel, shown, mode=REDUCE)
-        dr.scatter_reduce(dr.ReduceOp.Min, near_r, lo, pixel, alive & ~front, mode=REDUCE)
-        dr.eval(alive, m, flags, sums, *([] if packed else [counts]), far_g, near_r, *([cbuf] if centre else []))
-        union, total = (sums & 0xFFFFFFFF, T.UInt32(sums >> 32)) if packed else (sums, counts)
-        plain = (flags == 0) & (total == T.UInt32(dr.popcnt(union))) & \
+        dr.scatter_reduce(dr.ReduceOp.Min, near_r, dr.select(safe, lo, 0), pixel, alive & ~front, mode=REDUCE)
+        dr.eval(alive, m, shown, sums, *([] if packed else [counts, firsts]), far_g, near_r,
+                *([cbuf] if centre else []))                 # one kernel
+        if packed:
+            union, firsts, total = sums & 0xFFFF, (sums >> 16) & 0xFFFF, T.UInt32(sums >> 32)
+        else:
+            union, total = sums, counts
+        plain = (total == T.UInt32(dr.popcnt(union))) & \
             ((near_r == EMPTY32) | ((union == full) & (far_g < near_r)))
+        covered, leaders = dr.select(plain, union, 0), dr.select(plain, firsts, 0)
     else:
-        dr.eval(alive, flags, *([cbuf] if centre else []))
+        dr.eval(alive, *([cbuf] if centre else []))
         plain = dr.full(T.Bool, False, pixels)
-    dr.eval(plain)
+        covered, leaders = dr.zeros(T.UInt64, pixels), dr.zeros(T.UInt64, pixels)
+    dr.eval(plain, covered, leaders)
     # the other pixels: MSAA's z-buffer, in a buffer of their own
     others = dr.compress(~plain)
-    parts = []
-    if LAYERS:
-        mine = dr.compress(shown & dr.gather(T.Bool, plain, pixel))
-        parts.append((dr.gather(T.UInt32, tri, mine), dr.gather(T.UInt32, pixel, mine), dr.gather(T.UInt64, m, mine)))
-    C = dr.width(others)
+    C, vis = dr.width(others), None
     if C:
         slot = dr.zeros(T.UInt32, pixels)
         dr.scatter(slot, dr.arange(T.UInt32, C), others)
         lanes = dr.compress(alive & ~dr.gather(T.Bool, plain, pixel))
+        vis = dr.full(T.UInt64, EMPTY, C * N)
         if dr.width(lanes):
             ctri = dr.gather(T.UInt32, tri, lanes)
             cpx, cpy = dr.gather(T.Int32, px, lanes), dr.gather(T.Int32, py, lanes)
             base = dr.gather(T.UInt32, slot, dr.gather(T.UInt32, pixel, lanes)) * N
             cX, cY = cpx << setup.SUBPIXEL_BITS, cpy << setup.SUBPIXEL_BITS
             inputs = depth.triangle_inputs(T, st, ctri, f32)
-            vis = dr.full(T.UInt64, EMPTY, C * N)
             for k in range(N):
-                key, cov = depth.sample_key(T, st, ctri, cX + int(fixed[k, 0]), cY + int(fixed[k, 1]), near, far, inputs)
+                key, cov = depth.sample_key(T, st, ctri, cX + int(fixed[k, 0]), cY + int(fixed[k, 1]), near, far,
+                                            inputs)
                 dr.scatter_reduce(dr.ReduceOp.Min, vis, key, base + k, cov, mode=SAMPLE_REDUCE)
-            dr.eval(vis)
-            parts.append(_sample_fragments(T, vis, N, C, others))
-    parts = [part for part in parts if dr.width(part[0])]
-    frags = parts[0] if len(parts) == 1 else tuple(_cat(T, u, v) for u, v in zip(*parts)) if parts else None
-    return _ordered(T, frags, pixels, width, N, pattern, cbuf)
-
-
-def _cat(T, u, v):
-    out = dr.empty(type(u), dr.width(u) + dr.width(v))
-    dr.scatter(out, u, dr.arange(T.UInt32, dr.width(u)))
-    dr.scatter(out, v, dr.arange(T.UInt32, dr.width(v)) + dr.width(u))
-    return out
+        c_cov, c_lead = pixel_fragments(T, vis, N, N, C)
+        dr.scatter(covered, c_cov, others)
+        dr.scatter(leaders, c_lead, others)
+    K, total = coverage.lane_count(T, dr.popcnt(leaders))
+    K = T.UInt32(K)
+    first = T.UInt32(dr.prefix_sum(K))
+    dr.eval(K, first)
+    if total == 0:
+        return dataclasses.replace(_empty(T, pixels, False), first=first, K=K, covered=covered, centre=cbuf)
+    # the fragments, pixel after pixel, each pixel's in the order of their leaders: a fragment's place is
+    # its pixel's first plus the number of the pixel's leaders before its own
+    o_tri, o_m, o_pixel = dr.empty(T.UInt32, total), dr.empty(T.UInt64, total), dr.empty(T.UInt32, total)
+    if LAYERS:
+        ok = shown & dr.gather(T.Bool, plain, pixel)
+        place = dr.gather(T.UInt32, first, pixel) + T.UInt32(dr.popcnt(dr.gather(T.UInt64, leaders, pixel) & (lead - 1)))
+        for out, v in ((o_tri, tri), (o_m, m), (o_pixel, pixel)):
+            dr.scatter(out, v, place, ok)
+    if C:
+        ftri, fpixel, fm, rank = _sample_fragments(T, vis, N, c_lead, others)
+        if dr.width(ftri):
+            place = dr.gather(T.UInt32, first, fpixel) + rank
+            for out, v in ((o_tri, ftri), (o_m, fm), (o_pixel, fpixel)):
+                dr.scatter(out, v, place)
+    dr.eval(o_tri, o_m, o_pixel)
+    return _centroids(T, o_tri, o_m, o_pixel, first, K, covered, width, N, pattern, cbuf)
 
 
 def _empty(T, pixels: int, centre: bool) -> Visibility:
@@ -360,14 +380,13 @@ def _empty(T, pixels: int, centre: bool) -> Visibility:
                       dr.zeros(T.UInt64, pixels), dr.full(T.UInt64, EMPTY, pixels) if centre else None)
 
 
-def _sample_fragments(T, vis, N: int, C: int, pixel_of):
-    """(triangle, pixel, mask) of the fragments of the C pixels ``pixel_of`` whose N keys ``vis`` holds."""
-    covered, leaders = pixel_fragments(T, vis, N, N, C)
-    dr.eval(covered, leaders)
+def _sample_fragments(T, vis, N: int, leaders, pixel_of):
+    """(triangle, pixel, mask, rank) of the fragments of the pixels ``pixel_of`` whose N keys ``vis``
+    holds, from their ``leaders`` (pixel_fragments'): rank is the fragment's among its pixel's leaders."""
     K, total = coverage.lane_count(T, dr.popcnt(leaders))
     if total == 0:
         z = dr.zeros(T.UInt32, 0)
-        return z, z, T.UInt64(z)
+        return z, z, T.UInt64(z), z
     shown = dr.compress(K > 0)
     count = T.UInt64(dr.gather(T.UInt64, K, shown))
     dr.eval(count)
@@ -383,31 +402,13 @@ def _sample_fragments(T, vis, N: int, C: int, pixel_of):
     m = dr.zeros(T.UInt64, total)
     for k, key in enumerate(_keys(T, vis, local, N, N)):
         m |= dr.select(_triangle(key) == tri, T.UInt64(1 << k), T.UInt64(0))
-    return T.UInt32(tri), dr.gather(T.UInt32, pixel_of, local), m
+    return T.UInt32(tri), dr.gather(T.UInt32, pixel_of, local), m, T.UInt32(i)
 
 
-def _ordered(T, frags, pixels: int, width: int, N: int, pattern, cbuf) -> Visibility:
-    """The fragments (triangle, pixel, mask) put pixel after pixel, each pixel's in the order of their
-    leaders, with their counts and centroids (fragments' sums, in its order: the same bits)."""
-    if frags is None:
-        return dataclasses.replace(_empty(T, pixels, False), centre=cbuf)
-    tri, pixel, m = frags
-    lead = m & (~m + 1)                                     # the lowest sample of each
-    covered, leaders = dr.zeros(T.UInt64, pixels), dr.zeros(T.UInt64, pixels)
-    dr.scatter_reduce(dr.ReduceOp.Or, covered, m, pixel, mode=REDUCE)
-    dr.scatter_reduce(dr.ReduceOp.Or, leaders, lead, pixel, mode=REDUCE)
-    dr.eval(covered, leaders)
-    K = T.UInt32(dr.popcnt(leaders))
-    first = T.UInt32(dr.prefix_sum(K))
-    dr.eval(K, first)
-    order = dr.gather(T.UInt32, first, pixel) + T.UInt32(dr.popcnt(dr.gather(T.UInt64, leaders, pixel) & (lead - 1)))
-    n = dr.width(tri)
-    o_tri, o_m = dr.empty(T.UInt32, n), dr.empty(T.UInt64, n)
-    o_pixel = dr.empty(T.UInt32, n)
-    dr.scatter(o_tri, tri, order)
-    dr.scatter(o_m, m, order)
-    dr.scatter(o_pixel, pixel, order)
-    dr.eval(o_tri, o_m, o_pixel)
+def _centroids(T, o_tri, o_m, o_pixel, first, K, covered, width: int, N: int, pattern, cbuf) -> Visibility:
+    """The Visibility of the ordered fragments (triangle, mask, pixel): their counts and centroids
+    (fragment.pixel_rate's sums, in its order: the same bits)."""
+    n = dr.width(o_tri)
     F64 = dr.float64_array_t(T.Float)
     count, cx, cy = dr.zeros(T.UInt32, n), dr.zeros(F64, n), dr.zeros(F64, n)
     for k in range(N):
