@@ -119,6 +119,9 @@ EMPTY32 = 0xFFFFFFFF
 # the bounds of a candidate's depth over its pixel, widened by this many ulps of Float32 w: the keys
 # at its samples (1/w from the Float64 plane, rounded to Float32, its reciprocal) lie inside them
 ULPS = 4
+# A fragment's count and centroid from popcounts of its mask, on a pattern's grid (_centroids; off: a
+# select a sample, the same bits; for bench.experiments toggle)
+CENTROID_POPCOUNTS = True
 # The reductions into per-pixel buffers (candidate lanes in pixel order, a triangle's after another's)
 REDUCE = dr.ReduceMode.Expand
 SAMPLE_REDUCE = dr.ReduceMode.Direct
@@ -357,20 +360,22 @@ def visibility(T, st, width: int, height: int, pattern: np.ndarray, N: int, near
         return dataclasses.replace(_empty(T, pixels, False), first=first, K=K, covered=covered, centre=cbuf)
     # the fragments, pixel after pixel, each pixel's in the order of their leaders: a fragment's place is
     # its pixel's first plus the number of the pixel's leaders before its own
-    o_tri, o_m, o_pixel = dr.empty(T.UInt32, total), dr.empty(T.UInt64, total), dr.empty(T.UInt32, total)
+    # (triangle and pixel as one word: two scatters a fragment, not three)
+    o_tp, o_m = dr.empty(T.UInt64, total), dr.empty(T.UInt64, total)
     if LAYERS:
         ok = shown & dr.gather(T.Bool, plain, pixel)
         place = dr.gather(T.UInt32, first, pixel) + T.UInt32(dr.popcnt(dr.gather(T.UInt64, leaders, pixel) & (lead - 1)))
-        for out, v in ((o_tri, tri), (o_m, m), (o_pixel, pixel)):
-            dr.scatter(out, v, place, ok)
+        dr.scatter(o_tp, T.UInt64(tri) | (T.UInt64(pixel) << 32), place, ok)
+        dr.scatter(o_m, m, place, ok)
     if C:
         ftri, fpixel, fm, rank = _sample_fragments(T, vis, N, c_lead, others)
         if dr.width(ftri):
             place = dr.gather(T.UInt32, first, fpixel) + rank
-            for out, v in ((o_tri, ftri), (o_m, fm), (o_pixel, fpixel)):
-                dr.scatter(out, v, place)
-    dr.eval(o_tri, o_m, o_pixel)
-    return _centroids(T, o_tri, o_m, o_pixel, first, K, covered, width, N, pattern, cbuf)
+            dr.scatter(o_tp, T.UInt64(ftri) | (T.UInt64(fpixel) << 32), place)
+            dr.scatter(o_m, fm, place)
+    dr.eval(o_tp, o_m)
+    return _centroids(T, T.UInt32(o_tp & 0xFFFFFFFF), o_m, T.UInt32(o_tp >> 32), first, K, covered, width, N,
+                      pattern, cbuf)
 
 
 def _empty(T, pixels: int, centre: bool) -> Visibility:
@@ -410,12 +415,29 @@ def _centroids(T, o_tri, o_m, o_pixel, first, K, covered, width: int, N: int, pa
     (fragment.pixel_rate's sums, in its order: the same bits)."""
     n = dr.width(o_tri)
     F64 = dr.float64_array_t(T.Float)
-    count, cx, cy = dr.zeros(T.UInt32, n), dr.zeros(F64, n), dr.zeros(F64, n)
-    for k in range(N):
-        same = (o_m & T.UInt64(1 << k)) != 0
-        count += dr.select(same, 1, 0)
-        cx += dr.select(same, F64(float(pattern[k, 0])), 0.0)
-        cy += dr.select(same, F64(float(pattern[k, 1])), 0.0)
+    fixed = coverage.fixed_pattern(pattern[:N])
+    g = _grid(fixed)
+    if g and CENTROID_POPCOUNTS:
+        # the offsets are multiples of 2^-16 pixel under 1, so every partial sum of them is exact in Float64
+        # and the sum is the same in any order: here sum_b 2^b g popcnt(m & M_b) / 2^16, M_b the samples whose
+        # offset / g has bit b set (one popcount a bit of the offsets, where a select a sample)
+        count = T.UInt32(dr.popcnt(o_m))
+        cx, cy = [], []
+        for axis, out in ((0, cx), (1, cy)):
+            units = fixed[:, axis] // g
+            total = dr.zeros(T.UInt32, n)
+            for b in range(int(units.max()).bit_length()):
+                M = sum(1 << k for k in range(N) if (int(units[k]) >> b) & 1)
+                total += T.UInt32(dr.popcnt(o_m & T.UInt64(M))) << b
+            out.append(F64(total) * (g / float(setup.ONE)))
+        cx, cy = cx[0], cy[0]
+    else:
+        count, cx, cy = dr.zeros(T.UInt32, n), dr.zeros(F64, n), dr.zeros(F64, n)
+        for k in range(N):
+            same = (o_m & T.UInt64(1 << k)) != 0
+            count += dr.select(same, 1, 0)
+            cx += dr.select(same, F64(float(pattern[k, 0])), 0.0)
+            cy += dr.select(same, F64(float(pattern[k, 1])), 0.0)
     c = F64(count)
     py = o_pixel // width
     keys, sx, sy = T.UInt64(o_tri), F64(o_pixel - py * width) + cx / c, F64(py) + cy / c
