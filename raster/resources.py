@@ -33,8 +33,9 @@ SAMPLE_BYTES = 42
 SAMPLE_BYTES_1SPP = 36     # one slot a pixel: the shading writes straight into the image (fragment.stage)
 SAMPLE_BYTES_F64_RESOLVE = 56
 SAMPLE_BYTES_PIXEL_RATE = 58
-SAMPLE_BYTES_COVERAGE = 24  # [render] coverage_samples (masks.py): a key a slot, colours per fragment (20.2
-                            # measured at 16 coverage samples, 17.1 at 64)
+SAMPLE_BYTES_COVERAGE = 10  # [render] coverage_samples (masks.py), at worst a key a slot (every pixel through
+PIXEL_BYTES_COVERAGE = 190  # the keys), and per pixel its sums, fragments and colours: measured 304 B a pixel at
+                            # 16 samples, 695 at 64 (8.1 a slot + 165), 0.6-0.3x that with most pixels plain
 SAMPLE_BYTES_DOUBLE = 70
 # Samples per pixel past which the box filter (resolve.box) sums in float64: its temporaries are
 # SAMPLE_BYTES_F64_RESOLVE's. Defined here, below every stage, as the guard and the filter both read it
@@ -200,8 +201,9 @@ def estimate(vertices: int, triangles: int, width: int, height: int, slots: int,
         SAMPLE_BYTES_COVERAGE if coverage else \
         SAMPLE_BYTES_PIXEL_RATE if pixel_rate else SAMPLE_BYTES_F64_RESOLVE if slots > FLOAT64_PAST + 1 else \
         SAMPLE_BYTES
+    fixed = PIXEL_BYTES_COVERAGE if coverage and not double else 0
     parts = {"vertices": vertices * VERTEX_BYTES * f, "triangles": triangles * TRIANGLE_BYTES,
-             "samples": width * height * (slots * per + aov_channels * AOV_BYTES * f), "textures": textures}
+             "samples": width * height * (slots * per + fixed + aov_channels * AOV_BYTES * f), "textures": textures}
     parts["total"] = sum(parts.values())
     return parts
 

@@ -108,6 +108,47 @@ def test_the_image_is_msaa_pixel_rate_at_n_samples_bit_for_bit(samples):
     np.testing.assert_array_equal(rgba.alpha, msaa.alpha)
 
 
+def crossing_scene(flips=(False, False), **render):
+    """Tilted triangles whose depths cross inside pixels (the nearer one changes along a line through
+    them), over a third; ``flips``: the first and the third wound the other way (so that, of the four
+    windings, some overlap a front face with a front face, some with a back face): no such pixel has
+    a plain nearest layer, so its keys decide."""
+    tris = [([[2.2, 3.1], [21.7, 6.3], [7.9, 22.4]], [1.0, 2.0, 1.5], [1.0, 0.2, 0.0]),
+            ([[4.4, 20.3], [22.6, 17.2], [13.1, 1.6]], [2.0, 1.6, 1.0], [0.0, 0.5, 1.0]),
+            ([[0.5, 0.5], [23.5, 0.5], [12.0, 23.5]], [2.5, 2.5, 2.5], [0.3, 0.3, 0.3])]
+    for i, flip in zip((0, 2), flips):
+        if flip:
+            t, d, kd = tris[i]
+            tris[i] = ([t[0], t[2], t[1]], [d[0], d[2], d[1]], kd)
+    objs = [{"data": flat_mesh([t], N, depth=np.array([d])), "material": {"kd": kd}} for t, d, kd in tris]
+    return canon_scene(objs, N, **render)
+
+
+@pytest.mark.parametrize("samples", [16, 64])
+def test_pixels_with_and_without_keys_are_msaa_bit_for_bit(samples, monkeypatch):
+    """masks.visibility takes a pixel's fragments from its front faces' masks where they are disjoint
+    and wholly in front, else from a key a sample: both against MSAA at spp = N (depth.visibility,
+    a key a sample everywhere) where the depths cross inside pixels, where front faces overlap, where a
+    back face shows, and where the near plane cuts a sphere; and the same bits with every pixel through the keys (LAYERS off)."""
+    from raster import masks
+    crossing = [lambda f=f, **r: crossing_scene(f, **r) for f in ((0, 0), (0, 1), (1, 0), (1, 1))]
+    cases = [(c, {}) for c in crossing] + [(sphere_scene, {}), (sphere_scene, {"camera": "near"})]
+    for make, extra in cases:
+        def scene_of(**render):
+            sc = make(**render)
+            if extra.get("camera") == "near":
+                sc.camera.near = 2.45                # through the small sphere (its depths 1.7 .. 2.7)
+            return sc
+        msaa = pipeline.render(scene_of(spp=samples, shading_rate="pixel"), shader=kd_colour)
+        for layers in (True, False):
+            monkeypatch.setattr(masks, "LAYERS", layers)
+            img = pipeline.render(scene_of(spp=1, coverage_samples=samples), shader=kd_colour)
+            np.testing.assert_array_equal(img.rgb, msaa.rgb)
+            np.testing.assert_array_equal(img.alpha, msaa.alpha)
+            np.testing.assert_array_equal(img.z, msaa.z)
+        assert ((img.alpha > 0) & (img.alpha < 1)).sum() > 10
+
+
 def test_a_silhouettes_error_falls_with_the_coverage_samples():
     """Two overlapping constant-colour triangles (one silhouette over another, one over the background)
     against 1024 samples a pixel: the mean error of the edge pixels falls as N grows."""
@@ -156,26 +197,33 @@ def test_raster_info_names_the_coverage_samples():
 
 
 @pytest.mark.parametrize("width, samples", [(512, 16), (256, 64)])
-def test_the_memory_estimate_covers_the_measured_peak(width, samples):
+def test_the_memory_estimate_covers_the_measured_peak(width, samples, monkeypatch):
     """The guard's estimate of a coverage render against Dr.Jit's watermark (as
     tests/test_hard_cases.py measures it): never under, and not so far over that it refuses renders
-    that fit (MSAA's per-slot bytes were 3x over)."""
+    that fit (MSAA's per-slot bytes were 3x over). The estimate is the worst case's, every pixel
+    taking a key a sample (masks.LAYERS off, as a pixel where surfaces cross does): within 1.5x of
+    that peak, and above the peak of the render as it is (most pixels without keys)."""
     import drjit as dr
-    from raster import backend, geometry, resources
+    from raster import backend, geometry, masks, resources
     sc = make_scene([{"shape": "sphere", "subdivisions": 3, "material": {"ks": 0.5}}],
                     lights=[{"type": "point", "position": [2, 2, 2]}, {"type": "ambient"}],
                     film={"width": width, "height": width}, render={"spp": 1, "coverage_samples": samples})
     if sc.render.backend != "llvm":
         pytest.skip("Dr.Jit's watermark is measured on llvm")
     T = backend.get("llvm", "single")
-    pipeline.render(sc)
     m = geometry.object_mesh(sc.objects[0])
-    m.__dict__["_device"].clear()
-    dr.sync_thread()
-    dr.flush_malloc_cache()
-    dr.detail.malloc_clear_statistics()
-    baseline = dr.detail.malloc_watermark(T.backend)
-    pipeline.render(sc)
-    peak = dr.detail.malloc_watermark(T.backend) - baseline
     est = resources.estimate(len(m.positions), len(m.faces), width, width, samples + 1, False, 0, coverage=True)
-    assert 1.0 <= est["total"] / peak <= 1.5, f"estimate {est['total'] / 2**20:.1f} MiB, peak {peak / 2**20:.1f} MiB"
+
+    def peak(layers):
+        monkeypatch.setattr(masks, "LAYERS", layers)
+        pipeline.render(sc)
+        m.__dict__["_device"].clear()
+        dr.sync_thread()
+        dr.flush_malloc_cache()
+        dr.detail.malloc_clear_statistics()
+        baseline = dr.detail.malloc_watermark(T.backend)
+        pipeline.render(sc)
+        return dr.detail.malloc_watermark(T.backend) - baseline
+    worst, usual = peak(False), peak(True)
+    assert 1.0 <= est["total"] / worst <= 1.5, f"estimate {est['total'] / 2**20:.1f} MiB, peak {worst / 2**20:.1f} MiB"
+    assert usual < worst, f"{usual / 2**20:.1f} MiB with the layers, {worst / 2**20:.1f} without"
