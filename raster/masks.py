@@ -189,18 +189,22 @@ def _mask_grid(T, st, tri, X0, Y0, fixed: np.ndarray, g: int):
         e0 = dr.fma(F64(dx), F64(Y0 - ay), -(F64(dy) * F64(X0 - ax)))
         t = -e0 * (1.0 / g)
         q = dr.floor(t)
-        on = (t == q) & tl & (dr.abs(q) < 2.0 ** 31 - 1)     # (beyond: no d reaches q)
-        q = T.Int32(dr.clip(q, -(2.0 ** 31) + 1, 2.0 ** 31 - 1))
-        tests.append((T.Int32(dx), T.Int32(dy), q, on))
-    m = dr.zeros(T.UInt64, dr.width(tri))
-    for k in range(len(fixed)):
-        i, j = int(fixed[k, 0]) // g, int(fixed[k, 1]) // g
-        inside = T.Bool(True)
-        for dx, dy, q, on in tests:
-            d = dx * j - dy * i
-            inside &= (d > q) | (on & (d == q))
-        m |= dr.select(inside, T.UInt64(1 << k), T.UInt64(0))
-    return m
+        # inside iff d > q, or d = q where E = 0 counts (t an integer, a top or left edge): then d > q - 1
+        q = dr.select((t == q) & tl, q - 1, q)
+        q = T.Int32(dr.clip(q, -(2.0 ** 31), 2.0 ** 31 - 1))      # (beyond: every d, or none, passes)
+        tests.append((T.Int32(dx), T.Int32(dy), q))
+    # the bits in 32-bit words (twice the lanes of a 64-bit one on AVX2), joined at the end
+    words = []
+    for w0 in range(0, len(fixed), 32):
+        word = dr.zeros(T.UInt32, dr.width(tri))
+        for k in range(w0, min(w0 + 32, len(fixed))):
+            i, j = int(fixed[k, 0]) // g, int(fixed[k, 1]) // g
+            inside = T.Bool(True)
+            for dx, dy, q in tests:
+                inside &= dx * j - dy * i > q
+            word |= dr.select(inside, T.UInt32(1 << (k - w0)), T.UInt32(0))
+        words.append(T.UInt64(word))
+    return words[0] if len(words) == 1 else words[0] | (words[1] << 32)
 
 
 def _bits_w(T, w):
