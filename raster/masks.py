@@ -348,10 +348,15 @@ def visibility(T, st, width: int, height: int, pattern: np.ndarray, N: int, near
             cpx, cpy = dr.gather(T.Int32, px, lanes), dr.gather(T.Int32, py, lanes)
             base = dr.gather(T.UInt32, slot, dr.gather(T.UInt32, pixel, lanes)) * N
             cX, cY = cpx << setup.SUBPIXEL_BITS, cpy << setup.SUBPIXEL_BITS
-            inputs = depth.triangle_inputs(T, st, ctri, f32)
+            # the coverage as a mask (the bits of the keys' own edge test, coverage.edges_at), then a key a
+            # covered sample
+            grid = _grid(fixed[:N]) if f32 else None
+            cm = _mask_grid(T, st, ctri, cX, cY, fixed[:N], grid) if grid else \
+                _mask(T, st, ctri, cX, cY, fixed[:N], f32)
+            p = depth.plane_rows(T, st, ctri)
             for k in range(N):
-                key, cov = depth.sample_key(T, st, ctri, cX + int(fixed[k, 0]), cY + int(fixed[k, 1]), near, far,
-                                            inputs)
+                key, in_range = depth.plane_key(T, p, ctri, cX + int(fixed[k, 0]), cY + int(fixed[k, 1]), near, far)
+                cov = in_range & ((cm & T.UInt64(1 << k)) != 0)
                 dr.scatter_reduce(dr.ReduceOp.Min, vis, key, base + k, cov, mode=SAMPLE_REDUCE)
         c_cov, c_lead = pixel_fragments(T, vis, N, N, C)
         dr.scatter(covered, c_cov, others)
