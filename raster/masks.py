@@ -122,8 +122,11 @@ ULPS = 4
 # A fragment's count and centroid from popcounts of its mask, on a pattern's grid (_centroids; off: a
 # select a sample, the same bits; for bench.experiments toggle)
 CENTROID_POPCOUNTS = True
-# The reductions into per-pixel buffers (candidate lanes in pixel order, a triangle's after another's)
-REDUCE = dr.ReduceMode.Expand
+# The candidates' reductions into per-pixel buffers: Dr.Jit's choice, a copy of the buffer a core and
+# plain read-modify-writes (Expand) on LLVM up to dr.expand_threshold() entries (2^20, a 1024^2 film;
+# its copies' memory grows with the cores), else atomics. Expand was 1.5-3.5x faster than the atomics
+# (Direct) in that kernel here. The keyed pixels' keys: atomics (Direct)
+REDUCE = dr.ReduceMode.Auto
 SAMPLE_REDUCE = dr.ReduceMode.Direct
 
 # Fragments from the candidates where a pixel's nearest layer is plain (off: every pixel through the
