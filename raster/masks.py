@@ -150,13 +150,6 @@ class Visibility:
     centre: object
 
 
-def _corners(fixed: np.ndarray):
-    """The corners of the samples' extent inside the pixel, fixed point."""
-    xs = (int(fixed[:, 0].min()), int(fixed[:, 0].max()))
-    ys = (int(fixed[:, 1].min()), int(fixed[:, 1].max()))
-    return [(x, y) for x in xs for y in ys]
-
-
 def _mask(T, st, tri, X0, Y0, fixed: np.ndarray, f32: bool):
     """The mask of the samples ``fixed`` of pixels (X0, Y0) (fixed point) that triangles ``tri`` cover:
     the edge functions at each (coverage.edges_at: exact in sign and zero, the top-left rule)."""
@@ -220,17 +213,18 @@ def visibility(T, st, width: int, height: int, pattern: np.ndarray, N: int, near
     pixel centre, for Z and the AOVs), a pixel's visible triangles as fragments with N-bit masks.
 
     One lane per (triangle, pixel) candidate (coverage.candidates) bounds the triangle's w over the
-    samples' extent from the plane of 1/w at its four corners (affine: its extremes are there), widened
-    by ULPS. Where a pixel's nearest layer G (the candidates whose least w is at most the least of
-    their greatest) has disjoint masks (the exact edge functions at the N samples, in registers), and
-    either nothing else covers the pixel or G covers all N samples and every other candidate lies
-    wholly behind all of G, G's masks are the pixel's fragments: each sample's nearest triangle, as a
-    key a sample would find, with no key written. A mesh's inside is such a pixel (its front triangles
-    share the pixel's samples, the back faces lie behind), and so is a pixel inside one triangle. The
-    others (silhouettes over other surfaces, crossings, triangles that near or far clip) take MSAA's
-    z-buffer, a key a sample and an atomic minimum, in a buffer of theirs alone; their fragments are
-    found in it as pixel_fragments does. Either way a fragment's mask is the samples where its
-    triangle holds the nearest key, so the fragments are MSAA's at spp = N."""
+    samples' extent (1/w is affine: its middle's value +- |a| hx + |b| hy), widened by ULPS, tests the
+    extent against the edges ("alive": some sample may be inside; "whole": every one is), and computes
+    its mask of the N samples in registers (the exact edge functions, _mask_grid or _mask). Where a
+    pixel's front faces G (the nearest layer's guess) have disjoint masks, and either nothing else
+    reaches the pixel or G covers all N samples and every other candidate lies wholly behind all of
+    G, G's masks are the pixel's fragments: each sample's nearest triangle, as a key a sample would
+    find, with no key written. A closed mesh's inside is such a pixel (its front triangles share the
+    pixel's samples, the back faces lie behind), and so is a pixel inside one triangle. The others
+    (silhouettes over other surfaces, crossings, a back face in front, a w near the depth range's
+    ends) take MSAA's z-buffer, a key a sample and an atomic minimum, in a buffer of theirs alone;
+    their fragments are found in it as pixel_fragments does. Either way a fragment's mask is the
+    samples where its triangle holds the nearest key, so the fragments are MSAA's at spp = N."""
     S = len(pattern)
     centre = S > N
     fixed = coverage.fixed_pattern(pattern)
@@ -256,8 +250,6 @@ def visibility(T, st, width: int, height: int, pattern: np.ndarray, N: int, near
     x0, y0, iw0, a, b = plane
     F64 = type(a)
 
-    # the candidate's w over the samples' extent, from 1/w at its corners; "safe" where 1/w stays
-    # positive there and w inside the depth range (then every sample is in range)
     # the samples' extent in the pixel: its middle (xm, ym) and half-sizes (hx, hy), fixed point
     xs, ys = fixed[:N, 0], fixed[:N, 1]
     xm, ym = int(xs.min() + xs.max()) // 2, int(ys.min() + ys.max()) // 2
