@@ -1,26 +1,30 @@
 """Coverage masks: coverage apart from shading ([render] coverage_samples = N).
 
-The z-buffer decided coverage and depth at N samples a pixel (the exact fixed-point edge functions
-and the top-left rule, depth.py); a pixel's samples that show one triangle are that triangle's
-fragment in the pixel, its mask m (bit k: sample k), of N <= 64 bits. The shader then runs once a
-fragment, not once a sample, and the resolve weights each fragment by its share of the pixel:
+The z-buffer decides coverage and depth at N samples a pixel (the exact fixed-point edge functions
+and the top-left rule); a pixel's samples that show one triangle are that triangle's fragment in the
+pixel, its mask m (bit k: sample k), of N <= 64 bits. The shader then runs once a fragment, not once a
+sample, and the resolve weights each fragment by its share of the pixel:
 
     colour(pixel) = sum_f popcount(m_f) colour_f / N,    A = popcount(m_1 | ... | m_K) / N
 
-Finding a pixel's K fragments takes K + 1 passes over its N keys (pixel_fragments: the first
-uncovered-by-a-found-mask sample leads the next one), where comparing every sample with every
-earlier one (fragment.pixel_rate, MSAA's rate) takes N(N-1)/2 comparisons a pixel. A fragment
-shades where fragment.pixel_rate's leader does: at the centroid of its samples (the pixel centre
-where one triangle covers the pixel, the pattern being centred), with the same sums in the same
-order, so the image is MSAA's at spp = N and shading_rate = "pixel", bit for bit
-(tests/test_coverage_samples.py).
+visibility finds the fragments without a key a sample where it can: a (triangle, pixel) candidate's
+mask is computed in registers, and where a pixel's front faces have disjoint masks and lie wholly in
+front of everything else there (a mesh's inside, a pixel inside one triangle) those masks are its
+fragments. The other pixels (silhouettes over other surfaces) keep MSAA's z-buffer, a 64-bit key a
+sample, in a buffer of theirs alone, and their fragments are found in it in K + 1 passes over its N
+keys (pixel_fragments: the first sample no found mask holds leads the next). A fragment shades at the
+centroid of its samples (the pixel centre where one triangle covers the pixel, the pattern being
+centred), with the sums of fragment.pixel_rate in its order, so the image is MSAA's at spp = N and
+shading_rate = "pixel", bit for bit (tests/test_coverage_samples.py).
 """
 from __future__ import annotations
+
+import dataclasses
 
 import drjit as dr
 import numpy as np
 
-from . import backend, coverage
+from . import backend, coverage, depth, setup
 from .depth import EMPTY
 from .resources import FLOAT64_PAST
 
@@ -85,54 +89,12 @@ def pixel_fragments(T, vis, S: int, N: int, pixels: int):
     return covered, leaders
 
 
-def fragments(T, vis, S: int, N: int, width: int, height: int, pattern: np.ndarray):
-    """The fragments of every pixel, pixel after pixel, each pixel's in the order of their leaders.
-
-    Returns (lead, sx, sy, count, first, K, covered): each fragment's leading sample (an index into
-    ``vis``, as fragment.shade_samples takes), the centroid of its samples (Float64 screen position)
-    and their number; per pixel its first fragment's index, its fragment count K and covered mask."""
-    pixels = width * height
-    covered, leaders = pixel_fragments(T, vis, S, N, pixels)
-    dr.eval(covered, leaders)                # one kernel (lane_count's alone would run the search again)
-    K, total = coverage.lane_count(T, dr.popcnt(leaders))
-    first = T.UInt32(dr.prefix_sum(K))
-    dr.eval(first)
-    if total == 0:
-        z = dr.zeros(T.UInt32, 0)
-        F64 = dr.float64_array_t(T.Float)
-        return z, F64(z), F64(z), z, first, T.UInt32(K), covered
-    # (expand takes items of at least one lane: the pixels with fragments, their K gathered)
-    shown = dr.compress(K > 0)
-    count = T.UInt64(dr.gather(T.UInt64, K, shown))
-    dr.eval(count)
-    owner, i = coverage.expand(T, count, total)
-    pixel = dr.gather(T.UInt32, shown, owner)
-
-    def drop_lowest(n, bits):
-        return n + 1, bits & (bits - 1)
-
-    _, bits = dr.while_loop(state=(dr.zeros(T.UInt32, total), dr.gather(T.UInt64, leaders, pixel)),
-                            cond=lambda n, _: n < i, body=drop_lowest)
-    lead = pixel * S + T.UInt32(dr.tzcnt(bits))              # the fragment's i-th leader
-    tri = _triangle(dr.gather(T.UInt64, vis, lead))
-    # its count and centroid: fragment.pixel_rate's sums, in its order (the same bits)
-    F64 = dr.float64_array_t(T.Float)
-    count, cx, cy = dr.zeros(T.UInt32, total), dr.zeros(F64, total), dr.zeros(F64, total)
-    for k, key in enumerate(_keys(T, vis, pixel, S, N)):
-        same = _triangle(key) == tri
-        count += dr.select(same, 1, 0)
-        cx += dr.select(same, F64(float(pattern[k, 0])), 0.0)
-        cy += dr.select(same, F64(float(pattern[k, 1])), 0.0)
-    c = F64(count)
-    py = pixel // width
-    return lead, F64(pixel - py * width) + cx / c, F64(py) + cy / c, count, first, T.UInt32(K), covered
-
-
 def resolve(T, colour, count, first, K, covered, N: int):
     """Each pixel's colour, sum_f count_f colour_f / N over its K fragments in order (first .. first +
     K - 1), and A = popcount(covered) / N. The sums are resolve.box's over MSAA's leader slots: Float32
     up to FLOAT64_PAST samples, Float64 past them."""
     weighted = colour * T.Float(count)
+    dr.eval(weighted)           # one kernel: the loop's gathers evaluated each channel in a kernel of its own
     wide = N > FLOAT64_PAST
     Acc = dr.float64_array_t(T.Array3f) if wide else T.Array3f
     pixels = dr.width(first)
@@ -146,3 +108,342 @@ def resolve(T, colour, count, first, K, covered, N: int):
     rgb = T.Array3f(total * (1.0 / N))
     alpha = T.Float(dr.popcnt(covered)) * (1.0 / N)
     return rgb, alpha
+
+
+# ---------------------------------------------------------------------------------------------------
+# The z-buffer of coverage samples: fragments from the candidates themselves where a pixel's nearest
+# layer is plain, a key a sample only in the other pixels.
+
+FULL_64 = (1 << 64) - 1
+EMPTY32 = 0xFFFFFFFF
+# the bounds of a candidate's depth over its pixel, widened by this many ulps of Float32 w: the keys
+# at its samples (1/w from the Float64 plane, rounded to Float32, its reciprocal) lie inside them
+ULPS = 4
+# A fragment's count and centroid from popcounts of its mask, on a pattern's grid (_centroids; off: a
+# select a sample, the same bits; for bench.experiments toggle)
+CENTROID_POPCOUNTS = True
+# The candidates' reductions into per-pixel buffers: Dr.Jit's choice, a copy of the buffer a core and
+# plain read-modify-writes (Expand) on LLVM up to dr.expand_threshold() entries (2^20, a 1024^2 film;
+# its copies' memory grows with the cores), else atomics. Expand was 1.5-3.5x faster than the atomics
+# (Direct) in that kernel here. The keyed pixels' keys: atomics (Direct)
+REDUCE = dr.ReduceMode.Auto
+SAMPLE_REDUCE = dr.ReduceMode.Direct
+
+# Fragments from the candidates where a pixel's nearest layer is plain (off: every pixel through the
+# per-sample keys, as MSAA's z-buffer; for bench.experiments toggle and the test of the two paths)
+LAYERS = True
+
+
+@dataclasses.dataclass
+class Visibility:
+    """visibility's result: the fragments, pixel after pixel, each pixel's in the order of their
+    leaders (the lowest sample of their masks), as fragments' (keys: their triangles, as
+    depth.triangle_at reads them; sx, sy: the centroids of their samples; count: their number; per
+    pixel first, K and covered) and ``centre``: the pixel centres' keys (None without a centre slot)."""
+    keys: object
+    sx: object
+    sy: object
+    count: object
+    first: object
+    K: object
+    covered: object
+    centre: object
+
+
+def _mask(T, st, tri, X0, Y0, fixed: np.ndarray, f32: bool):
+    """The mask of the samples ``fixed`` of pixels (X0, Y0) (fixed point) that triangles ``tri`` cover:
+    the edge functions at each (coverage.edges_at: exact in sign and zero, the top-left rule)."""
+    edges = depth.edge_inputs(T, st, tri, f32)
+    m = dr.zeros(T.UInt64, dr.width(tri))
+    for k in range(len(fixed)):
+        inside = coverage.edges_at(edges, X0 + int(fixed[k, 0]), Y0 + int(fixed[k, 1]))[1]
+        m |= dr.select(inside, T.UInt64(1 << k), T.UInt64(0))
+    return m
+
+
+def _grid(fixed: np.ndarray):
+    """The pattern's grid g: the largest power of two, at most 2^12 and at least 2^10, of which every
+    offset is a multiple (2^11 for Direct3D's centred 16 and the 8 x 8 grid's 64), or None."""
+    for g in (1 << 12, 1 << 11, 1 << 10):
+        if not np.any(fixed % g):
+            return g
+    return None
+
+
+def _mask_grid(T, st, tri, X0, Y0, fixed: np.ndarray, g: int):
+    """_mask's bits in Int32, for triangles coverage.narrow holds and offsets on the grid g:
+
+        E(X0 + g i, Y0 + g j) = E0 + g d,   d = dx j - dy i,   E0 = dx (Y0 - ay) - dy (X0 - ax),
+
+    E0 exact in Float64 (products under 2^49), d exact in Int32 (|dx| < 2^24, |i|, |j| <= 2^16 / g), so
+    E > 0 iff d > floor(-E0 / g) and E = 0 iff d = -E0 / g: per sample and edge two integer products
+    and a comparison, where edges_at's exact determinant took seven floating-point operations."""
+    edges = depth.edge_inputs(T, st, tri, True)
+    F64 = dr.float64_array_t(T.Float)
+    tests = []
+    for ax, ay, dx, dy, tl in edges:
+        e0 = dr.fma(F64(dx), F64(Y0 - ay), -(F64(dy) * F64(X0 - ax)))
+        t = -e0 * (1.0 / g)
+        q = dr.floor(t)
+        # inside iff d > q, or d = q where E = 0 counts (t an integer, a top or left edge): then d > q - 1
+        q = dr.select((t == q) & tl, q - 1, q)
+        q = T.Int32(dr.clip(q, -(2.0 ** 31), 2.0 ** 31 - 1))      # (beyond: every d, or none, passes)
+        tests.append((T.Int32(dx), T.Int32(dy), q))
+    # the bits in 32-bit words (twice the lanes of a 64-bit one on AVX2), joined at the end
+    words = []
+    for w0 in range(0, len(fixed), 32):
+        word = dr.zeros(T.UInt32, dr.width(tri))
+        for k in range(w0, min(w0 + 32, len(fixed))):
+            i, j = int(fixed[k, 0]) // g, int(fixed[k, 1]) // g
+            inside = T.Bool(True)
+            for dx, dy, q in tests:
+                inside &= dx * j - dy * i > q
+            word |= dr.select(inside, T.UInt32(1 << (k - w0)), T.UInt32(0))
+        words.append(T.UInt64(word))
+    return words[0] if len(words) == 1 else words[0] | (words[1] << 32)
+
+
+def _bits_w(T, w):
+    return dr.reinterpret_array(T.UInt32, T.Float32(w))
+
+
+def visibility(T, st, width: int, height: int, pattern: np.ndarray, N: int, near: float, far: float,
+               allocated: int = 0, rows=None) -> Visibility:
+    """Coverage and depth at the N samples of ``pattern`` (its first N rows; a last, N + 1st row the
+    pixel centre, for Z and the AOVs), a pixel's visible triangles as fragments with N-bit masks.
+
+    One lane per (triangle, pixel) candidate (coverage.candidates) bounds the triangle's w over the
+    samples' extent (1/w is affine: its middle's value +- |a| hx + |b| hy), widened by ULPS, tests the
+    extent against the edges ("alive": some sample may be inside; "whole": every one is), and computes
+    its mask of the N samples in registers (the exact edge functions, _mask_grid or _mask). Where a
+    pixel's front faces G (the nearest layer's guess) have disjoint masks, and either nothing else
+    reaches the pixel or G covers all N samples and every other candidate lies wholly behind all of
+    G, G's masks are the pixel's fragments: each sample's nearest triangle, as a key a sample would
+    find, with no key written. A closed mesh's inside is such a pixel (its front triangles share the
+    pixel's samples, the back faces lie behind), and so is a pixel inside one triangle. The others
+    (silhouettes over other surfaces, crossings, a back face in front, a w near the depth range's
+    ends) take MSAA's z-buffer, a key a sample and an atomic minimum, in a buffer of theirs alone;
+    their fragments are found in it as pixel_fragments does. Either way a fragment's mask is the
+    samples where its triangle holds the nearest key, so the fragments are MSAA's at spp = N."""
+    S = len(pattern)
+    centre = S > N
+    fixed = coverage.fixed_pattern(pattern)
+    pixels = width * height
+    if len(st) == 0:
+        return _empty(T, pixels, centre)
+    band = coverage.band_rows(T, st, pattern)
+    wide = ~coverage.narrow(T, st)
+    specs = {"coverage": lambda: coverage.row_columns(T, st), "depth": lambda: depth.plane_columns(T, st)}
+    if setup.packed(T):
+        specs["core"] = lambda: setup.core_columns(T, st)
+        if setup.SCREEN_ROWS:
+            specs["screen"] = lambda: setup.screen_columns(T, st)
+    n_wide = dr.count(wide)
+    setup.prepare_rows(T, st, {**specs, **(rows(st) if rows else {})}, (*band, n_wide))
+    f32 = int(n_wide[0]) == 0 if dr.width(n_wide) else True
+    tri, px, py, _ = coverage.candidates(T, st, 1, allocated, samples_per_pixel=S, pattern=pattern, rows=band)
+    if dr.width(tri) == 0:
+        return _empty(T, pixels, centre)
+    pixel = T.UInt32(py) * width + T.UInt32(px)
+    X0, Y0 = T.Int32(px) << setup.SUBPIXEL_BITS, T.Int32(py) << setup.SUBPIXEL_BITS
+    edges, plane = depth.triangle_inputs(T, st, tri, f32)
+    x0, y0, iw0, a, b = plane
+    F64 = type(a)
+
+    # the samples' extent in the pixel: its middle (xm, ym) and half-sizes (hx, hy), fixed point
+    xs, ys = fixed[:N, 0], fixed[:N, 1]
+    xm, ym = int(xs.min() + xs.max()) // 2, int(ys.min() + ys.max()) // 2
+    hx, hy = max(int(xs.max()) - xm, xm - int(xs.min())), max(int(ys.max()) - ym, ym - int(ys.min()))
+    # 1/w is affine: over the extent it lies within its middle's value +- |a| hx + |b| hy (Float64, to
+    # ~1e-16 relative, far inside the ULPS of Float32 w that the bounds are widened by)
+    iw = dr.fma(a, F64(X0 + xm) - F64(x0), dr.fma(b, F64(Y0 + ym) - F64(y0), F64(iw0)))
+    spread = dr.abs(a) * hx + dr.abs(b) * hy
+    iw_near, iw_far = iw + spread, iw - spread
+    lo = _bits_w(T, dr.rcp(T.Float32(iw_near)))
+    hi = _bits_w(T, dr.rcp(T.Float32(iw_far)))
+    lo = dr.select(lo > ULPS, lo - ULPS, 0)
+    hi = dr.minimum(hi, 0x7F7FFFFF - ULPS) + ULPS
+    # "safe": 1/w positive over the extent and every sample's w (between the bounds) in the depth range
+    limit = lambda v: int(np.float32(v).view(np.uint32))
+    safe = (iw_far > 0) & (hi <= limit(far)) & (lo >= limit(near * (1 - 1e-6)))
+    # the edge functions over the extent likewise: E(middle) +- |dy| hx + |dx| hy, with a tolerance for
+    # the roundings (E's own 2 ulp, the spread's): "alive" unless every sample lies outside an edge,
+    # "whole" only where every sample lies strictly inside all three
+    es = coverage.edges_at(edges, X0 + xm, Y0 + ym)[0]
+    alive, whole = T.Bool(True), T.Bool(True)
+    for e, (_, _, dx, dy, _) in zip(es, edges):
+        r = dr.abs(dy) * hx + dr.abs(dx) * hy
+        tol = (dr.abs(e) + r) * 2.0 ** -18
+        alive &= e + r >= -tol
+        whole &= e - r > tol
+    cbuf = None
+    if centre:                                  # the pixel centre's key, for Z and the AOVs
+        cbuf = dr.full(T.UInt64, EMPTY, pixels)
+        key, cov = depth.sample_key(T, st, tri, X0 + int(fixed[N, 0]), Y0 + int(fixed[N, 1]), near, far,
+                                    (edges, plane))
+        dr.scatter_reduce(dr.ReduceOp.Min, cbuf, key, pixel, cov, mode=REDUCE)
+    full = T.UInt64(FULL_64 if N == 64 else (1 << N) - 1)
+    if LAYERS:
+        # the nearest layer's guess: the front faces (a closed mesh's visible side; counter-clockwise in
+        # NDC, so flipped by setup, whose winding is the y-down screen's clockwise), judged below
+        front = alive & safe & dr.gather(T.Bool, st.flip, tri)
+        grid = _grid(fixed[:N]) if f32 else None
+        mask = (lambda tri, X0, Y0: _mask_grid(T, st, tri, X0, Y0, fixed[:N], grid)) if grid else \
+            (lambda tri, X0, Y0: _mask(T, st, tri, X0, Y0, fixed[:N], f32))
+        # the samples' edge tests only where the pixel is neither wholly inside nor behind: Dr.Jit's
+        # branch skips them for a SIMD packet (a triangle's neighbouring pixels) with none to test
+        m = dr.if_stmt(args=(tri, X0, Y0), cond=front & ~whole, true_fn=mask,
+                       false_fn=lambda tri, X0, Y0: dr.zeros(T.UInt64, dr.width(tri)))
+        m = dr.select(front, dr.select(whole, full, m), 0)
+        shown = front & (m != 0)
+        lead = m & (~m + 1)                                 # each mask's lowest sample: its leader
+        count = T.UInt64(dr.popcnt(m))
+        # Per pixel, the front masks' integer sum, their leaders' and their popcounts': popcnt(a + b) =
+        # popcnt(a) + popcnt(b) less the carries, so the popcounts agree exactly where the masks are
+        # disjoint, and the sums are then the unions (disjoint masks have distinct leaders). Up to 16
+        # samples the three sums are one 64-bit word (count << 32 | leaders << 16 | mask), one atomic
+        # addition: a sum that carries past its 16 bits was carried, so its pixel fails the test
+        packed = N <= 16
+        sums = dr.zeros(T.UInt64, pixels)
+        dr.scatter_reduce(dr.ReduceOp.Add, sums, (count << 32) | (lead << 16) | m if packed else m, pixel, shown,
+                          mode=REDUCE)
+        if not packed:
+            counts, firsts = dr.zeros(T.UInt32, pixels), dr.zeros(T.UInt64, pixels)
+            dr.scatter_reduce(dr.ReduceOp.Add, counts, T.UInt32(count), pixel, shown, mode=REDUCE)
+            dr.scatter_reduce(dr.ReduceOp.Add, firsts, lead, pixel, shown, mode=REDUCE)
+        # the front's farthest w, and the nearest of the rest; a candidate some of whose samples may be
+        # out of the depth range (or whose 1/w nears 0) counts as at w = 0: its pixel takes the keys
+        far_g, near_r = dr.zeros(T.UInt32, pixels), dr.full(T.UInt32, EMPTY32, pixels)
+        dr.scatter_reduce(dr.ReduceOp.Max, far_g, hi, pixel, shown, mode=REDUCE)
+        dr.scatter_reduce(dr.ReduceOp.Min, near_r, dr.select(safe, lo, 0), pixel, alive & ~front, mode=REDUCE)
+        dr.eval(alive, m, shown, sums, *([] if packed else [counts, firsts]), far_g, near_r,
+                *([cbuf] if centre else []))                 # one kernel
+        if packed:
+            union, firsts, total = sums & 0xFFFF, (sums >> 16) & 0xFFFF, T.UInt32(sums >> 32)
+        else:
+            union, total = sums, counts
+        plain = (total == T.UInt32(dr.popcnt(union))) & \
+            ((near_r == EMPTY32) | ((union == full) & (far_g < near_r)))
+        covered, leaders = dr.select(plain, union, 0), dr.select(plain, firsts, 0)
+    else:
+        dr.eval(alive, *([cbuf] if centre else []))
+        plain = dr.full(T.Bool, False, pixels)
+        covered, leaders = dr.zeros(T.UInt64, pixels), dr.zeros(T.UInt64, pixels)
+    dr.eval(plain, covered, leaders)
+    # the other pixels: MSAA's z-buffer, in a buffer of their own
+    others = dr.compress(~plain)
+    C, vis = dr.width(others), None
+    if C:
+        slot = dr.zeros(T.UInt32, pixels)
+        dr.scatter(slot, dr.arange(T.UInt32, C), others)
+        lanes = dr.compress(alive & ~dr.gather(T.Bool, plain, pixel))
+        vis = dr.full(T.UInt64, EMPTY, C * N)
+        if dr.width(lanes):
+            ctri = dr.gather(T.UInt32, tri, lanes)
+            cpx, cpy = dr.gather(T.Int32, px, lanes), dr.gather(T.Int32, py, lanes)
+            base = dr.gather(T.UInt32, slot, dr.gather(T.UInt32, pixel, lanes)) * N
+            cX, cY = cpx << setup.SUBPIXEL_BITS, cpy << setup.SUBPIXEL_BITS
+            # the coverage as a mask (the bits of the keys' own edge test, coverage.edges_at), then a key a
+            # covered sample
+            grid = _grid(fixed[:N]) if f32 else None
+            cm = _mask_grid(T, st, ctri, cX, cY, fixed[:N], grid) if grid else \
+                _mask(T, st, ctri, cX, cY, fixed[:N], f32)
+            p = depth.plane_rows(T, st, ctri)
+            for k in range(N):
+                key, in_range = depth.plane_key(T, p, ctri, cX + int(fixed[k, 0]), cY + int(fixed[k, 1]), near, far)
+                cov = in_range & ((cm & T.UInt64(1 << k)) != 0)
+                dr.scatter_reduce(dr.ReduceOp.Min, vis, key, base + k, cov, mode=SAMPLE_REDUCE)
+        c_cov, c_lead = pixel_fragments(T, vis, N, N, C)
+        dr.scatter(covered, c_cov, others)
+        dr.scatter(leaders, c_lead, others)
+    K, total = coverage.lane_count(T, dr.popcnt(leaders))
+    K = T.UInt32(K)
+    first = T.UInt32(dr.prefix_sum(K))
+    dr.eval(K, first)
+    if total == 0:
+        return dataclasses.replace(_empty(T, pixels, False), first=first, K=K, covered=covered, centre=cbuf)
+    # the fragments, pixel after pixel, each pixel's in the order of their leaders: a fragment's place is
+    # its pixel's first plus the number of the pixel's leaders before its own
+    # (triangle and pixel as one word: two scatters a fragment, not three)
+    o_tp, o_m = dr.empty(T.UInt64, total), dr.empty(T.UInt64, total)
+    if LAYERS:
+        ok = shown & dr.gather(T.Bool, plain, pixel)
+        place = dr.gather(T.UInt32, first, pixel) + T.UInt32(dr.popcnt(dr.gather(T.UInt64, leaders, pixel) & (lead - 1)))
+        dr.scatter(o_tp, T.UInt64(tri) | (T.UInt64(pixel) << 32), place, ok)
+        dr.scatter(o_m, m, place, ok)
+    if C:
+        ftri, fpixel, fm, rank = _sample_fragments(T, vis, N, c_lead, others)
+        if dr.width(ftri):
+            place = dr.gather(T.UInt32, first, fpixel) + rank
+            dr.scatter(o_tp, T.UInt64(ftri) | (T.UInt64(fpixel) << 32), place)
+            dr.scatter(o_m, fm, place)
+    dr.eval(o_tp, o_m)
+    return _centroids(T, T.UInt32(o_tp & 0xFFFFFFFF), o_m, T.UInt32(o_tp >> 32), first, K, covered, width, N,
+                      pattern, cbuf)
+
+
+def _empty(T, pixels: int, centre: bool) -> Visibility:
+    z = dr.zeros(T.UInt32, 0)
+    F64 = dr.float64_array_t(T.Float)
+    return Visibility(T.UInt64(z), F64(z), F64(z), z, dr.zeros(T.UInt32, pixels), dr.zeros(T.UInt32, pixels),
+                      dr.zeros(T.UInt64, pixels), dr.full(T.UInt64, EMPTY, pixels) if centre else None)
+
+
+def _sample_fragments(T, vis, N: int, leaders, pixel_of):
+    """(triangle, pixel, mask, rank) of the fragments of the pixels ``pixel_of`` whose N keys ``vis``
+    holds, from their ``leaders`` (pixel_fragments'): rank is the fragment's among its pixel's leaders."""
+    K, total = coverage.lane_count(T, dr.popcnt(leaders))
+    if total == 0:
+        z = dr.zeros(T.UInt32, 0)
+        return z, z, T.UInt64(z), z
+    shown = dr.compress(K > 0)
+    count = T.UInt64(dr.gather(T.UInt64, K, shown))
+    dr.eval(count)
+    owner, i = coverage.expand(T, count, total)
+    local = dr.gather(T.UInt32, shown, owner)
+
+    def drop_lowest(n, bits):
+        return n + 1, bits & (bits - 1)
+
+    _, bits = dr.while_loop(state=(dr.zeros(T.UInt32, total), dr.gather(T.UInt64, leaders, local)),
+                            cond=lambda n, _: n < i, body=drop_lowest)
+    tri = _triangle(dr.gather(T.UInt64, vis, local * N + T.UInt32(dr.tzcnt(bits))))
+    m = dr.zeros(T.UInt64, total)
+    for k, key in enumerate(_keys(T, vis, local, N, N)):
+        m |= dr.select(_triangle(key) == tri, T.UInt64(1 << k), T.UInt64(0))
+    return T.UInt32(tri), dr.gather(T.UInt32, pixel_of, local), m, T.UInt32(i)
+
+
+def _centroids(T, o_tri, o_m, o_pixel, first, K, covered, width: int, N: int, pattern, cbuf) -> Visibility:
+    """The Visibility of the ordered fragments (triangle, mask, pixel): their counts and centroids
+    (fragment.pixel_rate's sums, in its order: the same bits)."""
+    n = dr.width(o_tri)
+    F64 = dr.float64_array_t(T.Float)
+    fixed = coverage.fixed_pattern(pattern[:N])
+    g = _grid(fixed)
+    if g and CENTROID_POPCOUNTS:
+        # the offsets are multiples of 2^-16 pixel under 1, so every partial sum of them is exact in Float64
+        # and the sum is the same in any order: here sum_b 2^b g popcnt(m & M_b) / 2^16, M_b the samples whose
+        # offset / g has bit b set (one popcount a bit of the offsets, where a select a sample)
+        count = T.UInt32(dr.popcnt(o_m))
+        cx, cy = [], []
+        for axis, out in ((0, cx), (1, cy)):
+            units = fixed[:, axis] // g
+            total = dr.zeros(T.UInt32, n)
+            for b in range(int(units.max()).bit_length()):
+                M = sum(1 << k for k in range(N) if (int(units[k]) >> b) & 1)
+                total += T.UInt32(dr.popcnt(o_m & T.UInt64(M))) << b
+            out.append(F64(total) * (g / float(setup.ONE)))
+        cx, cy = cx[0], cy[0]
+    else:
+        count, cx, cy = dr.zeros(T.UInt32, n), dr.zeros(F64, n), dr.zeros(F64, n)
+        for k in range(N):
+            same = (o_m & T.UInt64(1 << k)) != 0
+            count += dr.select(same, 1, 0)
+            cx += dr.select(same, F64(float(pattern[k, 0])), 0.0)
+            cy += dr.select(same, F64(float(pattern[k, 1])), 0.0)
+    c = F64(count)
+    py = o_pixel // width
+    keys, sx, sy = T.UInt64(o_tri), F64(o_pixel - py * width) + cx / c, F64(py) + cy / c
+    dr.eval(keys, sx, sy, count)            # one kernel (the shading's kernels would each compute them)
+    return Visibility(keys, sx, sy, count, first, K, covered, cbuf)
