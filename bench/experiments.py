@@ -449,21 +449,10 @@ def coverage_vs_gl(names: str, size: str = "1024", repeats: int = 5, error_size:
 
     for n in names.split("|"):
         if repeats:
-            f = frames(n, b.SIZES.get(size) or (int(size), int(size)))
-            for g in f.values():
-                g()                                                      # compiled (and warm) first
-            ts = {v: [] for v in f}
-            for _ in range(repeats):
-                for v, g in f.items():
-                    dr.sync_thread()
-                    t0 = time.perf_counter()
-                    g()
-                    ts[v].append(time.perf_counter() - t0)
-            base = statistics.median(ts["GL 4x MSAA"])
+            med, _ = _alternate(frames(n, b.SIZES.get(size) or (int(size), int(size))), repeats)
             print(f"{n} at {size}, RGBA frame, median of {repeats} warm frames interleaved ({gl.renderer}):")
-            for v, t in ts.items():
-                m = statistics.median(t)
-                print(f"  {v:<12} {1e3 * m:9.1f} ms (min {1e3 * min(t):8.1f})  {m / base:6.2f}x GL 4x MSAA")
+            for v, m in med.items():
+                print(f"  {v:<12} {1e3 * m:9.1f} ms  {m / med['GL 4x MSAA']:6.2f}x GL 4x MSAA")
         dims = b.SIZES.get(error_size) or (int(error_size), int(error_size))
         ref = pipeline.render(scene(n, dims, {"spp": 1024}), z=False)
         edge, inside = (ref.alpha > 0) & (ref.alpha < 1), ref.alpha == 1

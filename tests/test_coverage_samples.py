@@ -203,27 +203,17 @@ def test_the_memory_estimate_covers_the_measured_peak(width, samples, monkeypatc
     that fit (MSAA's per-slot bytes were 3x over). The estimate is the worst case's, every pixel
     taking a key a sample (masks.LAYERS off, as a pixel where surfaces cross does): within 1.5x of
     that peak, and above the peak of the render as it is (most pixels without keys)."""
-    import drjit as dr
-    from raster import backend, geometry, masks, resources
-    sc = make_scene([{"shape": "sphere", "subdivisions": 3, "material": {"ks": 0.5}}],
-                    lights=[{"type": "point", "position": [2, 2, 2]}, {"type": "ambient"}],
-                    film={"width": width, "height": width}, render={"spp": 1, "coverage_samples": samples})
+    from conftest import render_peak, sphere_scene
+    from raster import geometry, masks, resources
+    sc = sphere_scene(width, 3, spp=1, coverage_samples=samples)
     if sc.render.backend != "llvm":
         pytest.skip("Dr.Jit's watermark is measured on llvm")
-    T = backend.get("llvm", "single")
     m = geometry.object_mesh(sc.objects[0])
     est = resources.estimate(len(m.positions), len(m.faces), width, width, samples + 1, False, 0, coverage=True)
 
     def peak(layers):
         monkeypatch.setattr(masks, "LAYERS", layers)
-        pipeline.render(sc)
-        m.__dict__["_device"].clear()
-        dr.sync_thread()
-        dr.flush_malloc_cache()
-        dr.detail.malloc_clear_statistics()
-        baseline = dr.detail.malloc_watermark(T.backend)
-        pipeline.render(sc)
-        return dr.detail.malloc_watermark(T.backend) - baseline
+        return render_peak(sc)[0]
     worst, usual = peak(False), peak(True)
     assert 1.0 <= est["total"] / worst <= 1.5, f"estimate {est['total'] / 2**20:.1f} MiB, peak {worst / 2**20:.1f} MiB"
     assert usual < worst, f"{usual / 2**20:.1f} MiB with the layers, {worst / 2**20:.1f} without"
