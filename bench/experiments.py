@@ -459,9 +459,9 @@ def coverage_vs_gl(names: str, size: str = "1024", repeats: int = 5, error_size:
         print(f"{n} at {error_size}: mean |error| against 1024 spp shaded per sample "
               f"({int(edge.sum())} silhouette pixels):")
         for v, g in frames(n, dims).items():
-            img = np.asarray(g())[..., :3]
-            d = np.abs(img - ref.rgb)
-            print(f"  {v:<12} silhouettes {d[edge].mean():.2e}  inside {d[inside].mean():.2e}")
+            d = np.abs(np.asarray(g())[..., :3] - ref.rgb)
+            sil = f"{d[edge].mean():.2e}" if edge.any() else "(none)"
+            print(f"  {v:<12} silhouettes {sil}  inside {d[inside].mean():.2e}")
 
 
 def main() -> None:
