@@ -86,8 +86,16 @@ def default_axes(sc) -> dict:
 
 
 def combinations(axes: dict) -> list[dict]:
+    """Every combination of the axes' values, but one row where coverage samples are set for what spp and
+    shading_rate would vary (they do not apply there: the scene format's coverage_samples): their first."""
     names = list(axes)
-    return [dict(zip(names, values)) for values in itertools.product(*(axes[n] for n in names))]
+    out = []
+    for values in itertools.product(*(axes[n] for n in names)):
+        c = dict(zip(names, values))
+        if c.get("coverage_samples") and any(c[n] != axes[n][0] for n in ("spp", "shading_rate") if n in c):
+            continue
+        out.append(c)
+    return out
 
 
 def apply(sc, combo: dict):

@@ -33,6 +33,16 @@ def test_the_product_is_complete():
     assert {c["tessellation"] for c in combos} == {1, 2, 3}
 
 
+def test_coverage_samples_take_one_row_for_what_spp_would_vary():
+    """Where coverage samples are set, spp and shading_rate do not apply (the image is the same at every
+    spp): one row there, at their first values; with coverage off (0) the product is whole."""
+    combos = sw.combinations({"spp": [1, 4, 16], "coverage_samples": [0, 16, 64], "shading_rate": ["sample", "pixel"]})
+    off = [c for c in combos if not c["coverage_samples"]]
+    on = [c for c in combos if c["coverage_samples"]]
+    assert len(off) == 6 and len(on) == 2
+    assert all(c["spp"] == 1 and c["shading_rate"] == "sample" for c in on)
+
+
 def test_pareto_front_of_a_hand_made_table():
     rows = [{"time_ms": t, "rel_mse": e} for t, e in [(1, 10), (2, 5), (3, 7), (4, 1), (5, 1), (0.5, 20), (6, 0.5)]]
     sw.pareto(rows)
