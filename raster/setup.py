@@ -230,43 +230,14 @@ def has_rows(T, st: ScreenTriangles, key) -> bool:
     return packed(T) and (key in _tables(st) or not dr.flag(dr.JitFlag.SymbolicScope))
 
 
-# The fragments' tables built together (core, screen, and the vertex attributes: fragment_key) as one
-# table, a row a triangle in the order the shading reads them, padded once: 21 floats a fragment
-# where three tables padded to 8 + 8 + 12 (Spot's with UVs 27 for 36); every reader's packet gather
-# of the row is the same one (Dr.Jit merges equal gathers), each takes its columns (off: a table
-# each; for bench.experiments toggle)
-FRAGMENT_TABLE = True
-
-
-def fragment_key(key) -> bool:
-    """Whether the table ``key`` is one the fragments read (FRAGMENT_TABLE's parts)."""
-    return key in ("core", "screen") or isinstance(key, tuple) and key[0] == "vertex"
-
-
-def _slices(st: ScreenTriangles) -> dict:
-    """key -> (first column, columns) of the tables that are part of another's rows (FRAGMENT_TABLE)."""
-    return st.__dict__.setdefault("_slices", {})
-
-
 def prepare_rows(T, st: ScreenTriangles, specs: dict, also: tuple = ()) -> None:
     """Build those of the tables ``specs`` (key -> columns(), as packed_rows takes them) that st lacks,
     all in one kernel: each built alone was a kernel of its own to launch and, on a cold start, to
     compile (25-65 ms each here). ``also``: more arrays of st's triangles evaluated in that kernel."""
     tables = _tables(st)
     todo = [key for key in specs if key not in tables]
-    columns = {key: specs[key]() for key in todo}
-    fuse = [key for key in todo if FRAGMENT_TABLE and fragment_key(key)
-            and all(dr.type_v(c) == dr.VarType.Float32 for c in columns[key])]
-    if len(fuse) > 1:
-        table = _rows(T, [c for key in fuse for c in columns[key]])
-        first = 0
-        for key in fuse:
-            tables[key] = table
-            _slices(st)[key] = (first, len(columns[key]))
-            first += len(columns[key])
     for key in todo:
-        if key not in tables:
-            tables[key] = _rows(T, columns[key])
+        tables[key] = _rows(T, specs[key]())
     if todo or also:                    # (dr.eval() of nothing would evaluate everything pending)
         with backend.gathers(T):                    # one row per triangle (backend.FAST_GATHER)
             dr.eval(*[tables[key][0] for key in todo], *also)
@@ -300,11 +271,7 @@ def packed_rows(T, st: ScreenTriangles, key, columns, tri):
     if tri is None:
         return None
     table, P = _tables(st)[key]
-    row = dr.gather(_row_type(T, table), table, tri, shape=(P, dr.width(tri)))
-    if key not in _slices(st):
-        return row
-    first, k = _slices(st)[key]
-    return [row[first + j] for j in range(k)]
+    return dr.gather(_row_type(T, table), table, tri, shape=(P, dr.width(tri)))
 
 
 def float32_planes(T) -> bool:
@@ -313,23 +280,10 @@ def float32_planes(T) -> bool:
     return PLANE_BARYCENTRICS and FLOAT32_PLANES and T.precision == "single"
 
 
-# The core rows' two flags (flip, needs Float64 planes) in the top two bits of prim's column: 4
-# columns where there were 6 (padded to 8). prim, an original triangle's index, stays under 2^30:
-# so many triangles would need hundreds of GB here (resources' memory guard refuses them first)
-# (off: a column each; for bench.experiments toggle)
-CORE_FLAGS = True
-FLIP_BIT, FLOAT64_BIT = 1 << 31, 1 << 30
-
-
 def core_columns(T, st: ScreenTriangles) -> list:
     """The columns of the fragments' core rows (core_rows)."""
     bits = lambda u: dr.reinterpret_array(T.Float32, T.UInt32(u))
     flag = lambda m: dr.select(m, T.Float32(1), T.Float32(0))
-    if CORE_FLAGS:
-        word = T.UInt32(st.prim) | dr.select(st.flip, T.UInt32(FLIP_BIT), T.UInt32(0))
-        if float32_planes(T):
-            word |= dr.select(needs_float64(st), T.UInt32(FLOAT64_BIT), T.UInt32(0))
-        return [st.iw0, st.iw1, st.iw2, bits(word)]
     return [st.iw0, st.iw1, st.iw2, flag(st.flip), bits(st.prim),
             *([flag(needs_float64(st))] if float32_planes(T) else [])]
 
@@ -337,10 +291,6 @@ def core_columns(T, st: ScreenTriangles) -> list:
 def core_rows(T, st: ScreenTriangles, tri):
     """(iw0, iw1, iw2, flip, prim, needs Float64 planes or None) of screen triangles ``tri``."""
     r = packed_rows(T, st, "core", lambda: core_columns(T, st), tri)
-    if CORE_FLAGS:
-        word = dr.reinterpret_array(T.UInt32, r[3])
-        return r[0], r[1], r[2], (word & FLIP_BIT) != 0, word & (FLOAT64_BIT - 1), \
-            ((word & FLOAT64_BIT) != 0 if float32_planes(T) else None)
     return r[0], r[1], r[2], r[3] != 0, dr.reinterpret_array(T.UInt32, r[4]), \
         (r[5] != 0 if float32_planes(T) else None)
 
