@@ -3,12 +3,13 @@
     python -m bench.experiments frame "full-screen quad|sphere 81,920" [--size 512|1024|1080p|WxH] [--repeats 25]
     python -m bench.experiments coverage base|noedge|noatomic "full-screen quad|sphere 81,920"
     python -m bench.experiments shading f64|f32
-    python -m bench.experiments ladder "full-screen quad|spot" [--size 1024] [--repeats 11]
+    python -m bench.experiments ladder "full-screen quad|spot" [--size 1024] [--repeats 11] [--cached-rows]
+    python -m bench.experiments half-rows "WORKLOAD|..." [--size 1024]
     python -m bench.experiments gathers
     python -m bench.experiments width 16|8
     python -m bench.experiments tiling "WORKLOAD|..." 1024,256,64,16
     python -m bench.experiments without-z "WORKLOAD|..." [--size 1024]
-    python -m bench.experiments toggle raster.setup.PACKED|raster.depth.PACKED|raster.depth.TRIVIAL_ACCEPT|raster.fragment.MASKED|raster.depth.MATRIX_BINS|raster.setup.SCREEN_ROWS|raster.resolve.PACKETS|... "WORKLOAD|..." [--size 1024] [--z]
+    python -m bench.experiments toggle raster.setup.PACKED|raster.depth.PACKED|raster.depth.TRIVIAL_ACCEPT|raster.fragment.MASKED|raster.depth.MATRIX_BINS|raster.setup.SCREEN_ROWS|raster.resolve.PACKETS|... "WORKLOAD|..." [--size 1024] [--z] [--kernel]
     python -m bench.experiments cold-stages [--runs 8] [--scene scenes/spot.toml]
     python -m bench.experiments coverage-samples "WORKLOAD|..." [--size 1024] [--repeats 5] [--error-size 256]
     python -m bench.experiments coverage-vs-gl "WORKLOAD|..." [--size 1024] [--repeats 5] [--error-size 256]
@@ -102,10 +103,31 @@ LADDER = {"nothing": lambda f, m, l: type(f.position)(0, 0, 0), "depth": shade.d
           "normal": shade.normal, "blinn-phong": None}
 
 
-def ladder(names: str, size: str = "1024", repeats: int = 11) -> None:
+def _pixel_kernel(sc, dims, **kw) -> float:
+    """Milliseconds of the 1-spp shading kernel of one render (the frame's last kernel of one lane per
+    pixel, which writes the RGBA), from Dr.Jit's kernel history."""
+    history = []
+    real = dr.kernel_history
+    dr.kernel_history = lambda: history.append(real()) or history[-1]   # the render's own read
+    try:
+        pipeline.render(sc, z=False, kernel_stats=True, **kw)
+    finally:
+        dr.kernel_history = real
+    pixels = [h for h in history[-1] if h.get("type") == dr.KernelType.JIT and h.get("size") == dims[0] * dims[1]]
+    return pixels[-1]["execution_time"] if pixels else float("nan")
+
+
+def ladder(names: str, size: str = "1024", repeats: int = 11, cached: bool = False) -> None:
     """The 1-spp shading kernel (the frame's last kernel of one lane per pixel, which writes the RGBA)
     under LADDER's shaders, in turns within one process (kernel history): what each input of the
-    fragment adds to it."""
+    fragment adds to it.
+
+    ``cached``: each step twice instead, with the fragments' rows (core, screen, vertex:
+    setup.packed_rows) as they are and read from triangles 0 and 1 only, always in L1 (that image is
+    wrong by design): what the rows' memory traffic costs, apart from the gathers' instructions.
+    Both turns take no triangle's Float64 planes (the core row's flag read as 0: triangles 0 and 1
+    may need them where the fragment's own triangle does not). Medians and means: on a loaded
+    machine the kernels' times come in steps of the scheduler's 4 ms tick."""
     import sys
     known = b.workloads()
     for n in names.split("|"):
@@ -114,30 +136,68 @@ def ladder(names: str, size: str = "1024", repeats: int = 11) -> None:
             print(f"ladder: {n!r} {why}; the ladder times the 1-spp shading kernel of one of: "
                   + ", ".join(k for k, (_, spp) in known.items() if spp == 1), file=sys.stderr)
             sys.exit(2)
+    real_rows = setup.packed_rows
+
+    def probe_rows(near_only):
+        def rows(T, st, key, columns, tri):
+            fragments = key in ("core", "screen") or isinstance(key, tuple) and key[0] == "vertex"
+            r = real_rows(T, st, key, columns, tri & 1 if near_only and fragments and tri is not None else tri)
+            if key == "core" and tri is not None and setup.float32_planes(T):
+                r = [*[r[j] for j in range(5)], dr.zeros(T.Float32, dr.width(tri))]
+            return r
+        return rows
+    variants = {"as they are": probe_rows(False), "in L1": probe_rows(True)} if cached else {"": real_rows}
     for n in names.split("|"):
         doc, spp = known[n]
         dims = b.SIZES.get(size) or tuple(int(v) for v in size.split("x"))
         sc = b.make(doc, dims, spp, b.RATES.get(n))
-        times = {k: [] for k in LADDER}
-        for k, fn in LADDER.items():                                 # compile each first
-            pipeline.render(sc, shader=fn, z=False)
+        times = {(k, v): [] for k in LADDER for v in variants}
+
+        def run(k, v):
+            setup.packed_rows = variants[v]
+            try:
+                return _pixel_kernel(sc, dims, shader=LADDER[k])
+            finally:
+                setup.packed_rows = real_rows
+        for key in times:                                           # compile each first
+            run(*key)
         for _ in range(repeats):
-            for k, fn in LADDER.items():
-                history = []
-                real = dr.kernel_history
-                dr.kernel_history = lambda: history.append(real()) or history[-1]   # the render's own read
-                try:
-                    pipeline.render(sc, shader=fn, z=False, kernel_stats=True)
-                finally:
-                    dr.kernel_history = real
-                pixels = [h for h in history[-1] if h.get("type") == dr.KernelType.JIT
-                          and h.get("size") == dims[0] * dims[1]]
-                times[k].append(pixels[-1]["execution_time"])
+            for key in times:
+                times[key].append(run(*key))
         prev = 0.0
-        for k, ts in times.items():
-            m = statistics.median(ts)
+        for k in LADDER:
+            if cached:
+                cells = [f"rows {v}: median {statistics.median(times[k, v]):6.2f}, mean "
+                         f"{statistics.mean(times[k, v]):6.2f} ms" for v in variants]
+                print(f"{n:<18} {size} {k:<12} shading kernel, " + "; ".join(cells))
+                continue
+            m = statistics.median(times[k, ""])
             print(f"{n:<18} {size} {k:<12} shading kernel {m:6.2f} ms  (+{m - prev:5.2f})")
             prev = m
+
+
+def half_rows(names: str, size: str = "1024") -> None:
+    """What half-precision vertex rows would do to the image: the fragments' normal and UV rows
+    (interpolate.vertex_columns) rounded to Float16 and back, against the Float32 rows, RGBA frame:
+    the largest, the 99.9th percentile and the mean pixel difference."""
+    import numpy as np
+    from raster import interpolate
+    real = interpolate.vertex_columns
+
+    def half(T, st, values, faces):
+        H = dr.float16_array_t(T.Float)
+        return [T.Float32(H(c)) for c in real(T, st, values, faces)]
+    for n in names.split("|"):
+        doc, spp = b.workloads()[n]
+        sc = b.make(doc, b.SIZES.get(size) or tuple(int(v) for v in size.split("x")), spp, b.RATES.get(n))
+        full = np.asarray(pipeline.render(sc, z=False).rgb, np.float64)
+        interpolate.vertex_columns = half
+        try:
+            d = np.abs(np.asarray(pipeline.render(sc, z=False).rgb, np.float64) - full)
+        finally:
+            interpolate.vertex_columns = real
+        print(f"{n:<22} {size}: Float16 vertex rows: max |difference| {d.max():.1e} (peak {full.max():.2f}), "
+              f"99.9th percentile {np.quantile(d, 0.999):.1e}, mean {d.mean():.1e}")
 
 
 def gathers() -> None:
@@ -266,10 +326,13 @@ def without_z(names: str, size: str = "1024", repeats: int = 11) -> None:
 TOGGLES = ["raster.setup.PACKED", "raster.depth.PACKED", "raster.depth.TRIVIAL_ACCEPT", "raster.fragment.MASKED", "raster.depth.MATRIX_BINS", "raster.setup.SCREEN_ROWS", "raster.backend.FAST_GATHER", "raster.backend.COUNT_WITH_FIELDS", "raster.resolve.PACKETS", "raster.fragment.COLOUR_STRIDE", "raster.fragment.PIXEL_RATE_PACKETS", "raster.backend.RGBA", "raster.coverage.ROW_PACKETS", "raster.depth.COUNTS_WITH_TABLES", "raster.coverage.EXPAND_GATHERS", "raster.setup.PLANE_BARYCENTRICS", "raster.setup.FLOAT32_PLANES", "raster.interpolate.ONE_DIVISION", "raster.depth.ALL_BIG_AS_IS", "raster.depth.DIRECT_BINS", "raster.depth.PAIR_CELLS", "raster.depth.ROW_PIXELS", "raster.depth.SPAN_PIXELS", "raster.depth.FROZEN_PASS", "raster.backend.WIDE", "raster.depth.UNROLLED_SAMPLES", "raster.texture.LITERAL_SIZE", "raster.depth.DIRECT_LANES", "raster.depth.FROZEN_DIRECT", "raster.coverage.FLOAT32_SPANS", "raster.depth.FLOAT32_EDGES", "raster.coverage.BAND_ROWS"]
 
 
-def toggle(flag: str, names: str, size: str = "1024", repeats: int = 15, z: bool = False) -> None:
+def toggle(flag: str, names: str, size: str = "1024", repeats: int = 15, z: bool = False,
+           kernel: bool = False) -> None:
     """A module flag off and on, frame by frame in one process (the machine's drift hits both alike):
     median frames, and the largest pixel difference between the two images (0: the same bits).
-    The frame is the bench's, RGBA; ``z``: with Z, as rounds before 11 timed it."""
+    The frame is the bench's, RGBA; ``z``: with Z, as rounds before 11 timed it. ``kernel``: also the
+    mean of the 1-spp shading kernel (_pixel_kernel), timed in frames of their own in the same turns
+    (a mean: on a loaded machine a kernel's time comes in steps of the scheduler's tick)."""
     import importlib
     import numpy as np
     mod, attr = flag.rsplit(".", 1)
@@ -282,11 +345,24 @@ def toggle(flag: str, names: str, size: str = "1024", repeats: int = 15, z: bool
     for n in names.split("|"):
         doc, spp = b.workloads()[n]
         sc = b.make(doc, b.SIZES[size], spp, b.RATES.get(n))
-        med, imgs = _alternate({v: (lambda v=v: frame(v)) for v in (False, True)}, repeats)
+        dims = b.SIZES[size]
+        shading = {False: [], True: []}
+
+        def turn(v):
+            img = frame(v)
+            if kernel:
+                setattr(m, attr, value if v else type(value)(0))
+                shading[v].append(_pixel_kernel(sc, dims))
+            return img
+        med, imgs = _alternate({v: (lambda v=v: turn(v)) for v in (False, True)}, repeats)
         off, on = 1e3 * med[False], 1e3 * med[True]
         diff = float(np.abs(imgs[True].rgb - imgs[False].rgb).max())
+        extra = ""
+        if kernel:
+            k0, k1 = (statistics.mean(shading[v]) for v in (False, True))
+            extra = f"; shading kernel mean off {k0:.2f} ms, on {k1:.2f} ms, ratio {k1 / k0:.3f}"
         print(f"{n:<22} {size}: {flag} off {off:.1f} ms, on {on:.1f} ms, ratio {on / off:.3f}, "
-              f"max |difference| {diff:.1e}")
+              f"max |difference| {diff:.1e}{extra}")
     setattr(m, attr, value)
 
 
@@ -474,13 +550,16 @@ def main() -> None:
     s = sub.add_parser("shading"); s.add_argument("variant", choices=["f64", "f32"])
     sub.add_parser("gathers")
     d = sub.add_parser("ladder"); d.add_argument("names"); d.add_argument("--size", default="1024")
+    d.add_argument("--cached-rows", action="store_true")
     d.add_argument("--repeats", type=int, default=11)
     o = sub.add_parser("stores"); o.add_argument("--counts", default="1,4,8,10,12,16,24")
     w = sub.add_parser("width"); w.add_argument("lanes", type=int, choices=[8, 16])
     g = sub.add_parser("tiling"); g.add_argument("names"); g.add_argument("thresholds")
     z = sub.add_parser("without-z"); z.add_argument("names"); z.add_argument("--size", default="1024")
     z.add_argument("--repeats", type=int, default=11)
+    h = sub.add_parser("half-rows"); h.add_argument("names"); h.add_argument("--size", default="1024")
     t = sub.add_parser("toggle"); t.add_argument("flag", choices=TOGGLES); t.add_argument("--z", action="store_true")
+    t.add_argument("--kernel", action="store_true")
     t.add_argument("names"); t.add_argument("--size", default="1024"); t.add_argument("--repeats", type=int, default=15)
     v = sub.add_parser("coverage-samples"); v.add_argument("names"); v.add_argument("--size", default="1024")
     v.add_argument("--repeats", type=int, default=5); v.add_argument("--error-size", default="256")
@@ -502,9 +581,11 @@ def main() -> None:
     elif a.what == "without-z":
         without_z(a.names, a.size, a.repeats)
     elif a.what == "toggle":
-        toggle(a.flag, a.names, a.size, a.repeats, a.z)
+        toggle(a.flag, a.names, a.size, a.repeats, a.z, a.kernel)
+    elif a.what == "half-rows":
+        half_rows(a.names, a.size)
     elif a.what == "ladder":
-        ladder(a.names, a.size, a.repeats)
+        ladder(a.names, a.size, a.repeats, a.cached_rows)
     elif a.what == "gathers":
         gathers()
     elif a.what == "coverage-samples":
