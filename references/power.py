@@ -252,7 +252,9 @@ class Judge:
         if m.param != "filter" or m.skip is not None:
             return m.skip
         from raster import pipeline
-        a = pipeline.render(self.sc, z=False)
+        if not hasattr(self, "_image"):              # the unmutated image, once for all of a check's filters
+            self._image = pipeline.render(self.sc, z=False)
+        a = self._image
         b = pipeline.render(validate.check_scene(self.write(m)), z=False)
         if np.array_equal(a.rgb, b.rgb) and np.array_equal(a.alpha, b.alpha):
             return "the same image bit for bit at the check's spp: every sample's footprint is under a texel, " \
