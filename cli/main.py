@@ -725,7 +725,8 @@ def false_failures(checks, sets, json_out):
               help="A setting to sweep, repeatable; their product is swept. Names: spp, shading, tessellation "
                    "(sphere subdivisions or uv_sphere segments), precision, filter, normals, shading_rate (sample "
                    "or pixel: MSAA, the shader once per pixel and triangle), coverage_samples (N coverage samples a "
-                   "pixel, the shader once per pixel and visible triangle; 0: off). NAME alone takes "
+                   "pixel, the shader once per pixel and visible triangle; 0: off), shading_samples (under "
+                   "coverage_samples: 1, 4 or 16 shading samples a fragment, one a cell of the pixel). NAME alone takes "
                    "its standard values. [default: spp, shading and, for spheres, tessellation]")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Folder for sweep.csv, sweep.json and sweep.png. [default: sweep-SCENE]")

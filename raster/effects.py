@@ -69,9 +69,12 @@ def analyse(scene: Scene, aovs: tuple = ()) -> dict[str, Effect]:
     out["back-face culling"] = Effect("back-face culling", scene.render.cull_backfaces,
                                       "[render] cull_backfaces = true" if scene.render.cull_backfaces
                                       else "[render] cull_backfaces = false")
-    n = scene.render.coverage_samples
-    out["antialiasing"] = Effect(f"antialiasing ({n} coverage samples per pixel, one shading a pixel and triangle)",
-                                 True, f"[render] coverage_samples = {n}") if n else \
+    n, cells = scene.render.coverage_samples, scene.render.shading_samples
+    shading = "one shading a pixel and triangle" if cells == 1 else \
+        f"one shading a pixel, triangle and cell of {cells}"
+    out["antialiasing"] = Effect(f"antialiasing ({n} coverage samples per pixel, {shading})", True,
+                                 f"[render] coverage_samples = {n}" +
+                                 (f", shading_samples = {cells}" if cells > 1 else "")) if n else \
         Effect(f"antialiasing ({scene.render.spp} samples per pixel)", scene.render.spp > 1,
                f"[render] spp = {scene.render.spp}")
     ref = scene.reference or {}

@@ -55,10 +55,11 @@ class Shading:
         self.uniform = {key: v for key, v in first.items() if all(values(m, key) == v for m in mats[1:])} \
             if prune and self.constants else {}
         # a sample's footprint for the mip level: 1/sqrt(spp) of the pixel when each sample shades (the
-        # samples' average then filters the rest, as supersampling does); the pixel's at MSAA's rate
+        # samples' average then filters the rest, as supersampling does); the pixel's at MSAA's rate; a
+        # cell's under coverage samples' shading samples (1/sqrt(shading_samples) of the pixel)
         r = scene.render
         self.footprint = 1.0 / r.spp ** 0.5 if r.spp > 1 and r.shading_rate == "sample" and \
-            not r.coverage_samples else 1.0
+            not r.coverage_samples else 1.0 / r.shading_samples ** 0.5 if r.coverage_samples else 1.0
         self.textures = {i: texture.load(T, m.texture, m.filter, m.wrap, f"{o.where}.material.texture")
                          for i, (o, m) in enumerate(zip(scene.objects, mats)) if m.texture is not None}
 
@@ -304,13 +305,20 @@ def coverage_stage(T, scene: Scene, g, st, pattern, vis, sh: Shading):
     centroid of the triangle's samples in the pixel; the pixel its fragments' colours weighted by their
     shares of the N samples. Returns (rgb, alpha)."""
     W, H, N = scene.film.width, scene.film.height, scene.render.coverage_samples
-    S = len(pattern)
+    S, cells = len(pattern), scene.render.shading_samples
     if dr.width(vis.keys) == 0:
         return dr.zeros(T.Array3f, W * H), dr.zeros(T.Float, W * H)
-    colour = shade_samples(T, scene, g, st, pattern, S, vis.keys, dr.arange(T.UInt32, dr.width(vis.keys)), sh,
-                           at=(vis.sx, vis.sy))
-    mark("shading", colour)
-    rgb, alpha = masks.resolve(T, colour, vis.count, vis.first, vis.K, vis.covered, N)
+    n = dr.width(vis.keys)
+    if cells == 1:
+        colour = shade_samples(T, scene, g, st, pattern, S, vis.keys, dr.arange(T.UInt32, n), sh, at=(vis.sx, vis.sy))
+        weighted = colour * T.Float(vis.count)
+    else:
+        # [render] shading_samples: the shader once per cell of the pixel that a fragment's mask touches
+        frag, sx, sy, count, lane = masks.cells(T, vis, pattern, N, cells, W)
+        colour = shade_samples(T, scene, g, st, pattern, S, vis.keys, frag, sh, at=(sx, sy))
+        weighted = masks.cell_sums(T, colour, count, lane, n, cells)
+    mark("shading", weighted)
+    rgb, alpha = masks.resolve(T, weighted, vis.first, vis.K, vis.covered, N)
     mark("resolve", rgb, alpha)
     return rgb, alpha
 

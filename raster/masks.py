@@ -26,6 +26,7 @@ import numpy as np
 
 from . import backend, coverage, depth, setup
 from .depth import EMPTY
+from .errors import RasterError
 from .resources import FLOAT64_PAST
 
 
@@ -89,11 +90,11 @@ def pixel_fragments(T, vis, S: int, N: int, pixels: int):
     return covered, leaders
 
 
-def resolve(T, colour, count, first, K, covered, N: int):
-    """Each pixel's colour, sum_f count_f colour_f / N over its K fragments in order (first .. first +
-    K - 1), and A = popcount(covered) / N. The sums are resolve.box's over MSAA's leader slots: Float32
-    up to FLOAT64_PAST samples, Float64 past them."""
-    weighted = colour * T.Float(count)
+def resolve(T, weighted, first, K, covered, N: int):
+    """Each pixel's colour, sum_f weighted_f / N over its K fragments in order (first .. first + K - 1),
+    weighted_f = count_f colour_f (or, with shading samples, its cells' sum of them: cell_sums), and A =
+    popcount(covered) / N. The sums are resolve.box's over MSAA's leader slots: Float32 up to
+    FLOAT64_PAST samples, Float64 past them."""
     dr.eval(weighted)           # one kernel: the loop's gathers evaluated each channel in a kernel of its own
     wide = N > FLOAT64_PAST
     Acc = dr.float64_array_t(T.Array3f) if wide else T.Array3f
@@ -139,7 +140,8 @@ class Visibility:
     """visibility's result: the fragments, pixel after pixel, each pixel's in the order of their
     leaders (the lowest sample of their masks), as fragments' (keys: their triangles, as
     depth.triangle_at reads them; sx, sy: the centroids of their samples; count: their number; per
-    pixel first, K and covered) and ``centre``: the pixel centres' keys (None without a centre slot)."""
+    pixel first, K and covered) and ``centre``: the pixel centres' keys (None without a centre slot);
+    masks and pixel: the fragments' masks and pixels (for cells)."""
     keys: object
     sx: object
     sy: object
@@ -148,6 +150,8 @@ class Visibility:
     K: object
     covered: object
     centre: object
+    masks: object = None
+    pixel: object = None
 
 
 def _mask(T, st, tri, X0, Y0, fixed: np.ndarray, f32: bool):
@@ -386,7 +390,8 @@ def _empty(T, pixels: int, centre: bool) -> Visibility:
     z = dr.zeros(T.UInt32, 0)
     F64 = dr.float64_array_t(T.Float)
     return Visibility(T.UInt64(z), F64(z), F64(z), z, dr.zeros(T.UInt32, pixels), dr.zeros(T.UInt32, pixels),
-                      dr.zeros(T.UInt64, pixels), dr.full(T.UInt64, EMPTY, pixels) if centre else None)
+                      dr.zeros(T.UInt64, pixels), dr.full(T.UInt64, EMPTY, pixels) if centre else None,
+                      T.UInt64(z), z)
 
 
 def _sample_fragments(T, vis, N: int, leaders, pixel_of):
@@ -414,10 +419,10 @@ def _sample_fragments(T, vis, N: int, leaders, pixel_of):
     return T.UInt32(tri), dr.gather(T.UInt32, pixel_of, local), m, T.UInt32(i)
 
 
-def _centroids(T, o_tri, o_m, o_pixel, first, K, covered, width: int, N: int, pattern, cbuf) -> Visibility:
-    """The Visibility of the ordered fragments (triangle, mask, pixel): their counts and centroids
-    (fragment.pixel_rate's sums, in its order: the same bits)."""
-    n = dr.width(o_tri)
+def _offset_sums(T, m, pattern, N: int):
+    """(count, cx, cy) of masks ``m`` over the first N samples of ``pattern``: how many samples each holds
+    and the sums of their offsets (Float64, pixels), in fragment.pixel_rate's order (the same bits)."""
+    n = dr.width(m)
     F64 = dr.float64_array_t(T.Float)
     fixed = coverage.fixed_pattern(pattern[:N])
     g = _grid(fixed)
@@ -425,25 +430,93 @@ def _centroids(T, o_tri, o_m, o_pixel, first, K, covered, width: int, N: int, pa
         # the offsets are multiples of 2^-16 pixel under 1, so every partial sum of them is exact in Float64
         # and the sum is the same in any order: here sum_b 2^b g popcnt(m & M_b) / 2^16, M_b the samples whose
         # offset / g has bit b set (one popcount a bit of the offsets, where a select a sample)
-        count = T.UInt32(dr.popcnt(o_m))
-        cx, cy = [], []
-        for axis, out in ((0, cx), (1, cy)):
+        count = T.UInt32(dr.popcnt(m))
+        sums = []
+        for axis in (0, 1):
             units = fixed[:, axis] // g
             total = dr.zeros(T.UInt32, n)
             for b in range(int(units.max()).bit_length()):
                 M = sum(1 << k for k in range(N) if (int(units[k]) >> b) & 1)
-                total += T.UInt32(dr.popcnt(o_m & T.UInt64(M))) << b
-            out.append(F64(total) * (g / float(setup.ONE)))
-        cx, cy = cx[0], cy[0]
-    else:
-        count, cx, cy = dr.zeros(T.UInt32, n), dr.zeros(F64, n), dr.zeros(F64, n)
-        for k in range(N):
-            same = (o_m & T.UInt64(1 << k)) != 0
-            count += dr.select(same, 1, 0)
-            cx += dr.select(same, F64(float(pattern[k, 0])), 0.0)
-            cy += dr.select(same, F64(float(pattern[k, 1])), 0.0)
+                total += T.UInt32(dr.popcnt(m & T.UInt64(M))) << b
+            sums.append(F64(total) * (g / float(setup.ONE)))
+        return count, sums[0], sums[1]
+    count, cx, cy = dr.zeros(T.UInt32, n), dr.zeros(F64, n), dr.zeros(F64, n)
+    for k in range(N):
+        same = (m & T.UInt64(1 << k)) != 0
+        count += dr.select(same, 1, 0)
+        cx += dr.select(same, F64(float(pattern[k, 0])), 0.0)
+        cy += dr.select(same, F64(float(pattern[k, 1])), 0.0)
+    return count, cx, cy
+
+
+def _centroids(T, o_tri, o_m, o_pixel, first, K, covered, width: int, N: int, pattern, cbuf) -> Visibility:
+    """The Visibility of the ordered fragments (triangle, mask, pixel): their counts and centroids
+    (fragment.pixel_rate's sums, in its order: the same bits)."""
+    F64 = dr.float64_array_t(T.Float)
+    count, cx, cy = _offset_sums(T, o_m, pattern, N)
     c = F64(count)
     py = o_pixel // width
     keys, sx, sy = T.UInt64(o_tri), F64(o_pixel - py * width) + cx / c, F64(py) + cy / c
     dr.eval(keys, sx, sy, count)            # one kernel (the shading's kernels would each compute them)
-    return Visibility(keys, sx, sy, count, first, K, covered, cbuf)
+    return Visibility(keys, sx, sy, count, first, K, covered, cbuf, o_m, o_pixel)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Shading samples ([render] shading_samples = S): a fragment shades once per cell of a k x k grid over
+# the pixel (S = k^2) that its mask touches, at the centroid of its samples in the cell.
+
+def _cells(pattern, N: int, S: int) -> list:
+    k = int(round(S ** 0.5))
+    cell = np.floor(pattern[:N, 1] * k).astype(int) * k + np.floor(pattern[:N, 0] * k).astype(int)
+    return [sum(1 << i for i in range(N) if cell[i] == q) for q in range(S)]
+
+
+def cells_fit(N: int, S: int) -> bool:
+    """Whether each of the pixel's S cells holds some of the N coverage samples' pattern."""
+    return all(_cells(coverage.sample_pattern(N), N, S))
+
+
+def cell_masks(pattern, N: int, S: int) -> list:
+    """The masks of the N coverage samples in each of the S = k x k cells of the pixel (row after row);
+    a RasterError where a cell holds none of them."""
+    k = int(round(S ** 0.5))
+    out = _cells(pattern, N, S)
+    if not all(out):
+        raise RasterError(f"shading_samples = {S} needs a coverage sample in each of the pixel's {k} x {k} cells; "
+                          f"the {N}-sample pattern leaves {out.count(0)} empty (use coverage_samples = "
+                          f"{max(4 * S, 16) if S > 4 else 4} or more)", "[render] shading_samples")
+    return out
+
+
+def cells(T, vis: Visibility, pattern, N: int, S: int, width: int):
+    """The shading samples of the fragments ``vis``: (fragment, sx, sy, count, lane) of each (fragment, cell)
+    whose mask holds some of the cell's samples, in fragment then cell order; ``lane`` = fragment S + cell,
+    its slot in a fragment-major table of S a fragment. (sx, sy): the centroid of those samples, count their
+    number. A fragment covering a whole cell shades at that cell's centroid of the pattern."""
+    n = dr.width(vis.keys)
+    table = T.UInt64(cell_masks(pattern, N, S))
+    i = dr.arange(T.UInt32, n * S)
+    f = i // S
+    m = dr.gather(T.UInt64, vis.masks, f) & dr.gather(T.UInt64, table, i - f * S)
+    lane = dr.compress(m != 0)
+    f, m = dr.gather(T.UInt32, f, lane), dr.gather(T.UInt64, m, lane)
+    pixel = dr.gather(T.UInt32, vis.pixel, f)
+    F64 = dr.float64_array_t(T.Float)
+    count, cx, cy = _offset_sums(T, m, pattern, N)
+    c = F64(count)
+    py = pixel // width
+    sx, sy = F64(pixel - py * width) + cx / c, F64(py) + cy / c
+    dr.eval(f, sx, sy, count)                # one kernel
+    return f, sx, sy, count, lane
+
+
+def cell_sums(T, colour, count, lane, n: int, S: int):
+    """Per fragment (n of them), sum over its cells in order of count x colour: the shading samples'
+    ``colour`` at table slots ``lane`` (cells), weighted by the samples each stands for."""
+    table = dr.zeros(T.Array3f, n * S)
+    dr.scatter(table, colour * T.Float(count), lane)
+    base = dr.arange(T.UInt32, n) * S
+    total = dr.gather(T.Array3f, table, base)
+    for q in range(1, S):
+        total = total + dr.gather(T.Array3f, table, base + q)
+    return total

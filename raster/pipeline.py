@@ -99,6 +99,8 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True, kern
     if N > 1 and (z or aovs):
         pattern = np.concatenate([pattern, [[0.5, 0.5]]])
     S = len(pattern)
+    if scene.render.coverage_samples and scene.render.shading_samples > 1:
+        masks.cell_masks(pattern, N, scene.render.shading_samples)        # (every cell holds a sample, or why not)
     n_tris = sum(len(m.faces) for m in meshes)
     textures = {}                       # estimated from the files' headers, before any is decoded
     for path, filt in {(str(o.material.texture), o.material.filter) for o in scene.objects
@@ -107,7 +109,8 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True, kern
     budget = resources.check(sum(len(m.positions) for m in meshes), n_tris, W, H, S, T.precision == "double",
                              T.name, sum(AOV_CHANNELS[a] for a in aovs),
                              pixel_rate=N > 1 and scene.render.shading_rate == "pixel",
-                             textures=textures, coverage=bool(scene.render.coverage_samples))
+                             textures=textures, coverage=bool(scene.render.coverage_samples),
+                             shading_samples=scene.render.shading_samples if scene.render.coverage_samples else 1)
 
     kernel_stats = kernel_stats or profile.PROFILE is not None
     dr.set_flag(dr.JitFlag.KernelHistory, kernel_stats)

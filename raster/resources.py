@@ -36,6 +36,8 @@ SAMPLE_BYTES_PIXEL_RATE = 58
 SAMPLE_BYTES_COVERAGE = 10  # [render] coverage_samples (masks.py), at worst a key a slot (every pixel through
 PIXEL_BYTES_COVERAGE = 190  # the keys), and per pixel its sums, fragments and colours: measured 304 B a pixel at
                             # 16 samples, 695 at 64 (8.1 a slot + 165), 0.6-0.3x that with most pixels plain
+SHADING_SAMPLE_BYTES_COVERAGE = 64   # per pixel and shading sample past the first ([render] shading_samples):
+                                     # the cells' lanes, their centroids, colours and table (masks.cells)
 SAMPLE_BYTES_DOUBLE = 70
 # Samples per pixel past which the box filter (resolve.box) sums in float64: its temporaries are
 # SAMPLE_BYTES_F64_RESOLVE's. Defined here, below every stage, as the guard and the filter both read it
@@ -192,16 +194,19 @@ def gib(n: float) -> str:
 
 
 def estimate(vertices: int, triangles: int, width: int, height: int, slots: int, double: bool,
-             aov_channels: int = 0, pixel_rate: bool = False, textures: int = 0, coverage: bool = False) -> dict:
+             aov_channels: int = 0, pixel_rate: bool = False, textures: int = 0, coverage: bool = False,
+             shading_samples: int = 1) -> dict:
     """Bytes at the render's peak, by part; ``aov_channels``: the channels of the AOVs asked for;
     ``pixel_rate``: MSAA's shading rate (shading_rate = "pixel"); ``textures``: the textures' bytes
-    (texture_bytes); ``coverage``: coverage samples ([render] coverage_samples)."""
+    (texture_bytes); ``coverage``: coverage samples ([render] coverage_samples), with ``shading_samples``
+    a fragment."""
     f = 2 if double else 1
     per = SAMPLE_BYTES_DOUBLE if double else SAMPLE_BYTES_1SPP if slots == 1 else \
         SAMPLE_BYTES_COVERAGE if coverage else \
         SAMPLE_BYTES_PIXEL_RATE if pixel_rate else SAMPLE_BYTES_F64_RESOLVE if slots > FLOAT64_PAST + 1 else \
         SAMPLE_BYTES
     fixed = PIXEL_BYTES_COVERAGE if coverage and not double else 0
+    fixed += (shading_samples - 1) * SHADING_SAMPLE_BYTES_COVERAGE * f if coverage else 0
     parts = {"vertices": vertices * VERTEX_BYTES * f, "triangles": triangles * TRIANGLE_BYTES,
              "samples": width * height * (slots * per + fixed + aov_channels * AOV_BYTES * f), "textures": textures}
     parts["total"] = sum(parts.values())
@@ -214,12 +219,13 @@ def _where(backend: str) -> str:
 
 def check(vertices: int, triangles: int, width: int, height: int, slots: int, double: bool,
           backend: str = "llvm", aov_channels: int = 0, pixel_rate: bool = False, textures: int = 0,
-          coverage: bool = False) -> dict:
+          coverage: bool = False, shading_samples: int = 1) -> dict:
     """Raise a RasterError naming the estimate and what to lower when the render cannot fit;
     ``textures``: bytes, or {file: bytes} (then the largest is named)."""
     files = textures if isinstance(textures, dict) else {}
     textures = sum(files.values()) if isinstance(textures, dict) else textures
-    e = estimate(vertices, triangles, width, height, slots, double, aov_channels, pixel_rate, textures, coverage)
+    e = estimate(vertices, triangles, width, height, slots, double, aov_channels, pixel_rate, textures, coverage,
+                 shading_samples)
     limit = available(backend)
     if e["total"] > limit:
         biggest = max(("triangles", "samples", "vertices", "textures"), key=lambda k: e[k])

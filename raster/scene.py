@@ -64,6 +64,15 @@ def coverage_samples(v) -> int:
     return n
 
 
+def shading_samples(v) -> int:
+    """[render] shading_samples: 1, 4 or 16 shading samples a fragment (1 x 1, 2 x 2 or 4 x 4 cells of the
+    pixel) under coverage_samples."""
+    n = integer(1, 16)(v)
+    if n not in (1, 4, 16):
+        raise _Bad(f"must be 1, 4 or 16 (the pixel's 1 x 1, 2 x 2 or 4 x 4 cells), got {n}")
+    return n
+
+
 # key: (default, check). A default of None means "absent unless given".
 CAMERA_KEYS = {
     "eye": ((0.0, 1.0, 3.0), vec3),
@@ -90,6 +99,9 @@ RENDER_KEYS = {
     # shader once per pixel and visible triangle, each weighted by its share of the N; absent: off
     # (coverage at spp, as spp and shading_rate say)
     "coverage_samples": (None, lambda v: coverage_samples(v)),
+    # under coverage_samples: the shader runs once per cell of the pixel (a k x k grid, k^2 = 1, 4, 16)
+    # that a fragment's mask touches, at the centroid of its samples in the cell (masks.cells)
+    "shading_samples": (1, lambda v: shading_samples(v)),
     "shader": ("blinn_phong", string),    # a built-in (shade.SHADERS) or "module:function" beside the scene
     "vertex_shader": (None, string),      # "module:function" beside the scene, run on every vertex (vertex.py)
     "time": (0.0, number()),              # seconds, handed to the vertex shader (for animation)
@@ -164,6 +176,7 @@ class Render:
     vertex_shader: str | None = None
     time: float = 0.0
     coverage_samples: int | None = None
+    shading_samples: int = 1
 
 
 Light = light_types.Light
@@ -278,6 +291,9 @@ def parse(data: dict, where: str = "scene", base: Path | None = None) -> Scene:
         ctx.fail("[camera] up", "is zero or parallel to the viewing direction (target - eye)")
     film = Film(**_table(ctx, top["film"] or {}, FILM_KEYS, "[film]"))
     render = Render(**_table(ctx, top["render"] or {}, RENDER_KEYS, "[render]"))
+    if render.shading_samples > 1 and not render.coverage_samples:
+        ctx.fail("[render] shading_samples", "applies under coverage_samples only (set [render] coverage_samples, "
+                                             "or use spp for shading samples)")
 
     def array_of_tables(key):
         raw = top[key] if top[key] is not None else []

@@ -36,6 +36,7 @@ AXES = {
     "normals": ("str", ["average", "area", "angle", "analytic"]),
     "shading_rate": ("str", ["sample", "pixel"]),
     "coverage_samples": ("int", [16, 64]),     # 0: off (coverage at spp)
+    "shading_samples": ("int", [1, 4, 16]),    # under coverage_samples: the shader once per cell a fragment touches
 }
 MITSUBA_SPP = [1, 4, 16, 64, 256]      # Mitsuba on the scene's own triangles, the ray-tracing alternative
 # Mitsuba's samplers: every one is tried, and the rows of the one with the lowest error per millisecond
@@ -43,7 +44,7 @@ MITSUBA_SPP = [1, 4, 16, 64, 256]      # Mitsuba on the scene's own triangles, t
 MITSUBA_SAMPLERS = ["independent", "stratified", "multijitter", "ldsampler"]
 PARETO_TIME, PARETO_ERROR = 0.10, 0.10    # a row must be this much faster, or this much more accurate, to count
 COLUMNS = ["renderer", "sampler", "spp", "shading", "tessellation", "precision", "filter", "normals", "shading_rate",
-           "coverage_samples",
+           "coverage_samples", "shading_samples",
            "time_ms", "time_ms_min", "time_ms_max", "compile_ms", "peak_mb",
            "rel_mse", "rel_mse_interior", "rel_mse_edge", "mae_interior", "mae_edge", "flip", "pareto", "host",
            "machine"]
@@ -87,12 +88,15 @@ def default_axes(sc) -> dict:
 
 def combinations(axes: dict) -> list[dict]:
     """Every combination of the axes' values, but one row where coverage samples are set for what spp and
-    shading_rate would vary (they do not apply there: the scene format's coverage_samples): their first."""
+    shading_rate would vary (they do not apply there: the scene format's coverage_samples): their first;
+    and one where they are not set for what shading_samples would vary (it applies under them only)."""
     names = list(axes)
     out = []
     for values in itertools.product(*(axes[n] for n in names)):
         c = dict(zip(names, values))
         if c.get("coverage_samples") and any(c[n] != axes[n][0] for n in ("spp", "shading_rate") if n in c):
+            continue
+        if not c.get("coverage_samples") and "shading_samples" in c and c["shading_samples"] != axes["shading_samples"][0]:
             continue
         out.append(c)
     return out
@@ -119,6 +123,11 @@ def apply(sc, combo: dict):
                 v.render.coverage_samples = scene_mod.coverage_samples(value) if value else None
             except scene_mod._Bad as e:
                 raise RasterError(f"coverage_samples = {value} {e}", "--axis coverage_samples") from None
+        elif name == "shading_samples":
+            try:
+                v.render.shading_samples = scene_mod.shading_samples(value)
+            except scene_mod._Bad as e:
+                raise RasterError(f"shading_samples = {value} {e}", "--axis shading_samples") from None
         elif name == "tessellation":
             for o in v.objects:
                 if o.shape == "sphere":
@@ -132,6 +141,8 @@ def apply(sc, combo: dict):
             for o in v.objects:
                 if value != "analytic" or o.shape in ("sphere", "uv_sphere"):
                     o.normals = value
+    if not v.render.coverage_samples:
+        v.render.shading_samples = 1              # (it applies under coverage samples only)
     return v
 
 
@@ -473,7 +484,8 @@ def _value(sc, axis):
                              else None),
             "filter": o.material.filter if o and o.material.texture else None,
             "normals": o.normals if o else None, "shading_rate": sc.render.shading_rate,
-            "coverage_samples": sc.render.coverage_samples}[axis]
+            "coverage_samples": sc.render.coverage_samples,
+            "shading_samples": sc.render.shading_samples if sc.render.coverage_samples else None}[axis]
 
 
 def _baseline(sc, axis, values):

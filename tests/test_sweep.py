@@ -43,6 +43,18 @@ def test_coverage_samples_take_one_row_for_what_spp_would_vary():
     assert all(c["spp"] == 1 and c["shading_rate"] == "sample" for c in on)
 
 
+def test_shading_samples_apply_under_coverage_samples_only():
+    """Without coverage samples shading_samples does not apply: one row, and the scene keeps 1 whatever
+    the axis's first value; under them each value is a row, which sets the scene's key."""
+    combos = sw.combinations({"coverage_samples": [0, 64], "shading_samples": [4, 1, 16]})
+    assert [(c["coverage_samples"], c["shading_samples"]) for c in combos] == [(0, 4), (64, 4), (64, 1), (64, 16)]
+    base = scene.parse({"objects": [{"shape": "sphere"}]}, "s.toml")
+    assert sw.apply(base, combos[0]).render.shading_samples == 1
+    assert sw.apply(base, combos[3]).render.shading_samples == 16
+    with pytest.raises(RasterError, match="shading_samples = 3"):
+        sw.apply(base, {"coverage_samples": 16, "shading_samples": 3})
+
+
 def test_pareto_front_of_a_hand_made_table():
     rows = [{"time_ms": t, "rel_mse": e} for t, e in [(1, 10), (2, 5), (3, 7), (4, 1), (5, 1), (0.5, 20), (6, 0.5)]]
     sw.pareto(rows)
