@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from raster import compare, image, pipeline, scene as scene_mod
+from raster import compare, image, masks, pipeline, scene as scene_mod
 from raster.errors import RasterError
 
 from . import distributed, tables
@@ -86,10 +86,16 @@ def default_axes(sc) -> dict:
     return axes
 
 
+def _has_pattern(n) -> bool:
+    """Whether n samples have a pattern (the others are apply's errors, named there)."""
+    return isinstance(n, int) and 2 <= n <= 64 and (n in (2, 4, 8, 16) or math.isqrt(n) ** 2 == n)
+
+
 def combinations(axes: dict) -> list[dict]:
     """Every combination of the axes' values, but one row where coverage samples are set for what spp and
     shading_rate would vary (they do not apply there: the scene format's coverage_samples): their first;
-    and one where they are not set for what shading_samples would vary (it applies under them only)."""
+    one where they are not set for what shading_samples would vary (it applies under them only); and none
+    for shading samples whose cells the coverage pattern leaves empty (16 cells of 16 samples)."""
     names = list(axes)
     out = []
     for values in itertools.product(*(axes[n] for n in names)):
@@ -97,6 +103,9 @@ def combinations(axes: dict) -> list[dict]:
         if c.get("coverage_samples") and any(c[n] != axes[n][0] for n in ("spp", "shading_rate") if n in c):
             continue
         if not c.get("coverage_samples") and "shading_samples" in c and c["shading_samples"] != axes["shading_samples"][0]:
+            continue
+        if c.get("coverage_samples") and c.get("shading_samples", 1) > 1 and _has_pattern(c["coverage_samples"]) and \
+                not masks.cells_fit(c["coverage_samples"], c["shading_samples"]):
             continue
         out.append(c)
     return out

@@ -51,6 +51,9 @@ def test_shading_samples_apply_under_coverage_samples_only():
     base = scene.parse({"objects": [{"shape": "sphere"}]}, "s.toml")
     assert sw.apply(base, combos[0]).render.shading_samples == 1
     assert sw.apply(base, combos[3]).render.shading_samples == 16
+    # 16 cells need the 64-sample pattern: no row where the 16-sample one leaves cells empty
+    assert {(c["coverage_samples"], c["shading_samples"])
+            for c in sw.combinations({"coverage_samples": [16, 64], "shading_samples": [16]})} == {(64, 16)}
     with pytest.raises(RasterError, match="shading_samples = 3"):
         sw.apply(base, {"coverage_samples": 16, "shading_samples": 3})
 
