@@ -217,3 +217,20 @@ def test_the_memory_estimate_covers_the_measured_peak(width, samples, monkeypatc
     worst, usual = peak(False), peak(True)
     assert 1.0 <= est["total"] / worst <= 1.5, f"estimate {est['total'] / 2**20:.1f} MiB, peak {worst / 2**20:.1f} MiB"
     assert usual < worst, f"{usual / 2**20:.1f} MiB with the layers, {worst / 2**20:.1f} without"
+
+
+@pytest.mark.parametrize("samples", [16, 64])
+def test_the_far_plane_through_front_faces_is_msaa_bit_for_bit(samples):
+    """A pixel whose front faces cross the far plane has samples out of the depth range: masks.visibility
+    sends it to the keys (its depth bounds' guard), where MSAA drops those samples. Without the guard the
+    plain path kept them: whole pixels differed by 1.0 (injected, measured)."""
+    for flips in ((False, False), (True, True)):
+        def scene_of(**render):
+            sc = crossing_scene(flips, **render)
+            sc.camera.far = 1.8                     # through the tilted triangles (their depths 1.0 .. 2.0)
+            return sc
+        msaa = pipeline.render(scene_of(spp=samples, shading_rate="pixel"), shader=kd_colour)
+        img = pipeline.render(scene_of(spp=1, coverage_samples=samples), shader=kd_colour)
+        np.testing.assert_array_equal(img.rgb, msaa.rgb)
+        np.testing.assert_array_equal(img.alpha, msaa.alpha)
+        np.testing.assert_array_equal(img.z, msaa.z)
