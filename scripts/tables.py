@@ -123,7 +123,53 @@ def mistakes() -> str:
     return markdown(json.loads((DOCS / "data" / "mistakes.json").read_text()))
 
 
-TABLES = {"bench-ratios": ("performance.md", bench_ratios),
+# The sweeps compared with Mitsuba at equal error (docs/accuracy.md), in the page's order
+ACCURACY_SWEEPS = ("highlight-coverage", "highlight-1024", "spot-coverage", "spot-1024", "horizon-coverage")
+TOLERANCE = 0.10            # references/sweep.py's PARETO_ERROR: as accurate within 10%
+
+
+def _setting(row: dict, axes: dict) -> str:
+    """A raster row's swept settings in words: "4 spp", "coverage 64, 4 cells", "1 spp, anisotropic"."""
+    if row.get("coverage_samples"):
+        out = f"coverage {row['coverage_samples']}"
+        if (row.get("shading_samples") or 1) > 1:
+            out += f", {row['shading_samples']} cells"
+    else:
+        out = f"{row['spp']} spp"
+    return out + (f", {row['filter']}" if "filter" in axes and row.get("filter") else "")
+
+
+def accuracy() -> str:
+    """Per sweep and Mitsuba spp level (its most efficient sampler's rows): the fastest raster row on
+    the same triangles as accurate (rel MSE within TOLERANCE), and how many times sooner it is there."""
+    lines = ["| sweep | Mitsuba spp | Mitsuba ms (rel MSE) | ours: fastest as accurate | ms (rel MSE) | x |",
+             "|---|---|---|---|---|---|"]
+    for name in ACCURACY_SWEEPS:
+        path = DOCS / "sweeps" / name / "sweep.json"
+        if not path.exists():
+            continue
+        doc = json.loads(path.read_text())
+        meta, rows = doc["meta"], doc["rows"]
+        axes, sampler = meta["axes"], meta.get("mitsuba_sampler")
+        tess = meta["baseline"].get("tessellation") if "tessellation" in axes else None
+        ours = [r for r in rows if r["renderer"] == "raster" and (tess is None or r.get("tessellation") == tess)]
+        theirs = sorted((r for r in rows if r["renderer"] == "mitsuba" and r["sampler"] == sampler),
+                        key=lambda r: r["spp"])
+        for m in theirs:
+            good = [r for r in ours if r["rel_mse"] <= m["rel_mse"] * (1 + TOLERANCE)]
+            cell = f"| {name} | {m['spp']} | {m['time_ms']:.1f} ({m['rel_mse']:.1e}) | "
+            if good:
+                best = min(good, key=lambda r: r["time_ms"])
+                cell += (f"{_setting(best, axes)} | {best['time_ms']:.1f} ({best['rel_mse']:.1e}) | "
+                         f"{m['time_ms'] / best['time_ms']:.1f} |")
+            else:
+                closest = min(ours, key=lambda r: r["rel_mse"])
+                cell += f"none (least: {_setting(closest, axes)}) | {closest['time_ms']:.1f} ({closest['rel_mse']:.1e}) | |"
+            lines.append(cell)
+    return "\n".join(lines)
+
+
+TABLES = {"bench-ratios": ("performance.md", bench_ratios), "accuracy": ("accuracy.md", accuracy),
           "highlight-p100": ("validation.md", highlight_variants), "hard-cases": ("hard-cases.md", hard_cases),
           "suite-renderers": ("suite.md", suite_renderers), "suite-power": ("suite.md", suite_power),
           "mistakes": ("power.md", mistakes)}
