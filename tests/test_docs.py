@@ -30,7 +30,7 @@ def test_a_table_that_disagrees_with_its_data_is_named(tmp_path, monkeypatch):
     """Change one figure in a copy of the data: --check must name that table and no other."""
     t = tables()
     docs = tmp_path / "docs"
-    shutil.copytree(ROOT / "docs", docs, ignore=shutil.ignore_patterns("images", "sweeps"))
+    shutil.copytree(ROOT / "docs", docs, ignore=shutil.ignore_patterns("images", "*.png", "*.npz"))
     monkeypatch.setattr(t, "DOCS", docs)
     data = json.loads((docs / "data" / "hard_cases.json").read_text())
     data["rows"][4]["error"] = 9.9e-6
