@@ -85,7 +85,7 @@ def lane_count(T: Types, count):
     return count, int(dr.sum(count)[0])
 
 
-def expand(T: Types, count, total: int, carry: tuple = (), keep=None):
+def expand(T: Types, count, total: int, carry: tuple = (), keep=None, reader: bool = False):
     """Lanes 0 .. total-1 for items with count_i > 0 lanes each: (owner item, index within the item).
 
     An exclusive prefix sum gives each item's first lane; marking those and an inclusive scan
@@ -100,6 +100,9 @@ def expand(T: Types, count, total: int, carry: tuple = (), keep=None):
     ``carry`` are then of every item (0 lanes for the others), and the items are ``keep``'s: their
     offsets and values are gathered in the kernel that scatters them, where gathering them before
     was a kernel of its own.
+
+    ``reader`` (with ``carry``): also a function of lane indices giving the same values at those lanes
+    alone, so that a later pass over a few of them does not evaluate every lane's.
     """
     offset = dr.prefix_sum(count)
     if keep is not None:                        # (from the evaluated sum: a conversion first is a kernel)
@@ -121,9 +124,14 @@ def expand(T: Types, count, total: int, carry: tuple = (), keep=None):
     lane = dr.arange(T.UInt32, total)
     if not carry:
         return owner, lane - dr.gather(T.UInt32, offset, owner)
-    r = dr.gather(T.ArrayXf, table, owner, shape=(4, total))
-    return [dr.reinterpret_array(type(c), r[k]) for k, c in enumerate(carry)], \
-        lane - dr.reinterpret_array(T.UInt32, r[3])
+
+    def read(lane, owner):
+        r = dr.gather(T.ArrayXf, table, owner, shape=(4, dr.width(lane)))
+        return [dr.reinterpret_array(type(c), r[k]) for k, c in enumerate(carry)], \
+            lane - dr.reinterpret_array(T.UInt32, r[3])
+    if reader:
+        return read(lane, owner), lambda lane: read(lane, dr.gather(T.UInt32, owner, lane))
+    return read(lane, owner)
 
 
 def rows(T: Types, st: ScreenTriangles, tri=None):
@@ -243,7 +251,7 @@ BAND_ROWS = True
 
 
 def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0, samples_per_pixel: int | None = None,
-               pattern: np.ndarray | None = None, subset=None, rows=None, per_lane: int = 1):
+               pattern: np.ndarray | None = None, subset=None, rows=None, per_lane: int = 1, reader: bool = False):
     """Expand every triangle (of ``subset``, indices into st, if given) into (triangle, pixel, sample)
     lanes: per row of its bounding box that its samples can reach (band_rows), the span of pixels it
     can reach (row_spans), so that a large triangle does not test its whole box.
@@ -254,12 +262,13 @@ def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0, 
     ``per_lane`` P > 1 (at one sample a lane): where the spans average at least SPAN_MIN_AVERAGE
     pixels, one lane per P pixels of a span instead, and the fourth value is how many of px .. px + P
     - 1 the lane holds (1 .. P; a span's last lane may hold fewer); elsewhere one lane a pixel, and
-    the fourth value None.
+    the fourth value None. ``reader``: a fifth value, a function of lane indices giving (tri, px, py)
+    at those lanes alone (at one sample a lane, without per_lane).
     """
     n = len(st) if subset is None else dr.width(subset)
     if n == 0:
         z = dr.zeros(T.UInt32, 0)
-        return z, T.Int32(z), T.Int32(z), z
+        return _gathered(T, (z, T.Int32(z), T.Int32(z), z), reader)
     if rows is None:
         rows = band_rows(T, st, pattern)
         dr.eval(*rows)                  # one kernel (the rows' first row is gathered below)
@@ -300,7 +309,7 @@ def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0, 
                           f"2^32 limit of one pass: lower the film size or spp")
     if total == 0:
         z = dr.zeros(T.UInt32, 0)
-        return z, T.Int32(z), T.Int32(z), z
+        return _gathered(T, (z, T.Int32(z), T.Int32(z), z), reader)
     if per_lane > 1 and items is not None and total >= SPAN_MIN_AVERAGE * dr.width(items):
         # long spans: a lane per P pixels of a span, with its triangle, first pixel, and row and the
         # span's last pixel in one 32-bit value (both under 2^16), read as expand's packet
@@ -311,8 +320,16 @@ def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0, 
         px = first + T.Int32(lx * per_lane)
         return tri, px, T.Int32(ends & 0xFFFF), T.UInt32(dr.minimum(T.Int32(ends >> 16) - px + 1, per_lane))
     if samples == 1 and ROW_PACKETS:
-        (tri, first, py), lx = expand(T, width, total, carry=(tri_r, x0, py_r), keep=items)
-        return tri, first + T.Int32(lx), py, None if per_lane > 1 else dr.zeros(T.UInt32, total)
+        out = expand(T, width, total, carry=(tri_r, x0, py_r), keep=items, reader=reader)
+        ((tri, first, py), lx), read = out if reader else (out, None)
+        res = tri, first + T.Int32(lx), py, None if per_lane > 1 else dr.zeros(T.UInt32, total)
+        if not reader:
+            return res
+
+        def at(lane):
+            (t, f, y), x = read(lane)
+            return t, f + T.Int32(x), y
+        return (*res, at)
     row, lx = expand(T, width, total)
     if samples > 1:
         lane = dr.arange(T.UInt32, lanes)
@@ -324,7 +341,16 @@ def candidates(T: Types, st: ScreenTriangles, samples: int, allocated: int = 0, 
     tri = dr.gather(T.UInt32, tri_r, row)
     px = dr.gather(T.Int32, x0, row) + T.Int32(lx)
     py = dr.gather(T.Int32, py_r, row)
-    return tri, px, py, s
+    return _gathered(T, (tri, px, py, s), reader)
+
+
+def _gathered(T: Types, res: tuple, reader: bool) -> tuple:
+    """candidates' result, with its reader (gathers from the lanes' values) where asked for."""
+    if not reader:
+        return res
+    tri, px, py = res[:3]
+    return (*res, lambda lane: (dr.gather(T.UInt32, tri, lane), dr.gather(T.Int32, px, lane),
+                                dr.gather(T.Int32, py, lane)))
 
 
 # candidates with per_lane: the spans' average width (pixels) from which a lane takes several

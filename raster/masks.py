@@ -241,7 +241,9 @@ def visibility(T, st, width: int, height: int, pattern: np.ndarray, N: int, near
     n_wide = dr.count(wide)
     setup.prepare_rows(T, st, {**specs, **(rows(st) if rows else {})}, (*band, n_wide))
     f32 = int(n_wide[0]) == 0 if dr.width(n_wide) else True
-    tri, px, py, _ = coverage.candidates(T, st, 1, allocated, samples_per_pixel=S, pattern=pattern, rows=band)
+    # (at: the candidates' triangle and pixel at a few lanes, where gathering them would evaluate every lane's)
+    tri, px, py, _, at = coverage.candidates(T, st, 1, allocated, samples_per_pixel=S, pattern=pattern, rows=band,
+                                             reader=True)
     if dr.width(tri) == 0:
         return _empty(T, pixels, centre)
     pixel = T.UInt32(py) * width + T.UInt32(px)
@@ -330,18 +332,41 @@ def visibility(T, st, width: int, height: int, pattern: np.ndarray, N: int, near
         plain = dr.full(T.Bool, False, pixels)
         covered, leaders = dr.zeros(T.UInt64, pixels), dr.zeros(T.UInt64, pixels)
     dr.eval(plain, covered, leaders)
-    # the other pixels: MSAA's z-buffer, in a buffer of their own
+    # The plain pixels' fragments first, pixel after pixel, each pixel's in the order of their leaders
+    # (a fragment's place: its pixel's first plus the number of its pixel's leaders before its own), then
+    # the other pixels', likewise: one pass over the candidates places the plain pixels' fragments and
+    # marks the other pixels' candidates, with no count of the others' fragments needed first
+    K, total_p = coverage.lane_count(T, dr.popcnt(leaders))
+    K = T.UInt32(K)
+    first = T.UInt32(dr.prefix_sum(K))
     others = dr.compress(~plain)
     C, vis = dr.width(others), None
+    dr.eval(K, first)
+    keyed = alive
+    o_tp = o_m = None
+    if LAYERS:
+        at_plain = dr.gather(T.Bool, plain, pixel)
+        keyed = alive & ~at_plain
+        if total_p:
+            # (triangle and pixel as one word: two scatters a fragment, not three)
+            o_tp, o_m = dr.empty(T.UInt64, total_p), dr.empty(T.UInt64, total_p)
+            ok = shown & at_plain
+            place = dr.gather(T.UInt32, first, pixel) + \
+                T.UInt32(dr.popcnt(dr.gather(T.UInt64, leaders, pixel) & (lead - 1)))
+            dr.scatter(o_tp, T.UInt64(tri) | (T.UInt64(pixel) << 32), place, ok)
+            dr.scatter(o_m, m, place, ok)
+        dr.eval(*([o_tp, o_m] if total_p else []), *([keyed] if C else []))     # one kernel
+    total = total_p
+    # the other pixels: MSAA's z-buffer, in a buffer of their own
     if C:
         slot = dr.zeros(T.UInt32, pixels)
         dr.scatter(slot, dr.arange(T.UInt32, C), others)
-        lanes = dr.compress(alive & ~dr.gather(T.Bool, plain, pixel))
+        lanes = dr.compress(keyed)
         vis = dr.full(T.UInt64, EMPTY, C * N)
         if dr.width(lanes):
-            ctri = dr.gather(T.UInt32, tri, lanes)
-            cpx, cpy = dr.gather(T.Int32, px, lanes), dr.gather(T.Int32, py, lanes)
-            base = dr.gather(T.UInt32, slot, dr.gather(T.UInt32, pixel, lanes)) * N
+            ctri, cpx, cpy = at(lanes)
+            dr.eval(ctri, cpx, cpy)             # one kernel (the mask's and keys' gathers read them)
+            base = dr.gather(T.UInt32, slot, T.UInt32(cpy) * width + T.UInt32(cpx)) * N
             cX, cY = cpx << setup.SUBPIXEL_BITS, cpy << setup.SUBPIXEL_BITS
             # the coverage as a mask (the bits of the keys' own edge test, coverage.edges_at), then a key a
             # covered sample
@@ -355,29 +380,26 @@ def visibility(T, st, width: int, height: int, pattern: np.ndarray, N: int, near
                 dr.scatter_reduce(dr.ReduceOp.Min, vis, key, base + k, cov, mode=SAMPLE_REDUCE)
         c_cov, c_lead = pixel_fragments(T, vis, N, N, C)
         dr.scatter(covered, c_cov, others)
-        dr.scatter(leaders, c_lead, others)
-    K, total = coverage.lane_count(T, dr.popcnt(leaders))
-    K = T.UInt32(K)
-    first = T.UInt32(dr.prefix_sum(K))
-    dr.eval(K, first)
+        c_K, total_o = coverage.lane_count(T, dr.popcnt(c_lead))
+        c_K = T.UInt32(c_K)
+        dr.scatter(K, c_K, others)
+        dr.scatter(first, total_p + T.UInt32(dr.prefix_sum(c_K)), others)
+        if total_o:
+            # _sample_fragments' fragments are the others' in order (pixel after pixel, by rank)
+            ftri, fpixel, fm, _ = _sample_fragments(T, vis, N, c_lead, others)
+            f_tp = T.UInt64(ftri) | (T.UInt64(fpixel) << 32)
+            dr.eval(f_tp, fm)
+            if o_tp is None:
+                o_tp, o_m = f_tp, fm
+            else:                               # (concatenated in the centroids' kernel: no copy)
+                i = dr.arange(T.UInt32, total_p + total_o)
+                mine = i < total_p
+                o_tp = dr.select(mine, dr.gather(T.UInt64, o_tp, i, mine), dr.gather(T.UInt64, f_tp, i - total_p, ~mine))
+                o_m = dr.select(mine, dr.gather(T.UInt64, o_m, i, mine), dr.gather(T.UInt64, fm, i - total_p, ~mine))
+            total += total_o
+    dr.eval(K, first, covered)
     if total == 0:
         return dataclasses.replace(_empty(T, pixels, False), first=first, K=K, covered=covered, centre=cbuf)
-    # the fragments, pixel after pixel, each pixel's in the order of their leaders: a fragment's place is
-    # its pixel's first plus the number of the pixel's leaders before its own
-    # (triangle and pixel as one word: two scatters a fragment, not three)
-    o_tp, o_m = dr.empty(T.UInt64, total), dr.empty(T.UInt64, total)
-    if LAYERS:
-        ok = shown & dr.gather(T.Bool, plain, pixel)
-        place = dr.gather(T.UInt32, first, pixel) + T.UInt32(dr.popcnt(dr.gather(T.UInt64, leaders, pixel) & (lead - 1)))
-        dr.scatter(o_tp, T.UInt64(tri) | (T.UInt64(pixel) << 32), place, ok)
-        dr.scatter(o_m, m, place, ok)
-    if C:
-        ftri, fpixel, fm, rank = _sample_fragments(T, vis, N, c_lead, others)
-        if dr.width(ftri):
-            place = dr.gather(T.UInt32, first, fpixel) + rank
-            dr.scatter(o_tp, T.UInt64(ftri) | (T.UInt64(fpixel) << 32), place)
-            dr.scatter(o_m, fm, place)
-    dr.eval(o_tp, o_m)
     return _centroids(T, T.UInt32(o_tp & 0xFFFFFFFF), o_m, T.UInt32(o_tp >> 32), first, K, covered, width, N,
                       pattern, cbuf)
 
