@@ -315,11 +315,14 @@ def visibility(T, st, width: int, height: int, pattern: np.ndarray, N: int, near
             dr.scatter_reduce(dr.ReduceOp.Add, firsts, lead, pixel, shown, mode=REDUCE)
         # the front's farthest w, and the nearest of the rest; a candidate some of whose samples may be
         # out of the depth range (or whose 1/w nears 0) counts as at w = 0: its pixel takes the keys
-        far_g, near_r = dr.zeros(T.UInt32, pixels), dr.full(T.UInt32, EMPTY32, pixels)
+        # (the nearest as the greatest complement: Max's copies start at 0, a plain memset, where Min's
+        # are filled with EMPTY32)
+        far_g, near_c = dr.zeros(T.UInt32, pixels), dr.zeros(T.UInt32, pixels)
         dr.scatter_reduce(dr.ReduceOp.Max, far_g, hi, pixel, shown, mode=REDUCE)
-        dr.scatter_reduce(dr.ReduceOp.Min, near_r, dr.select(safe, lo, 0), pixel, alive & ~front, mode=REDUCE)
-        dr.eval(alive, m, shown, sums, *([] if packed else [counts, firsts]), far_g, near_r,
+        dr.scatter_reduce(dr.ReduceOp.Max, near_c, ~dr.select(safe, lo, 0), pixel, alive & ~front, mode=REDUCE)
+        dr.eval(alive, m, shown, sums, *([] if packed else [counts, firsts]), far_g, near_c,
                 *([cbuf] if centre else []))                 # one kernel
+        near_r = ~near_c
         if packed:
             union, firsts, total = sums & 0xFFFF, (sums >> 16) & 0xFFFF, T.UInt32(sums >> 32)
         else:
@@ -331,17 +334,19 @@ def visibility(T, st, width: int, height: int, pattern: np.ndarray, N: int, near
         dr.eval(alive, *([cbuf] if centre else []))
         plain = dr.full(T.Bool, False, pixels)
         covered, leaders = dr.zeros(T.UInt64, pixels), dr.zeros(T.UInt64, pixels)
-    dr.eval(plain, covered, leaders)
+    # per pixel its plain fragments' count K; in one sum their total and the other pixels' number
+    K = T.UInt32(dr.popcnt(leaders))
+    tally = T.UInt64(K) | dr.select(plain, T.UInt64(0), T.UInt64(1 << 40))
+    dr.eval(plain, covered, leaders, K, tally)              # one kernel
+    tally = int(dr.sum(tally)[0])
+    total_p, C = tally & ((1 << 40) - 1), tally >> 40
     # The plain pixels' fragments first, pixel after pixel, each pixel's in the order of their leaders
     # (a fragment's place: its pixel's first plus the number of its pixel's leaders before its own), then
     # the other pixels', likewise: one pass over the candidates places the plain pixels' fragments and
     # marks the other pixels' candidates, with no count of the others' fragments needed first
-    K, total_p = coverage.lane_count(T, dr.popcnt(leaders))
-    K = T.UInt32(K)
-    first = T.UInt32(dr.prefix_sum(K))
-    others = dr.compress(~plain)
-    C, vis = dr.width(others), None
-    dr.eval(K, first)
+    first = dr.prefix_sum(K)
+    others, vis = dr.compress(~plain) if C else None, None
+    dr.eval(first)
     keyed = alive
     o_tp = o_m = None
     if LAYERS:
