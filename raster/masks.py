@@ -128,6 +128,17 @@ CENTROID_POPCOUNTS = True
 # (Direct) in that kernel here. The keyed pixels' keys: atomics (Direct)
 REDUCE = dr.ReduceMode.Auto
 SAMPLE_REDUCE = dr.ReduceMode.Direct
+# ... and Expand past that threshold while the copies (a buffer a core) hold at most this many entries
+# in all (1080p on 2 cores: 0.72-0.76 of the atomics' frame; 0 for Dr.Jit's threshold alone)
+EXPAND_ENTRIES = 1 << 23
+
+
+def _reduce_mode(T, pixels: int):
+    """The candidates' reductions' mode for a film of ``pixels``: REDUCE, or Expand where its copies
+    stay within EXPAND_ENTRIES (LLVM only: the copies are per core)."""
+    if REDUCE == dr.ReduceMode.Auto and T.name == "llvm" and pixels * dr.thread_count() <= EXPAND_ENTRIES:
+        return dr.ReduceMode.Expand
+    return REDUCE
 
 # Fragments from the candidates where a pixel's nearest layer is plain (off: every pixel through the
 # per-sample keys, as MSAA's z-buffer; for bench.experiments toggle and the test of the two paths)
@@ -278,12 +289,12 @@ def visibility(T, st, width: int, height: int, pattern: np.ndarray, N: int, near
         tol = (dr.abs(e) + r) * 2.0 ** -18
         alive &= e + r >= -tol
         whole &= e - r > tol
-    cbuf = None
+    cbuf, reduce = None, _reduce_mode(T, pixels)
     if centre:                                  # the pixel centre's key, for Z and the AOVs
         cbuf = dr.full(T.UInt64, EMPTY, pixels)
         key, cov = depth.sample_key(T, st, tri, X0 + int(fixed[N, 0]), Y0 + int(fixed[N, 1]), near, far,
                                     (edges, plane))
-        dr.scatter_reduce(dr.ReduceOp.Min, cbuf, key, pixel, cov, mode=REDUCE)
+        dr.scatter_reduce(dr.ReduceOp.Min, cbuf, key, pixel, cov, mode=reduce)
     full = T.UInt64(FULL_64 if N == 64 else (1 << N) - 1)
     if LAYERS:
         # the nearest layer's guess: the front faces (a closed mesh's visible side; counter-clockwise in
@@ -308,18 +319,18 @@ def visibility(T, st, width: int, height: int, pattern: np.ndarray, N: int, near
         packed = N <= 16
         sums = dr.zeros(T.UInt64, pixels)
         dr.scatter_reduce(dr.ReduceOp.Add, sums, (count << 32) | (lead << 16) | m if packed else m, pixel, shown,
-                          mode=REDUCE)
+                          mode=reduce)
         if not packed:
             counts, firsts = dr.zeros(T.UInt32, pixels), dr.zeros(T.UInt64, pixels)
-            dr.scatter_reduce(dr.ReduceOp.Add, counts, T.UInt32(count), pixel, shown, mode=REDUCE)
-            dr.scatter_reduce(dr.ReduceOp.Add, firsts, lead, pixel, shown, mode=REDUCE)
+            dr.scatter_reduce(dr.ReduceOp.Add, counts, T.UInt32(count), pixel, shown, mode=reduce)
+            dr.scatter_reduce(dr.ReduceOp.Add, firsts, lead, pixel, shown, mode=reduce)
         # the front's farthest w, and the nearest of the rest; a candidate some of whose samples may be
         # out of the depth range (or whose 1/w nears 0) counts as at w = 0: its pixel takes the keys
         # (the nearest as the greatest complement: Max's copies start at 0, a plain memset, where Min's
         # are filled with EMPTY32)
         far_g, near_c = dr.zeros(T.UInt32, pixels), dr.zeros(T.UInt32, pixels)
-        dr.scatter_reduce(dr.ReduceOp.Max, far_g, hi, pixel, shown, mode=REDUCE)
-        dr.scatter_reduce(dr.ReduceOp.Max, near_c, ~dr.select(safe, lo, 0), pixel, alive & ~front, mode=REDUCE)
+        dr.scatter_reduce(dr.ReduceOp.Max, far_g, hi, pixel, shown, mode=reduce)
+        dr.scatter_reduce(dr.ReduceOp.Max, near_c, ~dr.select(safe, lo, 0), pixel, alive & ~front, mode=reduce)
         dr.eval(alive, m, shown, sums, *([] if packed else [counts, firsts]), far_g, near_c,
                 *([cbuf] if centre else []))                 # one kernel
         near_r = ~near_c
