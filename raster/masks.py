@@ -372,6 +372,7 @@ def visibility(T, st, width: int, height: int, pattern: np.ndarray, N: int, near
             dr.scatter(o_tp, T.UInt64(tri) | (T.UInt64(pixel) << 32), place, ok)
             dr.scatter(o_m, m, place, ok)
         dr.eval(*([o_tp, o_m] if total_p else []), *([keyed] if C else []))     # one kernel
+        place = None            # (its gather holds first, which the scatters below would then copy)
     total = total_p
     # the other pixels: MSAA's z-buffer, in a buffer of their own
     if C:
