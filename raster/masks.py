@@ -122,6 +122,9 @@ ULPS = 4
 # A fragment's count and centroid from popcounts of its mask, on a pattern's grid (_centroids; off: a
 # select a sample, the same bits; for bench.experiments toggle)
 CENTROID_POPCOUNTS = True
+# Where no triangle faces away, no depth reductions (the unsafe candidates' pixels failing the sums'
+# test instead; off: the depths' reductions everywhere; the same bits)
+ALL_FRONT = True
 # The candidates' reductions into per-pixel buffers: Dr.Jit's choice, a copy of the buffer a core and
 # plain read-modify-writes (Expand) on LLVM up to dr.expand_threshold() entries (2^20, a 1024^2 film;
 # its copies' memory grows with the cores), else atomics. Expand was 1.5-3.5x faster than the atomics
@@ -249,9 +252,11 @@ def visibility(T, st, width: int, height: int, pattern: np.ndarray, N: int, near
         specs["core"] = lambda: setup.core_columns(T, st)
         if setup.SCREEN_ROWS:
             specs["screen"] = lambda: setup.screen_columns(T, st)
-    n_wide = dr.count(wide)
-    setup.prepare_rows(T, st, {**specs, **(rows(st) if rows else {})}, (*band, n_wide))
+    n_wide, n_back = dr.count(wide), dr.count(~st.flip)
+    setup.prepare_rows(T, st, {**specs, **(rows(st) if rows else {})}, (*band, n_wide, n_back))
     f32 = int(n_wide[0]) == 0 if dr.width(n_wide) else True
+    # no triangle facing away (a plane, a quad): every candidate is a front face's but for those unsafe in depth
+    all_front = ALL_FRONT and (int(n_back[0]) == 0 if dr.width(n_back) else True)
     # (at: the candidates' triangle and pixel at a few lanes, where gathering them would evaluate every lane's)
     tri, px, py, _, at = coverage.candidates(T, st, 1, allocated, samples_per_pixel=S, pattern=pattern, rows=band,
                                              reader=True)
@@ -299,7 +304,7 @@ def visibility(T, st, width: int, height: int, pattern: np.ndarray, N: int, near
     if LAYERS:
         # the nearest layer's guess: the front faces (a closed mesh's visible side; counter-clockwise in
         # NDC, so flipped by setup, whose winding is the y-down screen's clockwise), judged below
-        front = alive & safe & dr.gather(T.Bool, st.flip, tri)
+        front = alive & safe & (True if all_front else dr.gather(T.Bool, st.flip, tri))
         grid = _grid(fixed[:N]) if f32 else None
         mask = (lambda tri, X0, Y0: _mask_grid(T, st, tri, X0, Y0, fixed[:N], grid)) if grid else \
             (lambda tri, X0, Y0: _mask(T, st, tri, X0, Y0, fixed[:N], f32))
@@ -317,29 +322,39 @@ def visibility(T, st, width: int, height: int, pattern: np.ndarray, N: int, near
         # samples the three sums are one 64-bit word (count << 32 | leaders << 16 | mask), one atomic
         # addition: a sum that carries past its 16 bits was carried, so its pixel fails the test
         packed = N <= 16
+        # With every triangle facing front the rest are the unsafe candidates alone, which would make their
+        # pixels take the keys: each adds N + 1 to the counts instead (so that they exceed any union's
+        # popcount), with no depths to compare and two reductions fewer
+        add = shown | (alive & ~front) if all_front else shown
+        if all_front:
+            count = dr.select(shown, count, N + 1)
         sums = dr.zeros(T.UInt64, pixels)
-        dr.scatter_reduce(dr.ReduceOp.Add, sums, (count << 32) | (lead << 16) | m if packed else m, pixel, shown,
+        dr.scatter_reduce(dr.ReduceOp.Add, sums, (count << 32) | (lead << 16) | m if packed else m, pixel, add,
                           mode=reduce)
         if not packed:
             counts, firsts = dr.zeros(T.UInt32, pixels), dr.zeros(T.UInt64, pixels)
-            dr.scatter_reduce(dr.ReduceOp.Add, counts, T.UInt32(count), pixel, shown, mode=reduce)
+            dr.scatter_reduce(dr.ReduceOp.Add, counts, T.UInt32(count), pixel, add, mode=reduce)
             dr.scatter_reduce(dr.ReduceOp.Add, firsts, lead, pixel, shown, mode=reduce)
         # the front's farthest w, and the nearest of the rest; a candidate some of whose samples may be
         # out of the depth range (or whose 1/w nears 0) counts as at w = 0: its pixel takes the keys
         # (the nearest as the greatest complement: Max's copies start at 0, a plain memset, where Min's
         # are filled with EMPTY32)
-        far_g, near_c = dr.zeros(T.UInt32, pixels), dr.zeros(T.UInt32, pixels)
-        dr.scatter_reduce(dr.ReduceOp.Max, far_g, hi, pixel, shown, mode=reduce)
-        dr.scatter_reduce(dr.ReduceOp.Max, near_c, ~dr.select(safe, lo, 0), pixel, alive & ~front, mode=reduce)
-        dr.eval(alive, m, shown, sums, *([] if packed else [counts, firsts]), far_g, near_c,
+        depths = []
+        if not all_front:
+            far_g, near_c = dr.zeros(T.UInt32, pixels), dr.zeros(T.UInt32, pixels)
+            dr.scatter_reduce(dr.ReduceOp.Max, far_g, hi, pixel, shown, mode=reduce)
+            dr.scatter_reduce(dr.ReduceOp.Max, near_c, ~dr.select(safe, lo, 0), pixel, alive & ~front, mode=reduce)
+            depths = [far_g, near_c]
+        dr.eval(alive, m, shown, sums, *([] if packed else [counts, firsts]), *depths,
                 *([cbuf] if centre else []))                 # one kernel
-        near_r = ~near_c
         if packed:
             union, firsts, total = sums & 0xFFFF, (sums >> 16) & 0xFFFF, T.UInt32(sums >> 32)
         else:
             union, total = sums, counts
-        plain = (total == T.UInt32(dr.popcnt(union))) & \
-            ((near_r == EMPTY32) | ((union == full) & (far_g < near_r)))
+        plain = total == T.UInt32(dr.popcnt(union))
+        if not all_front:
+            near_r = ~near_c
+            plain &= (near_r == EMPTY32) | ((union == full) & (far_g < near_r))
         covered, leaders = dr.select(plain, union, 0), dr.select(plain, firsts, 0)
     else:
         dr.eval(alive, *([cbuf] if centre else []))

@@ -149,6 +149,37 @@ def test_pixels_with_and_without_keys_are_msaa_bit_for_bit(samples, monkeypatch)
         assert ((img.alpha > 0) & (img.alpha < 1)).sum() > 10
 
 
+def test_a_plane_cut_by_the_depth_range_is_msaa_bit_for_bit(monkeypatch):
+    """A quad tilted in depth and cut by the near and the far plane, against MSAA at spp = 16: wound
+    to face away (every pixel through the keys) and to face front, where masks.visibility has no
+    triangle facing away and takes no depth reductions (no Max reduction at all), the candidates that
+    may leave the depth range failing their pixels' test instead. Counting only the front faces' masks
+    there (those candidates dropped) changes 44 of the 154 covered pixels, by up to 0.875."""
+    import drjit as dr
+    from raster import masks
+    quad = [[[1.5, 1.5], [22.5, 1.5], [22.5, 22.5]], [[1.5, 1.5], [22.5, 22.5], [1.5, 22.5]]]
+    ops = []
+    reduce = dr.scatter_reduce
+    monkeypatch.setattr(dr, "scatter_reduce", lambda op, *a, **k: (ops.append(op), reduce(op, *a, **k))[1])
+    for away in (True, False):
+        tris = [[t[0], t[2], t[1]] if not away else t for t in quad]
+        depth = 1.0 + 2.0 * (np.array([[p[1] for p in t] for t in tris]) - 1.5) / 21.0     # 1 .. 3 down the film
+
+        def scene_of(**render):
+            sc = canon_scene([{"data": flat_mesh(tris, N, depth=depth), "material": {"kd": [0.2, 0.7, 1.0]}}],
+                             N, **render)
+            sc.camera.near, sc.camera.far = 1.7, 2.6
+            return sc
+        msaa = pipeline.render(scene_of(spp=16, shading_rate="pixel"), shader=kd_colour)
+        ops.clear()
+        img = pipeline.render(scene_of(spp=1, coverage_samples=16), shader=kd_colour)
+        assert (dr.ReduceOp.Max in ops) == away
+        np.testing.assert_array_equal(img.rgb, msaa.rgb)
+        np.testing.assert_array_equal(img.alpha, msaa.alpha)
+        np.testing.assert_array_equal(img.z, msaa.z)
+        assert ((msaa.alpha > 0) & (msaa.alpha < 1)).sum() > 40 and (msaa.alpha == 1).sum() > 60
+
+
 def test_a_silhouettes_error_falls_with_the_coverage_samples():
     """Two overlapping constant-colour triangles (one silhouette over another, one over the background)
     against 1024 samples a pixel: the mean error of the edge pixels falls as N grows."""
