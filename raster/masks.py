@@ -122,6 +122,9 @@ ULPS = 4
 # A fragment's count and centroid from popcounts of its mask, on a pattern's grid (_centroids; off: a
 # select a sample, the same bits; for bench.experiments toggle)
 CENTROID_POPCOUNTS = True
+# The plain pixels' fragments placed in a branch on whether a candidate has one (off: masked gathers
+# and scatters; the same bits)
+PLACE_BRANCH = True
 # Where no triangle faces away, no depth reductions (the unsafe candidates' pixels failing the sums'
 # test instead; off: the depths' reductions everywhere; the same bits)
 ALL_FRONT = True
@@ -382,12 +385,19 @@ def visibility(T, st, width: int, height: int, pattern: np.ndarray, N: int, near
             # (triangle and pixel as one word: two scatters a fragment, not three)
             o_tp, o_m = dr.empty(T.UInt64, total_p), dr.empty(T.UInt64, total_p)
             ok = shown & at_plain
-            place = dr.gather(T.UInt32, first, pixel) + \
-                T.UInt32(dr.popcnt(dr.gather(T.UInt64, leaders, pixel) & (lead - 1)))
-            dr.scatter(o_tp, T.UInt64(tri) | (T.UInt64(pixel) << 32), place, ok)
-            dr.scatter(o_m, m, place, ok)
+
+            def place(tri, pixel, m, ok):
+                at = dr.gather(T.UInt32, first, pixel, ok) + \
+                    T.UInt32(dr.popcnt(dr.gather(T.UInt64, leaders, pixel, ok) & ((m & (~m + 1)) - 1)))
+                dr.scatter(o_tp, T.UInt64(tri) | (T.UInt64(pixel) << 32), at, ok)
+                dr.scatter(o_m, m, at, ok)
+            # in a branch: Dr.Jit skips its gathers and scatters for a SIMD packet with none to place (a
+            # back face's span, a keyed pixel's)
+            if PLACE_BRANCH:
+                dr.if_stmt(args=(tri, pixel, m, ok), cond=ok, true_fn=place, false_fn=lambda *a: None)
+            else:
+                place(tri, pixel, m, ok)
         dr.eval(*([o_tp, o_m] if total_p else []), *([keyed] if C else []))     # one kernel
-        place = None            # (its gather holds first, which the scatters below would then copy)
     total = total_p
     # the other pixels: MSAA's z-buffer, in a buffer of their own
     if C:
