@@ -9,7 +9,7 @@
     python -m bench.experiments width 16|8
     python -m bench.experiments tiling "WORKLOAD|..." 1024,256,64,16
     python -m bench.experiments without-z "WORKLOAD|..." [--size 1024]
-    python -m bench.experiments toggle raster.setup.PACKED|raster.depth.PACKED|raster.depth.TRIVIAL_ACCEPT|raster.fragment.MASKED|raster.depth.MATRIX_BINS|raster.setup.SCREEN_ROWS|raster.resolve.PACKETS|... "WORKLOAD|..." [--size 1024] [--z] [--kernel]
+    python -m bench.experiments toggle raster.setup.PACKED|raster.depth.PACKED|raster.depth.TRIVIAL_ACCEPT|raster.fragment.MASKED|raster.depth.MATRIX_BINS|raster.setup.SCREEN_ROWS|raster.resolve.PACKETS|... "WORKLOAD|..." [--size 1024] [--z] [--kernel] [--coverage N]
     python -m bench.experiments cold-stages [--runs 8] [--scene scenes/spot.toml]
     python -m bench.experiments coverage-samples "WORKLOAD|..." [--size 1024] [--repeats 5] [--error-size 256]
     python -m bench.experiments coverage-vs-gl "WORKLOAD|..." [--size 1024] [--repeats 5] [--error-size 256]
@@ -21,6 +21,7 @@ in this process only: it measures what a step could save, it is not a way to ren
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import statistics
 import time
 
@@ -323,16 +324,17 @@ def without_z(names: str, size: str = "1024", repeats: int = 11) -> None:
               f"the same RGBA: {same}")
 
 
-TOGGLES = ["raster.setup.PACKED", "raster.depth.PACKED", "raster.depth.TRIVIAL_ACCEPT", "raster.fragment.MASKED", "raster.depth.MATRIX_BINS", "raster.setup.SCREEN_ROWS", "raster.backend.FAST_GATHER", "raster.backend.COUNT_WITH_FIELDS", "raster.resolve.PACKETS", "raster.fragment.COLOUR_STRIDE", "raster.fragment.PIXEL_RATE_PACKETS", "raster.backend.RGBA", "raster.coverage.ROW_PACKETS", "raster.depth.COUNTS_WITH_TABLES", "raster.coverage.EXPAND_GATHERS", "raster.setup.PLANE_BARYCENTRICS", "raster.setup.FLOAT32_PLANES", "raster.interpolate.ONE_DIVISION", "raster.depth.ALL_BIG_AS_IS", "raster.depth.DIRECT_BINS", "raster.depth.PAIR_CELLS", "raster.depth.ROW_PIXELS", "raster.depth.SPAN_PIXELS", "raster.depth.FROZEN_PASS", "raster.backend.WIDE", "raster.depth.UNROLLED_SAMPLES", "raster.texture.LITERAL_SIZE", "raster.depth.DIRECT_LANES", "raster.depth.FROZEN_DIRECT", "raster.coverage.FLOAT32_SPANS", "raster.depth.FLOAT32_EDGES", "raster.coverage.BAND_ROWS"]
+TOGGLES = ["raster.setup.PACKED", "raster.depth.PACKED", "raster.depth.TRIVIAL_ACCEPT", "raster.fragment.MASKED", "raster.depth.MATRIX_BINS", "raster.setup.SCREEN_ROWS", "raster.backend.FAST_GATHER", "raster.backend.COUNT_WITH_FIELDS", "raster.resolve.PACKETS", "raster.fragment.COLOUR_STRIDE", "raster.fragment.PIXEL_RATE_PACKETS", "raster.backend.RGBA", "raster.coverage.ROW_PACKETS", "raster.depth.COUNTS_WITH_TABLES", "raster.coverage.EXPAND_GATHERS", "raster.setup.PLANE_BARYCENTRICS", "raster.setup.FLOAT32_PLANES", "raster.interpolate.ONE_DIVISION", "raster.depth.ALL_BIG_AS_IS", "raster.depth.DIRECT_BINS", "raster.depth.PAIR_CELLS", "raster.depth.ROW_PIXELS", "raster.depth.SPAN_PIXELS", "raster.depth.FROZEN_PASS", "raster.backend.WIDE", "raster.depth.UNROLLED_SAMPLES", "raster.texture.LITERAL_SIZE", "raster.depth.DIRECT_LANES", "raster.depth.FROZEN_DIRECT", "raster.coverage.FLOAT32_SPANS", "raster.depth.FLOAT32_EDGES", "raster.coverage.BAND_ROWS", "raster.masks.PLACE_BRANCH", "raster.masks.ALL_FRONT", "raster.masks.EXPAND_ENTRIES"]
 
 
 def toggle(flag: str, names: str, size: str = "1024", repeats: int = 15, z: bool = False,
-           kernel: bool = False) -> None:
+           kernel: bool = False, coverage_samples: int = 0) -> None:
     """A module flag off and on, frame by frame in one process (the machine's drift hits both alike):
     median frames, and the largest pixel difference between the two images (0: the same bits).
     The frame is the bench's, RGBA; ``z``: with Z, as rounds before 11 timed it. ``kernel``: also the
     mean of the 1-spp shading kernel (_pixel_kernel), timed in frames of their own in the same turns
-    (a mean: on a loaded machine a kernel's time comes in steps of the scheduler's tick)."""
+    (a mean: on a loaded machine a kernel's time comes in steps of the scheduler's tick).
+    ``coverage_samples``: the workload with [render] coverage_samples set (raster/masks.py's flags)."""
     import importlib
     import numpy as np
     mod, attr = flag.rsplit(".", 1)
@@ -345,6 +347,8 @@ def toggle(flag: str, names: str, size: str = "1024", repeats: int = 15, z: bool
     for n in names.split("|"):
         doc, spp = b.workloads()[n]
         sc = b.make(doc, b.SIZES[size], spp, b.RATES.get(n))
+        if coverage_samples:
+            sc = dataclasses.replace(sc, render=dataclasses.replace(sc.render, coverage_samples=coverage_samples))
         dims = b.SIZES[size]
         shading = {False: [], True: []}
 
@@ -559,7 +563,7 @@ def main() -> None:
     z.add_argument("--repeats", type=int, default=11)
     h = sub.add_parser("half-rows"); h.add_argument("names"); h.add_argument("--size", default="1024")
     t = sub.add_parser("toggle"); t.add_argument("flag", choices=TOGGLES); t.add_argument("--z", action="store_true")
-    t.add_argument("--kernel", action="store_true")
+    t.add_argument("--kernel", action="store_true"); t.add_argument("--coverage", type=int, default=0)
     t.add_argument("names"); t.add_argument("--size", default="1024"); t.add_argument("--repeats", type=int, default=15)
     v = sub.add_parser("coverage-samples"); v.add_argument("names"); v.add_argument("--size", default="1024")
     v.add_argument("--repeats", type=int, default=5); v.add_argument("--error-size", default="256")
@@ -581,7 +585,7 @@ def main() -> None:
     elif a.what == "without-z":
         without_z(a.names, a.size, a.repeats)
     elif a.what == "toggle":
-        toggle(a.flag, a.names, a.size, a.repeats, a.z, a.kernel)
+        toggle(a.flag, a.names, a.size, a.repeats, a.z, a.kernel, a.coverage)
     elif a.what == "half-rows":
         half_rows(a.names, a.size)
     elif a.what == "ladder":

@@ -392,8 +392,8 @@ def visibility(T, st, width: int, height: int, pattern: np.ndarray, N: int, near
                 dr.scatter(o_tp, T.UInt64(tri) | (T.UInt64(pixel) << 32), at, ok)
                 dr.scatter(o_m, m, at, ok)
             # in a branch: Dr.Jit skips its gathers and scatters for a SIMD packet with none to place (a
-            # back face's span, a keyed pixel's)
-            if PLACE_BRANCH:
+            # back face's span, a keyed pixel's; with no back faces nearly every packet has some)
+            if PLACE_BRANCH and not all_front:
                 dr.if_stmt(args=(tri, pixel, m, ok), cond=ok, true_fn=place, false_fn=lambda *a: None)
             else:
                 place(tri, pixel, m, ok)
