@@ -153,7 +153,8 @@ LAYERS = True
 
 @dataclasses.dataclass
 class Visibility:
-    """visibility's result: the fragments, pixel after pixel, each pixel's in the order of their
+    """visibility's result: the fragments, the plain pixels' pixel after pixel, then the keyed pixels'
+    likewise (a pixel's at first .. first + K - 1), each pixel's in the order of their
     leaders (the lowest sample of their masks), as fragments' (keys: their triangles, as
     depth.triangle_at reads them; sx, sy: the centroids of their samples; count: their number; per
     pixel first, K and covered) and ``centre``: the pixel centres' keys (None without a centre slot)."""
