@@ -123,12 +123,29 @@ ULPS = 4
 # A fragment's count and centroid from popcounts of its mask, on a pattern's grid (_centroids; off: a
 # select a sample, the same bits; for bench.experiments toggle)
 CENTROID_POPCOUNTS = True
+# The plain pixels' fragments placed in a branch on whether a candidate has one (off: masked gathers
+# and scatters; the same bits)
+PLACE_BRANCH = True
+# Where no triangle faces away, no depth reductions (the unsafe candidates' pixels failing the sums'
+# test instead; off: the depths' reductions everywhere; the same bits)
+ALL_FRONT = True
 # The candidates' reductions into per-pixel buffers: Dr.Jit's choice, a copy of the buffer a core and
 # plain read-modify-writes (Expand) on LLVM up to dr.expand_threshold() entries (2^20, a 1024^2 film;
 # its copies' memory grows with the cores), else atomics. Expand was 1.5-3.5x faster than the atomics
 # (Direct) in that kernel here. The keyed pixels' keys: atomics (Direct)
 REDUCE = dr.ReduceMode.Auto
 SAMPLE_REDUCE = dr.ReduceMode.Direct
+# ... and Expand past that threshold while the copies (a buffer a core) hold at most this many entries
+# in all (1080p on 2 cores: 0.72-0.76 of the atomics' frame; 0 for Dr.Jit's threshold alone)
+EXPAND_ENTRIES = 1 << 23
+
+
+def _reduce_mode(T, pixels: int):
+    """The candidates' reductions' mode for a film of ``pixels``: REDUCE, or Expand where its copies
+    stay within EXPAND_ENTRIES (LLVM only: the copies are per core)."""
+    if REDUCE == dr.ReduceMode.Auto and T.name == "llvm" and pixels * dr.thread_count() <= EXPAND_ENTRIES:
+        return dr.ReduceMode.Expand
+    return REDUCE
 
 # Fragments from the candidates where a pixel's nearest layer is plain (off: every pixel through the
 # per-sample keys, as MSAA's z-buffer; for bench.experiments toggle and the test of the two paths)
@@ -137,7 +154,8 @@ LAYERS = True
 
 @dataclasses.dataclass
 class Visibility:
-    """visibility's result: the fragments, pixel after pixel, each pixel's in the order of their
+    """visibility's result: the fragments, the plain pixels' pixel after pixel, then the keyed pixels'
+    likewise (a pixel's at first .. first + K - 1), each pixel's in the order of their
     leaders (the lowest sample of their masks), as fragments' (keys: their triangles, as
     depth.triangle_at reads them; sx, sy: the centroids of their samples; count: their number; per
     pixel first, K and covered) and ``centre``: the pixel centres' keys (None without a centre slot);
@@ -242,10 +260,14 @@ def visibility(T, st, width: int, height: int, pattern: np.ndarray, N: int, near
         specs["core"] = lambda: setup.core_columns(T, st)
         if setup.SCREEN_ROWS:
             specs["screen"] = lambda: setup.screen_columns(T, st)
-    n_wide = dr.count(wide)
-    setup.prepare_rows(T, st, {**specs, **(rows(st) if rows else {})}, (*band, n_wide))
+    n_wide, n_back = dr.count(wide), dr.count(~st.flip)
+    setup.prepare_rows(T, st, {**specs, **(rows(st) if rows else {})}, (*band, n_wide, n_back))
     f32 = int(n_wide[0]) == 0 if dr.width(n_wide) else True
-    tri, px, py, _ = coverage.candidates(T, st, 1, allocated, samples_per_pixel=S, pattern=pattern, rows=band)
+    # no triangle facing away (a plane, a quad): every candidate is a front face's but for those unsafe in depth
+    all_front = ALL_FRONT and (int(n_back[0]) == 0 if dr.width(n_back) else True)
+    # (at: the candidates' triangle and pixel at a few lanes, where gathering them would evaluate every lane's)
+    tri, px, py, _, at = coverage.candidates(T, st, 1, allocated, samples_per_pixel=S, pattern=pattern, rows=band,
+                                             reader=True)
     if dr.width(tri) == 0:
         return _empty(T, pixels, centre)
     pixel = T.UInt32(py) * width + T.UInt32(px)
@@ -280,17 +302,17 @@ def visibility(T, st, width: int, height: int, pattern: np.ndarray, N: int, near
         tol = (dr.abs(e) + r) * 2.0 ** -18
         alive &= e + r >= -tol
         whole &= e - r > tol
-    cbuf = None
+    cbuf, reduce = None, _reduce_mode(T, pixels)
     if centre:                                  # the pixel centre's key, for Z and the AOVs
         cbuf = dr.full(T.UInt64, EMPTY, pixels)
         key, cov = depth.sample_key(T, st, tri, X0 + int(fixed[N, 0]), Y0 + int(fixed[N, 1]), near, far,
                                     (edges, plane))
-        dr.scatter_reduce(dr.ReduceOp.Min, cbuf, key, pixel, cov, mode=REDUCE)
+        dr.scatter_reduce(dr.ReduceOp.Min, cbuf, key, pixel, cov, mode=reduce)
     full = T.UInt64(FULL_64 if N == 64 else (1 << N) - 1)
     if LAYERS:
         # the nearest layer's guess: the front faces (a closed mesh's visible side; counter-clockwise in
         # NDC, so flipped by setup, whose winding is the y-down screen's clockwise), judged below
-        front = alive & safe & dr.gather(T.Bool, st.flip, tri)
+        front = alive & safe & (True if all_front else dr.gather(T.Bool, st.flip, tri))
         grid = _grid(fixed[:N]) if f32 else None
         mask = (lambda tri, X0, Y0: _mask_grid(T, st, tri, X0, Y0, fixed[:N], grid)) if grid else \
             (lambda tri, X0, Y0: _mask(T, st, tri, X0, Y0, fixed[:N], f32))
@@ -308,44 +330,90 @@ def visibility(T, st, width: int, height: int, pattern: np.ndarray, N: int, near
         # samples the three sums are one 64-bit word (count << 32 | leaders << 16 | mask), one atomic
         # addition: a sum that carries past its 16 bits was carried, so its pixel fails the test
         packed = N <= 16
+        # With every triangle facing front the rest are the unsafe candidates alone, which would make their
+        # pixels take the keys: each adds N + 1 to the counts instead (so that they exceed any union's
+        # popcount), with no depths to compare and two reductions fewer
+        add = shown | (alive & ~front) if all_front else shown
+        if all_front:
+            count = dr.select(shown, count, N + 1)
         sums = dr.zeros(T.UInt64, pixels)
-        dr.scatter_reduce(dr.ReduceOp.Add, sums, (count << 32) | (lead << 16) | m if packed else m, pixel, shown,
-                          mode=REDUCE)
+        dr.scatter_reduce(dr.ReduceOp.Add, sums, (count << 32) | (lead << 16) | m if packed else m, pixel, add,
+                          mode=reduce)
         if not packed:
             counts, firsts = dr.zeros(T.UInt32, pixels), dr.zeros(T.UInt64, pixels)
-            dr.scatter_reduce(dr.ReduceOp.Add, counts, T.UInt32(count), pixel, shown, mode=REDUCE)
-            dr.scatter_reduce(dr.ReduceOp.Add, firsts, lead, pixel, shown, mode=REDUCE)
+            dr.scatter_reduce(dr.ReduceOp.Add, counts, T.UInt32(count), pixel, add, mode=reduce)
+            dr.scatter_reduce(dr.ReduceOp.Add, firsts, lead, pixel, shown, mode=reduce)
         # the front's farthest w, and the nearest of the rest; a candidate some of whose samples may be
         # out of the depth range (or whose 1/w nears 0) counts as at w = 0: its pixel takes the keys
-        far_g, near_r = dr.zeros(T.UInt32, pixels), dr.full(T.UInt32, EMPTY32, pixels)
-        dr.scatter_reduce(dr.ReduceOp.Max, far_g, hi, pixel, shown, mode=REDUCE)
-        dr.scatter_reduce(dr.ReduceOp.Min, near_r, dr.select(safe, lo, 0), pixel, alive & ~front, mode=REDUCE)
-        dr.eval(alive, m, shown, sums, *([] if packed else [counts, firsts]), far_g, near_r,
+        # (the nearest as the greatest complement: Max's copies start at 0, a plain memset, where Min's
+        # are filled with EMPTY32)
+        depths = []
+        if not all_front:
+            far_g, near_c = dr.zeros(T.UInt32, pixels), dr.zeros(T.UInt32, pixels)
+            dr.scatter_reduce(dr.ReduceOp.Max, far_g, hi, pixel, shown, mode=reduce)
+            dr.scatter_reduce(dr.ReduceOp.Max, near_c, ~dr.select(safe, lo, 0), pixel, alive & ~front, mode=reduce)
+            depths = [far_g, near_c]
+        dr.eval(alive, m, shown, sums, *([] if packed else [counts, firsts]), *depths,
                 *([cbuf] if centre else []))                 # one kernel
         if packed:
             union, firsts, total = sums & 0xFFFF, (sums >> 16) & 0xFFFF, T.UInt32(sums >> 32)
         else:
             union, total = sums, counts
-        plain = (total == T.UInt32(dr.popcnt(union))) & \
-            ((near_r == EMPTY32) | ((union == full) & (far_g < near_r)))
+        plain = total == T.UInt32(dr.popcnt(union))
+        if not all_front:
+            near_r = ~near_c
+            plain &= (near_r == EMPTY32) | ((union == full) & (far_g < near_r))
         covered, leaders = dr.select(plain, union, 0), dr.select(plain, firsts, 0)
     else:
         dr.eval(alive, *([cbuf] if centre else []))
         plain = dr.full(T.Bool, False, pixels)
         covered, leaders = dr.zeros(T.UInt64, pixels), dr.zeros(T.UInt64, pixels)
-    dr.eval(plain, covered, leaders)
+    # per pixel its plain fragments' count K; in one sum their total and the other pixels' number
+    K = T.UInt32(dr.popcnt(leaders))
+    tally = T.UInt64(K) | dr.select(plain, T.UInt64(0), T.UInt64(1 << 40))
+    dr.eval(plain, covered, leaders, K, tally)              # one kernel
+    tally = int(dr.sum(tally)[0])
+    total_p, C = tally & ((1 << 40) - 1), tally >> 40
+    # The plain pixels' fragments first, pixel after pixel, each pixel's in the order of their leaders
+    # (a fragment's place: its pixel's first plus the number of its pixel's leaders before its own), then
+    # the other pixels', likewise: one pass over the candidates places the plain pixels' fragments and
+    # marks the other pixels' candidates, with no count of the others' fragments needed first
+    first = dr.prefix_sum(K)
+    others, vis = dr.compress(~plain) if C else None, None
+    dr.eval(first)
+    keyed = alive
+    o_tp = o_m = None
+    if LAYERS:
+        at_plain = dr.gather(T.Bool, plain, pixel)
+        keyed = alive & ~at_plain
+        if total_p:
+            # (triangle and pixel as one word: two scatters a fragment, not three)
+            o_tp, o_m = dr.empty(T.UInt64, total_p), dr.empty(T.UInt64, total_p)
+            ok = shown & at_plain
+
+            def place(tri, pixel, m, ok):
+                at = dr.gather(T.UInt32, first, pixel, ok) + \
+                    T.UInt32(dr.popcnt(dr.gather(T.UInt64, leaders, pixel, ok) & ((m & (~m + 1)) - 1)))
+                dr.scatter(o_tp, T.UInt64(tri) | (T.UInt64(pixel) << 32), at, ok)
+                dr.scatter(o_m, m, at, ok)
+            # in a branch: Dr.Jit skips its gathers and scatters for a SIMD packet with none to place (a
+            # back face's span, a keyed pixel's; with no back faces nearly every packet has some)
+            if PLACE_BRANCH and not all_front:
+                dr.if_stmt(args=(tri, pixel, m, ok), cond=ok, true_fn=place, false_fn=lambda *a: None)
+            else:
+                place(tri, pixel, m, ok)
+        dr.eval(*([o_tp, o_m] if total_p else []), *([keyed] if C else []))     # one kernel
+    total = total_p
     # the other pixels: MSAA's z-buffer, in a buffer of their own
-    others = dr.compress(~plain)
-    C, vis = dr.width(others), None
     if C:
         slot = dr.zeros(T.UInt32, pixels)
         dr.scatter(slot, dr.arange(T.UInt32, C), others)
-        lanes = dr.compress(alive & ~dr.gather(T.Bool, plain, pixel))
+        lanes = dr.compress(keyed)
         vis = dr.full(T.UInt64, EMPTY, C * N)
         if dr.width(lanes):
-            ctri = dr.gather(T.UInt32, tri, lanes)
-            cpx, cpy = dr.gather(T.Int32, px, lanes), dr.gather(T.Int32, py, lanes)
-            base = dr.gather(T.UInt32, slot, dr.gather(T.UInt32, pixel, lanes)) * N
+            ctri, cpx, cpy = at(lanes)
+            dr.eval(ctri, cpx, cpy)             # one kernel (the mask's and keys' gathers read them)
+            base = dr.gather(T.UInt32, slot, T.UInt32(cpy) * width + T.UInt32(cpx)) * N
             cX, cY = cpx << setup.SUBPIXEL_BITS, cpy << setup.SUBPIXEL_BITS
             # the coverage as a mask (the bits of the keys' own edge test, coverage.edges_at), then a key a
             # covered sample
@@ -359,29 +427,26 @@ def visibility(T, st, width: int, height: int, pattern: np.ndarray, N: int, near
                 dr.scatter_reduce(dr.ReduceOp.Min, vis, key, base + k, cov, mode=SAMPLE_REDUCE)
         c_cov, c_lead = pixel_fragments(T, vis, N, N, C)
         dr.scatter(covered, c_cov, others)
-        dr.scatter(leaders, c_lead, others)
-    K, total = coverage.lane_count(T, dr.popcnt(leaders))
-    K = T.UInt32(K)
-    first = T.UInt32(dr.prefix_sum(K))
-    dr.eval(K, first)
+        c_K, total_o = coverage.lane_count(T, dr.popcnt(c_lead))
+        c_K = T.UInt32(c_K)
+        dr.scatter(K, c_K, others)
+        dr.scatter(first, total_p + T.UInt32(dr.prefix_sum(c_K)), others)
+        if total_o:
+            # _sample_fragments' fragments are the others' in order (pixel after pixel, by rank)
+            ftri, fpixel, fm, _ = _sample_fragments(T, vis, N, c_lead, others)
+            f_tp = T.UInt64(ftri) | (T.UInt64(fpixel) << 32)
+            dr.eval(f_tp, fm)
+            if o_tp is None:
+                o_tp, o_m = f_tp, fm
+            else:                               # (concatenated in the centroids' kernel: no copy)
+                i = dr.arange(T.UInt32, total_p + total_o)
+                mine = i < total_p
+                o_tp = dr.select(mine, dr.gather(T.UInt64, o_tp, i, mine), dr.gather(T.UInt64, f_tp, i - total_p, ~mine))
+                o_m = dr.select(mine, dr.gather(T.UInt64, o_m, i, mine), dr.gather(T.UInt64, fm, i - total_p, ~mine))
+            total += total_o
+    dr.eval(K, first, covered)
     if total == 0:
         return dataclasses.replace(_empty(T, pixels, False), first=first, K=K, covered=covered, centre=cbuf)
-    # the fragments, pixel after pixel, each pixel's in the order of their leaders: a fragment's place is
-    # its pixel's first plus the number of the pixel's leaders before its own
-    # (triangle and pixel as one word: two scatters a fragment, not three)
-    o_tp, o_m = dr.empty(T.UInt64, total), dr.empty(T.UInt64, total)
-    if LAYERS:
-        ok = shown & dr.gather(T.Bool, plain, pixel)
-        place = dr.gather(T.UInt32, first, pixel) + T.UInt32(dr.popcnt(dr.gather(T.UInt64, leaders, pixel) & (lead - 1)))
-        dr.scatter(o_tp, T.UInt64(tri) | (T.UInt64(pixel) << 32), place, ok)
-        dr.scatter(o_m, m, place, ok)
-    if C:
-        ftri, fpixel, fm, rank = _sample_fragments(T, vis, N, c_lead, others)
-        if dr.width(ftri):
-            place = dr.gather(T.UInt32, first, fpixel) + rank
-            dr.scatter(o_tp, T.UInt64(ftri) | (T.UInt64(fpixel) << 32), place)
-            dr.scatter(o_m, fm, place)
-    dr.eval(o_tp, o_m)
     return _centroids(T, T.UInt32(o_tp & 0xFFFFFFFF), o_m, T.UInt32(o_tp >> 32), first, K, covered, width, N,
                       pattern, cbuf)
 
