@@ -746,7 +746,8 @@ def sweep(scene, axes, out_dir, repeats, mitsuba_spp, mitsuba_samplers, schedule
     measured time per frame, for every combination of the swept settings, and for Mitsuba itself.
 
     Error: relative MSE and mean absolute error, interior and edge pixels apart (FLIP where
-    the flip-evaluator package is installed). Cost: warm time per frame (median of --repeats
+    the flip-evaluator package is installed). Cost: warm time per frame of the image alone (RGBA, no Z,
+    as Mitsuba's frame holds; median of --repeats
     renders, with min and max), the first render's JIT compile time apart, peak Dr.Jit memory.
     Mitsuba is timed with each of its samplers, and the one with the lowest error per
     millisecond (rel MSE x time, over the spp levels all samplers have) stands for it, so that "faster for the same error"

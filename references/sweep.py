@@ -206,17 +206,20 @@ def converged_reference(sc, cache: Path, progress=None, runner=None) -> dict:
 
 
 def measure_raster(sc, repeats: int) -> tuple[np.ndarray, dict]:
+    """The rasterizer's image and its cost: the frame Mitsuba's is timed against, the image alone (RGBA,
+    no Z: the same bits, tests/test_sweep.py), each render's whole call on the wall clock."""
     import drjit as dr
     from raster import backend
-    first = pipeline.render(sc)                      # cold: compiles (or loads) the kernels
+    first = pipeline.render(sc, z=False)             # cold: compiles (or loads) the kernels
     T = backend.get(sc.render.backend, sc.render.precision)
     dr.sync_thread()
     dr.flush_malloc_cache()                          # else the watermark counts cached, freed blocks
     dr.detail.malloc_clear_statistics()
     times = []
     for _ in range(repeats):
-        img = pipeline.render(sc, kernel_stats=False)
-        times.append(img.stats["total_s"])
+        t0 = time.perf_counter()
+        img = pipeline.render(sc, kernel_stats=False, z=False)
+        times.append(time.perf_counter() - t0)
     peak = dr.detail.malloc_watermark(T.backend)
     return img.rgb, {"time_ms": 1e3 * statistics.median(times), "time_ms_min": 1e3 * min(times),
                      "time_ms_max": 1e3 * max(times), "compile_ms": 1e3 * first.stats["compile_s"],

@@ -6,6 +6,7 @@ import csv
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from cli.main import main
@@ -186,3 +187,18 @@ def test_coverage_samples_is_an_axis_and_shows_its_accuracy_cost(small_highlight
     assert msaa[0]["rel_mse"] == err[16]["rel_mse"]
     with pytest.raises(RasterError, match="coverage_samples = 3"):
         sw.apply(scene.load(small_highlight), {"coverage_samples": 3})
+
+
+def test_the_timed_frame_is_the_image_the_error_is_measured_on():
+    """measure_raster times the image alone (no Z, as Mitsuba's frame has none): the same bits as the
+    frame with Z, at 1 spp, at 4, and under coverage samples with and without cells."""
+    from raster import pipeline
+    base = scene.parse({"objects": [{"shape": "sphere", "material": {"ks": 0.5}}],
+                        "lights": [{"type": "point", "position": [1, 2, 3]}],
+                        "film": {"width": 32, "height": 24}}, "s.toml")
+    for combo in ({"spp": 1}, {"spp": 4}, {"coverage_samples": 16}, {"coverage_samples": 64, "shading_samples": 4}):
+        v = sw.apply(base, combo)
+        rgb, cost = sw.measure_raster(v, 1)
+        full = pipeline.render(v)
+        np.testing.assert_array_equal(rgb, full.rgb)
+        assert cost["time_ms"] > 0
