@@ -11,6 +11,7 @@
     python -m bench.experiments without-z "WORKLOAD|..." [--size 1024]
     python -m bench.experiments toggle raster.setup.PACKED|raster.depth.PACKED|raster.depth.TRIVIAL_ACCEPT|raster.fragment.MASKED|raster.depth.MATRIX_BINS|raster.setup.SCREEN_ROWS|raster.resolve.PACKETS|... "WORKLOAD|..." [--size 1024] [--z] [--kernel] [--coverage N]
     python -m bench.experiments cold-stages [--runs 8] [--scene scenes/spot.toml]
+    python -m bench.experiments host-stages SCENE [--spp N] [--repeats 21]
     python -m bench.experiments coverage-samples "WORKLOAD|..." [--size 1024] [--repeats 5] [--error-size 256]
     python -m bench.experiments coverage-vs-gl "WORKLOAD|..." [--size 1024] [--repeats 5] [--error-size 256]
 
@@ -544,6 +545,46 @@ def coverage_vs_gl(names: str, size: str = "1024", repeats: int = 5, error_size:
             print(f"  {v:<12} silhouettes {sil}  inside {d[inside].mean():.2e}")
 
 
+def host_stages(scene: str, repeats: int = 21, spp: int | None = None) -> None:
+    """The host's time in each stage of a warm frame of a scene file (its spp and size; the image alone,
+    as raster sweep times it): each stage function timed on the wall clock around its call, which holds
+    its tracing, its kernel launches and any wait for the kernels before a read-back; medians of
+    ``repeats`` frames; ``spp``: in place of the scene's. The rest of the frame is the last kernels' run
+    after the final eval."""
+    from raster import depth, fragment, masks, rasterize, scene as scene_mod
+    sc = scene_mod.load(scene)
+    if spp:
+        sc.render.spp = spp
+    spent: dict = {}
+    wrapped = []
+    for mod, name in ((pipeline, "vertex_stage"), (rasterize, "triangles"), (depth, "visibility"),
+                      (masks, "visibility"), (fragment, "stage")):
+        fn = getattr(mod, name)
+
+        def timed(*a, _fn=fn, _label=f"{mod.__name__.split('.')[-1]}.{name}", **k):
+            t0 = time.perf_counter()
+            out = _fn(*a, **k)
+            spent.setdefault(_label, []).append(time.perf_counter() - t0)
+            return out
+        setattr(mod, name, timed)
+        wrapped.append((mod, name, fn))
+    try:
+        for _ in range(3):
+            pipeline.render(sc, z=False, kernel_stats=False)
+        spent.clear()
+        frames = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            pipeline.render(sc, z=False, kernel_stats=False)
+            frames.append(time.perf_counter() - t0)
+    finally:
+        for mod, name, fn in wrapped:
+            setattr(mod, name, fn)
+    print(f"{scene}: frame {1e3 * statistics.median(frames):.2f} ms (median of {repeats})")
+    for label, v in spent.items():
+        print(f"  {label:<24} {1e3 * statistics.median(v):6.2f} ms")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="what", required=True)
@@ -571,8 +612,12 @@ def main() -> None:
     q.add_argument("--repeats", type=int, default=5); q.add_argument("--error-size", default="256")
     k = sub.add_parser("cold-stages"); k.add_argument("--runs", type=int, default=8)
     k.add_argument("--scene", default="scenes/spot.toml")
+    e = sub.add_parser("host-stages"); e.add_argument("scene"); e.add_argument("--repeats", type=int, default=21)
+    e.add_argument("--spp", type=int, default=None)
     a = ap.parse_args()
-    if a.what == "cold-stages":
+    if a.what == "host-stages":
+        host_stages(a.scene, a.repeats, a.spp)
+    elif a.what == "cold-stages":
         cold_stages(a.runs, a.scene)
     elif a.what == "frame":
         frame(a.names, a.size, a.repeats)
