@@ -127,10 +127,16 @@ def test_raster_info_names_the_shading_samples():
 
 
 def test_the_harness_measures_the_error_with_the_cells_the_coarser_pattern_holds():
-    """validate's coarser render of coverage 64 with 16 cells is coverage 16, whose pattern fills 4."""
+    """validate's coarser render of coverage 64 with 16 cells is coverage 16, whose pattern fills 4: the
+    integration error it reports is that render's difference, nonzero inside the highlight."""
     from references import validate
     v = validate._with(canon_scene([{"shape": "sphere"}], 8, 1, coverage_samples=64, shading_samples=16), 16)
     assert (v.render.coverage_samples, v.render.shading_samples) == (16, 4)
+    img, errors = validate.converged(plane(coverage_samples=64, shading_samples=16))
+    assert [label for label, _ in errors] == ["spp 16"]
+    coarse = pipeline.render(plane(coverage_samples=16, shading_samples=4)).rgb
+    np.testing.assert_array_equal(errors[0][1], coarse - img)
+    assert np.abs(errors[0][1])[interior()].max() > 1e-4
 
 
 @pytest.mark.parametrize("width, samples, cells", [(256, 16, 4), (128, 64, 16)])
