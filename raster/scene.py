@@ -73,6 +73,17 @@ def shading_samples(v) -> int:
     return n
 
 
+def cells_fit(coverage: int, shading: int) -> bool:
+    """Whether the pattern of ``coverage`` samples puts one in each of the pixel's ``shading`` cells: the
+    2 x 2 cells every pattern of 4 or more; the 4 x 4 cells the k x k grids with k >= 4 (Direct3D's 16
+    leaves two empty). masks.cells_fit counts them on the patterns; a test keeps the two equal."""
+    if shading == 1 or not coverage:
+        return True
+    if shading == 4:
+        return coverage >= 4
+    return coverage not in (2, 4, 8, 16) and math.isqrt(coverage) >= 4
+
+
 # key: (default, check). A default of None means "absent unless given".
 CAMERA_KEYS = {
     "eye": ((0.0, 1.0, 3.0), vec3),
@@ -294,6 +305,12 @@ def parse(data: dict, where: str = "scene", base: Path | None = None) -> Scene:
     if render.shading_samples > 1 and not render.coverage_samples:
         ctx.fail("[render] shading_samples", "applies under coverage_samples only (set [render] coverage_samples, "
                                              "or use spp for shading samples)")
+    if not cells_fit(render.coverage_samples or 0, render.shading_samples):
+        k = math.isqrt(render.shading_samples)
+        ctx.fail("[render] shading_samples", f"shading_samples = {render.shading_samples} needs a coverage sample in "
+                                             f"each of the pixel's {k} x {k} cells, which the {render.coverage_samples}"
+                                             f"-sample pattern leaves empty (use coverage_samples = "
+                                             f"{4 if k == 2 else 64} or more)")
 
     def array_of_tables(key):
         raw = top[key] if top[key] is not None else []

@@ -63,7 +63,11 @@ def render(draw):
                   "cull_backfaces": draw(pick(st.booleans(), wrong)),
                   "shading_rate": draw(pick(st.sampled_from(["sample", "pixel"]), wrong)),
                   "shader": draw(pick(st.sampled_from(["blinn_phong", "normal", "depth", "diffuse_texture"]),
-                                       st.one_of(st.sampled_from(["none:f", "x\x00y"]), wrong)))}, draw)
+                                       st.one_of(st.sampled_from(["none:f", "x\x00y"]), wrong))),
+                  # coverage and shading samples now and then (each new pattern compiles its kernels)
+                  **({"coverage_samples": draw(pick(st.sampled_from([4, 16]), st.one_of(st.integers(-1, 70), wrong))),
+                      "shading_samples": draw(pick(st.sampled_from([1, 4, 16]), st.one_of(st.integers(-1, 20), wrong)))}
+                     if draw(st.sampled_from([True] + [False] * 4)) else {})}, draw)
 
 
 @st.composite

@@ -101,10 +101,23 @@ def test_the_key_is_checked():
             scene.parse({**base, "render": {"coverage_samples": 16, "shading_samples": bad}}, "s.toml")
     with pytest.raises(RasterError, match=r"\[render\] shading_samples: applies under coverage_samples only"):
         scene.parse({"objects": [{"shape": "sphere"}], "render": {"shading_samples": 4}}, "s.toml")
-    # 16 cells of the 16-sample pattern leave some empty: named, before anything is rendered
+    # 16 cells of the 16-sample pattern leave some empty: named when the scene is read, and by the render
+    # of a scene changed after (as a sweep's settings change it)
+    with pytest.raises(RasterError, match=r"\[render\] shading_samples: .*4 x 4 cells.*coverage_samples = 64"):
+        scene.parse({**base, "render": {"coverage_samples": 16, "shading_samples": 16}}, "s.toml")
+    sc = canon_scene([{"shape": "sphere"}], 8, coverage_samples=64, shading_samples=16)
+    sc.render.coverage_samples = 16
     with pytest.raises(RasterError, match=r"4 x 4 cells.*coverage_samples = 64") as e:
-        pipeline.render(canon_scene([{"shape": "sphere"}], 8, coverage_samples=16, shading_samples=16))
+        pipeline.render(sc)
     assert e.value.where == "[render] shading_samples"
+
+
+def test_the_scene_files_rule_for_cells_is_the_patterns():
+    """scene.cells_fit (no sample pattern below it in the stack) against masks.cells_fit (the patterns)."""
+    from raster import masks
+    for n in (2, 4, 8, 9, 16, 25, 36, 49, 64):
+        for s in (1, 4, 16):
+            assert scene.cells_fit(n, s) == masks.cells_fit(n, s), (n, s)
 
 
 def test_raster_render_reports_a_bad_combination_in_one_line(tmp_path, capsys):
