@@ -26,7 +26,6 @@ import numpy as np
 
 from . import backend, coverage, depth, setup
 from .depth import EMPTY
-from .errors import RasterError
 from .resources import FLOAT64_PAST
 
 
@@ -514,14 +513,21 @@ def _offset_sums(T, m, pattern, N: int):
     return count, cx, cy
 
 
+def _centroid(T, m, pixel, width: int, pattern, N: int):
+    """(count, sx, sy): how many of the samples of masks ``m`` there are, and their centroid (Float64
+    screen position) in pixels ``pixel`` of a film ``width`` wide."""
+    F64 = dr.float64_array_t(T.Float)
+    count, cx, cy = _offset_sums(T, m, pattern, N)
+    c = F64(count)
+    py = pixel // width
+    return count, F64(pixel - py * width) + cx / c, F64(py) + cy / c
+
+
 def _centroids(T, o_tri, o_m, o_pixel, first, K, covered, width: int, N: int, pattern, cbuf) -> Visibility:
     """The Visibility of the ordered fragments (triangle, mask, pixel): their counts and centroids
     (fragment.pixel_rate's sums, in its order: the same bits)."""
-    F64 = dr.float64_array_t(T.Float)
-    count, cx, cy = _offset_sums(T, o_m, pattern, N)
-    c = F64(count)
-    py = o_pixel // width
-    keys, sx, sy = T.UInt64(o_tri), F64(o_pixel - py * width) + cx / c, F64(py) + cy / c
+    keys = T.UInt64(o_tri)
+    count, sx, sy = _centroid(T, o_m, o_pixel, width, pattern, N)
     dr.eval(keys, sx, sy, count)            # one kernel (the shading's kernels would each compute them)
     return Visibility(keys, sx, sy, count, first, K, covered, cbuf, o_m, o_pixel)
 
@@ -530,27 +536,17 @@ def _centroids(T, o_tri, o_m, o_pixel, first, K, covered, width: int, N: int, pa
 # Shading samples ([render] shading_samples = S): a fragment shades once per cell of a k x k grid over
 # the pixel (S = k^2) that its mask touches, at the centroid of its samples in the cell.
 
-def _cells(pattern, N: int, S: int) -> list:
+def cell_masks(pattern, N: int, S: int) -> list:
+    """The masks of the N coverage samples in each of the S = k x k cells of the pixel (row after row)."""
     k = int(round(S ** 0.5))
     cell = np.floor(pattern[:N, 1] * k).astype(int) * k + np.floor(pattern[:N, 0] * k).astype(int)
     return [sum(1 << i for i in range(N) if cell[i] == q) for q in range(S)]
 
 
 def cells_fit(N: int, S: int) -> bool:
-    """Whether each of the pixel's S cells holds some of the N coverage samples' pattern."""
-    return all(_cells(coverage.sample_pattern(N), N, S))
-
-
-def cell_masks(pattern, N: int, S: int) -> list:
-    """The masks of the N coverage samples in each of the S = k x k cells of the pixel (row after row);
-    a RasterError where a cell holds none of them."""
-    k = int(round(S ** 0.5))
-    out = _cells(pattern, N, S)
-    if not all(out):
-        raise RasterError(f"shading_samples = {S} needs a coverage sample in each of the pixel's {k} x {k} cells; "
-                          f"the {N}-sample pattern leaves {out.count(0)} empty (use coverage_samples = "
-                          f"{max(4 * S, 16) if S > 4 else 4} or more)", "[render] shading_samples")
-    return out
+    """Whether each of the pixel's S cells holds some of the N coverage samples' pattern (what
+    scene.cells_fit says without the patterns; a test keeps the two equal)."""
+    return all(cell_masks(coverage.sample_pattern(N), N, S))
 
 
 def cells(T, vis: Visibility, pattern, N: int, S: int, width: int):
@@ -565,12 +561,7 @@ def cells(T, vis: Visibility, pattern, N: int, S: int, width: int):
     m = dr.gather(T.UInt64, vis.masks, f) & dr.gather(T.UInt64, table, i - f * S)
     lane = dr.compress(m != 0)
     f, m = dr.gather(T.UInt32, f, lane), dr.gather(T.UInt64, m, lane)
-    pixel = dr.gather(T.UInt32, vis.pixel, f)
-    F64 = dr.float64_array_t(T.Float)
-    count, cx, cy = _offset_sums(T, m, pattern, N)
-    c = F64(count)
-    py = pixel // width
-    sx, sy = F64(pixel - py * width) + cx / c, F64(py) + cy / c
+    count, sx, sy = _centroid(T, m, dr.gather(T.UInt32, vis.pixel, f), width, pattern, N)
     dr.eval(f, sx, sy, count)                # one kernel
     return f, sx, sy, count, lane
 

@@ -21,6 +21,7 @@ from . import backend, coverage, fragment, geometry, masks, profile, rasterize, 
 from .errors import RasterError
 from .profile import mark
 from .resolve import AOV_TYPES
+from . import scene as scene_mod
 from .scene import Scene
 
 AOVS = ("position", "normal", "uv", "triangle")
@@ -99,8 +100,9 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True, kern
     if N > 1 and (z or aovs):
         pattern = np.concatenate([pattern, [[0.5, 0.5]]])
     S = len(pattern)
-    if scene.render.coverage_samples and scene.render.shading_samples > 1:
-        masks.cell_masks(pattern, N, scene.render.shading_samples)        # (every cell holds a sample, or why not)
+    if scene.render.coverage_samples and not scene_mod.cells_fit(N, scene.render.shading_samples):
+        # (as parsing does: for a scene changed after it was read)
+        raise RasterError(scene_mod.cells_unfit(N, scene.render.shading_samples), "[render] shading_samples")
     n_tris = sum(len(m.faces) for m in meshes)
     textures = {}                       # estimated from the files' headers, before any is decoded
     for path, filt in {(str(o.material.texture), o.material.filter) for o in scene.objects

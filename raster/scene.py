@@ -84,6 +84,13 @@ def cells_fit(coverage: int, shading: int) -> bool:
     return coverage not in (2, 4, 8, 16) and math.isqrt(coverage) >= 4
 
 
+def cells_unfit(coverage: int, shading: int) -> str:
+    """Why ``shading`` cells do not fit the pattern of ``coverage`` samples (cells_fit is False)."""
+    k = math.isqrt(shading)
+    return (f"shading_samples = {shading} needs a coverage sample in each of the pixel's {k} x {k} cells, which "
+            f"the {coverage}-sample pattern leaves empty (use coverage_samples = {4 if k == 2 else 64} or more)")
+
+
 # key: (default, check). A default of None means "absent unless given".
 CAMERA_KEYS = {
     "eye": ((0.0, 1.0, 3.0), vec3),
@@ -306,11 +313,7 @@ def parse(data: dict, where: str = "scene", base: Path | None = None) -> Scene:
         ctx.fail("[render] shading_samples", "applies under coverage_samples only (set [render] coverage_samples, "
                                              "or use spp for shading samples)")
     if not cells_fit(render.coverage_samples or 0, render.shading_samples):
-        k = math.isqrt(render.shading_samples)
-        ctx.fail("[render] shading_samples", f"shading_samples = {render.shading_samples} needs a coverage sample in "
-                                             f"each of the pixel's {k} x {k} cells, which the {render.coverage_samples}"
-                                             f"-sample pattern leaves empty (use coverage_samples = "
-                                             f"{4 if k == 2 else 64} or more)")
+        ctx.fail("[render] shading_samples", cells_unfit(render.coverage_samples, render.shading_samples))
 
     def array_of_tables(key):
         raw = top[key] if top[key] is not None else []

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from raster import compare, image, masks, pipeline, scene as scene_mod
+from raster import compare, image, pipeline, scene as scene_mod
 from raster.errors import RasterError
 
 from . import distributed, tables
@@ -86,9 +86,14 @@ def default_axes(sc) -> dict:
     return axes
 
 
-def _has_pattern(n) -> bool:
-    """Whether n samples have a pattern (the others are apply's errors, named there)."""
-    return isinstance(n, int) and 2 <= n <= 64 and (n in (2, 4, 8, 16) or math.isqrt(n) ** 2 == n)
+def _cells_fit(c: dict) -> bool:
+    """Whether a combination's shading cells fit its coverage pattern; True for a coverage count that has no
+    pattern (apply's error names it)."""
+    try:
+        n = scene_mod.coverage_samples(c["coverage_samples"])
+    except scene_mod._Bad:
+        return True
+    return scene_mod.cells_fit(n, c.get("shading_samples", 1))
 
 
 def combinations(axes: dict) -> list[dict]:
@@ -104,8 +109,7 @@ def combinations(axes: dict) -> list[dict]:
             continue
         if not c.get("coverage_samples") and "shading_samples" in c and c["shading_samples"] != axes["shading_samples"][0]:
             continue
-        if c.get("coverage_samples") and c.get("shading_samples", 1) > 1 and _has_pattern(c["coverage_samples"]) and \
-                not masks.cells_fit(c["coverage_samples"], c["shading_samples"]):
+        if c.get("coverage_samples") and not _cells_fit(c):
             continue
         out.append(c)
     return out

@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from raster import compare, image, masks, pipeline, scene as scene_mod
+from raster import compare, image, pipeline, scene as scene_mod
 from raster.errors import RasterError
 
 from . import analytic, minify, store, tables
@@ -96,7 +96,7 @@ def _with(sc, spp=None, coarser_tessellation=False):
             v.render.coverage_samples = spp if spp > 1 else None
             # (and its cells as many as the coarser pattern fills: 16 cells need 64 samples)
             while v.render.coverage_samples and v.render.shading_samples > 1 and \
-                    not masks.cells_fit(v.render.coverage_samples, v.render.shading_samples):
+                    not scene_mod.cells_fit(v.render.coverage_samples, v.render.shading_samples):
                 v.render.shading_samples //= 4
     if coarser_tessellation:
         for o in v.objects:
