@@ -5,7 +5,9 @@ written as a graphics programmer would write it for each scene: at its honest be
   an ambient term, a specular term and a texture are compiled into the fragment shader; nothing
   the scene lacks is in it (no loop over a uniform light count, no texture branch).
 - The same output as ours: RGBA32F colour, a 4-channel float read-back (we produce R, G, B, A and
-  Z), the same back-face culling as the scene's ([render] cull_backfaces; off by default).
+  Z), the same back-face culling as the scene's ([render] cull_backfaces; off by default), and
+  culling on for each object whose back faces its own front faces hide, where our pipeline drops
+  them too (raster.geometry.hidden_back_faces: a closed mesh seen from outside; the same image).
 - The same shading rate: at spp > 1, ``sample`` rate reads gl_SampleID (sample shading: the
   shader runs once per sample, as ours does), ``pixel`` rate is plain MSAA (once per pixel and
   triangle, at a covered location: ``centroid`` varyings).
@@ -104,7 +106,8 @@ class LLVMpipe:
         vp = vertex.perspective(cam.fov, W / H, cam.near, cam.far) @ vertex.look_at(cam.eye, cam.target, cam.up)
         specular = effects.analyse(sc)["specular term"].on is not False
         draws, programs = [], {}
-        for obj in sc.objects:
+        hidden = geometry.hidden_back_faces(sc, [geometry.object_mesh(o) for o in sc.objects])
+        for obj, skip_backs in zip(sc.objects, hidden):
             textured = obj.material.texture is not None
             if textured not in programs:
                 q = centroid(sc, sample_rate)
@@ -128,7 +131,7 @@ class LLVMpipe:
                 f = mgl.LINEAR if obj.material.filter == "bilinear" else mgl.NEAREST
                 tex.filter = (f, f)
                 tex.repeat_x = tex.repeat_y = obj.material.wrap == "repeat"
-            draws.append((vao, tex, obj.material, pr))
+            draws.append((vao, tex, obj.material, pr, fast or sc.render.cull_backfaces or skip_backs))
         for pr in programs.values():
             pr["mvp"].write(vp.T.astype("f4").tobytes())       # GL is column-major
         samples = spp if spp > 1 else 0
@@ -136,8 +139,7 @@ class LLVMpipe:
         fbo = ctx.framebuffer(color_attachments=[ctx.renderbuffer((W, H), 4, samples=samples, dtype=dtype)],
                               depth_attachment=ctx.depth_renderbuffer((W, H), samples=samples))
         resolve = ctx.framebuffer(color_attachments=[ctx.renderbuffer((W, H), 4, dtype=dtype)]) if samples else fbo
-        return {"draws": draws, "fbo": fbo, "resolve": resolve, "size": (W, H), "dtype": dtype,
-                "cull": fast or sc.render.cull_backfaces}
+        return {"draws": draws, "fbo": fbo, "resolve": resolve, "size": (W, H), "dtype": dtype}
 
     def render(self, prep) -> np.ndarray:
         """Draw and read back: (H, W, 4) float32 (RGBA8 read as bytes and scaled in ``fast`` mode)."""
@@ -145,9 +147,9 @@ class LLVMpipe:
         fbo = prep["fbo"]
         fbo.use()
         ctx.enable(mgl.DEPTH_TEST)
-        (ctx.enable if prep["cull"] else ctx.disable)(mgl.CULL_FACE)
         fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
-        for vao, tex, mat, pr in prep["draws"]:
+        for vao, tex, mat, pr, cull in prep["draws"]:
+            (ctx.enable if cull else ctx.disable)(mgl.CULL_FACE)
             for key in ("ka", "kd", "ks"):              # what the compiler kept of the material
                 if pr.get(key, None) is not None:
                     pr[key].value = tuple(float(x) for x in getattr(mat, key))

@@ -88,8 +88,9 @@ def orientation(t: Triangles):
             + c.x * (a.y * b.w - b.y * a.w))
 
 
-def cull(T: Types, t: Triangles, cull_backfaces: bool, width: int, height: int) -> tuple[Triangles, int]:
-    """Drop triangles wholly outside one frustum plane and, if asked, those facing away.
+def cull(T: Types, t: Triangles, cull_backfaces, width: int, height: int) -> tuple[Triangles, int]:
+    """Drop triangles wholly outside one frustum plane and, if asked, those facing away: every one
+    (``cull_backfaces`` True) or, a Bool per triangle, those it marks.
 
     Also returns which of clip's planes (for the film's ``width`` and ``height``) the kept triangles
     cross (clip's ``crossed``), from their flags evaluated in the same kernel as the triangles (it was
@@ -97,8 +98,10 @@ def cull(T: Types, t: Triangles, cull_backfaces: bool, width: int, height: int) 
     keep = T.Bool(True)
     for plane in range(6):
         keep &= ~(_outside(t.c0, plane) & _outside(t.c1, plane) & _outside(t.c2, plane))
-    if cull_backfaces:
+    if cull_backfaces is True:
         keep &= orientation(t) > 0
+    elif cull_backfaces is not False:
+        keep &= ~cull_backfaces | (orientation(t) > 0)
     mask = dr.select(keep, crossings(T, t, clip_planes(width, height)), 0)
     t = t.compact(keep, mask)
     return t, _or(mask)

@@ -468,3 +468,93 @@ def from_arrays(positions, faces, normals=None, uv=None) -> Mesh:
     f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     return Mesh(pos, f, None if normals is None else np.asarray(normals, dtype=np.float64),
                 None if uv is None else np.asarray(uv, np.float64))
+
+
+# Back faces that a closed mesh's own front faces hide (hidden_back_faces) are dropped before coverage,
+# as back-face culling drops them, where the scene does not cull. Off: every back face rasterized (for
+# bench.experiments toggle; the same image but at exact depth ties on a silhouette).
+SKIP_HIDDEN_BACKS = True
+
+
+def closed(m: Mesh) -> bool:
+    """Whether a mesh bounds a volume, its faces counter-clockwise seen from outside.
+
+    It does where (vertices welded by position) every directed edge is run by exactly one face and its
+    reverse by exactly one other, no face is degenerate, and each connected piece has a positive signed
+    volume sum_f p0 . (p1 x p2) / 6. Then a ray from a point outside the mesh's box that reaches a face
+    running away from it (a back face) has crossed a face of the same piece toward it first, nearer.
+    Not detected: a self-intersecting surface with an inside-out pocket (winding number -1), which
+    this takes for closed.
+
+    Cached on a shared mesh (files, built-ins). trimesh's is_volume and split took 0.75 s on the
+    327,680-triangle sphere; these sorts and label passes 0.27 s, once."""
+    if "_closed" in m.__dict__:
+        return m.__dict__["_closed"]
+    pos, faces = np.asarray(m.positions, dtype=np.float64), np.asarray(m.faces)
+    out = False
+    if len(faces):
+        weld = weld_index(pos)
+        f = weld[faces]
+        n = int(weld.max()) + 1
+        a, b = f.ravel(), f[:, [1, 2, 0]].ravel()
+        if (a != b).all():
+            key = np.sort(a.astype(np.uint64) * np.uint64(n) + b.astype(np.uint64))
+            rev = np.sort(b.astype(np.uint64) * np.uint64(n) + a.astype(np.uint64))
+            if (key[1:] != key[:-1]).all() and np.array_equal(key, rev):
+                piece = _pieces(a, b, n)[f[:, 0]]
+                tri = pos[faces]
+                volume = np.bincount(piece, np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])), n)
+                out = bool((volume[np.unique(piece)] > 0).all())
+    if "_device" in m.__dict__:                 # a shared mesh (_shared): its arrays never change
+        m.__dict__["_closed"] = out
+    return out
+
+
+def _pieces(a: np.ndarray, b: np.ndarray, n: int) -> np.ndarray:
+    """A label per vertex, the same for vertices joined by edges a -> b: hooking every edge's two labels to
+    their least, then pointer jumping, until no label moves (O(log n) rounds; scipy's csgraph, which
+    does it too, took 0.3 s to import)."""
+    label = np.arange(n)
+    while True:
+        m = np.minimum(label[a], label[b])
+        new = label.copy()
+        for end in (a, b, label[a], label[b]):
+            np.minimum.at(new, end, m)
+        while True:
+            jumped = new[new]
+            if np.array_equal(jumped, new):
+                break
+            new = jumped
+        if np.array_equal(new, label):
+            return label
+        label = new
+
+
+def hidden_back_faces(scene, meshes: list[Mesh]) -> list[bool]:
+    """Per object: whether its back faces are hidden behind its own front faces in this view, so that
+    dropping them changes no sample (but at an exact depth tie on a silhouette, where either is right).
+
+    So it is where the mesh bounds a volume (closed), the model transform keeps its orientation, and the
+    mesh's box lies wholly beyond the near plane: clipping there would open the mesh, and the eye (at
+    depth 0) is then outside the box. A vertex shader moves the vertices after this test: never. Only a
+    shared mesh (a file's or a built-in's) is tested, once; a caller's arrays may change between
+    renders."""
+    cam = scene.camera
+    if not SKIP_HIDDEN_BACKS or scene.render.vertex_shader:
+        return [False] * len(meshes)
+    eye = np.asarray(cam.eye, dtype=np.float64)
+    ahead = np.asarray(cam.target, dtype=np.float64) - eye
+    if not np.isfinite(ahead).all() or not (np.linalg.norm(ahead) > 0):
+        return [False] * len(meshes)
+    ahead /= np.linalg.norm(ahead)
+    out = []
+    for obj, m in zip(scene.objects, meshes):
+        M = model_matrix(obj)
+        if "_device" not in m.__dict__ or not closed(m) or not np.linalg.det(M[:3, :3]) > 0:
+            out.append(False)
+            continue
+        lo, hi = m.__dict__.setdefault("_box", (m.positions.min(0), m.positions.max(0)))
+        corners = np.array([[x, y, z, 1.0] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        depth = (corners @ M.T)[:, :3] @ ahead - eye @ ahead
+        out.append(bool((depth > cam.near * (1.0 + 1e-6)).all()))
+    return out

@@ -67,11 +67,23 @@ def vertex_stage(T, scene: Scene, meshes) -> vertex.Geometry:
     return g
 
 
+def facing_away(T, scene: Scene, meshes, g):
+    """Which triangles clip.cull drops where they face away: all of them (True) where the scene culls
+    back faces, else those of the objects whose own front faces hide them (geometry.hidden_back_faces):
+    the same image, without their coverage. False for none, else a Bool per triangle."""
+    if scene.render.cull_backfaces:
+        return True
+    hidden = geometry.hidden_back_faces(scene, meshes)
+    if all(hidden) or not any(hidden):
+        return all(hidden)
+    return dr.gather(T.Bool, T.Bool(hidden), g.obj)
+
+
 def geometry_stages(T, scene: Scene, meshes):
     """vertex -> assemble -> cull -> clip -> setup: the screen triangles ready for coverage."""
     g = vertex_stage(T, scene, meshes)
     st, g.clipped = rasterize.triangles(T, g.clip, g.faces, scene.film.width, scene.film.height,
-                                        scene.render.cull_backfaces, g.clip_rows)
+                                        facing_away(T, scene, meshes, g), g.clip_rows)
     return g, st
 
 
@@ -127,7 +139,8 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True, kern
         specs = lambda st: fragment.row_specs(T, scene, st, g)
         if scene.render.coverage_samples:
             # coverage samples: the z-buffer's fragments (masks.visibility), and the pixel centres' keys
-            st, g.clipped = rasterize.triangles(T, g.clip, g.faces, W, H, scene.render.cull_backfaces, g.clip_rows)
+            st, g.clipped = rasterize.triangles(T, g.clip, g.faces, W, H, facing_away(T, scene, meshes, g),
+                                                g.clip_rows)
             vis = masks.visibility(T, st, W, H, pattern, N, cam.near, cam.far, budget["total"], specs)
             mark("coverage + z-buffer", vis.keys, vis.covered)
             rgb, alpha, covered, s = fragment.stage(T, scene, g, st, pattern, vis, shader, prune)
@@ -135,8 +148,8 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True, kern
                 zbuf, aov_out = resolve.centre_samples(T, scene, g, st, pattern[N:], 1, vis.centre, covered, s,
                                                        aovs, z)
         else:
-            rast = rasterize.run(T, g.clip, g.faces, W, H, pattern, scene.render.cull_backfaces, cam.near, cam.far,
-                                 budget["total"], specs, g.clip_rows)              # clip -> z-buffer
+            rast = rasterize.run(T, g.clip, g.faces, W, H, pattern, facing_away(T, scene, meshes, g), cam.near,
+                                 cam.far, budget["total"], specs, g.clip_rows)     # clip -> z-buffer
             g.clipped = rast.clipped
             rgb, alpha, covered, s = fragment.stage(T, scene, g, rast.st, pattern, rast.vis, shader, prune)
             if z or aovs:

@@ -24,8 +24,9 @@ from .primitive import callable_module
 from .profile import mark
 
 
-def triangles(T: Types, clip_pos, faces, width: int, height: int, cull_backfaces: bool = False, clip_rows=None):
+def triangles(T: Types, clip_pos, faces, width: int, height: int, cull_backfaces=False, clip_rows=None):
     """assemble -> cull -> clip -> setup: (the screen triangles ready for coverage, whether any was clipped).
+    ``cull_backfaces``: clip.cull's (True, False, or a Bool per triangle).
     ``clip_rows``: clip.vertex_rows of clip_pos, where the vertex stage made them."""
     tris = clip.assemble(T, clip_pos, faces, clip_rows)
     tris, crossed = clip.cull(T, tris, cull_backfaces, width, height)
@@ -102,7 +103,7 @@ class Raster:
         return self._full(w if w is not None else self.T.Float(), math.inf).astype(np.float32)
 
 
-def run(T: Types, clip_pos, faces, width: int, height: int, pattern: np.ndarray, cull_backfaces: bool = False,
+def run(T: Types, clip_pos, faces, width: int, height: int, pattern: np.ndarray, cull_backfaces=False,
         near: float = 0.0, far: float = math.inf, allocated: int = 0, rows=None, clip_rows=None) -> Raster:
     """The stages on Dr.Jit arrays: clip_pos Array4f per vertex, faces 3 x UInt32 per triangle;
     ``rows``: st -> packed tables for later stages, built with the z-buffer's (depth.visibility);

@@ -117,19 +117,25 @@ def sphere_scene(width: int, subdivisions: int, **render) -> scene.Scene:
 def render_peak(sc: scene.Scene, precision: str = "single", aovs=()) -> tuple[int, geometry.Mesh]:
     """(bytes, mesh): Dr.Jit's watermark of a warm render of ``sc`` on llvm, over what the process
     kept alive before it, and the scene's first mesh. The malloc cache is flushed first (else the
-    watermark counts freed blocks), and the mesh is uploaded again, as a first render does."""
+    watermark counts freed blocks), and the mesh is uploaded again, as a first render does. Every
+    triangle is drawn, the back faces a closed mesh hides included (the render skips them:
+    geometry.hidden_back_faces): the worst case, which the guard's estimate must bound."""
     import drjit as dr
     from raster import backend
     T = backend.get("llvm", precision)
-    pipeline.render(sc, aovs=aovs)
-    m = geometry.object_mesh(sc.objects[0])
-    m.__dict__["_device"].clear()
-    dr.sync_thread()
-    dr.flush_malloc_cache()
-    dr.detail.malloc_clear_statistics()
-    baseline = dr.detail.malloc_watermark(T.backend)
-    pipeline.render(sc, aovs=aovs)
-    return dr.detail.malloc_watermark(T.backend) - baseline, m
+    skip, geometry.SKIP_HIDDEN_BACKS = geometry.SKIP_HIDDEN_BACKS, False
+    try:
+        pipeline.render(sc, aovs=aovs)
+        m = geometry.object_mesh(sc.objects[0])
+        m.__dict__["_device"].clear()
+        dr.sync_thread()
+        dr.flush_malloc_cache()
+        dr.detail.malloc_clear_statistics()
+        baseline = dr.detail.malloc_watermark(T.backend)
+        pipeline.render(sc, aovs=aovs)
+        return dr.detail.malloc_watermark(T.backend) - baseline, m
+    finally:
+        geometry.SKIP_HIDDEN_BACKS = skip
 
 
 @pytest.fixture
