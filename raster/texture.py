@@ -219,13 +219,24 @@ class MipMap:
         n = dr.clip(dr.ceil(hi / dr.maximum(lo, 1e-30)), 1.0, float(MAX_ANISOTROPY))
         n = dr.select(dr.isfinite(n), n, float(MAX_ANISOTROPY))
         lod = dr.log2(hi / n) + bias
-        total = self.trilinear(lod, u, v) * 0.0
-        for k in range(MAX_ANISOTROPY):         # taps at the centres of n equal steps along the major axis
-            on = F(k) < n
+        mx, my = F(major.x), F(major.y)
+
+        def tap(k, total):                      # at the centres of n equal steps along the major axis
             s = (F(k) + 0.5) / n - 0.5
-            tap = self.trilinear(lod, u + s * F(major.x), v + s * F(major.y))
-            total += dr.select(on, tap, 0.0)
-        return total / n
+            return k + 1, _add(total, self.trilinear(lod, u + s * mx, v + s * my))
+
+        # a loop of n taps a lane (a SIMD packet runs to its largest n): the near field's single tap no
+        # longer pays for sixteen (all sixteen, selected, were 3.2x trilinear's frame on the horizon)
+        width = dr.width(u)
+        T = self.T                              # (the taps' type: the level's fraction is T's precision)
+        zero = dr.zeros(T.Float, width) if self.channels == 1 else dr.zeros(T.Array3f, width) \
+            if self.channels == 3 else [dr.zeros(T.Float, width) for _ in range(self.channels)]
+        _, total = dr.while_loop(state=(dr.zeros(F, width), zero), cond=lambda k, _: k < n, body=tap)
+        return [c / n for c in total] if isinstance(total, list) else total / n
+
+
+def _add(total, tap):
+    return [a + b for a, b in zip(total, tap)] if isinstance(total, list) else total + tap
 
 
 # The nearest and bilinear lookups written out here with the texture's size as constants (Texels),
