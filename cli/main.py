@@ -855,8 +855,9 @@ def bench(compare_llvmpipe, json_out, baseline, repeats, names, sizes, cold_star
     memory bandwidth: bench/limits.py).
 
     With --compare-llvmpipe, the same frame in OpenGL on llvmpipe at its honest best: lights and
-    texture use compiled in, RGBA32F, a 4-channel read-back, the same culling, the same shading
-    rate (sample shading or plain MSAA). Each side is timed alone, then alternating frame by frame
+    texture use compiled in, RGBA32F, a 4-channel read-back, the same culling (face culling on for
+    a closed mesh seen from outside, whose back faces both skip), the same shading rate (sample
+    shading or plain MSAA). Each side is timed alone, then alternating frame by frame
     (which slows GL: both thread pools share the cores); the ratio ours / GL is from each alone,
     the alternating one is shown beside it. GL with RGBA8 and back-face culling is information.
     """
