@@ -124,7 +124,8 @@ def mistakes() -> str:
 
 
 # The sweeps compared with Mitsuba at equal error (docs/accuracy.md), in the page's order
-ACCURACY_SWEEPS = ("highlight-coverage", "highlight-1024", "spot-coverage", "spot-1024", "horizon-coverage")
+ACCURACY_SWEEPS = ("highlight-coverage", "highlight-1024", "spot-coverage", "spot-1024", "horizon-coverage",
+                  "horizon-1024")
 TOLERANCE = 0.10            # references/sweep.py's PARETO_ERROR: as accurate within 10%
 
 
