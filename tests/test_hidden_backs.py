@@ -12,6 +12,8 @@ import pytest
 from raster import backend, geometry, pipeline
 from conftest import CANON, canon_scene, make_scene
 
+pytestmark = pytest.mark.usefixtures("each_backend")   # on llvm, and on cuda where there is a GPU
+
 N = 48
 SPHERE = {"shape": "sphere", "subdivisions": 3, "translate": [0.1, -0.05, -3.0], "material": {"ks": 0.5}}
 LIGHTS = [{"type": "point", "position": [2, 2, 2]}, {"type": "ambient"}]
@@ -69,7 +71,8 @@ def test_closed_meshes_are_told_from_open_and_inside_out_ones():
     assert not geometry.closed(mesh(p, np.concatenate([f, f[:1]])))            # one face twice
 
 
-@pytest.mark.parametrize("render", [{}, {"spp": 4}, {"coverage_samples": 16}, {"spp": 4, "shading_rate": "pixel"}])
+@pytest.mark.parametrize("render", [{}, {"spp": 4}, {"coverage_samples": 16}, {"spp": 4, "shading_rate": "pixel"},
+                                    {"precision": "double"}])
 def test_a_closed_mesh_seen_from_outside_renders_the_same_with_half_its_triangles(render):
     (skipped, n_skip), (kept, n_all) = both(scene([SPHERE], **render))
     same_image(skipped, kept)
