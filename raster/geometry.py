@@ -553,8 +553,10 @@ def hidden_back_faces(scene, meshes: list[Mesh]) -> list[bool]:
         if "_device" not in m.__dict__ or not closed(m) or not np.linalg.det(M[:3, :3]) > 0:
             out.append(False)
             continue
-        lo, hi = m.__dict__.setdefault("_box", (m.positions.min(0), m.positions.max(0)))
-        corners = np.array([[x, y, z, 1.0] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-        depth = (corners @ M.T)[:, :3] @ ahead - eye @ ahead
+        if "_corners" not in m.__dict__:        # the box's eight corners, homogeneous (once: a shared mesh)
+            lo, hi = m.positions.min(0), m.positions.max(0)
+            m.__dict__["_corners"] = np.array([[x, y, z, 1.0] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                                               for z in (lo[2], hi[2])])
+        depth = (m.__dict__["_corners"] @ M.T)[:, :3] @ ahead - eye @ ahead
         out.append(bool((depth > cam.near * (1.0 + 1e-6)).all()))
     return out
