@@ -5,7 +5,9 @@ import drjit as dr
 def wobble(v):
     """Displace by 0.03 sin(12 y - 4 t) along the normal, and tint by the displacement (an attribute
     the fragment shader reads interpolated)."""
-    wave = dr.sin(12.0 * v.position.y - 4.0 * v.time)
+    # the time as a kernel parameter, not a literal: every frame runs the kernel compiled for the first
+    t = dr.opaque(dr.value_t(v.position), v.time)
+    wave = dr.sin(12.0 * v.position.y - 4.0 * t)
     v.position = v.position + v.normal * (0.03 * wave)
     v.attributes["wave"] = wave
     return v

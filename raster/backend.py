@@ -281,6 +281,19 @@ class Batch:
         return dr.width(getattr(self, _field_names(type(self))[0]))
 
 
+def parameter(V, *values):
+    """Scene values (a camera's matrix, a light's position, a material's colour) as kernel parameters:
+    ``V`` (Float, Array3f, ...) of width 1 whose values Dr.Jit passes to the kernel, not compiles in.
+
+    Dr.Jit compiles a Python number in as a literal, and a kernel differs from another by its
+    literals: a moved camera or light, a new k_d, then compiled the vertex and shading kernels anew
+    (24 and 60 ms at 256^2, against a 3 ms frame). Opaque values keep one kernel for every value.
+    """
+    if dr.depth_v(V) > 1:
+        return V(*[dr.opaque(dr.value_t(V), float(v)) for v in values])
+    return dr.opaque(V, float(values[0]))
+
+
 def cat(arrays: list):
     """Concatenate 1D Dr.Jit arrays, or vectors of them (Array3f, ...) component by component."""
     arrays = [a for a in arrays if dr.width(a) > 0] or arrays[:1]

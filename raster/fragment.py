@@ -47,8 +47,9 @@ class Shading:
         col = lambda key: T.Array3f(*[[float(getattr(m, key)[c]) for m in mats] for c in range(3)])
         self.table = shade.Material(col("ka"), col("kd"), col("ks"),
                                     T.Float([float(m.p) for m in mats]))
-        # a value every object shares is compiled in as a constant: no gather per fragment (one object,
-        # the common case, gathers nothing), and a shared exponent makes the power a few multiplications
+        # a value every object shares is one kernel parameter: no gather per fragment (one object, the
+        # common case, gathers nothing); a shared exponent is compiled in, as the power's few
+        # multiplications (a new p compiles the shading anew; a new colour does not)
         # (plain tuples of floats: numpy's array_equal took 0.1 ms of every frame here)
         values = lambda m, key: tuple(float(x) for x in np.atleast_1d(getattr(m, key)))
         first = {key: values(mats[0], key) for key in ("ka", "kd", "ks", "p")}
@@ -67,9 +68,9 @@ class Shading:
         """The material value ``key`` at the fragments: a constant if every object shares it, else gathered."""
         column = getattr(self.table, key)
         if key in self.uniform:
-            n = dr.width(frag.depth)
-            return type(column)(*[dr.full(self.T.Float, v, n) for v in self.uniform[key]]) \
-                if dr.depth_v(column) > 1 else dr.full(self.T.Float, self.uniform[key][0], n)
+            # (plus a zero of the fragments' width: a shader may return the value itself)
+            zero = dr.zeros(self.T.Float, dr.width(frag.depth))
+            return backend.parameter(type(column), *self.uniform[key]) + zero
         return dr.gather(type(column), column, frag.obj)
 
     def material(self, frag: shade.Fragment) -> shade.Material:

@@ -24,7 +24,7 @@ from types import SimpleNamespace
 import drjit as dr
 import numpy as np
 
-from . import coverage, depth, setup, vertex
+from . import backend, coverage, depth, setup, vertex
 from .backend import Types
 from .errors import RasterError
 from .primitive import callable_module
@@ -153,9 +153,10 @@ def camera_ray(T, scene, sx, sy):
     cam, W, H = scene.camera, scene.film.width, scene.film.height
     t = math.tan(math.radians(cam.fov) / 2)
     R = vertex.look_at(cam.eye, cam.target, cam.up)[:3, :3]           # rows: right, up, -forward
-    x = T.Float((sx * (2.0 / W) - 1.0) * (t * W / H))
-    y = T.Float((1.0 - sy * (2.0 / H)) * t)
-    r, u, b = (T.Array3f(*[float(v) for v in R[i]]) for i in range(3))
+    F = type(sx)                             # (the camera's values as parameters: backend.parameter)
+    x = T.Float((sx * (2.0 / W) - 1.0) * backend.parameter(F, t * W / H))
+    y = T.Float((1.0 - sy * (2.0 / H)) * backend.parameter(F, t))
+    r, u, b = (backend.parameter(T.Array3f, *R[i]) for i in range(3))
     return r * x + u * y - b
 
 
@@ -163,8 +164,8 @@ def ray_length(T, scene, px, py):
     """|d| of the camera ray through pixel centre (px, py) with d scaled to unit view depth."""
     W, H = scene.film.width, scene.film.height
     t = math.tan(math.radians(scene.camera.fov) / 2)
-    x = ((T.Float(px) + 0.5) * (2.0 / W) - 1.0) * (t * W / H)
-    y = (1.0 - (T.Float(py) + 0.5) * (2.0 / H)) * t
+    x = ((T.Float(px) + 0.5) * (2.0 / W) - 1.0) * backend.parameter(T.Float, t * W / H)
+    y = (1.0 - (T.Float(py) + 0.5) * (2.0 / H)) * backend.parameter(T.Float, t)
     return dr.sqrt(dr.fma(x, x, dr.fma(y, y, 1.0)))
 
 

@@ -22,6 +22,13 @@ from .schema import color, string, vec3
 MIN_R2 = 1e-20      # a point light on the surface: E = I / max(r^2, MIN_R2), finite
 
 
+def parameter(V, *values):
+    """The vector ``V(*values)`` as kernel parameters, not literals: a moved light or a new intensity
+    runs the shading kernel already compiled (backend.parameter, which this module stands below)."""
+    import drjit as dr
+    return V(*[dr.opaque(dr.value_t(V), float(v)) for v in values])
+
+
 def _glsl_vec(v) -> str:
     return "vec3(" + ", ".join(f"{float(x):.9g}" for x in v) + ")"
 
@@ -65,10 +72,10 @@ class PointLight(Light):
     def incident(self, frag, origin):
         import drjit as dr              # here, not at the top: scene files are parsed without Dr.Jit
         V = type(frag.position)
-        d = V(*[float(p - o) for p, o in zip(self.position, origin)]) - frag.position
+        d = parameter(V, *[p - o for p, o in zip(self.position, origin)]) - frag.position
         r2 = dr.maximum(dr.squared_norm(d), MIN_R2)
         inv = dr.rsqrt(r2)
-        return d * inv, V(*[float(x) for x in self.intensity]) / r2, dr.norm(frag.position) * inv
+        return d * inv, parameter(V, *self.intensity) / r2, dr.norm(frag.position) * inv
 
     def mitsuba(self, scale: float) -> dict:
         return {"type": "point", "position": list(self.position),
@@ -98,7 +105,7 @@ class DirectionalLight(Light):
 
     def incident(self, frag, origin):
         V = type(frag.position)
-        return V(*self.unit()), V(*[float(x) for x in self.irradiance]), 0.0
+        return parameter(V, *self.unit()), parameter(V, *self.irradiance), 0.0
 
     def mitsuba(self, scale: float) -> dict:
         return {"type": "directional", "direction": list(self.direction),

@@ -429,7 +429,9 @@ def visibility(T, st, width: int, height: int, pattern: np.ndarray, N: int, near
         c_K, total_o = coverage.lane_count(T, dr.popcnt(c_lead))
         c_K = T.UInt32(c_K)
         dr.scatter(K, c_K, others)
-        dr.scatter(first, total_p + T.UInt32(dr.prefix_sum(c_K)), others)
+        # (the count read back enters the kernels opaque: a literal made a new kernel for every count)
+        split = dr.opaque(T.UInt32, total_p)
+        dr.scatter(first, split + T.UInt32(dr.prefix_sum(c_K)), others)
         if total_o:
             # _sample_fragments' fragments are the others' in order (pixel after pixel, by rank)
             ftri, fpixel, fm, _ = _sample_fragments(T, vis, N, c_lead, others)
@@ -439,9 +441,9 @@ def visibility(T, st, width: int, height: int, pattern: np.ndarray, N: int, near
                 o_tp, o_m = f_tp, fm
             else:                               # (concatenated in the centroids' kernel: no copy)
                 i = dr.arange(T.UInt32, total_p + total_o)
-                mine = i < total_p
-                o_tp = dr.select(mine, dr.gather(T.UInt64, o_tp, i, mine), dr.gather(T.UInt64, f_tp, i - total_p, ~mine))
-                o_m = dr.select(mine, dr.gather(T.UInt64, o_m, i, mine), dr.gather(T.UInt64, fm, i - total_p, ~mine))
+                mine = i < split
+                o_tp = dr.select(mine, dr.gather(T.UInt64, o_tp, i, mine), dr.gather(T.UInt64, f_tp, i - split, ~mine))
+                o_m = dr.select(mine, dr.gather(T.UInt64, o_m, i, mine), dr.gather(T.UInt64, fm, i - split, ~mine))
             total += total_o
     dr.eval(K, first, covered)
     if total == 0:

@@ -171,8 +171,12 @@ def render(scene: Scene, aovs: tuple = (), shader=None, prune: bool = True, kern
     if kernel_stats:
         history = dr.kernel_history()
         compile_s = sum(h.get("codegen_time", 0) + h.get("backend_time", 0) for h in history) / 1000.0
+        # kernels Dr.Jit did not find among this process's (compiled now, or read from its disk cache):
+        # none where only the camera, a pose, a light or a colour changed (backend.parameter)
+        jit = [h for h in history if h.get("type") == dr.KernelType.JIT]
         stats.update({"compile_s": min(compile_s, elapsed), "run_s": max(elapsed - compile_s, 0.0),
-                      "kernels": len(history), "operations": sum(h.get("operation_count", 0) for h in history)})
+                      "kernels": len(history), "operations": sum(h.get("operation_count", 0) for h in history),
+                      "new_kernels": sum(not h.get("cache_hit", True) for h in jit)})
 
     out_aovs = {}
     for name, arr in aov_out.items():

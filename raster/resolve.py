@@ -14,7 +14,7 @@ import math
 import drjit as dr
 import numpy as np
 
-from . import depth
+from . import backend, depth
 from .backend import fills_packets, get, packets
 from .errors import RasterError
 from .interpolate import fragments, ray_length
@@ -126,7 +126,7 @@ def centre_samples(T, scene, g, st, pattern, S: int, vis, covered, s, aovs, want
         pixel = idx // S
         if exact_z:
             dr.scatter(z, frag.depth * ray_length(T, scene, pixel % W, pixel // W), pixel)
-        values = {"position": frag.position + T.Array3f(*scene.camera.eye), "normal": frag.normal, "uv": frag.uv,
+        values = {"position": frag.position + backend.parameter(T.Array3f, *scene.camera.eye), "normal": frag.normal, "uv": frag.uv,
                   "triangle": T.Float32(prim + 1)}
         for name in aovs:
             dr.scatter(out[name], values[name], pixel)

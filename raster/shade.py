@@ -28,7 +28,7 @@ import drjit as dr
 import numpy as np
 
 from . import scene as scene_mod
-from .backend import get
+from .backend import get, parameter
 from .errors import RasterError
 from .interpolate import Deferred, Fragment, safe_normalize  # noqa: F401 (the shaders' inputs, interpolate's)
 from .lights import ambient_sum
@@ -101,7 +101,7 @@ def ambient(frag: Fragment, mat: Material, lights: Lights):
     """k_a I_a, or zero (and no code) where the scene has no ambient light."""
     out = dr.zeros(type(frag.position), dr.width(frag.depth))
     if lights.ambient is not None:
-        out += mat.ka * type(frag.position)(*lights.ambient)
+        out += mat.ka * parameter(type(frag.position), *lights.ambient)
     return out
 
 

@@ -91,10 +91,11 @@ def to_world(model: np.ndarray, positions: np.ndarray, normals: np.ndarray | Non
 def _matmul(T: Types, m: np.ndarray, x, y, z, w=None):
     """Rows of the constant matrix m applied to the vector (x, y, z[, w])."""
     rows = []
+    k = backend.parameter                   # (not literals: a new camera or pose, the same kernel)
     for i in range(m.shape[0]):
-        acc = dr.fma(T.Float(m[i, 0]), x, dr.fma(T.Float(m[i, 1]), y, T.Float(m[i, 2]) * z))
+        acc = dr.fma(k(T.Float, m[i, 0]), x, dr.fma(k(T.Float, m[i, 1]), y, k(T.Float, m[i, 2]) * z))
         if m.shape[1] == 4:
-            acc = acc + (T.Float(m[i, 3]) if w is None else T.Float(m[i, 3]) * w)
+            acc = acc + (k(T.Float, m[i, 3]) if w is None else k(T.Float, m[i, 3]) * w)
         rows.append(acc)
     return rows
 
@@ -152,7 +153,8 @@ class Vertex:
     uv: object          # Array2f
     attributes: dict    # name -> Float or Array2f/3f/4f: the objects' custom attributes
     obj: object         # UInt32, the object's index in the scene
-    time: float         # [render] time, seconds
+    time: float         # [render] time, seconds: a Python float, so compiled in (a new time, a new
+    #                     kernel); dr.opaque(dr.value_t(v.position), v.time) keeps one kernel
 
 
 def vertex_stage(T, scene, meshes: list[geometry.Mesh], view_proj: np.ndarray) -> Geometry:
@@ -224,7 +226,7 @@ def run_vertex_shader(T, scene, g: Geometry, view_proj: np.ndarray) -> None:
     from the origin (1e6) loses float32 digits there that the camera-relative path keeps.
     """
     fn = user_function(scene, scene.render.vertex_shader, "vertex_shader")
-    eye = T.Array3f(*[float(x) for x in scene.camera.eye])
+    eye = backend.parameter(T.Array3f, *scene.camera.eye)
     v = call_user(fn, f"the vertex shader {scene.render.vertex_shader}",
                   Vertex(g.world + eye, g.normal, g.uv, dict(g.attributes), g.vobj, float(scene.render.time)))
     where = f"{scene.path or 'scene'}: [render] vertex_shader"
