@@ -294,6 +294,27 @@ def parameter(V, *values):
     return dr.opaque(V, float(values[0]))
 
 
+_DTYPES = {dr.VarType.Float32: "float32", dr.VarType.Float64: "float64", dr.VarType.UInt32: "uint32",
+           dr.VarType.Int32: "int32", dr.VarType.UInt64: "uint64", dr.VarType.Bool: "bool"}
+
+
+def from_numpy(F, a):
+    """The numpy array ``a`` as the Dr.Jit array ``F`` (Float, UInt32, ...), through a copy aligned to
+    64 bytes.
+
+    Dr.Jit takes a numpy array's memory as it lies and compiles its alignment into the kernels that
+    read it (an aligned packet load, or one of 1 byte): numpy's allocations fall at any multiple of
+    16, so the same vertex kernel hashed differently from one process to the next, and missed
+    Dr.Jit's kernel cache on disk (a 20-100 ms compile) about half the time."""
+    import numpy as np
+    a = np.ascontiguousarray(a, dtype=_DTYPES[dr.type_v(F)]).reshape(-1)
+    buf = np.empty(a.nbytes + 64, np.uint8)
+    start = -buf.ctypes.data % 64
+    out = buf[start:start + a.nbytes].view(a.dtype)
+    out[...] = a
+    return F(out)
+
+
 def cat(arrays: list):
     """Concatenate 1D Dr.Jit arrays, or vectors of them (Array3f, ...) component by component."""
     arrays = [a for a in arrays if dr.width(a) > 0] or arrays[:1]

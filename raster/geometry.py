@@ -26,6 +26,7 @@ from pathlib import Path
 import drjit as dr
 import numpy as np
 
+from .backend import from_numpy
 from .errors import RasterError, signals_held
 from .scene import Object
 
@@ -429,8 +430,10 @@ def device_arrays(T, m: Mesh) -> tuple:
     if cache is not None and T in cache:
         return cache[T]
     uv = m.uv if m.uv is not None else np.zeros((len(m.positions), 2))
-    arrays = (T.Array3f(*m.positions.T), T.Array3f(*m.normals.T), T.Array2f(*uv.T),
-              tuple(T.UInt32(m.faces[:, k].astype(np.uint32)) for k in range(3)))
+    # (aligned copies: backend.from_numpy)
+    col = lambda F, a: [from_numpy(F, a[:, k]) for k in range(a.shape[1])]
+    arrays = (T.Array3f(*col(T.Float, m.positions)), T.Array3f(*col(T.Float, m.normals)),
+              T.Array2f(*col(T.Float, uv)), tuple(col(T.UInt32, m.faces)))
     if cache is not None:
         dr.eval(*arrays[:3], *arrays[3])
         cache[T] = arrays

@@ -17,11 +17,12 @@ from __future__ import annotations
 
 import copy
 
+import drjit as dr
 import numpy as np
 import pytest
 
-from raster import pipeline
-from conftest import make_scene
+from raster import backend, pipeline
+from conftest import BACKEND, make_scene
 
 pytestmark = pytest.mark.usefixtures("each_backend")   # on llvm, and on cuda where there is a GPU
 
@@ -96,3 +97,30 @@ def test_a_changed_value_compiles_no_kernel(mode):
     back = _render(BASE, render, width)
     np.testing.assert_array_equal(back.rgb, first.rgb)
     np.testing.assert_array_equal(back.z, first.z)
+
+
+
+def _kernel_hash(x):
+    """The hash of the kernel that reads ``x`` once (x * 2)."""
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    dr.kernel_history()
+    dr.eval(x * 2)
+    return [h["hash"] for h in dr.kernel_history() if h["type"] == dr.KernelType.JIT][-1]
+
+
+def test_numpy_memory_reads_the_same_kernel_wherever_numpy_put_it():
+    """Dr.Jit reads a numpy array's memory where it lies and compiles the loads' alignment into the
+    kernel; numpy allocates on a 16-byte grid, so the vertex kernel hashed differently from one
+    process to the next and missed the kernel cache on disk about half the time. Every upload goes
+    through a 64-byte aligned copy (backend.from_numpy): the same kernel at every offset."""
+    F = backend.get(BACKEND["name"], "single").Float
+    buf = np.zeros(4096 * 4 + 128, np.uint8)
+    base = -buf.ctypes.data % 64
+    views = [buf[base + off:base + off + 4096 * 4].view(np.float32) for off in (0, 16, 32, 48)]
+    for v in views:
+        v[...] = np.arange(4096, dtype=np.float32)
+    raw = {_kernel_hash(F(v)) for v in views}
+    if len(raw) == 1:
+        pytest.skip("this Dr.Jit compiles no alignment of numpy memory in")
+    assert len({_kernel_hash(backend.from_numpy(F, v)) for v in views}) == 1
+    np.testing.assert_array_equal(backend.from_numpy(F, views[1]).numpy(), views[1])
