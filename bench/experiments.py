@@ -12,6 +12,8 @@
     python -m bench.experiments toggle raster.setup.PACKED|raster.depth.PACKED|raster.depth.TRIVIAL_ACCEPT|raster.fragment.MASKED|raster.depth.MATRIX_BINS|raster.setup.SCREEN_ROWS|raster.resolve.PACKETS|... "WORKLOAD|..." [--size 1024] [--z] [--kernel] [--coverage N]
     python -m bench.experiments cold-stages [--runs 8] [--scene scenes/spot.toml]
     python -m bench.experiments host-stages SCENE [--spp N] [--repeats 21]
+    python -m bench.experiments fly SCENE [--frames 24] [--step 2] [--spp N] [--coverage N] [--against TREE] [--runs 3]
+    python -m bench.experiments rerender SCENE [--against TREE] [--runs 5]
     python -m bench.experiments coverage-samples "WORKLOAD|..." [--size 1024] [--repeats 5] [--error-size 256]
     python -m bench.experiments coverage-vs-gl "WORKLOAD|..." [--size 1024] [--repeats 5] [--error-size 256]
 
@@ -586,6 +588,125 @@ def host_stages(scene: str, repeats: int = 21, spp: int | None = None) -> None:
         print(f"  {label:<24} {1e3 * statistics.median(v):6.2f} ms")
 
 
+# fly's child: renders the frames of the camera path with the raster of whichever tree is first on
+# sys.path (only load_scene and render: the API every checkout has), in a process of its own
+_FLY_CHILD = r"""
+import json, math, sys, time, drjit as dr, raster
+from raster import scene as scene_mod
+path, frames, step, spp, cov = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5])
+sc = scene_mod.load(path)
+if spp: sc.render.spp = spp
+if cov: sc.render.coverage_samples = cov
+history = []
+real = dr.kernel_history
+dr.kernel_history = lambda: history.append(real()) or history[-1]
+eye, target = [float(x) for x in sc.camera.eye], [float(x) for x in sc.camera.target]
+dx, dz = eye[0] - target[0], eye[2] - target[2]
+out = {"first": [], "again": [], "new": []}
+for run in ("first", "again"):
+    for k in range(frames):
+        a = math.radians(step * k)
+        sc.camera.eye = (target[0] + dx * math.cos(a) + dz * math.sin(a), eye[1],
+                         target[2] - dx * math.sin(a) + dz * math.cos(a))
+        history.clear()
+        t0 = time.perf_counter()
+        raster.render(sc)
+        out[run].append(time.perf_counter() - t0)
+        if run == "first":
+            jit = [h for h in history[-1] if h.get("type") == dr.KernelType.JIT] if history else []
+            out["new"].append(sum(not h.get("cache_hit", True) for h in jit))
+print(json.dumps(out))
+"""
+
+
+def fly(scene: str, frames: int = 24, step: float = 2.0, spp: int = 0, coverage: int = 0,
+        against: str | None = None, runs: int = 3) -> None:
+    """A camera path: the eye turned ``step`` degrees about the target's vertical axis a frame, the
+    scene's own render settings (``spp``, ``coverage``: in place of its). Each run is a fresh process
+    with an empty Dr.Jit kernel cache (its own HOME): the first pass over the path pays every kernel it
+    compiles, the second pass (the same frames again) none. ``against``: another checkout (a git
+    worktree of an older commit) run alternately with this one, for a side-by-side figure."""
+    import json
+    import os
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+    trees = [("this tree", str(Path(__file__).resolve().parent.parent))]
+    if against:
+        trees.append((against, str(Path(against).resolve())))
+    results = {name: [] for name, _ in trees}
+    for _ in range(runs):
+        for name, tree in trees:
+            with tempfile.TemporaryDirectory() as home:
+                env = dict(os.environ, HOME=home, PYTHONPATH=tree)
+                r = subprocess.run([sys.executable, "-c", _FLY_CHILD, str(Path(scene).resolve()), str(frames),
+                                    str(step), str(spp), str(coverage)], env=env, cwd=tree,
+                                   capture_output=True, text=True, check=True)
+                results[name].append(json.loads(r.stdout.strip().splitlines()[-1]))
+    med = statistics.median
+    print(f"{scene}: {frames} frames, the eye {step:g} degrees further each; {runs} runs, a fresh kernel cache each")
+    for name, rs in results.items():
+        later = [1e3 * t for r in rs for t in r["first"][1:]]
+        again = [1e3 * t for r in rs for t in r["again"]]
+        news = [sum(r["new"][1:]) for r in rs]
+        print(f"  {name}: frame 0 {med(1e3 * r['first'][0] for r in rs):.0f} ms; frames 1-{frames - 1} median "
+              f"{med(later):.1f} ms, max {max(later):.1f} ms, sum {med(sum(r['first'][1:]) * 1e3 for r in rs):.0f} ms; "
+              f"the path again: median {med(again):.1f} ms; kernels compiled after frame 0: {news}")
+
+
+def rerender(scene: str, against: str | None = None, runs: int = 5) -> None:
+    """`raster render` of a scene, then of the same scene with its camera and first light moved, in a
+    fresh HOME (an empty kernel cache) a run: the second process's render line (render = compile +
+    run) is what editing a scene and rendering it again costs. ``against``: another checkout, run
+    alternately with this one."""
+    import os
+    import re
+    import subprocess
+    import sys
+    import tempfile
+    import tomllib
+    from pathlib import Path
+    trees = [("this tree", Path(__file__).resolve().parent.parent)]
+    if against:
+        trees.append((against, Path(against).resolve()))
+    src = Path(scene).resolve()
+    doc = tomllib.loads(src.read_text())
+    line = re.compile(r"render ([0-9.]+) s = compile ([0-9.]+) s")
+    got = {name: [] for name, _ in trees}
+    for _ in range(runs):
+        for name, tree in trees:
+            with tempfile.TemporaryDirectory() as home:
+                text = src.read_text()
+                eye = doc["camera"]["eye"]
+                moved = text.replace(f"eye = {eye}".replace("'", ""), "eye = [%r, %r, %r]" % (
+                    eye[0] + 0.05, eye[1] + 0.05, eye[2]), 1)
+                light = doc["lights"][0].get("position")
+                if light is not None:
+                    moved = moved.replace(f"position = {light}".replace("'", ""), "position = [%r, %r, %r]" % (
+                        light[0] + 0.5, light[1], light[2]), 1)
+                if moved == text:
+                    raise SystemExit(f"{scene}: could not find its camera's eye to move")
+                edited = src.with_name(f".rerender-{os.getpid()}-{src.name}")
+                edited.write_text(moved)
+                env = dict(os.environ, HOME=home, PYTHONPATH=str(tree))
+                try:
+                    for k, path in enumerate((src, edited)):
+                        r = subprocess.run([sys.executable, "-m", "cli.main", "render", str(path), "-o",
+                                            os.path.join(home, f"{k}.exr")], cwd=tree, env=env, capture_output=True,
+                                           text=True, check=True)
+                finally:
+                    edited.unlink()
+                m = line.search(r.stdout)
+                got[name].append((float(m.group(1)), float(m.group(2))))
+    print(f"raster render {scene}, then its camera and first light moved: the second render, {runs} runs, "
+          f"a fresh kernel cache each")
+    for name, v in got.items():
+        print(f"  {name}: render median {1e3 * statistics.median(r for r, _ in v):.0f} ms "
+              f"({1e3 * min(r for r, _ in v):.0f}-{1e3 * max(r for r, _ in v):.0f}), of which compile "
+              f"{1e3 * statistics.median(c for _, c in v):.0f} ms")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="what", required=True)
@@ -615,8 +736,18 @@ def main() -> None:
     k.add_argument("--scene", default="scenes/spot.toml")
     e = sub.add_parser("host-stages"); e.add_argument("scene"); e.add_argument("--repeats", type=int, default=21)
     e.add_argument("--spp", type=int, default=None)
+    y = sub.add_parser("fly"); y.add_argument("scene"); y.add_argument("--frames", type=int, default=24)
+    y.add_argument("--step", type=float, default=2.0); y.add_argument("--spp", type=int, default=0)
+    y.add_argument("--coverage", type=int, default=0); y.add_argument("--against", default=None)
+    y.add_argument("--runs", type=int, default=3)
+    r = sub.add_parser("rerender"); r.add_argument("scene"); r.add_argument("--against", default=None)
+    r.add_argument("--runs", type=int, default=5)
     a = ap.parse_args()
-    if a.what == "host-stages":
+    if a.what == "rerender":
+        rerender(a.scene, a.against, a.runs)
+    elif a.what == "fly":
+        fly(a.scene, a.frames, a.step, a.spp, a.coverage, a.against, a.runs)
+    elif a.what == "host-stages":
         host_stages(a.scene, a.repeats, a.spp)
     elif a.what == "cold-stages":
         cold_stages(a.runs, a.scene)
