@@ -23,7 +23,7 @@ from typing import Any
 
 from . import lights as light_types
 from .errors import RasterError, UserCodeError
-from .schema import _Bad, _show, boolean, choice, color, integer, number, samples, string, vec3  # noqa: F401
+from .schema import Invalid, _show, boolean, choice, color, integer, number, samples, string, vec3  # noqa: F401
 
 SHADINGS = ("flat", "gouraud", "phong")
 BACKENDS = ("llvm", "cuda")
@@ -60,7 +60,7 @@ def coverage_samples(v) -> int:
     """[render] coverage_samples: a sample pattern of 2 to 64 samples (a pixel's mask is 64 bits)."""
     n = samples(v)
     if not 2 <= n <= 64:
-        raise _Bad(f"must be 2 to 64 (a pixel's coverage mask is 64 bits), got {n}")
+        raise Invalid(f"must be 2 to 64 (a pixel's coverage mask is 64 bits), got {n}")
     return n
 
 
@@ -69,7 +69,7 @@ def shading_samples(v) -> int:
     pixel) under coverage_samples."""
     n = integer(1, 16)(v)
     if n not in (1, 4, 16):
-        raise _Bad(f"must be 1, 4 or 16 (the pixel's 1 x 1, 2 x 2 or 4 x 4 cells), got {n}")
+        raise Invalid(f"must be 1, 4 or 16 (the pixel's 1 x 1, 2 x 2 or 4 x 4 cells), got {n}")
     return n
 
 
@@ -282,7 +282,7 @@ def _table(ctx: _Ctx, data: Any, keys: dict, place: str) -> dict:
                 continue
             try:
                 out[k] = check(data[k])
-            except _Bad as e:
+            except Invalid as e:
                 ctx.fail(f"{place}.{k}" if not place.startswith("[") else f"{place} {k}", str(e))
         else:
             out[k] = default
@@ -383,7 +383,7 @@ def _attributes(ctx: "_Ctx", base: Path, table: Any, place: str) -> dict:
         if isinstance(value, str):
             try:
                 string(value)
-            except _Bad as e:
+            except Invalid as e:
                 ctx.fail(where, str(e))
             path = file_path(ctx, base, value, where)
             try:
@@ -446,7 +446,7 @@ def override(scene: Scene, **options) -> Scene:
             if key in keys:
                 try:
                     setattr(getattr(scene, table), key, keys[key][1](value))
-                except _Bad as e:
+                except Invalid as e:
                     ctx.fail(f"--{key}", str(e))
                 break
         else:

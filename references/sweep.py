@@ -91,7 +91,7 @@ def _cells_fit(c: dict) -> bool:
     pattern (apply's error names it)."""
     try:
         n = scene_mod.coverage_samples(c["coverage_samples"])
-    except scene_mod._Bad:
+    except scene_mod.Invalid:
         return True
     return scene_mod.cells_fit(n, c.get("shading_samples", 1))
 
@@ -134,12 +134,12 @@ def apply(sc, combo: dict):
         elif name == "coverage_samples":
             try:
                 v.render.coverage_samples = scene_mod.coverage_samples(value) if value else None
-            except scene_mod._Bad as e:
+            except scene_mod.Invalid as e:
                 raise RasterError(f"coverage_samples = {value} {e}", "--axis coverage_samples") from None
         elif name == "shading_samples":
             try:
                 v.render.shading_samples = scene_mod.shading_samples(value)
-            except scene_mod._Bad as e:
+            except scene_mod.Invalid as e:
                 raise RasterError(f"shading_samples = {value} {e}", "--axis shading_samples") from None
         elif name == "tessellation":
             for o in v.objects:
