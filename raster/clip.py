@@ -8,7 +8,9 @@ position c = (x, y, z, w); the kept side is d >= 0:
 - guard band: d = g w -+ x and g w -+ y, far outside the viewport, so that screen
   coordinates stay small enough for exact fixed-point edge functions (coverage.py).
 
-A triangle clipped by one plane becomes 0, 1 or 2 triangles. A new vertex on the
+Each triangle is clipped as a polygon against every plane the batch crosses, one
+plane after the other (Sutherland-Hodgman), then fanned into triangles from its
+first vertex: a convex polygon of k vertices, k - 2 triangles. A new vertex on the
 edge from an inside vertex a to an outside vertex b is a + t (b - a) with
 t = d(a) / (d(a) - d(b)), always computed from the inside end, so two triangles
 sharing that edge make the identical vertex (no crack). Every clipped vertex
@@ -22,7 +24,7 @@ import dataclasses
 import drjit as dr
 import numpy as np
 
-from .backend import Batch, Types, cat
+from .backend import Batch, Types
 
 
 @dataclasses.dataclass
@@ -115,62 +117,89 @@ def _lerp(a, b, t):
     return dr.fma(b - a, t, a)
 
 
-def clip_plane(T: Types, t: Triangles, plane) -> Triangles:
-    """Clip every triangle against the half-space plane . c >= 0 (plane: 4 floats)."""
-    v = [t.c0, t.c1, t.c2]
-    q = [t.q0, t.q1, t.q2]
-    d = [_dist(plane, c) for c in v]
-    inside = [di >= 0 for di in d]
-    n_in = T.UInt32(0)
-    for m in inside:
-        n_in += dr.select(m, T.UInt32(1), T.UInt32(0))
-
-    # Rotate (cyclically, keeping the winding) so that the odd vertex out comes first:
-    # the outside one when 2 are inside, the inside one when 1 is.
-    lone_in = n_in == 1
-    odd = [dr.select(lone_in, m, ~m) for m in inside]
-    r1, r2 = odd[1], odd[2] & ~odd[1]
-
-    def rot(x):
-        a = dr.select(r1, x[1], dr.select(r2, x[2], x[0]))
-        b = dr.select(r1, x[2], dr.select(r2, x[0], x[1]))
-        c = dr.select(r1, x[0], dr.select(r2, x[1], x[2]))
-        return a, b, c
-
-    (a, b, c), (qa, qb, qc), (da, db, dc) = rot(v), rot(q), rot(d)
-
-    # New vertices on edges a-b and a-c, always interpolated from the inside end.
-    def cut(p_in, q_in, d_in, p_out, q_out, d_out):
-        s = d_in / (d_in - d_out)
-        s = dr.select(dr.isfinite(s), s, 0)
-        return _lerp(p_in, p_out, s), _lerp(q_in, q_out, s)
-
-    # 1 inside (a): triangle (a, Pab, Pac); 2 inside (b, c): (Pab, b, c) and (Pab, c, Pac)
-    pab_1, qab_1 = cut(a, qa, da, b, qb, db)
-    pac_1, qac_1 = cut(a, qa, da, c, qc, dc)
-    pab_2, qab_2 = cut(b, qb, db, a, qa, da)
-    pac_2, qac_2 = cut(c, qc, dc, a, qa, da)
-
-    all_in, two_in = n_in == 3, n_in == 2
-    sel = dr.select
-    # slot 0
-    s0 = Triangles(
-        sel(all_in, t.c0, sel(lone_in, a, pab_2)), sel(all_in, t.c1, sel(lone_in, pab_1, b)),
-        sel(all_in, t.c2, sel(lone_in, pac_1, c)),
-        sel(all_in, t.q0, sel(lone_in, qa, qab_2)), sel(all_in, t.q1, sel(lone_in, qab_1, qb)),
-        sel(all_in, t.q2, sel(lone_in, qac_1, qc)), t.prim)
-    # slot 1 (only for two inside)
-    s1 = Triangles(pab_2, c, pac_2, qab_2, qc, qac_2, t.prim)
-    keep0 = n_in > 0
-    idx0 = dr.compress(keep0)
-    idx1 = dr.compress(two_in)
-    out0, out1 = s0.gather(idx0), s1.gather(idx1)
-    return concat(T, out0, out1)
+# vertices a lane's polygon holds: a triangle clipped by 5 planes has at most 8 (a convex polygon gains
+# one a plane); rounding may add a sign change or two, and a write past the end is dropped
+MAX_VERTICES = 16
 
 
-def concat(T: Types, a: Triangles, b: Triangles) -> Triangles:
-    """The triangles of a, then those of b."""
-    return Triangles(*[cat([va, vb]) for va, vb in zip(a.fields(), b.fields())])
+def _polygons(T: Types, t: Triangles, planes: list, emit=None):
+    """Each triangle of t clipped as a polygon against ``planes`` (Sutherland-Hodgman), in local memory:
+    the planes one after the other, the input in one half of the buffers and the output in the other.
+    Returns the vertex count a lane; ``emit(P, Q, count, base)``, where given, runs in the same kernel
+    with the polygons (positions P, weights Q, from index ``base``).
+
+    One symbolic loop over the planes, one over a polygon's edges: the trace is the same for any number
+    of planes and triangles (a pass of selects, gathers and two compresses a plane was ~1 ms of host
+    time each, five passes for the horizon)."""
+    n, U, M = len(t), T.UInt32, MAX_VERTICES
+    P = dr.alloc_local(T.Array4f, 2 * M, dr.zeros(T.Array4f))
+    Q = dr.alloc_local(T.Array3f, 2 * M, dr.zeros(T.Array3f))
+    for k, (c, q) in enumerate(((t.c0, t.q0), (t.c1, t.q1), (t.c2, t.q2))):
+        P[k], Q[k] = c, q
+    coeff = [T.Float([float(p[j]) for p in planes]) for j in range(4)]
+
+    # (the loops' state as wide as the batch: where every index into local memory started from width-1
+    # values, Dr.Jit 1.5 wrote each lane's vertices where the first lane's went; the test of the
+    # polygons against float64 clipping fails so)
+    def plane_pass(p, count, base, P, Q):
+        a = [dr.gather(T.Float, coeff[j], p) for j in range(4)]
+        dist = lambda c: a[0] * c.x + a[1] * c.y + a[2] * c.z + a[3] * c.w
+        out = M - base
+
+        def edge(i, k, P, Q):
+            j = dr.select(i + 1 == count, 0, i + 1)
+            u, v, qu, qv = P.read(base + i), P.read(base + j), Q.read(base + i), Q.read(base + j)
+            du, dv = dist(u), dist(v)
+            u_in, v_in = du >= 0, dv >= 0
+            P.write(u, out + k, u_in & (k < M))
+            Q.write(qu, out + k, u_in & (k < M))
+            k = dr.select(u_in, k + 1, k)
+            # the new vertex from the inside end of the edge, whichever way the polygon runs along it
+            p_in, p_out = T.Array4f(dr.select(u_in, u, v)), T.Array4f(dr.select(u_in, v, u))
+            q_in, q_out = T.Array3f(dr.select(u_in, qu, qv)), T.Array3f(dr.select(u_in, qv, qu))
+            d_in, d_out = dr.select(u_in, du, dv), dr.select(u_in, dv, du)
+            s = d_in / (d_in - d_out)
+            s = dr.select(dr.isfinite(s), s, 0)
+            cut = u_in != v_in
+            P.write(_lerp(p_in, p_out, s), out + k, cut & (k < M))
+            Q.write(_lerp(q_in, q_out, s), out + k, cut & (k < M))
+            return i + 1, dr.select(cut, k + 1, k), P, Q
+        _, k, P, Q = dr.while_loop((dr.zeros(U, n), dr.zeros(U, n), P, Q), lambda i, k, P, Q: i < count, edge)
+        return p + 1, dr.minimum(k, M), out, P, Q
+
+    _, count, base, P, Q = dr.while_loop((dr.zeros(U, n), dr.full(U, 3, n), dr.zeros(U, n), P, Q),
+                                         lambda p, *_: p < len(planes), plane_pass)
+    if emit is not None:
+        emit(P, Q, count, base)
+    return count
+
+
+def clip_polygons(T: Types, t: Triangles, planes: list) -> Triangles:
+    """Every triangle of t clipped against the half-spaces plane . c >= 0 (each plane: 4 floats), its
+    polygon fanned into triangles from its first vertex, in t's order.
+
+    Two kernels run the clipping (the same trace, the same bits): the first counts each polygon's
+    triangles, whose prefix sum places them; the second writes them there."""
+    pieces = lambda count: dr.select(count >= 3, count - 2, 0)
+    count = pieces(_polygons(T, t, planes))
+    start = dr.prefix_sum(count)                 # (exclusive)
+    dr.eval(start, count)
+    total = int(dr.sum(count)[0])
+    out = [dr.empty(T.Array4f, total) for _ in range(3)] + [dr.empty(T.Array3f, total) for _ in range(3)]
+    prim = dr.empty(T.UInt32, total)
+
+    def emit(P, Q, count, base):
+        def fan(j, P, Q):
+            at = start + j
+            for k, v in enumerate((base, base + j + 1, base + j + 2)):
+                dr.scatter(out[k], P.read(v), at)
+                dr.scatter(out[3 + k], Q.read(v), at)
+            dr.scatter(prim, t.prim, at)
+            return j + 1, P, Q
+        dr.while_loop((dr.zeros(T.UInt32, len(t)), P, Q), lambda j, P, Q: j < pieces(count), fan)
+    _polygons(T, t, planes, emit)
+    dr.eval(*out, prim)
+    return Triangles(*out, prim)
 
 
 def guard_band(width: int, height: int) -> tuple[float, float]:
@@ -207,13 +236,12 @@ def clip(T: Types, t: Triangles, width: int, height: int, crossed: int) -> tuple
 
     Returns the triangles and whether any was clipped (if none, every q is a unit vector).
     """
-    planes = clip_planes(width, height)
     if len(t) == 0:
         return t, False
     # which planes any triangle crosses is one reduction (one read back, not one per plane); a
-    # triangle clipped by one plane lies inside the others' half-spaces if it did before (its new
+    # polygon clipped by one plane lies inside the others' half-spaces if it did before (its new
     # vertices are on its edges), so the set does not grow while clipping
-    for k, plane in enumerate(planes):
-        if crossed >> k & 1 and len(t):
-            t = clip_plane(T, t, plane)
-    return t, crossed != 0
+    planes = [p for k, p in enumerate(clip_planes(width, height)) if crossed >> k & 1]
+    if not planes:
+        return t, False
+    return clip_polygons(T, t, planes), True

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from raster import geometry, pipeline
-from conftest import canon_scene, flat_mesh, make_scene
+from conftest import BACKEND, canon_scene, flat_mesh, make_scene
 
 pytestmark = pytest.mark.usefixtures("each_backend")   # on llvm, and on cuda where there is a GPU
 
@@ -213,3 +213,82 @@ def test_a_shared_mesh_is_read_only():
     for a in (m.positions, m.faces, m.normals):
         with pytest.raises(ValueError, match="read-only"):
             a[0] = 0
+
+
+def _clip_numpy(poly, plane):
+    """One Sutherland-Hodgman pass in float64: the oracle for clip.clip_polygons."""
+    out, d = [], [float(np.dot(plane, v)) for v in poly]
+    for i in range(len(poly)):
+        j = (i + 1) % len(poly)
+        if d[i] >= 0:
+            out.append(poly[i])
+        if (d[i] >= 0) != (d[j] >= 0):
+            a, b, da, db = (poly[i], poly[j], d[i], d[j]) if d[i] >= 0 else (poly[j], poly[i], d[j], d[i])
+            out.append(a + (b - a) * (da / (da - db)))
+    return out
+
+
+def test_clipped_polygons_are_the_half_spaces_intersection():
+    """2,000 random triangles (w of either sign, shared edges among them) clipped against the near
+    plane and four guard-band planes tight enough to cut most: per original triangle, the pieces
+    cover the polygon that float64 Sutherland-Hodgman gives (the same area, each piece inside every
+    half-space), every vertex's weights q rebuild its position from the original vertices, and the
+    two triangles on either side of an edge cut it at the identical point (no crack)."""
+    from raster import backend, clip
+    T = backend.get(BACKEND["name"], "single")
+    rng = np.random.default_rng(7)
+    n = 2000
+    c = rng.uniform(-3, 3, (n, 3, 4))
+    c[..., 3] = rng.uniform(-0.5, 2, (n, 3))
+    c[1::2, 0], c[1::2, 1] = c[0::2, 1], c[0::2, 0]          # odd triangles share edge (v1, v0), reversed
+    c = c.astype(np.float32).astype(np.float64)
+    planes = [(0.0, 0.0, 1.0, 1.0), (1.0, 0.0, 0.0, 1.5), (-1.0, 0.0, 0.0, 1.5), (0.0, 1.0, 0.0, 1.5),
+              (0.0, -1.0, 0.0, 1.5)]
+    vec = lambda k: T.Array4f(*[T.Float(c[:, k, j].tolist()) for j in range(4)])
+    one, zero = [1.0] * n, [0.0] * n
+    t = clip.Triangles(vec(0), vec(1), vec(2), T.Array3f(one, zero, zero), T.Array3f(zero, one, zero),
+                       T.Array3f(zero, zero, one), T.UInt32(list(range(n))))
+    out = clip.clip_polygons(T, t, planes)
+    prim = np.array(out.prim)
+    P = [np.stack([np.array(v.x), np.array(v.y), np.array(v.z), np.array(v.w)], 1) for v in (out.c0, out.c1, out.c2)]
+    Q = [np.stack([np.array(q.x), np.array(q.y), np.array(q.z)], 1) for q in (out.q0, out.q1, out.q2)]
+
+    def area(a, b, d):            # in the triangle's own plane: |(b - a) x (d - a)| over x, y, w
+        u, v = (b - a)[..., [0, 1, 3]], (d - a)[..., [0, 1, 3]]
+        return 0.5 * np.linalg.norm(np.cross(u, v), axis=-1)
+    got = np.zeros(n)
+    np.add.at(got, prim, area(*P))
+    want = np.zeros(n)
+    for i in range(n):
+        poly = list(c[i])
+        for p in planes:
+            poly = _clip_numpy(poly, np.array(p))
+        want[i] = sum(area(poly[0], poly[k], poly[k + 1]) for k in range(1, len(poly) - 1))
+    assert (want > 0).sum() > n // 4 and (want == 0).sum() > n // 10     # both kinds present
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+    for p in planes:
+        for v in P:
+            assert (v @ np.array(p)).min() > -1e-5
+    for v, q in zip(P, Q):
+        np.testing.assert_allclose(np.einsum("nk,nkj->nj", q, c[prim]), v, atol=2e-5)
+    # the near plane alone: each shared edge that crosses it is cut at one point, the same bits in both
+    # triangles (each runs along the edge the other way)
+    near = clip.clip_polygons(T, t, planes[:1])
+    prim = np.array(near.prim)
+    V = np.concatenate([np.stack([np.array(v.x), np.array(v.y), np.array(v.z), np.array(v.w)], 1)
+                        for v in (near.c0, near.c1, near.c2)])
+    owner = np.concatenate([prim] * 3)
+    checked = 0
+    for i in range(0, n, 2):
+        a, b = c[i, 0], c[i, 1]
+        if (a @ np.array(planes[0]) >= 0) == (b @ np.array(planes[0]) >= 0):
+            continue
+        cuts = []
+        for k in (i, i + 1):
+            vs = V[owner == k]
+            s_ = ((vs - a) @ (b - a)) / ((b - a) @ (b - a))
+            on = (np.linalg.norm(a + s_[:, None] * (b - a) - vs, axis=1) < 1e-5) & (s_ > 1e-6) & (s_ < 1 - 1e-6)
+            cuts.append({tuple(x) for x in vs[on]})
+        assert len(cuts[0]) == 1 and cuts[0] == cuts[1]
+        checked += 1
+    assert checked > n // 8
