@@ -167,7 +167,10 @@ def _polygons(T: Types, t: Triangles, planes: list, emit=None):
         _, k, P, Q = dr.while_loop((dr.zeros(U, n), dr.zeros(U, n), P, Q), lambda i, k, P, Q: i < count, edge)
         return p + 1, dr.minimum(k, M), out, P, Q
 
-    _, count, base, P, Q = dr.while_loop((dr.zeros(U, n), dr.full(U, 3, n), dr.zeros(U, n), P, Q),
+    # a triangle inside every plane starts past the last one: its polygon is itself, and a SIMD packet
+    # of such triangles skips the loops (most of a mesh that one plane cuts)
+    first = dr.select(crossings(T, t, planes) != 0, 0, len(planes))
+    _, count, base, P, Q = dr.while_loop((U(first), dr.full(U, 3, n), dr.zeros(U, n), P, Q),
                                          lambda p, *_: p < len(planes), plane_pass)
     if emit is not None:
         emit(P, Q, count, base)

@@ -126,7 +126,8 @@ def centre_samples(T, scene, g, st, pattern, S: int, vis, covered, s, aovs, want
         pixel = idx // S
         if exact_z:
             dr.scatter(z, frag.depth * ray_length(T, scene, pixel % W, pixel // W), pixel)
-        values = {"position": frag.position + backend.parameter(T.Array3f, *scene.camera.eye), "normal": frag.normal, "uv": frag.uv,
+        eye = backend.parameter(T.Array3f, *scene.camera.eye)
+        values = {"position": frag.position + eye, "normal": frag.normal, "uv": frag.uv,
                   "triangle": T.Float32(prim + 1)}
         for name in aovs:
             dr.scatter(out[name], values[name], pixel)
