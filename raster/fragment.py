@@ -26,8 +26,8 @@ from .scene import Scene
 class Shading:
     """The fragment stage's fixed inputs: shader, per-object materials and textures, lights, effects."""
 
-    # compile in the material values every object shares (off in tests that measure the pruning alone:
-    # Dr.Jit folds a constant k_s = 0 away by itself)
+    # the material values every object shares as kernel parameters, not gathered by object (off in
+    # tests that gather every value)
     constants = True
 
     def __init__(self, T, scene: Scene, shader=None, prune: bool = True):
@@ -65,7 +65,8 @@ class Shading:
                          for i, (o, m) in enumerate(zip(scene.objects, mats)) if m.texture is not None}
 
     def value(self, key: str, frag: shade.Fragment):
-        """The material value ``key`` at the fragments: a constant if every object shares it, else gathered."""
+        """The material value ``key`` at the fragments: a kernel parameter if every object shares it, else
+        gathered by object."""
         column = getattr(self.table, key)
         if key in self.uniform:
             # (plus a zero of the fragments' width: a shader may return the value itself)

@@ -172,10 +172,10 @@ def test_simulating_only_the_diffuse_term_traces_fewer_operations_for_the_same_i
     assert pruned.stats["operations"] < with_ks.stats["operations"] - 20
 
 
-def test_shared_material_values_are_compiled_in_and_give_the_table_s_image(monkeypatch):
-    """Values every object shares are constants (no gather per fragment; an integral shared p is a
-    power by repeated squaring): the same image as gathering them from the material table, to
-    float32 rounding, in fewer operations. A value the objects do not share (k_d) is still gathered:
+def test_shared_material_values_skip_the_gather_and_give_the_table_s_image(monkeypatch):
+    """Values every object shares are one kernel parameter each (no gather per fragment), and a shared
+    p is compiled in (an integral one a power by repeated squaring): the same image as gathering them
+    from the material table, to float32 rounding, in fewer operations. A value the objects do not share (k_d) is still gathered:
     taken as shared, the second object would show the first one's k_d."""
     def scene(p):
         return make_scene([{"shape": "sphere", "subdivisions": 3, "material": {"kd": 0.5, "ks": 0.5, "p": p}},
