@@ -143,13 +143,12 @@ def _polygons(T: Types, t: Triangles, planes: list, emit=None):
     # polygons against float64 clipping fails so)
     def plane_pass(p, count, base, P, Q):
         a = [dr.gather(T.Float, coeff[j], p) for j in range(4)]
-        dist = lambda c: a[0] * c.x + a[1] * c.y + a[2] * c.z + a[3] * c.w
         out = M - base
 
         def edge(i, k, P, Q):
             j = dr.select(i + 1 == count, 0, i + 1)
             u, v, qu, qv = P.read(base + i), P.read(base + j), Q.read(base + i), Q.read(base + j)
-            du, dv = dist(u), dist(v)
+            du, dv = _dist(a, u), _dist(a, v)
             u_in, v_in = du >= 0, dv >= 0
             P.write(u, out + k, u_in & (k < M))
             Q.write(qu, out + k, u_in & (k < M))

@@ -32,8 +32,7 @@ import drjit as dr
 import numpy as np
 import OpenImageIO as oiio
 
-from . import backend
-from .backend import Types, get, packets
+from .backend import Types, from_numpy, get, packets
 from .errors import RasterError, quiet_stderr
 from .primitive import callable_module
 
@@ -125,7 +124,7 @@ def _padded(F, texels: np.ndarray):
     would wait, in a render, for the z-buffer's kernels queued before."""
     n, c = texels.shape
     stride = 1 << (c - 1).bit_length()
-    src = backend.from_numpy(F, texels)          # (aligned: the padding kernel the same in every process)
+    src = from_numpy(F, texels)          # (aligned: the padding kernel the same in every process)
     i = dr.arange(dr.uint32_array_t(F), n * stride)
     k = i & (stride - 1)
     data = dr.select(k < c, dr.gather(F, src, (i >> (stride - 1).bit_length()) * c + k, k < c), 0.0)
