@@ -14,6 +14,7 @@ import sys
 import drjit as dr
 
 from .errors import RasterError
+from .opaque import parameter  # noqa: F401 (backend.parameter, for the stages above)
 from .scene import BACKENDS, PRECISIONS
 
 # LLVM lowers a masked gather to the AVX2 gather instruction only on CPUs it tunes as having fast
@@ -279,19 +280,6 @@ class Batch:
 
     def __len__(self):
         return dr.width(getattr(self, _field_names(type(self))[0]))
-
-
-def parameter(V, *values):
-    """Scene values (a camera's matrix, a light's position, a material's colour) as kernel parameters:
-    ``V`` (Float, Array3f, ...) of width 1 whose values Dr.Jit passes to the kernel, not compiles in.
-
-    Dr.Jit compiles a Python number in as a literal, and a kernel differs from another by its
-    literals: a moved camera or light, a new k_d, then compiled the vertex and shading kernels anew
-    (24 and 60 ms at 256^2, against a 3 ms frame). Opaque values keep one kernel for every value.
-    """
-    if dr.depth_v(V) > 1:
-        return V(*[dr.opaque(dr.value_t(V), float(v)) for v in values])
-    return dr.opaque(V, float(values[0]))
 
 
 _DTYPES = {dr.VarType.Float32: "float32", dr.VarType.Float64: "float64", dr.VarType.UInt32: "uint32",

@@ -17,16 +17,10 @@ from typing import ClassVar
 
 import numpy as np
 
+from .opaque import parameter
 from .schema import color, string, vec3
 
 MIN_R2 = 1e-20      # a point light on the surface: E = I / max(r^2, MIN_R2), finite
-
-
-def parameter(V, *values):
-    """The vector ``V(*values)`` as kernel parameters, not literals: a moved light or a new intensity
-    runs the shading kernel already compiled (backend.parameter, which this module stands below)."""
-    import drjit as dr
-    return V(*[dr.opaque(dr.value_t(V), float(v)) for v in values])
 
 
 def _glsl_vec(v) -> str:
