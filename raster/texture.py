@@ -151,18 +151,29 @@ class MipMap:
         self.size0 = (sizes[0][1], sizes[0][0])
 
     def _wrap(self, i, n):
-        """Integer texel index i (Float32, whole numbers) into [0, n) by the wrap mode (Dr.Jit's rules)."""
+        """Integer texel index i (Float32, whole numbers) into [0, n) by the wrap mode (Dr.Jit's rules).
+
+        For repeat and mirror, i is within one texel of a period [0, p) (bilinear reduces (u, v) to
+        the period first, so i is in [-1, p]): one period added or taken away, the same values as
+        i - p floor(i / p) with no division (four a bilinear lookup)."""
         if self.wrap == "clamp":
             return dr.clip(i, 0.0, n - 1.0)
-        if self.wrap == "repeat":
-            return i - n * dr.floor(i / n)
-        m = i - 2.0 * n * dr.floor(i / (2.0 * n))           # mirror: period 2n, the second half reversed
-        return dr.select(m < n, m, 2.0 * n - 1.0 - m)
+        p = n if self.wrap == "repeat" else 2.0 * n
+        m = dr.select(i < 0.0, i + p, dr.select(i >= p, i - p, i))
+        return m if self.wrap == "repeat" else dr.select(m < n, m, 2.0 * n - 1.0 - m)
+
+    def level(self, level):
+        """(w, h, base): mip ``level``'s (UInt32 per lane) size and first texel; apart from bilinear so
+        that the anisotropic taps, all at one level a lane, gather them once, not once a tap."""
+        F = self.T.Float32
+        return (dr.gather(F, self.width, level), dr.gather(F, self.height, level),
+                dr.gather(self.T.UInt32, self.offset, level))
 
     def bilinear(self, level, u, v):
-        """The four texel centres around (u, v) blended, at mip ``level`` (UInt32 per lane)."""
+        """The four texel centres around (u, v) blended, at mip ``level`` (UInt32 per lane, or its
+        ``level()``)."""
         T, F = self.T, self.T.Float32
-        w, h = dr.gather(F, self.width, level), dr.gather(F, self.height, level)
+        w, h, base = level if isinstance(level, tuple) else self.level(level)
         # the period first, in texture coordinates: u = 1e6 + 1/4 keeps its quarter (u w would not)
         if self.wrap == "repeat":
             u, v = u - dr.floor(u), v - dr.floor(v)
@@ -173,7 +184,6 @@ class MipMap:
         fx, fy = x - x0, y - y0
         xs = [self._wrap(x0, w), self._wrap(x0 + 1.0, w)]
         ys = [self._wrap(y0, h), self._wrap(y0 + 1.0, h)]
-        base = dr.gather(T.UInt32, self.offset, level)
         F3 = dr.float32_array_t(T.Array3f)
         V = {1: F, 3: F3}.get(self.channels)
         c, stride = self.channels, self.stride
@@ -191,16 +201,21 @@ class MipMap:
                     for k in range(c)]
         return (t[0][0] * (1 - fx) + t[0][1] * fx) * (1 - fy) + (t[1][0] * (1 - fx) + t[1][1] * fx) * fy
 
-    def trilinear(self, lod, u, v):
-        """Bilinear at the two levels around ``lod`` (clamped to the pyramid), blended by its fraction."""
+    def levels_around(self, lod):
+        """(level 0, level 1, t): the two levels around ``lod`` (clamped to the pyramid), each as
+        ``level()``, and the fraction that blends them."""
         T = self.T
         # -inf (no footprint: magnified) is level 0, +inf and NaN (an edge-on triangle) the coarsest
         lod = dr.clip(dr.select(dr.isnan(lod), float(self.levels - 1), lod), 0.0, float(self.levels - 1))
         l0 = dr.floor(lod)
-        t = lod - l0
         i0 = T.UInt32(l0)
-        i1 = dr.minimum(i0 + 1, self.levels - 1)
-        return self.bilinear(i0, u, v) * (1.0 - t) + self.bilinear(i1, u, v) * t
+        return self.level(i0), self.level(dr.minimum(i0 + 1, self.levels - 1)), lod - l0
+
+    def trilinear(self, lod, u, v, around=None):
+        """Bilinear at the two levels around ``lod`` (or ``around``, its levels_around), blended by
+        its fraction."""
+        a, b, t = around or self.levels_around(lod)
+        return self.bilinear(a, u, v) * (1.0 - t) + self.bilinear(b, u, v) * t
 
     def rho(self, d):
         """|(du, dv)| in level-0 texels."""
@@ -220,9 +235,11 @@ class MipMap:
         lod = dr.log2(hi / n) + bias
         mx, my = F(major.x), F(major.y)
 
+        around = self.levels_around(lod)        # every tap at the same two levels: gathered once
+
         def tap(k, total):                      # at the centres of n equal steps along the major axis
             s = (F(k) + 0.5) / n - 0.5
-            return k + 1, _add(total, self.trilinear(lod, u + s * mx, v + s * my))
+            return k + 1, _add(total, self.trilinear(lod, u + s * mx, v + s * my, around))
 
         # a loop of n taps a lane (a SIMD packet runs to its largest n): the near field's single tap no
         # longer pays for sixteen (all sixteen, selected, were 3.2x trilinear's frame on the horizon)
