@@ -14,6 +14,7 @@ decoded (texture_bytes).
 """
 from __future__ import annotations
 
+import functools
 import os
 
 from .errors import RasterError
@@ -170,7 +171,17 @@ TEXEL_BYTES_MIP = 62
 def texture_bytes(path, filter: str = "bilinear", double: bool = False) -> int:
     """Bytes a render's texture at ``path`` needs at its peak, from its header alone (OpenImageIO reads
     the size without decoding: a 2.6 MB PNG can declare 30000 x 30000 texels, 19.5 GB decoded); 0 for a
-    file that does not open (its read then says why)."""
+    file that does not open (its read then says why). The header is read once per path, modification
+    time and size (as the texture itself is: texture.load), not every frame (0.12 ms a frame)."""
+    try:
+        st = os.stat(path)
+    except (OSError, TypeError, ValueError):
+        return 0
+    return _texture_bytes(str(path), st.st_mtime_ns, st.st_size, filter, double)
+
+
+@functools.lru_cache(maxsize=64)
+def _texture_bytes(path: str, mtime_ns: int, size: int, filter: str, double: bool) -> int:
     import OpenImageIO as oiio
     from .errors import quiet_stderr
     from .image import oiio_path
