@@ -113,6 +113,19 @@ def _dist(plane, c):
     return plane[0] * c.x + plane[1] * c.y + plane[2] * c.z + plane[3] * c.w
 
 
+def _plane_dist(plane, c):
+    """_dist for a plane of Python numbers, its zero terms left out and its unit ones not multiplied:
+    the same sum where c is finite (z + w for the near plane), a third of the trace (the crossings of
+    every frame's cull; of five planes 184 variables, 60 so)."""
+    out = None
+    for a, x in zip(plane, (c.x, c.y, c.z, c.w)):
+        if a == 0:
+            continue
+        term = x if a == 1 else -x if a == -1 else a * x
+        out = term if out is None else out + term
+    return out if out is not None else dr.zeros(type(c.x), dr.width(c.x))
+
+
 def _lerp(a, b, t):
     return dr.fma(b - a, t, a)
 
@@ -122,9 +135,10 @@ def _lerp(a, b, t):
 MAX_VERTICES = 16
 
 
-def _polygons(T: Types, t: Triangles, planes: list, emit=None):
+def _polygons(T: Types, t: Triangles, planes: list, first, emit=None):
     """Each triangle of t clipped as a polygon against ``planes`` (Sutherland-Hodgman), in local memory:
     the planes one after the other, the input in one half of the buffers and the output in the other.
+    ``first``: the first plane a lane's triangle crosses (len(planes) for none: its polygon is itself).
     Returns the vertex count a lane; ``emit(P, Q, count, base)``, where given, runs in the same kernel
     with the polygons (positions P, weights Q, from index ``base``).
 
@@ -166,9 +180,6 @@ def _polygons(T: Types, t: Triangles, planes: list, emit=None):
         _, k, P, Q = dr.while_loop((dr.zeros(U, n), dr.zeros(U, n), P, Q), lambda i, k, P, Q: i < count, edge)
         return p + 1, dr.minimum(k, M), out, P, Q
 
-    # a triangle inside every plane starts past the last one: its polygon is itself, and a SIMD packet
-    # of such triangles skips the loops (most of a mesh that one plane cuts)
-    first = dr.select(crossings(T, t, planes) != 0, 0, len(planes))
     _, count, base, P, Q = dr.while_loop((U(first), dr.full(U, 3, n), dr.zeros(U, n), P, Q),
                                          lambda p, *_: p < len(planes), plane_pass)
     if emit is not None:
@@ -183,7 +194,10 @@ def clip_polygons(T: Types, t: Triangles, planes: list) -> Triangles:
     Two kernels run the clipping (the same trace, the same bits): the first counts each polygon's
     triangles, whose prefix sum places them; the second writes them there."""
     pieces = lambda count: dr.select(count >= 3, count - 2, 0)
-    count = pieces(_polygons(T, t, planes))
+    # a triangle inside every plane starts past the last one: its polygon is itself, and a SIMD packet
+    # of such triangles skips the loops (most of a mesh that one plane cuts); traced once for both kernels
+    first = dr.select(crossings(T, t, planes) != 0, 0, len(planes))
+    count = pieces(_polygons(T, t, planes, first))
     start = dr.prefix_sum(count)                 # (exclusive)
     dr.eval(start, count)
     total = int(dr.sum(count)[0])
@@ -199,7 +213,7 @@ def clip_polygons(T: Types, t: Triangles, planes: list) -> Triangles:
             dr.scatter(prim, t.prim, at)
             return j + 1, P, Q
         dr.while_loop((dr.zeros(T.UInt32, len(t)), P, Q), lambda j, P, Q: j < pieces(count), fan)
-    _polygons(T, t, planes, emit)
+    _polygons(T, t, planes, first, emit)
     dr.eval(*out, prim)
     return Triangles(*out, prim)
 
@@ -222,7 +236,7 @@ def crossings(T: Types, t: Triangles, planes: list):
     """Per triangle, bit k set where it has a vertex outside plane k."""
     mask = T.UInt32(0)
     for k, plane in enumerate(planes):
-        crosses = (_dist(plane, t.c0) < 0) | (_dist(plane, t.c1) < 0) | (_dist(plane, t.c2) < 0)
+        crosses = (_plane_dist(plane, t.c0) < 0) | (_plane_dist(plane, t.c1) < 0) | (_plane_dist(plane, t.c2) < 0)
         mask |= dr.select(crosses, T.UInt32(1 << k), T.UInt32(0))
     return mask
 
