@@ -11,7 +11,8 @@
     python -m bench.experiments without-z "WORKLOAD|..." [--size 1024]
     python -m bench.experiments toggle raster.setup.PACKED|raster.depth.PACKED|raster.depth.TRIVIAL_ACCEPT|raster.fragment.MASKED|raster.depth.MATRIX_BINS|raster.setup.SCREEN_ROWS|raster.resolve.PACKETS|... "WORKLOAD|..." [--size 1024] [--z] [--kernel] [--coverage N]
     python -m bench.experiments cold-stages [--runs 8] [--scene scenes/spot.toml]
-    python -m bench.experiments host-stages SCENE [--spp N] [--repeats 21]
+    python -m bench.experiments host-stages SCENE [--spp N] [--repeats 21] [--toggle raster.clip.FROZEN_CLIP]
+    python -m bench.experiments trace-count SCENE [--spp N]
     python -m bench.experiments fly SCENE [--frames 24] [--step 2] [--spp N] [--coverage N] [--against TREE] [--runs 3]
     python -m bench.experiments rerender SCENE [--against TREE] [--runs 5]
     python -m bench.experiments coverage-samples "WORKLOAD|..." [--size 1024] [--repeats 5] [--error-size 256]
@@ -327,7 +328,7 @@ def without_z(names: str, size: str = "1024", repeats: int = 11) -> None:
               f"the same RGBA: {same}")
 
 
-TOGGLES = ["raster.setup.PACKED", "raster.depth.PACKED", "raster.depth.TRIVIAL_ACCEPT", "raster.fragment.MASKED", "raster.depth.MATRIX_BINS", "raster.setup.SCREEN_ROWS", "raster.backend.FAST_GATHER", "raster.backend.COUNT_WITH_FIELDS", "raster.resolve.PACKETS", "raster.fragment.COLOUR_STRIDE", "raster.fragment.PIXEL_RATE_PACKETS", "raster.backend.RGBA", "raster.coverage.ROW_PACKETS", "raster.depth.COUNTS_WITH_TABLES", "raster.coverage.EXPAND_GATHERS", "raster.setup.PLANE_BARYCENTRICS", "raster.setup.FLOAT32_PLANES", "raster.interpolate.ONE_DIVISION", "raster.depth.ALL_BIG_AS_IS", "raster.depth.DIRECT_BINS", "raster.depth.PAIR_CELLS", "raster.depth.ROW_PIXELS", "raster.depth.SPAN_PIXELS", "raster.depth.FROZEN_PASS", "raster.backend.WIDE", "raster.depth.UNROLLED_SAMPLES", "raster.texture.LITERAL_SIZE", "raster.depth.DIRECT_LANES", "raster.depth.FROZEN_DIRECT", "raster.coverage.FLOAT32_SPANS", "raster.depth.FLOAT32_EDGES", "raster.coverage.BAND_ROWS", "raster.masks.PLACE_BRANCH", "raster.masks.ALL_FRONT", "raster.masks.EXPAND_ENTRIES",
+TOGGLES = ["raster.setup.PACKED", "raster.depth.PACKED", "raster.depth.TRIVIAL_ACCEPT", "raster.fragment.MASKED", "raster.depth.MATRIX_BINS", "raster.setup.SCREEN_ROWS", "raster.backend.FAST_GATHER", "raster.backend.COUNT_WITH_FIELDS", "raster.resolve.PACKETS", "raster.fragment.COLOUR_STRIDE", "raster.fragment.PIXEL_RATE_PACKETS", "raster.backend.RGBA", "raster.coverage.ROW_PACKETS", "raster.depth.COUNTS_WITH_TABLES", "raster.coverage.EXPAND_GATHERS", "raster.setup.PLANE_BARYCENTRICS", "raster.setup.FLOAT32_PLANES", "raster.interpolate.ONE_DIVISION", "raster.depth.ALL_BIG_AS_IS", "raster.depth.DIRECT_BINS", "raster.depth.PAIR_CELLS", "raster.depth.ROW_PIXELS", "raster.depth.SPAN_PIXELS", "raster.depth.FROZEN_PASS", "raster.clip.FROZEN_CLIP", "raster.backend.WIDE", "raster.depth.UNROLLED_SAMPLES", "raster.texture.LITERAL_SIZE", "raster.depth.DIRECT_LANES", "raster.depth.FROZEN_DIRECT", "raster.coverage.FLOAT32_SPANS", "raster.depth.FLOAT32_EDGES", "raster.coverage.BAND_ROWS", "raster.masks.PLACE_BRANCH", "raster.masks.ALL_FRONT", "raster.masks.EXPAND_ENTRIES",
            "raster.geometry.SKIP_HIDDEN_BACKS"]
 
 
@@ -548,16 +549,23 @@ def coverage_vs_gl(names: str, size: str = "1024", repeats: int = 5, error_size:
             print(f"  {v:<12} silhouettes {sil}  inside {d[inside].mean():.2e}")
 
 
-def host_stages(scene: str, repeats: int = 21, spp: int | None = None) -> None:
+def host_stages(scene: str, repeats: int = 21, spp: int | None = None, flag: str | None = None) -> None:
     """The host's time in each stage of a warm frame of a scene file (its spp and size; the image alone,
     as raster sweep times it): each stage function timed on the wall clock around its call, which holds
     its tracing, its kernel launches and any wait for the kernels before a read-back; medians of
     ``repeats`` frames; ``spp``: in place of the scene's. The rest of the frame is the last kernels' run
-    after the final eval."""
+    after the final eval. ``flag`` (a module flag of TOGGLES, e.g. raster.clip.FROZEN_CLIP): off and on
+    in turns of 3 frames, in one process, each side's medians."""
+    import importlib
     from raster import depth, fragment, masks, rasterize, scene as scene_mod
     sc = scene_mod.load(scene)
     if spp:
         sc.render.spp = spp
+    sides = [None] if flag is None else [False, True]
+    if flag is not None:
+        mod_name, attr = flag.rsplit(".", 1)
+        where = importlib.import_module(mod_name)
+        original = getattr(where, attr)
     spent: dict = {}
     wrapped = []
     for mod, name in ((pipeline, "vertex_stage"), (rasterize, "triangles"), (depth, "visibility"),
@@ -571,21 +579,84 @@ def host_stages(scene: str, repeats: int = 21, spp: int | None = None) -> None:
             return out
         setattr(mod, name, timed)
         wrapped.append((mod, name, fn))
+    stages = {side: {} for side in sides}
+    frames = {side: [] for side in sides}
     try:
-        for _ in range(3):
-            pipeline.render(sc, z=False, kernel_stats=False)
-        spent.clear()
-        frames = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            pipeline.render(sc, z=False, kernel_stats=False)
-            frames.append(time.perf_counter() - t0)
+        for side in sides:
+            if side is not None:
+                setattr(where, attr, side)
+            for _ in range(3):
+                pipeline.render(sc, z=False, kernel_stats=False)
+        for turn in range(-(-repeats // 3) if flag else 1):
+            for side in sides:
+                if side is not None:
+                    setattr(where, attr, side)
+                    pipeline.render(sc, z=False, kernel_stats=False)     # (untimed: the side's first)
+                for _ in range(3 if flag else repeats):
+                    spent.clear()
+                    t0 = time.perf_counter()
+                    pipeline.render(sc, z=False, kernel_stats=False)
+                    frames[side].append(time.perf_counter() - t0)
+                    for label, v in spent.items():
+                        stages[side].setdefault(label, []).append(sum(v))
     finally:
         for mod, name, fn in wrapped:
             setattr(mod, name, fn)
-    print(f"{scene}: frame {1e3 * statistics.median(frames):.2f} ms (median of {repeats})")
-    for label, v in spent.items():
-        print(f"  {label:<24} {1e3 * statistics.median(v):6.2f} ms")
+        if flag is not None:
+            setattr(where, attr, original)
+    for side in sides:
+        head = "" if side is None else f" with {flag} = {side}"
+        print(f"{scene}{head}: frame {1e3 * statistics.median(frames[side]):.2f} ms (median of {len(frames[side])})")
+        for label, v in stages[side].items():
+            print(f"  {label:<24} {1e3 * statistics.median(v):6.2f} ms")
+
+
+# trace-count's child: a warm frame of the scene traced at Dr.Jit's Debug log level (a line per variable
+# made, on this process's output), each stage's call between two marks
+_TRACE_CHILD = r"""
+import sys, drjit as dr
+from raster import depth, fragment, masks, pipeline, rasterize, scene as scene_mod
+sc = scene_mod.load(sys.argv[1])
+if int(sys.argv[2]): sc.render.spp = int(sys.argv[2])
+for mod, name in ((pipeline, "vertex_stage"), (rasterize, "triangles"), (depth, "visibility"),
+                  (masks, "visibility"), (fragment, "stage")):
+    def marked(*a, _fn=getattr(mod, name), _label=mod.__name__.split(".")[-1] + "." + name, **k):
+        print("@@enter", _label, flush=True); out = _fn(*a, **k); print("@@exit", _label, flush=True)
+        return out
+    setattr(mod, name, marked)
+for _ in range(3):
+    pipeline.render(sc, z=False, kernel_stats=False)
+print("@@frame", flush=True)
+dr.set_log_level(dr.LogLevel.Debug)
+pipeline.render(sc, z=False, kernel_stats=False)
+dr.set_log_level(dr.LogLevel.Warn)
+"""
+
+
+def trace_count(scene: str, spp: int | None = None) -> None:
+    """The Dr.Jit variables a warm frame of a scene file traces (the image alone, as raster sweep times
+    it), in all and by stage: the host's cost that no kernel overlaps, about a microsecond each. Each
+    is a line of Dr.Jit's Debug log, read from a child process's output."""
+    import subprocess
+    import sys
+    # (line-buffered: Dr.Jit's log and the marks in the order they were written)
+    r = subprocess.run(["stdbuf", "-oL", sys.executable, "-c", _TRACE_CHILD, scene, str(spp or 0)],
+                       capture_output=True, text=True, check=True)
+    stack, counts, total, seen = [], {}, 0, False
+    for line in r.stdout.splitlines():
+        if line.startswith("@@frame"):
+            seen = True
+        elif line.startswith("@@enter"):
+            stack.append(line.split()[1])
+        elif line.startswith("@@exit"):
+            stack.pop()
+        elif seen and "jit_var_new" in line:
+            total += 1
+            key = stack[-1] if stack else "(the rest)"
+            counts[key] = counts.get(key, 0) + 1
+    print(f"{scene}: {total} Dr.Jit variables traced in a warm frame")
+    for label, n in sorted(counts.items(), key=lambda kv: -kv[1]):
+        print(f"  {label:<24} {n:6d}")
 
 
 # fly's child: renders the frames of the camera path with the raster of whichever tree is first on
@@ -735,20 +806,23 @@ def main() -> None:
     k = sub.add_parser("cold-stages"); k.add_argument("--runs", type=int, default=8)
     k.add_argument("--scene", default="scenes/spot.toml")
     e = sub.add_parser("host-stages"); e.add_argument("scene"); e.add_argument("--repeats", type=int, default=21)
-    e.add_argument("--spp", type=int, default=None)
+    e.add_argument("--spp", type=int, default=None); e.add_argument("--toggle", default=None)
     y = sub.add_parser("fly"); y.add_argument("scene"); y.add_argument("--frames", type=int, default=24)
     y.add_argument("--step", type=float, default=2.0); y.add_argument("--spp", type=int, default=0)
     y.add_argument("--coverage", type=int, default=0); y.add_argument("--against", default=None)
     y.add_argument("--runs", type=int, default=3)
+    x = sub.add_parser("trace-count"); x.add_argument("scene"); x.add_argument("--spp", type=int, default=None)
     r = sub.add_parser("rerender"); r.add_argument("scene"); r.add_argument("--against", default=None)
     r.add_argument("--runs", type=int, default=5)
     a = ap.parse_args()
-    if a.what == "rerender":
+    if a.what == "trace-count":
+        trace_count(a.scene, a.spp)
+    elif a.what == "rerender":
         rerender(a.scene, a.against, a.runs)
     elif a.what == "fly":
         fly(a.scene, a.frames, a.step, a.spp, a.coverage, a.against, a.runs)
     elif a.what == "host-stages":
-        host_stages(a.scene, a.repeats, a.spp)
+        host_stages(a.scene, a.repeats, a.spp, a.toggle)
     elif a.what == "cold-stages":
         cold_stages(a.runs, a.scene)
     elif a.what == "frame":

@@ -20,10 +20,12 @@ so attributes are always interpolated from the original vertices.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import drjit as dr
 import numpy as np
 
+from . import backend
 from .backend import Batch, Types
 
 
@@ -135,10 +137,11 @@ def _lerp(a, b, t):
 MAX_VERTICES = 16
 
 
-def _polygons(T: Types, t: Triangles, planes: list, first, emit=None):
+def _polygons(T: Types, t: Triangles, planes: list, first, coeff, emit=None):
     """Each triangle of t clipped as a polygon against ``planes`` (Sutherland-Hodgman), in local memory:
     the planes one after the other, the input in one half of the buffers and the output in the other.
-    ``first``: the first plane a lane's triangle crosses (len(planes) for none: its polygon is itself).
+    ``first``: the first plane a lane's triangle crosses (len(planes) for none: its polygon is itself);
+    ``coeff``: the planes' coefficients, 4 arrays of len(planes) (_coefficients).
     Returns the vertex count a lane; ``emit(P, Q, count, base)``, where given, runs in the same kernel
     with the polygons (positions P, weights Q, from index ``base``).
 
@@ -150,7 +153,6 @@ def _polygons(T: Types, t: Triangles, planes: list, first, emit=None):
     Q = dr.alloc_local(T.Array3f, 2 * M, dr.zeros(T.Array3f))
     for k, (c, q) in enumerate(((t.c0, t.q0), (t.c1, t.q1), (t.c2, t.q2))):
         P[k], Q[k] = c, q
-    coeff = [T.Float([float(p[j]) for p in planes]) for j in range(4)]
 
     # (the loops' state as wide as the batch: where every index into local memory started from width-1
     # values, Dr.Jit 1.5 wrote each lane's vertices where the first lane's went; the test of the
@@ -187,22 +189,35 @@ def _polygons(T: Types, t: Triangles, planes: list, first, emit=None):
     return count
 
 
-def clip_polygons(T: Types, t: Triangles, planes: list) -> Triangles:
-    """Every triangle of t clipped against the half-spaces plane . c >= 0 (each plane: 4 floats), its
-    polygon fanned into triangles from its first vertex, in t's order.
+def _pieces(count):
+    return dr.select(count >= 3, count - 2, 0)
 
-    Two kernels run the clipping (the same trace, the same bits): the first counts each polygon's
-    triangles, whose prefix sum places them; the second writes them there."""
-    pieces = lambda count: dr.select(count >= 3, count - 2, 0)
+
+def _first(T: Types, t: Triangles, planes: list):
     # a triangle inside every plane starts past the last one: its polygon is itself, and a SIMD packet
-    # of such triangles skips the loops (most of a mesh that one plane cuts); traced once for both kernels
-    first = dr.select(crossings(T, t, planes) != 0, 0, len(planes))
-    count = pieces(_polygons(T, t, planes, first))
-    start = dr.prefix_sum(count)                 # (exclusive)
-    dr.eval(start, count)
-    total = int(dr.sum(count)[0])
-    out = [dr.empty(T.Array4f, total) for _ in range(3)] + [dr.empty(T.Array3f, total) for _ in range(3)]
-    prim = dr.empty(T.UInt32, total)
+    # of such triangles skips the loops (most of a mesh that one plane cuts)
+    return dr.select(crossings(T, t, planes) != 0, 0, len(planes))
+
+
+@functools.lru_cache(maxsize=32)
+def _coefficients(name: str, precision: str, planes: tuple) -> list:
+    """The planes' coefficients as 4 arrays, coefficient j of each plane in array j (made outside the
+    recordings: a frozen function may not copy host memory in)."""
+    T = backend.get(name, precision)
+    out = [T.Float([p[j] for p in planes]) for j in range(4)]
+    dr.eval(out)
+    return out
+
+
+def _counted(name: str, precision: str, planes: tuple, coeff: list, *fields):
+    """The pieces each triangle's polygon fans into (the first kernel)."""
+    T, t = backend.get(name, precision), Triangles(*fields)
+    return _pieces(_polygons(T, t, list(planes), _first(T, t, list(planes)), coeff))
+
+
+def _written(name: str, precision: str, planes: tuple, coeff: list, start, out: list, *fields):
+    """The pieces written from ``start`` into ``out`` (c0, c1, c2, q0, q1, q2, prim; the second kernel)."""
+    T, t = backend.get(name, precision), Triangles(*fields)
 
     def emit(P, Q, count, base):
         def fan(j, P, Q):
@@ -210,12 +225,53 @@ def clip_polygons(T: Types, t: Triangles, planes: list) -> Triangles:
             for k, v in enumerate((base, base + j + 1, base + j + 2)):
                 dr.scatter(out[k], P.read(v), at)
                 dr.scatter(out[3 + k], Q.read(v), at)
-            dr.scatter(prim, t.prim, at)
+            dr.scatter(out[6], t.prim, at)
             return j + 1, P, Q
-        dr.while_loop((dr.zeros(T.UInt32, len(t)), P, Q), lambda j, P, Q: j < pieces(count), fan)
-    _polygons(T, t, planes, first, emit)
-    dr.eval(*out, prim)
-    return Triangles(*out, prim)
+        dr.while_loop((dr.zeros(T.UInt32, len(t)), P, Q), lambda j, P, Q: j < _pieces(count), fan)
+    _polygons(T, t, list(planes), _first(T, t, list(planes)), coeff, emit)
+    return out
+
+
+# The two kernels' traces are recorded once per backend, precision and planes (the film's guard band,
+# the planes crossed) and replayed (dr.freeze): they were 1,276 of the horizon's 3,867 traced variables
+# a frame, half of rasterize.triangles' host time (`bench.experiments trace-count`, `host-stages
+# --toggle raster.clip.FROZEN_CLIP`). Off: traced every frame (for the tests, and for a patched stage:
+# references/mistakes.py)
+FROZEN_CLIP = True
+
+
+def _target(*_, **__):
+    """The LLVM target the kernels compile for (backend.llvm_target: a replay launches the kernels it
+    recorded), also a recording's key."""
+    return backend._target.get("set"), backend._target.get("set_width")
+
+
+_frozen_counted = dr.freeze(_counted, limit=32, warn_after=1000, state_fn=_target)
+_frozen_written = dr.freeze(_written, limit=32, warn_after=1000, state_fn=_target)
+
+
+def clip_polygons(T: Types, t: Triangles, planes: list) -> Triangles:
+    """Every triangle of t clipped against the half-spaces plane . c >= 0 (each plane: 4 floats), its
+    polygon fanned into triangles from its first vertex, in t's order.
+
+    Two kernels run the clipping (the same trace, the same bits): the first counts each polygon's
+    triangles, whose prefix sum places them; the second writes them there."""
+    if len(t) == 0:
+        return t
+    key = (T.name, T.precision, tuple(tuple(float(a) for a in p) for p in planes))
+    key += (_coefficients(*key),)
+    counted, written = (_frozen_counted, _frozen_written) if FROZEN_CLIP else (_counted, _written)
+    count = counted(*key, *t.fields())
+    start = dr.prefix_sum(count)                 # (exclusive)
+    dr.eval(start, count)
+    total = int(dr.sum(count)[0])
+    out = [dr.empty(T.Array4f, total) for _ in range(3)] + [dr.empty(T.Array3f, total) for _ in range(3)] + \
+        [dr.empty(T.UInt32, total)]
+    if total == 0:            # every polygon empty (every triangle outside a plane): nothing to write
+        return Triangles(*out)
+    out = written(*key, start, out, *t.fields())
+    dr.eval(*out)
+    return Triangles(*out)
 
 
 def guard_band(width: int, height: int) -> tuple[float, float]:

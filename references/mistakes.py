@@ -131,9 +131,11 @@ def _fresh_textures(stack) -> None:
 
 
 def _no_freeze(stack) -> None:
-    """The z-buffer's tiled pass is replayed by dr.freeze: a patched stage must be traced again."""
-    from raster import depth
+    """The z-buffer's tiled pass and the clipping are replayed by dr.freeze: a patched stage must be
+    traced again."""
+    from raster import clip, depth
     _patch(stack, depth, "FROZEN_PASS", False)
+    _patch(stack, clip, "FROZEN_CLIP", False)
 
 
 def shader(**knobs) -> Callable:

@@ -292,3 +292,54 @@ def test_clipped_polygons_are_the_half_spaces_intersection():
         assert len(cuts[0]) == 1 and cuts[0] == cuts[1]
         checked += 1
     assert checked > n // 8
+
+
+def test_frozen_clipping_replays_what_the_trace_computes(monkeypatch):
+    """clip.clip_polygons' two kernels are recorded once per planes and replayed (dr.freeze): batches
+    of other sizes and contents through one recording give the bits of the clipping traced anew, and
+    other planes record anew (the guard band of another film)."""
+    from raster import backend, clip
+    T = backend.get(BACKEND["name"], "single")
+    rng = np.random.default_rng(11)
+
+    def batch(n):
+        c = rng.uniform(-3, 3, (n, 3, 4)).astype(np.float32)
+        c[..., 3] = rng.uniform(-0.5, 2, (n, 3))
+        vec = lambda k: T.Array4f(*[T.Float(c[:, k, j].tolist()) for j in range(4)])
+        one, zero = [1.0] * n, [0.0] * n
+        return clip.Triangles(vec(0), vec(1), vec(2), T.Array3f(one, zero, zero), T.Array3f(zero, one, zero),
+                              T.Array3f(zero, zero, one), T.UInt32(rng.permutation(n).tolist()))
+
+    as_numpy = lambda t: [np.array(a) for f in t.fields() for a in (f if len(f.shape) > 1 else [f])]
+    planes = [(0.0, 0.0, 1.0, 1.0), (1.0, 0.0, 0.0, 1.5), (0.0, -1.0, 0.0, 1.5)]
+    tighter = [(0.0, 0.0, 1.0, 1.0), (1.0, 0.0, 0.0, 0.5), (0.0, -1.0, 0.0, 0.7)]      # as many, others
+    for n, p in ((40, planes), (3, planes), (700, planes), (1, planes), (300, tighter), (40, clip.clip_planes(64, 48)),
+                 (41, planes[:1])):
+        t = batch(n)
+        got = as_numpy(clip.clip_polygons(T, t, p))
+        monkeypatch.setattr(clip, "FROZEN_CLIP", False)
+        want = as_numpy(clip.clip_polygons(T, t, p))
+        monkeypatch.setattr(clip, "FROZEN_CLIP", True)
+        assert len(got[0]) == len(want[0]) > 0, (n, p)
+        for a, b in zip(got, want):
+            np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("frozen", [True, False])
+def test_clipping_that_leaves_no_piece_gives_no_triangle(frozen, monkeypatch):
+    """Polygons clipped to nothing (every vertex behind the near plane, which the pipeline's cull drops
+    before clipping, but clip_polygons is a function of its own) give an empty batch, not an error
+    (Dr.Jit's scatter into the empty output raised, and its frozen replay aborted the process)."""
+    from raster import backend, clip
+    monkeypatch.setattr(clip, "FROZEN_CLIP", frozen)
+    T = backend.get(BACKEND["name"], "single")
+    for n in (4, 1):
+        c = np.full((n, 3, 4), 0.5)
+        c[..., 3], c[..., 2] = 1.0, -2.0                 # z + w = -1: behind
+        c[:, 1, 0] += 0.3
+        c[:, 2, 1] += 0.3
+        vec = lambda k: T.Array4f(*[T.Float(c[:, k, j].tolist()) for j in range(4)])
+        one, zero = [1.0] * n, [0.0] * n
+        t = clip.Triangles(vec(0), vec(1), vec(2), T.Array3f(one, zero, zero), T.Array3f(zero, one, zero),
+                           T.Array3f(zero, zero, one), T.UInt32(list(range(n))))
+        assert len(clip.clip_polygons(T, t, clip.clip_planes(64, 48)[:1])) == 0
