@@ -170,10 +170,9 @@ class MipMap:
                 dr.gather(self.T.UInt32, self.offset, level))
 
     def bilinear(self, level, u, v):
-        """The four texel centres around (u, v) blended, at mip ``level`` (UInt32 per lane, or its
-        ``level()``)."""
+        """The four texel centres around (u, v) blended, at a mip level given as ``level()`` gives it."""
         T, F = self.T, self.T.Float32
-        w, h, base = level if isinstance(level, tuple) else self.level(level)
+        w, h, base = level
         # the period first, in texture coordinates: u = 1e6 + 1/4 keeps its quarter (u w would not)
         if self.wrap == "repeat":
             u, v = u - dr.floor(u), v - dr.floor(v)
@@ -357,7 +356,8 @@ class Texture:
         if self.mip is not None:
             T = self.mip.T
             if derivatives is None:
-                out = self.mip.bilinear(dr.zeros(T.UInt32, dr.width(uv)), T.Float32(uv.x), T.Float32(uv.y))
+                level0 = self.mip.level(dr.zeros(T.UInt32, dr.width(uv)))
+                out = self.mip.bilinear(level0, T.Float32(uv.x), T.Float32(uv.y))
             else:
                 out = self.mip.lookup(uv, derivatives[0], derivatives[1], self.filter, bias)
             return T.Array3f(out)
@@ -423,7 +423,7 @@ def _mip_lookup(T, tex, flat, shape, filter, wrap, uv_dx, uv_dy, lod_bias) -> li
     mip = MipMap(T, tex, wrap)
     u, v = T.Float32(flat[:, 0].tolist()), T.Float32(flat[:, 1].tolist())
     if uv_dx is None or uv_dy is None:
-        out = mip.bilinear(dr.zeros(T.UInt32, len(flat)), u, v)
+        out = mip.bilinear(mip.level(dr.zeros(T.UInt32, len(flat))), u, v)
     else:
         d = [np.broadcast_to(np.asarray(a, dtype=np.float64), shape).reshape(-1, 2) for a in (uv_dx, uv_dy)]
         out = mip.lookup(T.Array2f(u, v), *[T.Array2f(x[:, 0].tolist(), x[:, 1].tolist()) for x in d], filter,

@@ -51,7 +51,7 @@ def _rho_times(f):
 
 def _nearest_texel(self, level, u, v):
     """The texel containing (u, v), for the bilinear lookup of each mip level."""
-    w, h, _ = level if isinstance(level, tuple) else self.level(level)
+    w, h, _ = level
     return _bilinear(self, level, (dr.floor(u * w) + 0.5) / w, 1.0 - (dr.floor((1.0 - v) * h) + 0.5) / h)
 
 

@@ -137,7 +137,7 @@ def test_a_texel_is_one_packet_gather():
         assert "llvm.masked.gather" not in ir, (h, w)
         # and the mip-map's texels, where a bilinear lookup at a level gathers each of its four so
         mip = texture.MipMap(backend.get("llvm", "single"), np.ones((h, w, 3), np.float32), "repeat")
-        assert len(re.findall(packet, ir_of(mip.bilinear(dr.zeros(dr.llvm.UInt32, 40), uv, uv)))) == 4, (h, w)
+        assert len(re.findall(packet, ir_of(mip.bilinear(mip.level(dr.zeros(dr.llvm.UInt32, 40)), uv, uv)))) == 4, (h, w)
 
 
 def test_8bit_textures_are_srgb_decoded_and_float_ones_are_not(tmp_path):
