@@ -137,7 +137,7 @@ def _lerp(a, b, t):
 MAX_VERTICES = 16
 
 
-def _polygons(T: Types, t: Triangles, planes: list, first, coeff, emit=None):
+def _polygons(T: Types, t: Triangles, planes, first, coeff, emit=None):
     """Each triangle of t clipped as a polygon against ``planes`` (Sutherland-Hodgman), in local memory:
     the planes one after the other, the input in one half of the buffers and the output in the other.
     ``first``: the first plane a lane's triangle crosses (len(planes) for none: its polygon is itself);
@@ -193,7 +193,7 @@ def _pieces(count):
     return dr.select(count >= 3, count - 2, 0)
 
 
-def _first(T: Types, t: Triangles, planes: list):
+def _first(T: Types, t: Triangles, planes):
     # a triangle inside every plane starts past the last one: its polygon is itself, and a SIMD packet
     # of such triangles skips the loops (most of a mesh that one plane cuts)
     return dr.select(crossings(T, t, planes) != 0, 0, len(planes))
@@ -212,7 +212,7 @@ def _coefficients(name: str, precision: str, planes: tuple) -> list:
 def _counted(name: str, precision: str, planes: tuple, coeff: list, *fields):
     """The pieces each triangle's polygon fans into (the first kernel)."""
     T, t = backend.get(name, precision), Triangles(*fields)
-    return _pieces(_polygons(T, t, list(planes), _first(T, t, list(planes)), coeff))
+    return _pieces(_polygons(T, t, planes, _first(T, t, planes), coeff))
 
 
 def _written(name: str, precision: str, planes: tuple, coeff: list, start, out: list, *fields):
@@ -228,7 +228,7 @@ def _written(name: str, precision: str, planes: tuple, coeff: list, start, out: 
             dr.scatter(out[6], t.prim, at)
             return j + 1, P, Q
         dr.while_loop((dr.zeros(T.UInt32, len(t)), P, Q), lambda j, P, Q: j < _pieces(count), fan)
-    _polygons(T, t, list(planes), _first(T, t, list(planes)), coeff, emit)
+    _polygons(T, t, planes, _first(T, t, planes), coeff, emit)
     return out
 
 
