@@ -215,6 +215,17 @@ def test_a_shared_mesh_is_read_only():
             a[0] = 0
 
 
+def _triangles(T, c, prim=None):
+    """clip.Triangles of the clip-space vertices c (n, 3, 4), each its own original (q the unit
+    vectors), prim 0 .. n - 1 unless given."""
+    from raster import clip
+    n = len(c)
+    vec = lambda k: T.Array4f(*[T.Float(c[:, k, j].tolist()) for j in range(4)])
+    one, zero = [1.0] * n, [0.0] * n
+    return clip.Triangles(vec(0), vec(1), vec(2), T.Array3f(one, zero, zero), T.Array3f(zero, one, zero),
+                          T.Array3f(zero, zero, one), T.UInt32(list(range(n)) if prim is None else prim))
+
+
 def _clip_numpy(poly, plane):
     """One Sutherland-Hodgman pass in float64: the oracle for clip.clip_polygons."""
     out, d = [], [float(np.dot(plane, v)) for v in poly]
@@ -244,10 +255,7 @@ def test_clipped_polygons_are_the_half_spaces_intersection():
     c = c.astype(np.float32).astype(np.float64)
     planes = [(0.0, 0.0, 1.0, 1.0), (1.0, 0.0, 0.0, 1.5), (-1.0, 0.0, 0.0, 1.5), (0.0, 1.0, 0.0, 1.5),
               (0.0, -1.0, 0.0, 1.5)]
-    vec = lambda k: T.Array4f(*[T.Float(c[:, k, j].tolist()) for j in range(4)])
-    one, zero = [1.0] * n, [0.0] * n
-    t = clip.Triangles(vec(0), vec(1), vec(2), T.Array3f(one, zero, zero), T.Array3f(zero, one, zero),
-                       T.Array3f(zero, zero, one), T.UInt32(list(range(n))))
+    t = _triangles(T, c)
     out = clip.clip_polygons(T, t, planes)
     prim = np.array(out.prim)
     P = [np.stack([np.array(v.x), np.array(v.y), np.array(v.z), np.array(v.w)], 1) for v in (out.c0, out.c1, out.c2)]
@@ -305,10 +313,7 @@ def test_frozen_clipping_replays_what_the_trace_computes(monkeypatch):
     def batch(n):
         c = rng.uniform(-3, 3, (n, 3, 4)).astype(np.float32)
         c[..., 3] = rng.uniform(-0.5, 2, (n, 3))
-        vec = lambda k: T.Array4f(*[T.Float(c[:, k, j].tolist()) for j in range(4)])
-        one, zero = [1.0] * n, [0.0] * n
-        return clip.Triangles(vec(0), vec(1), vec(2), T.Array3f(one, zero, zero), T.Array3f(zero, one, zero),
-                              T.Array3f(zero, zero, one), T.UInt32(rng.permutation(n).tolist()))
+        return _triangles(T, c, rng.permutation(n).tolist())
 
     as_numpy = lambda t: [np.array(a) for f in t.fields() for a in (f if len(f.shape) > 1 else [f])]
     planes = [(0.0, 0.0, 1.0, 1.0), (1.0, 0.0, 0.0, 1.5), (0.0, -1.0, 0.0, 1.5)]
@@ -338,8 +343,4 @@ def test_clipping_that_leaves_no_piece_gives_no_triangle(frozen, monkeypatch):
         c[..., 3], c[..., 2] = 1.0, -2.0                 # z + w = -1: behind
         c[:, 1, 0] += 0.3
         c[:, 2, 1] += 0.3
-        vec = lambda k: T.Array4f(*[T.Float(c[:, k, j].tolist()) for j in range(4)])
-        one, zero = [1.0] * n, [0.0] * n
-        t = clip.Triangles(vec(0), vec(1), vec(2), T.Array3f(one, zero, zero), T.Array3f(zero, one, zero),
-                           T.Array3f(zero, zero, one), T.UInt32(list(range(n))))
-        assert len(clip.clip_polygons(T, t, clip.clip_planes(64, 48)[:1])) == 0
+        assert len(clip.clip_polygons(T, _triangles(T, c), clip.clip_planes(64, 48)[:1])) == 0
