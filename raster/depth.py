@@ -18,6 +18,8 @@ submission order.
 """
 from __future__ import annotations
 
+import functools
+
 import drjit as dr
 import numpy as np
 
@@ -184,28 +186,28 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
     S = len(pattern)
     if len(st) == 0:
         return dr.full(T.UInt64, EMPTY, width * height * S)
-    area = (T.Int64(st.bx1 - st.bx0) + 1) * (T.Int64(st.by1 - st.by0) + 1)
-    big = (area >= BIG_TRIANGLE) if S <= TILED_SLOTS else dr.full(T.Bool, False, len(st))
     # the candidate pass's edge functions in Float32 (coverage.edge_setup): a triangle too wide for
     # them, rare in a small box (a sliver, or one with a vertex far off the film), takes the tiled pass
     f32_edges = FLOAT32_EDGES and PACKED and S <= TILED_SLOTS
-    if f32_edges:
-        big = big | ~coverage.narrow(T, st)
     # the big triangles' mask (compress's input) and each triangle's first row and row count (the
     # candidate pass's, coverage.band_rows), evaluated with the packed tables below: each was a
     # kernel of its own, to launch every frame and to compile on a cold start
-    band = coverage.band_rows(T, st, pattern) if COUNTS_WITH_TABLES else None
-    also = (big, *band) if COUNTS_WITH_TABLES else ()
+    counts = functools.partial(_counts, T, st, tuple(map(tuple, pattern.tolist())), f32_edges)
     if PACKED:
         # the z-buffer's rows, and the fragments' core rows of the same triangles, in one kernel
-        specs = {"coverage": lambda: coverage.row_columns(T, st), "depth": lambda: plane_columns(T, st)}
+        specs = {"coverage": functools.partial(coverage.row_columns, T, st),
+                 "depth": functools.partial(plane_columns, T, st)}
         if setup.packed(T):
-            specs["core"] = lambda: setup.core_columns(T, st)
+            specs["core"] = functools.partial(setup.core_columns, T, st)
             if setup.SCREEN_ROWS:
-                specs["screen"] = lambda: setup.screen_columns(T, st)
-        setup.prepare_rows(T, st, {**specs, **(rows(st) if rows else {})}, also)
-    elif also:
-        dr.eval(*also)
+                specs["screen"] = functools.partial(setup.screen_columns, T, st)
+        big, *band = setup.prepare_rows(T, st, {**specs, **(rows(st) if rows else {})},
+                                        counts if COUNTS_WITH_TABLES else (counts()[0],), flags=_counts_flags())
+    else:
+        big, *band = counts()
+        if COUNTS_WITH_TABLES:
+            dr.eval(big, *band)
+    band = band if COUNTS_WITH_TABLES else None
     big_idx = dr.compress(big)
     n_big = dr.width(big_idx)
     # (no second compress where all are of one kind: a kernel less)
@@ -261,6 +263,22 @@ def visibility(T: Types, st: ScreenTriangles, width: int, height: int, pattern: 
         dr.while_loop(state=(dr.zeros(T.UInt32, dr.width(tri)),), cond=lambda s: s < S, body=body)
     dr.eval(vis)
     return vis
+
+
+def _counts(T: Types, st: ScreenTriangles, pattern: tuple, f32_edges: bool):
+    """(big, first, count): which triangles take the tiled pass (a box of BIG_TRIANGLE pixels or
+    more, or, with ``f32_edges``, too wide for the Float32 edge functions), and coverage.band_rows."""
+    S = len(pattern)
+    area = (T.Int64(st.bx1 - st.bx0) + 1) * (T.Int64(st.by1 - st.by0) + 1)
+    big = (area >= BIG_TRIANGLE) if S <= TILED_SLOTS else dr.full(T.Bool, False, len(st))
+    if f32_edges:
+        big = big | ~coverage.narrow(T, st)
+    return (big, *coverage.band_rows(T, st, np.array(pattern, dtype=np.float64)))
+
+
+def _counts_flags() -> tuple:
+    """The module flags _counts and the z-buffer's columns read (a recording's key: setup.prepare_rows)."""
+    return BIG_TRIANGLE, TILED_SLOTS, coverage.BAND_ROWS, coverage.NARROW, coverage.ONE
 
 
 def _tiled(T: Types, st: ScreenTriangles, big_idx, width: int, height: int, pattern, near, far):

@@ -18,6 +18,7 @@ rebuilt from the camera ray and the depth, and the interpolated, re-normalized n
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from types import SimpleNamespace
 
@@ -121,7 +122,7 @@ def vertex_columns(T, st: ScreenTriangles, values, faces) -> list:
 
 def vertex_spec(T, st: ScreenTriangles, values, faces) -> dict:
     """{key: columns()} of the vertex_rows table of ``values`` (for prepare_rows)."""
-    return {("vertex", id(values)): lambda: vertex_columns(T, st, values, faces)}
+    return {("vertex", id(values)): functools.partial(vertex_columns, T, st, values, tuple(faces))}
 
 
 def vertex_rows(T, st: ScreenTriangles, values, faces, tri):

@@ -16,6 +16,7 @@ sample is computed here once per triangle:
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import drjit as dr
 
@@ -230,17 +231,87 @@ def has_rows(T, st: ScreenTriangles, key) -> bool:
     return packed(T) and (key in _tables(st) or not dr.flag(dr.JitFlag.SymbolicScope))
 
 
-def prepare_rows(T, st: ScreenTriangles, specs: dict, also: tuple = ()) -> None:
+def prepare_rows(T, st: ScreenTriangles, specs: dict, also=(), flags: tuple = ()):
     """Build those of the tables ``specs`` (key -> columns(), as packed_rows takes them) that st lacks,
     all in one kernel: each built alone was a kernel of its own to launch and, on a cold start, to
-    compile (25-65 ms each here). ``also``: more arrays of st's triangles evaluated in that kernel."""
+    compile (25-65 ms each here). ``also``: more arrays of st's triangles evaluated in that kernel, or
+    a spec of them (a partial, as below) whose arrays are returned.
+
+    Where every spec is a ``functools.partial(f, T, st, *arrays)`` of a module function (its
+    columns from st and those arrays alone), the kernel's trace is recorded once and replayed
+    (dr.freeze, FROZEN_TABLES), keyed by the functions, the arrays' layout and ``flags`` (the module
+    flags those functions read: a flag that changes records anew). The tables are allocated outside
+    the recording (a size made inside would be replayed as recorded), so a spec is first traced
+    once, which gives its row length."""
     tables = _tables(st)
     todo = [key for key in specs if key not in tables]
+    # (an empty batch is traced: a frozen function given empty arrays aborts the process)
+    plain = FROZEN_TABLES and (todo or callable(also)) and \
+        all(_plain(specs[key], T, st) for key in todo) and (not callable(also) or _plain(also, T, st)) and \
+        len(st) > 0
+    layouts = [_layout_key(T, specs[key], flags) for key in todo] if plain else []
+    if plain and all(k in _LAYOUT for k in layouts):
+        out = [dr.empty(_LAYOUT[k][1], _LAYOUT[k][0] * len(st)) for k in layouts]
+        extra = (also.func, tuple(also.args[2:])) if callable(also) else None
+        more = _frozen_built(T.name, T.precision, tuple(specs[key].func for key in todo), st,
+                             tuple(tuple(specs[key].args[2:]) for key in todo), extra, tuple(flags), out)
+        tables.update((key, (table, _LAYOUT[k][0])) for key, table, k in zip(todo, out, layouts))
+        return more
+    if callable(also):
+        also = tuple(also())
     for key in todo:
         tables[key] = _rows(T, specs[key]())
+    for key, k in zip(todo, layouts):
+        _LAYOUT[k] = tables[key][1], type(tables[key][0])
     if todo or also:                    # (dr.eval() of nothing would evaluate everything pending)
         with backend.gathers(T):                    # one row per triangle (backend.FAST_GATHER)
             dr.eval(*[tables[key][0] for key in todo], *also)
+    return also
+
+
+def _plain(spec, T, st) -> bool:
+    """Whether ``spec`` is a partial of a module function over (T, st, *arrays): what a recording of
+    prepare_rows can replay (a lambda is a new object every frame, and reads what it closes over)."""
+    return isinstance(spec, functools.partial) and not spec.keywords and len(spec.args) >= 2 and \
+        spec.args[0] is T and spec.args[1] is st
+
+
+# a spec's table layout, (row length, flat type), from its first (traced) build: the function, backend,
+# precision, flags and the types of its arrays decide it
+_LAYOUT: dict = {}
+
+
+def _layout_key(T, spec, flags: tuple) -> tuple:
+    return (spec.func, T.name, T.precision, _recording_state(), tuple(flags),
+            tuple(type(a) if dr.is_array_v(a) else tuple(map(type, a)) for a in spec.args[2:]))
+
+
+def _built(name, precision, funcs, st, arrays, extra, flags, out):
+    """prepare_rows' kernel as dr.freeze records it: the tables of funcs(T, st, *arrays) written into
+    ``out`` (allocated by the caller), and the arrays of extra (a function and its arrays), in one
+    kernel. ``flags`` only key the recording."""
+    T = backend.get(name, precision)
+    for f, a, table in zip(funcs, arrays, out):
+        _rows(T, f(T, st, *a), table)
+    more = tuple(extra[0](T, st, *extra[1])) if extra is not None else ()
+    with backend.gathers(T):
+        dr.eval(*out, *more)
+    return more
+
+
+def _recording_state(*_, **__):
+    """What else decides the tables' kernel: the flags this module's columns read, and the LLVM target
+    (backend.llvm_target, FAST_GATHER: a replay launches the kernel it recorded)."""
+    return PLANE_BARYCENTRICS, FLOAT32_PLANES, FLOAT32_LIMIT, SUBPIXEL_BITS, backend.FAST_GATHER, \
+        backend._target.get("set"), backend._target.get("set_width")
+
+
+# prepare_rows' kernel is recorded once per backend, set of tables, layout of their inputs and flags,
+# and replayed (dr.freeze), where its specs allow (_plain): its trace was some 380 of a warm frame's
+# Dr.Jit variables (`bench.experiments trace-count`). Off: traced every frame (for the tests, and for
+# a patched stage: references/mistakes.py)
+FROZEN_TABLES = True
+_frozen_built = dr.freeze(_built, limit=32, warn_after=1000, state_fn=_recording_state)
 
 
 def _row_type(T, flat):
@@ -248,16 +319,16 @@ def _row_type(T, flat):
     return T.ArrayXf64 if dr.type_v(flat) == dr.VarType.Float64 else T.ArrayXf
 
 
-def _rows(T, columns):
+def _rows(T, columns, table=None):
     """Flat table of the columns (all Float32, or all Float64) side by side, padded to a packet's size
     (a multiple of 4 or 8), scattered but not evaluated (prepare_rows evaluates the tables it builds
-    together)."""
+    together); into ``table`` where given (of that size)."""
     k = len(columns)
     P = 4 if k <= 4 else 8 if k <= 8 else -(-k // 4) * 4
     n = dr.width(columns[0])
     Flat = type(columns[0])
     zero = dr.zeros(Flat, n)
-    table = dr.empty(Flat, P * n)
+    table = dr.empty(Flat, P * n) if table is None else table
     # a vector scattered into a flat array writes table[P i + j]: one kernel (a scatter per column
     # was one kernel each)
     dr.scatter(table, _row_type(T, zero)(*columns, *[zero] * (P - k)), dr.arange(T.UInt32, n))

@@ -133,9 +133,10 @@ def _fresh_textures(stack) -> None:
 def _no_freeze(stack) -> None:
     """The z-buffer's tiled pass and the clipping are replayed by dr.freeze: a patched stage must be
     traced again."""
-    from raster import clip, depth
+    from raster import clip, depth, setup
     _patch(stack, depth, "FROZEN_PASS", False)
     _patch(stack, clip, "FROZEN_CLIP", False)
+    _patch(stack, setup, "FROZEN_TABLES", False)
 
 
 def shader(**knobs) -> Callable:

@@ -330,6 +330,61 @@ def test_frozen_clipping_replays_what_the_trace_computes(monkeypatch):
             np.testing.assert_array_equal(a, b)
 
 
+def test_frozen_tables_replay_what_the_trace_computes(monkeypatch):
+    """setup.prepare_rows' kernel (depth.visibility's tables, the fragments' normal rows and the
+    counts beside them) is recorded once and replayed (dr.freeze): screen triangles of other counts
+    and contents through one recording give the z-buffer and every table bit for bit as traced; a
+    flag its columns read (setup.FLOAT32_PLANES) and a patched column function record anew."""
+    import drjit as dr
+    from raster import backend, coverage, depth, interpolate, setup
+    T = backend.get(BACKEND["name"], "single")
+    rng = np.random.default_rng(5)
+    W, H = 48, 40
+    pattern = coverage.sample_pattern(1)
+
+    def frame():
+        n = int(rng.integers(1, 6)) ** 3                     # 1 .. 125 triangles, some of a count again
+        c = rng.uniform(-1.2, 1.2, (n, 3, 4)).astype(np.float32)
+        c[..., 2], c[..., 3] = rng.uniform(0.1, 0.9, (n, 3)), rng.uniform(0.8, 2.0, (n, 3))
+        c[:, :, :2] *= c[:, :, 3:]                           # inside the view, w of either size
+        c[: n // 3, :, :2] *= 12.0                           # some big (the tiled pass) or off the film
+        normals = T.Array3f(*[T.Float(rng.normal(size=n + 2).tolist()) for _ in range(3)])
+        faces = tuple(T.UInt32(rng.integers(0, n + 2, n).tolist()) for _ in range(3))
+        return setup.setup(T, _triangles(T, c), W, H), normals, faces
+
+    def run(st, normals, faces):
+        st = setup.ScreenTriangles(*st.fields())             # (tables of its own)
+        rows = lambda st: interpolate.vertex_spec(T, st, normals, faces)
+        vis = depth.visibility(T, st, W, H, pattern, 0.1, 100.0, rows=rows)
+        return [np.array(vis)] + [np.array(table).view(np.uint32) for table, _ in setup._tables(st).values()]
+
+    for step in range(12):
+        if step == 8:                                        # a flag the columns read: a recording of its own
+            monkeypatch.setattr(setup, "FLOAT32_PLANES", False)
+        if step == 10:                                       # a patched column function: the same
+            core = setup.core_columns
+            monkeypatch.setattr(setup, "core_columns", lambda T, st: [v + 1.0 for v in core(T, st)])
+        args = frame()
+        if len(args[0]) == 0:
+            continue
+        got = run(*args)
+        monkeypatch.setattr(setup, "FROZEN_TABLES", False)
+        want = run(*args)
+        monkeypatch.setattr(setup, "FROZEN_TABLES", True)
+        assert len(got) == len(want) == 6, step
+        for a, b in zip(got, want):
+            np.testing.assert_array_equal(a, b, err_msg=f"step {step}")
+    # no triangle left (an AOV's rows of an empty frame): the tables are empty, traced (a frozen
+    # function given empty arrays aborted the process)
+    st, normals, faces = frame()
+    empty = setup.setup(T, _triangles(T, np.zeros((2, 3, 4), np.float32) + [0, 0, 0.5, 1]), W, H)
+    assert len(empty) == 0
+    for _ in range(2):                                       # (the first gives the layout, as above)
+        empty = setup.ScreenTriangles(*empty.fields())
+        setup.prepare_rows(T, empty, interpolate.vertex_spec(T, empty, normals, faces))
+        assert [dr.width(table) for table, _ in setup._tables(empty).values()] == [0]
+
+
 @pytest.mark.parametrize("frozen", [True, False])
 def test_clipping_that_leaves_no_piece_gives_no_triangle(frozen, monkeypatch):
     """Polygons clipped to nothing (every vertex behind the near plane, which the pipeline's cull drops
