@@ -269,11 +269,21 @@ class Batch:
                 dr.eval(*self.fields())      # one kernel (unevaluated, each reader would compute them again)
                 return self
             return self.gather(dr.compress(keep))
-        ones = dr.uint32_array_t(type(keep))(keep)
-        if dr.width(ones) != n:              # a literal flag: one per item
-            ones = ones + dr.zeros(type(ones), n)
+        ones = self.flags(keep)
         with wide(ones):
             dr.eval(ones, *self.fields(), *also)  # one kernel
+        return self.kept(ones)
+
+    def flags(self, keep):
+        """``keep`` as 0/1, one per item (compact's; UInt32)."""
+        ones = dr.uint32_array_t(type(keep))(keep)
+        if dr.width(ones) != len(self):      # a literal flag: one per item
+            ones = ones + dr.zeros(type(ones), len(self))
+        return ones
+
+    def kept(self, ones):
+        """compact's end: the items whose evaluated flag in ``ones`` (flags) is 1, the fields evaluated."""
+        n = len(self)
         if n and int(dr.sum(ones)[0]) == n:
             return self
         return self.gather(dr.compress(ones != 0))

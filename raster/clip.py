@@ -99,6 +99,14 @@ def cull(T: Types, t: Triangles, cull_backfaces, width: int, height: int) -> tup
     Also returns which of clip's planes (for the film's ``width`` and ``height``) the kept triangles
     cross (clip's ``crossed``), from their flags evaluated in the same kernel as the triangles (it was
     a kernel of its own in clip)."""
+    keep = _kept(T, t, cull_backfaces)
+    mask = dr.select(keep, crossings(T, t, clip_planes(width, height)), 0)
+    t = t.compact(keep, mask)
+    return t, _or(mask)
+
+
+def _kept(T: Types, t: Triangles, cull_backfaces):
+    """cull's test: inside every frustum plane's half-space at some vertex, and not culled as facing away."""
     keep = T.Bool(True)
     for plane in range(6):
         keep &= ~(_outside(t.c0, plane) & _outside(t.c1, plane) & _outside(t.c2, plane))
@@ -106,9 +114,38 @@ def cull(T: Types, t: Triangles, cull_backfaces, width: int, height: int) -> tup
         keep &= orientation(t) > 0
     elif cull_backfaces is not False:
         keep &= ~cull_backfaces | (orientation(t) > 0)
+    return keep
+
+
+def assembled(T: Types, clip, faces, cull_backfaces, width: int, height: int, rows=None) -> tuple[Triangles, int]:
+    """assemble then cull (cull's result). Where the vertices' rows are given and ``cull_backfaces`` is
+    True or False, cull's test is one kernel recorded once and replayed (FROZEN_CULL), and the kept
+    triangles' vertices are left as gathers from the rows, for the next kernel to read (the same
+    values; not written out and read back)."""
+    if dr.width(faces[0]) == 0:                   # (no triangle: nothing to cull, nor to record)
+        return assemble(T, clip, faces, rows), 0
+    if not (FROZEN_CULL and rows is not None and isinstance(cull_backfaces, bool)):
+        return cull(T, assemble(T, clip, faces, rows), cull_backfaces, width, height)
+    ones, mask = _frozen_culled(T.name, T.precision, cull_backfaces, width, height, rows, *faces)
+    n = dr.width(ones)
+    if int(dr.sum(ones)[0]) == n:
+        return assemble(T, clip, faces, rows), _or(mask)
+    kept = dr.compress(ones != 0)
+    t = assemble(T, clip, tuple(dr.gather(T.UInt32, f, kept) for f in faces), rows)
+    return dataclasses.replace(t, prim=kept), _or(mask)
+
+
+def _culled(name: str, precision: str, cull_backfaces: bool, width: int, height: int, rows, f0, f1, f2):
+    """cull's test as dr.freeze records it: each triangle's kept flag (0/1) and the planes it crosses,
+    one kernel. (Dr.Jit's packets of twice its width, backend.wide, are not used in a recording: a
+    replay of such a kernel on Float64 corrupted the heap.)"""
+    T = backend.get(name, precision)
+    t = assemble(T, None, (f0, f1, f2), rows)
+    keep = _kept(T, t, cull_backfaces)
     mask = dr.select(keep, crossings(T, t, clip_planes(width, height)), 0)
-    t = t.compact(keep, mask)
-    return t, _or(mask)
+    ones = t.flags(keep)
+    dr.eval(ones, mask)
+    return ones, mask
 
 
 def _dist(plane, c):
@@ -247,6 +284,10 @@ def _target(*_, **__):
 
 
 _frozen_counted = dr.freeze(_counted, limit=32, warn_after=1000, state_fn=_target)
+# assemble and cull's kernel too, recorded once per backend, film, culling and LLVM target (its trace
+# was some 300 of a mesh frame's traced variables). Off: traced every frame (as FROZEN_CLIP)
+FROZEN_CULL = True
+_frozen_culled = dr.freeze(_culled, limit=32, warn_after=1000, state_fn=_target)
 _frozen_written = dr.freeze(_written, limit=32, warn_after=1000, state_fn=_target)
 
 

@@ -28,8 +28,7 @@ def triangles(T: Types, clip_pos, faces, width: int, height: int, cull_backfaces
     """assemble -> cull -> clip -> setup: (the screen triangles ready for coverage, whether any was clipped).
     ``cull_backfaces``: clip.cull's (True, False, or a Bool per triangle).
     ``clip_rows``: clip.vertex_rows of clip_pos, where the vertex stage made them."""
-    tris = clip.assemble(T, clip_pos, faces, clip_rows)
-    tris, crossed = clip.cull(T, tris, cull_backfaces, width, height)
+    tris, crossed = clip.assembled(T, clip_pos, faces, cull_backfaces, width, height, clip_rows)
     tris, clipped = clip.clip(T, tris, width, height, crossed)
     mark("clip", *tris.fields())
     st = setup.setup(T, tris, width, height)

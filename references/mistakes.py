@@ -131,11 +131,12 @@ def _fresh_textures(stack) -> None:
 
 
 def _no_freeze(stack) -> None:
-    """The z-buffer's tiled pass and the clipping are replayed by dr.freeze: a patched stage must be
-    traced again."""
+    """The z-buffer's tiled pass, the clipping, the cull and the packed tables are replayed by
+    dr.freeze: a patched stage must be traced again."""
     from raster import clip, depth, setup
     _patch(stack, depth, "FROZEN_PASS", False)
     _patch(stack, clip, "FROZEN_CLIP", False)
+    _patch(stack, clip, "FROZEN_CULL", False)
     _patch(stack, setup, "FROZEN_TABLES", False)
 
 

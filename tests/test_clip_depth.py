@@ -330,6 +330,53 @@ def test_frozen_clipping_replays_what_the_trace_computes(monkeypatch):
             np.testing.assert_array_equal(a, b)
 
 
+def test_frozen_cull_replays_what_the_trace_computes(monkeypatch):
+    """clip.assembled's kernel (assembly and cull: the kept flags, the vertices, the planes crossed) is
+    recorded once per culling and film and replayed (dr.freeze): vertex sets of other sizes and
+    contents give the kept triangles and the crossed planes bit for bit as traced, every triangle
+    kept or none, and no triangle at all."""
+    import drjit as dr
+    from raster import backend, clip
+    T = backend.get(BACKEND["name"], "single")
+    rng = np.random.default_rng(8)
+
+    def mesh(v, f, none_kept=False, guard=False):
+        c = rng.uniform(-2, 2, (v, 4)).astype(np.float32)
+        c[:, 3] = rng.uniform(-0.5, 2, v)                    # some behind the eye, some crossing planes
+        if guard:                                            # in front, some past a 200-pixel film's guard
+            c[:, 3] = rng.uniform(0.5, 2, v)                 # band (x = 81.92 w) but within a 64-pixel one's
+            c[:, 2] = 0
+            c[: v // 3, 0] = rng.uniform(-150, 150, v // 3) * c[: v // 3, 3]
+        if none_kept:
+            c[:, 0] = 3 * np.abs(c[:, 3]) + 1                # every vertex right of x = w
+        pos = T.Array4f(*[T.Float(c[:, j].tolist()) for j in range(4)])
+        faces = tuple(T.UInt32(rng.integers(0, v, f).tolist()) for _ in range(3))
+        return pos, faces, clip.vertex_rows(T, pos)
+
+    as_numpy = lambda t: [np.array(a) for fld in t.fields() for a in (fld if len(fld.shape) > 1 else [fld])]
+    cases = [(30, 50, True, 64, 48), (7, 3, True, 64, 48), (300, 900, True, 64, 48), (5, 1, True, 64, 48),
+             (30, 50, False, 64, 48), (200, 40, False, 64, 48), (30, 50, False, 200, 100), (30, 50, False, 64, 48),
+             (30, 20, True, 64, 48)]
+    partial = 0                                              # cases that keep some triangles
+    for k, (v, f, backs, W, H) in enumerate(cases + [(12, 8, False, 64, 48)]):
+        pos, faces, rows = mesh(v, f, none_kept=k == len(cases), guard=k in (6, 7))
+        dr.eval(rows)
+        got, crossed = clip.assembled(T, pos, faces, backs, W, H, rows)
+        monkeypatch.setattr(clip, "FROZEN_CULL", False)
+        want, crossed_traced = clip.assembled(T, pos, faces, backs, W, H, rows)
+        monkeypatch.setattr(clip, "FROZEN_CULL", True)
+        assert crossed == crossed_traced and len(got) == len(want), k
+        if k in (6, 7):                                      # the guard band: crossed by the 200-pixel film's only
+            assert (crossed & 0b110 != 0) == (W == 200), (k, bin(crossed))
+        assert len(want) <= f and (len(want) == 0 or k < len(cases)), k
+        partial += 0 < len(want)
+        for a, b in zip(as_numpy(got), as_numpy(want)):
+            np.testing.assert_array_equal(a, b, err_msg=f"case {k}")
+    assert partial >= 5
+    empty = tuple(T.UInt32() for _ in range(3))
+    assert len(clip.assembled(T, pos, empty, True, 64, 48, rows)[0]) == 0
+
+
 def test_frozen_tables_replay_what_the_trace_computes(monkeypatch):
     """setup.prepare_rows' kernel (depth.visibility's tables, the fragments' normal rows and the
     counts beside them) is recorded once and replayed (dr.freeze): screen triangles of other counts

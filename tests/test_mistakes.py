@@ -51,7 +51,8 @@ def test_the_lecture_shader_with_no_knob_turned_is_the_builtin():
 def test_a_mistake_is_undone_when_it_ends():
     from raster import clip, depth, resolve, setup, shade, texture, vertex
     now = lambda: (shade.SHADERS["blinn_phong"], resolve.box, vertex.perspective, setup.viewport, depth.FROZEN_PASS,
-                   clip.FROZEN_CLIP, setup.FROZEN_TABLES, clip.clip_planes, texture.read_linear, texture.Texture.fetch)
+                   clip.FROZEN_CLIP, clip.FROZEN_CULL, setup.FROZEN_TABLES, clip.clip_planes, texture.read_linear,
+                   texture.Texture.fetch)
     before = now()
     sc = _scene("spot", 4)
     for m in M.CATALOGUE:
