@@ -99,13 +99,13 @@ def cull(T: Types, t: Triangles, cull_backfaces, width: int, height: int) -> tup
     Also returns which of clip's planes (for the film's ``width`` and ``height``) the kept triangles
     cross (clip's ``crossed``), from their flags evaluated in the same kernel as the triangles (it was
     a kernel of its own in clip)."""
-    keep = _kept(T, t, cull_backfaces)
+    keep = _cull_test(T, t, cull_backfaces)
     mask = dr.select(keep, crossings(T, t, clip_planes(width, height)), 0)
     t = t.compact(keep, mask)
     return t, _or(mask)
 
 
-def _kept(T: Types, t: Triangles, cull_backfaces):
+def _cull_test(T: Types, t: Triangles, cull_backfaces):
     """cull's test: inside every frustum plane's half-space at some vertex, and not culled as facing away."""
     keep = T.Bool(True)
     for plane in range(6):
@@ -141,7 +141,7 @@ def _culled(name: str, precision: str, cull_backfaces: bool, width: int, height:
     replay of such a kernel on Float64 corrupted the heap.)"""
     T = backend.get(name, precision)
     t = assemble(T, None, (f0, f1, f2), rows)
-    keep = _kept(T, t, cull_backfaces)
+    keep = _cull_test(T, t, cull_backfaces)
     mask = dr.select(keep, crossings(T, t, clip_planes(width, height)), 0)
     ones = t.flags(keep)
     dr.eval(ones, mask)
@@ -284,11 +284,11 @@ def _target(*_, **__):
 
 
 _frozen_counted = dr.freeze(_counted, limit=32, warn_after=1000, state_fn=_target)
-# assemble and cull's kernel too, recorded once per backend, film, culling and LLVM target (its trace
-# was some 300 of a mesh frame's traced variables). Off: traced every frame (as FROZEN_CLIP)
+_frozen_written = dr.freeze(_written, limit=32, warn_after=1000, state_fn=_target)
+# assembly and cull's test too (assembled), recorded once per backend, film, culling and LLVM target:
+# their trace was some 300 of a mesh frame's traced variables. Off: traced every frame (as FROZEN_CLIP)
 FROZEN_CULL = True
 _frozen_culled = dr.freeze(_culled, limit=32, warn_after=1000, state_fn=_target)
-_frozen_written = dr.freeze(_written, limit=32, warn_after=1000, state_fn=_target)
 
 
 def clip_polygons(T: Types, t: Triangles, planes: list) -> Triangles:
