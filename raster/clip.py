@@ -99,14 +99,14 @@ def cull(T: Types, t: Triangles, cull_backfaces, width: int, height: int) -> tup
     Also returns which of clip's planes (for the film's ``width`` and ``height``) the kept triangles
     cross (clip's ``crossed``), from their flags evaluated in the same kernel as the triangles (it was
     a kernel of its own in clip)."""
-    keep = _cull_test(T, t, cull_backfaces)
-    mask = dr.select(keep, crossings(T, t, clip_planes(width, height)), 0)
+    keep, mask = _cull_test(T, t, cull_backfaces, width, height)
     t = t.compact(keep, mask)
     return t, _or(mask)
 
 
-def _cull_test(T: Types, t: Triangles, cull_backfaces):
-    """cull's test: inside every frustum plane's half-space at some vertex, and not culled as facing away."""
+def _cull_test(T: Types, t: Triangles, cull_backfaces, width: int, height: int):
+    """cull's test: (keep, mask), whether a triangle is inside every frustum plane's half-space at some
+    vertex and not culled as facing away, and where kept, the planes of clip_planes it crosses."""
     keep = T.Bool(True)
     for plane in range(6):
         keep &= ~(_outside(t.c0, plane) & _outside(t.c1, plane) & _outside(t.c2, plane))
@@ -114,7 +114,7 @@ def _cull_test(T: Types, t: Triangles, cull_backfaces):
         keep &= orientation(t) > 0
     elif cull_backfaces is not False:
         keep &= ~cull_backfaces | (orientation(t) > 0)
-    return keep
+    return keep, dr.select(keep, crossings(T, t, clip_planes(width, height)), 0)
 
 
 def assembled(T: Types, clip, faces, cull_backfaces, width: int, height: int, rows=None) -> tuple[Triangles, int]:
@@ -141,8 +141,7 @@ def _culled(name: str, precision: str, cull_backfaces: bool, width: int, height:
     replay of such a kernel on Float64 corrupted the heap.)"""
     T = backend.get(name, precision)
     t = assemble(T, None, (f0, f1, f2), rows)
-    keep = _cull_test(T, t, cull_backfaces)
-    mask = dr.select(keep, crossings(T, t, clip_planes(width, height)), 0)
+    keep, mask = _cull_test(T, t, cull_backfaces, width, height)
     ones = t.flags(keep)
     dr.eval(ones, mask)
     return ones, mask
