@@ -226,6 +226,11 @@ def _triangles(T, c, prim=None):
                           T.Array3f(zero, zero, one), T.UInt32(list(range(n)) if prim is None else prim))
 
 
+def _fields(t) -> list:
+    """Every field of a batch of triangles as numpy arrays, a vector's components one by one."""
+    return [np.array(a) for f in t.fields() for a in (f if len(f.shape) > 1 else [f])]
+
+
 def _clip_numpy(poly, plane):
     """One Sutherland-Hodgman pass in float64: the oracle for clip.clip_polygons."""
     out, d = [], [float(np.dot(plane, v)) for v in poly]
@@ -315,15 +320,14 @@ def test_frozen_clipping_replays_what_the_trace_computes(monkeypatch):
         c[..., 3] = rng.uniform(-0.5, 2, (n, 3))
         return _triangles(T, c, rng.permutation(n).tolist())
 
-    as_numpy = lambda t: [np.array(a) for f in t.fields() for a in (f if len(f.shape) > 1 else [f])]
     planes = [(0.0, 0.0, 1.0, 1.0), (1.0, 0.0, 0.0, 1.5), (0.0, -1.0, 0.0, 1.5)]
     tighter = [(0.0, 0.0, 1.0, 1.0), (1.0, 0.0, 0.0, 0.5), (0.0, -1.0, 0.0, 0.7)]      # as many, others
     for n, p in ((40, planes), (3, planes), (700, planes), (1, planes), (300, tighter), (40, clip.clip_planes(64, 48)),
                  (41, planes[:1])):
         t = batch(n)
-        got = as_numpy(clip.clip_polygons(T, t, p))
+        got = _fields(clip.clip_polygons(T, t, p))
         monkeypatch.setattr(clip, "FROZEN_CLIP", False)
-        want = as_numpy(clip.clip_polygons(T, t, p))
+        want = _fields(clip.clip_polygons(T, t, p))
         monkeypatch.setattr(clip, "FROZEN_CLIP", True)
         assert len(got[0]) == len(want[0]) > 0, (n, p)
         for a, b in zip(got, want):
@@ -331,7 +335,7 @@ def test_frozen_clipping_replays_what_the_trace_computes(monkeypatch):
 
 
 def test_frozen_cull_replays_what_the_trace_computes(monkeypatch):
-    """clip.assembled's kernel (assembly and cull: the kept flags, the vertices, the planes crossed) is
+    """clip.assembled's kernel (assembly and cull's test: the kept flags and the planes crossed) is
     recorded once per culling and film and replayed (dr.freeze): vertex sets of other sizes and
     contents give the kept triangles and the crossed planes bit for bit as traced, every triangle
     kept or none, and no triangle at all."""
@@ -353,7 +357,6 @@ def test_frozen_cull_replays_what_the_trace_computes(monkeypatch):
         faces = tuple(T.UInt32(rng.integers(0, v, f).tolist()) for _ in range(3))
         return pos, faces, clip.vertex_rows(T, pos)
 
-    as_numpy = lambda t: [np.array(a) for fld in t.fields() for a in (fld if len(fld.shape) > 1 else [fld])]
     cases = [(30, 50, True, 64, 48), (7, 3, True, 64, 48), (300, 900, True, 64, 48), (5, 1, True, 64, 48),
              (30, 50, False, 64, 48), (200, 40, False, 64, 48), (30, 50, False, 200, 100), (30, 50, False, 64, 48),
              (30, 20, True, 64, 48)]
@@ -370,7 +373,7 @@ def test_frozen_cull_replays_what_the_trace_computes(monkeypatch):
             assert (crossed & 0b110 != 0) == (W == 200), (k, bin(crossed))
         assert len(want) <= f and (len(want) == 0 or k < len(cases)), k
         partial += 0 < len(want)
-        for a, b in zip(as_numpy(got), as_numpy(want)):
+        for a, b in zip(_fields(got), _fields(want)):
             np.testing.assert_array_equal(a, b, err_msg=f"case {k}")
     assert partial >= 5
     empty = tuple(T.UInt32() for _ in range(3))
