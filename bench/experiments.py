@@ -549,6 +549,11 @@ def coverage_vs_gl(names: str, size: str = "1024", repeats: int = 5, error_size:
             print(f"  {v:<12} silhouettes {sil}  inside {d[inside].mean():.2e}")
 
 
+# the stage functions host-stages times and trace-count counts, (module, function)
+HOST_STAGES = (("raster.pipeline", "vertex_stage"), ("raster.rasterize", "triangles"), ("raster.depth", "visibility"),
+               ("raster.masks", "visibility"), ("raster.fragment", "stage"))
+
+
 def host_stages(scene: str, repeats: int = 21, spp: int | None = None, flag: str | None = None) -> None:
     """The host's time in each stage of a warm frame of a scene file (its spp and size; the image alone,
     as raster sweep times it): each stage function timed on the wall clock around its call, which holds
@@ -557,7 +562,7 @@ def host_stages(scene: str, repeats: int = 21, spp: int | None = None, flag: str
     after the final eval. ``flag`` (a module flag of TOGGLES, e.g. raster.clip.FROZEN_CLIP): off and on
     in turns of 3 frames, in one process, each side's medians."""
     import importlib
-    from raster import depth, fragment, masks, rasterize, scene as scene_mod
+    from raster import scene as scene_mod
     sc = scene_mod.load(scene)
     if spp:
         sc.render.spp = spp
@@ -568,8 +573,8 @@ def host_stages(scene: str, repeats: int = 21, spp: int | None = None, flag: str
         original = getattr(where, attr)
     spent: dict = {}
     wrapped = []
-    for mod, name in ((pipeline, "vertex_stage"), (rasterize, "triangles"), (depth, "visibility"),
-                      (masks, "visibility"), (fragment, "stage")):
+    for module, name in HOST_STAGES:
+        mod = importlib.import_module(module)
         fn = getattr(mod, name)
 
         def timed(*a, _fn=fn, _label=f"{mod.__name__.split('.')[-1]}.{name}", **k):
@@ -614,12 +619,12 @@ def host_stages(scene: str, repeats: int = 21, spp: int | None = None, flag: str
 # trace-count's child: a warm frame of the scene traced at Dr.Jit's Debug log level (a line per variable
 # made, on this process's output), each stage's call between two marks
 _TRACE_CHILD = r"""
-import sys, drjit as dr
-from raster import depth, fragment, masks, pipeline, rasterize, scene as scene_mod
+import importlib, sys, drjit as dr
+from raster import pipeline, scene as scene_mod
 sc = scene_mod.load(sys.argv[1])
 if int(sys.argv[2]): sc.render.spp = int(sys.argv[2])
-for mod, name in ((pipeline, "vertex_stage"), (rasterize, "triangles"), (depth, "visibility"),
-                  (masks, "visibility"), (fragment, "stage")):
+for module, name in %r:
+    mod = importlib.import_module(module)
     def marked(*a, _fn=getattr(mod, name), _label=mod.__name__.split(".")[-1] + "." + name, **k):
         print("@@enter", _label, flush=True); out = _fn(*a, **k); print("@@exit", _label, flush=True)
         return out
@@ -630,7 +635,7 @@ print("@@frame", flush=True)
 dr.set_log_level(dr.LogLevel.Debug)
 pipeline.render(sc, z=False, kernel_stats=False)
 dr.set_log_level(dr.LogLevel.Warn)
-"""
+""" % (HOST_STAGES,)
 
 
 def trace_count(scene: str, spp: int | None = None) -> None:
